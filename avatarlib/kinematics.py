@@ -1,0 +1,76 @@
+"""Forward kinematics on a kinematic tree (SMPL paper, Eq. 3-4).
+
+Legend: ``B`` batch, ``J`` joints.
+
+Each joint ``j`` has a parent ``p(j)`` with ``p(j) < j`` (the root has ``-1``), a rest position
+``J_j`` and a local rotation ``R_j``. The world transform of joint ``j`` chains the local
+transforms from the root:
+
+    G_j = G_{p(j)} [R_j | J_j - J_{p(j)}]          (root: [R_0 | J_0])
+
+and the *bone transform* that skinning applies moves a rest-pose point with joint ``j``:
+
+    A_j = G_j [I | -J_j]
+"""
+from __future__ import annotations
+
+import kornia
+import torch
+
+from ._checks import check_tensor
+
+
+def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices from axis-angle vectors (Rodrigues' formula, computed by kornia).
+
+    axis_angle: (..., 3) -> (..., 3, 3)
+    """
+    check_tensor("axis_angle", axis_angle, (..., 3))
+    flat = axis_angle.reshape(-1, 3)
+    return kornia.geometry.conversions.axis_angle_to_rotation_matrix(flat).reshape(
+        *axis_angle.shape[:-1], 3, 3)
+
+
+def tree_levels(parents: torch.Tensor) -> list[torch.Tensor]:
+    """Group joints by depth in the tree, so that each level can be chained in one batched step.
+
+    parents: (J,) with parents[0] == -1 and parents[j] < j.  Returns a list of index tensors.
+    """
+    depth = [0] * len(parents)
+    for j, p in enumerate(parents.tolist()):
+        if j == 0:
+            continue
+        if not 0 <= p < j:
+            raise ValueError(f"parents: joint {j} has parent {p}; expected 0 <= parent < {j} "
+                             "(joints must be ordered parents first)")
+        depth[j] = depth[p] + 1
+    return [torch.tensor([j for j, d in enumerate(depth) if d == level], device=parents.device)
+            for level in range(1, max(depth) + 1)]
+
+
+def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor, parents: torch.Tensor):
+    """Posed joints and bone transforms.
+
+    rotations: (B, J, 3, 3) local joint rotations
+    joints:    (B, J, 3) rest-pose joint positions
+    parents:   (J,) parent index of each joint, -1 for the root, parents first
+    returns:   posed joints (B, J, 3), bone transforms A (B, J, 4, 4) with A_j = G_j [I | -J_j]
+    """
+    dims = {}
+    check_tensor("rotations", rotations, ("B", "J", 3, 3), dims)
+    check_tensor("joints", joints, ("B", "J", 3), dims)
+    check_tensor("parents", parents, ("J",), dims, floating=False)
+    B, J = joints.shape[:2]
+    offsets = joints.clone()
+    offsets[:, 1:] = joints[:, 1:] - joints[:, parents[1:]]
+    local = torch.zeros(B, J, 4, 4, dtype=joints.dtype, device=joints.device)
+    local[..., :3, :3] = rotations
+    local[..., :3, 3] = offsets
+    local[..., 3, 3] = 1
+    world = local.clone()
+    for level in tree_levels(parents):
+        world[:, level] = world[:, parents[level]] @ local[:, level]
+    posed_joints = world[..., :3, 3]
+    bones = world.clone()
+    bones[..., :3, 3] = posed_joints - (world[..., :3, :3] @ joints[..., None])[..., 0]
+    return posed_joints, bones

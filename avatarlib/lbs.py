@@ -1,0 +1,71 @@
+"""Linear blend skinning and its inverse (SMPL paper, Eq. 2; SNARF Eq. 1).
+
+Legend: ``B`` batch, ``N`` points, ``J`` bones.
+
+A point ``x`` with skinning weights ``w`` (non-negative, summing to one) moves with the blend of
+the bone transforms:
+
+    x' = (sum_j w_j A_j) x
+
+The blended transform is affine, so for known weights the inverse is one 3x3 solve per point.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_same, check_tensor
+
+
+def _check_weights(weights: torch.Tensor, bones: torch.Tensor, dims: dict) -> torch.Tensor:
+    if weights.dim() == 2:
+        check_tensor("weights", weights, ("N", "J"), dims)
+        weights = weights.expand(dims["B"], -1, -1)
+    else:
+        check_tensor("weights", weights, ("B", "N", "J"), dims)
+    check_same("weights", weights, bones, "bones")
+    return weights
+
+
+def blend_transforms(weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+    """Per-point blended transform ``sum_j w_j A_j``.
+
+    weights: (B, N, J) or (N, J) shared by the batch
+    bones:   (B, J, 4, 4)
+    returns: (B, N, 3, 4), the top three rows of the blended transform
+    """
+    dims = {}
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    weights = _check_weights(weights, bones, dims)
+    B, J = bones.shape[:2]
+    # one matrix product over the bones: (B, N, J) @ (B, J, 12)
+    return (weights @ bones[..., :3, :].reshape(B, J, 12)).reshape(B, -1, 3, 4)
+
+
+def lbs(points: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+    """Forward skinning of arbitrary points.
+
+    points:  (B, N, 3) rest-pose points
+    weights: (B, N, J) or (N, J)
+    bones:   (B, J, 4, 4) bone transforms from :func:`forward_kinematics`
+    returns: (B, N, 3) posed points
+    """
+    check_tensor("points", points, ("B", "N", 3), dims := {})
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    check_same("points", points, bones, "bones")
+    T = blend_transforms(weights, bones)
+    return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
+
+
+def inverse_lbs(posed: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+    """Rest-pose points from posed points whose skinning weights are known.
+
+    posed:   (B, N, 3)
+    weights: (B, N, J) or (N, J), the weights of the *rest* points (as in backward skinning)
+    bones:   (B, J, 4, 4)
+    returns: (B, N, 3) with lbs(returned, weights, bones) == posed
+    """
+    check_tensor("posed", posed, ("B", "N", 3), dims := {})
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    check_same("posed", posed, bones, "bones")
+    T = blend_transforms(weights, bones)
+    return torch.linalg.solve(T[..., :3], posed - T[..., 3])

@@ -1,0 +1,85 @@
+"""Command line of the stick-figure world: ``python -m data_synth --help``."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit status 2, never a usage dump or traceback
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(2)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .poses import MOTIONS
+    parser = _Parser(prog="python -m data_synth",
+                     description="The stick-figure world: body model, scans, pictures.")
+    parser.add_argument("--cache", help="cache folder (default $AVATAR_CACHE or "
+                                        "~/.cache/avatar_course)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    body = sub.add_parser("body", help="write the body model as an SMPL pickle (loads in smplx)")
+    body.add_argument("--out", default="models/smpl/SMPL_NEUTRAL.pkl")
+    scans = sub.add_parser("scans", help="generate (or load from the cache) posed scans")
+    scans.add_argument("--subjects", type=_positive, default=64)
+    scans.add_argument("--seed", type=int, default=0)
+    scans.add_argument("--poses", choices=["random", *MOTIONS], default="random")
+    scans.add_argument("--frames", type=_positive, default=1, help="poses per subject")
+    scans.add_argument("--near", type=_count, default=80_000, help="near-surface points")
+    scans.add_argument("--box", type=_count, default=20_000, help="uniform box points")
+    scans.add_argument("--workers", type=_positive, default=None)
+    world = sub.add_parser("world", help="render subjects along a motion: PNG grid and GIF")
+    world.add_argument("--out", default="out")
+    world.add_argument("--subjects", type=_positive, default=4)
+    world.add_argument("--frames", type=_positive, default=8)
+    world.add_argument("--motion", choices=sorted(MOTIONS), default="walk")
+    world.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "body":
+            from .body import stick_figure_body
+            stick_figure_body().save(args.out)
+            print(f"wrote {args.out}")
+        elif args.command == "scans":
+            from .scans import scan_set
+            out = scan_set(args.subjects, seed=args.seed, poses=args.poses, frames=args.frames,
+                           n_near=args.near, n_box=args.box, cache_dir=args.cache,
+                           workers=args.workers, progress=True)
+            print(f"{len(out)} scans ready in the cache")
+        elif args.command == "world":
+            from .world import render_world
+            paths = render_world(args.out, args.subjects, args.frames, args.motion, args.seed,
+                                 cache_dir=args.cache)
+            print("wrote " + ", ".join(paths.values()))
+    except (ValueError, OSError) as error:
+        sys.stderr.write(f"python -m data_synth: error: {error}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""A disk cache of numpy archives: atomic writes, checksums, rebuilt when damaged.
+
+Each entry is one ``.npz`` holding its arrays and a SHA-256 checksum of them, named by a hash of
+its configuration and of the world's source code. Writing goes to a
+temporary file in the same folder, then ``os.replace``, so a reader sees the old entry or the
+new one, never half of one. An entry that fails to load or to match its checksum is rebuilt.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+
+import numpy as np
+
+CHECKSUM = "__checksum__"
+
+
+def default_cache_dir() -> str:
+    """``$AVATAR_CACHE`` or ``~/.cache/avatar_course``."""
+    return os.environ.get("AVATAR_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                       "avatar_course"))
+
+
+@functools.lru_cache(maxsize=1)
+def world_fingerprint() -> str:
+    """A hash of the world's source code: any change to how the world is built renews the cache."""
+    folder = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".py"):
+            with open(os.path.join(folder, name), "rb") as f:
+                h.update(name.encode() + f.read())
+    return h.hexdigest()[:16]
+
+
+def key(**config) -> str:
+    """A short stable name for a configuration (JSON-serialisable values) of this world."""
+    text = json.dumps(dict(config, world=world_fingerprint()), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _checksum(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
+def save(path: str, arrays: dict) -> None:
+    """Write ``arrays`` to ``path`` atomically, with their checksum."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp.npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays, **{CHECKSUM: np.array(_checksum(arrays))})
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load(path: str) -> dict | None:
+    """The arrays at ``path``, or None if the entry is missing or damaged."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
+        return None
+    stored = arrays.pop(CHECKSUM, None)
+    if stored is None or str(stored) != _checksum(arrays):
+        return None
+    return arrays
+
+
+def cached(path: str, build) -> dict:
+    """The entry at ``path``, built by ``build()`` and saved when missing or damaged."""
+    arrays = load(path)
+    if arrays is None:
+        arrays = build()
+        save(path, arrays)
+    return arrays

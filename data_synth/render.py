@@ -1,0 +1,59 @@
+"""Pictures of the world: posed, coloured scan meshes rendered headless with pyvista.
+
+Pyvista renders off screen through EGL (``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow``), which
+this module sets before VTK is imported, so no display is needed.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+
+
+def vertex_colours(scan: dict) -> np.ndarray:
+    """(V, 3) uint8 colour of each mesh vertex, from its part and the subject's palette."""
+    import json
+    palette = np.asarray(json.loads(str(scan["identity"]))["colours"])
+    return (palette[scan["vertex_parts"]] * 255).astype(np.uint8)
+
+
+def _pv_mesh(vertices, faces, offset=(0.0, 0.0, 0.0)):
+    import pyvista as pv
+    f = np.hstack([np.full((len(faces), 1), 3), faces]).astype(np.int64)
+    return pv.PolyData(np.asarray(vertices, np.float64) + np.asarray(offset), f.ravel())
+
+
+def render_meshes(meshes, size=(512, 512), spacing: float = 1.2, view=(0.35, 0.15, 1.0),
+                  plotter=None) -> np.ndarray:
+    """Render meshes side by side along x.
+
+    meshes: list of (vertices (V, 3), faces (F, 3), colours (V, 3) uint8 or None).
+    view: direction from the centre to the camera (SMPL axes: y up, z forward).
+    returns: (H, W, 3) uint8 image
+    """
+    import pyvista as pv
+    own = plotter is None
+    p = plotter or pv.Plotter(off_screen=True, window_size=list(size))
+    p.clear()
+    p.set_background("white")
+    for i, (v, f, c) in enumerate(meshes):
+        mesh = _pv_mesh(v, f, (spacing * (i - (len(meshes) - 1) / 2), 0.0, 0.0))
+        if c is None:
+            p.add_mesh(mesh, color=(0.8, 0.8, 0.82), smooth_shading=True)
+        else:
+            mesh.point_data["rgb"] = c
+            p.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
+    centre = np.array([0.0, -0.15, 0.0])
+    width, height = spacing * len(meshes), 2.1  # metres to fit in view
+    aspect = size[0] / size[1]
+    distance = 0.55 * max(height, width / aspect) / np.tan(np.radians(15))
+    direction = np.asarray(view, float) / np.linalg.norm(view)
+    p.camera_position = [tuple(centre + distance * direction), tuple(centre), (0, 1, 0)]
+    p.camera.view_angle = 30
+    image = p.screenshot(return_img=True)
+    if own:
+        p.close()
+    return image

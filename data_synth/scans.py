@@ -1,0 +1,145 @@
+"""Posed scans of clothed subjects: watertight meshes with exact occupancy labels.
+
+Legend: ``V`` mesh vertices, ``F`` faces, ``S`` surface samples, ``N`` labelled points.
+
+A scan holds the posed mesh (narrow-band marching cubes of the figure's distance), surface
+samples projected onto the exact surface with their normals (the distance gradient), points near
+the surface (surface samples plus N(0, sigma^2), sigma = 0.01 as in SNARF and gDNA) and points
+uniform in the padded bounding box, each labelled inside / outside by the exact distance. The
+subject's identity, shape and pose come with it.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import multiprocessing
+import os
+
+import numpy as np
+import torch
+import trimesh
+
+from .body import shaped_joints, stick_figure_body
+from .cache import cached, default_cache_dir, key
+from .figure import Figure
+from .identity import dress, sample_identity, wrinkles
+from .meshing import extract_mesh
+from .poses import motion, sample_poses
+
+MESH_STEP = 0.01     # marching cubes spacing of scan meshes (metres)
+BOX_PADDING = 0.1    # the uniform box is the body's bounding box grown by this
+
+
+def subject_figure(identity, pose, transl=None) -> Figure:
+    """The posed figure of a subject."""
+    return Figure(dress(identity), identity.betas, pose, shaped_joints, wrinkles(identity), transl)
+
+
+@functools.lru_cache(maxsize=1)
+def _body():
+    return stick_figure_body()
+
+
+def posed_body_bounds(betas, pose, margin: float = 0.15):
+    """Bounding box (2, 3) of the posed body model, grown by ``margin``."""
+    out = _body()(torch.tensor([betas], dtype=torch.float32), torch.tensor(pose[None],
+                                                                         dtype=torch.float32))
+    v = out.vertices[0].numpy()
+    return np.stack([v.min(0) - margin, v.max(0) + margin])
+
+
+def make_scan(identity, pose, n_near: int = 80_000, n_box: int = 20_000,
+              n_surface: int = 20_000, seed: int = 0, sigma: float = 0.01) -> dict:
+    """One scan as a dict of arrays (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    figure = subject_figure(identity, pose)
+    lo, hi = posed_body_bounds(identity.betas, pose)
+    v, f = extract_mesh(figure.sdf, lo, hi, MESH_STEP)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    # surface samples: area-uniform on the mesh, then onto the exact surface
+    samples = (np.asarray(trimesh.sample.sample_surface(mesh, n_surface + n_near, seed=seed)[0])
+               if n_surface + n_near else np.zeros((0, 3)))
+    surface, normals = figure.project(torch.as_tensor(samples[:n_surface], dtype=torch.float32))
+    near = samples[n_surface:] + rng.normal(0, sigma, (n_near, 3))
+    box_lo, box_hi = v.min(0) - BOX_PADDING, v.max(0) + BOX_PADDING
+    box = rng.uniform(box_lo, box_hi, (n_box, 3))
+    near_t, box_t = (torch.as_tensor(p, dtype=torch.float32) for p in (near, box))
+    return {
+        "vertices": v.astype(np.float32), "faces": f.astype(np.int32),
+        "vertex_parts": figure.parts(torch.as_tensor(v, dtype=torch.float32)).numpy().astype(
+            np.uint8),
+        "surface_points": surface.numpy(), "surface_normals": normals.numpy(),
+        "near_points": near_t.numpy(), "near_occupancy": (figure.sdf(near_t) < 0).numpy(),
+        "box_points": box_t.numpy(), "box_occupancy": (figure.sdf(box_t) < 0).numpy(),
+        "box_bounds": np.stack([box_lo, box_hi]).astype(np.float32),
+        "betas": np.asarray(identity.betas, np.float32), "pose": pose.astype(np.float32),
+        "transl": np.zeros(3, np.float32),
+        "identity": np.array(json.dumps(identity.to_dict())),
+    }
+
+
+def subject(seed: int, index: int):
+    """The identity of subject ``index`` of the world with ``seed``."""
+    return sample_identity(np.random.default_rng([seed, index]))
+
+
+def scan_poses(seed: int, index: int, poses: str, frames: int) -> np.ndarray:
+    """(frames, 24, 3) the poses a subject is scanned in: random, or a scripted motion."""
+    if poses == "random":
+        return sample_poses(np.random.default_rng([seed, index, 1]), frames)
+    return motion(poses, frames)
+
+
+def _job(args) -> dict:
+    path, seed, index, poses, frames, frame, n_near, n_box, n_surface = args
+    pose = scan_poses(seed, index, poses, frames)[frame]
+    scan_seed = (seed * 100_003 + index) * 1_009 + frame
+    return cached(path, lambda: make_scan(subject(seed, index), pose, n_near, n_box, n_surface,
+                                          seed=scan_seed))
+
+
+def _worker_init():
+    torch.set_num_threads(1)  # one process per core beats two threads per process here
+    torch.set_flush_denormal(True)
+
+
+def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: int = 1,
+             n_near: int = 80_000, n_box: int = 20_000, n_surface: int = 20_000,
+             cache_dir: str | None = None, workers: int | None = None,
+             progress: bool = False) -> list[dict]:
+    """Scans of ``num_subjects`` subjects, ``frames`` poses each, cached on disk.
+
+    The same subject (seed, index) is the same person whatever ``num_subjects`` is. Missing
+    scans are built by ``workers`` processes (default: one per core).
+    returns: a list of scans (dicts, see :func:`make_scan`), subject-major.
+    """
+    if num_subjects < 1 or frames < 1:
+        raise ValueError(f"num_subjects and frames: expected >= 1, got {num_subjects}, {frames}")
+    if min(n_near, n_box, n_surface) < 0:
+        raise ValueError("n_near, n_box, n_surface: expected >= 0")
+    if poses != "random":
+        motion(poses, 1)  # fails early on an unknown motion name
+    folder = os.path.join(cache_dir or default_cache_dir(), "scans")
+    jobs = []
+    for i in range(num_subjects):
+        for t in range(frames):
+            config = dict(seed=seed, index=i, poses=poses, frames=frames,
+                          frame=t, n_near=n_near, n_box=n_box, n_surface=n_surface)
+            path = os.path.join(folder, key(**config) + ".npz")
+            jobs.append((path, seed, i, poses, frames, t, n_near, n_box, n_surface))
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers == 1:
+        results = map(_job, jobs)
+        pool = None
+    else:
+        pool = multiprocessing.get_context("fork").Pool(workers, initializer=_worker_init)
+        results = pool.imap(_job, jobs)
+    if progress:
+        from tqdm.auto import tqdm
+        results = tqdm(results, total=len(jobs), desc="scans")
+    try:
+        return list(results)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
