@@ -17,6 +17,7 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
                  finite: bool = False) -> torch.Tensor:
     """Check that ``x`` is a tensor of ``shape`` and return it.
 
+    ``floating`` asks for a floating-point tensor, ``floating=False`` for an integer one.
     ``shape`` holds ints (fixed sizes) and strings (named sizes such as ``"B"``). A named size is
     bound the first time it is seen in ``dims`` and must agree afterwards, so one ``dims`` dict
     shared by the checks of several arguments enforces that their batch sizes match. A leading
@@ -27,7 +28,10 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
                          f"got {type(x).__name__}")
     if floating and not x.is_floating_point():
         raise ValueError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    if not floating and (x.is_floating_point() or x.is_complex() or x.dtype == torch.bool):
+        raise ValueError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
     dims = {} if dims is None else dims
+    bound = dict(dims)  # sizes known before this argument, for the message
     lead = tuple(shape[:1]) == (...,)
     fixed = shape[1:] if lead else shape
     ok = x.dim() >= len(fixed) if lead else x.dim() == len(fixed)
@@ -40,7 +44,10 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
             elif want != got:
                 ok = False
     if not ok:
-        expected = tuple(f"{s}={dims[s]}" if isinstance(s, str) and s in dims else s for s in shape)
+        dims.clear()
+        dims.update(bound)
+        expected = tuple(f"{s}={bound[s]}" if isinstance(s, str) and s in bound else s
+                         for s in shape)
         raise ValueError(f"{name}: expected shape {_fmt(expected)}, got {_fmt(tuple(x.shape))}")
     if finite and not torch.isfinite(x).all():
         raise ValueError(f"{name}: contains NaN or infinite values")

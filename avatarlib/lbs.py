@@ -16,14 +16,17 @@ import torch
 from ._checks import check_same, check_tensor
 
 
-def _check_weights(weights: torch.Tensor, bones: torch.Tensor, dims: dict) -> torch.Tensor:
-    if weights.dim() == 2:
+def _blend(weights: torch.Tensor, bones: torch.Tensor, dims: dict) -> torch.Tensor:
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    if isinstance(weights, torch.Tensor) and weights.dim() == 2:
         check_tensor("weights", weights, ("N", "J"), dims)
         weights = weights.expand(dims["B"], -1, -1)
     else:
         check_tensor("weights", weights, ("B", "N", "J"), dims)
     check_same("weights", weights, bones, "bones")
-    return weights
+    B, J = bones.shape[:2]
+    # one matrix product over the bones: (B, N, J) @ (B, J, 12)
+    return (weights @ bones[..., :3, :].reshape(B, J, 12)).reshape(B, -1, 3, 4)
 
 
 def blend_transforms(weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
@@ -33,12 +36,7 @@ def blend_transforms(weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor
     bones:   (B, J, 4, 4)
     returns: (B, N, 3, 4), the top three rows of the blended transform
     """
-    dims = {}
-    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
-    weights = _check_weights(weights, bones, dims)
-    B, J = bones.shape[:2]
-    # one matrix product over the bones: (B, N, J) @ (B, J, 12)
-    return (weights @ bones[..., :3, :].reshape(B, J, 12)).reshape(B, -1, 3, 4)
+    return _blend(weights, bones, {})
 
 
 def lbs(points: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
@@ -50,9 +48,8 @@ def lbs(points: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> tor
     returns: (B, N, 3) posed points
     """
     check_tensor("points", points, ("B", "N", 3), dims := {})
-    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    T = _blend(weights, bones, dims)
     check_same("points", points, bones, "bones")
-    T = blend_transforms(weights, bones)
     return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
 
 
@@ -65,7 +62,6 @@ def inverse_lbs(posed: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor)
     returns: (B, N, 3) with lbs(returned, weights, bones) == posed
     """
     check_tensor("posed", posed, ("B", "N", 3), dims := {})
-    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    T = _blend(weights, bones, dims)
     check_same("posed", posed, bones, "bones")
-    T = blend_transforms(weights, bones)
     return torch.linalg.solve(T[..., :3], posed - T[..., 3])

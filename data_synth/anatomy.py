@@ -51,8 +51,8 @@ _LEFT = [
 
 
 def body_primitives() -> list[dict]:
-    """The nude body: torso, head, face features, arms, hands, legs, feet."""
-    return _CENTRE + _LEFT + [mirror(p) for p in _LEFT]
+    """The nude body: torso, head, face features, arms, hands, legs, feet (fresh copies)."""
+    return [dict(p) for p in _CENTRE + _LEFT] + [mirror(p) for p in _LEFT]
 
 
 #: Thickness of the body at the start and the end of each bone (metres), for skinning weights.

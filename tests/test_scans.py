@@ -1,0 +1,117 @@
+"""Scans: watertight meshes, labels that agree with an independent inside test, exact normals,
+determinism, and a cache that survives damage."""
+import os
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from data_synth import cache
+from data_synth.scans import make_scan, scan_set, subject, subject_figure
+from data_synth.poses import sample_poses
+
+
+POSE = sample_poses(np.random.default_rng(1), 1)[0]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return make_scan(subject(0, 3), POSE, n_near=6000, n_box=3000, n_surface=3000, seed=5)
+
+
+@pytest.fixture(scope="module")
+def figure():
+    return subject_figure(subject(0, 3), POSE)
+
+
+def test_mesh_is_watertight(scan):
+    mesh = trimesh.Trimesh(scan["vertices"], scan["faces"], process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0.05
+
+
+def test_labels_agree_with_mesh_inside_test(scan, figure):
+    """Exact labels against trimesh's ray-based inside test on the marching-cubes mesh.
+
+    The mesh is 1 cm resolution, so points within 7 mm of the surface are left out of the
+    comparison. (trimesh's queries are slow without embree: 600 points of each kind.)
+    """
+    mesh = trimesh.Trimesh(scan["vertices"], scan["faces"], process=False)
+    for name in ("near", "box"):
+        points, labels = scan[f"{name}_points"][:600], scan[f"{name}_occupancy"][:600]
+        far = (figure.sdf(torch.as_tensor(points)).abs() > 0.007).numpy()
+        inside = mesh.contains(points[far])
+        assert far.sum() > 0.3 * len(points)
+        assert (inside == labels[far]).mean() > 0.995, name
+    assert 0.3 < scan["near_occupancy"].mean() < 0.7  # near-surface points straddle the surface
+    assert scan["box_occupancy"].mean() < 0.2
+
+
+def test_near_points_have_the_requested_spread(scan):
+    mesh = trimesh.Trimesh(scan["vertices"], scan["faces"], process=False)
+    d = np.abs(trimesh.proximity.signed_distance(mesh, scan["near_points"][:1000]))
+    # |N(0, s^2)| distances in 3D projected on the normal: median ~ 0.674 s for s = 0.01
+    assert 0.004 < np.median(d) < 0.009
+
+
+def test_surface_points_and_normals(scan):
+    """Surface samples lie on the mesh, normals agree with the mesh's face normals."""
+    mesh = trimesh.Trimesh(scan["vertices"], scan["faces"], process=False)
+    closest, dist, face = trimesh.proximity.closest_point(mesh, scan["surface_points"])
+    assert np.median(dist) < 0.002
+    cos = (mesh.face_normals[face] * scan["surface_normals"]).sum(1)
+    assert np.median(cos) > 0.97 and (cos > 0).mean() > 0.98
+    np.testing.assert_allclose(np.linalg.norm(scan["surface_normals"], axis=1), 1, atol=1e-5)
+
+
+def test_normals_are_the_distance_gradient(scan, figure):
+    """Against central finite differences of the figure's distance."""
+    x = torch.as_tensor(scan["surface_points"][:200])
+    h = 1e-3
+    grad = torch.stack([(figure.sdf(x + h * e) - figure.sdf(x - h * e)) / (2 * h)
+                        for e in torch.eye(3)], -1)
+    cos = (torch.nn.functional.normalize(grad, dim=-1) * torch.as_tensor(
+        scan["surface_normals"][:200])).sum(-1)
+    assert cos.median() > 0.999
+
+
+def test_scan_set_is_deterministic_and_cached(tmp_path):
+    kwargs = dict(n_near=500, n_box=100, n_surface=100, workers=1)
+    a = scan_set(2, seed=7, cache_dir=str(tmp_path / "a"), **kwargs)
+    b = scan_set(2, seed=7, cache_dir=str(tmp_path / "b"), **kwargs)
+    for x, y in zip(a, b):
+        assert x.keys() == y.keys()
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    assert not np.array_equal(a[0]["vertices"][:10], a[1]["vertices"][:10])  # two people
+    files = sorted((tmp_path / "a" / "scans").iterdir())
+    assert len(files) == 2 and not any(f.name.endswith(".tmp.npz") for f in files)
+
+
+def test_damaged_cache_entry_is_rebuilt(tmp_path):
+    kwargs = dict(n_near=500, n_box=100, n_surface=100, workers=1, cache_dir=str(tmp_path))
+    (first,) = scan_set(1, **kwargs)
+    (path,) = (tmp_path / "scans").iterdir()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # a write cut short
+    assert cache.load(str(path)) is None
+    (again,) = scan_set(1, **kwargs)
+    np.testing.assert_array_equal(first["near_occupancy"], again["near_occupancy"])
+    assert cache.load(str(path)) is not None
+
+
+def test_checksum_catches_changed_values(tmp_path):
+    path = str(tmp_path / "x.npz")
+    cache.save(path, {"a": np.arange(5)})
+    with np.load(path) as d:
+        arrays = dict(d)
+    arrays["a"] = arrays["a"] + 1  # same shape and size, different content
+    np.savez(path, **arrays)
+    assert cache.load(path) is None
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="num_subjects"):
+        scan_set(0)
+    with pytest.raises(ValueError, match="motion"):
+        scan_set(1, poses="moonwalk")
