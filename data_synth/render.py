@@ -27,11 +27,12 @@ def _pv_mesh(vertices, faces, offset=(0.0, 0.0, 0.0)):
 
 
 def render_meshes(meshes, size=(512, 512), spacing: float = 1.2, view=(0.35, 0.15, 1.0),
-                  plotter=None) -> np.ndarray:
+                  plotter=None, centre=(0.0, -0.15, 0.0), extent: float = 2.1) -> np.ndarray:
     """Render meshes side by side along x.
 
     meshes: list of (vertices (V, 3), faces (F, 3), colours (V, 3) uint8 or None).
     view: direction from the centre to the camera (SMPL axes: y up, z forward).
+    centre, extent: the point looked at and the height (metres) that fills the view.
     returns: (H, W, 3) uint8 image
     """
     import pyvista as pv
@@ -46,8 +47,8 @@ def render_meshes(meshes, size=(512, 512), spacing: float = 1.2, view=(0.35, 0.1
         else:
             mesh.point_data["rgb"] = c
             p.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
-    centre = np.array([0.0, -0.15, 0.0])
-    width, height = spacing * len(meshes), 2.1  # metres to fit in view
+    centre = np.asarray(centre, dtype=float)
+    width, height = spacing * (len(meshes) - 1) + extent, extent  # metres to fit in view
     aspect = size[0] / size[1]
     distance = 0.55 * max(height, width / aspect) / np.tan(np.radians(15))
     direction = np.asarray(view, float) / np.linalg.norm(view)

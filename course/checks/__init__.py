@@ -1,0 +1,1 @@
+"""Check functions of each chapter, used by the notebooks' check cells and by the grader."""

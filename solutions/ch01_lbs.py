@@ -1,0 +1,399 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+#   course:
+#     chapter: ch01
+# ---
+
+# %% [markdown]
+# # Chapter 1: Linear blend skinning
+#
+# Every avatar in this course, gDNA's scans and AG3D's images alike, is posed by the same
+# machine: a **skeleton** of 24 joints whose rotations move the surface through **linear blend
+# skinning** (LBS). In this chapter you build that machine from scratch and then look at where it
+# breaks, because the rest of the course is about learning what LBS cannot express.
+#
+# You will write five functions; each has a check cell right after it that compares your code
+# with the reference on random and tricky inputs and tells you what is off.
+#
+# | exercise | function | points |
+# |---|---|---|
+# | 1 | `rodrigues`: axis-angle to rotation matrix | 2 |
+# | 2 | `chain_transforms`: forward kinematics on the kinematic tree | 3 |
+# | 3 | `skin`: linear blend skinning | 2 |
+# | 4 | `unskin`: inverse skinning with known weights | 2 |
+# | 5 | `mesh_volume`: the volume of a closed mesh | 1 |
+#
+# Write your code between the marked lines only; do not call `avatarlib`, `kornia`, `scipy` or
+# `trimesh` in an exercise cell (the grader flags it). Set `AVATAR_FAST=1` to run everything fast.
+
+# %%
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+torch.set_flush_denormal(True)  # keeps CPU matrix products fast (see the design notes)
+
+from course import fast_mode
+from course.checks.ch01 import check
+from data_synth.body import stick_figure_body
+from data_synth.render import render_meshes
+from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
+
+FAST = fast_mode()
+OUT = "out/ch01"
+os.makedirs(OUT, exist_ok=True)
+body = stick_figure_body()
+print(f"{len(body.v_template)} vertices, {len(body.faces)} faces, {body.num_joints} joints, "
+      f"{body.num_betas} shape parameters; fast mode: {FAST}")
+
+# %% [markdown]
+# ## 1. The body model and its kinematic tree
+#
+# The stick figure is stored exactly like SMPL: template vertices `v_template` (V, 3), shape
+# directions (V, 3, K), a joint regressor (J, V) that places the joints inside the body, skinning
+# weights (V, J) and the **kinematic tree**, one parent per joint. Joints are ordered so that a
+# parent always comes before its children, which lets us walk the tree in one pass.
+
+# %%
+_, rest_joints = body.shaped(torch.zeros(1, 10))
+j = rest_joints[0].numpy()
+fig, ax = plt.subplots(figsize=(5, 5))
+for child, parent in enumerate(PARENTS):
+    if parent >= 0:
+        ax.plot(j[[parent, child], 0], j[[parent, child], 1], "k-", lw=2)
+ax.scatter(j[:, 0], j[:, 1], c="tab:red", zorder=3)
+for i in (0, 4, 7, 12, 15, 18, 20):
+    ax.annotate(f"{i} {JOINT_NAMES[i]}", j[i, :2], fontsize=7, xytext=(4, 2),
+                textcoords="offset points")
+ax.set_aspect("equal")
+ax.set_title("the 24 joints of the rest pose (front view)")
+plt.show()
+
+# %% [markdown]
+# ## 2. Rotations from axis-angle vectors
+#
+# A pose gives each joint a rotation as an **axis-angle** vector $\omega = \theta k$ (unit axis
+# $k$, angle $\theta = |\omega|$). Rodrigues' formula turns it into a matrix:
+#
+# $$R = I + \sin\theta\, K + (1 - \cos\theta)\, K^2, \qquad
+# K = \begin{pmatrix} 0 & -k_z & k_y \\ k_z & 0 & -k_x \\ -k_y & k_x & 0 \end{pmatrix}$$
+#
+# where $K v = k \times v$. Careful at $\theta = 0$: $k$ is undefined there, but $R = I$.
+#
+# **Exercise 1.** Write `rodrigues(axis_angle)`: (N, 3) -> (N, 3, 3), in the input's dtype.
+
+# %%
+# EXERCISE rodrigues
+def rodrigues(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices (N, 3, 3) from axis-angle vectors (N, 3)."""
+    # BEGIN SOLUTION
+    theta = axis_angle.norm(dim=-1, keepdim=True)                     # (N, 1)
+    k = axis_angle / theta.clamp_min(1e-12)                           # unit axis (any at 0)
+    zero = torch.zeros_like(k[:, 0])
+    K = torch.stack([zero, -k[:, 2], k[:, 1],
+                     k[:, 2], zero, -k[:, 0],
+                     -k[:, 1], k[:, 0], zero], dim=-1).reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    return eye + s * K + (1 - c) * (K @ K)
+    # END SOLUTION
+
+
+# %%
+check("rodrigues", rodrigues)
+
+# %% [markdown]
+# ## 3. Forward kinematics
+#
+# Joint $j$ rotates everything below it in the tree about its rest position $J_j$. Its **world
+# transform** chains the local transforms from the root (SMPL, Eq. 4):
+#
+# $$G_0 = \begin{bmatrix} R_0 & J_0 \\ 0 & 1 \end{bmatrix}, \qquad
+# G_j = G_{p(j)} \begin{bmatrix} R_j & J_j - J_{p(j)} \\ 0 & 1 \end{bmatrix}$$
+#
+# so the posed joint is the translation of $G_j$. Skinning needs the transform that takes a
+# *rest* point to its posed place, the **bone transform** $A_j = G_j \begin{bmatrix} I & -J_j \\
+# 0 & 1 \end{bmatrix}$: first move the joint to the origin, then apply $G_j$.
+#
+# **Exercise 2.** Write `chain_transforms(rotations, joints, parents)`:
+# rotations (B, J, 3, 3), rest joints (B, J, 3), parents (J,) with -1 at the root, returns the
+# posed joints (B, J, 3) and the bone transforms (B, J, 4, 4). A loop over the joints is fine.
+
+# %%
+# EXERCISE chain
+def chain_transforms(rotations, joints, parents):
+    """Posed joints (B, J, 3) and bone transforms A (B, J, 4, 4) of a kinematic tree."""
+    # BEGIN SOLUTION
+    B, J = joints.shape[:2]
+    local = torch.zeros(B, J, 4, 4, dtype=joints.dtype)
+    local[..., :3, :3] = rotations
+    local[..., 3, 3] = 1
+    local[:, 0, :3, 3] = joints[:, 0]
+    local[:, 1:, :3, 3] = joints[:, 1:] - joints[:, parents[1:]]
+    world = [local[:, 0]]
+    for j in range(1, J):
+        world.append(world[int(parents[j])] @ local[:, j])
+    world = torch.stack(world, dim=1)
+    bones = world.clone()
+    bones[..., :3, 3] -= (world[..., :3, :3] @ joints[..., None])[..., 0]
+    return world[..., :3, 3], bones
+    # END SOLUTION
+
+
+# %%
+check("chain", chain_transforms)
+
+# %% [markdown]
+# ## 4. Linear blend skinning
+#
+# A vertex near the elbow should follow both the upper arm and the forearm. LBS gives each
+# vertex weights $w_j \ge 0$, $\sum_j w_j = 1$, and moves it with the **blend of the bone
+# transforms** (SMPL, Eq. 2):
+#
+# $$x' = \Big(\sum_j w_j A_j\Big) \begin{bmatrix} x \\ 1 \end{bmatrix}$$
+#
+# Here are the stick figure's weights, one colour per bone, blended like the transforms are.
+
+# %%
+palette = plt.get_cmap("tab20")(np.arange(24) % 20)[:, :3]
+palette[20:] = [[0.2, 0.2, 0.2], [0.6, 0.6, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]]
+weight_colours = (body.weights.numpy() @ palette * 255).astype(np.uint8)
+v_rest = body.v_template.numpy()
+image = render_meshes([(v_rest, body.faces.numpy(), weight_colours)], size=(640, 480),
+                      view=(0.3, 0.2, 1.0))
+plt.figure(figsize=(7, 5))
+plt.imshow(image)
+plt.axis("off")
+plt.title("skinning weights: a colour per bone, blended at the joints")
+plt.show()
+
+# %% [markdown]
+# **Exercise 3.** Write `skin(points, weights, bones)`: points (B, N, 3), weights (B, N, J),
+# bones (B, J, 4, 4), returns the posed points (B, N, 3). Blend first, then apply: one (3 x 4)
+# matrix per point.
+
+# %%
+# EXERCISE skin
+def skin(points, weights, bones):
+    """Linear blend skinning: posed points (B, N, 3)."""
+    # BEGIN SOLUTION
+    T = torch.einsum("bnj,bjkl->bnkl", weights, bones[..., :3, :])   # (B, N, 3, 4)
+    return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
+    # END SOLUTION
+
+
+# %%
+check("skin", skin)
+
+# %% [markdown]
+# With your three functions the body moves. A body model adds one step in front: the shape
+# parameters move the template and the joints (`body.shaped`), then the pose skins it. Below,
+# three shapes walk, and the animation is written to `out/ch01/walk.gif`.
+
+# %%
+from data_synth.poses import motion
+from data_synth.shape_space import SHAPE_NAMES
+
+
+def pose_body(betas, pose):
+    """Posed vertices (B, V, 3) and joints (B, J, 3) with your functions."""
+    v, joints = body.shaped(betas)
+    posed_joints, bones = chain_transforms(rodrigues(pose.reshape(-1, 3)).reshape(
+        *pose.shape, 3), joints, body.parents)
+    return skin(v, body.weights.expand(len(v), -1, -1), bones), posed_joints
+
+
+frames = 6 if FAST else 24
+walk = torch.tensor(motion("walk", frames), dtype=torch.float32)
+shapes = torch.zeros(3, 10)
+shapes[1, SHAPE_NAMES.index("height")] = 2.0
+shapes[2, SHAPE_NAMES.index("girth")] = 2.0
+faces = body.faces.numpy()
+movie = []
+for t in range(frames):
+    v, _ = pose_body(shapes, walk[t].expand(3, -1, -1))
+    movie.append(render_meshes([(x, faces, weight_colours) for x in v.numpy()],
+                               size=(600, 320), view=(1.0, 0.2, 0.9)))
+import imageio.v2 as imageio
+
+imageio.mimsave(f"{OUT}/walk.gif", movie, duration=1000 / 8, loop=0)
+plt.figure(figsize=(9, 5))
+plt.imshow(movie[frames // 4])
+plt.axis("off")
+plt.title("average, tall (height +2) and broad (girth +2) bodies walking")
+plt.show()
+
+# %% [markdown]
+# ## 5. Inverse skinning with known weights
+#
+# When the weights of a point are known, skinning is an affine map with matrix
+# $T = \sum_j w_j A_j$, and undoing it is one 3x3 solve: $x = R_T^{-1}(x' - t_T)$. This is
+# *backward* skinning. It needs the weights of the rest point, which we do not know for a new
+# posed point: chapter 2 is about that problem.
+#
+# **Exercise 4.** Write `unskin(posed, weights, bones)` with the shapes of `skin`, such that
+# `unskin(skin(x, w, A), w, A) == x`. Invert the blended transform, not each bone.
+
+# %%
+# EXERCISE unskin
+def unskin(posed, weights, bones):
+    """Rest points (B, N, 3) whose skinned position is ``posed``."""
+    # BEGIN SOLUTION
+    T = torch.einsum("bnj,bjkl->bnkl", weights, bones[..., :3, :])
+    return torch.linalg.solve(T[..., :3], (posed - T[..., 3])[..., None])[..., 0]
+    # END SOLUTION
+
+
+# %%
+check("unskin", unskin)
+
+# %% [markdown]
+# ## 6. Where LBS breaks: volume loss at bent joints
+#
+# Blending matrices is not blending rotations. Halfway between a rotation by 0 and by 150
+# degrees, the average matrix is no rotation at all: it shrinks space. Vertices weighted between
+# two bones are pulled towards the joint, and a bent elbow or knee loses volume.
+#
+# To measure it we need the volume of a closed triangle mesh. By the divergence theorem it is the
+# sum of the signed volumes of the tetrahedra that each face makes with the origin:
+#
+# $$V = \frac{1}{6} \sum_{(a, b, c)} a \cdot (b \times c)$$
+#
+# (faces wound counter-clockwise seen from outside).
+#
+# **Exercise 5.** Write `mesh_volume(vertices, faces)`: vertices (B, V, 3), faces (F, 3) integer,
+# returns (B,).
+
+# %%
+# EXERCISE volume
+def mesh_volume(vertices, faces):
+    """Volume (B,) enclosed by closed meshes sharing ``faces``."""
+    # BEGIN SOLUTION
+    a, b, c = (vertices[:, faces[:, i]] for i in range(3))
+    return (a * torch.linalg.cross(b, c)).sum(dim=(-1, -2)) / 6
+    # END SOLUTION
+
+
+# %%
+check("volume", mesh_volume)
+
+# %% [markdown]
+# Now bend the left elbow and the left knee step by step and measure the body's volume. For
+# comparison, the *articulated* figure that `data_synth` builds its scans from moves each body
+# part rigidly, so it keeps its volume apart from the overlap at the joint: its volume change is
+# what a real, incompressible arm would do.
+
+# %%
+from data_synth.anatomy import body_primitives
+from data_synth.figure import Figure
+from data_synth.meshing import extract_mesh
+from data_synth.sdf import Primitives
+
+angles = np.linspace(0, 120, 4 if FAST else 9)
+nude = Primitives.from_list(body_primitives())
+bends = {"elbow": (JOINT["left_elbow"], 1, -1.0), "knee": (JOINT["left_knee"], 0, 1.0)}
+volume_change = {}
+for name, (joint, axis, sign) in bends.items():
+    poses = torch.zeros(len(angles), 24, 3)
+    poses[:, joint, axis] = sign * torch.tensor(np.radians(angles), dtype=torch.float32)
+    v, _ = pose_body(torch.zeros(len(angles), 10), poses)
+    lbs_volume = mesh_volume(v.double(), body.faces).numpy()
+    rigid_volume = []
+    for pose, posed in zip(poses.numpy(), v.numpy()):
+        figure = Figure(nude, np.zeros(10), pose)
+        fv, ff = extract_mesh(figure.sdf, posed.min(0) - 0.1, posed.max(0) + 0.1,
+                              0.015 if FAST else 0.008)
+        rigid_volume.append(mesh_volume(torch.tensor(fv)[None], torch.tensor(ff))[0].item())
+    rigid_volume = np.array(rigid_volume)
+    volume_change[name] = (1e6 * (lbs_volume - lbs_volume[0]),
+                           1e6 * (rigid_volume - rigid_volume[0]))
+
+fig, ax = plt.subplots(figsize=(6, 4))
+for name, (lbs_dv, rigid_dv) in volume_change.items():
+    ax.plot(angles, lbs_dv, "o-", label=f"{name}, LBS")
+    ax.plot(angles, rigid_dv, "s--", label=f"{name}, articulated figure")
+ax.set_xlabel("bend angle (degrees)")
+ax.set_ylabel("volume change (cm$^3$)")
+ax.legend()
+ax.set_title("volume lost by bending one joint")
+plt.savefig(f"{OUT}/volume_loss.png", dpi=120, bbox_inches="tight")
+plt.show()
+for name, (lbs_dv, rigid_dv) in volume_change.items():
+    print(f"{name} bent {angles[-1]:.0f} degrees: LBS {lbs_dv[-1]:+.0f} cm^3, "
+          f"articulated figure {rigid_dv[-1]:+.0f} cm^3")
+
+# %% [markdown]
+# ## 7. The candy-wrapper twist
+#
+# Twisting is worse. Turn the left wrist about the forearm's axis: a vertex halfway along the
+# forearm, weighted half to the elbow and half to the wrist, gets the average of a rotation by 0
+# and by $\phi$ about the same axis. At $\phi = 180$ degrees that average is the projection onto
+# the axis: the forearm collapses like the twisted end of a sweet wrapper. We measure the
+# forearm's thickness (the mean distance of its vertices from the bone axis) along its length.
+
+# %%
+twists = np.linspace(0, 180, 4 if FAST else 10)
+poses = torch.zeros(len(twists), 24, 3)
+poses[:, JOINT["left_wrist"], 0] = torch.tensor(np.radians(twists), dtype=torch.float32)
+v, _ = pose_body(torch.zeros(len(twists), 10), poses)
+elbow, wrist = rest_joints[0, JOINT["left_elbow"]], rest_joints[0, JOINT["left_wrist"]]
+axis = (wrist - elbow) / (wrist - elbow).norm()
+along = ((body.v_template - elbow) @ axis) / (wrist - elbow).norm()   # 0 at elbow, 1 at wrist
+forearm = ((along > 0.05) & (along < 1.0) & (body.v_template[:, 0] > 0)).nonzero()[:, 0]
+slices = torch.linspace(0.05, 1.0, 9)
+
+
+def thickness(points):
+    """Mean distance from the forearm axis in each slice along the forearm."""
+    rel = points[forearm] - elbow
+    radial = (rel - (rel @ axis)[:, None] * axis).norm(dim=-1)
+    bins = torch.bucketize(along[forearm], slices)
+    return torch.stack([radial[bins == i].mean() for i in range(1, len(slices))])
+
+
+radius = torch.stack([thickness(x) for x in v])                      # (twists, slices)
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+centres = (slices[1:] + slices[:-1]) / 2
+for i in sorted({*range(0, len(twists), max(1, len(twists) // 4)), len(twists) - 1}):
+    axes[0].plot(centres, 100 * radius[i], label=f"twist {twists[i]:.0f} deg")
+axes[0].set_xlabel("position along the forearm (0: elbow, 1: wrist)")
+axes[0].set_ylabel("thickness (cm)")
+axes[0].legend(fontsize=7)
+image = render_meshes([(v[-1].numpy(), faces, weight_colours)], size=(500, 300),
+                      view=(0.2, 0.4, 1.0), centre=(0.55, 0.46, 0.0), extent=0.35)
+axes[1].imshow(image)
+axes[1].axis("off")
+axes[1].set_title("the left wrist twisted 180 degrees")
+plt.savefig(f"{OUT}/candy_wrapper.png", dpi=120, bbox_inches="tight")
+plt.show()
+shrink = (radius[-1] / radius[0]).min().item()
+print(f"at a {twists[-1]:.0f} degree twist the thinnest slice keeps {100 * shrink:.0f}% of its "
+      "thickness")
+
+# %% [markdown]
+# ## Paper vs this course
+#
+# | | SMPL / SNARF / gDNA | this chapter |
+# |---|---|---|
+# | body model | SMPL: 6,890 vertices, learned from thousands of scans | stick figure: about 5,500 vertices, built from primitives |
+# | shape space | 10 PCA components of registered scans | 10 hand-made linear components (height, girth, ...) |
+# | pose correctives | 207 learned pose blend shapes reduce the artifacts above | none: the artifacts are left for you to see |
+# | weights | learned with the model | distance to each bone, smoothed on the mesh |
+#
+# The file format is SMPL's: `python -m data_synth body` writes the stick figure as a pickle
+# that the `smplx` package loads, and `avatarlib.BodyModel.from_file` reads a real SMPL file.
+#
+# **Where next.** LBS maps rest points to posed points. Learning an avatar from *posed* scans
+# needs the opposite: for a posed point, which rest point did it come from? Backward skinning
+# (exercise 4) needs weights we do not have. Chapter 2 finds the answer by root finding.
