@@ -1,0 +1,89 @@
+"""A forward skinning field: canonical point -> skinning weights over the bones (SNARF Sec. 3.2).
+
+    w(x_c) = softmax(s * f(x_c))          f an MLP, s = 20 sharpens the logits
+
+or SNARF's hierarchical softmax along the kinematic tree, which starts every point on "its"
+bone and converges faster: each joint with children keeps a sigmoid share of the mass of its
+subtree and passes the rest on, split among its children by a softmax when it has several.
+
+Legend: ``N`` points, ``J`` bones, ``C`` conditioning features.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._checks import check_tensor
+from .encoding import PositionalEncoding
+from .mlp import ImplicitMLP
+
+
+class HierarchicalSoftmax(nn.Module):
+    """Logits (N, L) -> weights (N, J) that sum to one, following the tree ``parents``.
+
+    L = (number of joints with children) + (number of children of joints with several).
+    """
+
+    def __init__(self, parents):
+        super().__init__()
+        parents = [int(p) for p in parents]
+        self.parents = parents
+        children = {j: [c for c, p in enumerate(parents) if p == j] for j in range(len(parents))}
+        self.gate = {j: i for i, j in enumerate(j for j in children if children[j])}
+        split, n = {}, len(self.gate)
+        for j, cs in children.items():
+            if len(cs) > 1:
+                split[j] = list(range(n, n + len(cs)))
+                n += len(cs)
+        self.children, self.split, self.num_logits = children, split, n
+
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        check_tensor("logits", logits, ("N", self.num_logits))
+        log_sig, log_rest = nn.functional.logsigmoid(logits), nn.functional.logsigmoid(-logits)
+        subtree = [None] * len(self.parents)  # log of the mass reaching each joint's subtree
+        out = [None] * len(self.parents)
+        subtree[0] = torch.zeros_like(logits[:, 0])
+        for j in range(len(self.parents)):  # parents come first
+            cs = self.children[j]
+            if not cs:
+                out[j] = subtree[j]
+                continue
+            g = self.gate[j]
+            out[j] = subtree[j] + log_sig[:, g]
+            passed = subtree[j] + log_rest[:, g]
+            if len(cs) == 1:
+                subtree[cs[0]] = passed
+            else:
+                share = torch.log_softmax(logits[:, self.split[j]], -1)
+                for k, c in enumerate(cs):
+                    subtree[c] = passed + share[:, k]
+        return torch.stack(out, -1).exp()
+
+
+class SkinningField(nn.Module):
+    """x_c (N, 3) [, cond (N, C)] -> weights (N, J).
+
+    SNARF's defaults: an MLP of depth 4 and width 128 without positional encoding, logits scaled
+    by 20. ``parents`` switches on the hierarchical softmax.
+    """
+
+    def __init__(self, num_bones: int = 24, parents=None, width: int = 128, depth: int = 4,
+                 frequencies: int = 0, cond_features: int = 0, scale: float = 20.0):
+        super().__init__()
+        self.encoding = PositionalEncoding(3, frequencies)
+        self.cond_features, self.scale, self.num_bones = cond_features, scale, num_bones
+        self.softmax = HierarchicalSoftmax(parents) if parents is not None else None
+        out = self.softmax.num_logits if self.softmax is not None else num_bones
+        self.mlp = ImplicitMLP(self.encoding.out_features + cond_features, out, width, depth)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        dims = {}
+        check_tensor("x", x, ("N", 3), dims)
+        h = self.encoding(x)
+        if self.cond_features:
+            check_tensor("cond", cond, ("N", self.cond_features), dims)
+            h = torch.cat([h, cond], -1)
+        logits = self.scale * self.mlp(h)
+        if self.softmax is not None:
+            return self.softmax(logits)
+        return torch.softmax(logits, -1)

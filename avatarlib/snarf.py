@@ -1,0 +1,135 @@
+"""SNARF's correspondence search: which canonical points does forward skinning send to x_d?
+
+For a posed point x_d, the canonical correspondences are the roots of (SNARF Eq. 5)
+
+    g(x_c) = sum_j w_j(x_c) A_j x_c - x_d = 0
+
+where w is a *canonical* skinning field. There may be several (where limbs touch) or none (a
+point off the body). Broyden's method (:mod:`avatarlib.broyden`) starts from one seed per
+selected bone, the posed point moved back rigidly by that bone: x_c = A_k^{-1} x_d. Each
+converged seed is a candidate; the others are flagged invalid.
+
+Gradients come from the implicit function theorem (SNARF Eq. 12-13): at a root,
+dx_c/dtheta = -J^{-1} dg/dtheta with J = dg/dx_c, so the search itself runs without autograd.
+
+Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``J`` bones, ``M`` rows (B N K).
+A weights function maps canonical points (M, 3) and the batch index of each (M,) to (M, J).
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import torch
+
+from ._checks import check_same, check_tensor
+from .broyden import broyden
+
+#: SNARF's seeds: pelvis, hips, knees, shoulders, elbows.
+SNARF_SEED_BONES = (0, 1, 2, 4, 5, 16, 17, 18, 19)
+
+WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class Correspondences(NamedTuple):
+    points: torch.Tensor    # (B, N, K, 3) canonical candidates
+    valid: torch.Tensor     # (B, N, K) bool
+    residual: torch.Tensor  # (B, N, K) |g| at each candidate
+
+
+def blended_rows(weights: torch.Tensor, bones: torch.Tensor, batch: torch.Tensor) -> torch.Tensor:
+    """(M, 3, 4) blended transforms sum_j w_j A_j, row m using the bones of batch[m]."""
+    J = bones.shape[1]
+    flat = bones[:, :, :3].reshape(len(bones), J, 12)
+    T = weights.new_zeros(len(weights), 12)
+    for b in torch.unique(batch).tolist():
+        sel = (batch == b).nonzero()[:, 0]
+        T = T.index_put((sel,), weights[sel] @ flat[b])
+    return T.view(-1, 3, 4)
+
+
+def skin_rows(x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor,
+              batch: torch.Tensor) -> torch.Tensor:
+    """Forward skinning of canonical rows x (M, 3) with the field's weights -> (M, 3)."""
+    T = blended_rows(weights_fn(x, batch), bones, batch)
+    return (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
+
+
+def skinning_jacobian(x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor,
+                      batch: torch.Tensor) -> torch.Tensor:
+    """(M, 3, 3) exact Jacobian d(skinned x)/dx, weights' variation included (3 backward passes)."""
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        y = skin_rows(x, weights_fn, bones.detach(), batch)
+        rows = [torch.autograd.grad(y[:, i].sum(), x, retain_graph=i < 2)[0] for i in range(3)]
+    return torch.stack(rows, 1)
+
+
+def _safe_inverse(J: torch.Tensor) -> torch.Tensor:
+    inv, info = torch.linalg.inv_ex(J)
+    bad = (info != 0) | ~torch.isfinite(inv).flatten(1).all(1)
+    return torch.where(bad[:, None, None], torch.eye(3, dtype=J.dtype, device=J.device), inv)
+
+
+def seed_points(posed: torch.Tensor, bones: torch.Tensor, seed_bones) -> torch.Tensor:
+    """(B, N, K, 3): each posed point moved back rigidly by each seed bone, A_k^{-1} x_d."""
+    inv = torch.linalg.inv(bones[:, list(seed_bones)])                      # (B, K, 4, 4)
+    return torch.einsum("bkij,bnj->bnki", inv[..., :3, :3], posed) + inv[:, None, :, :3, 3]
+
+
+def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: WeightsFn,
+                    seed_bones=SNARF_SEED_BONES, init: str = "rotation", max_steps: int = 50,
+                    cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0,
+                    chunk: int = 20000) -> Correspondences:
+    """All canonical candidates of each posed point (no gradients; see :func:`implicit_points`).
+
+    posed: (B, N, 3); bones: (B, J, 4, 4) bone transforms relative to the canonical pose;
+    weights_fn: the canonical skinning field; seed_bones: the K bones that seed the search;
+    init: ``"rotation"`` starts from the inverse of the blended rotation (SNARF at test time),
+    ``"exact"`` from the inverse of the exact Jacobian (SNARF in training);
+    chunk: posed points searched at once (bounds memory).
+    """
+    dims = {}
+    check_tensor("posed", posed, ("B", "N", 3), dims)
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    check_same("posed", posed, bones, "bones")
+    if init not in ("rotation", "exact"):
+        raise ValueError(f"init: expected 'rotation' or 'exact', got {init!r}")
+    if not seed_bones or not all(0 <= k < dims["J"] for k in seed_bones):
+        raise ValueError(f"seed_bones: expected indices in [0, {dims['J']}), got {seed_bones}")
+    B, N, K = posed.shape[0], posed.shape[1], len(seed_bones)
+    out = [], [], []
+    with torch.no_grad():
+        for start in range(0, N, chunk):
+            part = posed[:, start:start + chunk]
+            n = part.shape[1]
+            x0 = seed_points(part, bones, seed_bones).reshape(-1, 3)
+            target = part[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
+            batch = torch.arange(B, device=posed.device).repeat_interleave(n * K)
+            if init == "exact":
+                J = skinning_jacobian(x0, weights_fn, bones, batch)
+            else:
+                J = blended_rows(weights_fn(x0, batch), bones, batch)[..., :3]
+            g = lambda x, rows: skin_rows(x, weights_fn, bones, batch[rows]) - target[rows]  # noqa
+            result = broyden(g, x0, _safe_inverse(J), max_steps, cvg_thresh, dvg_thresh)
+            for acc, value in zip(out, (result.x.view(B, n, K, 3), result.valid.view(B, n, K),
+                                        result.residual.view(B, n, K))):
+                acc.append(value)
+    return Correspondences(*(torch.cat(acc, 1) for acc in out))
+
+
+def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Tensor,
+                    weights_fn: WeightsFn) -> torch.Tensor:
+    """(B, N, K, 3) the candidates, now differentiable by the implicit function theorem.
+
+    The value equals ``corr.points``; the gradient flows into the field's parameters (through
+    ``weights_fn``), the bones and the posed points: dx_c = -J^{-1} (dg/dtheta) with
+    g = skin(x_c) - x_d and J the exact Jacobian at the root (SNARF Eq. 12-13).
+    """
+    B, N, K, _ = corr.points.shape
+    x = corr.points.detach().reshape(-1, 3)
+    batch = torch.arange(B, device=x.device).repeat_interleave(N * K)
+    J_inv = _safe_inverse(skinning_jacobian(x, weights_fn, bones, batch)).detach()
+    xd = skin_rows(x, weights_fn, bones, batch)
+    target = posed[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
+    dg = (xd - xd.detach()) - (target - target.detach())      # zero in value, g's variation
+    return (x - (J_inv @ dg[..., None])[..., 0]).view(B, N, K, 3)
