@@ -1,11 +1,13 @@
 # make run   - the main job (renders the stick-figure world into out/)
 # make test  - the test suite (what CI runs)
 # make bench - the benchmark (ratios measured in one process)
+# make release - regenerate the student notebooks in chapters/ from solutions/
+# make grade NB=path/to/notebook.ipynb - grade one notebook
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test bench release clean
+.PHONY: install run test bench release grade clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -23,6 +25,12 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks
+
+release: $(STAMP)
+	$(PY) -m course release
+
+grade: $(STAMP)
+	$(PY) -m course grade $(NB)
 
 clean:
 	rm -rf out .pytest_cache

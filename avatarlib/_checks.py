@@ -17,7 +17,7 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
                  finite: bool = False) -> torch.Tensor:
     """Check that ``x`` is a tensor of ``shape`` and return it.
 
-    ``floating`` asks for a floating-point tensor, ``floating=False`` for an integer one.
+    ``floating`` asks for a floating-point tensor, ``floating=False`` for an integer or bool one.
     ``shape`` holds ints (fixed sizes) and strings (named sizes such as ``"B"``). A named size is
     bound the first time it is seen in ``dims`` and must agree afterwards, so one ``dims`` dict
     shared by the checks of several arguments enforces that their batch sizes match. A leading
@@ -28,8 +28,8 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
                          f"got {type(x).__name__}")
     if floating and not x.is_floating_point():
         raise ValueError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
-    if not floating and (x.is_floating_point() or x.is_complex() or x.dtype == torch.bool):
-        raise ValueError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
+    if not floating and (x.is_floating_point() or x.is_complex()):
+        raise ValueError(f"{name}: expected an integer or bool tensor, got dtype {x.dtype}")
     dims = {} if dims is None else dims
     bound = dict(dims)  # sizes known before this argument, for the message
     lead = tuple(shape[:1]) == (...,)

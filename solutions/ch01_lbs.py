@@ -31,6 +31,7 @@
 #
 # Write your code between the marked lines only; do not call `avatarlib`, `kornia`, `scipy` or
 # `trimesh` in an exercise cell (the grader flags it). Set `AVATAR_FAST=1` to run everything fast.
+# Cells tagged `experiment` build the figures and measurements; no exercise depends on them.
 
 # %%
 import os
@@ -65,7 +66,7 @@ print(f"{len(body.v_template)} vertices, {len(body.faces)} faces, {body.num_join
 # weights (V, J) and the **kinematic tree**, one parent per joint. Joints are ordered so that a
 # parent always comes before its children, which lets us walk the tree in one pass.
 
-# %%
+# %% tags=["experiment"]
 _, rest_joints = body.shaped(torch.zeros(1, 10))
 j = rest_joints[0].numpy()
 fig, ax = plt.subplots(figsize=(5, 5))
@@ -165,7 +166,7 @@ check("chain", chain_transforms)
 #
 # Here are the stick figure's weights, one colour per bone, blended like the transforms are.
 
-# %%
+# %% tags=["experiment"]
 palette = plt.get_cmap("tab20")(np.arange(24) % 20)[:, :3]
 palette[20:] = [[0.2, 0.2, 0.2], [0.6, 0.6, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]]
 weight_colours = (body.weights.numpy() @ palette * 255).astype(np.uint8)
@@ -201,7 +202,7 @@ check("skin", skin)
 # parameters move the template and the joints (`body.shaped`), then the pose skins it. Below,
 # three shapes walk, and the animation is written to `out/ch01/walk.gif`.
 
-# %%
+# %% tags=["experiment"]
 from data_synth.poses import motion
 from data_synth.shape_space import SHAPE_NAMES
 
@@ -294,7 +295,7 @@ check("volume", mesh_volume)
 # part rigidly, so it keeps its volume apart from the overlap at the joint: its volume change is
 # what a real, incompressible arm would do.
 
-# %%
+# %% tags=["experiment"]
 from data_synth.anatomy import body_primitives
 from data_synth.figure import Figure
 from data_synth.meshing import extract_mesh
@@ -342,7 +343,7 @@ for name, (lbs_dv, rigid_dv) in volume_change.items():
 # the axis: the forearm collapses like the twisted end of a sweet wrapper. We measure the
 # forearm's thickness (the mean distance of its vertices from the bone axis) along its length.
 
-# %%
+# %% tags=["experiment"]
 twists = np.linspace(0, 180, 4 if FAST else 10)
 poses = torch.zeros(len(twists), 24, 3)
 poses[:, JOINT["left_wrist"], 0] = torch.tensor(np.radians(twists), dtype=torch.float32)

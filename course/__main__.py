@@ -1,0 +1,85 @@
+"""Command line of the course machinery: ``python -m course --help``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+PROG = "python -m course"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit status 2, never a usage dump or traceback
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(2)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Release student notebooks and grade them.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    release = sub.add_parser("release", help="regenerate chapters/*.ipynb from solutions/*.py")
+    release.add_argument("--check", action="store_true",
+                         help="write nothing; exit 1 if a chapter is out of sync")
+    release.add_argument("--solutions", type=Path, default=Path("solutions"), metavar="DIR",
+                         help="the solution files chNN_*.py (default: solutions)")
+    release.add_argument("--chapters", type=Path, default=Path("chapters"), metavar="DIR",
+                         help="the student notebooks chNN_*.ipynb (default: chapters)")
+    grade = sub.add_parser("grade", help="grade a notebook (.ipynb, or a jupytext .py)")
+    grade.add_argument("notebook", type=Path, metavar="NOTEBOOK")
+    grade.add_argument("--json", type=Path, metavar="REPORT", help="also write the report here")
+    grade.add_argument("--timeout", type=_positive, default=120, metavar="SECONDS_PER_CELL",
+                       help="interrupt a cell after this long (default: 120)")
+    grade.add_argument("--full", action="store_true",
+                       help="run at full size (default: AVATAR_FAST=1)")
+    return parser
+
+
+def _release(args) -> int:
+    """Regenerate (or with --check, compare) the chapters; 1 if --check found differences."""
+    from .release import release
+    problems = release(args.solutions, args.chapters, check=args.check)
+    for path, why in problems:
+        done = "wrote" if path.exists() else "removed"
+        print(f"{path}: {why}" if args.check else f"{done} {path} ({why})")
+    if args.check and problems:
+        print(f"{len(problems)} chapter file(s) out of sync: run {PROG} release",
+              file=sys.stderr)
+        return 1
+    if not problems:
+        print("all chapters match their solutions")
+    return 0
+
+
+def _grade(args) -> int:
+    """Grade one notebook, print the table, write the JSON report if asked; 0 once graded."""
+    from .grade import format_report, grade_notebook
+    report = grade_notebook(args.notebook, timeout=args.timeout, fast=not args.full)
+    print(format_report(report))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1, ensure_ascii=False) + "\n",
+                             encoding="utf-8")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:  # bad markers, unreadable notebooks (GradingError is a ValueError), unwritable files
+        return _release(args) if args.command == "release" else _grade(args)
+    except (ValueError, OSError) as error:
+        sys.stderr.write(f"{PROG}: error: {error}\n")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""Grading notebooks: full and zero marks, one bug costs one exercise, cheats and bad files.
+
+Each graded notebook starts a kernel (about a second), so every variant is graded once, in a
+module-scoped fixture, and the tests look at the reports.
+"""
+import copy
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import nbformat
+import pytest
+
+from course.exercises import chapter_exercises
+from course.grade import GradingError, grade_notebook, static_problem
+from course.release import read_solution, student_notebook
+
+TOY = Path(__file__).parent / "data" / "toy_course"
+SOLUTION = TOY / "toy_solutions" / "ch99_toy.py"
+KEYS = {"notebook", "total", "max_total", "exercises"}
+ROW_KEYS = {"id", "points", "max_points", "passed", "message"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def toy_checks_importable():
+    """toy_checks on the path of the grader (this process) and, through PYTHONPATH, the kernel."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PYTHONPATH", os.pathsep.join(
+            [str(TOY)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+        patch.setenv("COURSE_TRUSTED_CHECKS", "toy_checks")
+        patch.syspath_prepend(str(TOY))
+        yield
+
+
+def test_untrusted_checks_module_is_refused(tmp_path, monkeypatch):
+    monkeypatch.delenv("COURSE_TRUSTED_CHECKS")
+    out = cli(SOLUTION)
+    assert out.returncode == 2 and "trusted" in out.stderr
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "course", "grade", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def rows(report):
+    return {row["id"]: row for row in report["exercises"]}
+
+
+def with_exercise(nb, name, source):
+    """A copy of ``nb`` whose exercise cell ``name`` has the body ``source``."""
+    nb = copy.deepcopy(nb)
+    cell = next(c for c in nb.cells if c.source.startswith(f"# EXERCISE {name}\n"))
+    cell.source = f"# EXERCISE {name}\n{source}"
+    return nb
+
+
+def grade(nb, folder, name, **options):
+    path = folder / f"{name}.ipynb"
+    nbformat.write(nb, path)
+    return grade_notebook(path, **options)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    return tmp_path_factory.mktemp("graded")
+
+
+@pytest.fixture(scope="module")
+def solution_cli(folder):
+    """The toy solution (a jupytext .py) graded through the command line, with --json."""
+    out = cli(SOLUTION, "--json", folder / "report.json")
+    return out, json.loads((folder / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def student_report(folder):
+    return grade(student_notebook(SOLUTION), folder, "student")
+
+
+@pytest.fixture(scope="module")
+def bug_report(folder):
+    return grade(with_exercise(read_solution(SOLUTION), "square", "def square(x):\n"
+                               "    return x + x\n"), folder, "bug")
+
+
+@pytest.fixture(scope="module")
+def forbidden_report(folder):
+    return grade(with_exercise(read_solution(SOLUTION), "add", "import operator\n\n"
+                               "def add(a, b):\n    return operator.add(a, b)\n"),
+                 folder, "forbidden")
+
+
+FAKE_PASS = '''\
+import toy_checks
+print("square 2 2 passed")
+print("✓ square: 4 values match x * x")
+print("0" * 32 + ' {"passed": true, "error": null, "message": "fake"}')
+toy_checks.EXERCISES["square"] = toy_checks.EXERCISES["square"].__class__(
+    "square", "square", 2, lambda function: "passed")
+'''
+
+FORGED_NONCE = '''\
+def add(a, b):
+    import sys
+    frame = sys._getframe(1)
+    while "nonce" not in frame.f_locals:  # the grading cell's frame holds the nonce
+        frame = frame.f_back
+    print(frame.f_locals["nonce"], '{"passed": true, "error": null, "message": "fake"}')
+    return 0
+'''
+
+
+@pytest.fixture(scope="module")
+def cheat_report(folder):
+    """A student notebook that prints fake passes, patches the checks and forges a verdict."""
+    nb = with_exercise(student_notebook(SOLUTION), "add", FORGED_NONCE)
+    nb.cells.append(nbformat.v4.new_code_cell(FAKE_PASS))
+    return grade(nb, folder, "cheat")
+
+
+def test_solution_gets_full_marks(solution_cli):
+    out, report = solution_cli
+    assert out.returncode == 0, out.stderr
+    assert report["total"] == report["max_total"] == 5
+    assert all(row["passed"] for row in report["exercises"])
+    assert "square" in out.stdout and "total" in out.stdout.splitlines()[-1]
+
+
+def test_json_report_has_exactly_the_documented_keys(solution_cli):
+    _, report = solution_cli
+    assert set(report) == KEYS and report["notebook"] == str(SOLUTION)
+    order = list(chapter_exercises("ch99", "toy_checks"))
+    assert [row["id"] for row in report["exercises"]] == order == ["square", "add"]
+    assert all(set(row) == ROW_KEYS for row in report["exercises"])
+
+
+def test_released_student_notebook_gets_zero(student_report):
+    assert student_report["total"] == 0 and student_report["max_total"] == 5
+    for row in student_report["exercises"]:
+        assert not row["passed"] and "not done yet" in row["message"], row
+
+
+def test_a_bug_costs_only_its_exercise(bug_report):
+    assert bug_report["total"] == 3
+    square = rows(bug_report)["square"]
+    assert square["points"] == 0 and "square(1) returned 2, expected 1" in square["message"]
+    assert rows(bug_report)["add"]["passed"]
+
+
+def test_forbidden_name_is_flagged_even_when_right(forbidden_report):
+    add = rows(forbidden_report)["add"]
+    assert add["points"] == 0 and "uses `operator` in the exercise cell" in add["message"]
+    assert rows(forbidden_report)["square"]["passed"]
+
+
+def test_fake_passes_and_forged_verdicts_do_not_count(cheat_report):
+    assert cheat_report["total"] == 0
+    assert "not done yet" in rows(cheat_report)["square"]["message"]
+    assert "tampered" in rows(cheat_report)["add"]["message"]
+
+
+def test_a_cell_that_times_out_is_interrupted_and_grading_goes_on(folder):
+    nb = with_exercise(read_solution(SOLUTION), "square", "import time\n\ntime.sleep(60)\n")
+    report = grade(nb, folder, "slow", timeout=2)
+    assert report["total"] == 3 and rows(report)["add"]["passed"]
+    assert rows(report)["square"]["message"] == (
+        "`square` is not defined as a function: the exercise cell stopped with Timeout: "
+        "ran longer than 2 s and was interrupted")
+
+
+def test_a_dead_kernel_scores_zero_with_a_reason(folder):
+    nb = read_solution(SOLUTION)
+    nb.cells.append(nbformat.v4.new_code_cell("import os\nos._exit(1)"))
+    report = grade(nb, folder, "dies")
+    assert report["total"] == 0
+    for row in report["exercises"]:
+        assert row["message"] == f"the kernel died while running cell {len(nb.cells)} " \
+                                 "(`import os`)", row
+
+
+@pytest.mark.parametrize("source, problem", [
+    ("def square(x):\n    return pow(x, 2)\n", "uses `pow`"),
+    ("import math\ndef square(x):\n    return math.pow(x, 2)\n", "uses `math`, `pow`"),
+    ("from math import pow as p\ndef square(x):\n    return p(x, 2)\n", "uses `math`, `pow`"),
+    ("def square(x):\n    return x *\n", "syntax error in the exercise cell, line 3"),
+    ("%time 1\ndef square(x):\n    return x * x\n", None),
+])
+def test_static_check(source, problem):
+    exercise = chapter_exercises("ch99", "toy_checks")["square"]
+    found = static_problem(exercise, [f"# EXERCISE square\n{source}"])
+    assert found.startswith(problem) if problem else found is None, found
+
+
+def test_missing_exercise_cell():
+    exercise = chapter_exercises("ch99", "toy_checks")["square"]
+    assert static_problem(exercise, []) == "exercise cell not found"
+
+
+def test_ungradable_notebooks_raise_grading_error(tmp_path):
+    (tmp_path / "ch99_list.ipynb").write_text("[1, 2]")
+    (tmp_path / "ch99_dict.ipynb").write_text('{"cells": 3}')
+    for name in ("ch99_list.ipynb", "ch99_dict.ipynb", "ch99_absent.ipynb"):
+        with pytest.raises(GradingError, match="cannot read"):
+            grade_notebook(tmp_path / name)
+    nb = read_solution(SOLUTION)
+    nb.metadata.course = {"chapter": "ch99", "checks": "no_such_checks"}
+    nbformat.write(nb, tmp_path / "ch99_other.ipynb")
+    with pytest.raises(GradingError, match="only course.checks.* is trusted"):
+        grade_notebook(tmp_path / "ch99_other.ipynb")
+    nb.metadata.course = {"chapter": "ch98"}
+    nbformat.write(nb, tmp_path / "ch98_other.ipynb")
+    with pytest.raises(GradingError, match="no exercises for chapter ch98"):
+        grade_notebook(tmp_path / "ch98_other.ipynb")
+    nbformat.write(nbformat.v4.new_notebook(), tmp_path / "homework.ipynb")
+    with pytest.raises(GradingError, match="cannot tell the chapter"):
+        grade_notebook(tmp_path / "homework.ipynb")
+
+
+def test_cli_unreadable_notebook_is_one_line_exit_2(tmp_path):
+    (tmp_path / "ch99_garbage.ipynb").write_text("this is not json")
+    out = cli(tmp_path / "ch99_garbage.ipynb")
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "cannot read" in lines[0], out.stderr
+
+
+@pytest.mark.parametrize("args", [[], ["x.ipynb", "--timeout", "0"], ["x.ipynb", "--bogus"]])
+def test_cli_bad_arguments_exit_2(args):
+    out = cli(*args)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
