@@ -9,14 +9,20 @@ import torch
 from ._checks import check_tensor
 
 
+def _check(name: str, values: torch.Tensor, valid: torch.Tensor) -> None:
+    check_tensor(name, values, ("B", "N", "K"), dims := {})
+    check_tensor("valid", valid, ("B", "N", "K"), dims, floating=False)
+    if valid.dtype != torch.bool:
+        raise ValueError(f"valid: expected a bool tensor, got dtype {valid.dtype}")
+
+
 def hard_max(values: torch.Tensor, valid: torch.Tensor, empty: float = -1e4) -> torch.Tensor:
     """(B, N): the largest value over valid candidates, ``empty`` where there is none.
 
     Used on occupancy logits at evaluation: a point is inside if any of its canonical
     correspondences is inside.  values, valid: (B, N, K).
     """
-    check_tensor("values", values, ("B", "N", "K"), dims := {})
-    check_tensor("valid", valid, ("B", "N", "K"), dims, floating=False)
+    _check("values", values, valid)
     masked = values.masked_fill(~valid, float("-inf")).amax(-1)
     return torch.where(valid.any(-1), masked, torch.full_like(masked, empty))
 
@@ -28,8 +34,7 @@ def soft_blend(logits: torch.Tensor, valid: torch.Tensor, sharpness: float = 5.0
     p_k = sigmoid(logit_k), w_k proportional to exp(sharpness p_k) over valid candidates,
     p = sum_k w_k p_k, returned as a logit. logits, valid: (B, N, K).
     """
-    check_tensor("logits", logits, ("B", "N", "K"), dims := {})
-    check_tensor("valid", valid, ("B", "N", "K"), dims, floating=False)
+    _check("logits", logits, valid)
     p = torch.sigmoid(logits)
     w = torch.softmax((sharpness * p).masked_fill(~valid, float("-inf")), -1)
     w = torch.nan_to_num(w, nan=0.0)  # rows without a valid candidate

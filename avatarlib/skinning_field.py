@@ -35,7 +35,7 @@ class HierarchicalSoftmax(nn.Module):
             if len(cs) > 1:
                 split[j] = list(range(n, n + len(cs)))
                 n += len(cs)
-        self.children, self.split, self.num_logits = children, split, n
+        self.child_lists, self.split, self.num_logits = children, split, n
 
     def forward(self, logits: torch.Tensor) -> torch.Tensor:
         check_tensor("logits", logits, ("N", self.num_logits))
@@ -44,7 +44,7 @@ class HierarchicalSoftmax(nn.Module):
         out = [None] * len(self.parents)
         subtree[0] = torch.zeros_like(logits[:, 0])
         for j in range(len(self.parents)):  # parents come first
-            cs = self.children[j]
+            cs = self.child_lists[j]
             if not cs:
                 out[j] = subtree[j]
                 continue
@@ -83,6 +83,8 @@ class SkinningField(nn.Module):
         if self.cond_features:
             check_tensor("cond", cond, ("N", self.cond_features), dims)
             h = torch.cat([h, cond], -1)
+        elif cond is not None:
+            raise ValueError("cond: this field has no conditioning (cond_features=0), got a tensor")
         logits = self.scale * self.mlp(h)
         if self.softmax is not None:
             return self.softmax(logits)

@@ -97,6 +97,9 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
     if not seed_bones or not all(0 <= k < dims["J"] for k in seed_bones):
         raise ValueError(f"seed_bones: expected indices in [0, {dims['J']}), got {seed_bones}")
     B, N, K = posed.shape[0], posed.shape[1], len(seed_bones)
+    if N == 0:
+        return Correspondences(posed.new_zeros(B, 0, K, 3), torch.zeros(
+            B, 0, K, dtype=torch.bool, device=posed.device), posed.new_zeros(B, 0, K))
     out = [], [], []
     with torch.no_grad():
         for start in range(0, N, chunk):

@@ -33,8 +33,12 @@ class VertexWeights:
     def __call__(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
         check_tensor("x", x, ("N", 3))
         out = []
+        vertices = self.vertices.to(x.dtype)
         for part in x.split(self.chunk):
-            d, idx = torch.cdist(part, self.vertices.to(part.dtype)).topk(self.k, largest=False)
+            # cdist's matrix-product form picks the neighbours; its float32 distances are off by
+            # up to 0.1 mm, so they are recomputed directly
+            idx = torch.cdist(part, vertices).topk(self.k, largest=False).indices
+            d = (part[:, None] - vertices[idx]).norm(dim=-1)
             inv = 1.0 / d.clamp_min(1e-9)
             w = self.weights.to(part.dtype)[idx]                            # (n, k, J)
             out.append((inv[..., None] * w).sum(1) / inv.sum(1, keepdim=True))

@@ -6,6 +6,9 @@
          same arrays (goal: ratio <= 1).
 - scans: generating a fresh scan set, 64 subjects with 100k labelled points each, on all cores
          (goal: under 60 s and 2 GB peak memory on 2 cores).
+- snarf: SNARF's correspondence search (batched Broyden) against a naive batched Newton method
+         that recomputes the exact Jacobian by autograd at every step, on the same problem and
+         to the same threshold; then posed points per second for 10k points, 9 and 24 seeds.
 """
 from __future__ import annotations
 
@@ -81,6 +84,160 @@ def bench_scans(subjects: int = 64) -> dict:
                                           + workers * kib(resource.RUSAGE_CHILDREN)) / 1024}
 
 
+def _fit_skinning_field(vertices, weights, mesh, steps: int, width: int = 128, depth: int = 4):
+    """A SkinningField (SNARF's size) fitted to the body's weights around the Da-posed body.
+
+    Targets: the vertex-weight field (k = 10, float64) at the vertices and at surface samples
+    moved by 1 cm; cross-entropy, Adam. Returns the field and its mean L1 weight error.
+    """
+    import trimesh
+
+    from avatarlib.skinning_field import SkinningField
+    from avatarlib.weight_interpolation import VertexWeights
+
+    g = torch.Generator().manual_seed(0)
+    samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    x = torch.cat([vertices, torch.tensor(samples, dtype=torch.float32)
+                   + 0.01 * torch.randn(20000, 3, generator=g)])
+    target = VertexWeights(vertices.double(), weights.double())(x.double()).float()
+    torch.manual_seed(0)
+    field = SkinningField(width=width, depth=depth)
+    opt = torch.optim.Adam(field.parameters(), lr=3e-3)
+    for _ in range(steps):
+        i = torch.randint(len(x), (1024,), generator=g)
+        loss = -(target[i] * torch.log(field(x[i]).clamp_min(1e-8))).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    field.requires_grad_(False)
+    with torch.no_grad():
+        err = (field(x) - target).abs().sum(-1).mean().item()
+    return field, err
+
+
+def _newton_correspondences(posed, bones, weights_fn, seed_bones, max_steps: int = 50,
+                            cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0):
+    """The baseline: batched Newton from the same seeds, the exact Jacobian recomputed by autograd
+    (``skinning_jacobian``) and solved at every step, active rows only, the same stopping rules
+    and best-iterate bookkeeping as :func:`avatarlib.broyden.broyden`."""
+    from avatarlib.snarf import seed_points, skin_rows, skinning_jacobian
+
+    B, N, K = posed.shape[0], posed.shape[1], len(seed_bones)
+    with torch.no_grad():
+        x = seed_points(posed, bones, seed_bones).reshape(-1, 3).clone()
+        target = posed[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
+        batch = torch.arange(B).repeat_interleave(N * K)
+        gx = skin_rows(x, weights_fn, bones, batch) - target
+        norm = gx.norm(dim=-1)
+        finite = torch.isfinite(norm)
+        best = torch.where(finite, norm, torch.full_like(norm, float("inf")))
+        best_x = x.clone()
+        active = finite & (norm >= cvg_thresh) & (norm < dvg_thresh)
+        for _ in range(max_steps):
+            idx = active.nonzero()[:, 0]
+            if len(idx) == 0:
+                break
+            J = skinning_jacobian(x[idx], weights_fn, bones, batch[idx])
+            dx, info = torch.linalg.solve_ex(J, gx[idx])
+            x_new = x[idx] - dx
+            g_new = skin_rows(x_new, weights_fn, bones, batch[idx]) - target[idx]
+            n = g_new.norm(dim=-1)
+            ok = torch.isfinite(n) & torch.isfinite(x_new).all(-1) & (info == 0)
+            x[idx], gx[idx] = x_new, g_new
+            better = ok & (n < best[idx])
+            best_x[idx[better]], best[idx[better]] = x_new[better], n[better]
+            active[idx] = ok & (best[idx] >= cvg_thresh) & (n < dvg_thresh)
+    return best_x.view(B, N, K, 3), (best < cvg_thresh).view(B, N, K)
+
+
+def bench_snarf(points: int = 2000, throughput_points: int = 10_000, fit_steps: int = 300,
+                repeats: int = 3) -> dict:
+    """Broyden (``correspondences``) against batched Newton, and search throughput.
+
+    Two canonical fields: a SkinningField of SNARF's size (width 128, depth 4) fitted for
+    ``fit_steps`` steps to the stick figure's weights, and the body's own weights as
+    ``VertexWeights`` with k = 4 (which looks at all ~5,500 vertices per query: about 8x slower
+    per point, so it gets a fifth of the points, and the throughput runs use the fitted field).
+    Posed points: canonical surface samples skinned forward with the field under a random pose
+    (spread 0.5), so each has a known true correspondence; "recovered" means a valid candidate
+    within 1e-4 of it. Both solvers stop at |g| < 1e-5, diverge at |g| >= 1, 50 steps at most.
+    """
+    import numpy as np
+    import trimesh
+
+    from avatarlib.snarf import SNARF_SEED_BONES, correspondences, skin_rows
+    from avatarlib.weight_interpolation import VertexWeights
+    from data_synth.body import stick_figure_body
+    from data_synth.poses import sample_poses
+    from data_synth.skeleton import DA_POSE
+
+    body = stick_figure_body()
+    zeros = torch.zeros(1, 10)
+    canon = body(zeros, torch.tensor(DA_POSE, dtype=torch.float32)[None])
+    vertices = canon.vertices[0]
+    mesh = trimesh.Trimesh(vertices.numpy(), body.faces.numpy(), process=False)
+    start = time.perf_counter()
+    field, fit_error = _fit_skinning_field(vertices, body.weights, mesh, fit_steps)
+    out = {"fit_steps": fit_steps, "fit_seconds": time.perf_counter() - start,
+           "fit_l1": fit_error, "comparisons": [], "throughput": []}
+    pose = torch.tensor(sample_poses(np.random.default_rng(0), 1, spread=0.5), dtype=torch.float32)
+    bones = body(zeros, pose).bones @ torch.linalg.inv(canon.bones)
+    rows = [0]
+
+    def counted(fn):
+        def weights_fn(x, batch):
+            rows[0] += len(x)
+            return fn(x)
+        return weights_fn
+
+    def problem(fn, n, seed):
+        samples, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+        canonical = torch.tensor(samples, dtype=torch.float32)
+        with torch.no_grad():
+            posed = skin_rows(canonical, fn, bones, torch.zeros(n, dtype=torch.long))[None]
+        return canonical, posed
+
+    def recovered(candidates, valid, canonical):
+        near = (candidates[0] - canonical[:, None]).norm(dim=-1) < 1e-4
+        return (near & valid[0]).any(-1).double().mean().item()
+
+    seeds = SNARF_SEED_BONES
+    fields = (("SkinningField 128x4 fitted", counted(field), points),
+              ("VertexWeights k=4", counted(VertexWeights(vertices, body.weights, k=4)),
+               points // 5))
+    for name, fn, n in fields:
+        canonical, posed = problem(fn, n, 1)
+        broyden_run = lambda: correspondences(posed, bones, fn, seeds)  # noqa: E731
+        newton_run = lambda: _newton_correspondences(posed, bones, fn, seeds)  # noqa: E731
+        times, evaluated = {"broyden": [], "newton": []}, {}
+        for _ in range(repeats):  # interleaved, so that machine noise hits both
+            for method, run in (("broyden", broyden_run), ("newton", newton_run)):
+                rows[0] = 0
+                times[method].append(_median_time(run, 1))
+                evaluated[method] = rows[0]
+        corr = broyden_run()
+        newton_points, newton_valid = newton_run()
+        t_broyden = sorted(times["broyden"])[repeats // 2]
+        t_newton = sorted(times["newton"])[repeats // 2]
+        out["comparisons"].append({
+            "field": name, "points": n, "seeds": len(seeds), "broyden_s": t_broyden,
+            "newton_s": t_newton, "ratio": t_broyden / t_newton,
+            "broyden_recovered": recovered(corr.points, corr.valid, canonical),
+            "newton_recovered": recovered(newton_points, newton_valid, canonical),
+            "broyden_rows": evaluated["broyden"], "newton_rows": evaluated["newton"]})
+    canonical, posed = problem(field, throughput_points, 2)
+    for seeds in (SNARF_SEED_BONES, tuple(range(24))):
+        start = time.perf_counter()
+        corr = correspondences(posed, bones, lambda x, batch: field(x), seeds)
+        seconds = time.perf_counter() - start
+        out["throughput"].append({
+            "field": fields[0][0], "seeds": len(seeds), "points": throughput_points,
+            "seconds": seconds, "points_per_s": throughput_points / seconds,
+            "recovered": recovered(corr.points, corr.valid, canonical),
+            "valid_per_point": corr.valid.sum(-1).double().mean().item()})
+    return out
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks")
     parser.add_argument("--only", default="lbs,scans")
@@ -100,6 +257,22 @@ def main(argv=None) -> None:
               f"workers; goal 60 s for 64), peak memory {r['peak_parent_mb']:.0f} MB + "
               f"{r['workers']} x {r['peak_worker_mb']:.0f} MB "
               f"(<= {r['peak_total_mb_upper_bound']:.0f} MB; goal 2048)")
+    if "snarf" in args.only:
+        r = bench_snarf()
+        print(f"snarf  field: SkinningField 128x4 fitted {r['fit_steps']} steps to the body "
+              f"weights ({r['fit_seconds']:.1f} s, mean L1 weight error {r['fit_l1']:.3f})")
+        for c in r["comparisons"]:
+            print(f"snarf  {c['field']}, {c['points']} points x {c['seeds']} seeds, |g| < 1e-5: "
+                  f"Broyden {1e3 * c['broyden_s']:.0f} ms, Newton (exact Jacobian by autograd "
+                  f"each step) {1e3 * c['newton_s']:.0f} ms, ratio {c['ratio']:.2f} (goal <= 1); "
+                  f"recovered {100 * c['broyden_recovered']:.2f}% vs "
+                  f"{100 * c['newton_recovered']:.2f}%; field rows evaluated "
+                  f"{c['broyden_rows']} vs {c['newton_rows']}")
+        for t in r["throughput"]:
+            print(f"snarf  {t['field']}, {t['points']} points x {t['seeds']} seeds: "
+                  f"{t['seconds']:.2f} s, {t['points_per_s']:.0f} points/s; recovered "
+                  f"{100 * t['recovered']:.2f}%, {t['valid_per_point']:.1f} valid candidates "
+                  f"per point")
 
 
 if __name__ == "__main__":

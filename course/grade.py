@@ -167,6 +167,7 @@ def kernel_env(fast: bool) -> dict[str, str]:
     path = [os.path.abspath(folder)
             for folder in os.environ.get("PYTHONPATH", "").split(os.pathsep) if folder]
     return dict(os.environ, AVATAR_FAST="1" if fast else "0", MPLBACKEND="Agg",
+                OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),  # see setup_notebook
                 PYTHONPATH=os.pathsep.join(path), PYDEVD_DISABLE_FILE_VALIDATION="1")
 
 

@@ -34,24 +34,21 @@
 # Cells tagged `experiment` build the figures and measurements; no exercise depends on them.
 
 # %%
+from course import setup_notebook
+
+FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
+
 import os
 
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-torch.set_flush_denormal(True)  # keeps CPU matrix products fast (see the design notes)
-
-from course import fast_mode
 from course.checks.ch01 import check
 from data_synth.body import stick_figure_body
 from data_synth.render import render_meshes
 from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
 
-FAST = fast_mode()
 OUT = "out/ch01"
 os.makedirs(OUT, exist_ok=True)
 body = stick_figure_body()

@@ -33,28 +33,24 @@
 # Do not call `avatarlib` or `scipy` in an exercise cell. `AVATAR_FAST=1` runs everything fast.
 
 # %%
+from course import setup_notebook
+
+FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
+
 import os
 
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 import trimesh
 
-torch.set_flush_denormal(True)
-
-from avatarlib import lbs
 from avatarlib.snarf import SNARF_SEED_BONES, correspondences, implicit_points, skin_rows
 from avatarlib.skinning_field import SkinningField
-from course import fast_mode
 from course.checks.ch02 import check
 from data_synth.body import stick_figure_body
 from data_synth.poses import motion, sample_poses
 from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
 
-FAST = fast_mode()
 OUT = "out/ch02"
 os.makedirs(OUT, exist_ok=True)
 torch.manual_seed(0)

@@ -60,3 +60,18 @@ def test_clear_error(body, name, make, expected):
 def test_message_shows_received_shape():
     with pytest.raises(ValueError, match=r"got \(2, 10, 2\)"):
         lbs(X[..., :2], W, A)
+
+
+def test_snarf_and_aggregation_inputs():
+    from avatarlib.aggregation import hard_max, soft_blend
+    from avatarlib.skinning_field import SkinningField
+    from avatarlib.snarf import correspondences
+
+    values = torch.zeros(1, 4, 9)
+    for fn in (hard_max, soft_blend):
+        with pytest.raises(ValueError, match="valid: expected a bool tensor"):
+            fn(values, torch.ones(1, 4, 9, dtype=torch.long))
+    with pytest.raises(ValueError, match="cond: this field has no conditioning"):
+        SkinningField()(torch.zeros(3, 3), torch.zeros(3, 2))
+    empty = correspondences(torch.zeros(1, 0, 3), A[:1], lambda x, b: W[: len(x)])
+    assert empty.points.shape == (1, 0, 9, 3) and empty.valid.dtype == torch.bool

@@ -73,9 +73,6 @@ def test_hierarchical_softmax_rejects_wrong_logits():
         HierarchicalSoftmax(PARENTS)(torch.zeros(5, 24))
 
 
-@pytest.mark.xfail(raises=TypeError, strict=False,
-                   reason="HierarchicalSoftmax stores a dict as self.children, shadowing "
-                          "nn.Module.children(), so .double()/.to()/.eval()/.train() raise")
 def test_hierarchical_field_moves_between_dtypes_and_modes():
     field = SkinningField(parents=PARENTS)
     field.eval()
@@ -214,10 +211,6 @@ def test_vertex_weights_match_numpy_knn(da_body, rng):
         VertexWeights(V, W, k=0)
 
 
-@pytest.mark.xfail(strict=False,
-                   reason="VertexWeights takes distances from torch.cdist, whose matrix-product "
-                          "form loses ~1e-4 m to cancellation in float32, so the float32 field "
-                          "misses the vertex weights at the vertices by up to ~0.03")
 def test_vertex_weights_float32_reproduce_vertex_weights(da_body):
     V, W = da_body
     got = VertexWeights(V.float(), W.float())(V.float())

@@ -198,9 +198,10 @@ def test_broyden_evaluates_only_active_rows(rng):
     evaluated = torch.cat([rows for rows, _ in log])
     assert not torch.isin(evaluated[M:], torch.arange(8)).any()
     # every row's step count is the number of its evaluations after the first
-    np.testing.assert_array_equal(res.steps.numpy(), np.bincount(evaluated.numpy(), minlength=M) - 1)
+    np.testing.assert_array_equal(res.steps.numpy(),
+                                  np.bincount(evaluated.numpy(), minlength=M) - 1)
     assert res.valid[:5].all() and not res.valid[5:8].any() and res.valid[8:].all()
-    assert sum(len(rows) for rows, _ in log) < M * 31  # converged rows dropped out early
+    assert len({len(rows) for rows, _ in log}) > 3  # rows finished at different steps
 
 
 # --------------------------------------------------------------------------- 2. search
@@ -356,6 +357,56 @@ def test_exact_and_rotation_init_find_the_same_roots(world, rng):
     for corr in (rot, exact):
         d = (corr.points[0] - canonical[:, None]).norm(dim=-1)
         assert ((d < 1e-5) & corr.valid[0]).any(-1).all()
+
+
+@pytest.mark.parametrize("init", ["rotation", "exact"])
+def test_first_step_is_the_initial_quasi_newton_step(world, rng, init):
+    """One step from the seed: x0 - J0^{-1} g(x0), J0 the blended rotation ("rotation") or the
+    Jacobian of forward skinning by central differences ("exact"), kept if |g| went down."""
+    torch.manual_seed(0)
+    field = SkinningField(width=32, depth=3).double()
+    fn = lambda x, batch: field(x)  # noqa: E731
+    _, bones = world.posed(sample_poses(rng, 1, spread=0.5)[0])
+    canonical = world.surface_samples(40, seed=3)
+    A = bones[0].numpy()
+    weights = lambda x: field(torch.tensor(x)).detach().numpy()  # noqa: E731
+    with torch.no_grad():
+        posed = skin_rows(canonical, fn, bones, torch.zeros(40, dtype=torch.long))[None]
+        corr = correspondences(posed, bones, fn, seed_bones=(0, 18), init=init, max_steps=1)
+        x0 = seed_points(posed, bones, (0, 18))[0].reshape(-1, 3).numpy()
+    target = np.repeat(posed[0].numpy(), 2, axis=0)
+    g = lambda x: numpy_skin(x, weights(x), A) - target  # noqa: E731
+    if init == "exact":
+        h = 1e-6
+        J = np.stack([(g(x0 + h * e) - g(x0 - h * e)) / (2 * h) for e in np.eye(3)], -1)
+    else:
+        J = np.einsum("nj,jab->nab", weights(x0), A)[:, :3, :3]
+    x1 = x0 - np.linalg.solve(J, g(x0)[..., None])[..., 0]
+    down = np.linalg.norm(g(x1), axis=-1) < np.linalg.norm(g(x0), axis=-1)
+    assert down.mean() > 0.5
+    expected = np.where(down[:, None], x1, x0)
+    np.testing.assert_allclose(corr.points[0].reshape(-1, 3).numpy(), expected, atol=1e-7)
+
+
+def test_batches_and_chunks_use_their_own_bones_and_weights(world, rng):
+    """B = 2 poses, a field conditioned per batch item, points searched in chunks of 25."""
+    torch.manual_seed(0)
+    field = SkinningField(width=32, depth=3, cond_features=4).double()
+    codes = torch.randn(2, 4, dtype=F64)
+    fn = lambda x, batch: field(x, codes[batch])  # noqa: E731
+    bones = torch.cat([world.posed(p)[1] for p in sample_poses(rng, 2, spread=0.5)])
+    canonical = world.surface_samples(120, seed=4).view(2, 60, 3)
+    with torch.no_grad():
+        batch = torch.arange(2).repeat_interleave(60)
+        posed = skin_rows(canonical.reshape(-1, 3), fn, bones, batch).view(2, 60, 3)
+        corr = correspondences(posed, bones, fn, chunk=25, cvg_thresh=1e-8)
+    for b in range(2):
+        w = field(corr.points[b].reshape(-1, 3), codes[b].expand(60 * 9, 4)).detach().numpy()
+        back = numpy_skin(corr.points[b].reshape(-1, 3).numpy(), w, bones[b].numpy())
+        err = np.linalg.norm(back.reshape(60, 9, 3) - posed[b, :, None].numpy(), axis=-1)
+        assert (err[corr.valid[b].numpy()] < 1e-7).all()
+        d = (corr.points[b] - canonical[b, :, None]).norm(dim=-1)
+        assert ((d < 1e-6) & corr.valid[b]).any(-1).all()
 
 
 # --------------------------------------------------------------------------- 5. gradients
