@@ -59,4 +59,5 @@ def check_same(name: str, x: torch.Tensor, ref: torch.Tensor, ref_name: str) -> 
     if x.dtype != ref.dtype:
         raise ValueError(f"{name}: expected dtype {ref.dtype} (that of {ref_name}), got {x.dtype}")
     if x.device != ref.device:
-        raise ValueError(f"{name}: expected device {ref.device} (that of {ref_name}), got {x.device}")
+        raise ValueError(f"{name}: expected device {ref.device} (that of {ref_name}), "
+                         f"got {x.device}")

@@ -45,7 +45,9 @@ class Identity:
 
 def sample_identity(rng: np.random.Generator, num_betas: int = 10) -> Identity:
     """A random subject."""
-    betas = np.clip(rng.normal(0, 1, num_betas), -2, 2) * np.r_[np.ones(4), np.full(num_betas - 4, 0.5)]
+    # the first four shape parameters (height, girth, leg and arm length) vary the most
+    spread = np.r_[np.ones(4), np.full(num_betas - 4, 0.5)]
+    betas = np.clip(rng.normal(0, 1, num_betas), -2, 2) * spread
     bottom = BOTTOMS[rng.choice(3, p=[0.45, 0.25, 0.3])]
     sleeve = float(rng.choice([0.0, rng.uniform(0.15, 0.45), rng.uniform(0.8, 1.0)]))
     directions = rng.normal(size=(3, 3))
@@ -80,7 +82,7 @@ def _inflate(p: dict, by: float, part: int, cut=None) -> dict:
 
 
 def _along(p: dict, fraction: float):
-    """Cut plane across capsule ``p`` keeping the part from ``a`` up to ``fraction`` of its length."""
+    """Cut plane across capsule ``p``, keeping it from ``a`` to ``fraction`` of its length."""
     a, b = np.array(p["a"]), np.array(p["b"])
     n = (b - a) / np.linalg.norm(b - a)
     return tuple(n), float(n @ (a + fraction * (b - a)))

@@ -47,7 +47,7 @@ import torch
 from course.checks.ch01 import check
 from data_synth.body import stick_figure_body
 from data_synth.render import render_meshes
-from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
+from data_synth.skeleton import JOINT, JOINT_NAMES, PARENTS
 
 OUT = "out/ch01"
 os.makedirs(OUT, exist_ok=True)

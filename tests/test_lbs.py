@@ -1,6 +1,5 @@
 """Rotations, forward kinematics and LBS against independent references (scipy, float64 loops)."""
 import numpy as np
-import pytest
 import torch
 from scipy.spatial.transform import Rotation
 

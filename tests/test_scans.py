@@ -1,6 +1,5 @@
 """Scans: watertight meshes, labels that agree with an independent inside test, exact normals,
 determinism, and a cache that survives damage."""
-import os
 
 import numpy as np
 import pytest
