@@ -44,7 +44,8 @@ import numpy as np
 import torch
 import trimesh
 
-from avatarlib.snarf import SNARF_SEED_BONES, correspondences, implicit_points, skin_rows
+from avatarlib.snarf import (SNARF_SEED_BONES, blended_rows, correspondences, implicit_points,
+                             skin_rows)
 from avatarlib.skinning_field import SkinningField
 from course.checks.ch02 import check
 from data_synth.body import stick_figure_body
@@ -209,8 +210,8 @@ with torch.no_grad():
     K = x0.shape[2]
     target = xd[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
     batch = torch.zeros(len(target), dtype=torch.long)
-    J0 = torch.linalg.inv(
-        (weights_fn(x0.reshape(-1, 3), batch) @ bones[0, :, :3, :3].reshape(24, 9)).view(-1, 3, 3))
+    # the inverse of the blended rotation at each seed starts the inverse Jacobian
+    J0 = torch.linalg.inv(blended_rows(weights_fn(x0.reshape(-1, 3), batch), bones, batch)[..., :3])
     history = []
 
     def g(x, rows):
@@ -315,11 +316,7 @@ check("implicit", implicit_root)
 # %% tags=["experiment"]
 small = SkinningField(width=16, depth=2).double()
 fn = lambda x, b: small(x)  # noqa: E731
-pose64 = test_pose.double()
-bones64 = (body.double()(betas.double(), pose64).bones
-           @ torch.linalg.inv(body.double()(betas.double(),
-                                            torch.tensor(DA_POSE[None])).bones))
-body.float()
+bones64 = relative_bones(test_pose).double()
 xc_small = canonical_vertices[:6].double()[None]
 xd_small = skin_rows(xc_small[0], fn, bones64, torch.zeros(6, dtype=torch.long))[None]
 corr_small = correspondences(xd_small, bones64, fn, cvg_thresh=1e-10, max_steps=100)
