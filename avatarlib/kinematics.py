@@ -14,6 +14,8 @@ and the *bone transform* that skinning applies moves a rest-pose point with join
 """
 from __future__ import annotations
 
+import functools
+
 import kornia
 import torch
 
@@ -36,16 +38,23 @@ def tree_levels(parents: torch.Tensor) -> list[torch.Tensor]:
 
     parents: (J,) with parents[0] == -1 and parents[j] < j.  Returns a list of index tensors.
     """
+    return [torch.tensor(level, device=parents.device)
+            for level in _levels(tuple(parents.tolist()))]
+
+
+@functools.lru_cache(maxsize=16)
+def _levels(parents: tuple) -> tuple:
+    """Joint indices per depth (the root excluded), computed once per tree."""
     depth = [0] * len(parents)
-    for j, p in enumerate(parents.tolist()):
+    for j, p in enumerate(parents):
         if j == 0:
             continue
         if not 0 <= p < j:
             raise ValueError(f"parents: joint {j} has parent {p}; expected 0 <= parent < {j} "
                              "(joints must be ordered parents first)")
         depth[j] = depth[p] + 1
-    return [torch.tensor([j for j, d in enumerate(depth) if d == level], device=parents.device)
-            for level in range(1, max(depth) + 1)]
+    return tuple(tuple(j for j, d in enumerate(depth) if d == level)
+                 for level in range(1, max(depth) + 1))
 
 
 def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor, parents: torch.Tensor):
