@@ -21,12 +21,16 @@ class ImplicitMLP(nn.Module):
 
     depth: number of linear layers; width: hidden size; skips: layer indices that see the input
     again; geometric_init: start as the SDF of a sphere of radius ``radius`` (output negative
-    inside) -- pass ``inside_positive=True`` for occupancy logits (positive inside).
+    inside) -- pass ``inside_positive=True`` for occupancy logits (positive inside);
+    raw_features: with geometric init, only the first ``raw_features`` inputs (the raw
+    coordinates ahead of a positional encoding) start with non-zero first-layer weights, so the
+    initial function is still the sphere (IDR's rule).
     """
 
     def __init__(self, in_features: int, out_features: int, width: int = 128, depth: int = 4,
                  skips: tuple = (), weight_norm: bool = True, geometric_init: bool = False,
-                 radius: float = 1.0, inside_positive: bool = False, beta: float = 100.0):
+                 radius: float = 1.0, inside_positive: bool = False, beta: float = 100.0,
+                 raw_features: int | None = None):
         super().__init__()
         self.in_features, self.skips = in_features, tuple(skips)
         sizes = [in_features] + [width] * (depth - 1) + [out_features]
@@ -36,6 +40,9 @@ class ImplicitMLP(nn.Module):
             layer = nn.Linear(fan_in, sizes[i + 1])
             if geometric_init:
                 self._geometric_init(layer, i == depth - 1, fan_in, radius, inside_positive)
+                if raw_features is not None and (i == 0 or i in self.skips):
+                    with torch.no_grad():  # the encoded input columns start at zero
+                        layer.weight[:, fan_in - in_features + raw_features:] = 0.0
             layers.append(nn.utils.parametrizations.weight_norm(layer) if weight_norm else layer)
         self.layers = nn.ModuleList(layers)
         self.activation = nn.Softplus(beta=beta)

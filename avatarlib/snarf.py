@@ -122,17 +122,21 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
 
 def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Tensor,
                     weights_fn: WeightsFn) -> torch.Tensor:
-    """(B, N, K, 3) the candidates, now differentiable by the implicit function theorem.
+    """(B, N, K, 3) the candidates, the valid ones differentiable by the implicit function theorem.
 
-    The value equals ``corr.points``; the gradient flows into the field's parameters (through
-    ``weights_fn``), the bones and the posed points: dx_c = -J^{-1} (dg/dtheta) with
-    g = skin(x_c) - x_d and J the exact Jacobian at the root (SNARF Eq. 12-13).
+    The value equals ``corr.points``; at valid candidates the gradient flows into the field's
+    parameters (through ``weights_fn``), the bones and the posed points: dx_c = -J^{-1}
+    (dg/dtheta) with g = skin(x_c) - x_d and J the exact Jacobian at the root (SNARF Eq. 12-13).
+    Invalid candidates are returned as they are, without a gradient (they are not roots).
     """
     B, N, K, _ = corr.points.shape
-    x = corr.points.detach().reshape(-1, 3)
-    batch = torch.arange(B, device=x.device).repeat_interleave(N * K)
+    flat = corr.points.detach().reshape(-1, 3)
+    rows = corr.valid.reshape(-1).nonzero()[:, 0]
+    x = flat[rows]
+    batch = rows.div(N * K, rounding_mode="floor")
     J_inv = _safe_inverse(skinning_jacobian(x, weights_fn, bones, batch)).detach()
     xd = skin_rows(x, weights_fn, bones, batch)
-    target = posed[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
+    target = posed[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)[rows]
     dg = (xd - xd.detach()) - (target - target.detach())      # zero in value, g's variation
-    return (x - (J_inv @ dg[..., None])[..., 0]).view(B, N, K, 3)
+    moved = x - (J_inv @ dg[..., None])[..., 0]
+    return flat.index_put((rows,), moved).view(B, N, K, 3)

@@ -106,22 +106,23 @@ def _worker_init():
 def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: int = 1,
              n_near: int = 80_000, n_box: int = 20_000, n_surface: int = 20_000,
              cache_dir: str | None = None, workers: int | None = None,
-             progress: bool = False) -> list[dict]:
-    """Scans of ``num_subjects`` subjects, ``frames`` poses each, cached on disk.
+             progress: bool = False, first: int = 0) -> list[dict]:
+    """Scans of ``num_subjects`` subjects from index ``first`` on, ``frames`` poses each, cached.
 
     The same subject (seed, index) is the same person whatever ``num_subjects`` is. Missing
     scans are built by ``workers`` processes (default: one per core).
     returns: a list of scans (dicts, see :func:`make_scan`), subject-major.
     """
-    if num_subjects < 1 or frames < 1:
-        raise ValueError(f"num_subjects and frames: expected >= 1, got {num_subjects}, {frames}")
+    if num_subjects < 1 or frames < 1 or first < 0:
+        raise ValueError(f"num_subjects, frames, first: expected >= 1, >= 1, >= 0, got "
+                         f"{num_subjects}, {frames}, {first}")
     if min(n_near, n_box, n_surface) < 0:
         raise ValueError("n_near, n_box, n_surface: expected >= 0")
     if poses != "random":
         motion(poses, 1)  # fails early on an unknown motion name
     folder = os.path.join(cache_dir or default_cache_dir(), "scans")
     jobs = []
-    for i in range(num_subjects):
+    for i in range(first, first + num_subjects):
         for t in range(frames):
             config = dict(seed=seed, index=i, poses=poses, frames=frames,
                           frame=t, n_near=n_near, n_box=n_box, n_surface=n_surface)

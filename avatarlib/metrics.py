@@ -1,0 +1,91 @@
+"""Metrics of reconstructed shapes: IoU of occupancy, Chamfer distance, normal consistency.
+
+SNARF reports the IoU of inside / outside predictions on points uniform in the bounding box and
+on points near the surface (the harder number: box points are mostly far outside). Between two
+meshes, points sampled on each are matched to the nearest point of the other:
+
+    Chamfer(A, B) = 1/2 (mean_a min_b |a - b| + mean_b min_a |a - b|)
+    normal consistency = 1/2 (mean_a |n_a . n_b(a)| + mean_b |n_b . n_a(b)|)
+
+with b(a) the nearest point of B to a (the convention of custom-humans' evaluation of gDNA).
+
+Legend: ``N``, ``M`` points.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ._checks import check_tensor
+
+
+def iou(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    """Intersection over union of two inside masks of the same shape (bool)."""
+    check_tensor("predicted", predicted, (...,), floating=False)
+    check_tensor("target", target, (...,), floating=False)
+    if predicted.shape != target.shape:
+        raise ValueError(f"predicted: expected the shape of target {tuple(target.shape)}, got "
+                         f"{tuple(predicted.shape)}")
+    predicted, target = predicted.bool(), target.bool()
+    union = (predicted | target).sum().item()
+    return (predicted & target).sum().item() / union if union else 1.0
+
+
+def nearest(points: torch.Tensor, reference: torch.Tensor,
+            chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance (N,) from each point (N, 3) to the nearest reference point (M, 3), and its index."""
+    dims = {}
+    check_tensor("points", points, ("N", 3), dims)
+    check_tensor("reference", reference, ("M", 3), dims)
+    if len(reference) == 0:
+        raise ValueError("reference: expected at least one point, got none")
+    dist, index = [], []
+    for part in points.split(chunk):
+        idx = torch.cdist(part, reference).argmin(-1)
+        # cdist's matrix-product form is off by ~1e-4 in float32; recompute the distance exactly
+        dist.append((part - reference[idx]).norm(dim=-1))
+        index.append(idx)
+    if not dist:
+        return points.new_zeros(0), torch.zeros(0, dtype=torch.long)
+    return torch.cat(dist), torch.cat(index)
+
+
+class SurfaceDistances(NamedTuple):
+    chamfer: float              # symmetric mean distance (metres)
+    normal_consistency: float   # in [0, 1], 1 when the matched normals agree
+    f_score: float              # harmonic mean of the fractions within ``threshold``
+
+
+def surface_distances(points_a: torch.Tensor, normals_a: torch.Tensor, points_b: torch.Tensor,
+                      normals_b: torch.Tensor, threshold: float = 0.01) -> SurfaceDistances:
+    """Chamfer, normal consistency and F-score between two sampled surfaces (N, 3), (M, 3)."""
+    dims = {}
+    check_tensor("points_a", points_a, ("N", 3), dims)
+    check_tensor("normals_a", normals_a, ("N", 3), dims)
+    check_tensor("points_b", points_b, ("M", 3), dims)
+    check_tensor("normals_b", normals_b, ("M", 3), dims)
+    d_ab, i_ab = nearest(points_a, points_b)
+    d_ba, i_ba = nearest(points_b, points_a)
+    cos_ab = (normals_a * normals_b[i_ab]).sum(-1).abs()
+    cos_ba = (normals_b * normals_a[i_ba]).sum(-1).abs()
+    precision = (d_ab < threshold).float().mean().item()
+    recall = (d_ba < threshold).float().mean().item()
+    f = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return SurfaceDistances(0.5 * (d_ab.mean() + d_ba.mean()).item(),
+                            0.5 * (cos_ab.mean() + cos_ba.mean()).item(), f)
+
+
+def mesh_distances(mesh_a, mesh_b, samples: int = 20000, seed: int = 0,
+                   threshold: float = 0.01) -> SurfaceDistances:
+    """:func:`surface_distances` between two trimesh meshes, area-uniform samples on each."""
+    import trimesh
+    out = []
+    for i, mesh in enumerate((mesh_a, mesh_b)):
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ValueError(f"mesh_{'ab'[i]}: expected a non-empty trimesh.Trimesh")
+        points, face = trimesh.sample.sample_surface(mesh, samples, seed=seed + i)
+        out += [torch.as_tensor(np.asarray(points), dtype=torch.float32),
+                torch.as_tensor(np.asarray(mesh.face_normals[face]), dtype=torch.float32)]
+    return surface_distances(*out, threshold=threshold)

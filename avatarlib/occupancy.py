@@ -1,0 +1,57 @@
+"""Occupancy networks (Mescheder et al. 2019) as SNARF and gDNA use them.
+
+A network f maps a point (and, optionally, a conditioning vector) to an occupancy *logit*: the
+point is inside where f > 0, and sigmoid(f) is the probability of being inside. It is trained
+with binary cross-entropy against inside / outside labels of points sampled near the surface
+and in the bounding box.
+
+Legend: ``N`` points, ``C`` conditioning features.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._checks import check_tensor
+from .encoding import PositionalEncoding
+from .mlp import ImplicitMLP
+
+
+class OccupancyNetwork(nn.Module):
+    """x (N, 3) [, cond (N, C)] -> occupancy logits (N,), positive inside.
+
+    SNARF's shape network is 8 layers of 256 with a skip at layer 4 and 4 encoding frequencies
+    (CAPE setting); geometric initialisation starts it as a ball of ``radius`` (inside positive).
+    """
+
+    def __init__(self, frequencies: int = 4, width: int = 256, depth: int = 8,
+                 skips: tuple = (4,), cond_features: int = 0, geometric_init: bool = True,
+                 radius: float = 0.5):
+        super().__init__()
+        self.encoding = PositionalEncoding(3, frequencies)
+        self.cond_features = cond_features
+        self.mlp = ImplicitMLP(self.encoding.out_features + cond_features, 1, width, depth, skips,
+                               geometric_init=geometric_init, radius=radius,
+                               inside_positive=True, raw_features=3)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        dims = {}
+        check_tensor("x", x, ("N", 3), dims)
+        h = self.encoding(x)
+        if self.cond_features:
+            check_tensor("cond", cond, ("N", self.cond_features), dims)
+            h = torch.cat([h, cond], -1)
+        elif cond is not None:
+            raise ValueError("cond: this network has no conditioning (cond_features=0), got a "
+                             "tensor")
+        return self.mlp(h)[:, 0]
+
+
+def occupancy_loss(logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+    """Mean binary cross-entropy of occupancy logits (...) against inside labels (...) bool."""
+    check_tensor("logits", logits, (...,))
+    check_tensor("inside", inside, (...,), floating=False)
+    if inside.shape != logits.shape:
+        raise ValueError(f"inside: expected the shape of logits {tuple(logits.shape)}, got "
+                         f"{tuple(inside.shape)}")
+    return nn.functional.binary_cross_entropy_with_logits(logits, inside.to(logits.dtype))

@@ -1,0 +1,129 @@
+"""An animatable avatar of one subject learned from posed scans (SNARF, Chen et al. 2021).
+
+Two canonical networks, both pose-free: an occupancy network f(x_c) and a skinning field
+w(x_c). The occupancy of a posed point x_d is the occupancy of its canonical correspondences,
+the roots of sum_j w_j(x_c) A_j x_c = x_d (SNARF Eq. 5, :mod:`avatarlib.snarf`):
+
+    o(x_d) = max_{x_c in roots(x_d)} f(x_c)      (hard max at test, soft blend in training)
+
+Both networks learn together from posed occupancy labels alone: the loss reaches w through the
+implicit gradient of the roots. Early in training the field knows nothing, so SNARF bootstraps
+it for the first epoch (snarf_model.py, "pretrain"): points on the bones are inside (bone
+occupancy, weight 1), and each joint's weights are one-hot on its own bone, each child joint's
+on its parent's bone (joint weights, weight 10).
+
+Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``J`` bones, ``P`` bone points.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from ._checks import check_same, check_tensor
+from .aggregation import hard_max, soft_blend
+from .occupancy import OccupancyNetwork, occupancy_loss
+from .skinning_field import SkinningField
+from .snarf import SNARF_SEED_BONES, Correspondences, correspondences, implicit_points
+
+EMPTY_LOGIT = -1e4  # the logit of a posed point without any canonical correspondence
+
+
+class PosedOccupancy(NamedTuple):
+    logits: torch.Tensor           # (B, N) occupancy logits of the posed points
+    candidates: torch.Tensor       # (B, N, K) logits of every candidate (EMPTY_LOGIT if invalid)
+    correspondences: Correspondences
+
+
+class SnarfAvatar(nn.Module):
+    """Canonical occupancy + canonical skinning, posed by the SNARF search.
+
+    parents: (J,) kinematic tree (switches on the hierarchical softmax); occupancy, skinning:
+    the two networks (defaults: :class:`OccupancyNetwork` and SNARF's 4 x 128 field);
+    seed_bones, max_steps: the search (SNARF: 9 seeds, 50 Broyden steps).
+    """
+
+    def __init__(self, parents, occupancy: nn.Module | None = None,
+                 skinning: nn.Module | None = None, seed_bones=SNARF_SEED_BONES,
+                 max_steps: int = 50):
+        super().__init__()
+        self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
+        self.occupancy = occupancy if occupancy is not None else OccupancyNetwork()
+        self.skinning = (skinning if skinning is not None else
+                         SkinningField(len(self.parents), parents=self.parents.tolist()))
+        self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
+
+    def weights(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
+        """Canonical skinning weights (M, J) of canonical points x (M, 3); one subject."""
+        return self.skinning(x)
+
+    def forward(self, posed: torch.Tensor, bones: torch.Tensor,
+                aggregate: str = "soft") -> PosedOccupancy:
+        """Occupancy of posed points (B, N, 3) under bones (B, J, 4, 4) (relative to canonical).
+
+        aggregate: ``"soft"`` (SNARF's training blend) or ``"hard"`` (max, for evaluation).
+        With gradients enabled the candidates carry the implicit gradient into the field.
+        """
+        dims = {}
+        check_tensor("posed", posed, ("B", "N", 3), dims)
+        check_tensor("bones", bones, ("B", len(self.parents), 4, 4), dims)
+        check_same("bones", bones, posed, "posed")
+        if aggregate not in ("soft", "hard"):
+            raise ValueError(f"aggregate: expected 'soft' or 'hard', got {aggregate!r}")
+        corr = correspondences(posed, bones, self.weights, self.seed_bones,
+                               max_steps=self.max_steps)
+        points = (implicit_points(corr, posed, bones, self.weights) if torch.is_grad_enabled()
+                  else corr.points)
+        logits = points.new_full(corr.valid.shape, EMPTY_LOGIT)
+        logits = logits.masked_scatter(corr.valid, self.occupancy(points[corr.valid]))
+        blend = soft_blend if aggregate == "soft" else hard_max
+        return PosedOccupancy(blend(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
+
+
+def bone_points(joints: torch.Tensor, parents, per_bone: int = 5, jitter: float = 0.0,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """(P, 3) points on the segments from each joint to each of its children, P = per_bone (J-1).
+
+    joints: (J, 3) canonical joints. Points are uniform along each segment, moved by
+    N(0, jitter^2) if ``jitter`` > 0 (SNARF jitters them and takes them as inside).
+    """
+    check_tensor("joints", joints, ("J", 3))
+    parents = torch.as_tensor(parents, dtype=torch.long)
+    child = (parents >= 0).nonzero()[:, 0]
+    t = torch.rand(len(child), per_bone, 1, generator=generator, dtype=joints.dtype)
+    start, end = joints[parents[child]][:, None], joints[child][:, None]
+    points = (start + t * (end - start)).reshape(-1, 3)
+    if jitter > 0:
+        points = points + jitter * torch.randn(points.shape, generator=generator,
+                                               dtype=joints.dtype)
+    return points
+
+
+def joint_weight_targets(joints: torch.Tensor, parents) -> tuple[torch.Tensor, torch.Tensor]:
+    """SNARF's bootstrap targets: points (2J-1, 3) and one-hot weights (2J-1, J).
+
+    Every joint is one-hot on its own bone; every joint with a parent is, once more, one-hot on
+    its parent's bone (the two targets meet halfway, as the blend at a joint should).
+    """
+    check_tensor("joints", joints, ("J", 3))
+    parents = torch.as_tensor(parents, dtype=torch.long)
+    J = len(joints)
+    child = (parents >= 0).nonzero()[:, 0]
+    points = torch.cat([joints, joints[child]])
+    bones = torch.cat([torch.arange(J), parents[child]])
+    return points, nn.functional.one_hot(bones, J).to(joints.dtype)
+
+
+def bootstrap_losses(model: SnarfAvatar, joints: torch.Tensor, per_bone: int = 5,
+                     jitter: float = 0.01) -> dict:
+    """The two first-epoch losses of SNARF in canonical space, unweighted.
+
+    ``bone_occupancy``: BCE pulling points on the bones inside; ``joint_weights``: MSE of the
+    field's weights against :func:`joint_weight_targets` (SNARF weights them 1 and 10).
+    """
+    inside = bone_points(joints, model.parents, per_bone, jitter)
+    points, targets = joint_weight_targets(joints, model.parents)
+    bone = occupancy_loss(model.occupancy(inside), torch.ones(len(inside), dtype=torch.bool))
+    weights = (model.skinning(points) - targets).square().sum(-1).mean()
+    return {"bone_occupancy": bone, "joint_weights": weights}

@@ -1,0 +1,90 @@
+"""A small training loop shared by the chapters: clipped Adam steps, progress, resumable checkpoints.
+
+A chapter supplies ``loss_fn(step) -> (loss, logs)``; :func:`fit` does the rest. With a
+``checkpoint`` path, the model, the optimiser, the learning-rate schedule, the random state and
+the history are saved every ``every`` steps (atomically) and at the end, and a later call with the
+same path continues from the last save: an interrupted run resumed gives the same result as an
+uninterrupted one.
+"""
+from __future__ import annotations
+
+import math
+import os
+from typing import Callable
+
+import torch
+
+LossFn = Callable[[int], tuple]
+
+
+def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int, warmup: int = 0,
+                    final: float = 0.05) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to ``final`` times the rate."""
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        t = min(1.0, (step - warmup) / max(1, steps - warmup))
+        return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
+    return torch.optim.lr_scheduler.LambdaLR(optimiser, factor)
+
+
+def _save(path: str, state: dict) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossFn, steps: int,
+        scheduler=None, clip: float | None = 0.1, checkpoint: str | None = None,
+        every: int = 50, progress: bool = True, desc: str = "training") -> list[dict]:
+    """Run ``steps`` optimisation steps and return the history (one dict of logs per step).
+
+    clip: the largest gradient norm (SNARF and gDNA clip at 0.1); ``None`` switches it off.
+    A loss that is not finite stops training with an error naming the step, instead of
+    writing NaN into the weights.
+    """
+    if steps < 0:
+        raise ValueError(f"steps: expected >= 0, got {steps}")
+    start, history = 0, []
+    if checkpoint and os.path.exists(checkpoint):
+        state = torch.load(checkpoint, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        if scheduler is not None:
+            scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["rng"])
+        start, history = state["step"], state["history"]
+
+    def save(step: int) -> None:
+        if checkpoint:
+            _save(checkpoint, {"model": model.state_dict(), "optimiser": optimiser.state_dict(),
+                               "scheduler": scheduler.state_dict() if scheduler else None,
+                               "rng": torch.get_rng_state(), "step": step,
+                               "history": history})
+
+    bar = range(start, steps)
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(bar, initial=start, total=steps, desc=desc, mininterval=1.0)
+    model.train()
+    for step in bar:
+        loss, logs = loss_fn(step)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step}: the loss is {loss.item()} ({logs})")
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        if clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        optimiser.step()
+        if scheduler is not None:
+            scheduler.step()
+        history.append({"step": step, "loss": loss.item(), **logs})
+        if progress:
+            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
+        if checkpoint and (step + 1) % every == 0:
+            save(step + 1)
+    if checkpoint and start < steps:
+        save(steps)
+    model.eval()
+    return history
