@@ -159,7 +159,7 @@ def extract_mesh(field: Field, bounds, resolution: int = 256, method: str = "mis
 
 
 def field_normals(field: Field, points: torch.Tensor, chunk: int = 32768) -> torch.Tensor:
-    """(N, 3) unit outward normals -grad f / |grad f| of a field positive inside, at points (N, 3)."""
+    """(N, 3) unit outward normals -grad f / |grad f| at points (N, 3), f positive inside."""
     check_tensor("points", points, ("N", 3))
     out = []
     for part in points.split(chunk):

@@ -120,6 +120,21 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
     return Correspondences(*(torch.cat(acc, 1) for acc in out))
 
 
+def unique_candidates(corr: Correspondences, tol: float = 1e-3) -> Correspondences:
+    """The same candidates, with each valid one that lies within ``tol`` of an earlier valid
+    candidate of the same point flagged invalid (Fast-SNARF's de-duplication).
+
+    Seeds often converge to the same root (about 8 of 9 near the middle of a limb); keeping one
+    copy saves the networks and the implicit gradient that work, and stops a root found by many
+    seeds from outweighing the others in a soft blend.
+    """
+    K = corr.points.shape[2]
+    d = (corr.points[..., :, None, :] - corr.points[..., None, :, :]).norm(dim=-1)  # (B, N, K, K)
+    earlier = torch.ones(K, K, dtype=torch.bool, device=d.device).tril(-1)  # [k, j]: j < k
+    duplicate = ((d < tol) & corr.valid[..., None, :] & earlier).any(-1)
+    return corr._replace(valid=corr.valid & ~duplicate)
+
+
 def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Tensor,
                     weights_fn: WeightsFn) -> torch.Tensor:
     """(B, N, K, 3) the candidates, the valid ones differentiable by the implicit function theorem.

@@ -16,6 +16,7 @@ Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``J`` bones, ``P`` bone po
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import torch
@@ -24,8 +25,11 @@ from torch import nn
 from ._checks import check_same, check_tensor
 from .aggregation import hard_max, soft_blend
 from .occupancy import OccupancyNetwork, occupancy_loss
+from .sampling import sample_scans
 from .skinning_field import SkinningField
-from .snarf import SNARF_SEED_BONES, Correspondences, correspondences, implicit_points
+from .snarf import (SNARF_SEED_BONES, Correspondences, correspondences, implicit_points,
+                    unique_candidates)
+from .training import cosine_schedule, fit
 
 EMPTY_LOGIT = -1e4  # the logit of a posed point without any canonical correspondence
 
@@ -63,7 +67,8 @@ class SnarfAvatar(nn.Module):
         """Occupancy of posed points (B, N, 3) under bones (B, J, 4, 4) (relative to canonical).
 
         aggregate: ``"soft"`` (SNARF's training blend) or ``"hard"`` (max, for evaluation).
-        With gradients enabled the candidates carry the implicit gradient into the field.
+        Candidates that repeat a root are dropped (:func:`avatarlib.snarf.unique_candidates`);
+        with gradients enabled the others carry the implicit gradient into the field.
         """
         dims = {}
         check_tensor("posed", posed, ("B", "N", 3), dims)
@@ -71,8 +76,8 @@ class SnarfAvatar(nn.Module):
         check_same("bones", bones, posed, "posed")
         if aggregate not in ("soft", "hard"):
             raise ValueError(f"aggregate: expected 'soft' or 'hard', got {aggregate!r}")
-        corr = correspondences(posed, bones, self.weights, self.seed_bones,
-                               max_steps=self.max_steps)
+        corr = unique_candidates(correspondences(posed, bones, self.weights, self.seed_bones,
+                                                 max_steps=self.max_steps))
         points = (implicit_points(corr, posed, bones, self.weights) if torch.is_grad_enabled()
                   else corr.points)
         logits = points.new_full(corr.valid.shape, EMPTY_LOGIT)
@@ -127,3 +132,79 @@ def bootstrap_losses(model: SnarfAvatar, joints: torch.Tensor, per_bone: int = 5
     bone = occupancy_loss(model.occupancy(inside), torch.ones(len(inside), dtype=torch.bool))
     weights = (model.skinning(points) - targets).square().sum(-1).mean()
     return {"bone_occupancy": bone, "joint_weights": weights}
+
+
+class PoseOccupancy(nn.Module):
+    """The baseline of SNARF and gDNA ("Pose ONet"): occupancy of posed points (B, N, 3) from
+    the point and the pose theta[1:] / pi (B, 3 (J-1)), with no deformation model at all."""
+
+    def __init__(self, num_bones: int = 24, **network):
+        super().__init__()
+        self.occupancy = OccupancyNetwork(cond_features=3 * (num_bones - 1), **network)
+
+    def forward(self, posed: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """(B, N) logits; poses: (B, J, 3) axis-angle."""
+        dims = {}
+        check_tensor("posed", posed, ("B", "N", 3), dims)
+        check_tensor("poses", poses, ("B", self.occupancy.cond_features // 3 + 1, 3), dims)
+        cond = (poses[:, 1:].flatten(1) / torch.pi)[:, None].expand(-1, posed.shape[1], -1)
+        return self.occupancy(posed.reshape(-1, 3), cond.reshape(-1, cond.shape[-1])).view(
+            posed.shape[:2])
+
+
+@dataclass
+class Recipe:
+    """How to train an avatar on one subject's scans (SNARF's values in brackets)."""
+    steps: int = 800
+    batch: int = 4                 # scans per step [8]
+    points: int = 500              # near-surface points per scan, plus points // 8 box [2000]
+    lr: float = 1e-3               # Adam, cosine decay to 5 % [constant 1e-3]
+    clip: float = 0.1              # gradient norm [0.1]
+    warmup: int = 300              # steps of bootstrapping alone, before any search [none]
+    bootstrap_steps: int = 200     # steps with the full bootstrapping losses [one epoch]
+    bootstrap_after: float = 0.1   # their weight afterwards [0]
+
+
+def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
+                 joints: torch.Tensor | None = None, checkpoint: str | None = None,
+                 progress: bool = True) -> list[dict]:
+    """Train a :class:`SnarfAvatar` (or the :class:`PoseOccupancy` baseline) on posed scans.
+
+    scans: an object with ``near (T, P, 3)``, ``near_inside (T, P)``, ``box (T, Q, 3)``,
+    ``box_inside (T, Q)``, ``bones (T, J, 4, 4)`` and ``poses (T, J, 3)``, such as
+    :class:`data_synth.subject.SubjectScans`; joints: (J, 3) canonical joints, needed by the
+    avatar's bootstrapping. Each step: posed BCE on a batch of scans, plus (for the avatar)
+    bone occupancy x 1 and joint weights x 10, at full weight for ``bootstrap_steps`` and at
+    ``bootstrap_after`` of it afterwards. Returns the history (see :func:`avatarlib.training.fit`).
+    """
+    snarf = isinstance(model, SnarfAvatar)
+    if snarf and joints is None:
+        raise ValueError("joints: the avatar's bootstrapping losses need the canonical joints")
+
+    def bootstrap(step):
+        b = bootstrap_losses(model, joints)
+        return b["bone_occupancy"] + 10 * b["joint_weights"], {k: v.item() for k, v in b.items()}
+
+    def loss_fn(step):
+        if step < recipe.warmup:
+            return bootstrap(step)
+        frames = torch.randint(len(scans.near), (recipe.batch,))
+        points, inside = sample_scans(scans.near, scans.near_inside, scans.box, scans.box_inside,
+                                      frames, recipe.points)
+        logits = (model(points, scans.bones[frames]).logits if snarf else
+                  model(points, scans.poses[frames]))
+        loss = occupancy_loss(logits.clamp_min(-50), inside)  # no root: a large, finite logit
+        logs = {"bce": loss.item()}
+        weight = 1.0 if step < recipe.warmup + recipe.bootstrap_steps else recipe.bootstrap_after
+        if snarf and weight > 0:
+            extra, more = bootstrap(step)
+            loss, logs = loss + weight * extra, {**logs, **more}
+        return loss, logs
+
+    total = recipe.steps + (recipe.warmup if snarf else 0)
+    if not snarf:
+        recipe = replace(recipe, warmup=0)
+    optimiser = torch.optim.Adam(model.parameters(), lr=recipe.lr)
+    return fit(model, optimiser, loss_fn, total, cosine_schedule(optimiser, total),
+               recipe.clip, checkpoint, progress=progress,
+               desc="SNARF avatar" if snarf else "pose-conditioned baseline")

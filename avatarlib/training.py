@@ -1,4 +1,4 @@
-"""A small training loop shared by the chapters: clipped Adam steps, progress, resumable checkpoints.
+"""The training loop shared by the chapters: clipped steps, progress, resumable checkpoints.
 
 A chapter supplies ``loss_fn(step) -> (loss, logs)``; :func:`fit` does the rest. With a
 ``checkpoint`` path, the model, the optimiser, the learning-rate schedule, the random state and

@@ -9,6 +9,13 @@
 - snarf: SNARF's correspondence search (batched Broyden) against a naive batched Newton method
          that recomputes the exact Jacobian by autograd at every step, on the same problem and
          to the same threshold; then posed points per second for 10k points, 9 and 24 seeds.
+- meshing: an occupancy network (chapter 3's size, fitted to a canonical subject) meshed by MISE
+         against dense marching cubes at 128^3 and 256^3: network evaluations (goal: at least
+         10 times fewer at 256^3), time, and the farthest MISE vertex from the dense mesh in
+         voxels (goal: under 1).
+- avatar: one training step of the SNARF avatar, split into correspondence search, networks
+         (implicit gradient, occupancy, blend) and backward, for SNARF's batch (8 scans x
+         (2000 + 250) points) and chapter 3's (4 x (500 + 62)).
 """
 from __future__ import annotations
 
@@ -238,6 +245,93 @@ def bench_snarf(points: int = 2000, throughput_points: int = 10_000, fit_steps: 
     return out
 
 
+def _canonical_occupancy(steps: int = 300):
+    """Chapter 3's occupancy network fitted to the canonical subject, and the box around it."""
+    from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
+    from avatarlib.sampling import training_points
+    from data_synth.subject import load_subject
+    subject = load_subject()
+    figure = subject.canonical_figure()
+    v = subject.canonical_vertices
+    bounds = torch.stack([v.min(0).values - 0.1, v.max(0).values + 0.1])
+    torch.manual_seed(0)
+    net = OccupancyNetwork(width=128, depth=5, skips=(2,))
+    optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
+    for _ in range(steps):
+        x = training_points(v, 2000, 0.03)
+        loss = occupancy_loss(net(x), figure.sdf(x) < 0)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return net.eval(), bounds
+
+
+def bench_meshing(resolutions=(128, 256)) -> list[dict]:
+    from scipy.spatial import cKDTree
+
+    from avatarlib.meshing import extract_mesh
+    net, bounds = _canonical_occupancy()
+    out = []
+    for r in resolutions:
+        times, meshes = {}, {}
+        for method in ("dense", "mise"):
+            start = time.perf_counter()
+            meshes[method] = extract_mesh(net, bounds, r, method, largest=False)
+            times[method] = time.perf_counter() - start
+        voxel = float((bounds[1] - bounds[0]).max()) / r
+        gap = cKDTree(meshes["dense"].vertices).query(meshes["mise"].vertices)[0].max() / voxel
+        back = cKDTree(meshes["mise"].vertices).query(meshes["dense"].vertices)[0].max() / voxel
+        out.append({"resolution": r, "dense_evaluations": meshes["dense"].evaluations,
+                    "mise_evaluations": meshes["mise"].evaluations,
+                    "dense_s": times["dense"], "mise_s": times["mise"],
+                    "max_gap_voxels": float(gap), "max_gap_back_voxels": float(back),
+                    "vertices": len(meshes["mise"].vertices)})
+    return out
+
+
+def bench_avatar(repeats: int = 3) -> list[dict]:
+    from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
+    from avatarlib.sampling import sample_scans
+    from avatarlib.skinning_field import SkinningField
+    from avatarlib.snarf import correspondences, unique_candidates
+    from avatarlib.snarf_avatar import Recipe, SnarfAvatar, train_avatar
+    from data_synth.skeleton import PARENTS
+    from data_synth.subject import load_subject
+    subject = load_subject()
+    scans = subject.scans("random", 48).subset(slice(0, 40))
+    torch.manual_seed(0)
+    model = SnarfAvatar(PARENTS, OccupancyNetwork(width=128, depth=5, skips=(2,)),
+                        SkinningField(parents=PARENTS.tolist(), width=64))
+    # the state the search meets in training: after the bootstrapping warm-up
+    train_avatar(model, scans, Recipe(steps=0, warmup=300), subject.canonical_joints,
+                 progress=False)
+    out = []
+    for batch, points in ((8, 2000), (4, 500)):
+        rows = []
+        for _ in range(repeats):
+            frames = torch.randint(len(scans), (batch,))
+            x, inside = sample_scans(scans.near, scans.near_inside, scans.box, scans.box_inside,
+                                     frames, points)
+            bones = scans.bones[frames]
+            start = time.perf_counter()
+            with torch.no_grad():
+                corr = unique_candidates(correspondences(x, bones, model.weights))
+            search = time.perf_counter() - start
+            start = time.perf_counter()
+            logits = model(x, bones).logits      # the search again, then the networks
+            forward = time.perf_counter() - start
+            start = time.perf_counter()
+            occupancy_loss(logits.clamp_min(-50), inside).backward()
+            backward = time.perf_counter() - start
+            rows.append((search, forward - search, backward,
+                         corr.valid.sum(-1).double().mean().item()))
+        s, n, b, valid = (sorted(c)[len(c) // 2] for c in zip(*rows))
+        out.append({"batch": batch, "points": points + points // 8, "search_s": s,
+                    "networks_s": n, "backward_s": b, "step_s": s + n + b,
+                    "candidates_per_point": valid})
+    return out
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks")
     parser.add_argument("--only", default="lbs,scans")
@@ -273,6 +367,20 @@ def main(argv=None) -> None:
                   f"{t['seconds']:.2f} s, {t['points_per_s']:.0f} points/s; recovered "
                   f"{100 * t['recovered']:.2f}%, {t['valid_per_point']:.1f} valid candidates "
                   f"per point")
+    if "meshing" in args.only:
+        for r in bench_meshing():
+            print(f"meshing {r['resolution']}^3: dense {r['dense_evaluations']:,} evaluations "
+                  f"{r['dense_s']:.1f} s, MISE {r['mise_evaluations']:,} {r['mise_s']:.1f} s: "
+                  f"{r['dense_evaluations'] / r['mise_evaluations']:.1f} times fewer evaluations "
+                  f"(goal >= 10 at 256), time ratio {r['mise_s'] / r['dense_s']:.2f}; farthest "
+                  f"MISE vertex from the dense mesh {r['max_gap_voxels']:.2f} voxels, dense from "
+                  f"MISE {r['max_gap_back_voxels']:.2f} (goal < 1); {r['vertices']} vertices")
+    if "avatar" in args.only:
+        for r in bench_avatar():
+            print(f"avatar step, {r['batch']} scans x {r['points']} points: search "
+                  f"{r['search_s']:.2f} s, networks {r['networks_s']:.2f} s, backward "
+                  f"{r['backward_s']:.2f} s, step {r['step_s']:.2f} s; "
+                  f"{r['candidates_per_point']:.2f} distinct candidates per point")
 
 
 if __name__ == "__main__":

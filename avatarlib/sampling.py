@@ -1,0 +1,61 @@
+"""Training points for occupancy networks (SNARF and gDNA).
+
+Most points lie near the surface, where the decision is hard: surface samples moved by
+N(0, sigma^2), sigma = 0.01 m. A few (one eighth as many) are uniform in the bounding box, so the
+network also learns that far-away space is empty.
+
+Legend: ``S`` surface samples, ``T`` scans, ``P`` stored points per scan, ``B`` batch, ``N``
+points per scan.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_tensor
+
+
+def near_surface_points(surface: torch.Tensor, n: int, sigma: float = 0.01,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+    """(n, 3) random surface samples (S, 3), each moved by N(0, sigma^2) per axis."""
+    check_tensor("surface", surface, ("S", 3))
+    if len(surface) == 0:
+        raise ValueError("surface: expected at least one point, got none")
+    pick = torch.randint(len(surface), (n,), generator=generator)
+    return surface[pick] + sigma * torch.randn(n, 3, generator=generator, dtype=surface.dtype)
+
+
+def box_points(bounds: torch.Tensor, n: int,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+    """(n, 3) points uniform in the box bounds (2, 3) = (min, max)."""
+    check_tensor("bounds", bounds, (2, 3))
+    u = torch.rand(n, 3, generator=generator, dtype=bounds.dtype)
+    return bounds[0] + u * (bounds[1] - bounds[0])
+
+
+def training_points(surface: torch.Tensor, bounds: torch.Tensor, n: int, sigma: float = 0.01,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """(n + n // 8, 3): n near-surface points, then n // 8 box points (SNARF's 2000 + 250)."""
+    return torch.cat([near_surface_points(surface, n, sigma, generator),
+                      box_points(bounds, n // 8, generator)])
+
+
+def sample_scans(near: torch.Tensor, near_inside: torch.Tensor, box: torch.Tensor,
+                 box_inside: torch.Tensor, frames: torch.Tensor, n: int,
+                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A training batch from stored labelled points of T scans: for each of the B ``frames``,
+    n near-surface and n // 8 box points with their labels.
+
+    near (T, P, 3), near_inside (T, P) bool, box (T, Q, 3), box_inside (T, Q) bool, frames (B,)
+    returns: points (B, n + n // 8, 3), inside (B, n + n // 8)
+    """
+    dims = {}
+    check_tensor("near", near, ("T", "P", 3), dims)
+    check_tensor("near_inside", near_inside, ("T", "P"), dims, floating=False)
+    check_tensor("box", box, ("T", "Q", 3), dims)
+    check_tensor("box_inside", box_inside, ("T", "Q"), dims, floating=False)
+    check_tensor("frames", frames, ("B",), floating=False)
+    i = torch.randint(dims["P"], (len(frames), n), generator=generator)
+    j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator)
+    f = frames[:, None]
+    return (torch.cat([near[f, i], box[f, j]], 1),
+            torch.cat([near_inside[f, i], box_inside[f, j]], 1))

@@ -1,0 +1,85 @@
+"""One subject's posed scans as tensors, ready to train an animatable avatar (chapter 3).
+
+Besides the labelled points of each scan, an avatar needs the bone transforms that take the
+subject's canonical Da-pose body to each scan's pose (the body model with the subject's shape:
+``A_pose A_canonical^{-1}``), the canonical joints for the bootstrapping losses, and, to measure
+what the data allow, the subject's true canonical figure and the body model's weights.
+
+Legend: ``T`` scans, ``P`` near-surface points, ``Q`` box points, ``J`` bones, ``V`` vertices.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .body import stick_figure_body
+from .figure import Figure
+from .scans import scan_set, subject, subject_figure
+from .skeleton import DA_POSE
+
+
+@dataclass
+class SubjectScans:
+    near: torch.Tensor            # (T, P, 3) points near the surface
+    near_inside: torch.Tensor     # (T, P) bool
+    box: torch.Tensor             # (T, Q, 3) points uniform in the padded bounding box
+    box_inside: torch.Tensor      # (T, Q) bool
+    bones: torch.Tensor           # (T, J, 4, 4) canonical Da-pose -> scan pose
+    poses: torch.Tensor           # (T, J, 3) axis-angle
+    surface: list                 # T arrays (S, 3) of exact surface samples
+    meshes: list                  # T (vertices, faces) posed scan meshes
+
+    def __len__(self) -> int:
+        return len(self.near)
+
+    def subset(self, frames: slice) -> "SubjectScans":
+        """The scans of ``frames`` (a slice)."""
+        return SubjectScans(*(value[frames] for value in vars(self).values()))
+
+
+@dataclass
+class Subject:
+    index: int
+    seed: int
+    identity: object
+    betas: torch.Tensor               # (1, K)
+    canonical_joints: torch.Tensor    # (J, 3) in the Da-pose
+    canonical_vertices: torch.Tensor  # (V, 3) the minimal body in the Da-pose
+    body: object                      # the body model (its weights: (V, J))
+
+    def canonical_figure(self) -> Figure:
+        """The subject's true clothed shape in the canonical Da-pose."""
+        return subject_figure(self.identity, DA_POSE)
+
+    def relative_bones(self, poses: torch.Tensor) -> torch.Tensor:
+        """(T, J, 4, 4) bone transforms from the canonical Da-pose to poses (T, J, 3)."""
+        posed = self.body(self.betas.expand(len(poses), -1), poses)
+        canonical = self.body(self.betas, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
+        return posed.bones @ torch.linalg.inv(canonical.bones)
+
+    def scans(self, poses: str = "random", frames: int = 40, n_near: int = 20_000,
+              n_box: int = 2_500, n_surface: int = 5_000) -> SubjectScans:
+        """This subject's scans in ``frames`` poses (random, or a scripted motion), cached."""
+        scans = scan_set(1, self.seed, poses, frames, n_near, n_box, n_surface, first=self.index)
+
+        def stack(key, dtype=torch.float32):
+            return torch.as_tensor(np.stack([s[key] for s in scans])).to(dtype)
+
+        poses_t = stack("pose")
+        return SubjectScans(stack("near_points"), stack("near_occupancy", torch.bool),
+                            stack("box_points"), stack("box_occupancy", torch.bool),
+                            self.relative_bones(poses_t), poses_t,
+                            [s["surface_points"] for s in scans],
+                            [(s["vertices"], s["faces"]) for s in scans])
+
+
+def load_subject(index: int = 5, seed: int = 0) -> Subject:
+    """Subject ``index`` of the world ``seed``. The default wears trousers and long sleeves:
+    clothing that follows the limbs, as LBS assumes (a skirt does not; see chapter 3)."""
+    body = stick_figure_body()
+    identity = subject(seed, index)
+    betas = torch.tensor([identity.betas], dtype=torch.float32)
+    canonical = body(betas, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
+    return Subject(index, seed, identity, betas, canonical.joints[0], canonical.vertices[0], body)
