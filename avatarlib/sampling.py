@@ -14,10 +14,16 @@ import torch
 from ._checks import check_tensor
 
 
+def _check_count(name: str, n) -> None:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"{name}: expected a number of points (int >= 0), got {n!r}")
+
+
 def near_surface_points(surface: torch.Tensor, n: int, sigma: float = 0.01,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """(n, 3) random surface samples (S, 3), each moved by N(0, sigma^2) per axis."""
     check_tensor("surface", surface, ("S", 3))
+    _check_count("n", n)
     if len(surface) == 0:
         raise ValueError("surface: expected at least one point, got none")
     pick = torch.randint(len(surface), (n,), generator=generator)
@@ -28,6 +34,7 @@ def box_points(bounds: torch.Tensor, n: int,
                generator: torch.Generator | None = None) -> torch.Tensor:
     """(n, 3) points uniform in the box bounds (2, 3) = (min, max)."""
     check_tensor("bounds", bounds, (2, 3))
+    _check_count("n", n)
     u = torch.rand(n, 3, generator=generator, dtype=bounds.dtype)
     return bounds[0] + u * (bounds[1] - bounds[0])
 
@@ -54,6 +61,7 @@ def sample_scans(near: torch.Tensor, near_inside: torch.Tensor, box: torch.Tenso
     check_tensor("box", box, ("T", "Q", 3), dims)
     check_tensor("box_inside", box_inside, ("T", "Q"), dims, floating=False)
     check_tensor("frames", frames, ("B",), floating=False)
+    _check_count("n", n)
     i = torch.randint(dims["P"], (len(frames), n), generator=generator)
     j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator)
     f = frames[:, None]

@@ -37,27 +37,31 @@ class HierarchicalSoftmax(nn.Module):
                 n += len(cs)
         self.child_lists, self.split, self.num_logits = children, split, n
 
+        # log w_j is a sum of terms along the path from the root: log(1 - gate) and the split
+        # share at every ancestor, log(gate) at j itself; one 0/1 matrix adds them all
+        G, J = len(self.gate), len(parents)
+        paths = torch.zeros(2 * G + (n - G), J)
+        for j in range(J):
+            if children[j]:
+                paths[self.gate[j], j] = 1
+            node = j
+            while parents[node] >= 0:
+                a = parents[node]
+                paths[G + self.gate[a], j] = 1
+                if a in split:
+                    paths[G + split[a][children[a].index(node)], j] = 1
+                node = a
+        self.register_buffer("paths", paths, persistent=False)
+
     def forward(self, logits: torch.Tensor) -> torch.Tensor:
         check_tensor("logits", logits, ("N", self.num_logits))
-        log_sig, log_rest = nn.functional.logsigmoid(logits), nn.functional.logsigmoid(-logits)
-        subtree = [None] * len(self.parents)  # log of the mass reaching each joint's subtree
-        out = [None] * len(self.parents)
-        subtree[0] = torch.zeros_like(logits[:, 0])
-        for j in range(len(self.parents)):  # parents come first
-            cs = self.child_lists[j]
-            if not cs:
-                out[j] = subtree[j]
-                continue
-            g = self.gate[j]
-            out[j] = subtree[j] + log_sig[:, g]
-            passed = subtree[j] + log_rest[:, g]
-            if len(cs) == 1:
-                subtree[cs[0]] = passed
-            else:
-                share = torch.log_softmax(logits[:, self.split[j]], -1)
-                for k, c in enumerate(cs):
-                    subtree[c] = passed + share[:, k]
-        return torch.stack(out, -1).exp()
+        G = len(self.gate)
+        gates = logits[:, :G]
+        shares = [torch.log_softmax(logits[:, idx[0]:idx[-1] + 1], -1)
+                  for idx in self.split.values()]
+        terms = torch.cat([nn.functional.logsigmoid(gates), nn.functional.logsigmoid(-gates),
+                           *shares], -1)
+        return (terms @ self.paths.to(terms.dtype)).exp()
 
 
 class SkinningField(nn.Module):

@@ -158,7 +158,7 @@ class Recipe:
     steps: int = 800
     batch: int = 4                 # scans per step [8]
     points: int = 500              # near-surface points per scan, plus points // 8 box [2000]
-    lr: float = 1e-3               # Adam, cosine decay to 5 % [constant 1e-3]
+    lr: float = 3e-3               # Adam, cosine decay to 5 % [constant 1e-3]
     clip: float = 0.1              # gradient norm [0.1]
     warmup: int = 300              # steps of bootstrapping alone, before any search [none]
     bootstrap_steps: int = 200     # steps with the full bootstrapping losses [one epoch]
@@ -207,4 +207,5 @@ def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
     optimiser = torch.optim.Adam(model.parameters(), lr=recipe.lr)
     return fit(model, optimiser, loss_fn, total, cosine_schedule(optimiser, total),
                recipe.clip, checkpoint, progress=progress,
-               desc="SNARF avatar" if snarf else "pose-conditioned baseline")
+               desc="SNARF avatar" if snarf else "pose-conditioned baseline",
+               config={"model": type(model).__name__, **vars(recipe)})

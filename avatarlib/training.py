@@ -37,18 +37,25 @@ def _save(path: str, state: dict) -> None:
 
 def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossFn, steps: int,
         scheduler=None, clip: float | None = 0.1, checkpoint: str | None = None,
-        every: int = 50, progress: bool = True, desc: str = "training") -> list[dict]:
+        every: int = 50, progress: bool = True, desc: str = "training",
+        config: dict | None = None) -> list[dict]:
     """Run ``steps`` optimisation steps and return the history (one dict of logs per step).
 
     clip: the largest gradient norm (SNARF and gDNA clip at 0.1); ``None`` switches it off.
     A loss that is not finite stops training with an error naming the step, instead of
-    writing NaN into the weights.
+    writing NaN into the weights. ``config`` (any picklable description of the run) is saved
+    with the checkpoint, and resuming a checkpoint made with another config is an error rather
+    than a silent mix of two runs.
     """
     if steps < 0:
         raise ValueError(f"steps: expected >= 0, got {steps}")
     start, history = 0, []
     if checkpoint and os.path.exists(checkpoint):
         state = torch.load(checkpoint, weights_only=False)
+        if state.get("config") != config:
+            raise ValueError(f"checkpoint {checkpoint} was made by another run "
+                             f"({state.get('config')}"
+                             f", not {config}): delete it, or pass another path")
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         if scheduler is not None:
@@ -61,7 +68,7 @@ def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossF
             _save(checkpoint, {"model": model.state_dict(), "optimiser": optimiser.state_dict(),
                                "scheduler": scheduler.state_dict() if scheduler else None,
                                "rng": torch.get_rng_state(), "step": step,
-                               "history": history})
+                               "history": history, "config": config})
 
     bar = range(start, steps)
     if progress:

@@ -258,7 +258,7 @@ def _canonical_occupancy(steps: int = 300):
     net = OccupancyNetwork(width=128, depth=5, skips=(2,))
     optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
     for _ in range(steps):
-        x = training_points(v, 2000, 0.03)
+        x = training_points(v, bounds, 2000, 0.03)
         loss = occupancy_loss(net(x), figure.sdf(x) < 0)
         optimiser.zero_grad()
         loss.backward()

@@ -60,6 +60,7 @@ from data_synth.subject import load_subject
 
 OUT = "out/ch03"
 os.makedirs(OUT, exist_ok=True)
+SEED = int(os.environ.get("AVATAR_SEED", 0))  # the seed of the avatars' training runs
 torch.manual_seed(0)
 subject = load_subject()
 figure = subject.canonical_figure()                  # the true clothed shape, canonical pose
@@ -78,7 +79,8 @@ print(f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.ide
 #
 # $$\gamma(x) = \big(x,\ \sin(2^0 x), \cos(2^0 x),\ \dots,\ \sin(2^{L-1} x), \cos(2^{L-1} x)\big)$$
 #
-# gDNA and SNARF (CAPE) use $L = 4$. **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3),
+# gDNA and SNARF (CAPE) use $L = 4$; at our few training steps $L = 6$ pays (section 2
+# measures it). **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3),
 # returns (N, 3 (1 + 2L)), the raw input first, then for each frequency the three sines, then the
 # three cosines.
 
@@ -143,7 +145,7 @@ fit_steps = 60 if FAST else 500
 def fit_canonical(frequencies):
     torch.manual_seed(0)
     net = OccupancyNetwork(frequencies=frequencies, width=128, depth=5, skips=(2,))
-    optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
+    optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
     for step in range(fit_steps):
         x = sample_points(surface, 2000, 0.01, bounds, g)
         loss = occupancy_loss(net(x), figure.sdf(x) < 0)
@@ -175,21 +177,22 @@ check("iou", intersection_over_union)
 
 # %% tags=["experiment"]
 canonical_nets = {}
-for frequencies in (0, 4):
+for frequencies in (0, 4, 6):
     start = time.time()
     canonical_nets[frequencies], (near_iou, box_iou) = fit_canonical(frequencies)
     print(f"L = {frequencies}: IoU near the surface {near_iou:.3f}, in the box {box_iou:.3f} "
           f"({fit_steps} steps, {time.time() - start:.0f} s)")
-net = canonical_nets[4]
+net = canonical_nets[6]
 
-fig, axes = plt.subplots(1, 3, figsize=(11, 4.5))
+fig, axes = plt.subplots(1, 4, figsize=(14, 4.5))
 ys, xs = torch.meshgrid(torch.linspace(-1.1, 0.9, 200), torch.linspace(-0.9, 0.9, 180),
                         indexing="ij")
 plane = torch.stack([xs, ys, torch.zeros_like(xs)], -1).reshape(-1, 3)
 with torch.no_grad():
     panels = [(-figure.sdf(plane), "true shape (z = 0)"),
               (canonical_nets[0](plane), "occupancy, no encoding"),
-              (net(plane), "occupancy, L = 4")]
+              (canonical_nets[4](plane), "occupancy, L = 4"),
+              (net(plane), "occupancy, L = 6")]
 for ax, (value, title) in zip(axes, panels):
     ax.imshow((value.view(200, 180) > 0).numpy(), origin="lower", cmap="Greys",
               extent=(-0.9, 0.9, -1.1, 0.9))
@@ -303,34 +306,35 @@ check("targets", joint_targets)
 
 # %% [markdown]
 # `avatarlib.snarf_avatar` holds the model (the two networks and the search, with repeated roots
-# dropped), the same targets, and `train_avatar`, which runs the recipe. What it took to train
-# in minutes rather than SNARF's 12 GPU hours, each measured in the closing experiment:
+# dropped), the same targets, and `train_avatar`, which runs the recipe. To train in minutes on
+# a CPU rather than SNARF's 12 GPU hours, the recipe (`Recipe`) differs from SNARF's in a few
+# places, each listed in the table at the end:
 #
-# - a **warm-up** of the bootstrapping losses alone (300 steps, no search, a few seconds), so the
-#   search starts from a sensible skinning field;
-# - the bootstrapping at full weight for 200 more steps, then kept at a tenth (stopping it dead
-#   let the field drift);
-# - gradients clipped at norm 0.1 (as SNARF) and a cosine learning-rate decay, which stops the
-#   late spikes of a constant rate.
+# - a **warm-up** of the bootstrapping losses alone (300 steps, no search: a few seconds), so the
+#   first search already meets a skinning field that follows the skeleton;
+# - the bootstrapping at full weight for 200 more steps, then kept at a tenth of it;
+# - $L = 6$ encoding frequencies and Adam at 3e-3 with a cosine decay (section 2's measurement),
+#   gradients clipped at norm 0.1 as in SNARF.
 #
-# The 48 scans: 40 to train, 8 held-out random poses.
+# 48 scans: 40 to train, 8 held-out random poses.
 
 # %% tags=["experiment"]
 scans = subject.scans("random", 48)
 train_scans, held_out = scans.subset(slice(0, 40)), scans.subset(slice(40, 48))
 recipe = Recipe(steps=30, warmup=30, bootstrap_steps=10, points=200) if FAST else Recipe()
+RUN = f"_seed{SEED}{'_fast' if FAST else ''}"   # checkpoints: a rerun resumes (or reloads) them
 
 
-def new_avatar(seed=0):
+def new_avatar(seed=SEED):
     torch.manual_seed(seed)
-    return SnarfAvatar(PARENTS, OccupancyNetwork(width=128, depth=5, skips=(2,)),
+    return SnarfAvatar(PARENTS, OccupancyNetwork(frequencies=6, width=128, depth=5, skips=(2,)),
                        SkinningField(parents=PARENTS.tolist(), width=64))
 
 
 avatar = new_avatar()
 start = time.time()
 history = train_avatar(avatar, train_scans, recipe, subject.canonical_joints,
-                       checkpoint=f"{OUT}/avatar{'_fast' if FAST else ''}.pt")
+                       checkpoint=f"{OUT}/avatar{RUN}.pt")
 print(f"trained in {time.time() - start:.0f} s")
 bce = [(h["step"], h["bce"]) for h in history if "bce" in h]
 plt.figure(figsize=(5, 3))
@@ -368,25 +372,23 @@ else:
 # %% [markdown]
 # ## 5. Closing experiment: unseen poses
 #
-# We measure IoU near the surface and in the box on the 8 held-out random poses and on frames of
-# the scripted walk, wave and squat, which leave the training distribution. Four models:
+# We measure IoU near the surface and in the box on 4 of the 8 held-out random poses and on 4
+# frames of the scripted walk, wave and squat, which leave the training distribution. Three
+# models:
 #
 # - **SNARF** (the avatar above);
-# - **no bootstrapping**: the same recipe without the bootstrapping losses;
 # - **pose-conditioned occupancy** (gDNA's "Pose ONet" baseline): one network of the posed point
-#   and the pose, no deformation model, trained on the same scans for the same steps;
+#   and the pose, no deformation model, trained on the same scans for as many steps; it needs no
+#   search, so it gets 8 scans x 2000 points per step (16 times SNARF's points) for about the
+#   same time;
 # - **ceiling**: the true canonical shape and the body model's weights through the same search.
 #   The scans are articulated figures, not skinned ones, so even the truth loses a little.
 
 # %% tags=["experiment"]
-ablation = new_avatar()
-train_avatar(ablation, train_scans, Recipe(**{**vars(recipe), "warmup": 0,
-                                              "bootstrap_steps": 0, "bootstrap_after": 0.0}),
-             subject.canonical_joints, checkpoint=f"{OUT}/ablation{'_fast' if FAST else ''}.pt")
-torch.manual_seed(0)
-baseline = PoseOccupancy(width=128, depth=5, skips=(2,))
-train_avatar(baseline, train_scans, recipe,
-             checkpoint=f"{OUT}/baseline{'_fast' if FAST else ''}.pt")
+torch.manual_seed(SEED)
+baseline = PoseOccupancy(frequencies=6, width=128, depth=5, skips=(2,))
+train_avatar(baseline, train_scans, Recipe(**{**vars(recipe), "batch": 8, "points": 2000}),
+             checkpoint=f"{OUT}/baseline{RUN}.pt")
 
 body_weights = VertexWeights(subject.canonical_vertices, subject.body.weights, k=10)
 
@@ -398,7 +400,6 @@ def ceiling(points, bones, poses):
 
 
 models = {"SNARF": lambda p, b, q: avatar(p, b, "hard").logits,
-          "no bootstrapping": lambda p, b, q: ablation(p, b, "hard").logits,
           "pose-conditioned": lambda p, b, q: baseline(p, q),
           "ceiling": ceiling}
 frames = 2 if FAST else 4
@@ -428,17 +429,40 @@ for set_name in test_sets:
 # %% [markdown]
 # SNARF's canonical networks do not know about poses, so what they learned from random poses
 # carries to the walk, the wave and the squat; the pose-conditioned network has to guess what a
-# pose it never saw does to the shape. Without bootstrapping, the search starts from a random
-# field and joint training has nothing to hold on to.
+# pose it never saw does to the shape.
 #
+# **What the bootstrapping buys.** The same short run (200 steps after the warm-up) with and
+# without the bootstrapping losses (and without the warm-up): without them the search starts from
+# a random field, finds a tangle of wrong correspondences, and joint training has little to
+# hold on to.
+
+# %% tags=["experiment"]
+short = Recipe(**{**vars(recipe), "steps": 200 if not FAST else 20, "bootstrap_steps": 100})
+ablation_scores = {}
+for name, variant in (("with bootstrapping", short),
+                      ("without", Recipe(**{**vars(short), "warmup": 0, "bootstrap_steps": 0,
+                                            "bootstrap_after": 0.0}))):
+    model = new_avatar()
+    start = time.time()
+    train_avatar(model, train_scans, variant, subject.canonical_joints,
+                 checkpoint=f"{OUT}/short_{name.split()[0]}{RUN}.pt", progress=False)
+    with torch.no_grad():
+        scores = [intersection_over_union(
+            model(held_out.near[f:f + 1, :n_test], held_out.bones[f:f + 1], "hard").logits > 0,
+            held_out.near_inside[f:f + 1, :n_test]) for f in range(frames)]
+    ablation_scores[name] = float(np.mean(scores))
+    print(f"{name:>20}: near-surface IoU on held-out poses {ablation_scores[name]:.3f} "
+          f"({time.time() - start:.0f} s)")
+
+# %% [markdown]
 # ## Paper vs this course
 #
 # | | SNARF | this chapter |
 # |---|---|---|
-# | occupancy network | 8 x 256, skip at 4, L = 4 | 5 x 128, skip at 2, L = 4 |
+# | occupancy network | 8 x 256, skip at 4, L = 4 | 5 x 128, skip at 2, L = 6 |
 # | skinning field | 4 x 128, hierarchical softmax | 4 x 64, hierarchical softmax |
 # | batch | 8 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
-# | training | 45,000 steps, 12 GPU hours, Adam 1e-3 | 300 + 800 steps, 2 CPU cores, cosine decay |
+# | training | 45,000 steps (12 GPU hours), Adam 1e-3 | 300 + 800 steps (2 CPU cores), Adam 3e-3 |
 # | bootstrapping | first epoch | warm-up alone, 200 steps full, then a tenth |
 # | candidates | all converged seeds | converged seeds, repeated roots dropped (Fast-SNARF) |
 # | meshing | MISE 32 -> 256 | the same (`avatarlib.meshing.mise`) |

@@ -173,3 +173,13 @@ def test_cosine_schedule_warms_up_and_decays():
     assert rates[0] == pytest.approx(0.5) and rates[1] == pytest.approx(1.0)
     assert rates == sorted(rates[:2]) + sorted(rates[2:], reverse=True)
     assert rates[-1] > 0.1 and rates[-1] < 0.2
+
+
+def test_fit_refuses_a_checkpoint_of_another_run(tmp_path):
+    net = nn.Linear(1, 1)
+    opt = torch.optim.SGD(net.parameters(), 0.1)
+    loss_fn = lambda step: (net(torch.ones(1)).sum(), {})  # noqa: E731
+    fit(net, opt, loss_fn, 2, checkpoint=str(tmp_path / "a.pt"), progress=False, config={"lr": 1})
+    with pytest.raises(ValueError, match="another run"):
+        fit(net, opt, loss_fn, 2, checkpoint=str(tmp_path / "a.pt"), progress=False,
+            config={"lr": 2})

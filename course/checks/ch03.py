@@ -75,8 +75,8 @@ def check_active_cells(active) -> str:
     for level in (0.0, 0.5):
         got = call("find_active_cells", active, values, level)
         if not isinstance(got, torch.Tensor) or got.shape != (6, 6, 6):
-            raise CheckFailed(f"find_active_cells of a 7^3 grid should return a (6, 6, 6) tensor (one "
-                              f"per cell), got {getattr(got, 'shape', type(got).__name__)}")
+            raise CheckFailed(f"find_active_cells of a 7^3 grid should return a (6, 6, 6) tensor "
+                              f"(one per cell), got {getattr(got, 'shape', type(got).__name__)}")
         if got.dtype != torch.bool:
             raise CheckFailed(f"find_active_cells should return a bool tensor, got {got.dtype}")
         want = active_cells(values, level)
