@@ -180,14 +180,15 @@ def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
     snarf = isinstance(model, SnarfAvatar)
     if snarf and joints is None:
         raise ValueError("joints: the avatar's bootstrapping losses need the canonical joints")
+    recipe = recipe if snarf else replace(recipe, warmup=0)  # the baseline has no bootstrapping
 
-    def bootstrap(step):
+    def bootstrap():
         b = bootstrap_losses(model, joints)
         return b["bone_occupancy"] + 10 * b["joint_weights"], {k: v.item() for k, v in b.items()}
 
     def loss_fn(step):
         if step < recipe.warmup:
-            return bootstrap(step)
+            return bootstrap()
         frames = torch.randint(len(scans.near), (recipe.batch,))
         points, inside = sample_scans(scans.near, scans.near_inside, scans.box, scans.box_inside,
                                       frames, recipe.points)
@@ -197,13 +198,11 @@ def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
         logs = {"bce": loss.item()}
         weight = 1.0 if step < recipe.warmup + recipe.bootstrap_steps else recipe.bootstrap_after
         if snarf and weight > 0:
-            extra, more = bootstrap(step)
+            extra, more = bootstrap()
             loss, logs = loss + weight * extra, {**logs, **more}
         return loss, logs
 
-    total = recipe.steps + (recipe.warmup if snarf else 0)
-    if not snarf:
-        recipe = replace(recipe, warmup=0)
+    total = recipe.steps + recipe.warmup
     optimiser = torch.optim.Adam(model.parameters(), lr=recipe.lr)
     return fit(model, optimiser, loss_fn, total, cosine_schedule(optimiser, total),
                recipe.clip, checkpoint, progress=progress,

@@ -202,6 +202,12 @@ plt.savefig(f"{OUT}/encoding.png", dpi=110, bbox_inches="tight")
 plt.show()
 
 # %% [markdown]
+# Without the encoding the network cannot bend sharply enough (the head, the feet); with $L = 6$
+# it fits the surface best but leaves small floating blobs where few points were sampled, far
+# from the body. They cost some IoU in the box, and meshing drops them by keeping the largest
+# connected component.
+
+# %% [markdown]
 # ## 3. MISE: meshing at a fraction of the cost
 #
 # A mesh of the network comes from marching cubes on a grid of its values. At $256^3$ that is

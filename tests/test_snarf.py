@@ -574,3 +574,14 @@ def test_aggregation_shapes_raise(fn):
         fn(values, valid[:1])
     with pytest.raises(ValueError, match="valid"):
         fn(values, valid.float())
+
+
+def test_unique_candidates_keep_the_first_of_each_root():
+    from avatarlib.snarf import Correspondences, unique_candidates
+    a, b = torch.tensor([0.0, 0, 0]), torch.tensor([0.5, 0, 0])
+    points = torch.stack([a, a + 1e-4, b, a, b + 2e-3]).view(1, 1, 5, 3)
+    valid = torch.tensor([False, True, True, True, True]).view(1, 1, 5)
+    out = unique_candidates(Correspondences(points, valid, torch.zeros(1, 1, 5)), tol=1e-3)
+    # candidate 0 is invalid, so 1 is the first copy of root a; 3 repeats it; 4 is 2 mm from b
+    assert out.valid.view(-1).tolist() == [False, True, True, False, True]
+    assert torch.equal(out.points, points)

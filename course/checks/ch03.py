@@ -71,8 +71,10 @@ def check_sample_points(sample_points) -> str:
 
 def check_active_cells(active) -> str:
     g = torch.Generator().manual_seed(2)
-    values = torch.randn(7, 7, 7, generator=g, dtype=torch.float64)
-    for level in (0.0, 0.5):
+    axis = torch.linspace(-1, 1, 7, dtype=torch.float64)
+    ball = 0.8 - torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij")).norm(dim=0)
+    noise = torch.randn(7, 7, 7, generator=g, dtype=torch.float64)
+    for values, level in ((ball, 0.0), (noise, 0.0), (noise, 0.5)):  # a ball has cells inside
         got = call("find_active_cells", active, values, level)
         if not isinstance(got, torch.Tensor) or got.shape != (6, 6, 6):
             raise CheckFailed(f"find_active_cells of a 7^3 grid should return a (6, 6, 6) tensor "
@@ -88,7 +90,7 @@ def check_active_cells(active) -> str:
                               f"inside: {corners}. A cell "
                               "is active when its 8 corners are neither all inside nor all "
                               "outside")
-    return "cells with corners on both sides of the level, at two levels"
+    return "cells with corners on both sides of the level, in a ball and in noise"
 
 
 def check_joint_targets(joint_targets) -> str:
