@@ -3,7 +3,8 @@
 Dense extraction evaluates the field at every node of a (R+1)^3 grid. MISE, multiresolution
 isosurface extraction, evaluates a coarse grid (32^3 cells in SNARF and gDNA), marks the
 *active* cells, those whose eight corners do not all lie on the same side of the level, and
-subdivides only those (and their neighbours), three times up to 256^3. Nodes it never evaluates
+subdivides only those and the cells within two of them (a thin part can hide between coarse
+samples; with one, a toe went missing at 256^3), three times up to 256^3. Nodes it never evaluates
 take the value interpolated from the coarser grid, whose sign is right away from the surface, so
 marching cubes on the final grid finds the same surface as the dense grid at a fraction of the
 evaluations.
@@ -77,10 +78,11 @@ def active_cells(values: torch.Tensor, level: float = 0.0) -> torch.Tensor:
 
 
 def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: float = 0.0,
-         chunk: int = 65536) -> Grid:
+         chunk: int = 65536, margin: int = 2) -> Grid:
     """The grid of ``resolution`` cells per axis, refined from ``initial`` only where needed.
 
-    resolution / initial must be a power of two (SNARF and gDNA: 32 -> 256, three refinements).
+    resolution / initial must be a power of two (SNARF and gDNA: 32 -> 256, three refinements);
+    margin: the cells within this many cells of an active cell are refined too.
     """
     steps = int(round(np.log2(resolution / initial))) if resolution >= initial > 0 else -1
     if steps < 0 or initial * 2 ** steps != resolution:
@@ -92,8 +94,9 @@ def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: 
     for _ in range(steps):
         active = active_cells(values, level)
         history.append(active)
-        # neighbours too: a surface may cross a cell boundary between two coarse samples
-        active = F.max_pool3d(active.float()[None, None], 3, stride=1, padding=1)[0, 0] > 0
+        # neighbours too: the surface may pass between coarse samples near an active cell
+        active = F.max_pool3d(active.float()[None, None], 2 * margin + 1, stride=1,
+                              padding=margin)[0, 0] > 0
         r *= 2
         values = F.interpolate(values[None, None], size=(r + 1,) * 3, mode="trilinear",
                                align_corners=True)[0, 0]

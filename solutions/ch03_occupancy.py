@@ -213,7 +213,7 @@ plt.show()
 # A mesh of the network comes from marching cubes on a grid of its values. At $256^3$ that is
 # 16.8 million evaluations, almost all far from the surface. MISE evaluates a $32^3$ grid, marks
 # the **active** cells, those whose 8 corners are not all on the same side of the level, and
-# subdivides only those (and their neighbours), three times, to $256^3$. Elsewhere values are
+# subdivides only those (and the cells within two of them), three times, to $256^3$. Elsewhere values are
 # interpolated from the coarser grid: far from the surface the sign is all marching cubes needs.
 #
 # **Exercise 3.** Write `find_active_cells(values, level)`: values (R+1, R+1, R+1) at the grid

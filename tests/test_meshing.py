@@ -87,7 +87,8 @@ def test_mise_evaluates_only_near_the_surface():
     x = torch.cat(calls)
     assert grid.evaluations == len(x) == int(grid.evaluated.sum())
     assert len(grid.active) == 2 and grid.active[0].shape == (16, 16, 16)
-    assert (stick_man(x).abs()[len(grid_points(BOX, 16)):] < 4 * 2 / 16).all()
+    # refined nodes lie in active cells or within two cells (margin=2) of one: under 6 cells away
+    assert (stick_man(x).abs()[len(grid_points(BOX, 16)):] < 6 * 2 / 16).all()
 
 
 def test_mise_rejects_resolutions_that_are_not_powers_of_two():
