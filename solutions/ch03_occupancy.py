@@ -79,8 +79,7 @@ print(f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.ide
 #
 # $$\gamma(x) = \big(x,\ \sin(2^0 x), \cos(2^0 x),\ \dots,\ \sin(2^{L-1} x), \cos(2^{L-1} x)\big)$$
 #
-# gDNA and SNARF (CAPE) use $L = 4$; at our few training steps $L = 6$ pays (section 2
-# measures it). **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3),
+# gDNA and SNARF (CAPE) use $L = 4$; the avatar of section 4 uses $L = 6$. **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3),
 # returns (N, 3 (1 + 2L)), the raw input first, then for each frequency the three sines, then the
 # three cosines.
 
@@ -202,10 +201,10 @@ plt.savefig(f"{OUT}/encoding.png", dpi=110, bbox_inches="tight")
 plt.show()
 
 # %% [markdown]
-# Without the encoding the network cannot bend sharply enough (the head, the feet); with $L = 6$
-# it fits the surface best but leaves small floating blobs where few points were sampled, far
-# from the body. They cost some IoU in the box, and meshing drops them by keeping the largest
-# connected component.
+# Without the encoding the network cannot bend sharply enough (the head, the feet). With $L = 6$
+# it is as good as $L = 4$ near the surface after these few steps, but leaves small floating
+# blobs where few points were sampled, far from the body: they cost IoU in the box, and meshing
+# drops them by keeping the largest connected component.
 
 # %% [markdown]
 # ## 3. MISE: meshing at a fraction of the cost
@@ -213,8 +212,9 @@ plt.show()
 # A mesh of the network comes from marching cubes on a grid of its values. At $256^3$ that is
 # 16.8 million evaluations, almost all far from the surface. MISE evaluates a $32^3$ grid, marks
 # the **active** cells, those whose 8 corners are not all on the same side of the level, and
-# subdivides only those (and the cells within two of them), three times, to $256^3$. Elsewhere values are
-# interpolated from the coarser grid: far from the surface the sign is all marching cubes needs.
+# subdivides only those (and the cells within two of them), three times, to $256^3$. Elsewhere
+# values are interpolated from the coarser grid: far from the surface the sign is all marching
+# cubes needs.
 #
 # **Exercise 3.** Write `find_active_cells(values, level)`: values (R+1, R+1, R+1) at the grid
 # nodes, returns a (R, R, R) bool tensor, True for cells with corners on both sides (`> level`
@@ -319,8 +319,9 @@ check("targets", joint_targets)
 # - a **warm-up** of the bootstrapping losses alone (300 steps, no search: a few seconds), so the
 #   first search already meets a skinning field that follows the skeleton;
 # - the bootstrapping at full weight for 200 more steps, then kept at a tenth of it;
-# - $L = 6$ encoding frequencies and Adam at 3e-3 with a cosine decay (section 2's measurement),
-#   gradients clipped at norm 0.1 as in SNARF.
+# - $L = 6$ encoding frequencies and Adam at 3e-3 with a cosine decay: together they raised the
+#   near-surface IoU on held-out poses from 0.76 ($L = 4$, 1e-3) to 0.87 in a trial run (which of
+#   the two matters more was not separated); gradients clipped at norm 0.1 as in SNARF.
 #
 # 48 scans: 40 to train, 8 held-out random poses.
 
@@ -435,7 +436,9 @@ for set_name in test_sets:
 # %% [markdown]
 # SNARF's canonical networks do not know about poses, so what they learned from random poses
 # carries to the walk, the wave and the squat; the pose-conditioned network has to guess what a
-# pose it never saw does to the shape.
+# pose it never saw does to the shape. In this budget it does not even fit its own training
+# poses well (near-surface IoU about 0.5 to 0.6 on them, measured for seed 0): one network must
+# hold 40 differently posed shapes, where SNARF's holds one canonical shape.
 #
 # **What the bootstrapping buys.** The same short run (200 steps after the warm-up) with and
 # without the bootstrapping losses (and without the warm-up): without them the search starts from
