@@ -47,12 +47,17 @@ def _check_bounds(bounds) -> torch.Tensor:
     return bounds
 
 
+def node_points(bounds, resolution: int, index: torch.Tensor) -> torch.Tensor:
+    """(M, 3) positions of grid nodes given by their integer indices (M, 3)."""
+    bounds = _check_bounds(bounds)
+    return bounds[0] + index.float() * ((bounds[1] - bounds[0]) / resolution)
+
+
 def grid_points(bounds, resolution: int) -> torch.Tensor:
     """((R+1)^3, 3) the nodes of a grid of R cells per axis over bounds (2, 3) = (min, max)."""
-    bounds = _check_bounds(bounds)
-    axes = [torch.linspace(float(bounds[0, i]), float(bounds[1, i]), resolution + 1)
-            for i in range(3)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    axis = torch.arange(resolution + 1)
+    index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    return node_points(bounds, resolution, index)
 
 
 def _evaluate(field: Field, points: torch.Tensor, chunk: int) -> torch.Tensor:
@@ -106,7 +111,7 @@ def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: 
         corner = F.max_pool3d(F.pad(fine.float(), (1, 1, 1, 1, 1, 1))[None, None], 2,
                               stride=1)[0, 0] > 0                    # nodes of active fine cells
         todo = corner & ~done
-        points = grid_points(bounds, r).view(r + 1, r + 1, r + 1, 3)[todo]
+        points = node_points(bounds, r, todo.nonzero())
         values[todo] = _evaluate(field, points, chunk)
         evaluated = done | todo
         evaluations += len(points)
