@@ -33,3 +33,17 @@ class PositionalEncoding(nn.Module):
         trig = torch.stack([angles.sin(), angles.cos()], -2)                      # (..., 2, L D)
         trig = trig.unflatten(-1, (self.frequencies, self.in_features)).transpose(-3, -2)
         return torch.cat([x, trig.flatten(-3)], -1)
+
+
+def encode_with_condition(encoding: PositionalEncoding, x: torch.Tensor,
+                          cond: torch.Tensor | None, cond_features: int) -> torch.Tensor:
+    """The input of a conditioned field: gamma(x) (N, D') with cond (N, C) appended, checked."""
+    dims = {}
+    check_tensor("x", x, ("N", 3), dims)
+    h = encoding(x)
+    if cond_features:
+        check_tensor("cond", cond, ("N", cond_features), dims)
+        return torch.cat([h, cond], -1)
+    if cond is not None:
+        raise ValueError("cond: this field has no conditioning (cond_features=0), got a tensor")
+    return h

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from ._checks import check_tensor
-from .encoding import PositionalEncoding
+from .encoding import PositionalEncoding, encode_with_condition
 from .mlp import ImplicitMLP
 
 
@@ -35,16 +35,7 @@ class OccupancyNetwork(nn.Module):
                                inside_positive=True, raw_features=3)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
-        dims = {}
-        check_tensor("x", x, ("N", 3), dims)
-        h = self.encoding(x)
-        if self.cond_features:
-            check_tensor("cond", cond, ("N", self.cond_features), dims)
-            h = torch.cat([h, cond], -1)
-        elif cond is not None:
-            raise ValueError("cond: this network has no conditioning (cond_features=0), got a "
-                             "tensor")
-        return self.mlp(h)[:, 0]
+        return self.mlp(encode_with_condition(self.encoding, x, cond, self.cond_features))[:, 0]
 
 
 def occupancy_loss(logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:

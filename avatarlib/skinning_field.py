@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from ._checks import check_tensor
-from .encoding import PositionalEncoding
+from .encoding import PositionalEncoding, encode_with_condition
 from .mlp import ImplicitMLP
 
 
@@ -81,14 +81,7 @@ class SkinningField(nn.Module):
         self.mlp = ImplicitMLP(self.encoding.out_features + cond_features, out, width, depth)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
-        dims = {}
-        check_tensor("x", x, ("N", 3), dims)
-        h = self.encoding(x)
-        if self.cond_features:
-            check_tensor("cond", cond, ("N", self.cond_features), dims)
-            h = torch.cat([h, cond], -1)
-        elif cond is not None:
-            raise ValueError("cond: this field has no conditioning (cond_features=0), got a tensor")
+        h = encode_with_condition(self.encoding, x, cond, self.cond_features)
         logits = self.scale * self.mlp(h)
         if self.softmax is not None:
             return self.softmax(logits)
