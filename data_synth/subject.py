@@ -28,8 +28,6 @@ class SubjectScans:
     box_inside: torch.Tensor      # (T, Q) bool
     bones: torch.Tensor           # (T, J, 4, 4) canonical Da-pose -> scan pose
     poses: torch.Tensor           # (T, J, 3) axis-angle
-    surface: list                 # T arrays (S, 3) of exact surface samples
-    meshes: list                  # T (vertices, faces) posed scan meshes
 
     def __len__(self) -> int:
         return len(self.near)
@@ -70,9 +68,7 @@ class Subject:
         poses_t = stack("pose")
         return SubjectScans(stack("near_points"), stack("near_occupancy", torch.bool),
                             stack("box_points"), stack("box_occupancy", torch.bool),
-                            self.relative_bones(poses_t), poses_t,
-                            [s["surface_points"] for s in scans],
-                            [(s["vertices"], s["faces"]) for s in scans])
+                            self.relative_bones(poses_t), poses_t)
 
 
 def load_subject(index: int = 5, seed: int = 0) -> Subject:
