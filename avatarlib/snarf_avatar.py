@@ -1,10 +1,14 @@
 """An animatable avatar of one subject learned from posed scans (SNARF, Chen et al. 2021).
 
-Two canonical networks, both pose-free: an occupancy network f(x_c) and a skinning field
-w(x_c). The occupancy of a posed point x_d is the occupancy of its canonical correspondences,
-the roots of sum_j w_j(x_c) A_j x_c = x_d (SNARF Eq. 5, :mod:`avatarlib.snarf`):
+Two canonical networks: an occupancy network f(x_c [, p]) and a skinning field w(x_c). The
+occupancy of a posed point x_d is the occupancy of its canonical correspondences, the roots of
+sum_j w_j(x_c) A_j x_c = x_d (SNARF Eq. 5, :mod:`avatarlib.snarf`):
 
-    o(x_d) = max_{x_c in roots(x_d)} f(x_c)      (hard max at test, soft blend in training)
+    o(x_d) = max_{x_c in roots(x_d)} f(x_c, p)      (hard max at test, soft blend in training)
+
+Optionally f also sees the pose, p = E theta[1:] / pi with E a learned linear embedding (SNARF's
+DFaust setting embeds the 69 pose numbers to 8): skinning cannot make the pose-dependent
+bulges at the joints, and the pose code lets the canonical shape make them.
 
 Both networks learn together from posed occupancy labels alone: the loss reaches w through the
 implicit gradient of the roots. Early in training the field knows nothing, so SNARF bootstraps
@@ -45,7 +49,9 @@ class SnarfAvatar(nn.Module):
 
     parents: (J,) kinematic tree (switches on the hierarchical softmax); occupancy, skinning:
     the two networks (defaults: :class:`OccupancyNetwork` and SNARF's 4 x 128 field);
-    seed_bones, max_steps: the search (SNARF: 9 seeds, 50 Broyden steps).
+    seed_bones, max_steps: the search (SNARF: 9 seeds, 50 Broyden steps). An occupancy network
+    with ``cond_features`` C > 0 is conditioned on the pose through a learned embedding of
+    theta[1:] / pi to C numbers; the avatar then needs the poses wherever it is evaluated.
     """
 
     def __init__(self, parents, occupancy: nn.Module | None = None,
@@ -57,16 +63,37 @@ class SnarfAvatar(nn.Module):
         self.skinning = (skinning if skinning is not None else
                          SkinningField(len(self.parents), parents=self.parents.tolist()))
         self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
+        C = getattr(self.occupancy, "cond_features", 0)
+        self.pose_embedding = nn.Linear(3 * (len(self.parents) - 1), C) if C else None
+
+    def pose_code(self, poses: torch.Tensor | None) -> torch.Tensor | None:
+        """(B, C) the occupancy's pose code of poses (B, J, 3) axis-angle; None if unconditioned."""
+        if self.pose_embedding is None:
+            return None
+        if poses is None:
+            raise ValueError("poses: this avatar's occupancy is pose-conditioned; pass the poses "
+                             "(B, J, 3) axis-angle of the scans")
+        check_tensor("poses", poses, ("B", len(self.parents), 3))
+        return self.pose_embedding(pose_features(poses))
+
+    def canonical(self, x: torch.Tensor, poses: torch.Tensor | None = None) -> torch.Tensor:
+        """Canonical occupancy logits (M,) of points x (M, 3), in one pose (1, J, 3) if the
+        occupancy is pose-conditioned (the shape to mesh or to bootstrap)."""
+        if poses is not None:
+            check_tensor("poses", poses, (1, len(self.parents), 3))
+        code = self.pose_code(poses)
+        return self.occupancy(x) if code is None else self.occupancy(x, code.expand(len(x), -1))
 
     def weights(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
         """Canonical skinning weights (M, J) of canonical points x (M, 3); one subject."""
         return self.skinning(x)
 
-    def forward(self, posed: torch.Tensor, bones: torch.Tensor,
-                aggregate: str = "soft") -> PosedOccupancy:
+    def forward(self, posed: torch.Tensor, bones: torch.Tensor, aggregate: str = "soft",
+                poses: torch.Tensor | None = None) -> PosedOccupancy:
         """Occupancy of posed points (B, N, 3) under bones (B, J, 4, 4) (relative to canonical).
 
-        aggregate: ``"soft"`` (SNARF's training blend) or ``"hard"`` (max, for evaluation).
+        aggregate: ``"soft"`` (SNARF's training blend) or ``"hard"`` (max, for evaluation);
+        poses: (B, J, 3) axis-angle, needed (only) by a pose-conditioned occupancy.
         Candidates that repeat a root are dropped (:func:`avatarlib.snarf.unique_candidates`);
         with gradients enabled the others carry the implicit gradient into the field.
         """
@@ -80,8 +107,11 @@ class SnarfAvatar(nn.Module):
                                                  max_steps=self.max_steps))
         points = (implicit_points(corr, posed, bones, self.weights) if torch.is_grad_enabled()
                   else corr.points)
-        logits = points.new_full(corr.valid.shape, EMPTY_LOGIT)
-        logits = logits.masked_scatter(corr.valid, self.occupancy(points[corr.valid]))
+        code = self.pose_code(poses)
+        x = points[corr.valid]
+        values = (self.occupancy(x) if code is None else
+                  self.occupancy(x, code[corr.valid.nonzero()[:, 0]]))
+        logits = points.new_full(corr.valid.shape, EMPTY_LOGIT).masked_scatter(corr.valid, values)
         blend = soft_blend if aggregate == "soft" else hard_max
         return PosedOccupancy(blend(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
 
@@ -120,18 +150,35 @@ def joint_weight_targets(joints: torch.Tensor, parents) -> tuple[torch.Tensor, t
     return points, nn.functional.one_hot(bones, J).to(joints.dtype)
 
 
+def bootstrap_terms(occupancy_fn, weights_fn, joints: torch.Tensor, parents, per_bone: int = 5,
+                    jitter: float = 0.01) -> dict:
+    """The two first-epoch losses of SNARF for canonical fields given as functions, unweighted.
+
+    occupancy_fn: points (P, 3) -> logits (P,); weights_fn: points (P, 3) -> weights (P, J);
+    joints: (J, 3) canonical joints. ``bone_occupancy``: BCE pulling points on the bones inside;
+    ``joint_weights``: squared error of the weights against :func:`joint_weight_targets`
+    (SNARF weights the two 1 and 10).
+    """
+    inside = bone_points(joints, parents, per_bone, jitter)
+    points, targets = joint_weight_targets(joints, parents)
+    bone = occupancy_loss(occupancy_fn(inside), torch.ones(len(inside), dtype=torch.bool))
+    weights = (weights_fn(points) - targets).square().sum(-1).mean()
+    return {"bone_occupancy": bone, "joint_weights": weights}
+
+
 def bootstrap_losses(model: SnarfAvatar, joints: torch.Tensor, per_bone: int = 5,
                      jitter: float = 0.01) -> dict:
-    """The two first-epoch losses of SNARF in canonical space, unweighted.
+    """:func:`bootstrap_terms` of an avatar; a pose-conditioned occupancy is bootstrapped in the
+    rest pose (theta = 0)."""
+    rest = joints.new_zeros(1, len(joints), 3)
+    return bootstrap_terms(lambda x: model.canonical(x, rest), model.skinning, joints,
+                           model.parents, per_bone, jitter)
 
-    ``bone_occupancy``: BCE pulling points on the bones inside; ``joint_weights``: MSE of the
-    field's weights against :func:`joint_weight_targets` (SNARF weights them 1 and 10).
-    """
-    inside = bone_points(joints, model.parents, per_bone, jitter)
-    points, targets = joint_weight_targets(joints, model.parents)
-    bone = occupancy_loss(model.occupancy(inside), torch.ones(len(inside), dtype=torch.bool))
-    weights = (model.skinning(points) - targets).square().sum(-1).mean()
-    return {"bone_occupancy": bone, "joint_weights": weights}
+
+def pose_features(poses: torch.Tensor) -> torch.Tensor:
+    """(B, 3 (J - 1)) the pose as SNARF feeds it to a network: theta[1:] / pi, the global
+    orientation left out.  poses: (B, J, 3) axis-angle."""
+    return poses[:, 1:].flatten(1) / torch.pi
 
 
 class PoseOccupancy(nn.Module):
@@ -147,7 +194,7 @@ class PoseOccupancy(nn.Module):
         dims = {}
         check_tensor("posed", posed, ("B", "N", 3), dims)
         check_tensor("poses", poses, ("B", self.occupancy.cond_features // 3 + 1, 3), dims)
-        cond = (poses[:, 1:].flatten(1) / torch.pi)[:, None].expand(-1, posed.shape[1], -1)
+        cond = pose_features(poses)[:, None].expand(-1, posed.shape[1], -1)
         return self.occupancy(posed.reshape(-1, 3), cond.reshape(-1, cond.shape[-1])).view(
             posed.shape[:2])
 
@@ -163,6 +210,12 @@ class Recipe:
     warmup: int = 300              # steps of bootstrapping alone, before any search [none]
     bootstrap_steps: int = 200     # steps with the full bootstrapping losses [one epoch]
     bootstrap_after: float = 0.1   # their weight afterwards [0]
+
+
+def bootstrap_weight(recipe: Recipe, step: int) -> float:
+    """The weight of the bootstrapping losses at ``step``: full through the warm-up and
+    ``bootstrap_steps`` more, ``bootstrap_after`` afterwards."""
+    return 1.0 if step < recipe.warmup + recipe.bootstrap_steps else recipe.bootstrap_after
 
 
 def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
@@ -192,11 +245,11 @@ def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
         frames = torch.randint(len(scans.near), (recipe.batch,))
         points, inside = sample_scans(scans.near, scans.near_inside, scans.box, scans.box_inside,
                                       frames, recipe.points)
-        logits = (model(points, scans.bones[frames]).logits if snarf else
-                  model(points, scans.poses[frames]))
+        bones, poses = scans.bones[frames], scans.poses[frames]
+        logits = model(points, bones, poses=poses).logits if snarf else model(points, poses)
         loss = occupancy_loss(logits.clamp_min(-50), inside)  # no root: a large, finite logit
         logs = {"bce": loss.item()}
-        weight = 1.0 if step < recipe.warmup + recipe.bootstrap_steps else recipe.bootstrap_after
+        weight = bootstrap_weight(recipe, step)
         if snarf and weight > 0:
             extra, more = bootstrap()
             loss, logs = loss + weight * extra, {**logs, **more}

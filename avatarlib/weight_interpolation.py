@@ -9,7 +9,9 @@ Legend: ``N`` points, ``V`` vertices, ``J`` bones.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from ._checks import check_tensor
 
@@ -18,28 +20,28 @@ class VertexWeights:
     """A weights function built from vertices (V, 3) and their weights (V, J).
 
     Called as ``field(x (N, 3), batch=None) -> (N, J)``, the signature of a weights function of
-    :mod:`avatarlib.snarf` (the batch index is ignored: one body for the whole batch).
+    :mod:`avatarlib.snarf` (the batch index is ignored: one body for the whole batch). The
+    neighbours come from a k-d tree (scipy); the weights are differentiable in x through the
+    distances, with the neighbours held fixed.
     """
 
-    def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
-                 chunk: int = 8192):
+    def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10):
         dims = {}
         check_tensor("vertices", vertices, ("V", 3), dims)
         check_tensor("weights", weights, ("V", "J"), dims)
         if not 1 <= k <= len(vertices):
             raise ValueError(f"k: expected 1 <= k <= {len(vertices)}, got {k}")
-        self.vertices, self.weights, self.k, self.chunk = vertices, weights, k, chunk
+        self.vertices, self.weights, self.k = vertices, weights, k
+        self.tree = cKDTree(vertices.detach().cpu().double().numpy())
 
     def __call__(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
         check_tensor("x", x, ("N", 3))
-        out = []
-        vertices = self.vertices.to(x.dtype)
-        for part in x.split(self.chunk):
-            # cdist's matrix-product form picks the neighbours; its float32 distances are off by
-            # up to 0.1 mm, so they are recomputed directly
-            idx = torch.cdist(part, vertices).topk(self.k, largest=False).indices
-            d = (part[:, None] - vertices[idx]).norm(dim=-1)
-            inv = 1.0 / d.clamp_min(1e-9)
-            w = self.weights.to(part.dtype)[idx]                            # (n, k, J)
-            out.append((inv[..., None] * w).sum(1) / inv.sum(1, keepdim=True))
-        return torch.cat(out) if out else x.new_zeros(0, self.weights.shape[1])
+        # a non-finite query (a diverging root search) gets some neighbours; its weights stay
+        # non-finite through the distances below
+        query = np.nan_to_num(x.detach().cpu().double().numpy(), posinf=0.0, neginf=0.0)
+        idx = self.tree.query(query, k=self.k, workers=-1)[1].reshape(len(x), self.k)
+        idx = torch.from_numpy(idx).to(x.device)
+        d = (x[:, None] - self.vertices.to(x)[idx]).norm(dim=-1)             # (N, k)
+        inv = 1.0 / d.clamp_min(1e-9)
+        w = self.weights.to(x)[idx]                                          # (N, k, J)
+        return (inv[..., None] * w).sum(1) / inv.sum(1, keepdim=True)

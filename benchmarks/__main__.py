@@ -163,8 +163,8 @@ def bench_snarf(points: int = 2000, throughput_points: int = 10_000, fit_steps: 
 
     Two canonical fields: a SkinningField of SNARF's size (width 128, depth 4) fitted for
     ``fit_steps`` steps to the stick figure's weights, and the body's own weights as
-    ``VertexWeights`` with k = 4 (which looks at all ~5,500 vertices per query: about 8x slower
-    per point, so it gets a fifth of the points, and the throughput runs use the fitted field).
+    ``VertexWeights`` with k = 4 (a k-d tree lookup per query: slower per point, so it gets a
+    fifth of the points, and the throughput runs use the fitted field).
     Posed points: canonical surface samples skinned forward with the field under a random pose
     (spread 0.5), so each has a known true correspondence; "recovered" means a valid candidate
     within 1e-4 of it. Both solvers stop at |g| < 1e-5, diverge at |g| >= 1, 50 steps at most.

@@ -8,17 +8,18 @@ def fast_mode() -> bool:
 
 
 def setup_notebook() -> bool:
-    """CPU settings for a chapter, called in its first cell, before torch is imported.
+    """CPU settings for a chapter, called in its first cell.
 
-    - OpenMP threads that spin while they wait compete with the Jupyter kernel's own threads;
-      on a 2-core machine that made training loops many times slower in a kernel than in a
-      script. ``OMP_WAIT_POLICY=PASSIVE`` lets them sleep (it only works before torch loads).
+    - OpenMP's threads are left to spin briefly while they wait (its default): one kernel alone
+      trains chapter 3's avatar at 0.23 s a step that way against 0.46 s with sleeping threads
+      (``OMP_WAIT_POLICY=PASSIVE``), measured on 2 cores. Kernels side by side are the opposite
+      case (two spinning kernels ran 5 times slower than two passive ones), so the grader,
+      which runs two, sets ``PASSIVE`` for its kernels (:func:`course.grade.kernel_env`).
     - Denormal floats flushed to zero (softplus with beta 100 produces them).
     - matplotlib's Agg backend when there is no display.
 
     returns: fast_mode()
     """
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import matplotlib
     import torch
 

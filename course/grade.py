@@ -166,8 +166,9 @@ def kernel_env(fast: bool) -> dict[str, str]:
     """
     path = [os.path.abspath(folder)
             for folder in os.environ.get("PYTHONPATH", "").split(os.pathsep) if folder]
+    # OpenMP threads that sleep while they wait: spinning ones slow kernels side by side
     return dict(os.environ, AVATAR_FAST="1" if fast else "0", MPLBACKEND="Agg",
-                OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),  # see setup_notebook
+                OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
                 PYTHONPATH=os.pathsep.join(path), PYDEVD_DISABLE_FILE_VALIDATION="1")
 
 

@@ -1,11 +1,13 @@
-"""One subject's posed scans as tensors, ready to train an animatable avatar (chapter 3).
+"""Posed scans as tensors: one subject in many poses (chapter 3), many subjects in one pose
+each (gDNA, chapter 4).
 
 Besides the labelled points of each scan, an avatar needs the bone transforms that take the
 subject's canonical Da-pose body to each scan's pose (the body model with the subject's shape:
 ``A_pose A_canonical^{-1}``), the canonical joints for the bootstrapping losses, and, to measure
 what the data allow, the subject's true canonical figure and the body model's weights.
 
-Legend: ``T`` scans, ``P`` near-surface points, ``Q`` box points, ``J`` bones, ``V`` vertices.
+Legend: ``T`` scans, ``P`` near-surface points, ``Q`` box points, ``J`` bones, ``V`` vertices,
+``K`` shape parameters.
 """
 from __future__ import annotations
 
@@ -32,9 +34,9 @@ class SubjectScans:
     def __len__(self) -> int:
         return len(self.near)
 
-    def subset(self, frames: slice) -> "SubjectScans":
+    def subset(self, frames: slice):
         """The scans of ``frames`` (a slice)."""
-        return SubjectScans(*(value[frames] for value in vars(self).values()))
+        return type(self)(*(value[frames] for value in vars(self).values()))
 
 
 @dataclass
@@ -53,9 +55,7 @@ class Subject:
 
     def relative_bones(self, poses: torch.Tensor) -> torch.Tensor:
         """(T, J, 4, 4) bone transforms from the canonical Da-pose to poses (T, J, 3)."""
-        posed = self.body(self.betas.expand(len(poses), -1), poses)
-        canonical = self.body(self.betas, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
-        return posed.bones @ torch.linalg.inv(canonical.bones)
+        return _canonical_bones(self.body, self.betas.expand(len(poses), -1), poses)[0]
 
     def scans(self, poses: str = "random", frames: int = 40, n_near: int = 20_000,
               n_box: int = 2_500, n_surface: int = 5_000) -> SubjectScans:
@@ -69,6 +69,38 @@ class Subject:
         return SubjectScans(stack("near_points"), stack("near_occupancy", torch.bool),
                             stack("box_points"), stack("box_occupancy", torch.bool),
                             self.relative_bones(poses_t), poses_t)
+
+
+@dataclass
+class PopulationScans(SubjectScans):
+    betas: torch.Tensor           # (T, K) each scan's body shape
+    joints: torch.Tensor          # (T, J, 3) each scan's canonical Da-pose joints
+
+
+def _canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
+    """Bones (T, J, 4, 4) from each body's canonical Da-pose to its pose, and its canonical
+    joints (T, J, 3); betas (T, K), poses (T, J, 3)."""
+    da = torch.as_tensor(DA_POSE, dtype=torch.float32).expand(len(betas), -1, -1)
+    canonical = body(betas, da)
+    return body(betas, poses).bones @ torch.linalg.inv(canonical.bones), canonical.joints
+
+
+def load_population(num_subjects: int = 64, seed: int = 0, first: int = 0,
+                    n_near: int = 20_000, n_box: int = 2_500,
+                    progress: bool = False) -> PopulationScans:
+    """One scan each of subjects ``first`` to ``first + num_subjects - 1`` of the world
+    ``seed``, each in its own random pose (gDNA's setting), cached."""
+    scans = scan_set(num_subjects, seed, "random", 1, n_near, n_box, 0, first=first,
+                     progress=progress)
+
+    def stack(key, dtype=torch.float32):
+        return torch.as_tensor(np.stack([s[key] for s in scans])).to(dtype)
+
+    betas, poses = stack("betas"), stack("pose")
+    bones, joints = _canonical_bones(stick_figure_body(), betas, poses)
+    return PopulationScans(stack("near_points"), stack("near_occupancy", torch.bool),
+                           stack("box_points"), stack("box_occupancy", torch.bool), bones, poses,
+                           betas, joints)
 
 
 def load_subject(index: int = 5, seed: int = 0) -> Subject:

@@ -79,9 +79,10 @@ print(f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.ide
 #
 # $$\gamma(x) = \big(x,\ \sin(2^0 x), \cos(2^0 x),\ \dots,\ \sin(2^{L-1} x), \cos(2^{L-1} x)\big)$$
 #
-# gDNA and SNARF (CAPE) use $L = 4$; the avatar of section 4 uses $L = 6$. **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3),
-# returns (N, 3 (1 + 2L)), the raw input first, then for each frequency the three sines, then the
-# three cosines.
+# gDNA and SNARF (CAPE) use $L = 4$; the avatar of section 4 uses $L = 6$.
+#
+# **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3), returns (N, 3 (1 + 2L)), the raw
+# input first, then for each frequency the three sines, then the three cosines.
 
 # %%
 # EXERCISE encode
@@ -138,7 +139,7 @@ surface = torch.as_tensor(trimesh.sample.sample_surface(
 g = torch.Generator().manual_seed(0)
 test_points = sample_points(surface, 20000, 0.01, bounds, g)
 test_inside = figure.sdf(test_points) < 0
-fit_steps = 60 if FAST else 500
+fit_steps = 60 if FAST else 400
 
 
 def fit_canonical(frequencies):
@@ -201,10 +202,11 @@ plt.savefig(f"{OUT}/encoding.png", dpi=110, bbox_inches="tight")
 plt.show()
 
 # %% [markdown]
-# Without the encoding the network cannot bend sharply enough (the head, the feet). With $L = 6$
-# it is as good as $L = 4$ near the surface after these few steps, but leaves small floating
-# blobs where few points were sampled, far from the body: they cost IoU in the box, and meshing
-# drops them by keeping the largest connected component.
+# Without the encoding the network cannot bend sharply enough (the head, the feet). In this run
+# $L = 6$ was the best near the surface (0.86 against 0.74 for $L = 4$ after 400 steps), but
+# higher frequencies also leave small floating blobs where few points were sampled, far from the
+# body: they cost IoU in the box, and meshing drops them by keeping the largest connected
+# component.
 
 # %% [markdown]
 # ## 3. MISE: meshing at a fraction of the cost
@@ -356,7 +358,7 @@ plt.show()
 
 # %% tags=["experiment"]
 with torch.no_grad():
-    avatar_mesh = extract_mesh(lambda x: avatar.occupancy(x), bounds, 64 if FAST else 128)
+    avatar_mesh = extract_mesh(avatar.canonical, bounds, 64 if FAST else 128)
     verts = torch.as_tensor(avatar_mesh.vertices)
     weights = avatar.skinning(verts)
     new_poses = torch.as_tensor(np.stack([motion(m, 8)[3] for m in ("walk", "wave", "squat")]),
@@ -386,16 +388,18 @@ else:
 # - **SNARF** (the avatar above);
 # - **pose-conditioned occupancy** (gDNA's "Pose ONet" baseline): one network of the posed point
 #   and the pose, no deformation model, trained on the same scans for as many steps; it needs no
-#   search, so it gets 8 scans x 2000 points per step (16 times SNARF's points) for about the
-#   same time;
+#   search, so it gets 8 scans x 1000 points per step (8 times SNARF's points) in a fraction of
+#   SNARF's time;
 # - **ceiling**: the true canonical shape and the body model's weights through the same search.
 #   The scans are articulated figures, not skinned ones, so even the truth loses a little.
 
 # %% tags=["experiment"]
 torch.manual_seed(SEED)
 baseline = PoseOccupancy(frequencies=6, width=128, depth=5, skips=(2,))
-train_avatar(baseline, train_scans, Recipe(**{**vars(recipe), "batch": 8, "points": 2000}),
+start = time.time()
+train_avatar(baseline, train_scans, Recipe(**{**vars(recipe), "batch": 8, "points": 1000}),
              checkpoint=f"{OUT}/baseline{RUN}.pt")
+print(f"baseline trained in {time.time() - start:.0f} s")
 
 body_weights = VertexWeights(subject.canonical_vertices, subject.body.weights, k=10)
 
@@ -420,13 +424,13 @@ with torch.no_grad():
         pick = torch.linspace(0, len(data) - 1, frames).round().long()
         for model_name, predict in models.items():
             scores = []
-            for f in pick.tolist():
-                near = predict(data.near[f:f + 1, :n_test], data.bones[f:f + 1],
-                               data.poses[f:f + 1]) > 0
-                box = predict(data.box[f:f + 1, :n_test], data.bones[f:f + 1],
-                              data.poses[f:f + 1]) > 0
-                scores.append((intersection_over_union(near, data.near_inside[f:f + 1, :n_test]),
-                               intersection_over_union(box, data.box_inside[f:f + 1, :n_test])))
+            for f in pick.tolist():   # near and box points in one search
+                points = torch.cat([data.near[f:f + 1, :n_test], data.box[f:f + 1, :n_test]], 1)
+                inside = predict(points, data.bones[f:f + 1], data.poses[f:f + 1]) > 0
+                scores.append((intersection_over_union(inside[:, :n_test],
+                                                       data.near_inside[f:f + 1, :n_test]),
+                               intersection_over_union(inside[:, n_test:],
+                                                       data.box_inside[f:f + 1, :n_test])))
             table[set_name, model_name] = np.mean(scores, 0)
 print(f"{'IoU near / box':>18} | " + " | ".join(f"{m:>17}" for m in models))
 for set_name in test_sets:
@@ -440,13 +444,19 @@ for set_name in test_sets:
 # poses well (near-surface IoU about 0.5 to 0.6 on them, measured for seed 0): one network must
 # hold 40 differently posed shapes, where SNARF's holds one canonical shape.
 #
-# **What the bootstrapping buys.** The same short run (200 steps after the warm-up) with and
+# SNARF is just under the ceiling, which is not a bound: the scans bulge and crease at the
+# joints with the pose, and no skinning of one canonical shape does that. SNARF's answer is to
+# give $f$ the pose as well (`OccupancyNetwork(cond_features=8)` in `SnarfAvatar` embeds
+# $\theta / \pi$ to 8 numbers, as SNARF does on DFaust). In this budget it did not help: 0.873 and
+# 0.874 on held-out poses for seeds 0 and 1, against 0.878 and 0.876 without (one trial each).
+#
+# **What the bootstrapping buys.** The same short run (150 steps after the warm-up) with and
 # without the bootstrapping losses (and without the warm-up): without them the search starts from
 # a random field, finds a tangle of wrong correspondences, and joint training has little to
 # hold on to.
 
 # %% tags=["experiment"]
-short = Recipe(**{**vars(recipe), "steps": 200 if not FAST else 20, "bootstrap_steps": 100})
+short = Recipe(**{**vars(recipe), "steps": 150 if not FAST else 20, "bootstrap_steps": 75})
 ablation_scores = {}
 for name, variant in (("with bootstrapping", short),
                       ("without", Recipe(**{**vars(short), "warmup": 0, "bootstrap_steps": 0,

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy.spatial import cKDTree
 
 from avatarlib.encoding import PositionalEncoding
 from avatarlib.mlp import ImplicitMLP
@@ -200,8 +199,9 @@ def test_vertex_weights_match_numpy_knn(da_body, rng):
     x = V[rng.choice(len(V), 200)].numpy() + rng.normal(0, 0.02, (200, 3))
     for k in (1, 4, 10):
         got = VertexWeights(V, W, k=k)(torch.tensor(x)).numpy()
-        d, idx = cKDTree(V.numpy()).query(x, k=k)
-        d, idx = d.reshape(200, k), idx.reshape(200, k)
+        all_d = np.linalg.norm(x[:, None] - V.numpy()[None], axis=-1)      # brute force
+        idx = np.argsort(all_d, 1)[:, :k]
+        d = np.take_along_axis(all_d, idx, 1)
         expected = np.einsum("nk,nkj->nj", 1 / d, W.numpy()[idx]) / (1 / d).sum(1, keepdims=True)
         np.testing.assert_allclose(got, expected, atol=1e-10)
         np.testing.assert_allclose(got.sum(1), 1, atol=1e-12)
@@ -215,3 +215,12 @@ def test_vertex_weights_float32_reproduce_vertex_weights(da_body):
     V, W = da_body
     got = VertexWeights(V.float(), W.float())(V.float())
     np.testing.assert_allclose(got.numpy(), W.numpy(), atol=1e-3)
+
+
+def test_vertex_weights_of_a_non_finite_point_are_non_finite(da_body):
+    V, W = da_body
+    x = V[:3].clone()
+    x[1] = float("nan")
+    got = VertexWeights(V, W)(x)
+    assert torch.isnan(got[1]).all()                    # a diverged search row stays flagged
+    np.testing.assert_allclose(got[[0, 2]].numpy(), W[[0, 2]].numpy(), atol=1e-6)

@@ -56,6 +56,31 @@ def test_rigid_field_moves_occupancy_back_by_its_bone():
     assert (out.candidates[out.correspondences.valid] > EMPTY_LOGIT).all()
 
 
+def test_pose_conditioned_occupancy_sees_each_scans_pose():
+    torch.manual_seed(5)
+    occupancy = OccupancyNetwork(frequencies=2, width=32, depth=3, skips=(), cond_features=4,
+                                 geometric_init=False)
+    model = SnarfAvatar(PARENTS, occupancy, OneBone(4))
+    bones, posed = rigid_bones(), torch.randn(2, 40, 3)
+    poses = torch.randn(2, 24, 3)
+    with torch.no_grad():
+        out = model(posed, bones, "hard", poses=poses)
+        inv = torch.linalg.inv(bones[:, 4])
+        back = torch.einsum("bij,bnj->bni", inv[:, :3, :3], posed) + inv[:, None, :3, 3]
+        # the code is a linear map of theta[1:] / pi, the global orientation left out
+        code = model.pose_embedding(poses[:, 1:].reshape(2, -1) / np.pi)
+        want = torch.stack([occupancy(back[b], code[b].expand(40, -1)) for b in range(2)])
+        swapped = model(posed, bones, "hard", poses=poses.flip(0)).logits
+    np.testing.assert_allclose(out.logits, want, atol=1e-4)
+    assert (swapped - out.logits).abs().max() > 1e-3          # each scan has its own pose
+    np.testing.assert_allclose(model.canonical(back[0], poses[:1]).detach(), want[0], atol=1e-4)
+    out = model(posed, bones, poses=poses)
+    occupancy_loss(out.logits, posed[..., 0] > 0).backward()
+    assert model.pose_embedding.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="pose-conditioned; pass the poses"):
+        model(posed, bones)
+
+
 def test_soft_blend_of_identical_candidates_is_the_candidate():
     torch.manual_seed(1)
     occupancy = OccupancyNetwork(frequencies=0, width=16, depth=2, skips=())

@@ -1,0 +1,182 @@
+"""gDNA's coarse stage (Chen et al. 2022): one model for many clothed people, one pose each.
+
+Each scan has a shape code z (auto-decoded, :mod:`avatarlib.latent_codes`), the body shape beta
+and the bone transforms of its pose. The occupancy of a posed point x_d (gDNA supp. Sec. 1.2):
+
+1. its canonical correspondences x_c: the roots of forward skinning with a skinning field
+   conditioned on z, w(x_c, z) (the SNARF search, :mod:`avatarlib.snarf`);
+2. each moved to the shape-neutral space, x_n = x_c + d(x_c, beta / 10) (:mod:`avatarlib.warp`);
+3. its occupancy f(gamma(x_n), F_z(x_n)), F_z = G(z) the generator's feature volume read by
+   trilinear interpolation (:mod:`avatarlib.generator`);
+4. the largest over the candidates (gDNA takes the hard max in training as well).
+
+Legend: ``B`` batch, ``N`` posed points, ``K`` candidates, ``J`` bones, ``Z`` code size,
+``C`` feature channels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ._checks import check_tensor
+from .aggregation import hard_max
+from .generator import ShapeGenerator, sample_volume
+from .latent_codes import LatentCodes
+from .occupancy import OccupancyNetwork, occupancy_loss
+from .sampling import sample_scans
+from .skinning_field import SkinningField
+from .snarf import SNARF_SEED_BONES, correspondences, implicit_points, unique_candidates
+from .snarf_avatar import EMPTY_LOGIT, PosedOccupancy, Recipe, bootstrap_terms, bootstrap_weight
+from .training import cosine_schedule, fit
+from .warp import WarpField, warp_loss
+
+
+class CoarseModel(nn.Module):
+    """Generator, occupancy, code-conditioned skinning and warp, posed by the SNARF search.
+
+    parents: (J,) kinematic tree; bounds: (2, 3) the box of the shape-neutral canonical body that
+    the feature volume spans. The default networks are gDNA's sizes; pass smaller ones to train
+    on a CPU (chapter 4).
+    """
+
+    def __init__(self, parents, bounds: torch.Tensor, code_dim: int = 64,
+                 generator: ShapeGenerator | None = None,
+                 occupancy: OccupancyNetwork | None = None,
+                 skinning: SkinningField | None = None, warp: WarpField | None = None,
+                 seed_bones=SNARF_SEED_BONES, max_steps: int = 50):
+        super().__init__()
+        check_tensor("bounds", bounds, (2, 3))
+        self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
+        self.register_buffer("bounds", bounds.float())
+        self.code_dim = code_dim
+        self.generator = generator if generator is not None else ShapeGenerator(code_dim)
+        C = self.generator.out_features
+        self.occupancy = (occupancy if occupancy is not None else
+                          OccupancyNetwork(width=256, depth=4, skips=(), cond_features=C))
+        self.skinning = (skinning if skinning is not None else
+                         SkinningField(len(self.parents), cond_features=code_dim))
+        self.warp = warp if warp is not None else WarpField()
+        if self.occupancy.cond_features != C or self.skinning.cond_features != code_dim:
+            raise ValueError(f"occupancy, skinning: expected cond_features {C} (the generator's "
+                             f"channels) and {code_dim} (the code size), got "
+                             f"{self.occupancy.cond_features} and {self.skinning.cond_features}")
+        self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
+
+    def canonical(self, x: torch.Tensor, z: torch.Tensor, betas: torch.Tensor,
+                  volume: torch.Tensor | None = None) -> torch.Tensor:
+        """Occupancy logits (B, N) of canonical points x (B, N, 3) of bodies of shape betas
+        (B, K) and codes z (B, Z); volume: G(z) if already computed."""
+        dims = {}
+        check_tensor("x", x, ("B", "N", 3), dims)
+        check_tensor("z", z, ("B", self.code_dim), dims)
+        volume = self.generator(z) if volume is None else volume
+        neutral = self.warp(x, betas)
+        features = sample_volume(volume, neutral, self.bounds)                 # (B, N, C)
+        B, N = x.shape[:2]
+        return self.occupancy(neutral.reshape(-1, 3), features.reshape(B * N, -1)).view(B, N)
+
+    def weights(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Skinning weights (M, J) of canonical points x (M, 3) with codes z (M, Z)."""
+        return self.skinning(x, z)
+
+    def forward(self, posed: torch.Tensor, bones: torch.Tensor, z: torch.Tensor,
+                betas: torch.Tensor) -> PosedOccupancy:
+        """Occupancy of posed points (B, N, 3) of scans with bones (B, J, 4, 4) (relative to
+        the canonical pose), codes z (B, Z) and shapes betas (B, K); hard max over candidates.
+        With gradients enabled the candidates carry the implicit gradient into the skinning
+        field and the codes."""
+        dims = {}
+        check_tensor("posed", posed, ("B", "N", 3), dims)
+        check_tensor("bones", bones, ("B", len(self.parents), 4, 4), dims)
+        check_tensor("z", z, ("B", self.code_dim), dims)
+        check_tensor("betas", betas, ("B", self.warp.num_betas), dims)
+        weights_fn = lambda x, batch: self.weights(x, z[batch])  # noqa: E731
+        corr = unique_candidates(correspondences(posed, bones, weights_fn, self.seed_bones,
+                                                 max_steps=self.max_steps))
+        points = (implicit_points(corr, posed, bones, weights_fn) if torch.is_grad_enabled()
+                  else corr.points)
+        # the valid candidates of each scan first, padded to the largest count
+        B, N, K, _ = points.shape
+        valid = corr.valid.reshape(B, N * K)
+        counts = valid.sum(1)
+        order = valid.to(torch.uint8).argsort(dim=1, descending=True, stable=True)
+        order = order[:, :counts.max()]
+        rows = points.reshape(B, N * K, 3).gather(1, order[..., None].expand(-1, -1, 3))
+        padding = torch.arange(order.shape[1], device=z.device) >= counts[:, None]
+        values = self.canonical(rows, z, betas, self.generator(z)).masked_fill(padding,
+                                                                              EMPTY_LOGIT)
+        logits = posed.new_full((B, N * K), EMPTY_LOGIT).scatter(1, order, values).view(B, N, K)
+        return PosedOccupancy(hard_max(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
+
+
+@dataclass
+class CoarseRecipe(Recipe):
+    """How to train the coarse stage (gDNA's values in brackets; see :class:`Recipe`)."""
+    steps: int = 1000
+    batch: int = 8                 # scans per step [16]
+    points: int = 500              # near-surface points per scan, plus points // 8 box [2000]
+    lr: float = 1e-3               # Adam, cosine decay to 5 % [constant 1e-3]
+    code_reg: float = 1e-3         # weight of the codes' mean square [1e-3]
+    warp_weight: float = 10.0      # weight of the warp loss [10]
+
+
+def coarse_bootstrap(model: CoarseModel, joints: torch.Tensor, z: torch.Tensor,
+                     betas: torch.Tensor) -> dict:
+    """SNARF's bootstrapping losses (:func:`avatarlib.snarf_avatar.bootstrap_terms`) for each
+    scan of a batch, in its own canonical space (codes z (B, Z), shapes betas (B, K), canonical
+    joints (B, J, 3)), averaged over the batch."""
+    terms = [bootstrap_terms(lambda x: model.canonical(x[None], z[i:i + 1], betas[i:i + 1])[0],
+                             lambda x: model.skinning(x, z[i].expand(len(x), -1)), joints[i],
+                             model.parents) for i in range(len(z))]
+    return {key: torch.stack([t[key] for t in terms]).mean() for key in terms[0]}
+
+
+def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
+                 canonical_pose: torch.Tensor, recipe: CoarseRecipe = CoarseRecipe(),
+                 checkpoint: str | None = None, progress: bool = True) -> list[dict]:
+    """Train gDNA's coarse stage: the networks and one shape code per scan, jointly.
+
+    scans: an object with ``near``, ``near_inside``, ``box``, ``box_inside``, ``bones`` (T, J,
+    4, 4), ``betas`` (T, K) and ``joints`` (T, J, 3), such as
+    :class:`data_synth.subject.PopulationScans`; body: the body model and canonical_pose (J, 3)
+    its canonical pose (the Da-pose), for the warp loss.
+    Each step: posed BCE (hard max) + code_reg x the codes' mean square + warp_weight x the warp
+    loss on the batch's bodies, plus the bootstrapping losses (bone occupancy x 1, joint weights
+    x 10) as in :func:`avatarlib.snarf_avatar.train_avatar`; the warm-up trains the
+    bootstrapping and the warp alone. Returns the history (see :func:`avatarlib.training.fit`).
+    """
+    if len(codes.codes) != len(scans.near):
+        raise ValueError(f"codes: expected one per scan ({len(scans.near)}), got "
+                         f"{len(codes.codes)}")
+    K = scans.betas.shape[1]
+    da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
+    neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
+    both = nn.ModuleDict({"model": model, "codes": codes})
+
+    def loss_fn(step):
+        frames = torch.randint(len(scans.near), (recipe.batch,))
+        z, betas = codes(frames), scans.betas[frames]
+        vertices = body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10]
+        warp = warp_loss(model.warp, vertices, neutral, betas)
+        loss, logs = recipe.warp_weight * warp, {"warp": warp.item()}
+        if step >= recipe.warmup:
+            points, inside = sample_scans(scans.near, scans.near_inside, scans.box,
+                                          scans.box_inside, frames, recipe.points)
+            logits = model(points, scans.bones[frames], z, betas).logits
+            bce = occupancy_loss(logits.clamp_min(-50), inside)  # no root: large, finite
+            loss = loss + bce + recipe.code_reg * codes.regulariser(frames)
+            logs["bce"] = bce.item()
+        weight = bootstrap_weight(recipe, step)
+        if weight > 0:
+            b = coarse_bootstrap(model, scans.joints[frames], z, betas)
+            loss = loss + weight * (b["bone_occupancy"] + 10 * b["joint_weights"])
+            logs.update({k: v.item() for k, v in b.items()})
+        return loss, logs
+
+    total = recipe.steps + recipe.warmup
+    optimiser = torch.optim.Adam(both.parameters(), lr=recipe.lr)
+    return fit(both, optimiser, loss_fn, total, cosine_schedule(optimiser, total), recipe.clip,
+               checkpoint, progress=progress, desc="gDNA coarse",
+               config={"model": "CoarseModel", **vars(recipe)})
