@@ -82,11 +82,11 @@ class CoarseModel(nn.Module):
         return self.skinning(x, z)
 
     def forward(self, posed: torch.Tensor, bones: torch.Tensor, z: torch.Tensor,
-                betas: torch.Tensor) -> PosedOccupancy:
+                betas: torch.Tensor, volume: torch.Tensor | None = None) -> PosedOccupancy:
         """Occupancy of posed points (B, N, 3) of scans with bones (B, J, 4, 4) (relative to
         the canonical pose), codes z (B, Z) and shapes betas (B, K); hard max over candidates.
-        With gradients enabled the candidates carry the implicit gradient into the skinning
-        field and the codes."""
+        volume: G(z) if already computed. With gradients enabled the candidates carry the
+        implicit gradient into the skinning field and the codes."""
         dims = {}
         check_tensor("posed", posed, ("B", "N", 3), dims)
         check_tensor("bones", bones, ("B", len(self.parents), 4, 4), dims)
@@ -105,8 +105,7 @@ class CoarseModel(nn.Module):
         order = order[:, :counts.max()]
         rows = points.reshape(B, N * K, 3).gather(1, order[..., None].expand(-1, -1, 3))
         padding = torch.arange(order.shape[1], device=z.device) >= counts[:, None]
-        values = self.canonical(rows, z, betas, self.generator(z)).masked_fill(padding,
-                                                                              EMPTY_LOGIT)
+        values = self.canonical(rows, z, betas, volume).masked_fill(padding, EMPTY_LOGIT)
         logits = posed.new_full((B, N * K), EMPTY_LOGIT).scatter(1, order, values).view(B, N, K)
         return PosedOccupancy(hard_max(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
 
@@ -123,11 +122,13 @@ class CoarseRecipe(Recipe):
 
 
 def coarse_bootstrap(model: CoarseModel, joints: torch.Tensor, z: torch.Tensor,
-                     betas: torch.Tensor) -> dict:
+                     betas: torch.Tensor, volume: torch.Tensor | None = None) -> dict:
     """SNARF's bootstrapping losses (:func:`avatarlib.snarf_avatar.bootstrap_terms`) for each
     scan of a batch, in its own canonical space (codes z (B, Z), shapes betas (B, K), canonical
-    joints (B, J, 3)), averaged over the batch."""
-    terms = [bootstrap_terms(lambda x: model.canonical(x[None], z[i:i + 1], betas[i:i + 1])[0],
+    joints (B, J, 3); volume: G(z) if already computed), averaged over the batch."""
+    volume = model.generator(z) if volume is None else volume
+    terms = [bootstrap_terms(lambda x: model.canonical(x[None], z[i:i + 1], betas[i:i + 1],
+                                                       volume[i:i + 1])[0],
                              lambda x: model.skinning(x, z[i].expand(len(x), -1)), joints[i],
                              model.parents) for i in range(len(z))]
     return {key: torch.stack([t[key] for t in terms]).mean() for key in terms[0]}
@@ -161,16 +162,17 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
         vertices = body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10]
         warp = warp_loss(model.warp, vertices, neutral, betas)
         loss, logs = recipe.warp_weight * warp, {"warp": warp.item()}
+        volume = model.generator(z)                     # once per step, for both losses
         if step >= recipe.warmup:
             points, inside = sample_scans(scans.near, scans.near_inside, scans.box,
                                           scans.box_inside, frames, recipe.points)
-            logits = model(points, scans.bones[frames], z, betas).logits
+            logits = model(points, scans.bones[frames], z, betas, volume).logits
             bce = occupancy_loss(logits.clamp_min(-50), inside)  # no root: large, finite
             loss = loss + bce + recipe.code_reg * codes.regulariser(frames)
             logs["bce"] = bce.item()
         weight = bootstrap_weight(recipe, step)
         if weight > 0:
-            b = coarse_bootstrap(model, scans.joints[frames], z, betas)
+            b = coarse_bootstrap(model, scans.joints[frames], z, betas, volume)
             loss = loss + weight * (b["bone_occupancy"] + 10 * b["joint_weights"])
             logs.update({k: v.item() for k, v in b.items()})
         return loss, logs
