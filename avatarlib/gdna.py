@@ -24,6 +24,8 @@ from ._checks import check_tensor
 from .aggregation import hard_max
 from .generator import ShapeGenerator, sample_volume
 from .latent_codes import LatentCodes
+from .lbs import lbs
+from .meshing import Mesh, extract_mesh
 from .occupancy import OccupancyNetwork, occupancy_loss
 from .sampling import sample_scans
 from .skinning_field import SkinningField
@@ -108,6 +110,26 @@ class CoarseModel(nn.Module):
         values = self.canonical(rows, z, betas, volume).masked_fill(padding, EMPTY_LOGIT)
         logits = posed.new_full((B, N * K), EMPTY_LOGIT).scatter(1, order, values).view(B, N, K)
         return PosedOccupancy(hard_max(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
+
+    def mesh(self, z: torch.Tensor, betas: torch.Tensor, bounds: torch.Tensor,
+             resolution: int = 128) -> Mesh:
+        """The canonical mesh (MISE) of one avatar, code z (1, Z) and shape betas (1, K), in
+        bounds (2, 3) of its canonical space."""
+        check_tensor("z", z, (1, self.code_dim))
+        with torch.no_grad():
+            volume = self.generator(z)
+            return extract_mesh(lambda x: self.canonical(x[None], z, betas, volume)[0], bounds,
+                                resolution)
+
+    def repose(self, vertices: torch.Tensor, z: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+        """Canonical vertices (V, 3) of the avatar with code z (1, Z), posed by LBS with their
+        predicted weights under bones (B, J, 4, 4): (B, V, 3). No search is needed (gDNA's
+        reposing of a mesh)."""
+        check_tensor("vertices", vertices, ("V", 3))
+        check_tensor("z", z, (1, self.code_dim))
+        with torch.no_grad():
+            weights = self.weights(vertices, z.expand(len(vertices), -1))
+            return lbs(vertices[None].expand(len(bones), -1, -1), weights, bones)
 
 
 @dataclass

@@ -194,3 +194,25 @@ def test_coarse_training_lowers_every_loss(tmp_path):
     assert codes.codes.abs().sum() > 0                      # the codes were learned
     with pytest.raises(ValueError, match="codes: expected one per scan"):
         train_coarse(model, LatentCodes(2, 4), scans, body, da)
+
+
+def test_coarse_mesh_of_a_ball_and_rigid_reposing():
+    class Ball(torch.nn.Module):
+        """Occupancy logits of a ball of radius 0.3 about the origin, features ignored."""
+        cond_features = 6
+
+        def forward(self, x, cond):
+            return 0.3 - x.norm(dim=-1) + 0 * cond.sum(-1)
+
+    model = _small_coarse(OneBoneConditioned(4, 4))
+    model.occupancy = Ball()
+    z, betas = torch.randn(1, 4), torch.zeros(1, 10)
+    bounds = torch.tensor([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]])
+    mesh = model.mesh(z, betas, bounds, resolution=64)        # the untrained warp: identity
+    radius = np.linalg.norm(mesh.vertices, axis=1)
+    assert len(mesh.faces) > 1000 and np.abs(radius - 0.3).max() < 1.0 / 64
+    bones = rigid_bones(2, 7)
+    posed = model.repose(torch.as_tensor(mesh.vertices[:50]), z, bones)
+    want = torch.einsum("bij,nj->bni", bones[:, 4, :3, :3], torch.as_tensor(mesh.vertices[:50])) \
+        + bones[:, 4, None, :3, 3]
+    np.testing.assert_allclose(posed, want, atol=1e-5)
