@@ -151,7 +151,7 @@ def coarse_bootstrap(model: CoarseModel, joints: torch.Tensor, z: torch.Tensor,
     volume = model.generator(z) if volume is None else volume
     terms = [bootstrap_terms(lambda x: model.canonical(x[None], z[i:i + 1], betas[i:i + 1],
                                                        volume[i:i + 1])[0],
-                             lambda x: model.skinning(x, z[i].expand(len(x), -1)), joints[i],
+                             lambda x: model.weights(x, z[i].expand(len(x), -1)), joints[i],
                              model.parents) for i in range(len(z))]
     return {key: torch.stack([t[key] for t in terms]).mean() for key in terms[0]}
 
