@@ -16,6 +16,7 @@ Legend: ``B`` batch, ``N`` posed points, ``K`` candidates, ``J`` bones, ``Z`` co
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -204,3 +205,51 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
     return fit(both, optimiser, loss_fn, total, cosine_schedule(optimiser, total), recipe.clip,
                checkpoint, progress=progress, desc="gDNA coarse",
                config={"model": "CoarseModel", **vars(recipe)})
+
+
+class ScanFit(NamedTuple):
+    z: torch.Tensor         # (I, Z) the fitted code of each start
+    betas: torch.Tensor     # (I, K) the fitted body shape of each start
+    bce: torch.Tensor       # (I,) the last step's occupancy loss of each start
+
+
+def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside: torch.Tensor,
+             bones_fn, steps: int = 500, lr: float = 1e-2, code_reg: float = 50.0,
+             batch_points: int = 250, generator: torch.Generator | None = None,
+             progress: bool = False) -> ScanFit:
+    """Fit a shape code and a body shape to one posed scan, from I starts at once (gDNA supp.
+    Sec. 1.5): Adam on (z, beta) against BCE(occupancy, labels) + code_reg |z|^2; the networks
+    stay fixed.
+
+    z0: (I, Z) starting codes (gDNA: 8 random); points (N, 3), inside (N,) bool: the scan's
+    labelled posed points; bones_fn: betas (I, K) -> (I, J, 4, 4) the scan pose's bones for
+    those body shapes (differentiable: beta moves the joints). Each step draws batch_points of
+    the scan's points, shared by the starts. Pick the best start by comparing meshes (gDNA:
+    the lowest Chamfer distance to the scan).
+    """
+    dims = {}
+    check_tensor("z0", z0, ("I", model.code_dim), dims)
+    check_tensor("points", points, ("N", 3), dims)
+    check_tensor("inside", inside, ("N",), dims, floating=False)
+    z = z0.detach().clone().requires_grad_()
+    betas = torch.zeros(len(z0), model.warp.num_betas, requires_grad=True)
+    optimiser = torch.optim.Adam([z, betas], lr=lr)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    from tqdm.auto import tqdm
+    try:
+        for _ in tqdm(range(steps), desc="fitting", disable=not progress, mininterval=1.0):
+            pick = torch.randint(len(points), (batch_points,), generator=generator)
+            posed = points[pick][None].expand(len(z), -1, -1)
+            logits = model(posed, bones_fn(betas), z, betas).logits.clamp_min(-50)
+            labels = inside[pick].float()[None].expand_as(logits)
+            bce = nn.functional.binary_cross_entropy_with_logits(
+                logits, labels, reduction="none").mean(1)                   # (I,)
+            loss = (bce + code_reg * z.square().sum(1)).sum()   # the starts are independent
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+    finally:
+        for p in model.parameters():
+            p.requires_grad_(True)
+    return ScanFit(z.detach(), betas.detach(), bce.detach())

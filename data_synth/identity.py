@@ -43,11 +43,16 @@ class Identity:
         return asdict(self)
 
 
+def sample_betas(rng: np.random.Generator, num_betas: int = 10) -> np.ndarray:
+    """(num_betas,) a random body shape: normal, clipped at 2 standard deviations; the first
+    four shape parameters (height, girth, leg and arm length) vary twice as much as the rest."""
+    spread = np.r_[np.ones(4), np.full(num_betas - 4, 0.5)]
+    return np.clip(rng.normal(0, 1, num_betas), -2, 2) * spread
+
+
 def sample_identity(rng: np.random.Generator, num_betas: int = 10) -> Identity:
     """A random subject."""
-    # the first four shape parameters (height, girth, leg and arm length) vary the most
-    spread = np.r_[np.ones(4), np.full(num_betas - 4, 0.5)]
-    betas = np.clip(rng.normal(0, 1, num_betas), -2, 2) * spread
+    betas = sample_betas(rng, num_betas)
     bottom = BOTTOMS[rng.choice(3, p=[0.45, 0.25, 0.3])]
     sleeve = float(rng.choice([0.0, rng.uniform(0.15, 0.45), rng.uniform(0.8, 1.0)]))
     directions = rng.normal(size=(3, 3))

@@ -55,7 +55,7 @@ class Subject:
 
     def relative_bones(self, poses: torch.Tensor) -> torch.Tensor:
         """(T, J, 4, 4) bone transforms from the canonical Da-pose to poses (T, J, 3)."""
-        return _canonical_bones(self.body, self.betas.expand(len(poses), -1), poses)[0]
+        return canonical_bones(self.body, self.betas.expand(len(poses), -1), poses)[0]
 
     def scans(self, poses: str = "random", frames: int = 40, n_near: int = 20_000,
               n_box: int = 2_500, n_surface: int = 5_000) -> SubjectScans:
@@ -77,7 +77,7 @@ class PopulationScans(SubjectScans):
     joints: torch.Tensor          # (T, J, 3) each scan's canonical Da-pose joints
 
 
-def _canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
+def canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
     """Bones (T, J, 4, 4) from each body's canonical Da-pose to its pose, and its canonical
     joints (T, J, 3); betas (T, K), poses (T, J, 3)."""
     da = torch.as_tensor(DA_POSE, dtype=torch.float32).expand(len(betas), -1, -1)
@@ -97,7 +97,7 @@ def load_population(num_subjects: int = 64, seed: int = 0, first: int = 0,
         return torch.as_tensor(np.stack([s[key] for s in scans])).to(dtype)
 
     betas, poses = stack("betas"), stack("pose")
-    bones, joints = _canonical_bones(stick_figure_body(), betas, poses)
+    bones, joints = canonical_bones(stick_figure_body(), betas, poses)
     return PopulationScans(stack("near_points"), stack("near_occupancy", torch.bool),
                            stack("box_points"), stack("box_occupancy", torch.bool), bones, poses,
                            betas, joints)

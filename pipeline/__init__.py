@@ -1,0 +1,1 @@
+"""The main job: gDNA trained on the stick-figure world, sampled, reposed and rendered."""

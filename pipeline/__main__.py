@@ -1,0 +1,66 @@
+"""Command line of the main job: ``python -m pipeline --help``."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from data_synth.__main__ import _Parser, _positive
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="python -m pipeline",
+                     description="gDNA on the stick-figure world: train, sample, repose, render.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    train = sub.add_parser("train", help="train the coarse model on the world's scans "
+                                         "(resumable) and write the checkpoint the job loads")
+    train.add_argument("--out", default=None, help="checkpoint to write (default: the shipped "
+                                                   "checkpoints/gdna_coarse.pt)")
+    train.add_argument("--steps", type=_positive, default=None)
+    train.add_argument("--subjects", type=_positive, default=None)
+    train.add_argument("--work", default="out/gdna_train.pt",
+                       help="resumable training state (kept until training ends)")
+    run = sub.add_parser("run", help="sample new avatars, walk them, write pictures and meshes")
+    run.add_argument("--out", default="out")
+    run.add_argument("--avatars", type=_positive, default=6)
+    run.add_argument("--frames", type=_positive, default=12)
+    run.add_argument("--motion", choices=["walk", "wave", "squat"], default="walk")
+    run.add_argument("--resolution", type=_positive, default=128, help="meshing grid (MISE)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--train", action="store_true",
+                     help="train the model first (about 40 minutes) instead of loading it")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "train":
+            import dataclasses
+            import os
+
+            from data_synth.subject import load_population
+
+            from . import coarse
+            recipe = coarse.RECIPE if args.steps is None else dataclasses.replace(
+                coarse.RECIPE, steps=args.steps)
+            scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
+            model, codes, history = coarse.train(scans, recipe, args.work)
+            out = args.out or coarse.CHECKPOINT
+            coarse.save(out, model, codes, history, recipe)
+            os.remove(args.work)
+            print(f"wrote {out}")
+        elif args.command == "run":
+            from .job import run
+            report = run(args.out, args.avatars, args.frames, args.motion, args.resolution,
+                         args.seed, train=args.train)
+            times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
+            print(f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
+                  f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})")
+    except (ValueError, OSError) as error:
+        sys.stderr.write(f"python -m pipeline: error: {error}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""gDNA's coarse stage at CPU size: the networks, their training on the world, the checkpoint.
+
+gDNA's sizes (code 64; generator 256 -> 128 -> 64 -> 64 channels to a 16 x 64 x 64 volume;
+occupancy 256 x 4; skinning and warp 128 x 4) take about a second a step on 2 cores. The course
+scales them down: code 32, generator 32 -> 16 -> 16 channels to an 8 x 32 x 32 volume, occupancy
+128 x 5 with one skip, skinning and warp 64 wide; 4 scans of 500 near points a step instead of
+16 of 2000. The feature volume spans the shape-neutral Da-pose body with 15 cm to spare.
+"""
+from __future__ import annotations
+
+import os
+
+import torch
+
+from avatarlib.gdna import CoarseModel, CoarseRecipe, train_coarse
+from avatarlib.generator import ShapeGenerator
+from avatarlib.latent_codes import LatentCodes
+from avatarlib.occupancy import OccupancyNetwork
+from avatarlib.skinning_field import SkinningField
+from avatarlib.warp import WarpField
+from data_synth.body import stick_figure_body
+from data_synth.skeleton import DA_POSE, PARENTS
+
+CODE_DIM = 32
+MARGIN = 0.15                 # metres around the body that the volume and meshes span
+RECIPE = CoarseRecipe(steps=8000, warmup=300, batch=4, points=500, lr=3e-3)
+SUBJECTS = 64                 # training subjects 0..63 of world 0; 64.. are held out
+CHECKPOINT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "gdna_coarse.pt")
+
+
+def body_bounds(body, betas: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
+    """(2, 3) box around the Da-pose body of shape betas (1, K), with ``margin`` to spare."""
+    da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
+    vertices = body(betas, da).vertices[0]
+    return torch.stack([vertices.min(0).values - margin, vertices.max(0).values + margin])
+
+
+def build(body=None, seed: int = 0) -> CoarseModel:
+    """The CPU-size coarse model, its volume over the shape-neutral body."""
+    body = body if body is not None else stick_figure_body()
+    torch.manual_seed(seed)
+    generator = ShapeGenerator(CODE_DIM, channels=(32, 16, 16), start=(2, 8, 8))
+    return CoarseModel(
+        PARENTS, body_bounds(body, torch.zeros(1, body.num_betas)), CODE_DIM, generator,
+        OccupancyNetwork(frequencies=4, width=128, depth=5, skips=(2,),
+                         cond_features=generator.out_features),
+        SkinningField(len(PARENTS), width=64, cond_features=CODE_DIM),
+        WarpField(body.num_betas, width=64))
+
+
+def train(scans, recipe: CoarseRecipe = RECIPE, checkpoint: str | None = None,
+          progress: bool = True, seed: int = 0):
+    """Train the CPU-size model and one code per scan; returns (model, codes, history)."""
+    body = stick_figure_body()
+    model = build(body, seed)
+    codes = LatentCodes(len(scans), CODE_DIM)
+    history = train_coarse(model, codes, scans, body, torch.as_tensor(DA_POSE), recipe,
+                           checkpoint, progress)
+    return model, codes, history
+
+
+def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recipe) -> None:
+    """The trained weights and codes alone (no optimiser state), with the recipe and losses."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    torch.save({"model": model.state_dict(), "codes": codes.state_dict(),
+                "recipe": vars(recipe), "history": history}, path)
+
+
+def load(path: str = CHECKPOINT):
+    """(model, codes, info) from :func:`save`'s file; info holds the recipe and the losses."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no trained coarse model at {path}: train one with "
+                                f"`python -m pipeline train`")
+    state = torch.load(path, weights_only=False)
+    model = build()
+    model.load_state_dict(state["model"])
+    codes = LatentCodes(len(state["codes"]["codes"]), CODE_DIM)
+    codes.load_state_dict(state["codes"])
+    return model.eval(), codes, {"recipe": state["recipe"], "history": state["history"]}

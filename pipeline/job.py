@@ -1,0 +1,136 @@
+"""The main job: new people sampled from the trained coarse model, walked and rendered.
+
+1. the coarse model (the shipped checkpoint, or trained now on the world's scans);
+2. new avatars: shape codes from the Gaussian of the learned codes, body shapes from the
+   world's shape prior; their canonical meshes by MISE;
+3. each mesh reposed along a scripted motion by LBS with its predicted skinning weights;
+4. a picture grid, a GIF and the meshes (PLY canonical, GLB posed) in the output folder.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+import torch
+
+from data_synth.body import stick_figure_body
+from data_synth.identity import sample_betas
+from data_synth.poses import motion as motion_poses
+from data_synth.render import render_meshes
+from data_synth.skeleton import DA_POSE
+
+from . import coarse
+
+SIDE = (1.0, 0.2, 0.9)
+
+
+def bone_colours(weights: torch.Tensor) -> np.ndarray:
+    """(V, 3) uint8: each vertex in the blend of its bones' colours, to show the learned
+    skinning weights (V, J)."""
+    import matplotlib
+    palette = np.concatenate([matplotlib.colormaps["tab20"].colors,
+                              matplotlib.colormaps["Set2"].colors])[:weights.shape[1]]
+    return (255 * np.clip(weights.numpy() @ palette, 0, 1)).astype(np.uint8)
+
+
+def relative_bones(body, betas: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    """(T, J, 4, 4) from the canonical Da-pose body of shape betas (1, K) to poses (T, J, 3)."""
+    da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
+    return body(betas.expand(len(poses), -1), poses).bones @ torch.linalg.inv(body(betas, da).bones)
+
+
+def sample_avatars(model, codes, n: int, seed: int = 0, resolution: int = 128,
+                   progress: bool = True) -> list[dict]:
+    """n new avatars: code z (1, Z), betas (1, K), canonical mesh and its skinning weights."""
+    from tqdm.auto import tqdm
+    body = stick_figure_body()
+    rng = np.random.default_rng(seed)
+    z = codes.sample(n, generator=torch.Generator().manual_seed(seed))
+    avatars = []
+    for i in tqdm(range(n), desc="avatars", disable=not progress):
+        betas = torch.tensor(sample_betas(rng, body.num_betas), dtype=torch.float32)[None]
+        mesh = model.mesh(z[i:i + 1], betas, coarse.body_bounds(body, betas), resolution)
+        vertices = torch.as_tensor(mesh.vertices)
+        with torch.no_grad():
+            weights = model.weights(vertices, z[i:i + 1].expand(len(vertices), -1))
+        avatars.append({"z": z[i:i + 1], "betas": betas, "vertices": vertices,
+                        "faces": mesh.faces, "weights": weights})
+    return avatars
+
+
+def _write_meshes(folder: str, avatars: list, posed: list) -> list[str]:
+    import trimesh
+    os.makedirs(folder, exist_ok=True)
+    paths = []
+    for i, (a, p) in enumerate(zip(avatars, posed)):
+        colours = bone_colours(a["weights"])
+        for name, vertices in ((f"avatar_{i}.ply", a["vertices"]),
+                               (f"avatar_{i}_posed.glb", p[len(p) // 2])):
+            path = os.path.join(folder, name)
+            trimesh.Trimesh(vertices.numpy(), a["faces"], vertex_colors=colours,
+                            process=False).export(path)
+            paths.append(path)
+    return paths
+
+
+def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = "walk",
+        resolution: int = 128, seed: int = 0, checkpoint: str = coarse.CHECKPOINT,
+        train: bool = False, progress: bool = True) -> dict:
+    """The main job; returns the paths written and the time of each stage (seconds)."""
+    import imageio.v2 as imageio
+    import pyvista as pv
+
+    times, start = {}, time.perf_counter()
+    if train or not os.path.exists(checkpoint):
+        from data_synth.subject import load_population
+        scans = load_population(coarse.SUBJECTS, progress=progress)
+        times["data"] = time.perf_counter() - start
+        work = os.path.join(out_dir, "gdna_train.pt")
+        model, codes, history = coarse.train(scans, coarse.RECIPE, work, progress)
+        coarse.save(checkpoint, model, codes, history, coarse.RECIPE)
+        os.remove(work)
+    model, codes, info = coarse.load(checkpoint)
+    times["model"] = time.perf_counter() - start - times.get("data", 0.0)
+
+    t = time.perf_counter()
+    people = sample_avatars(model, codes, avatars, seed, resolution, progress)
+    times["sample_and_mesh"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    body = stick_figure_body()
+    poses = torch.as_tensor(motion_poses(motion, frames), dtype=torch.float32)
+    posed = [model.repose(a["vertices"], a["z"], relative_bones(body, a["betas"], poses))
+             for a in people]
+    times["repose"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    os.makedirs(out_dir, exist_ok=True)
+    colours = [bone_colours(a["weights"]) for a in people]
+    plotter = pv.Plotter(off_screen=True, window_size=[220, 300])
+    columns = range(0, frames, max(1, frames // 4))
+    rows = [np.concatenate(
+        [render_meshes([(a["vertices"].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)]
+        + [render_meshes([(p[k].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)
+           for k in columns], 1) for a, p, c in zip(people, posed, colours)]
+    plotter.close()
+    paths = {"grid": os.path.join(out_dir, "gdna_samples.png"),
+             "animation": os.path.join(out_dir, "gdna_walk.gif")}
+    imageio.imwrite(paths["grid"], np.concatenate(rows, axis=0))
+    plotter = pv.Plotter(off_screen=True, window_size=[170 * avatars, 300])
+    movie = [render_meshes([(p[k].numpy(), a["faces"], c) for a, p, c in
+                            zip(people, posed, colours)], plotter=plotter, view=SIDE)
+             for k in range(frames)]
+    plotter.close()
+    imageio.mimsave(paths["animation"], movie, duration=1000 / 8, loop=0)
+    paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
+    times["render_and_write"] = time.perf_counter() - t
+    times["total"] = time.perf_counter() - start
+    report = {"paths": paths, "seconds": times, "avatars": avatars, "frames": frames,
+              "resolution": resolution, "checkpoint_steps": len(info["history"]),
+              "heights_m": [float(a["vertices"][:, 1].max() - a["vertices"][:, 1].min())
+                            for a in people]}
+    with open(os.path.join(out_dir, "gdna_job.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    return report
