@@ -28,6 +28,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--train", action="store_true",
                      help="train the model first (about 40 minutes) instead of loading it")
+    evaluate = sub.add_parser("evaluate", help="measure disentanglement, diversity and fitting "
+                                               "of the trained model (about 20 minutes)")
+    evaluate.add_argument("--out", default="out")
+    evaluate.add_argument("--held-out", type=_positive, default=4, help="scans to fit")
+    evaluate.add_argument("--steps", type=_positive, default=500, help="fitting steps")
+    evaluate.add_argument("--samples", type=_positive, default=50)
     return parser
 
 
@@ -56,6 +62,10 @@ def main(argv=None) -> int:
             times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
             print(f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
                   f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})")
+        elif args.command == "evaluate":
+            from .evaluate import evaluate, markdown
+            print(markdown(evaluate(args.out, args.held_out, steps=args.steps,
+                                    samples=args.samples)))
     except (ValueError, OSError) as error:
         sys.stderr.write(f"python -m pipeline: error: {error}\n")
         return 2

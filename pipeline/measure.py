@@ -178,3 +178,10 @@ def fit_naked_body(scan: dict, steps: int = 300, lr: float = 0.05, points: int =
     return {"vertices": vertices, "faces": body.faces.numpy(), "betas": betas.detach(),
             "distances": mesh_distances(_trimesh(vertices, body.faces.numpy()), target,
                                         seed=seed)}
+
+
+def variance_share(table: np.ndarray, axis: int) -> float:
+    """The share of the variance of a (codes, betas) table that its means along one axis
+    explain: axis 0 the codes' (row) means, axis 1 the betas' (column) means."""
+    table = np.asarray(table, dtype=float)
+    return float(np.var(table.mean(axis=1 - axis)) / max(np.var(table), 1e-12))

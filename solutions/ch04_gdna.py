@@ -409,17 +409,12 @@ for name in measure.GARMENTS:
     print(f"{name}:\n", table.round(2))
 
 
-def explained(values, axis):
-    """The share of the variance of a (codes, betas) table explained by one axis's means."""
-    return float(np.var(values.mean(axis=1 - axis)) / max(np.var(values), 1e-12))
-
-
-print(f"height: {explained(heights, 1):.0%} of its variance follows beta_1, "
-      f"{explained(heights, 0):.0%} the code")
+print(f"height: {measure.variance_share(heights, 1):.0%} of its variance follows beta_1, "
+      f"{measure.variance_share(heights, 0):.0%} the code")
 for name in measure.GARMENTS:
     table = np.array([[garments[r, c][name] for c in range(3)] for r in range(3)])
-    print(f"{name}: {explained(table, 0):.0%} of its variance follows the code, "
-          f"{explained(table, 1):.0%} beta_1")
+    print(f"{name}: {measure.variance_share(table, 0):.0%} of its variance follows the code, "
+          f"{measure.variance_share(table, 1):.0%} beta_1")
 
 # %% [markdown]
 # ## 6. Fitting a new scan

@@ -1,0 +1,102 @@
+"""The main job and its measurements: files written by the job from the shipped checkpoint,
+garment measurements against the world's own garment parameters, fitting against known shapes."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from avatarlib.gdna import fit_scan
+from data_synth.body import stick_figure_body
+from data_synth.scans import subject
+from pipeline import coarse, measure
+from pipeline.job import run
+
+
+@pytest.mark.slow
+def test_job_writes_pictures_and_meshes_of_human_sized_people(tmp_path):
+    report = run(str(tmp_path), avatars=2, frames=2, resolution=32, progress=False)
+    paths = report["paths"]
+    assert (tmp_path / "gdna_samples.png").stat().st_size > 0
+    assert (tmp_path / "gdna_walk.gif").stat().st_size > 0
+    assert len(paths["meshes"]) == 4
+    canonical = trimesh.load(paths["meshes"][0], process=False)
+    assert len(canonical.faces) > 1000 and canonical.visual.vertex_colors.shape[1] == 4
+    posed = trimesh.load(paths["meshes"][1], force="mesh", process=False)
+    assert len(posed.faces) == len(canonical.faces)
+    # the shipped model draws people, not blobs: the world's heights are about 1.4 to 2.0 m
+    assert all(1.3 < h < 2.2 for h in report["heights_m"]), report["heights_m"]
+    saved = json.loads((tmp_path / "gdna_job.json").read_text())
+    assert saved["seconds"]["total"] > 0 and saved["checkpoint_steps"] > 0
+
+
+def test_garments_follow_the_worlds_garment_parameters():
+    # the first 12 subjects of world 0 hold every kind: skirts, trousers, shorts, long and
+    # no sleeves, long hair or not (their parameters are the reference)
+    for index in range(12):
+        identity = subject(0, index)
+        g = measure.true_garments(identity)
+        if identity.bottom == "skirt":
+            assert g["skirt"] > 0.9, (index, g)
+        else:
+            assert g["skirt"] < 0.5, (index, g)
+        assert abs(g["sleeve"] - identity.sleeve) < 0.12, (index, identity.sleeve, g)
+        assert (g["long_hair"] > 0.5) == identity.long_hair, (index, g)
+
+
+def test_fit_scan_moves_only_the_code_and_shape_and_lowers_the_loss():
+    # labels made by the shipped model itself at a training code (a fit that reaches that code
+    # scores zero loss); the untrained model's occupancy ignores its features (geometric init)
+    model, codes, _ = coarse.load()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    target = codes.codes[:1].detach()
+    bones = torch.eye(4).expand(1, 24, 4, 4)
+    g = torch.Generator().manual_seed(0)
+    points = model.bounds[0] + torch.rand(3000, 3, generator=g) * (model.bounds[1] -
+                                                                    model.bounds[0])
+    with torch.no_grad():
+        inside = model(points[None], bones, target, torch.zeros(1, 10)).logits[0] > 0
+    assert 0.05 < inside.float().mean() < 0.95
+    z0 = codes.sample(2, generator=g)
+    fit = lambda steps: fit_scan(model, z0, points, inside,  # noqa: E731
+                                 lambda b: bones.expand(len(b), -1, -1, -1), steps=steps,
+                                 lr=0.02, code_reg=0.0, batch_points=3000)
+    short, long = fit(1), fit(40)
+    assert (long.bce < 0.8 * short.bce).all(), (short.bce, long.bce)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert all(p.requires_grad for p in model.parameters())
+    with pytest.raises(ValueError, match="z0"):
+        fit_scan(model, torch.zeros(2, 5), points, inside, lambda b: bones)
+
+
+def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
+    # nearest-point matching lets height trade against leg and torso length, so the shape is
+    # not recovered exactly; the surface nearly is (measured: 20 mm from the mean body, 4.6 mm
+    # after the fit)
+    from avatarlib.metrics import mesh_distances
+    body = stick_figure_body()
+    true = torch.zeros(1, 10)
+    true[0, :3] = torch.tensor([1.5, -1.0, 0.8])
+    pose = torch.zeros(1, 24, 3)
+    pose[0, 16, 2] = -0.6
+    with torch.no_grad():
+        vertices = body(true, pose).vertices[0].numpy()
+        mean = body(torch.zeros(1, 10), pose).vertices[0].numpy()
+    faces = body.faces.numpy()
+    scan = {"vertices": vertices, "faces": faces, "pose": pose[0].numpy()}
+    start = mesh_distances(trimesh.Trimesh(mean, faces), trimesh.Trimesh(vertices, faces))
+    fit = measure.fit_naked_body(scan, steps=150, points=3000)
+    assert fit["distances"].chamfer < 0.3 * start.chamfer, (start, fit["distances"])
+    assert fit["distances"].normal_consistency > 0.97
+
+
+def test_cli_help_and_bad_arguments():
+    out = subprocess.run([sys.executable, "-m", "pipeline", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "train" in out.stdout and "run" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "pipeline", "run", "--avatars", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
