@@ -1,4 +1,4 @@
-# make run   - the main job (renders the stick-figure world into out/)
+# make run   - the main job: new people from the trained gDNA model, walking, in out/
 # make test  - the test suite (what CI runs)
 # make bench - the benchmark (ratios measured in one process)
 # make release - regenerate the student notebooks in chapters/ from solutions/
@@ -18,7 +18,7 @@ $(STAMP): requirements.txt pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(PY) -m data_synth world --out out
+	$(PY) -m pipeline run --out out
 
 test: $(STAMP)
 	$(PY) -m pytest

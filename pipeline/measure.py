@@ -73,8 +73,8 @@ def garments(inside, betas: torch.Tensor) -> dict:
     """The three garment measurements (see the module docstring) of the person whose inside
     test in the canonical Da-pose is ``inside``, of body shape betas (1, K)."""
     joints = canonical_joints(betas)
-    thigh = [joints[JOINT[f"{s}_hip"]] + 0.4 * (joints[JOINT[f"{s}_knee"]] -
-                                                joints[JOINT[f"{s}_hip"]]) for s in ("left", "right")]
+    hips, knees = ([joints[JOINT[f"{s}_{j}"]] for s in ("left", "right")] for j in ("hip", "knee"))
+    thigh = [h + 0.4 * (k - h) for h, k in zip(hips, knees)]
     between = _segment(*thigh)[7:14]                        # the middle third of the gap
     neck, head = joints[JOINT["neck"]], joints[JOINT["head"]]
     behind = _segment(neck + torch.tensor([0, 0, -0.06]), neck + torch.tensor([0, 0, -0.12]), 7)

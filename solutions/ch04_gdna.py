@@ -46,14 +46,13 @@ import torch
 from torch import nn
 
 from avatarlib.gdna import CoarseRecipe
-from avatarlib.metrics import mesh_distances
 from course.checks.ch04 import check
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
 from data_synth.render import render_meshes
 from data_synth.scans import scan_set, subject
 from data_synth.skeleton import DA_POSE
-from data_synth.subject import canonical_bones, load_population
+from data_synth.subject import load_population
 from pipeline import coarse, measure
 from pipeline.job import bone_colours
 
@@ -249,11 +248,14 @@ check("sample_features", sample_features)
 # | | gDNA | this course |
 # |---|---|---|
 # | shape code | 64 | 32 |
-# | generator | 256 x 2 x 8 x 8 constant, 256 -> 128 -> 64 -> 64 channels, a 64 x 16 x 64 x 64 volume | 32 x 2 x 8 x 8, 32 -> 16 -> 16, a 16 x 8 x 32 x 32 volume |
+# | generator constant | 256 x 2 x 8 x 8 | 32 x 2 x 8 x 8 |
+# | generator channels | 256 -> 128 -> 64 -> 64 | 32 -> 16 -> 16 |
+# | feature volume | 64 x 16 x 64 x 64 | 16 x 8 x 32 x 32 |
 # | occupancy MLP | 4 x 256 on (gamma(x), features), L = 4 | 5 x 128, skip at 2, L = 4 |
 # | skinning / warp MLPs | 4 x 128 | 4 x 64 |
 # | batch | 16 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
-# | training | 300 epochs, 12 hours on 4 GPUs, Adam 1e-3 | 300 + 8000 steps, about 40 min on 2 cores, Adam 3e-3 with cosine decay |
+# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps, about 40 min on 2 cores |
+# | optimiser | Adam 1e-3 | Adam 3e-3, cosine decay |
 #
 # The model shipped with the course (`checkpoints/gdna_coarse.pt`) was trained by
 # `python -m pipeline train` on 64 subjects of the stick-figure world, one random pose each.
@@ -507,12 +509,14 @@ for name in measure.GARMENTS:
 #
 # | | gDNA | this chapter |
 # |---|---|---|
-# | data | 474 RenderPeople scans (paper: 588), SMPL fits | 64 stick-figure subjects, exact pose and shape |
+# | data | 474 RenderPeople scans (paper: 588) | 64 stick-figure subjects |
+# | poses and shapes | SMPL fits | exact |
 # | networks | section 2's table, left column | section 2's table, right column |
 # | training | 12 GPU hours | about 40 CPU minutes (`python -m pipeline train`) |
 # | bootstrapping | first epoch | a 300-step warm-up, then as chapter 3 |
 # | meshing | MISE 32 -> 512 | MISE 32 -> 128 |
-# | fitting | 8 starts, 500 steps, code regulariser 50 | the same in `python -m pipeline evaluate`; 4 starts, 150 steps here |
+# | fitting | 8 starts, 500 steps, code regulariser 50 | the same in `python -m pipeline evaluate` |
+# | fitting here | | 4 starts, 150 steps |
 #
 # The next stage of gDNA (chapter 5) adds the detail the coarse surface smooths away: wrinkles,
 # as predicted normals trained with an adversarial loss.

@@ -29,8 +29,8 @@ def check_sample_codes(sample_codes) -> str:
         if err > 1e-6 * float(want.abs().max()):
             if torch.allclose(got.double(), want - torch.as_tensor(mean), atol=1e-6):
                 hint = " The samples are centred on zero: add the codes' mean."
-            elif torch.allclose(got.double(), torch.as_tensor(mean + scale * table.numpy().std(ddof=1)
-                                                              * eps.numpy()), atol=1e-6):
+            elif torch.allclose(got.double(), torch.as_tensor(
+                    mean + scale * table.numpy().std(ddof=1) * eps.numpy()), atol=1e-6):
                 hint = " One standard deviation for all dimensions: take it per dimension."
             elif torch.allclose(got.double(), torch.as_tensor(mean + scale * table.numpy().std(
                     0) * eps.numpy()), atol=1e-6):
