@@ -85,6 +85,8 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     times, start = {}, time.perf_counter()
     if train or not os.path.exists(checkpoint):
         from data_synth.subject import load_population
+        print(f"training the coarse model into {checkpoint} first (about 40 minutes on 2 cores; "
+              f"an interrupted run resumes from {out_dir}/gdna_train.pt)")
         scans = load_population(coarse.SUBJECTS, progress=progress)
         times["data"] = time.perf_counter() - start
         work = os.path.join(out_dir, "gdna_train.pt")
