@@ -15,6 +15,7 @@ Legend: ``B`` batch, ``N`` posed points, ``K`` candidates, ``J`` bones, ``Z`` co
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -140,8 +141,36 @@ class CoarseRecipe(Recipe):
     batch: int = 8                 # scans per step [16]
     points: int = 500              # near-surface points per scan, plus points // 8 box [2000]
     lr: float = 1e-3               # Adam, cosine decay to 5 % [constant 1e-3]
+    warp_steps: int = 3000         # the warp fitted alone first (fit_warp) [none]
     code_reg: float = 1e-3         # weight of the codes' mean square [1e-3]
     warp_weight: float = 10.0      # weight of the warp loss [10]
+
+
+def fit_warp(warp: WarpField, body, canonical_pose: torch.Tensor, betas: torch.Tensor,
+             steps: int = 3000, batch: int = 8, lr: float = 3e-3, every: int = 10) -> float:
+    """Fit the warp alone to the body model first: it depends on nothing else, and in joint
+    training (gradients clipped together) its small loss is learned slowly (17 mm of mean
+    vertex error left after 8000 joint steps, against 3 mm after 3000 steps alone).
+
+    Body shapes are drawn from the per-dimension Gaussian of the training scans' betas (T, K);
+    the loss is :func:`avatarlib.warp.warp_loss` on every ``every``-th vertex of the bodies in
+    canonical_pose (J, 3); Adam with a cosine decay. Returns the last loss.
+    """
+    check_tensor("betas", betas, ("T", warp.num_betas))
+    pose = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
+    neutral = body(torch.zeros(1, betas.shape[1]), pose).vertices[0, ::every]
+    mean, std = betas.mean(0), betas.std(0) if len(betas) > 1 else torch.ones_like(betas[0])
+    optimiser = torch.optim.Adam(warp.parameters(), lr=lr)
+    schedule = cosine_schedule(optimiser, steps)
+    loss = torch.zeros(())
+    for _ in range(steps):
+        b = mean + std * torch.randn(batch, len(mean))
+        loss = warp_loss(warp, body(b, pose.expand(batch, -1, -1)).vertices[:, ::every], neutral, b)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+    return loss.item()
 
 
 def coarse_bootstrap(model: CoarseModel, joints: torch.Tensor, z: torch.Tensor,
@@ -169,7 +198,8 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
     Each step: posed BCE (hard max) + code_reg x the codes' mean square + warp_weight x the warp
     loss on the batch's bodies, plus the bootstrapping losses (bone occupancy x 1, joint weights
     x 10) as in :func:`avatarlib.snarf_avatar.train_avatar`; the warm-up trains the
-    bootstrapping and the warp alone. Returns the history (see :func:`avatarlib.training.fit`).
+    bootstrapping and the warp alone, after the warp was fitted alone (:func:`fit_warp`) for
+    ``recipe.warp_steps``. Returns the history (see :func:`avatarlib.training.fit`).
     """
     if len(codes.codes) != len(scans.near):
         raise ValueError(f"codes: expected one per scan ({len(scans.near)}), got "
@@ -178,6 +208,8 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
     da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
     neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
     both = nn.ModuleDict({"model": model, "codes": codes})
+    if recipe.warp_steps and not (checkpoint and os.path.exists(checkpoint)):
+        fit_warp(model.warp, body, canonical_pose, scans.betas, recipe.warp_steps)
 
     def loss_fn(step):
         frames = torch.randint(len(scans.near), (recipe.batch,))

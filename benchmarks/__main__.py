@@ -351,7 +351,8 @@ def bench_gdna(repeats: int = 3) -> dict:
     out = {"step_s": {}}
 
     def seconds(model, dim, steps):
-        recipe = CoarseRecipe(steps=steps, warmup=0, bootstrap_steps=0, batch=4, points=500)
+        recipe = CoarseRecipe(steps=steps, warmup=0, bootstrap_steps=0, batch=4, points=500,
+                              warp_steps=0)
         start = time.perf_counter()
         train_coarse(model, LatentCodes(len(scans), dim), scans, body, torch.as_tensor(DA_POSE),
                      recipe, progress=False)

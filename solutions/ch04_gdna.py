@@ -317,8 +317,9 @@ print(f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwar
 
 # %% tags=["experiment"]
 scans = load_population(8 if FAST else 64, progress=not FAST)
-short = (CoarseRecipe(steps=4, warmup=4, bootstrap_steps=2, batch=2, points=100) if FAST else
-         dataclasses.replace(coarse.RECIPE, steps=250, warmup=150, bootstrap_steps=100))
+short = (CoarseRecipe(steps=4, warmup=4, bootstrap_steps=2, batch=2, points=100, warp_steps=10)
+         if FAST else dataclasses.replace(coarse.RECIPE, steps=250, warmup=150,
+                                          bootstrap_steps=100, warp_steps=1000))
 start = time.time()
 _, _, history = coarse.train(scans, short, progress=not FAST)
 print(f"{short.warmup} + {short.steps} steps in {time.time() - start:.0f} s")

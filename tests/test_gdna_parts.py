@@ -184,7 +184,8 @@ def test_coarse_training_lowers_every_loss(tmp_path):
     model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=32, cond_features=4))
     codes = LatentCodes(3, 4)
     before = warp_loss(model.warp, vertices, neutral, scans.betas).item()
-    recipe = CoarseRecipe(steps=40, warmup=20, bootstrap_steps=20, batch=2, points=100, lr=3e-3)
+    recipe = CoarseRecipe(steps=40, warmup=20, bootstrap_steps=20, batch=2, points=100, lr=3e-3,
+                          warp_steps=0)                   # the joint training alone moves the warp
     history = train_coarse(model, codes, scans, body, da, recipe,
                            checkpoint=str(tmp_path / "coarse.pt"), progress=False)
     assert warp_loss(model.warp, vertices, neutral, scans.betas).item() < 0.9 * before
@@ -194,6 +195,24 @@ def test_coarse_training_lowers_every_loss(tmp_path):
     assert codes.codes.abs().sum() > 0                      # the codes were learned
     with pytest.raises(ValueError, match="codes: expected one per scan"):
         train_coarse(model, LatentCodes(2, 4), scans, body, da)
+
+
+def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
+    from avatarlib.gdna import fit_warp
+    body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
+    g = torch.Generator().manual_seed(0)
+    pool, unseen = torch.randn(64, 10, generator=g), torch.randn(16, 10, generator=g)
+    with torch.no_grad():
+        shaped = body(unseen, da.expand(16, -1, -1)).vertices
+    neutral = body(torch.zeros(1, 10), da[None]).vertices[0]
+    torch.manual_seed(0)
+    warp = WarpField(width=64)
+    with torch.no_grad():
+        before = (warp(shaped, unseen) - neutral).norm(dim=-1).mean()
+    fit_warp(warp, body, da, pool, steps=600)
+    with torch.no_grad():
+        after = (warp(shaped, unseen) - neutral).norm(dim=-1).mean()
+    assert after < 0.35 * before, (before, after)      # measured: 41 mm to 10 mm
 
 
 def test_coarse_mesh_of_a_ball_and_rigid_reposing():
