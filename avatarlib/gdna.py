@@ -246,12 +246,15 @@ class ScanFit(NamedTuple):
 
 
 def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside: torch.Tensor,
-             bones_fn, steps: int = 500, lr: float = 1e-2, code_reg: float = 50.0,
+             bones_fn, steps: int = 500, lr: float = 1e-2, code_reg: float = 1.0,
              batch_points: int = 250, generator: torch.Generator | None = None,
              progress: bool = False) -> ScanFit:
     """Fit a shape code and a body shape to one posed scan, from I starts at once (gDNA supp.
     Sec. 1.5): Adam on (z, beta) against BCE(occupancy, labels) + code_reg |z|^2; the networks
-    stay fixed.
+    stay fixed. gDNA's code_reg is 50, on a BCE whose scale its text does not give; with this
+    BCE (the mean over points) 50 pulls the code to the mean person: on a held-out scan of the
+    course's model, 4 starts of 150 steps reached 15.5 mm of Chamfer distance with 50, 7.7 mm
+    with 1 and 7.4 mm with 0.01. The default is 1.
 
     z0: (I, Z) starting codes (gDNA: 8 random); points (N, 3), inside (N,) bool: the scan's
     labelled posed points; bones_fn: betas (I, K) -> (I, J, 4, 4) the scan pose's bones for

@@ -111,7 +111,7 @@ def _trimesh(vertices, faces):
 
 
 def fit_coarse(model, codes, scan: dict, starts: int = 8, steps: int = 500,
-               code_reg: float = 50.0, resolution: int = 128, seed: int = 0,
+               code_reg: float = 1.0, resolution: int = 128, seed: int = 0,
                progress: bool = False) -> dict:
     """gDNA's fit of the coarse model to one posed scan (a dict of
     :func:`data_synth.scans.make_scan`; its pose is known): ``starts`` codes from the codes'

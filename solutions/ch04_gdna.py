@@ -285,7 +285,13 @@ plt.show()
 # learned residual field $x_n = x + d(x, \beta / 10)$, and reads the volume there. The warp is
 # trained alongside, with weight 10, to map the body model's vertices of shape $\beta$ onto the
 # neutral ones (the warp loss, `avatarlib.warp.warp_loss`); the clothes then ride along.
-# How well did the shipped model learn it? Vertices of 200 random body shapes, Da-pose:
+#
+# The warp depends on the body model alone, so the course fits it alone first
+# (`avatarlib.gdna.fit_warp`, 3000 steps, half a minute). Trained only with the rest, as gDNA
+# does, its small loss competes with the BCE for one clipped gradient: after 8000 steps it still
+# left 17 mm of mean vertex error, and what the warp does not undo, the code has to (and a
+# fitted code then mixes body size with clothing). How well did the shipped model learn it?
+# Vertices of 200 random body shapes, Da-pose:
 
 # %%
 betas = torch.as_tensor(np.stack([sample_betas(np.random.default_rng(i), 10)
@@ -425,9 +431,12 @@ for name in measure.GARMENTS:
 #
 # A scan of a person the model never saw, in a known pose: find the code and the body size whose
 # posed occupancy matches the scan's labelled points (gDNA supp. Sec. 1.5). Adam at $10^{-2}$ on
-# $(z, \beta)$ against the BCE plus $50\,\|z\|^2$, the networks fixed, from 8 random codes at
-# once (`avatarlib.gdna.fit_scan`); then each of the 8 is meshed, reposed and compared with the
-# scan, and the one with the lowest **Chamfer distance** wins:
+# $(z, \beta)$ against the BCE plus $\lambda\,\|z\|^2$, the networks fixed, from 8 random codes
+# at once (`avatarlib.gdna.fit_scan`); then each of the 8 is meshed, reposed and compared with
+# the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50; with
+# our BCE (a mean over points) that pulls every fit to the mean person (15.5 mm of Chamfer
+# distance on a held-out scan, against 7.7 mm with $\lambda = 1$, the course's default). The
+# Chamfer distance:
 #
 # $$d_C(A, B) = \tfrac12\Big(\tfrac{1}{|A|}\sum_{a \in A} \min_{b \in B} \|a - b\| +
 #   \tfrac{1}{|B|}\sum_{b \in B} \min_{a \in A} \|a - b\|\Big)$$
@@ -514,10 +523,11 @@ for name in measure.GARMENTS:
 # | data | 474 RenderPeople scans (paper: 588) | 64 stick-figure subjects |
 # | poses and shapes | SMPL fits | exact |
 # | networks | section 2's table, left column | section 2's table, right column |
-# | training | 12 GPU hours | about 40 CPU minutes (`python -m pipeline train`) |
+# | training | about 12 hours on 4 GPUs | about 40 minutes on 2 cores (`python -m pipeline train`) |
+# | warp | trained with the rest | fitted alone first (3000 steps), then with the rest |
 # | bootstrapping | first epoch | a 300-step warm-up, then as chapter 3 |
 # | meshing | MISE 32 -> 512 | MISE 32 -> 128 |
-# | fitting | 8 starts, 500 steps, code regulariser 50 | the same in `python -m pipeline evaluate` |
+# | fitting | 8 starts, 500 steps, regulariser 50 | 8 starts, 500 steps, regulariser 1 |
 # | fitting here | | 4 starts, 150 steps |
 #
 # The next stage of gDNA (chapter 5) adds the detail the coarse surface smooths away: wrinkles,
