@@ -150,7 +150,9 @@ def fit_warp(warp: WarpField, body, canonical_pose: torch.Tensor, betas: torch.T
              steps: int = 3000, batch: int = 8, lr: float = 3e-3, every: int = 10) -> float:
     """Fit the warp alone to the body model first: it depends on nothing else, and in joint
     training (gradients clipped together) its small loss is learned slowly (17 mm of mean
-    vertex error left after 8000 joint steps, against 3 mm after 3000 steps alone).
+    vertex error left after 8000 joint steps, against 3 mm after 3000 steps alone). Joint
+    training afterwards pulls it away again (19 mm after the course's 8000 steps: the BCE uses
+    the warp as well), so the head start does not last on its own.
 
     Body shapes are drawn from the per-dimension Gaussian of the training scans' betas (T, K);
     the loss is :func:`avatarlib.warp.warp_loss` on every ``every``-th vertex of the bodies in

@@ -287,10 +287,8 @@ plt.show()
 # neutral ones (the warp loss, `avatarlib.warp.warp_loss`); the clothes then ride along.
 #
 # The warp depends on the body model alone, so the course fits it alone first
-# (`avatarlib.gdna.fit_warp`, 3000 steps, half a minute). Trained only with the rest, as gDNA
-# does, its small loss competes with the BCE for one clipped gradient: after 8000 steps it still
-# left 17 mm of mean vertex error, and what the warp does not undo, the code has to (and a
-# fitted code then mixes body size with clothing). How well did the shipped model learn it?
+# (`avatarlib.gdna.fit_warp`, 3000 steps, half a minute, down to 3 mm of mean vertex error).
+# Then it trains with the rest, as in gDNA. How well does the shipped model's warp do?
 # Vertices of 200 random body shapes, Da-pose:
 
 # %%
@@ -307,6 +305,13 @@ print(f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwar
       f"{1000 * after:.1f} mm warped")
 
 # %% [markdown]
+# Far worse than the 3 mm it started from. In joint training the BCE uses the warp too (moving
+# canonical points is one more way to fit a scan), and a warp loss of squared metres times 10 is
+# too weak to hold it: trained only jointly, without the head start, it ended at 17 mm. What the
+# warp leaves undone, the code and the generator must absorb, which mixes body size into the
+# clothing (section 5 measures it). Freezing the warp after its fit, or weighting its loss
+# more, are the obvious next experiments.
+#
 # ## 4. Training the coarse stage
 #
 # One training step (`avatarlib.gdna.train_coarse`): draw a batch of scans and their codes, run
@@ -427,6 +432,14 @@ for name in measure.GARMENTS:
           f"{measure.variance_share(table, 1):.0%} beta_1")
 
 # %% [markdown]
+# In this run height followed $\beta_1$ alone (100 % of its variance, 10 cm per unit, whatever
+# the code), and the skirt and the long hair followed the code alone (97 % and 100 %). The
+# sleeves did not: 75 % of their variance followed $\beta_1$. Two causes are plausible and
+# were not separated: the warp's 19 mm of error (section 3) leaves the arm's thickness to the
+# code and generator, and sleeves of 6 mm to 3 cm are near what an 8 x 32 x 32 volume (6 cm
+# cells) and $L = 4$ can draw. `python -m pipeline evaluate` measures the same on 6 codes x 5
+# values of $\beta_1$.
+#
 # ## 6. Fitting a new scan
 #
 # A scan of a person the model never saw, in a known pose: find the code and the body size whose
@@ -489,6 +502,11 @@ plt.axis("off")
 plt.show()
 
 # %% [markdown]
+# In this run the fit beat the naked body: 7.9 mm of Chamfer distance against 10.2 mm, normal
+# consistency 0.949 against 0.945. The body size it found is not the scan's ($\beta_1$ 0.83
+# against 0.29): code and body size can trade against each other wherever the warp and the
+# generator overlap.
+#
 # ## 7. Closing experiment: are the samples as varied as the people?
 #
 # Garment measurements of 50 new people (20 in this notebook) against the 64 training subjects'
@@ -516,6 +534,12 @@ for name in measure.GARMENTS:
           f"{np.mean(s):.2f} (sd {np.std(s):.2f})")
 
 # %% [markdown]
+# In this run, all three kinds of clothing came out, each in a spread close to the training
+# set's, but the samples held more skirts (a mean skirt fill of 0.66 against 0.39) and more
+# sleeves (0.60 against 0.41). A per-dimension Gaussian ignores how the code dimensions move
+# together, so its samples need not follow the mixture that the 64 codes form (gDNA samples
+# with the same per-dimension Gaussian).
+#
 # ## Paper vs this course
 #
 # | | gDNA | this chapter |
