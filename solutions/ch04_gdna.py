@@ -437,8 +437,9 @@ for name in measure.GARMENTS:
 # sleeves did not: 75 % of their variance followed $\beta_1$. Two causes are plausible and
 # were not separated: the warp's 19 mm of error (section 3) leaves the arm's thickness to the
 # code and generator, and sleeves of 6 mm to 3 cm are near what an 8 x 32 x 32 volume (6 cm
-# cells) and $L = 4$ can draw. `python -m pipeline evaluate` measures the same on 6 codes x 5
-# values of $\beta_1$.
+# cells) and $L = 4$ can draw. On a larger grid, 6 codes x 5 values of $\beta_1$
+# (`python -m pipeline evaluate`), the picture was clearer: height 99 % $\beta_1$, skirt 88 %
+# and long hair 99 % the code, sleeves 78 % the code and 15 % $\beta_1$.
 #
 # ## 6. Fitting a new scan
 #
