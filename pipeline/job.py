@@ -19,7 +19,7 @@ from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
 from data_synth.poses import motion as motion_poses
 from data_synth.render import render_meshes
-from data_synth.skeleton import DA_POSE
+from data_synth.subject import canonical_bones
 
 from . import coarse
 
@@ -33,12 +33,6 @@ def bone_colours(weights: torch.Tensor) -> np.ndarray:
     palette = np.concatenate([matplotlib.colormaps["tab20"].colors,
                               matplotlib.colormaps["Set2"].colors])[:weights.shape[1]]
     return (255 * np.clip(weights.numpy() @ palette, 0, 1)).astype(np.uint8)
-
-
-def relative_bones(body, betas: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-    """(T, J, 4, 4) from the canonical Da-pose body of shape betas (1, K) to poses (T, J, 3)."""
-    da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
-    return body(betas.expand(len(poses), -1), poses).bones @ torch.linalg.inv(body(betas, da).bones)
 
 
 def sample_avatars(model, codes, n: int, seed: int = 0, resolution: int = 128,
@@ -103,7 +97,8 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     t = time.perf_counter()
     body = stick_figure_body()
     poses = torch.as_tensor(motion_poses(motion, frames), dtype=torch.float32)
-    posed = [model.repose(a["vertices"], a["z"], relative_bones(body, a["betas"], poses))
+    posed = [model.repose(a["vertices"], a["z"],
+                          canonical_bones(body, a["betas"].expand(frames, -1), poses)[0])
              for a in people]
     times["repose"] = time.perf_counter() - t
 
