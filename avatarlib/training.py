@@ -28,7 +28,8 @@ def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int, warmup: int = 
     return torch.optim.lr_scheduler.LambdaLR(optimiser, factor)
 
 
-def _save(path: str, state: dict) -> None:
+def save_atomic(path: str, state: dict) -> None:
+    """torch.save to a temporary file, then renamed over ``path``: never a half-written file."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}"
     torch.save(state, tmp)
@@ -65,7 +66,8 @@ def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossF
 
     def save(step: int) -> None:
         if checkpoint:
-            _save(checkpoint, {"model": model.state_dict(), "optimiser": optimiser.state_dict(),
+            save_atomic(checkpoint, {"model": model.state_dict(),
+                                     "optimiser": optimiser.state_dict(),
                                "scheduler": scheduler.state_dict() if scheduler else None,
                                "rng": torch.get_rng_state(), "step": step,
                                "history": history, "config": config})

@@ -20,6 +20,12 @@
          62) points) against gDNA's network sizes at the same batch; sampling and meshing one
          new person (MISE) at 128^3 and 256^3; reposing its 128^3 mesh, per frame. The shipped
          checkpoint is used, so the search meets a trained skinning field.
+- detail: gDNA's detail stage, one training step (8 cached 128^2 images) split into painting
+         the maps from the cache, the normal field (forward and backward), the discriminator
+         (its step on real and fake, and the generator's pass through it) and R1 (one lazy
+         evaluation and its share per step); the whole step with and without the adversarial
+         loss; and what the cache saves: building it for one person (18 views) against ray
+         marching one 64^2 view through the deformer.
 """
 from __future__ import annotations
 
@@ -387,6 +393,61 @@ def bench_gdna(repeats: int = 3) -> dict:
     return out
 
 
+def bench_detail(repeats: int = 5) -> dict:
+    from avatarlib import adversarial as gan
+    from avatarlib.detail import (DetailRecipe, cosine_loss, render_normal_maps, surface_cache,
+                                  train_detail)
+    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.rasterize import pixel_centres
+    from avatarlib.raymarch import near_points_only, raymarch
+    from data_synth import normal_maps
+    from data_synth.body import stick_figure_body
+    from data_synth.subject import load_population
+    from pipeline import coarse
+    from pipeline import detail as stage
+
+    model, codes, _ = coarse.load()
+    cache, real = stage.population_cache(model, codes, 4), stage.real_maps(4)
+    field, D = stage.build()
+    detail_codes = LatentCodes(4, stage.DETAIL_DIM)
+    batch = torch.arange(8) * 9 % len(real)
+    out = {"pixels_per_image": float(cache.rows(batch)[0].numel() / len(batch))}
+    out["paint_s"] = _median_time(lambda: render_normal_maps(None, cache, batch), repeats)
+
+    def field_pass():
+        fake = render_normal_maps(field, cache, batch, detail_codes.codes)
+        cosine_loss(fake, real[batch]).backward()
+    out["field_s"] = _median_time(field_pass, repeats) - out["paint_s"]
+    fake = render_normal_maps(None, cache, batch)
+
+    def discriminator_pass():
+        gan.discriminator_loss(D(real[batch]), D(fake)).backward()   # D's step
+        gan.generator_loss(D(fake.requires_grad_())).backward()      # G's pass through D
+    out["discriminator_s"] = _median_time(discriminator_pass, repeats)
+    out["r1_s"] = _median_time(lambda: gan.r1_penalty(D, real[batch]).backward(), repeats)
+    out["r1_per_step_s"] = out["r1_s"] / gan.R1_EVERY
+    for name, weight in (("step_adversarial_s", 1.0), ("step_cosine_s", 0.0)):
+        steps = 2 * gan.R1_EVERY
+        start = time.perf_counter()
+        train_detail(field, detail_codes, D, cache, real,
+                     DetailRecipe(steps=steps, adversarial=weight), progress=False)
+        out[name] = (time.perf_counter() - start) / steps
+    scans, body = load_population(1), stick_figure_body()
+    z, betas, bones = codes.codes[:1].detach(), scans.betas[:1], scans.bones[:1]
+    start = time.perf_counter()
+    surface_cache(model, z, betas, bones, normal_maps.azimuths(), coarse.body_bounds(body, betas),
+                  normal_maps.RESOLUTION, normal_maps.EXTENT, normal_maps.CENTRE)
+    out["cache_person_s"] = time.perf_counter() - start
+    xy = pixel_centres(64, normal_maps.EXTENT, normal_maps.CENTRE).reshape(-1, 2)
+    origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1)
+    occupancy = near_points_only(lambda x: model(x[None], bones, z, betas).logits[0],
+                                 body(betas, scans.poses[:1]).vertices[0, ::10])
+    start = time.perf_counter()
+    raymarch(occupancy, origins, torch.tensor([[0.0, 0.0, -1.0]]).expand_as(origins), 0.0, 2.4)
+    out["raymarch_view64_s"] = time.perf_counter() - start
+    return out
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks")
     parser.add_argument("--only", default="lbs,scans")
@@ -445,6 +506,17 @@ def main(argv=None) -> None:
               f"({r['vertices_128']} vertices), {r['mesh_256_s']:.2f} s at 256^3 "
               f"({r['vertices_256']}); repose the 128^3 mesh {1e3 * r['repose_frame_s']:.1f} ms "
               f"per frame")
+    if "detail" in args.only:
+        r = bench_detail()
+        print(f"detail step, 8 images of 128^2 ({r['pixels_per_image']:.0f} figure pixels each): "
+              f"painting {1e3 * r['paint_s']:.1f} ms, normal field {1e3 * r['field_s']:.1f} ms, "
+              f"discriminator {1e3 * r['discriminator_s']:.1f} ms, R1 {1e3 * r['r1_s']:.1f} ms "
+              f"({1e3 * r['r1_per_step_s']:.1f} ms a step, lazy); whole step "
+              f"{r['step_adversarial_s']:.3f} s adversarial, {r['step_cosine_s']:.3f} s cosine "
+              f"only ({r['step_adversarial_s'] / r['step_cosine_s']:.1f} x)")
+        print(f"detail cache for one person, 18 views: {r['cache_person_s']:.1f} s; ray "
+              f"marching one 64^2 view through the deformer: {r['raymarch_view64_s']:.1f} s "
+              f"(x 4 x 18 = {72 * r['raymarch_view64_s']:.0f} s for 18 views at 128^2)")
 
 
 if __name__ == "__main__":

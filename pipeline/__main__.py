@@ -34,6 +34,16 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--held-out", type=_positive, default=4, help="scans to fit")
     evaluate.add_argument("--steps", type=_positive, default=500, help="fitting steps")
     evaluate.add_argument("--samples", type=_positive, default=50)
+    detail = sub.add_parser("detail", help="train the detail stage (normal field) on the "
+                                           "shipped coarse model, with and without the "
+                                           "adversarial loss (resumable)")
+    detail.add_argument("--variant", choices=["adversarial", "cosine", "both"], default="both")
+    detail.add_argument("--steps", type=_positive, default=None)
+    detail.add_argument("--subjects", type=_positive, default=None)
+    detail.add_argument("--work", default="out", help="folder of the resumable training states")
+    ablation = sub.add_parser("ablation", help="gDNA supp. Fig. 9 in miniature: coarse normals, "
+                                               "detail without and with the adversarial loss")
+    ablation.add_argument("--out", default="out")
     return parser
 
 
@@ -66,6 +76,25 @@ def main(argv=None) -> int:
             from .evaluate import evaluate, markdown
             print(markdown(evaluate(args.out, args.held_out, steps=args.steps,
                                     samples=args.samples)))
+        elif args.command == "detail":
+            import dataclasses
+            import os
+
+            from . import coarse, detail
+            recipe = detail.RECIPE if args.steps is None else dataclasses.replace(
+                detail.RECIPE, steps=args.steps)
+            variants = ["adversarial", "cosine"] if args.variant == "both" else [args.variant]
+            for variant in variants:
+                work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
+                field, codes, history = detail.train(variant == "adversarial",
+                                                     args.subjects or coarse.SUBJECTS, recipe,
+                                                     work)
+                detail.save(detail.CHECKPOINTS[variant], field, codes, history)
+                os.remove(work)
+                print(f"wrote {detail.CHECKPOINTS[variant]}")
+        elif args.command == "ablation":
+            from .detail import write_ablation
+            print(write_ablation(args.out))
     except (ValueError, OSError) as error:
         sys.stderr.write(f"python -m pipeline: error: {error}\n")
         return 2

@@ -4,7 +4,10 @@
 2. new avatars: shape codes from the Gaussian of the learned codes, body shapes from the
    world's shape prior; their canonical meshes by MISE;
 3. each mesh reposed along a scripted motion by LBS with its predicted skinning weights;
-4. a picture grid, a GIF and the meshes (PLY canonical, GLB posed) in the output folder.
+4. a picture grid, a GIF and the meshes (PLY canonical, GLB posed) in the output folder;
+5. with the detail model (the shipped ``checkpoints/gdna_detail.pt``), each avatar's normal
+   maps front and back in the motion's middle frame, coarse against detailed (a sampled detail
+   code, aggregated with the coarse normals by gDNA supp. Eq. 11).
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ from data_synth.poses import motion as motion_poses
 from data_synth.render import render_meshes
 from data_synth.subject import canonical_bones
 
-from . import coarse
+from . import coarse, detail
 
 SIDE = (1.0, 0.2, 0.9)
 
@@ -67,6 +70,31 @@ def _write_meshes(folder: str, avatars: list, posed: list) -> list[str]:
                             process=False).export(path)
             paths.append(path)
     return paths
+
+
+def detail_grid(model, people: list, pose: torch.Tensor, seed: int = 0,
+                progress: bool = True) -> np.ndarray:
+    """(H, W, 3) uint8: one row per avatar, its normal maps in pose (24, 3) from the front and
+    the back, coarse then detailed."""
+    from tqdm.auto import tqdm
+
+    from avatarlib.detail import render_normal_maps, surface_cache
+    from data_synth import normal_maps
+    field, detail_codes, _ = detail.load(detail.CHECKPOINTS["adversarial"])
+    z_detail = detail_codes.sample(len(people), generator=torch.Generator().manual_seed(seed))
+    body = stick_figure_body()
+    rows = []
+    for i, a in enumerate(tqdm(people, desc="detail", disable=not progress)):
+        bones = canonical_bones(body, a["betas"], pose[None])[0]
+        cache = surface_cache(model, a["z"], a["betas"], bones, torch.tensor([0.0, np.pi]),
+                              None, normal_maps.RESOLUTION, normal_maps.EXTENT,
+                              normal_maps.CENTRE, subject=i, mesh=(a["vertices"], a["faces"]))
+        with torch.no_grad():  # the cache's subject i reads row i of the sampled codes
+            maps = [render_normal_maps(None, cache, torch.tensor([0, 1])),
+                    render_normal_maps(field, cache, torch.tensor([0, 1]), z_detail, sigma=0.2)]
+        images = [maps[0][0], maps[1][0], maps[0][1], maps[1][1]]
+        rows.append(torch.cat([m.permute(1, 2, 0) for m in images], 1))
+    return (255 * (torch.cat(rows) * 0.5 + 0.5).clamp(0, 1)).byte().numpy()
 
 
 def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = "walk",
@@ -123,6 +151,12 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     imageio.mimsave(paths["animation"], movie, duration=1000 / 8, loop=0)
     paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
     times["render_and_write"] = time.perf_counter() - t
+    if os.path.exists(detail.CHECKPOINTS["adversarial"]):
+        t = time.perf_counter()
+        paths["detail"] = os.path.join(out_dir, "gdna_detail.png")
+        imageio.imwrite(paths["detail"], detail_grid(model, people, poses[frames // 2], seed,
+                                                     progress))
+        times["detail"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - start
     report = {"paths": paths, "seconds": times, "avatars": avatars, "frames": frames,
               "resolution": resolution, "checkpoint_steps": len(info["history"]),

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import imageio.v2 as imageio
 import pytest
 import torch
 import trimesh
@@ -28,6 +29,9 @@ def test_job_writes_pictures_and_meshes_of_human_sized_people(tmp_path):
     assert len(posed.faces) == len(canonical.faces)
     # the shipped model draws people, not blobs: the world's heights are about 1.4 to 2.0 m
     assert all(1.3 < h < 2.2 for h in report["heights_m"]), report["heights_m"]
+    # the detail model's normal maps: 2 avatars x (front, back) x (coarse, detailed)
+    grid = imageio.imread(paths["detail"])
+    assert grid.shape == (2 * 128, 4 * 128, 3)
     saved = json.loads((tmp_path / "gdna_job.json").read_text())
     assert saved["seconds"]["total"] > 0 and saved["checkpoint_steps"] > 0
 
@@ -99,3 +103,20 @@ def test_cli_help_and_bad_arguments():
     out = subprocess.run([sys.executable, "-m", "pipeline", "run", "--avatars", "0"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
+    # normal consistency with the world's exact normal maps, 2 training people x 18 views
+    from avatarlib.detail import normal_consistency, render_normal_maps
+    from pipeline import detail
+    model, codes, _ = coarse.load()
+    cache, real = detail.population_cache(model, codes, 2), detail.real_maps(2)
+    images = torch.arange(36)
+    score = {"coarse": normal_consistency(render_normal_maps(None, cache, images), real)}
+    for name, path in detail.CHECKPOINTS.items():
+        field, detail_codes, _ = detail.load(path)
+        with torch.no_grad():
+            maps = render_normal_maps(field, cache, images, detail_codes.codes)
+        score[name] = normal_consistency(maps, real)
+    assert 0.8 < score["coarse"] < score["adversarial"] and score["coarse"] < score["cosine"], score

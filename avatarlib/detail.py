@@ -1,0 +1,310 @@
+"""gDNA's detail stage (supp. Sec. 1.2): normals with a detail code, on the frozen coarse shape.
+
+The coarse occupancy surface is smooth. A normal field N(x_n, z_detail, f, n_coarse) predicts the
+canonical normal at each surface point; skinned to posed space (:func:`avatarlib.normals.
+skin_normals`) and seen from a camera, it is a normal map. It is trained with ``1 - cos`` against
+the true normals (Eq. 5) and, so that the detail is sharp rather than the blurry average of all
+the detail it cannot predict, with a non-saturating adversarial loss on the normal maps (Eqs. 6-10,
+:mod:`avatarlib.adversarial`).
+
+The geometry is frozen in this stage, so everything but the normal field is computed once: for
+every training image the surface point seen by each pixel, its shape-neutral position x_n, the
+coarse features f there, the coarse normal and the transform from a canonical normal to the
+camera (gDNA's ``precompute.py`` caches the canonical point per pixel the same way). gDNA finds
+the points by ray marching the posed occupancy through the deformer (128 steps + 8 secant steps,
+:func:`avatarlib.raymarch.raymarch`); on a CPU the course meshes the canonical shape once,
+poses the mesh by LBS with its predicted weights (gDNA's reposing) and rasterises it
+(:mod:`avatarlib.rasterize`), which finds the same surface to well under a pixel (chapter 5
+measures it) far faster.
+
+Differences from gDNA, for a CPU budget: the field predicts a correction to the coarse normal,
+its last layer starting at zero (so training starts at the coarse shape); its coarse features
+are the feature volume's (16 channels) and the coarse normal, not the occupancy network's 229
+last-layer features; the normal loss is on the surface points seen by the training views (gDNA
+samples 2000 scan points and finds them by root finding); 128 x 128 maps instead of 256 x 256.
+
+Legend: ``S`` subjects, ``I`` images (subject, view), ``P`` cached pixels of all images,
+``M`` pixels of a batch, ``B`` batch of images, ``Z`` detail code size, ``C`` features.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn.functional import normalize
+
+from . import adversarial as gan
+from ._checks import check_tensor
+from .discriminator import Discriminator
+from .encoding import PositionalEncoding
+from .generator import sample_volume
+from .latent_codes import LatentCodes
+from .lbs import blend_transforms
+from .meshing import field_normals
+from .normals import aggregate_normals
+from .mlp import ImplicitMLP
+from .rasterize import rasterize, view_rotation
+from .training import save_atomic
+
+BACKGROUND = 1.0  # the value of normal maps off the figure (gDNA's ``val_pad``)
+
+
+class NormalField(nn.Module):
+    """(x_n (N, 3), z (N, Z), features (N, C), coarse normals (N, 3)) -> unit normals (N, 3).
+
+    gDNA's is 8 x 256 with a skip, 4 frequencies (6 for THuman), inputs gamma(x_n), z_detail and
+    229 occupancy features. This one predicts n = normalize(n_coarse + MLP(...)), the MLP's
+    last layer at zero, so an untrained field returns the coarse normal.
+    """
+
+    def __init__(self, code_dim: int = 32, feature_dim: int = 16, width: int = 128,
+                 depth: int = 4, frequencies: int = 6):
+        super().__init__()
+        self.code_dim, self.feature_dim = code_dim, feature_dim
+        self.encoding = PositionalEncoding(3, frequencies)
+        self.mlp = ImplicitMLP(self.encoding.out_features + code_dim + feature_dim + 3, 3, width,
+                               depth, weight_norm=False)
+        with torch.no_grad():
+            self.mlp.layers[-1].weight.zero_()
+            self.mlp.layers[-1].bias.zero_()
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor, features: torch.Tensor,
+                coarse: torch.Tensor) -> torch.Tensor:
+        dims = {}
+        check_tensor("x", x, ("N", 3), dims)
+        check_tensor("z", z, ("N", self.code_dim), dims)
+        check_tensor("features", features, ("N", self.feature_dim), dims)
+        check_tensor("coarse", coarse, ("N", 3), dims)
+        h = torch.cat([self.encoding(x), z, features, coarse], -1)
+        return normalize(coarse + self.mlp(h), dim=-1)
+
+
+class SurfaceCache(NamedTuple):
+    """The surface seen by every pixel of a set of images, flattened over images.
+
+    image_subject, image_view: (I,) long; offsets: (I + 1,) long, image i owns rows
+    offsets[i]:offsets[i + 1]; pixel: (P,) long, the row-major pixel index in its image;
+    neutral (P, 3), features (P, C), coarse (P, 3) canonical unit normals; to_camera (P, 3, 3)
+    takes a canonical normal to camera axes (the view rotation times M^-T);
+    resolution: the image side.
+    """
+    image_subject: torch.Tensor
+    image_view: torch.Tensor
+    offsets: torch.Tensor
+    pixel: torch.Tensor
+    neutral: torch.Tensor
+    features: torch.Tensor
+    coarse: torch.Tensor
+    to_camera: torch.Tensor
+    resolution: int
+
+    def rows(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(M,) the cache rows of images (B,) long, and (M,) the batch position of each."""
+        start, stop = self.offsets[images], self.offsets[images + 1]
+        counts = stop - start
+        batch = torch.repeat_interleave(torch.arange(len(images)), counts)
+        first = torch.repeat_interleave(start - torch.cumsum(counts, 0) + counts, counts)
+        return first + torch.arange(int(counts.sum())), batch
+
+    @classmethod
+    def concatenate(cls, caches: list) -> "SurfaceCache":
+        """One cache of the images of several caches (same resolution), in order."""
+        sizes = torch.tensor([0] + [int(c.offsets[-1]) for c in caches]).cumsum(0)
+        offsets = torch.cat([c.offsets[:-1] + s for c, s in zip(caches, sizes)] + [sizes[-1:]])
+        cat = {k: torch.cat([getattr(c, k) for c in caches]) for k in
+               ("image_subject", "image_view", "pixel", "neutral", "features", "coarse",
+                "to_camera")}
+        return cls(offsets=offsets, resolution=caches[0].resolution, **cat)
+
+
+def surface_cache(model, z: torch.Tensor, betas: torch.Tensor, bones: torch.Tensor,
+                  azimuths: torch.Tensor, bounds: torch.Tensor, resolution: int, extent: float,
+                  centre=(0.0, 0.0), subject: int = 0, mesh_resolution: int = 128,
+                  mesh=None) -> SurfaceCache:
+    """The surface seen by every pixel of one posed coarse avatar from several views.
+
+    model: a :class:`avatarlib.gdna.CoarseModel`; z (1, Z) shape code, betas (1, K), bones
+    (1, J, 4, 4) of the pose; azimuths (V,) radians; bounds (2, 3) of its canonical space for
+    meshing (MISE at ``mesh_resolution``), or ``mesh`` = (vertices (V, 3), faces (F, 3)) if
+    already extracted; the camera as in :func:`avatarlib.rasterize.rasterize`.
+    """
+    check_tensor("bones", bones, (1, len(model.parents), 4, 4))
+    check_tensor("azimuths", azimuths, ("V",))
+    if mesh is None:
+        mesh = model.mesh(z, betas, bounds, mesh_resolution)
+        mesh = mesh.vertices, mesh.faces
+    canonical = torch.as_tensor(mesh[0], dtype=torch.float32)
+    faces = torch.as_tensor(mesh[1], dtype=torch.long)
+    posed = model.repose(canonical, z, bones)[0]
+    volume = model.generator(z).detach()
+    parts = []
+    for v, azimuth in enumerate(azimuths.tolist()):
+        R = view_rotation(azimuth)
+        fragments = rasterize(posed @ R.T, faces, resolution, extent, centre)
+        x = fragments.interpolate(canonical, faces)                           # (M, 3) on the mesh
+        with torch.no_grad():
+            weights = model.weights(x, z.expand(len(x), -1))
+            neutral = model.warp(x[None], betas)[0]
+            features = sample_volume(volume, neutral[None], model.bounds)[0]
+            M = blend_transforms(weights[None], bones)[0, :, :, :3]              # (M, 3, 3)
+        coarse = field_normals(lambda p: model.canonical(p[None], z, betas, volume)[0], x)
+        parts.append(dict(pixel=fragments.mask.flatten().nonzero()[:, 0], neutral=neutral,
+                          features=features, coarse=coarse,
+                          to_camera=R @ torch.linalg.inv(M).transpose(-1, -2)))
+    counts = torch.tensor([0] + [len(p["pixel"]) for p in parts])
+    cat = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return SurfaceCache(torch.full((len(azimuths),), subject), torch.arange(len(azimuths)),
+                        counts.cumsum(0), resolution=resolution, **cat)
+
+
+def camera_normals(cache: SurfaceCache, rows: torch.Tensor, canonical: torch.Tensor):
+    """Unit camera-axis normals (M, 3) of canonical normals (M, 3) at cache rows (M,)."""
+    return normalize((cache.to_camera[rows] @ canonical[..., None])[..., 0], dim=-1)
+
+
+def paint(cache: SurfaceCache, images: torch.Tensor, rows_batch: tuple,
+          normals: torch.Tensor) -> torch.Tensor:
+    """Normal maps (B, 3, H, W): ``normals`` (M, 3) at their pixels, BACKGROUND elsewhere."""
+    rows, batch = rows_batch
+    r = cache.resolution
+    flat = normals.new_full((len(images) * r * r, 3), BACKGROUND)
+    flat = flat.index_put((batch * r * r + cache.pixel[rows],), normals)
+    return flat.view(len(images), r, r, 3).permute(0, 3, 1, 2)
+
+
+def render_normal_maps(field: NormalField | None, cache: SurfaceCache, images: torch.Tensor,
+                       codes: torch.Tensor | None = None,
+                       sigma: float | None = None) -> torch.Tensor:
+    """Normal maps (B, 3, H, W) of cached images (B,) long: the field's normals with detail codes
+    (S, Z) of the cache's subjects, or the coarse shape's normals when ``field`` is None; with
+    ``sigma``, the field's normals aggregated with the coarse ones (gDNA supp. Eq. 11, as at
+    inference)."""
+    check_tensor("images", images, ("B",), floating=False)
+    rows, batch = cache.rows(images)
+    n = cache.coarse[rows]
+    if field is not None:
+        if codes is None:
+            raise ValueError("codes: the normal field needs the detail codes (S, Z)")
+        z = codes[cache.image_subject[images][batch]]
+        n = field(cache.neutral[rows], z, cache.features[rows], n)
+        if sigma is not None:
+            n = aggregate_normals(n, cache.coarse[rows], sigma)
+    return paint(cache, images, (rows, batch), camera_normals(cache, rows, n))
+
+
+def cosine_loss(fake: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    """gDNA supp. Eq. 5, mean 1 - cos over the pixels where both maps (B, 3, H, W) see the
+    figure (a pixel off the figure holds BACKGROUND in every channel)."""
+    both = (fake != BACKGROUND).any(1) & (real != BACKGROUND).any(1)               # (B, H, W)
+    cos = (normalize(fake, dim=1) * normalize(real, dim=1)).sum(1)
+    return (1 - cos[both]).mean() if both.any() else fake.sum() * 0
+
+
+@dataclass
+class DetailRecipe:
+    """How to train the detail stage (gDNA's values in brackets)."""
+    steps: int = 2000
+    batch: int = 8                     # images a step [8 scans, one view each]
+    lr: float = gan.LEARNING_RATE                 # both networks [2e-3]
+    adversarial: float = 1.0           # weight of Eq. 6; 0 trains with Eq. 5 alone [1]
+    gamma: float = gan.GAMMA   # R1 [10]
+    r1_every: int = gan.R1_EVERY                  # [16]
+    code_reg: float = 1e-3             # the detail codes' mean square [1e-3]
+    every: int = 100                   # steps between checkpoints
+
+
+def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discriminator | None,
+                 cache: SurfaceCache, real: torch.Tensor, recipe: DetailRecipe = DetailRecipe(),
+                 checkpoint: str | None = None, progress: bool = True,
+                 seed: int = 0) -> list[dict]:
+    """Train the normal field and the detail codes (the only trainable parts, gDNA's
+    ``configure_optimizers`` of the fine stage) on cached images.
+
+    real: (I, 3, H, W) the true normal map of every cached image, in the cache's order.
+    Each step draws ``batch`` images; the discriminator (skipped when ``recipe.adversarial`` is
+    0) takes one step on them and their fakes (Eq. 10, lazy R1), then the field and codes take
+    one on Eq. 9: 1 - cos + adversarial x Eq. 6 + code_reg x |z|^2. Adam (0, 0.99) for both.
+    With ``checkpoint`` the run saves every ``recipe.every`` steps and resumes where it stopped.
+    Returns the history, a dict of losses per step.
+    """
+    images = len(cache.offsets) - 1
+    check_tensor("real", real, (images, 3, cache.resolution, cache.resolution))
+    use_gan = recipe.adversarial > 0
+    if use_gan and discriminator is None:
+        raise ValueError("discriminator: needed when recipe.adversarial > 0")
+    g_opt = torch.optim.Adam([*field.parameters(), *codes.parameters()], lr=recipe.lr,
+                             betas=gan.ADAM_BETAS)
+    d_opt = (torch.optim.Adam(discriminator.parameters(), lr=recipe.lr,
+                              betas=gan.ADAM_BETAS) if use_gan else None)
+    parts = {"field": field, "codes": codes, "g_opt": g_opt}
+    if use_gan:
+        parts.update(discriminator=discriminator, d_opt=d_opt)
+    config = {"model": "NormalField", **vars(recipe), "steps": None, "seed": seed}
+    generator = torch.Generator().manual_seed(seed)
+    start, history = 0, []
+    if checkpoint and os.path.exists(checkpoint):
+        state = torch.load(checkpoint, weights_only=False)
+        if state["config"] != config:
+            raise ValueError(f"checkpoint {checkpoint} was made by another run "
+                             f"({state['config']}, not {config}): delete it, or pass another "
+                             f"path")
+        for name, part in parts.items():
+            part.load_state_dict(state[name])
+        generator.set_state(state["rng"])
+        start, history = state["step"], state["history"]
+
+    def save(step):
+        save_atomic(checkpoint, {**{k: p.state_dict() for k, p in parts.items()},
+                                 "rng": generator.get_state(), "step": step,
+                                 "history": history, "config": config})
+
+    from tqdm.auto import tqdm
+    bar = tqdm(range(start, recipe.steps), initial=start, total=recipe.steps,
+               desc="gDNA detail", disable=not progress, mininterval=1.0)
+    for step in bar:
+        batch = torch.randint(images, (recipe.batch,), generator=generator)
+        subjects = cache.image_subject[batch]
+        fake = render_normal_maps(field, cache, batch, codes.codes)
+        logs = {}
+        if use_gan:
+            d_loss = gan.discriminator_loss(discriminator(real[batch]),
+                                                    discriminator(fake.detach()))
+            weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
+            loss_d = d_loss
+            if weight:
+                r1 = gan.r1_penalty(discriminator, real[batch])
+                loss_d = loss_d + weight * r1
+                logs["r1"] = r1.item()
+            d_opt.zero_grad(set_to_none=True)
+            loss_d.backward()
+            d_opt.step()
+            logs["d"] = d_loss.item()
+        normal = cosine_loss(fake, real[batch])
+        loss = normal + recipe.code_reg * codes.regulariser(subjects)
+        if use_gan:
+            discriminator.requires_grad_(False)
+            g_adv = gan.generator_loss(discriminator(fake))
+            discriminator.requires_grad_(True)
+            loss = loss + recipe.adversarial * g_adv
+            logs["g"] = g_adv.item()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step}: the detail loss is {loss.item()} ({logs})")
+        g_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        g_opt.step()
+        history.append({"step": step, "normal": normal.item(), **logs})
+        bar.set_postfix(normal=f"{normal.item():.4f}", refresh=False)
+        if checkpoint and (step + 1) % recipe.every == 0:
+            save(step + 1)
+    if checkpoint and start < recipe.steps:
+        save(recipe.steps)
+    return history
+
+
+def normal_consistency(fake: torch.Tensor, real: torch.Tensor) -> float:
+    """Mean cosine between two sets of normal maps (B, 3, H, W) where both see the figure."""
+    return 1.0 - float(cosine_loss(fake, real))
+

@@ -1,0 +1,80 @@
+"""The Frechet distance between two sets of images' feature statistics (FID, Heusel et al. 2017).
+
+Fit a Gaussian to each set's features and measure the 2-Wasserstein distance between them:
+
+    FD = |mu_a - mu_b|^2 + tr(S_a + S_b - 2 (S_a S_b)^(1/2))
+
+tr (S_a S_b)^(1/2) is the sum of the square roots of the eigenvalues of S_a^(1/2) S_b S_a^(1/2),
+a symmetric matrix, so two symmetric eigendecompositions in float64 replace the general matrix
+square root (and its complex round-off) of scipy's ``sqrtm``.
+
+FID reads its features from an Inception network trained on ImageNet; those weights cannot be
+downloaded here, and a network trained on photographs says little about normal maps anyway.
+The course's feature network is **fixed and random**: the map's high-pass residual (the map minus
+its 3 x 3 local mean) through four stride-2 3 x 3 convolutions with ReLU (16, 32, 64, 64
+channels, He-initialised from seed 0); the mean and the standard deviation over the image of
+every channel at every depth (352 numbers) are the features. The high-pass makes the distance
+look at the detail and the edges, which the adversarial loss is meant to fix, more than at the
+poses and silhouettes, which real and generated sets share. On 32 training people against 16
+held-out ones (18 views each) it gave 0.005 for real against real, 0.17 against the held-out
+maps blurred (sigma 0.7 px) and 0.018 against them noised (0.2 per channel); channel means of
+the raw maps gave 0.005, 0.011 and 0.005, blind to the noise. The numbers are comparable with
+each other, never with published FIDs.
+
+Legend: ``N``, ``M`` samples, ``D`` features, ``B`` images.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._checks import check_tensor
+
+
+def frechet_distance(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Frechet distance between the Gaussians of features a (N, D) and b (M, D), N, M >= 2."""
+    dims = {}
+    check_tensor("a", a, ("N", "D"), dims, finite=True)
+    check_tensor("b", b, ("M", "D"), dims, finite=True)
+    if len(a) < 2 or len(b) < 2:
+        raise ValueError(f"a, b: expected at least 2 samples each, got {len(a)} and {len(b)}")
+    a, b = a.double(), b.double()
+    mu_a, mu_b = a.mean(0), b.mean(0)
+    cov_a, cov_b = torch.cov(a.T).reshape(a.shape[1], -1), torch.cov(b.T).reshape(b.shape[1], -1)
+    e, V = torch.linalg.eigh(cov_a)
+    root_a = (V * e.clamp_min(0).sqrt()) @ V.T
+    middle = torch.linalg.eigvalsh(root_a @ cov_b @ root_a)
+    trace_root = middle.clamp_min(0).sqrt().sum()
+    return float((mu_a - mu_b).square().sum() + cov_a.trace() + cov_b.trace() - 2 * trace_root)
+
+
+class FeatureNet(nn.Module):
+    """Images (B, 3, H, W) -> features (B, 352), fixed random weights (see the module text)."""
+
+    def __init__(self, channels: tuple = (16, 32, 64, 64), seed: int = 0):
+        super().__init__()
+        generator = torch.Generator().manual_seed(seed)
+        sizes = (3,) + tuple(channels)
+        self.convs = nn.ModuleList()
+        for c_in, c_out in zip(sizes[:-1], sizes[1:]):
+            conv = nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
+            with torch.no_grad():
+                conv.weight.copy_(torch.randn(conv.weight.shape, generator=generator)
+                                  * (2 / (9 * c_in)) ** 0.5)
+                conv.bias.zero_()
+            self.convs.append(conv)
+        self.requires_grad_(False)
+        self.out_features = 2 * sum(channels)
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+        check_tensor("images", images, ("B", 3, "H", "W"))
+        out = []
+        for x in images.split(chunk):
+            x = x - nn.functional.avg_pool2d(x, 3, 1, 1, count_include_pad=False)
+            pooled = []
+            for conv in self.convs:
+                x = torch.relu(conv(x))
+                pooled += [x.mean((2, 3)), x.std((2, 3))]
+            out.append(torch.cat(pooled, 1))
+        return torch.cat(out) if out else images.new_zeros(0, self.out_features)

@@ -1,0 +1,105 @@
+"""Orthographic z-buffer rasterisation of triangle meshes, in plain PyTorch.
+
+The camera looks down -z: a vertex (x, y, z) lands on the pixel of (x, y) and the nearest
+surface is the one with the largest z. The image spans ``extent`` metres square around
+``centre`` (x, y); row 0 is the top. Every face is tested against the pixel centres of its
+bounding box, so the cost grows with the faces' size in pixels; faces are grouped by that size.
+
+Legend: ``V`` vertices, ``F`` faces, ``H`` = ``W`` image side.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from ._checks import check_tensor
+
+
+class Fragments(NamedTuple):
+    face: torch.Tensor         # (H, W) long, the visible face, -1 on the background
+    barycentric: torch.Tensor  # (H, W, 3) its barycentric coordinates at the pixel centre
+    depth: torch.Tensor        # (H, W) z of the visible surface, -inf on the background
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """(H, W) bool, True where a face is seen."""
+        return self.face >= 0
+
+    def interpolate(self, values: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+        """Per-vertex values (V, C) at the seen pixels: (M, C), M = mask.sum(), row-major."""
+        corners = values[faces[self.face[self.mask]]]                          # (M, 3, C)
+        return (self.barycentric[self.mask][..., None] * corners).sum(1)
+
+
+def view_rotation(azimuth: float) -> torch.Tensor:
+    """(3, 3) camera axes of a view that turns the subject about y by ``azimuth`` radians
+    (camera point = R @ world point); azimuth 0 looks at the front (+z) of the subject."""
+    c, s = math.cos(azimuth), math.sin(azimuth)
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def pixel_centres(resolution: int, extent: float, centre=(0.0, 0.0)) -> torch.Tensor:
+    """(H, W, 2) x, y of every pixel centre, row 0 at the top."""
+    step = extent / resolution
+    offsets = (torch.arange(resolution, dtype=torch.float32) + 0.5) * step - extent / 2
+    y, x = torch.meshgrid(centre[1] - offsets, centre[0] + offsets, indexing="ij")
+    return torch.stack([x, y], -1)
+
+
+def rasterize(vertices: torch.Tensor, faces: torch.Tensor, resolution: int, extent: float,
+              centre=(0.0, 0.0)) -> Fragments:
+    """The visible face, barycentric coordinates and depth at every pixel centre.
+
+    vertices: (V, 3) in camera axes; faces: (F, 3) long. Either winding is accepted.
+    """
+    check_tensor("vertices", vertices, ("V", 3))
+    check_tensor("faces", faces, ("F", 3), floating=False)
+    if resolution < 1 or extent <= 0:
+        raise ValueError(f"resolution, extent: expected >= 1 and > 0, got {resolution}, {extent}")
+    v = vertices.detach().float()
+    step = extent / resolution
+    # pixel coordinates: column u from the left, row r from the top, centres at k + 0.5
+    u = (v[:, 0] - centre[0] + extent / 2) / step - 0.5
+    r = (centre[1] + extent / 2 - v[:, 1]) / step - 0.5
+    tri = torch.stack([u, r], -1)[faces]                                       # (F, 3, 2)
+    lo = tri.amin(1).ceil().long().clamp_min(0)
+    hi = tri.amax(1).floor().long().clamp_max(resolution - 1)
+    size = (hi - lo + 1).clamp_min(0).amax(1)                                  # (F,) box side
+    depth = torch.full((resolution * resolution,), float("-inf"))
+    best_face = torch.full((resolution * resolution,), -1, dtype=torch.long)
+    best_bary = torch.zeros(resolution * resolution, 3)
+    hits = []
+    for side in size.unique().tolist():
+        if side == 0:
+            continue
+        f = torch.where(size == side)[0]
+        grid = torch.arange(side)
+        du, dr = torch.meshgrid(grid, grid, indexing="xy")
+        pu = lo[f, 0, None] + du.reshape(1, -1)                                # (Fs, S^2)
+        pr = lo[f, 1, None] + dr.reshape(1, -1)
+        a, b, c = (tri[f, i, None] for i in range(3))                          # (Fs, 1, 2)
+        p = torch.stack([pu, pr], -1).float()
+        area = _edge(a, b, c)                                                  # (Fs, 1)
+        w = torch.stack([_edge(b, c, p), _edge(c, a, p), _edge(a, b, p)], -1)
+        w = w / torch.where(area.abs() < 1e-12, torch.ones_like(area), area)[..., None]
+        inside = ((w >= -1e-6).all(-1) & (pu <= hi[f, 0, None]) & (pr <= hi[f, 1, None])
+                  & (area.abs() >= 1e-12))
+        k = inside.nonzero(as_tuple=True)
+        z = (w[k] * v[faces[f[k[0]]], 2]).sum(-1)
+        hits.append((pr[k] * resolution + pu[k], f[k[0]], w[k], z))
+    if hits:
+        pixel, face, bary, z = (torch.cat(t) for t in zip(*hits))
+        depth.scatter_reduce_(0, pixel, z, "amax")
+        front = z >= depth[pixel]
+        best_face[pixel[front]] = face[front]
+        best_bary[pixel[front]] = bary[front]
+    shape = (resolution, resolution)
+    return Fragments(best_face.view(shape), best_bary.view(*shape, 3), depth.view(shape))
+
+
+def _edge(a: torch.Tensor, b: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Twice the signed area of (a, b, p); (..., 2) -> (...)."""
+    return (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (
+        p[..., 0] - a[..., 0])

@@ -1,0 +1,110 @@
+"""Ground-truth normal maps of posed scans from 18 views around the subject (gDNA supp. Sec. 1.2).
+
+A view turns the subject about the vertical axis by its azimuth (0, 20, ..., 340 degrees, gDNA's
+18 rotations of the global orientation) and looks at it down -z with an orthographic camera:
+``EXTENT`` metres square around ``CENTRE``, ``RESOLUTION`` pixels a side. The scan mesh is
+rasterised for the visible surface, the hit is moved onto the exact surface of the figure along
+the ray (regula falsi on its distance), and the normal there is the distance gradient, so the
+wrinkles are exact rather than smoothed by marching cubes. Normals are in camera axes (x right,
+y up, z towards the camera); the background holds ``BACKGROUND`` in every channel, as gDNA's
+maps do.
+
+Legend: ``S`` subjects, ``V`` views, ``H`` = ``W`` image side.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import torch
+
+from avatarlib.detail import BACKGROUND
+from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
+
+from .cache import cached, default_cache_dir, key
+from .scans import scan_set, subject, subject_figure
+
+VIEWS = 18
+RESOLUTION = 128     # gDNA renders 256 x 256
+EXTENT = 2.2         # metres the image spans (every random pose of the world fits)
+CENTRE = (0.0, -0.12)  # x, y the image is centred on
+SHELL = 0.015        # metres searched on either side of the mesh hit for the exact surface
+
+
+def azimuths(views: int = VIEWS) -> torch.Tensor:
+    """(V,) the views' azimuths in radians, 2 pi v / V."""
+    return torch.arange(views, dtype=torch.float32) * (2 * math.pi / views)
+
+
+def render_normal_map(figure, vertices: torch.Tensor, faces: torch.Tensor, azimuth: float,
+                      resolution: int = RESOLUTION, extent: float = EXTENT, centre=CENTRE,
+                      steps: int = 8):
+    """The normal map of one posed figure from one view.
+
+    figure: a :class:`data_synth.figure.Figure`; vertices (V, 3), faces (F, 3): its scan mesh.
+    returns: normals (H, W, 3) in camera axes (``BACKGROUND`` off the figure), mask (H, W) bool.
+    """
+    R = view_rotation(float(azimuth))
+    fragments = rasterize(vertices @ R.T, faces, resolution, extent, centre)
+    mask = fragments.mask
+    xy = pixel_centres(resolution, extent, centre)[mask]                        # (M, 2)
+    z_hit = fragments.depth[mask]
+
+    def world(z):                                      # camera-axis points on the rays -> world
+        return torch.cat([xy, z[:, None]], -1) @ R
+
+    # the exact surface between z_hit + SHELL (outside) and z_hit - SHELL (inside)
+    z_out, z_in = z_hit + SHELL, z_hit - SHELL
+    d_out, d_in = figure.sdf(world(z_out)), figure.sdf(world(z_in))
+    bracket = (d_out > 0) & (d_in < 0)
+    for _ in range(steps):
+        z_mid = z_out - d_out * (z_in - z_out) / (d_in - d_out).where(bracket, -1.0)
+        d_mid = figure.sdf(world(z_mid))
+        outside = d_mid > 0
+        z_out, d_out = torch.where(outside, z_mid, z_out), torch.where(outside, d_mid, d_out)
+        z_in, d_in = torch.where(outside, z_in, z_mid), torch.where(outside, d_in, d_mid)
+    z = torch.where(bracket, z_out - d_out * (z_in - z_out) / (d_in - d_out).where(bracket, -1.0),
+                    z_hit)
+    normals = torch.full((resolution, resolution, 3), BACKGROUND)
+    normals[mask] = figure.normals(world(z)) @ R.T
+    return normals, mask
+
+
+def subject_normal_maps(seed: int, index: int, scan: dict, views: int = VIEWS,
+                        resolution: int = RESOLUTION) -> dict:
+    """All views of one scan of subject ``index``: normals (V, H, W, 3) float16, masks (V, H, W)."""
+    figure = subject_figure(subject(seed, index), scan["pose"])
+    vertices = torch.as_tensor(scan["vertices"])
+    faces = torch.as_tensor(scan["faces"]).long()
+    maps = [render_normal_map(figure, vertices, faces, a, resolution) for a in azimuths(views)]
+    return {"normals": torch.stack([n for n, _ in maps]).numpy().astype(np.float16),
+            "masks": torch.stack([m for _, m in maps]).numpy()}
+
+
+def normal_map_set(num_subjects: int, seed: int = 0, first: int = 0, views: int = VIEWS,
+                   resolution: int = RESOLUTION, cache_dir: str | None = None,
+                   progress: bool = False) -> dict:
+    """The normal maps of the scans of :func:`data_synth.subject.load_population`, cached.
+
+    returns: normals (S, V, H, W, 3) float32 tensor, masks (S, V, H, W) bool tensor,
+    azimuths (V,).
+    """
+    if num_subjects < 1 or views < 1 or resolution < 8:
+        raise ValueError(f"num_subjects, views, resolution: expected >= 1, >= 1, >= 8, got "
+                         f"{num_subjects}, {views}, {resolution}")
+    scans = scan_set(num_subjects, seed, "random", 1, 20_000, 2_500, 0, first=first,
+                     cache_dir=cache_dir)
+    folder = os.path.join(cache_dir or default_cache_dir(), "normal_maps")
+    items = range(first, first + num_subjects)
+    if progress:
+        from tqdm.auto import tqdm
+        items = tqdm(items, desc="normal maps")
+    maps = []
+    for i, scan in zip(items, scans):
+        path = os.path.join(folder, key(seed=seed, index=i, views=views, resolution=resolution,
+                                        extent=EXTENT, centre=CENTRE) + ".npz")
+        maps.append(cached(path, lambda: subject_normal_maps(seed, i, scan, views, resolution)))
+    return {"normals": torch.as_tensor(np.stack([m["normals"] for m in maps])).float(),
+            "masks": torch.as_tensor(np.stack([m["masks"] for m in maps])),
+            "azimuths": azimuths(views)}

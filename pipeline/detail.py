@@ -1,0 +1,195 @@
+"""gDNA's detail stage at CPU size, on the shipped coarse model: caches, training, the ablation.
+
+    python -m pipeline detail            # trains both detail models, writes the ablation
+
+gDNA's normal field is 8 x 256 on 64-d detail codes with 256 x 256 maps; the course's is 4 x 128
+on 32-d codes with 128 x 128 maps (:mod:`avatarlib.detail` lists the other differences). The
+ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the field trained with
+``1 - cos`` alone, and with the adversarial loss as well; each scored by the Frechet distance of
+its normal maps (sampled new people, and the training people) to the real ones, and by normal
+consistency with the true maps of the training people.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+
+import torch
+
+from torch.nn.functional import normalize
+
+from avatarlib.detail import (BACKGROUND, DetailRecipe, NormalField, SurfaceCache,
+                              normal_consistency, render_normal_maps, surface_cache, train_detail)
+from avatarlib.discriminator import Discriminator
+from avatarlib.frechet import FeatureNet, frechet_distance
+from avatarlib.latent_codes import LatentCodes
+from data_synth import normal_maps
+from data_synth.body import stick_figure_body
+from data_synth.cache import default_cache_dir
+from data_synth.subject import load_population
+
+from . import coarse
+
+DETAIL_DIM = 32
+RECIPE = DetailRecipe(steps=3000, batch=8)
+HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
+CHECKPOINTS = {"adversarial": os.path.join(HERE, "gdna_detail.pt"),
+               "cosine": os.path.join(HERE, "gdna_detail_cosine.pt")}
+
+
+def build(seed: int = 0) -> tuple[NormalField, Discriminator]:
+    """The CPU-size normal field and discriminator."""
+    torch.manual_seed(seed)
+    return (NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=6),
+            Discriminator(normal_maps.RESOLUTION))
+
+
+def _coarse_key(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:12]
+
+
+def population_cache(model, codes, subjects: int, checkpoint: str = coarse.CHECKPOINT,
+                     progress: bool = False) -> SurfaceCache:
+    """The surface cache of training subjects 0..subjects-1 in their scan poses, 18 views each
+    (subject-major), kept on disk next to the world's cache and renewed with the coarse model."""
+    folder = os.path.join(default_cache_dir(), "detail_cache", _coarse_key(checkpoint))
+    os.makedirs(folder, exist_ok=True)
+    scans = load_population(subjects)
+    body = stick_figure_body()
+    azimuths = normal_maps.azimuths()
+    items = range(subjects)
+    if progress:
+        from tqdm.auto import tqdm
+        items = tqdm(items, desc="surface caches")
+    caches = []
+    for i in items:
+        path = os.path.join(folder, f"subject{i}_r{normal_maps.RESOLUTION}.pt")
+        if os.path.exists(path):
+            caches.append(SurfaceCache(**torch.load(path)))
+            continue
+        z, betas = codes.codes[i:i + 1].detach(), scans.betas[i:i + 1]
+        cache = surface_cache(model, z, betas, scans.bones[i:i + 1], azimuths,
+                              coarse.body_bounds(body, betas), normal_maps.RESOLUTION,
+                              normal_maps.EXTENT, normal_maps.CENTRE, subject=i)
+        tmp = f"{path}.tmp{os.getpid()}"
+        torch.save(cache._asdict(), tmp)
+        os.replace(tmp, path)
+        caches.append(cache)
+    return SurfaceCache.concatenate(caches)
+
+
+def real_maps(subjects: int, first: int = 0, progress: bool = False) -> torch.Tensor:
+    """(subjects x 18, 3, H, W) the true normal maps, subject-major like the caches."""
+    maps = normal_maps.normal_map_set(subjects, first=first, progress=progress)["normals"]
+    return maps.flatten(0, 1).permute(0, 3, 1, 2).contiguous()
+
+
+def train(adversarial: bool = True, subjects: int = coarse.SUBJECTS,
+          recipe: DetailRecipe = RECIPE, work: str | None = None, progress: bool = True):
+    """Train a detail model on the shipped coarse model; returns (field, codes, history)."""
+    model, codes, _ = coarse.load()
+    cache = population_cache(model, codes, subjects, progress=progress)
+    real = real_maps(subjects, progress=progress)
+    field, discriminator = build()
+    detail_codes = LatentCodes(subjects, DETAIL_DIM)
+    recipe = recipe if adversarial else dataclasses.replace(recipe, adversarial=0.0)
+    history = train_detail(field, detail_codes, discriminator if adversarial else None, cache,
+                           real, recipe, work, progress)
+    return field, detail_codes, history
+
+
+def save(path: str, field: NormalField, codes: LatentCodes, history: list) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    torch.save({"field": field.state_dict(), "codes": codes.state_dict(), "history": history},
+               path)
+
+
+def load(path: str) -> tuple[NormalField, LatentCodes, list]:
+    """(field, codes, history) from :func:`save`'s file."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no trained detail model at {path}: train one with "
+                                f"`python -m pipeline detail`")
+    state = torch.load(path, weights_only=False)
+    field, _ = build()
+    field.load_state_dict(state["field"])
+    codes = LatentCodes(len(state["codes"]["codes"]), DETAIL_DIM)
+    codes.load_state_dict(state["codes"])
+    return field.eval(), codes, state["history"]
+
+
+def sample_cache(model, codes, n: int, subjects: int, seed: int = 0) -> SurfaceCache:
+    """Surface caches of n new coarse people (codes from the fitted Gaussian), each in the body
+    shape and pose of a random training scan, 18 views each."""
+    generator = torch.Generator().manual_seed(seed)
+    scans = load_population(subjects)
+    body = stick_figure_body()
+    z = codes.sample(n, generator=generator)
+    pick = torch.randint(subjects, (n,), generator=generator)
+    return SurfaceCache.concatenate([
+        surface_cache(model, z[k:k + 1], scans.betas[i:i + 1], scans.bones[i:i + 1],
+                      normal_maps.azimuths(), coarse.body_bounds(body, scans.betas[i:i + 1]),
+                      normal_maps.RESOLUTION, normal_maps.EXTENT, normal_maps.CENTRE, subject=k)
+        for k, i in enumerate(pick.tolist())])
+
+
+def _maps(field, cache: SurfaceCache, codes) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.cat([render_normal_maps(field, cache, images, codes)
+                          for images in torch.arange(len(cache.offsets) - 1).split(64)])
+
+
+def ablation(subjects: int = coarse.SUBJECTS, samples: int = 24, held_out: int = 32,
+             progress: bool = True) -> dict:
+    """gDNA supp. Fig. 9 in miniature (see the module text), plus, for scale, the real maps of
+    held-out people against the training people's, as they are, blurred (Gaussian, sigma 1
+    pixel) and noised (N(0, 0.3^2) per channel, renormalised) on the figure."""
+    from kornia.filters import gaussian_blur2d
+    model, codes, _ = coarse.load()
+    features = FeatureNet()
+    real = real_maps(subjects, progress=progress)
+    real_features = features(real)
+    held = real_maps(held_out, first=subjects, progress=progress)
+    on_figure = (held != BACKGROUND).any(1, keepdim=True)
+    noise = 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0))
+    damaged = {"real, held-out people": held,
+               "real, held-out, blurred": gaussian_blur2d(held, (5, 5), (1.0, 1.0)),
+               "real, held-out, noised": normalize(held + noise, dim=1)}
+    rows = {name: {"fd_samples": frechet_distance(features(torch.where(on_figure, maps, held)),
+                                                  real_features)}
+            for name, maps in damaged.items()}
+    train_cache = population_cache(model, codes, subjects, progress=progress)
+    new_cache = sample_cache(model, codes, samples, subjects)
+    variants = {"coarse shape": (None, None)}
+    for name, path in CHECKPOINTS.items():
+        field, detail_codes, _ = load(path)
+        variants[f"detail, {name}"] = (field, detail_codes)
+    for name, (field, detail_codes) in variants.items():
+        trained = detail_codes.codes if detail_codes is not None else None
+        sampled = (detail_codes.sample(samples, generator=torch.Generator().manual_seed(2))
+                   if detail_codes is not None else None)
+        fake_train = _maps(field, train_cache, trained)
+        fake_new = _maps(field, new_cache, sampled)
+        rows[name] = {"fd_samples": frechet_distance(features(fake_new), real_features),
+                      "fd_training": frechet_distance(features(fake_train), real_features),
+                      "normal_consistency": normal_consistency(fake_train, real)}
+    return rows
+
+
+def write_ablation(out_dir: str = "out") -> str:
+    """Run :func:`ablation`, write out/gdna_ablation.json and .md; returns the table."""
+    import json
+    rows = ablation()
+    lines = ["| normals | FD to the real maps, new people | FD, training people | "
+             "NC, training people |", "|---|---|---|---|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['fd_samples']:.4f} | {r.get('fd_training', float('nan')):.4f}"
+                     f" | {r.get('normal_consistency', float('nan')):.4f} |")
+    table = "\n".join(lines) + "\n"
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "gdna_ablation.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    with open(os.path.join(out_dir, "gdna_ablation.md"), "w") as f:
+        f.write(table)
+    return table

@@ -1,0 +1,549 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+#   course:
+#     chapter: ch05
+# ---
+
+# %% [markdown]
+# # Chapter 5: adversarial normal losses, gDNA's detail stage
+#
+# Chapter 4's people have the right clothes, but their surfaces are smooth: an occupancy
+# network trained with BCE on points 1 cm around the surface has no reason to model
+# wrinkles a few millimetres deep. gDNA adds the detail in a second stage, as **normals**: a
+# normal field $N(x, z_{detail}, f)$ predicts the surface normal at each point of the frozen
+# coarse shape, from a second, **detail code** per scan. Rendered as a normal map, it is
+# trained against the true normal maps with a cosine loss and, so that the detail comes out
+# sharp rather than averaged away, with an **adversarial loss**.
+#
+# | exercise | function | points |
+# |---|---|---|
+# | 1 | `gan_losses`: the non-saturating losses (gDNA supp. Eqs. 6-7) | 2 |
+# | 2 | `r1_penalty`: the R1 gradient penalty (Eq. 8) | 2 |
+# | 3 | `skin_normals`: normals under blend skinning | 2 |
+# | 4 | `aggregate_normals`: predicted and coarse normals combined (Eq. 11) | 2 |
+# | 5 | `frechet_distance`: the distance between two sets of normal maps | 2 |
+#
+# Do not call `avatarlib` or scipy in an exercise cell. `AVATAR_FAST=1` runs everything fast.
+
+# %%
+from course import setup_notebook
+
+FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
+
+import math
+import os
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+import trimesh
+from torch import nn
+
+from avatarlib.detail import (DetailRecipe, camera_normals, normal_consistency, paint,
+                              render_normal_maps, train_detail)
+from avatarlib.frechet import FeatureNet
+from avatarlib.latent_codes import LatentCodes
+from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
+from avatarlib.raymarch import near_points_only, raymarch
+from course.checks.ch05 import check
+from data_synth import normal_maps
+from data_synth.body import stick_figure_body
+from data_synth.subject import load_population
+from pipeline import coarse
+from pipeline import detail as stage
+
+OUT = "out/ch05"
+os.makedirs(OUT, exist_ok=True)
+SUBJECTS = 2 if FAST else 16          # training people used in this notebook (of 64)
+body = stick_figure_body()
+torch.manual_seed(0)
+print(f"fast mode: {FAST}")
+
+
+def show(maps, titles=None, crop=None, size=2.2):
+    """Normal maps (B, 3, H, W) in a row, as RGB = (n + 1) / 2; crop: (rows, cols) slices."""
+    fig, axes = plt.subplots(1, len(maps), figsize=(size * len(maps), size * 1.1), squeeze=False)
+    for k, (ax, m) in enumerate(zip(axes[0], maps)):
+        image = (m.permute(1, 2, 0) * 0.5 + 0.5).clamp(0, 1).numpy()
+        ax.imshow(image if crop is None else image[crop])
+        ax.axis("off")
+        if titles:
+            ax.set_title(titles[k], fontsize=9)
+    plt.show()
+
+
+# %% [markdown]
+# ## 1. Why a regression loss blurs detail, and what a discriminator adds
+#
+# A wrinkle's exact place is not predictable from what the network sees: two people in the
+# same clothes crease differently. Where the target varies in ways the input does not explain,
+# a loss that compares each prediction with its target, L2 or $1 - \cos$, is minimised by the
+# *average* over the possible targets, and the average of waves of random phase is flat. A
+# discriminator asks another question: does the output look like a sample of the real data? A
+# flat surface is easy to tell from a wrinkled one, so the generator must produce wrinkles,
+# some wrinkles, even where it cannot know which ones.
+#
+# gDNA uses the **non-saturating logistic** GAN loss (Goodfellow et al. 2014). With
+# $h(u) = -\log(1 + e^{-u})$, the log-probability that the discriminator $D$ calls a logit $u$
+# real, and $\mathrm{softplus}(u) = \log(1 + e^u)$:
+#
+# $$L_G = -h(D(I)) = \mathrm{softplus}(-D(I)), \qquad
+#   L_D = \mathrm{softplus}(D(I)) + \mathrm{softplus}(-D(I_{real})),$$
+#
+# each averaged over its batch. The supplement prints $L_D = h(D(I)) - h(D(I_{real}))$; its
+# first term differs from the standard one by $D(I)$ itself, and the official code (after
+# StyleGAN2) uses the standard form, as we do. $L_G$ is "non-saturating": the saturating
+# $\log(1 - \sigma(D(I)))$ has almost no gradient when $D$ confidently rejects the fakes,
+# which is exactly when the generator needs one.
+#
+# **Exercise 1.** Write `gan_losses(real_logits, fake_logits)`: logits (B,) and (B',), returns
+# the pair (discriminator loss, generator loss), each a 0-d tensor.
+
+# %%
+# EXERCISE gan_losses
+def gan_losses(real_logits, fake_logits):
+    """(L_D, L_G) of the non-saturating logistic GAN loss, batch means."""
+    # BEGIN SOLUTION
+    softplus = nn.functional.softplus
+    d_loss = softplus(fake_logits).mean() + softplus(-real_logits).mean()
+    g_loss = softplus(-fake_logits).mean()
+    return d_loss, g_loss
+    # END SOLUTION
+
+
+# %%
+check("gan_losses", gan_losses)
+
+# %% [markdown]
+# A discriminator that can tell real from fake by a steep slope in image space trains
+# unstably. **R1** (Mescheder et al. 2018) penalises the gradient of $D$ on real images,
+#
+# $$L_{R_1} = \lVert \nabla_I D(I_{real}) \rVert^2,$$
+#
+# summed over the pixels and channels, averaged over images, and added to $L_D$ with weight
+# $\gamma / 2$ ($\gamma = 10$ in gDNA). It is **lazy**: computed every 16 steps only, with the
+# weight multiplied by 16, since it costs a double backward. The penalty must stay
+# differentiable in $D$'s weights (`create_graph=True`): it is a loss that trains $D$.
+#
+# **Exercise 2.** Write `r1_penalty(discriminator, real)`: a callable from images (B, C, H, W)
+# to logits (B,), and real images; returns a 0-d tensor.
+
+# %%
+# EXERCISE r1
+def r1_penalty(discriminator, real):
+    """Mean over real images of |dD/dI|^2, differentiable in D's weights."""
+    # BEGIN SOLUTION
+    real = real.detach().requires_grad_(True)
+    (grad,) = torch.autograd.grad(discriminator(real).sum(), real, create_graph=True)
+    return grad.square().flatten(1).sum(1).mean()
+    # END SOLUTION
+
+
+# %%
+check("r1", r1_penalty)
+
+# %% [markdown]
+# A one-dimensional toy shows the difference. The "real" data are profiles of 32 samples,
+# $x_t = \sin(2\pi t / 8 + \phi)$ with a random phase $\phi$: detail whose position nothing
+# predicts. A regressor (one learned profile, trained with L2 against random real profiles)
+# and a GAN generator (an MLP from noise to a profile, trained against an MLP discriminator with
+# your two functions and lazy R1) get the same number of steps.
+
+# %%
+def real_profiles(n, generator):
+    phase = 2 * math.pi * torch.rand(n, 1, generator=generator)
+    return torch.sin(2 * math.pi * torch.arange(32.0) / 8 + phase)
+
+
+g = torch.Generator().manual_seed(0)
+toy_steps = 50 if FAST else 1500
+regressor = nn.Parameter(torch.zeros(32))
+reg_opt = torch.optim.Adam([regressor], lr=1e-2)
+G = nn.Sequential(nn.Linear(4, 64), nn.LeakyReLU(0.2), nn.Linear(64, 64), nn.LeakyReLU(0.2),
+                  nn.Linear(64, 32))
+D = nn.Sequential(nn.Linear(32, 64), nn.LeakyReLU(0.2), nn.Linear(64, 64), nn.LeakyReLU(0.2),
+                  nn.Linear(64, 1))
+d_of = lambda x: D(x)[:, 0]  # noqa: E731
+g_opt = torch.optim.Adam(G.parameters(), lr=2e-3, betas=(0.0, 0.99))
+d_opt = torch.optim.Adam(D.parameters(), lr=2e-3, betas=(0.0, 0.99))
+for step in range(toy_steps):
+    real = real_profiles(64, g)
+    loss = (regressor - real).square().mean()
+    reg_opt.zero_grad()
+    loss.backward()
+    reg_opt.step()
+    fake = G(torch.randn(64, 4, generator=g))
+    d_loss, _ = gan_losses(d_of(real), d_of(fake.detach()))
+    if step % 16 == 0:
+        d_loss = d_loss + 10 / 2 * 16 * r1_penalty(d_of, real)
+    d_opt.zero_grad()
+    d_loss.backward()
+    d_opt.step()
+    _, g_loss = gan_losses(d_of(real), d_of(fake))
+    g_opt.zero_grad()
+    g_loss.backward()
+    g_opt.step()
+
+with torch.no_grad():
+    samples = G(torch.randn(200, 4, generator=g))
+reference = real_profiles(200, g)
+fig, axes = plt.subplots(1, 3, figsize=(12, 2.5), sharey=True)
+for ax, data, title in ((axes[0], reference[:4], "real"), (axes[1], regressor.detach()[None],
+                                                          "L2 regression"),
+                        (axes[2], samples[:4], "GAN generator")):
+    ax.plot(data.T.numpy(), lw=1)
+    ax.set_title(title)
+plt.show()
+amplitude = lambda x: x.std(1).mean().item()  # noqa: E731
+print(f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression "
+      f"{regressor.detach().std().item():.3f}, GAN {amplitude(samples):.3f}")
+
+# %% [markdown]
+# In this run the regression came out almost flat (amplitude 0.02 against the real 0.71) and
+# the GAN's profiles as wavy as the real ones (0.70). The regression is not wrong: flat *is*
+# the L2-best guess of a wave of unknown phase. gDNA uses both losses: the cosine loss ties
+# the normals to the training scans where they are predictable, the adversarial loss keeps
+# the rest sharp.
+#
+# ## 2. Normal maps, true and coarse
+#
+# gDNA renders each posed scan from 18 views (the subject turned about the vertical axis by 0,
+# 20, ..., 340 degrees) with an orthographic camera. The world's maps
+# (`data_synth.normal_maps`) rasterise the scan mesh for the visible surface, move each hit
+# onto the exact surface of the figure and take the distance gradient there: the wrinkles are
+# exact. Normals are in camera axes, shown as RGB = (n + 1) / 2; the background is 1.
+
+# %%
+real_all = stage.real_maps(SUBJECTS, progress=not FAST)          # (SUBJECTS x 18, 3, H, W)
+views = [0, 3, 6, 9, 12, 15]
+show(real_all[views], [f"{20 * v} degrees" for v in views])
+torso = (slice(25, 70), slice(40, 88))
+show(real_all[[0, 18 if SUBJECTS > 1 else 1]], ["subject 0", "subject 1"], crop=torso, size=3.5)
+
+# %% [markdown]
+# The fake maps come from the frozen chapter 4 model. gDNA ray marches the posed occupancy
+# through the deformer once per training view (128 uniform steps, 8 secant steps, only near
+# the body), caches the canonical surface point of each pixel, and trains the normal field on
+# the cache. `avatarlib.raymarch` does the ray marching; here one view of subject 0 at 48 x 48.
+
+# %%
+model, codes, _ = coarse.load()
+scans = load_population(SUBJECTS)
+z, betas, bones = codes.codes[:1].detach(), scans.betas[:1], scans.bones[:1]
+res = 48
+R = view_rotation(0.0)
+xy = pixel_centres(res, normal_maps.EXTENT, normal_maps.CENTRE).reshape(-1, 2)
+origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1) @ R       # camera -> world
+directions = torch.tensor([[0.0, 0.0, -1.0]]).expand(len(xy), 3) @ R
+anchors = body(betas, scans.poses[:1]).vertices[0, ::10]
+occupancy = near_points_only(lambda x: model(x[None], bones, z, betas).logits[0], anchors)
+start = time.time()
+hits = raymarch(occupancy, origins, directions, 0.0, 2.4, steps=128, secant=8)
+march_time = time.time() - start
+
+# the course's route: the canonical mesh, posed by LBS with its weights, rasterised
+start = time.time()
+mesh = model.mesh(z, betas, coarse.body_bounds(body, betas), 32 if FAST else 128)
+canonical = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+faces = torch.as_tensor(mesh.faces, dtype=torch.long)
+posed = model.repose(canonical, z, bones)[0]
+frags = rasterize(posed @ R.T, faces, res, normal_maps.EXTENT, normal_maps.CENTRE)
+mesh_time = time.time() - start
+both = frags.mask.flatten() & hits.hit
+gap = ((1.2 - hits.depth[both]) - frags.depth.flatten()[both]).abs()
+print(f"ray marching {march_time:.1f} s, mesh + rasterising {mesh_time:.1f} s; pixels seen by "
+      f"one route only: {(frags.mask.flatten() != hits.hit).float().mean():.1%}; depth gap: "
+      f"median {1000 * gap.median():.1f} mm, within 5 mm {(gap < 0.005).float().mean():.1%}")
+
+# %% [markdown]
+# In this run: ray marching 2 s for 2304 rays, meshing and rasterising 1.2 s for the whole
+# mesh; 2.4% of the pixels were seen by one route only, and where both saw the figure the
+# depths agreed to a median of 1.4 mm, with 95% of them within 5 mm (the rest: thin
+# structures and places where the posed occupancy has extra roots, such as inside the skirt).
+# At 128 x 128 and 18 views, ray marching would take about 2 minutes a person; the mesh route
+# takes 3 s, so the course caches with it (`avatarlib.detail.surface_cache`) and keeps the ray
+# marcher for checking.
+#
+# ## 3. Skinning normals
+#
+# The cache stores, for each pixel, the canonical point, its features and coarse normal, and
+# the transform from a canonical normal to the camera. A point moves with the blended transform
+# $M = \sum_j w_j A_j$ (its 3 x 3 part); a tangent $t$ moves as $M t$. A normal must stay
+# orthogonal to every moved tangent: $n'^T M t = 0$ for all $t$ with $n^T t = 0$, so
+# $n' \propto M^{-T} n$. For a single rigid bone $M^{-T} = M$; blending makes the difference
+# (gDNA's deformer: `(sum w R)^-T n`).
+#
+# **Exercise 3.** Write `skin_normals(normals, weights, bones)`: normals (B, N, 3) unit,
+# weights (B, N, J), bones (B, J, 4, 4); returns unit posed normals (B, N, 3).
+
+# %%
+# EXERCISE skin_normals
+def skin_normals(normals, weights, bones):
+    """Unit posed normals M^-T n, M the weights' blend of the bones' 3 x 3 parts."""
+    # BEGIN SOLUTION
+    M = torch.einsum("bnj,bjrc->bnrc", weights, bones[..., :3, :3])
+    moved = torch.linalg.solve(M.transpose(-1, -2), normals[..., None])[..., 0]
+    return nn.functional.normalize(moved, dim=-1)
+    # END SOLUTION
+
+
+# %%
+check("skin_normals", skin_normals)
+
+# %% [markdown]
+# On the coarse mesh: the canonical vertex normals skinned by your function against the
+# normals of the posed mesh itself (trimesh's area-weighted face normals), and against the
+# tangent rule $M n$.
+
+# %%
+with torch.no_grad():
+    w = model.weights(canonical, z.expand(len(canonical), -1))
+n_canonical = torch.as_tensor(trimesh.Trimesh(mesh.vertices, mesh.faces).vertex_normals.copy(),
+                              dtype=torch.float32)
+n_posed = torch.as_tensor(trimesh.Trimesh(posed.numpy(), mesh.faces).vertex_normals.copy(),
+                          dtype=torch.float32)
+mine = skin_normals(n_canonical[None], w[None], bones)[0]
+M = torch.einsum("nj,jrc->nrc", w, bones[0, :, :3, :3])
+tangent_rule = nn.functional.normalize((M @ n_canonical[..., None])[..., 0], dim=-1)
+for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
+    cos = (n * n_posed).sum(-1)
+    print(f"{name:>6}: mean cos to the posed mesh's normals {cos.mean():.5f}, "
+          f"worst 1% {cos.quantile(0.01):.4f}")
+
+# %% [markdown]
+# In this run $M^{-T} n$ matched the posed mesh better (mean cos 0.99929 against 0.99915,
+# worst percent 0.9827 against 0.9796): most vertices follow one bone, where both rules agree,
+# and the difference lives at the joints.
+#
+# ## 4. The detail stage
+#
+# The normal field (`avatarlib.detail.NormalField`) takes the positional encoding of the
+# shape-neutral point $x_n$, the detail code, the feature volume's features there and the
+# coarse normal, and predicts a correction to the coarse normal; its last layer starts at zero,
+# so training starts from the coarse shape. Skinned (section 3) and turned to the view, its
+# normals are painted into the map at the cached pixels. Only the field and the detail codes
+# are trained; the coarse geometry is frozen (gDNA's `configure_optimizers`). A step:
+#
+# 1. draw 8 cached images (a person and a view each) and paint their fake maps;
+# 2. one discriminator step: $L_D$ on the real and fake maps, plus lazy R1;
+# 3. one step of the field and codes on $1 - \cos$ (pixels both maps see) $+ L_G +
+#    10^{-3} |z_{detail}|^2$ (gDNA supp. Eq. 9). Adam, betas (0, 0.99), learning rate 2e-3.
+#
+# | | gDNA | this course |
+# |---|---|---|
+# | normal field | 8 x 256, 4 frequencies, 229 occupancy features | 4 x 128, 6 frequencies |
+# | its other inputs | z_detail | z_detail, 16 volume features, the coarse normal |
+# | detail code | 64 | 32 |
+# | maps | 256 x 256, 18 views | 128 x 128, 18 views |
+# | discriminator | StyleGAN2, 64 to 512 channels | the same blocks, 16 to 128 channels |
+# | normal loss | 2000 scan points, found by root finding | the pixels of the cached views |
+# | surface cache | ray marching | posed coarse mesh, rasterised |
+# | training | about 1.5 days on 4 GPUs | 3000 steps, about 50 minutes on one core |
+#
+# (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
+# shows the start; the shipped models ran 3000 steps on all 64.
+
+# %% tags=["experiment"]
+cache = stage.population_cache(model, codes, SUBJECTS, progress=not FAST)
+field, discriminator = stage.build()
+short_codes = LatentCodes(SUBJECTS, stage.DETAIL_DIM)
+recipe = DetailRecipe(steps=3 if FAST else 150, batch=4 if FAST else 8)
+start = time.time()
+history = train_detail(field, short_codes, discriminator, cache, real_all, recipe,
+                       progress=not FAST)
+print(f"{recipe.steps} steps in {time.time() - start:.0f} s")
+shipped = {name: stage.load(path) for name, path in stage.CHECKPOINTS.items()}
+fig, axes = plt.subplots(1, 3, figsize=(13, 3))
+smooth = lambda v: np.convolve(v, np.ones(25) / 25, "valid")  # noqa: E731
+for name, (_, _, h) in shipped.items():
+    axes[0].plot(smooth([x["normal"] for x in h]), lw=0.8, label=f"shipped, {name}")
+axes[0].plot([x["normal"] for x in history], lw=0.6, label="this run")
+axes[0].set_title("1 - cos")
+axes[0].legend(fontsize=8)
+h = shipped["adversarial"][2]
+axes[1].plot(smooth([x["d"] for x in h]), lw=0.8, label="L_D")
+axes[1].plot(smooth([x["g"] for x in h]), lw=0.8, label="L_G")
+axes[1].axhline(2 * math.log(2), color="k", lw=0.5, ls="--")
+axes[1].set_title("shipped adversarial run (dashed: L_D at chance)")
+axes[1].legend(fontsize=8)
+axes[2].plot([x["r1"] for x in h if "r1" in x], lw=0.8)
+axes[2].set_title("R1 (every 16 steps)")
+plt.show()
+
+# %% [markdown]
+# The discriminator's loss stays near its value at chance, $2 \log 2$: neither network wins,
+# which is what a balanced GAN looks like. Now the three kinds of normals on two training
+# people, whole and on the torso.
+
+# %% tags=["experiment"]
+fields = {"coarse": (None, None)}
+fields.update({name: (f, c.codes) for name, (f, c, _) in shipped.items()})
+for person in range(min(2, SUBJECTS)):
+    image = torch.tensor([18 * person])
+    maps = [render_normal_maps(f, cache, image, c)[0].detach() for f, c in fields.values()]
+    maps.append(real_all[18 * person])
+    show(maps, [*fields, "real"])
+    show(maps, [*fields, "real"], crop=torso, size=3.0)
+
+# %% [markdown]
+# ## 5. Detail codes swapped
+#
+# gDNA's supp. Fig. 7: the same coarse shape with the detail codes of other people. The coarse
+# geometry and the pose stay; the pattern of the detail changes with the code.
+
+# %% tags=["experiment"]
+field_adv, detail_codes, _ = shipped["adversarial"]
+image = torch.tensor([0])
+swapped = detail_codes.codes.detach().clone()
+maps = []
+for donor in range(min(4, SUBJECTS)):
+    swapped[0] = detail_codes.codes[donor].detach()
+    with torch.no_grad():
+        maps.append(render_normal_maps(field_adv, cache, image, swapped)[0])
+show(maps, [f"detail code of subject {d}" for d in range(len(maps))], crop=torso, size=3.0)
+
+# %% [markdown]
+# ## 6. Predicted and coarse normals together
+#
+# At inference gDNA meshes the coarse shape and sets each vertex's normal from the field.
+# Where the prediction disagrees with the coarse surface, it may be detail or it may be an
+# error; gDNA's supp. Eq. 11 trusts it only when it is close:
+#
+# $$\bar n = \gamma\, n + (1 - \gamma)\, n_{coarse}, \qquad
+#   \gamma = \exp\left(-\frac{(1 - n^T n_{coarse})^2}{8 \sigma^2}\right), \quad \sigma = 0.2,$$
+#
+# normalised. At $n = n_{coarse}$, $\gamma = 1$; at 90 degrees, $\gamma = e^{-3.125} = 0.044$.
+#
+# **Exercise 4.** Write `aggregate_normals(n, n_coarse, sigma)`: unit normals (..., 3) each;
+# returns unit normals (..., 3).
+
+# %%
+# EXERCISE aggregate
+def aggregate_normals(n, n_coarse, sigma):
+    """gDNA supp. Eq. 11, normalised."""
+    # BEGIN SOLUTION
+    gamma = torch.exp(-(1 - (n * n_coarse).sum(-1, keepdim=True)) ** 2 / (8 * sigma ** 2))
+    return nn.functional.normalize(gamma * n + (1 - gamma) * n_coarse, dim=-1)
+    # END SOLUTION
+
+
+# %%
+check("aggregate", aggregate_normals)
+
+# %% tags=["experiment"]
+images = torch.arange(len(cache.offsets) - 1)
+rows, batch = cache.rows(images)
+with torch.no_grad():
+    predicted = field_adv(cache.neutral[rows], detail_codes.codes[cache.image_subject[batch]],
+                          cache.features[rows], cache.coarse[rows])
+variants = {"coarse": cache.coarse[rows], "predicted": predicted,
+            "aggregated": aggregate_normals(predicted, cache.coarse[rows], 0.2)}
+for name, n in variants.items():
+    maps = paint(cache, images, (rows, batch), camera_normals(cache, rows, n))
+    print(f"{name:>10}: normal consistency with the real maps "
+          f"{normal_consistency(maps, real_all):.4f}")
+agreement = (predicted * cache.coarse[rows]).sum(-1)
+gamma = torch.exp(-(1 - agreement) ** 2 / (8 * 0.2 ** 2))
+print(f"gamma: median {gamma.median():.3f}, below 0.5 at {(gamma < 0.5).float().mean():.1%} "
+      f"of the pixels")
+
+# %% [markdown]
+# In this run the aggregation cost little (normal consistency 0.9346 predicted, 0.9335
+# aggregated, 0.9015 coarse, on this notebook's 16 people): the field rarely strays far from
+# the coarse normal ($\gamma$ below 0.5 at 3% of the pixels), and where it does it is often
+# right, at places where the coarse shape itself is wrong, such as skirts. Eq. 11 buys
+# consistency between the mesh and its shading, not accuracy.
+#
+# ## 7. Closing experiment: the ablation of gDNA supp. Fig. 9, in miniature
+#
+# Which normals look most like the real ones? FID compares two sets of images through the
+# statistics of their features: fit a Gaussian to each set's features and take the
+# 2-Wasserstein distance between the Gaussians,
+#
+# $$FD = \lVert \mu_a - \mu_b \rVert^2 + \mathrm{tr}\left(\Sigma_a + \Sigma_b
+#   - 2 (\Sigma_a \Sigma_b)^{1/2}\right).$$
+#
+# $\Sigma_a \Sigma_b$ is not symmetric, but its eigenvalues are those of the symmetric
+# $\Sigma_a^{1/2} \Sigma_b \Sigma_a^{1/2}$, and the trace of the square root is the sum of
+# their square roots.
+#
+# **Exercise 5.** Write `frechet_distance(a, b)`: features a (N, D), b (M, D); returns a number.
+# Use the unbiased covariance (`torch.cov`, features as the columns) in float64.
+
+# %%
+# EXERCISE frechet
+def frechet_distance(a, b):
+    """Frechet distance between the Gaussians of two feature sets (N, D), (M, D)."""
+    # BEGIN SOLUTION
+    a, b = a.double(), b.double()
+    cov_a, cov_b = torch.cov(a.T), torch.cov(b.T)
+    e, V = torch.linalg.eigh(cov_a)
+    root_a = (V * e.clamp_min(0).sqrt()) @ V.T
+    trace_root = torch.linalg.eigvalsh(root_a @ cov_b @ root_a).clamp_min(0).sqrt().sum()
+    mean_term = (a.mean(0) - b.mean(0)).square().sum()
+    return float(mean_term + cov_a.trace() + cov_b.trace() - 2 * trace_root)
+    # END SOLUTION
+
+
+# %%
+check("frechet", frechet_distance)
+
+# %% [markdown]
+# The features: FID uses an Inception network trained on ImageNet, which cannot be downloaded
+# here and knows photographs, not normal maps. `avatarlib.frechet.FeatureNet` is a fixed random
+# network on the maps' high-pass residual (its docstring says why, and what it measured on
+# blurred and noised maps). The sets: new people (codes sampled for both stages, in the body
+# shapes and poses of training scans) against the training people's real maps, and, for scale,
+# held-out real people against the same.
+
+# %% tags=["experiment"]
+features = FeatureNet()
+reference = features(real_all)
+held_out = stage.real_maps(2 if FAST else 8, first=coarse.SUBJECTS)
+new_people = stage.sample_cache(model, codes, 2 if FAST else 8, SUBJECTS)
+table = {"real, held-out people": (frechet_distance(features(held_out), reference), 1.0)}
+for name, (f, c) in fields.items():
+    sampled = (None if f is None else shipped[name][1].sample(
+        2 if FAST else 8, generator=torch.Generator().manual_seed(2)))
+    with torch.no_grad():
+        fakes = torch.cat([render_normal_maps(f, new_people, i, sampled)
+                           for i in torch.arange(len(new_people.offsets) - 1).split(36)])
+        own = render_normal_maps(f, cache, images, c)
+    table[name] = (frechet_distance(features(fakes), reference), normal_consistency(own, real_all))
+print("| normals | Frechet distance to the real maps | normal consistency (training people) |")
+print("|---|---|---|")
+for name, (fd, nc) in table.items():
+    print(f"| {name} | {fd:.4f} | {nc:.4f} |")
+
+# %% [markdown]
+# In this run (16 training people, 8 new and 8 held-out people, 18 views each):
+#
+# | normals | Frechet distance | normal consistency |
+# |---|---|---|
+# | real, held-out people | 0.0066 | 1 |
+# | coarse | 0.0523 | 0.9015 |
+# | detail, cosine loss alone | 0.0430 | 0.9368 |
+# | detail, with the adversarial loss | 0.0286 | 0.9346 |
+#
+# The cosine loss alone raised normal consistency most and made the maps a little more real;
+# the adversarial loss gave up a little consistency for a clearly smaller distance, gDNA's
+# trend (its FID fell from 45 to 27 with the adversarial loss). `python -m pipeline ablation`
+# measures the same table with all 64 people and 24 new ones.
+#
+# ## Paper vs this course
+#
+# | | gDNA | this chapter |
+# |---|---|---|
+# | data | 474 scans, 18 views of 256 x 256 | 64 stick figures, 18 views of 128 x 128 |
+# | networks | section 4's table, left column | section 4's table, right column |
+# | FID | Inception, 9000 fakes against 10584 reals | a fixed random network, 144 against 288 |
+# | training | about 1.5 days on 4 GPUs | about 50 minutes on one core |
+#
+# Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.

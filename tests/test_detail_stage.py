@@ -1,0 +1,204 @@
+"""gDNA's detail stage against hand-computed values and independent references: normals moved
+with finite-difference tangents, gDNA's Eq. 11 at known angles, the GAN losses and R1 on tiny
+discriminators whose gradients are known in closed form, the Frechet distance against scipy's
+sqrtm, minibatch stddev against numpy, and the training loop's resume against an uninterrupted
+run."""
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from avatarlib import adversarial as gan
+from avatarlib.detail import (BACKGROUND, DetailRecipe, NormalField, SurfaceCache, cosine_loss,
+                              render_normal_maps, train_detail)
+from avatarlib.discriminator import Discriminator, minibatch_stddev
+from avatarlib.frechet import FeatureNet, frechet_distance
+from avatarlib.kinematics import axis_angle_to_matrix
+from avatarlib.latent_codes import LatentCodes
+from avatarlib.normals import aggregate_normals, skin_normals
+
+
+def _bones(matrices, translations=None):
+    B = torch.eye(4).repeat(len(matrices), 1, 1)
+    B[:, :3, :3] = matrices
+    if translations is not None:
+        B[:, :3, 3] = translations
+    return B[None]
+
+
+def test_skinned_normals_stay_orthogonal_to_skinned_tangents():
+    torch.manual_seed(0)
+    # two bones, one a rotation, one a shear-and-scale: the blend is not a rotation
+    A0 = axis_angle_to_matrix(torch.tensor([[0.3, -0.5, 0.2]]))[0]
+    A1 = torch.tensor([[1.3, 0.4, 0.0], [0.0, 0.8, 0.2], [0.1, 0.0, 1.1]])
+    bones = _bones(torch.stack([A0, A1]), torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]))
+    n = torch.nn.functional.normalize(torch.randn(1, 50, 3), dim=-1)
+    w = torch.softmax(torch.randn(1, 50, 2), -1)
+    out = skin_normals(n, w, bones)
+    M = (w[..., None, None] * bones[:, None, :, :3, :3]).sum(2)            # (1, 50, 3, 3)
+    tangents = torch.linalg.cross(n, torch.randn(1, 50, 3))                 # orthogonal to n
+    moved = (M @ tangents[..., None])[..., 0]
+    assert (out * moved).sum(-1).abs().max() < 1e-5
+    assert torch.allclose(out.norm(dim=-1), torch.ones(1, 50), atol=1e-6)
+    assert ((out * (M @ n[..., None])[..., 0]).sum(-1) > 0).all()          # still outward
+    # one rigid bone: the normal turns with the rotation
+    rigid = skin_normals(n, torch.ones(1, 50, 1), _bones(A0[None]))
+    assert torch.allclose(rigid, n @ A0.T, atol=1e-6)
+
+
+def test_aggregation_follows_gdna_eq_11_at_known_angles():
+    coarse = torch.tensor([[0.0, 0.0, 1.0]]).repeat(3, 1)
+    predicted = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.6, 0.8]])
+    out = aggregate_normals(predicted, coarse, sigma=0.2)
+    assert torch.allclose(out[0], coarse[0])
+    g = math.exp(-1 / (8 * 0.04))                          # n . n_coarse = 0: g = e^-3.125
+    want = np.array([g, 0.0, 1 - g]) / np.hypot(g, 1 - g)
+    np.testing.assert_allclose(out[1].numpy(), want, atol=1e-6)
+    g = math.exp(-(0.2 ** 2) / (8 * 0.04))                 # n . n_coarse = 0.8
+    want = np.array([0.0, 0.6 * g, 0.8 * g + 1 - g])
+    np.testing.assert_allclose(out[2].numpy(), want / np.linalg.norm(want), atol=1e-6)
+    with pytest.raises(ValueError, match="coarse: expected the shape"):
+        aggregate_normals(predicted, coarse[:2])
+
+
+def test_gan_losses_match_hand_computed_values():
+    real, fake = torch.tensor([2.0, 0.0]), torch.tensor([-1.0, 3.0])
+    sp = lambda u: math.log1p(math.exp(u))  # noqa: E731
+    assert gan.generator_loss(fake).item() == pytest.approx((sp(1.0) + sp(-3.0)) / 2)
+    assert gan.discriminator_loss(real, fake).item() == pytest.approx(
+        (sp(-1.0) + sp(3.0)) / 2 + (sp(-2.0) + sp(0.0)) / 2)
+    # at D = 0 everywhere both are log 2 per term: the optimum of a confused discriminator
+    zero = torch.zeros(4)
+    assert gan.discriminator_loss(zero, zero).item() == pytest.approx(2 * math.log(2))
+    with pytest.raises(ValueError, match="fake_logits"):
+        gan.generator_loss(torch.zeros(2, 1))
+
+
+def test_r1_on_tiny_discriminators_with_known_gradients():
+    torch.manual_seed(0)
+    # linear D(I) = <W, I> + b: dD/dI = W, so R1 = |W|^2 for every image, and dR1/dW = 2 W
+    linear = torch.nn.Linear(12, 1)
+    D = lambda x: linear(x.flatten(1))[:, 0]  # noqa: E731
+    images = torch.randn(5, 3, 2, 2)
+    r1 = gan.r1_penalty(D, images)
+    assert r1.item() == pytest.approx(linear.weight.square().sum().item(), rel=1e-6)
+    r1.backward()
+    assert torch.allclose(linear.weight.grad, 2 * linear.weight.detach(), atol=1e-6)
+    # quadratic D(I) = a |I|^2 / 2: dD/dI = a I, so R1 = a^2 mean |I|^2
+    a = torch.tensor(0.7, requires_grad=True)
+    r1 = gan.r1_penalty(lambda x: a * x.square().flatten(1).sum(1) / 2, images)
+    want = 0.49 * images.square().flatten(1).sum(1).mean()
+    assert r1.item() == pytest.approx(want.item(), rel=1e-6)
+    # the lazy schedule: gamma / 2 x every on every 16th step
+    assert [gan.r1_weight(s) for s in (0, 1, 15, 16, 32)] == [80.0, 0.0, 0.0, 80.0, 80.0]
+
+
+def test_frechet_distance_agrees_with_scipy_sqrtm():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(300, 8)) @ rng.normal(size=(8, 8))
+    b = rng.normal(0.3, 1.2, size=(200, 8)) @ rng.normal(size=(8, 8))
+    ca, cb = np.cov(a.T), np.cov(b.T)
+    root = scipy.linalg.sqrtm(ca @ cb).real
+    want = np.sum((a.mean(0) - b.mean(0)) ** 2) + np.trace(ca + cb - 2 * root)
+    got = frechet_distance(torch.tensor(a).float(), torch.tensor(b).float())
+    assert got == pytest.approx(want, rel=1e-5)  # float32 inputs; float64 below
+    got64 = frechet_distance(torch.tensor(a), torch.tensor(b))
+    assert got64 == pytest.approx(want, rel=1e-6)
+    assert frechet_distance(torch.tensor(a), torch.tensor(a)) == pytest.approx(0.0, abs=1e-8)
+    with pytest.raises(ValueError, match="at least 2"):
+        frechet_distance(torch.tensor(a[:1]), torch.tensor(b))
+
+
+@pytest.mark.slow
+def test_frechet_distance_of_normal_maps_orders_real_blurred_and_noised():
+    from kornia.filters import gaussian_blur2d
+
+    from pipeline.detail import real_maps
+    train, held = real_maps(16), real_maps(8, first=64)
+    features = FeatureNet()
+    reference = features(train)
+    mask = (held != BACKGROUND).any(1, keepdim=True)
+    blurred = torch.where(mask, gaussian_blur2d(held, (5, 5), (1.0, 1.0)), held)
+    noised = torch.where(mask, torch.nn.functional.normalize(
+        held + 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0)), dim=1),
+        held)
+    fd = {name: frechet_distance(features(maps), reference)
+          for name, maps in (("held", held), ("blurred", blurred), ("noised", noised))}
+    assert fd["held"] < fd["blurred"] and fd["held"] < fd["noised"], fd
+
+
+def test_minibatch_stddev_matches_numpy_and_the_discriminator_checks_its_input():
+    x = torch.randn(8, 5, 4, 4)
+    out = minibatch_stddev(x, group=4)
+    groups = x.numpy().reshape(4, 2, 5, 4, 4)
+    want = np.sqrt(groups.var(0) + 1e-8).mean((1, 2, 3))                     # (2,)
+    np.testing.assert_allclose(out[:, 5, 0, 0].numpy(), np.tile(want, 4), rtol=1e-5)
+    assert torch.equal(out[:, :5], x)
+    D = Discriminator(32, channels=(8, 16, 16))
+    assert D(torch.randn(3, 3, 32, 32)).shape == (3,)
+    with pytest.raises(ValueError, match=r"images: expected .*\(B, 3, 32, 32\)"):
+        D(torch.randn(3, 3, 64, 64))
+    with pytest.raises(ValueError, match="power of two"):
+        Discriminator(48)
+
+
+def _toy_cache(images=6, resolution=16, seed=0):
+    """A cache of flat random pixels with identity camera transforms, and 'true' maps whose
+    normals tilt by a per-subject amount: learnable from the detail code alone."""
+    g = torch.Generator().manual_seed(seed)
+    pixel = [torch.randperm(resolution ** 2, generator=g)[:60].sort().values
+             for _ in range(images)]
+    P = 60 * images
+    coarse = torch.tensor([[0.0, 0.0, 1.0]]).repeat(P, 1)
+    cache = SurfaceCache(torch.arange(images) % 3, torch.arange(images) // 3,
+                         torch.arange(images + 1) * 60, torch.cat(pixel),
+                         torch.rand(P, 3, generator=g), torch.randn(P, 4, generator=g), coarse,
+                         torch.eye(3).repeat(P, 1, 1), resolution)
+    tilt = torch.tensor([0.0, 0.4, -0.4])[cache.image_subject]
+    true = torch.nn.functional.normalize(torch.stack([tilt, 0 * tilt, 1 + 0 * tilt], 1), dim=1)
+    real = torch.full((images, resolution * resolution, 3), BACKGROUND)
+    for i in range(images):
+        real[i, pixel[i]] = true[i]
+    return cache, real.view(images, resolution, resolution, 3).permute(0, 3, 1, 2)
+
+
+def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
+    cache, real = _toy_cache()
+    field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3)
+    maps = render_normal_maps(field, cache, torch.tensor([4, 3]), torch.randn(3, 2))
+    coarse_maps = render_normal_maps(None, cache, torch.tensor([4, 3]))
+    assert torch.equal(maps, coarse_maps)
+    seen = (maps != BACKGROUND).any(1)
+    assert torch.equal(seen, (real[[4, 3]] != BACKGROUND).any(1))
+    assert torch.allclose(maps.permute(0, 2, 3, 1)[seen], torch.tensor([0.0, 0.0, 1.0]))
+    # 1 - cos on the pixels both maps see: tilt 0.4 -> 1 - cos(atan 0.4)
+    assert cosine_loss(maps, real[[4, 3]]).item() == pytest.approx(
+        (0 + (1 - 1 / math.hypot(1, 0.4))) / 2, rel=1e-5)
+
+
+def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_path):
+    cache, real = _toy_cache()
+    recipe = DetailRecipe(steps=40, batch=4, lr=1e-2, every=10)
+
+    def run(checkpoint=None, steps=None):
+        torch.manual_seed(0)
+        field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3)
+        codes = LatentCodes(3, 2)
+        D = Discriminator(16, channels=(4, 8))
+        r = recipe if steps is None else DetailRecipe(**{**vars(recipe), "steps": steps})
+        history = train_detail(field, codes, D, cache, real, r, checkpoint, progress=False)
+        return field, codes, history
+
+    field, codes, history = run()
+    assert np.mean([h["normal"] for h in history[-5:]]) < 0.5 * history[0]["normal"]
+    assert "r1" in history[0] and "r1" not in history[1] and "d" in history[1]
+    path = str(tmp_path / "detail.pt")
+    run(path, steps=20)                                   # interrupted after 20 of 40 steps
+    _, resumed_codes, resumed = run(path)
+    assert [h["normal"] for h in resumed] == pytest.approx([h["normal"] for h in history])
+    assert torch.equal(resumed_codes.codes, codes.codes)
+    with pytest.raises(ValueError, match="another run"):
+        train_detail(NormalField(2, 4, 16, 3), LatentCodes(3, 2), None, cache, real,
+                     DetailRecipe(steps=40, batch=4, adversarial=0.0), path, progress=False)
