@@ -44,12 +44,11 @@ from .generator import sample_volume
 from .latent_codes import LatentCodes
 from .lbs import blend_transforms
 from .meshing import field_normals
-from .normals import aggregate_normals
+from .normals import BACKGROUND, aggregate_normals
 from .mlp import ImplicitMLP
 from .rasterize import rasterize, view_rotation
 from .training import save_atomic
 
-BACKGROUND = 1.0  # the value of normal maps off the figure (gDNA's ``val_pad``)
 
 
 class NormalField(nn.Module):
@@ -103,6 +102,10 @@ class SurfaceCache(NamedTuple):
 
     def rows(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(M,) the cache rows of images (B,) long, and (M,) the batch position of each."""
+        images_held = len(self.offsets) - 1
+        if len(images) and not (0 <= int(images.min()) and int(images.max()) < images_held):
+            raise ValueError(f"images: expected indices in [0, {images_held}), got "
+                             f"{int(images.min())} to {int(images.max())}")
         start, stop = self.offsets[images], self.offsets[images + 1]
         counts = stop - start
         batch = torch.repeat_interleave(torch.arange(len(images)), counts)
@@ -141,7 +144,7 @@ def surface_cache(model, z: torch.Tensor, betas: torch.Tensor, bones: torch.Tens
     posed = model.repose(canonical, z, bones)[0]
     volume = model.generator(z).detach()
     parts = []
-    for v, azimuth in enumerate(azimuths.tolist()):
+    for azimuth in azimuths.tolist():
         R = view_rotation(azimuth)
         fragments = rasterize(posed @ R.T, faces, resolution, extent, centre)
         x = fragments.interpolate(canonical, faces)                           # (M, 3) on the mesh

@@ -11,14 +11,16 @@ square root (and its complex round-off) of scipy's ``sqrtm``.
 FID reads its features from an Inception network trained on ImageNet; those weights cannot be
 downloaded here, and a network trained on photographs says little about normal maps anyway.
 The course's feature network is **fixed and random**: the map's high-pass residual (the map minus
-its 3 x 3 local mean) through four stride-2 3 x 3 convolutions with ReLU (16, 32, 64, 64
+its 3 x 3 local mean) on the figure's interior (the pixels that are not background, eroded by 2
+pixels; zero elsewhere), through four stride-2 3 x 3 convolutions with ReLU (16, 32, 64, 64
 channels, He-initialised from seed 0); the mean and the standard deviation over the image of
-every channel at every depth (352 numbers) are the features. The high-pass makes the distance
-look at the detail and the edges, which the adversarial loss is meant to fix, more than at the
-poses and silhouettes, which real and generated sets share. On 32 training people against 16
-held-out ones (18 views each) it gave 0.005 for real against real, 0.17 against the held-out
-maps blurred (sigma 0.7 px) and 0.018 against them noised (0.2 per channel); channel means of
-the raw maps gave 0.005, 0.011 and 0.005, blind to the noise. The numbers are comparable with
+every channel at every depth (352 numbers) are the features. The high-pass and the interior make
+the distance look at the surface detail, which the detail stage changes, rather than at poses
+and silhouettes, which belong to the frozen coarse shape. With the 64 training people's maps as
+the reference (18 views each), 32 held-out people's maps scored 0.0015, the same maps blurred
+(Gaussian, sigma 1 pixel) 0.092 and noised (0.3 per channel) 0.095. The first version, which
+kept the silhouette edges, scored 0.0024, 0.24 and 0.068, and put the coarse shape's maps
+(0.0030) next to the real ones: the edges outweighed the detail. The numbers are comparable with
 each other, never with published FIDs.
 
 Legend: ``N``, ``M`` samples, ``D`` features, ``B`` images.
@@ -29,6 +31,7 @@ import torch
 from torch import nn
 
 from ._checks import check_tensor
+from .normals import BACKGROUND
 
 
 def frechet_distance(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -51,7 +54,8 @@ def frechet_distance(a: torch.Tensor, b: torch.Tensor) -> float:
 class FeatureNet(nn.Module):
     """Images (B, 3, H, W) -> features (B, 352), fixed random weights (see the module text)."""
 
-    def __init__(self, channels: tuple = (16, 32, 64, 64), seed: int = 0):
+    def __init__(self, channels: tuple = (16, 32, 64, 64), seed: int = 0,
+                 background: float = BACKGROUND, erode: int = 2):
         super().__init__()
         generator = torch.Generator().manual_seed(seed)
         sizes = (3,) + tuple(channels)
@@ -65,13 +69,17 @@ class FeatureNet(nn.Module):
             self.convs.append(conv)
         self.requires_grad_(False)
         self.out_features = 2 * sum(channels)
+        self.background, self.erode = background, erode
 
     @torch.no_grad()
     def forward(self, images: torch.Tensor, chunk: int = 64) -> torch.Tensor:
         check_tensor("images", images, ("B", 3, "H", "W"))
         out = []
         for x in images.split(chunk):
-            x = x - nn.functional.avg_pool2d(x, 3, 1, 1, count_include_pad=False)
+            inside = (x != self.background).any(1, keepdim=True).float()
+            k = 2 * self.erode + 1
+            inside = -nn.functional.max_pool2d(-inside, k, 1, self.erode)         # erosion
+            x = (x - nn.functional.avg_pool2d(x, 3, 1, 1, count_include_pad=False)) * inside
             pooled = []
             for conv in self.convs:
                 x = torch.relu(conv(x))

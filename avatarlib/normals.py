@@ -18,6 +18,8 @@ from torch.nn.functional import normalize
 from ._checks import check_same, check_tensor
 from .lbs import blend_transforms
 
+BACKGROUND = 1.0  # the value of a normal map off the figure, in every channel (gDNA's val_pad)
+
 
 def skin_normals(normals: torch.Tensor, weights: torch.Tensor,
                  bones: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,7 @@ import os
 import numpy as np
 import torch
 
-from avatarlib.detail import BACKGROUND
+from avatarlib.normals import BACKGROUND
 from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
 
 from .cache import cached, default_cache_dir, key

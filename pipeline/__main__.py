@@ -83,7 +83,7 @@ def main(argv=None) -> int:
             from . import coarse, detail
             recipe = detail.RECIPE if args.steps is None else dataclasses.replace(
                 detail.RECIPE, steps=args.steps)
-            variants = ["adversarial", "cosine"] if args.variant == "both" else [args.variant]
+            variants = ["cosine", "adversarial"] if args.variant == "both" else [args.variant]
             for variant in variants:
                 work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
                 field, codes, history = detail.train(variant == "adversarial",

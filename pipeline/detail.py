@@ -2,8 +2,10 @@
 
     python -m pipeline detail            # trains both detail models, writes the ablation
 
-gDNA's normal field is 8 x 256 on 64-d detail codes with 256 x 256 maps; the course's is 4 x 128
-on 32-d codes with 128 x 128 maps (:mod:`avatarlib.detail` lists the other differences). The
+gDNA's normal field is 8 x 256 with 4 encoding frequencies on 64-d detail codes with 256 x 256
+maps; the course's is 4 x 128 with 9 frequencies (the world's wrinkles have wave numbers up to
+210 rad/m, and sin(2^l x) reaches 256 rad/m at l = 8) on 32-d codes with 128 x 128 maps
+(:mod:`avatarlib.detail` lists the other differences). The
 ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the field trained with
 ``1 - cos`` alone, and with the adversarial loss as well; each scored by the Frechet distance of
 its normal maps (sampled new people, and the training people) to the real ones, and by normal
@@ -19,11 +21,12 @@ import torch
 
 from torch.nn.functional import normalize
 
-from avatarlib.detail import (BACKGROUND, DetailRecipe, NormalField, SurfaceCache,
-                              normal_consistency, render_normal_maps, surface_cache, train_detail)
+from avatarlib.detail import (DetailRecipe, NormalField, SurfaceCache, normal_consistency,
+                              render_normal_maps, surface_cache, train_detail)
 from avatarlib.discriminator import Discriminator
 from avatarlib.frechet import FeatureNet, frechet_distance
 from avatarlib.latent_codes import LatentCodes
+from avatarlib.normals import BACKGROUND
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
 from data_synth.cache import default_cache_dir
@@ -32,16 +35,16 @@ from data_synth.subject import load_population
 from . import coarse
 
 DETAIL_DIM = 32
-RECIPE = DetailRecipe(steps=3000, batch=8)
+RECIPE = DetailRecipe(steps=2000, batch=8)
 HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
-CHECKPOINTS = {"adversarial": os.path.join(HERE, "gdna_detail.pt"),
-               "cosine": os.path.join(HERE, "gdna_detail_cosine.pt")}
+CHECKPOINTS = {"cosine": os.path.join(HERE, "gdna_detail_cosine.pt"),
+               "adversarial": os.path.join(HERE, "gdna_detail.pt")}
 
 
 def build(seed: int = 0) -> tuple[NormalField, Discriminator]:
     """The CPU-size normal field and discriminator."""
     torch.manual_seed(seed)
-    return (NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=6),
+    return (NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=9),
             Discriminator(normal_maps.RESOLUTION))
 
 
@@ -183,9 +186,10 @@ def write_ablation(out_dir: str = "out") -> str:
     rows = ablation()
     lines = ["| normals | FD to the real maps, new people | FD, training people | "
              "NC, training people |", "|---|---|---|---|"]
+    cell = lambda r, key: f"{r[key]:.4f}" if key in r else "-"  # noqa: E731
     for name, r in rows.items():
-        lines.append(f"| {name} | {r['fd_samples']:.4f} | {r.get('fd_training', float('nan')):.4f}"
-                     f" | {r.get('normal_consistency', float('nan')):.4f} |")
+        lines.append(f"| {name} | {cell(r, 'fd_samples')} | {cell(r, 'fd_training')} | "
+                     f"{cell(r, 'normal_consistency')} |")
     table = "\n".join(lines) + "\n"
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "gdna_ablation.json"), "w") as f:

@@ -338,17 +338,22 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 #
 # | | gDNA | this course |
 # |---|---|---|
-# | normal field | 8 x 256, 4 frequencies, 229 occupancy features | 4 x 128, 6 frequencies |
+# | normal field | 8 x 256, 4 frequencies, 229 occupancy features | 4 x 128, 9 frequencies |
 # | its other inputs | z_detail | z_detail, 16 volume features, the coarse normal |
 # | detail code | 64 | 32 |
 # | maps | 256 x 256, 18 views | 128 x 128, 18 views |
 # | discriminator | StyleGAN2, 64 to 512 channels | the same blocks, 16 to 128 channels |
 # | normal loss | 2000 scan points, found by root finding | the pixels of the cached views |
 # | surface cache | ray marching | posed coarse mesh, rasterised |
-# | training | about 1.5 days on 4 GPUs | 3000 steps, about 50 minutes on one core |
+# | training | about 1.5 days on 4 GPUs | 2000 steps, about 30 minutes on one core |
 #
 # (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
-# shows the start; the shipped models ran 3000 steps on all 64.
+# shows the start; the shipped models ran 2000 steps on all 64.
+#
+# Nine encoding frequencies, not gDNA's four: the world's wrinkles have wavelengths of 3 to 6
+# cm (wave numbers up to 210 rad/m), and sin(2^l x) reaches 256 rad/m only at l = 8. With six,
+# 1100 steps of an adversarial run on all 64 people drew no texture at all; with nine, 300 steps
+# on 16 people began to draw fine stripes.
 
 # %% tags=["experiment"]
 cache = stage.population_cache(model, codes, SUBJECTS, progress=not FAST)
@@ -544,6 +549,6 @@ for name, (fd, nc) in table.items():
 # | data | 474 scans, 18 views of 256 x 256 | 64 stick figures, 18 views of 128 x 128 |
 # | networks | section 4's table, left column | section 4's table, right column |
 # | FID | Inception, 9000 fakes against 10584 reals | a fixed random network, 144 against 288 |
-# | training | about 1.5 days on 4 GPUs | about 50 minutes on one core |
+# | training | about 1.5 days on 4 GPUs | about 30 minutes on one core |
 #
 # Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.

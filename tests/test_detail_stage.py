@@ -11,13 +11,13 @@ import scipy.linalg
 import torch
 
 from avatarlib import adversarial as gan
-from avatarlib.detail import (BACKGROUND, DetailRecipe, NormalField, SurfaceCache, cosine_loss,
+from avatarlib.detail import (DetailRecipe, NormalField, SurfaceCache, cosine_loss,
                               render_normal_maps, train_detail)
 from avatarlib.discriminator import Discriminator, minibatch_stddev
 from avatarlib.frechet import FeatureNet, frechet_distance
 from avatarlib.kinematics import axis_angle_to_matrix
 from avatarlib.latent_codes import LatentCodes
-from avatarlib.normals import aggregate_normals, skin_normals
+from avatarlib.normals import BACKGROUND, aggregate_normals, skin_normals
 
 
 def _bones(matrices, translations=None):
@@ -173,6 +173,10 @@ def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
     seen = (maps != BACKGROUND).any(1)
     assert torch.equal(seen, (real[[4, 3]] != BACKGROUND).any(1))
     assert torch.allclose(maps.permute(0, 2, 3, 1)[seen], torch.tensor([0.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match=r"images: expected indices in \[0, 6\)"):
+        render_normal_maps(None, cache, torch.tensor([6]))
+    with pytest.raises(ValueError, match="codes"):
+        render_normal_maps(field, cache, torch.tensor([0]))
     # 1 - cos on the pixels both maps see: tilt 0.4 -> 1 - cos(atan 0.4)
     assert cosine_loss(maps, real[[4, 3]]).item() == pytest.approx(
         (0 + (1 - 1 / math.hypot(1, 0.4))) / 2, rel=1e-5)

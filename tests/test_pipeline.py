@@ -115,7 +115,8 @@ def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
     images = torch.arange(36)
     score = {"coarse": normal_consistency(render_normal_maps(None, cache, images), real)}
     for name, path in detail.CHECKPOINTS.items():
-        field, detail_codes, _ = detail.load(path)
+        field, detail_codes, history = detail.load(path)
+        assert len(history) == detail.RECIPE.steps
         with torch.no_grad():
             maps = render_normal_maps(field, cache, images, detail_codes.codes)
         score[name] = normal_consistency(maps, real)

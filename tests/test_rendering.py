@@ -9,7 +9,7 @@ import torch
 import trimesh
 from skimage.draw import polygon
 
-from avatarlib.detail import BACKGROUND
+from avatarlib.normals import BACKGROUND
 from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
 from avatarlib.raymarch import near_points_only, raymarch
 
