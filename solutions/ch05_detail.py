@@ -55,6 +55,7 @@ from avatarlib.raymarch import near_points_only, raymarch
 from course.checks.ch05 import check
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
+from data_synth.scans import subject
 from data_synth.subject import load_population
 from pipeline import coarse
 from pipeline import detail as stage
@@ -206,8 +207,8 @@ print(f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression
       f"{regressor.detach().std().item():.3f}, GAN {amplitude(samples):.3f}")
 
 # %% [markdown]
-# In this run the regression came out almost flat (amplitude 0.02 against the real 0.71) and
-# the GAN's profiles as wavy as the real ones (0.70). The regression is not wrong: flat *is*
+# In this run the regression came out almost flat (amplitude 0.012 against the real 0.718) and
+# the GAN's profiles as wavy as the real ones (0.706). The regression is not wrong: flat *is*
 # the L2-best guess of a wave of unknown phase. gDNA uses both losses: the cosine loss ties
 # the normals to the training scans where they are predictable, the adversarial loss keeps
 # the rest sharp.
@@ -236,40 +237,46 @@ show(real_all[[0, 18 if SUBJECTS > 1 else 1]], ["subject 0", "subject 1"], crop=
 # %%
 model, codes, _ = coarse.load()
 scans = load_population(SUBJECTS)
-z, betas, bones = codes.codes[:1].detach(), scans.betas[:1], scans.bones[:1]
+# a person in trousers: LBS folds a skirt's mesh between the legs (see below)
+person = next(i for i in range(SUBJECTS) if subject(0, i).bottom == "trousers")
+z_p, betas_p = codes.codes[person:person + 1].detach(), scans.betas[person:person + 1]
+bones_p = scans.bones[person:person + 1]
 res = 48
 R = view_rotation(0.0)
 xy = pixel_centres(res, normal_maps.EXTENT, normal_maps.CENTRE).reshape(-1, 2)
 origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1) @ R       # camera -> world
 directions = torch.tensor([[0.0, 0.0, -1.0]]).expand(len(xy), 3) @ R
-anchors = body(betas, scans.poses[:1]).vertices[0, ::10]
-occupancy = near_points_only(lambda x: model(x[None], bones, z, betas).logits[0], anchors)
+anchors = body(betas_p, scans.poses[person:person + 1]).vertices[0, ::10]
+occupancy = near_points_only(lambda x: model(x[None], bones_p, z_p, betas_p).logits[0], anchors)
 start = time.time()
 hits = raymarch(occupancy, origins, directions, 0.0, 2.4, steps=128, secant=8)
 march_time = time.time() - start
 
 # the course's route: the canonical mesh, posed by LBS with its weights, rasterised
 start = time.time()
-mesh = model.mesh(z, betas, coarse.body_bounds(body, betas), 32 if FAST else 128)
-canonical = torch.as_tensor(mesh.vertices, dtype=torch.float32)
-faces = torch.as_tensor(mesh.faces, dtype=torch.long)
-posed = model.repose(canonical, z, bones)[0]
-frags = rasterize(posed @ R.T, faces, res, normal_maps.EXTENT, normal_maps.CENTRE)
+mesh_p = model.mesh(z_p, betas_p, coarse.body_bounds(body, betas_p), 32 if FAST else 128)
+canonical_p = torch.as_tensor(mesh_p.vertices, dtype=torch.float32)
+posed_p = model.repose(canonical_p, z_p, bones_p)[0]
+frags = rasterize(posed_p @ R.T, torch.as_tensor(mesh_p.faces, dtype=torch.long), res,
+                  normal_maps.EXTENT, normal_maps.CENTRE)
 mesh_time = time.time() - start
 both = frags.mask.flatten() & hits.hit
 gap = ((1.2 - hits.depth[both]) - frags.depth.flatten()[both]).abs()
-print(f"ray marching {march_time:.1f} s, mesh + rasterising {mesh_time:.1f} s; pixels seen by "
-      f"one route only: {(frags.mask.flatten() != hits.hit).float().mean():.1%}; depth gap: "
-      f"median {1000 * gap.median():.1f} mm, within 5 mm {(gap < 0.005).float().mean():.1%}")
+print(f"subject {person}: ray marching {march_time:.1f} s, mesh + rasterising {mesh_time:.1f} s; "
+      f"pixels seen by one route only: {(frags.mask.flatten() != hits.hit).float().mean():.1%}; "
+      f"depth gap: median {1000 * gap.median():.2f} mm, within 5 mm "
+      f"{(gap < 0.005).float().mean():.1%}")
 
 # %% [markdown]
-# In this run: ray marching 2 s for 2304 rays, meshing and rasterising 1.2 s for the whole
-# mesh; 2.4% of the pixels were seen by one route only, and where both saw the figure the
-# depths agreed to a median of 1.4 mm, with 95% of them within 5 mm (the rest: thin
-# structures and places where the posed occupancy has extra roots, such as inside the skirt).
-# At 128 x 128 and 18 views, ray marching would take about 2 minutes a person; the mesh route
-# takes 3 s, so the course caches with it (`avatarlib.detail.surface_cache`) and keeps the ray
-# marcher for checking.
+# In this run, on subject 1: ray marching 1.8 s for 2304 rays, meshing and rasterising 1.2 s;
+# both routes saw the figure at the same pixels, and their depths agreed to a median of 0.44
+# mm, 97.5% of the pixels within 5 mm. The routes differ where LBS is not invertible: on
+# subject 0, in a skirt, only 62% of the pixels agreed within 5 mm, the posed mesh showing skirt
+# faces that LBS folded between the legs, which the search through the deformer does not see.
+# At 128 x 128 and 18 views, ray marching would take about 160 s a person (`python -m
+# benchmarks --only detail` times one 64 x 64 view, 2.3 s); the mesh route takes 2.2 s, so the
+# course caches with it (`avatarlib.detail.surface_cache`) and keeps the ray marcher for
+# checking.
 #
 # ## 3. Skinning normals
 #
@@ -298,29 +305,31 @@ def skin_normals(normals, weights, bones):
 check("skin_normals", skin_normals)
 
 # %% [markdown]
-# On the coarse mesh: the canonical vertex normals skinned by your function against the
-# normals of the posed mesh itself (trimesh's area-weighted face normals), and against the
-# tangent rule $M n$.
+# On a coarse mesh: the canonical vertex normals skinned by your function against the normals of
+# the posed mesh itself (trimesh's area-weighted face normals), and against the tangent rule
+# $M n$, on the same person.
 
 # %%
+vertex_normals = lambda v: torch.as_tensor(  # noqa: E731  process=False keeps the vertex order
+    trimesh.Trimesh(v, mesh_p.faces, process=False).vertex_normals.copy(), dtype=torch.float32)
+n_canonical, n_posed = vertex_normals(mesh_p.vertices), vertex_normals(posed_p.numpy())
 with torch.no_grad():
-    w = model.weights(canonical, z.expand(len(canonical), -1))
-n_canonical = torch.as_tensor(trimesh.Trimesh(mesh.vertices, mesh.faces).vertex_normals.copy(),
-                              dtype=torch.float32)
-n_posed = torch.as_tensor(trimesh.Trimesh(posed.numpy(), mesh.faces).vertex_normals.copy(),
-                          dtype=torch.float32)
-mine = skin_normals(n_canonical[None], w[None], bones)[0]
-M = torch.einsum("nj,jrc->nrc", w, bones[0, :, :3, :3])
+    w = model.weights(canonical_p, z_p.expand(len(canonical_p), -1))
+mine = skin_normals(n_canonical[None], w[None], bones_p)[0]
+M = torch.einsum("nj,jrc->nrc", w, bones_p[0, :, :3, :3])
 tangent_rule = nn.functional.normalize((M @ n_canonical[..., None])[..., 0], dim=-1)
+blended = w.max(1).values < 0.9                       # vertices that no bone holds alone
+print(f"subject {person}: {blended.float().mean():.0%} of the vertices have no weight above 0.9")
 for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
     cos = (n * n_posed).sum(-1)
-    print(f"{name:>6}: mean cos to the posed mesh's normals {cos.mean():.5f}, "
-          f"worst 1% {cos.quantile(0.01):.4f}")
+    print(f"{name:>6}: mean cos to the posed mesh's normals {cos.mean():.5f}, on the blended "
+          f"vertices {cos[blended].mean():.5f}")
 
 # %% [markdown]
-# In this run $M^{-T} n$ matched the posed mesh better (mean cos 0.99929 against 0.99915,
-# worst percent 0.9827 against 0.9796): most vertices follow one bone, where both rules agree,
-# and the difference lives at the joints.
+# In this run $M^{-T} n$ matched the posed mesh a little better: mean cos 0.99808 against
+# 0.99799, and 0.99692 against 0.99675 on the 56% of the vertices that no bone holds alone. The
+# difference is small because the blended bones turn by similar rotations; it grows with the
+# angle between them and with non-rigid bone transforms (the check uses a shear).
 #
 # ## 4. The detail stage
 #
@@ -345,7 +354,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # | discriminator | StyleGAN2, 64 to 512 channels | the same blocks, 16 to 128 channels |
 # | normal loss | 2000 scan points, found by root finding | the pixels of the cached views |
 # | surface cache | ray marching | posed coarse mesh, rasterised |
-# | training | about 1.5 days on 4 GPUs | 2000 steps, about 30 minutes on one core |
+# | training | about 1.5 days on 4 GPUs | 2000 steps, 26 min on one core (cosine alone: 4) |
 #
 # (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
 # shows the start; the shipped models ran 2000 steps on all 64.
@@ -383,9 +392,10 @@ axes[2].set_title("R1 (every 16 steps)")
 plt.show()
 
 # %% [markdown]
-# The discriminator's loss stays near its value at chance, $2 \log 2$: neither network wins,
-# which is what a balanced GAN looks like. Now the three kinds of normals on two training
-# people, whole and on the torso.
+# The shipped run's discriminator loss stayed a little below its value at chance, $2 \log 2$
+# (1.15 to 1.34 in 200-step means): neither network won, which is what a balanced GAN looks
+# like. Now the three kinds of normals on two training people, whole and on the torso. The real
+# wrinkles, waves 3 to 6 cm long sampled every 1.7 cm, show as a fine checked texture.
 
 # %% tags=["experiment"]
 fields = {"coarse": (None, None)}
@@ -460,11 +470,13 @@ print(f"gamma: median {gamma.median():.3f}, below 0.5 at {(gamma < 0.5).float().
       f"of the pixels")
 
 # %% [markdown]
-# In this run the aggregation cost little (normal consistency 0.9346 predicted, 0.9335
-# aggregated, 0.9015 coarse, on this notebook's 16 people): the field rarely strays far from
-# the coarse normal ($\gamma$ below 0.5 at 3% of the pixels), and where it does it is often
-# right, at places where the coarse shape itself is wrong, such as skirts. Eq. 11 buys
-# consistency between the mesh and its shading, not accuracy.
+# In this run, on this notebook's 16 people: normal consistency 0.9016 coarse, 0.8987 predicted
+# (the adversarial model), 0.8970 aggregated; $\gamma$ had a median of 1.000 and fell below 0.5
+# at 2.1% of the pixels. The predicted texture costs a little consistency (its stripes are
+# not the scans' wrinkles, only like them), and the aggregation costs a little more, because
+# where the prediction strays far it is sometimes right, at places where the coarse shape itself
+# is wrong, such as skirts. Eq. 11 buys consistency between the mesh and its shading, not
+# accuracy.
 #
 # ## 7. Closing experiment: the ablation of gDNA supp. Fig. 9, in miniature
 #
@@ -528,19 +540,25 @@ for name, (fd, nc) in table.items():
     print(f"| {name} | {fd:.4f} | {nc:.4f} |")
 
 # %% [markdown]
-# In this run (16 training people, 8 new and 8 held-out people, 18 views each):
+# In this run (16 training people as the reference, 8 new and 8 held-out people, 18 views
+# each):
 #
 # | normals | Frechet distance | normal consistency |
 # |---|---|---|
-# | real, held-out people | 0.0066 | 1 |
-# | coarse | 0.0523 | 0.9015 |
-# | detail, cosine loss alone | 0.0430 | 0.9368 |
-# | detail, with the adversarial loss | 0.0286 | 0.9346 |
+# | real, held-out people | 0.0024 | 1 |
+# | coarse | 0.0071 | 0.9016 |
+# | detail, cosine loss alone | 0.0123 | 0.9264 |
+# | detail, with the adversarial loss | 0.0035 | 0.8987 |
 #
-# The cosine loss alone raised normal consistency most and made the maps a little more real;
-# the adversarial loss gave up a little consistency for a clearly smaller distance, gDNA's
-# trend (its FID fell from 45 to 27 with the adversarial loss). `python -m pipeline ablation`
-# measures the same table with all 64 people and 24 new ones.
+# Section 1's toy, at full size. The cosine loss alone raised normal consistency most (the
+# field fixes the coarse shape's errors where they are predictable, such as skirts) and made
+# the maps *less* like real ones than the coarse shape: it smooths the coarse shape's own
+# faceting away and puts no texture in its place. The adversarial loss halved the coarse
+# shape's distance and came closest to the real maps, at a small cost in consistency: its
+# texture looks like wrinkles without being the scan's wrinkles. gDNA's ablation shows the same
+# order between its two detailed variants; that the adversarial model trails the coarse shape
+# in consistency is this miniature's finding (gDNA reports no normal consistency there).
+# `python -m pipeline ablation` measures the table with all 64 people and 24 new ones.
 #
 # ## Paper vs this course
 #
@@ -549,6 +567,6 @@ for name, (fd, nc) in table.items():
 # | data | 474 scans, 18 views of 256 x 256 | 64 stick figures, 18 views of 128 x 128 |
 # | networks | section 4's table, left column | section 4's table, right column |
 # | FID | Inception, 9000 fakes against 10584 reals | a fixed random network, 144 against 288 |
-# | training | about 1.5 days on 4 GPUs | about 30 minutes on one core |
+# | training | about 1.5 days on 4 GPUs | 26 minutes on one core |
 #
 # Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.

@@ -21,7 +21,7 @@ def _softplus(u):
 
 def _number(name, value) -> float:
     if isinstance(value, torch.Tensor) and value.numel() == 1:
-        value = value.reshape(())
+        value = value.detach().reshape(())
     try:
         out = float(value)
     except (TypeError, ValueError):
