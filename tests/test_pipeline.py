@@ -121,3 +121,40 @@ def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
             maps = render_normal_maps(field, cache, images, detail_codes.codes)
         score[name] = normal_consistency(maps, real)
     assert 0.8 < score["coarse"] < score["adversarial"] and score["coarse"] < score["cosine"], score
+
+
+@pytest.mark.slow
+def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
+    # the cache's route (canonical mesh posed by LBS, rasterised) against gDNA's (ray marching
+    # the posed occupancy through the deformer), on subject 1 (trousers), two views at 32 x 32;
+    # the posed normal by autograd through the search is the reference for the cached normals
+    from avatarlib.detail import camera_normals, surface_cache
+    from avatarlib.rasterize import pixel_centres, view_rotation
+    from avatarlib.raymarch import near_points_only, raymarch
+    from data_synth import normal_maps
+    from data_synth.subject import load_population
+    model, codes, _ = coarse.load()
+    scans, body = load_population(2), stick_figure_body()
+    z, betas, bones = codes.codes[1:2].detach(), scans.betas[1:2], scans.bones[1:2]
+    views, res = torch.tensor([0.0, 2.0]), 32
+    cache = surface_cache(model, z, betas, bones, views, coarse.body_bounds(body, betas), res,
+                          normal_maps.EXTENT, normal_maps.CENTRE)
+    xy = pixel_centres(res, normal_maps.EXTENT, normal_maps.CENTRE).reshape(-1, 2)
+    posed_logits = lambda x: model(x[None], bones, z, betas).logits[0]  # noqa: E731
+    occupancy = near_points_only(posed_logits, body(betas, scans.poses[1:2]).vertices[0, ::10])
+    for v, azimuth in enumerate(views.tolist()):
+        R = view_rotation(azimuth)
+        origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1) @ R
+        hits = raymarch(occupancy, origins, torch.tensor([[0.0, 0.0, -1.0]]).expand_as(origins) @ R,
+                        0.0, 2.4)
+        rows = torch.arange(int(cache.offsets[v]), int(cache.offsets[v + 1]))
+        seen = torch.zeros(res * res, dtype=torch.bool)
+        seen[cache.pixel[rows]] = True
+        assert (seen == hits.hit).float().mean() > 0.99
+        both = seen[cache.pixel[rows]] & hits.hit[cache.pixel[rows]]
+        x = hits.points[cache.pixel[rows]][both].requires_grad_(True)
+        (grad,) = torch.autograd.grad(posed_logits(x).sum(), x)
+        want = torch.nn.functional.normalize(-grad, dim=-1) @ R.T          # outward, camera axes
+        got = camera_normals(cache, rows[both], cache.coarse[rows[both]])
+        cos = (got * want).sum(-1)
+        assert cos.median() > 0.998 and (cos > 0.9).float().mean() > 0.98, cos.quantile(0.1)
