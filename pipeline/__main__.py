@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     detail.add_argument("--steps", type=_positive, default=None)
     detail.add_argument("--subjects", type=_positive, default=None)
     detail.add_argument("--work", default="out", help="folder of the resumable training states")
+    detail.add_argument("--out", default=None, help="folder to write gdna_detail.pt and "
+                                                    "gdna_detail_cosine.pt to (default: the "
+                                                    "shipped checkpoints/)")
     ablation = sub.add_parser("ablation", help="gDNA supp. Fig. 9 in miniature: coarse normals, "
                                                "detail without and with the adversarial loss")
     ablation.add_argument("--out", default="out")
@@ -89,9 +92,12 @@ def main(argv=None) -> int:
                 field, codes, history = detail.train(variant == "adversarial",
                                                      args.subjects or coarse.SUBJECTS, recipe,
                                                      work)
-                detail.save(detail.CHECKPOINTS[variant], field, codes, history)
+                out = detail.CHECKPOINTS[variant]
+                if args.out:
+                    out = os.path.join(args.out, os.path.basename(out))
+                detail.save(out, field, codes, history)
                 os.remove(work)
-                print(f"wrote {detail.CHECKPOINTS[variant]}")
+                print(f"wrote {out}")
         elif args.command == "ablation":
             from .detail import write_ablation
             print(write_ablation(args.out))

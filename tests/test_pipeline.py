@@ -106,6 +106,20 @@ def test_cli_help_and_bad_arguments():
 
 
 @pytest.mark.slow
+def test_the_detail_command_trains_both_variants_into_the_given_folder(tmp_path):
+    from pipeline import detail
+    out = subprocess.run([sys.executable, "-m", "pipeline", "detail", "--steps", "2",
+                          "--subjects", "2", "--work", str(tmp_path), "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for name in ("gdna_detail.pt", "gdna_detail_cosine.pt"):
+        field, codes, history = detail.load(str(tmp_path / name))
+        assert len(history) == 2 and codes.codes.shape == (2, detail.DETAIL_DIM)
+        assert ("d" in history[0]) == (name == "gdna_detail.pt")  # the cosine run has no D
+    assert not list(tmp_path.glob("*_train.pt"))                 # the work files are gone
+
+
+@pytest.mark.slow
 def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
     # normal consistency with the world's exact normal maps, 2 training people x 18 views
     from avatarlib.detail import normal_consistency, render_normal_maps
