@@ -1,9 +1,11 @@
-"""Orthographic z-buffer rasterisation of triangle meshes, in plain PyTorch.
+"""Z-buffer rasterisation of triangle meshes, orthographic or pinhole, in plain PyTorch.
 
-The camera looks down -z: a vertex (x, y, z) lands on the pixel of (x, y) and the nearest
-surface is the one with the largest z. The image spans ``extent`` metres square around
-``centre`` (x, y); row 0 is the top. Every face is tested against the pixel centres of its
-bounding box, so the cost grows with the faces' size in pixels; faces are grouped by that size.
+The camera looks down -z and the nearest surface is the one with the largest z. Orthographic:
+a vertex (x, y, z) lands on the pixel of (x, y), the image spanning ``extent`` metres square
+around ``centre`` (x, y). Pinhole: (x, y, z) lands at focal (x, y) / -z from the image centre,
+and attributes are interpolated perspective-correctly. Row 0 is the top. Every face is tested
+against the pixel centres of its bounding box, so the cost grows with the faces' size in pixels;
+faces are grouped by that size.
 
 Legend: ``V`` vertices, ``F`` faces, ``H`` = ``W`` image side.
 """
@@ -50,24 +52,76 @@ def pixel_centres(resolution: int, extent: float, centre=(0.0, 0.0)) -> torch.Te
 
 def rasterize(vertices: torch.Tensor, faces: torch.Tensor, resolution: int, extent: float,
               centre=(0.0, 0.0)) -> Fragments:
-    """The visible face, barycentric coordinates and depth at every pixel centre.
+    """Orthographic: the visible face, barycentric coordinates and depth (camera z) at every
+    pixel centre of the ``extent``-metre square around ``centre``.
 
     vertices: (V, 3) in camera axes; faces: (F, 3) long. Either winding is accepted.
     """
-    check_tensor("vertices", vertices, ("V", 3))
-    check_tensor("faces", faces, ("F", 3), floating=False)
-    if resolution < 1 or extent <= 0:
-        raise ValueError(f"resolution, extent: expected >= 1 and > 0, got {resolution}, {extent}")
+    _check(vertices, faces, resolution)
+    if extent <= 0:
+        raise ValueError(f"extent: expected > 0, got {extent}")
     v = vertices.detach().float()
     step = extent / resolution
     # pixel coordinates: column u from the left, row r from the top, centres at k + 0.5
     u = (v[:, 0] - centre[0] + extent / 2) / step - 0.5
     r = (centre[1] + extent / 2 - v[:, 1]) / step - 0.5
-    tri = torch.stack([u, r], -1)[faces]                                       # (F, 3, 2)
+    face, bary, z = _rasterize_screen(torch.stack([u, r], -1)[faces], v[faces, 2], resolution)
+    return Fragments(face, bary, z)
+
+
+def rasterize_perspective(vertices: torch.Tensor, faces: torch.Tensor, resolution: int,
+                          focal: float, near: float = 1e-3) -> Fragments:
+    """Pinhole camera at the origin looking down -z, principal point at the image centre,
+    ``focal`` in pixels: the visible face, perspective-correct barycentric coordinates and
+    depth (camera z, negative in front of the camera) at every pixel centre. Faces with a
+    corner closer than ``near`` to the camera plane are skipped.
+
+    vertices: (V, 3) in camera axes; faces: (F, 3) long.
+    """
+    _check(vertices, faces, resolution)
+    if focal <= 0:
+        raise ValueError(f"focal: expected > 0, got {focal}")
+    v = vertices.detach().float()
+    distance = -v[:, 2]
+    kept = torch.where((distance[faces] > near).all(1))[0]
+    faces = faces[kept]
+    d = distance.clamp_min(near)
+    u = focal * v[:, 0] / d + resolution / 2 - 0.5
+    r = -focal * v[:, 1] / d + resolution / 2 - 0.5
+    # 1 / distance is linear in screen space: interpolate it, then correct the weights
+    face, bary, inverse = _rasterize_screen(torch.stack([u, r], -1)[faces], 1 / d[faces],
+                                            resolution)
+    seen = face >= 0
+    corners = 1 / d[faces[face[seen]]]                                          # (M, 3)
+    bary[seen] = bary[seen] * corners / inverse[seen, None]
+    depth = torch.where(seen, -1 / inverse, torch.full_like(inverse, float("-inf")))
+    original = torch.cat([kept, kept.new_tensor([-1])])[face]         # face -1 reads the -1
+    return Fragments(original, bary, depth)
+
+
+def pixel_rays(resolution: int, focal: float) -> torch.Tensor:
+    """(H, W, 3) unit directions in camera axes through every pixel centre of the pinhole
+    camera of :func:`rasterize_perspective`."""
+    k = (torch.arange(resolution, dtype=torch.float32) + 0.5 - resolution / 2) / focal
+    y, x = torch.meshgrid(-k, k, indexing="ij")
+    return torch.nn.functional.normalize(torch.stack([x, y, -torch.ones_like(x)], -1), dim=-1)
+
+
+def _check(vertices, faces, resolution):
+    check_tensor("vertices", vertices, ("V", 3))
+    check_tensor("faces", faces, ("F", 3), floating=False)
+    if resolution < 1:
+        raise ValueError(f"resolution: expected >= 1, got {resolution}")
+
+
+def _rasterize_screen(tri: torch.Tensor, key: torch.Tensor, resolution: int):
+    """Faces (F, 3, 2) in pixel coordinates, a per-corner key (F, 3) that grows towards the
+    camera and is linear in screen space: (H, W) face (-1 where none), (H, W, 3) screen
+    barycentric coordinates, (H, W) the key of the nearest surface (-inf where none)."""
     lo = tri.amin(1).ceil().long().clamp_min(0)
     hi = tri.amax(1).floor().long().clamp_max(resolution - 1)
     size = (hi - lo + 1).clamp_min(0).amax(1)                                  # (F,) box side
-    depth = torch.full((resolution * resolution,), float("-inf"))
+    nearest = torch.full((resolution * resolution,), float("-inf"))
     best_face = torch.full((resolution * resolution,), -1, dtype=torch.long)
     best_bary = torch.zeros(resolution * resolution, 3)
     hits = []
@@ -87,16 +141,15 @@ def rasterize(vertices: torch.Tensor, faces: torch.Tensor, resolution: int, exte
         inside = ((w >= -1e-6).all(-1) & (pu <= hi[f, 0, None]) & (pr <= hi[f, 1, None])
                   & (area.abs() >= 1e-12))
         k = inside.nonzero(as_tuple=True)
-        z = (w[k] * v[faces[f[k[0]]], 2]).sum(-1)
-        hits.append((pr[k] * resolution + pu[k], f[k[0]], w[k], z))
+        hits.append((pr[k] * resolution + pu[k], f[k[0]], w[k], (w[k] * key[f[k[0]]]).sum(-1)))
     if hits:
-        pixel, face, bary, z = (torch.cat(t) for t in zip(*hits))
-        depth.scatter_reduce_(0, pixel, z, "amax")
-        front = z >= depth[pixel]
+        pixel, face, bary, value = (torch.cat(t) for t in zip(*hits))
+        nearest.scatter_reduce_(0, pixel, value, "amax")
+        front = value >= nearest[pixel]
         best_face[pixel[front]] = face[front]
         best_bary[pixel[front]] = bary[front]
     shape = (resolution, resolution)
-    return Fragments(best_face.view(shape), best_bary.view(*shape, 3), depth.view(shape))
+    return best_face.view(shape), best_bary.view(*shape, 3), nearest.view(shape)
 
 
 def _edge(a: torch.Tensor, b: torch.Tensor, p: torch.Tensor) -> torch.Tensor:

@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--frames", type=_positive, default=8)
     world.add_argument("--motion", choices=sorted(MOTIONS), default="walk")
     world.add_argument("--seed", type=int, default=0)
+    pictures = sub.add_parser("images", help="the image collection (RGB, mask, normals, pose "
+                                             "and camera; cached) and a contact sheet PNG")
+    pictures.add_argument("--out", default="out")
+    pictures.add_argument("--subjects", type=_positive, default=8)
+    pictures.add_argument("--views", type=_positive, default=4, help="pictures per subject")
+    pictures.add_argument("--seed", type=int, default=0)
     return parser
 
 
@@ -71,6 +77,23 @@ def main(argv=None) -> int:
             paths = render_world(args.out, args.subjects, args.frames, args.motion, args.seed,
                                  cache_dir=args.cache)
             print("wrote " + ", ".join(paths.values()))
+        elif args.command == "images":
+            import os
+
+            import imageio.v2 as imageio
+            import numpy as np
+
+            from .images import image_set
+            data = image_set(args.subjects, args.views, args.seed, cache_dir=args.cache,
+                             progress=True)
+            rows = [np.concatenate([np.concatenate([rgb, n * 0.5 + 0.5], 0) for rgb, n in
+                                    zip(data["rgb"][s::args.views].numpy(),
+                                        data["normals"][s::args.views].numpy())], 1)
+                    for s in range(args.views)]
+            os.makedirs(args.out, exist_ok=True)
+            path = os.path.join(args.out, "images.png")
+            imageio.imwrite(path, (255 * np.concatenate(rows, 0).clip(0, 1)).astype(np.uint8))
+            print(f"{len(data['rgb'])} pictures ready in the cache; wrote {path}")
     except (ValueError, OSError) as error:
         sys.stderr.write(f"python -m data_synth: error: {error}\n")
         return 2

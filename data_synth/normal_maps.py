@@ -49,26 +49,33 @@ def render_normal_map(figure, vertices: torch.Tensor, faces: torch.Tensor, azimu
     fragments = rasterize(vertices @ R.T, faces, resolution, extent, centre)
     mask = fragments.mask
     xy = pixel_centres(resolution, extent, centre)[mask]                        # (M, 2)
-    z_hit = fragments.depth[mask]
-
-    def world(z):                                      # camera-axis points on the rays -> world
-        return torch.cat([xy, z[:, None]], -1) @ R
-
-    # the exact surface between z_hit + SHELL (outside) and z_hit - SHELL (inside)
-    z_out, z_in = z_hit + SHELL, z_hit - SHELL
-    d_out, d_in = figure.sdf(world(z_out)), figure.sdf(world(z_in))
-    bracket = (d_out > 0) & (d_in < 0)
-    for _ in range(steps):
-        z_mid = z_out - d_out * (z_in - z_out) / (d_in - d_out).where(bracket, -1.0)
-        d_mid = figure.sdf(world(z_mid))
-        outside = d_mid > 0
-        z_out, d_out = torch.where(outside, z_mid, z_out), torch.where(outside, d_mid, d_out)
-        z_in, d_in = torch.where(outside, z_in, z_mid), torch.where(outside, d_in, d_mid)
-    z = torch.where(bracket, z_out - d_out * (z_in - z_out) / (d_in - d_out).where(bracket, -1.0),
-                    z_hit)
+    hits = torch.cat([xy, fragments.depth[mask][:, None]], -1) @ R              # world axes
+    towards = torch.tensor([[0.0, 0.0, 1.0]]).expand_as(hits) @ R
     normals = torch.full((resolution, resolution, 3), BACKGROUND)
-    normals[mask] = figure.normals(world(z)) @ R.T
+    normals[mask] = figure.normals(exact_hits(figure, hits, towards, steps=steps)) @ R.T
     return normals, mask
+
+
+def exact_hits(figure, hits: torch.Tensor, towards: torch.Tensor, shell: float = SHELL,
+               steps: int = 8) -> torch.Tensor:
+    """Mesh hits (M, 3) moved onto the figure's exact surface along their rays: regula falsi on
+    the distance between hit + shell * towards (outside) and hit - shell * towards (inside),
+    towards (M, 3) the unit direction back to the camera. A hit whose shell does not bracket
+    the surface stays where it is. returns: (M, 3)."""
+    t_out, t_in = torch.full((len(hits),), shell), torch.full((len(hits),), -shell)
+    at = lambda t: hits + t[:, None] * towards  # noqa: E731
+    d_out, d_in = figure.sdf(at(t_out)), figure.sdf(at(t_in))
+    bracket = (d_out > 0) & (d_in < 0)
+
+    def secant():
+        return t_out - d_out * (t_in - t_out) / (d_in - d_out).where(bracket, -1.0)
+    for _ in range(steps):
+        t_mid = secant()
+        d_mid = figure.sdf(at(t_mid))
+        outside = d_mid > 0
+        t_out, d_out = torch.where(outside, t_mid, t_out), torch.where(outside, d_mid, d_out)
+        t_in, d_in = torch.where(outside, t_in, t_mid), torch.where(outside, d_in, d_mid)
+    return at(torch.where(bracket, secant(), torch.zeros_like(t_out)))
 
 
 def subject_normal_maps(seed: int, index: int, scan: dict, views: int = VIEWS,
@@ -82,6 +89,24 @@ def subject_normal_maps(seed: int, index: int, scan: dict, views: int = VIEWS,
             "masks": torch.stack([m for _, m in maps]).numpy()}
 
 
+def per_scan(kind: str, num_subjects: int, seed: int, first: int, cache_dir, progress: bool,
+             build, **config) -> tuple[list, list]:
+    """(scans, results): for each scan of :func:`data_synth.subject.load_population`'s set
+    (subjects first..), ``build(index, scan)`` -> dict of arrays, cached under ``kind`` with
+    ``config`` in its key."""
+    if num_subjects < 1:
+        raise ValueError(f"num_subjects: expected >= 1, got {num_subjects}")
+    scans = scan_set(num_subjects, seed, "random", 1, 20_000, 2_500, 0, first=first,
+                     cache_dir=cache_dir)
+    folder = os.path.join(cache_dir or default_cache_dir(), kind)
+    items = range(first, first + num_subjects)
+    if progress:
+        from tqdm.auto import tqdm
+        items = tqdm(items, desc=kind.replace("_", " "))
+    return scans, [cached(os.path.join(folder, key(seed=seed, index=i, **config) + ".npz"),
+                          lambda: build(i, scan)) for i, scan in zip(items, scans)]
+
+
 def normal_map_set(num_subjects: int, seed: int = 0, first: int = 0, views: int = VIEWS,
                    resolution: int = RESOLUTION, cache_dir: str | None = None,
                    progress: bool = False) -> dict:
@@ -90,21 +115,11 @@ def normal_map_set(num_subjects: int, seed: int = 0, first: int = 0, views: int 
     returns: normals (S, V, H, W, 3) float32 tensor, masks (S, V, H, W) bool tensor,
     azimuths (V,).
     """
-    if num_subjects < 1 or views < 1 or resolution < 8:
-        raise ValueError(f"num_subjects, views, resolution: expected >= 1, >= 1, >= 8, got "
-                         f"{num_subjects}, {views}, {resolution}")
-    scans = scan_set(num_subjects, seed, "random", 1, 20_000, 2_500, 0, first=first,
-                     cache_dir=cache_dir)
-    folder = os.path.join(cache_dir or default_cache_dir(), "normal_maps")
-    items = range(first, first + num_subjects)
-    if progress:
-        from tqdm.auto import tqdm
-        items = tqdm(items, desc="normal maps")
-    maps = []
-    for i, scan in zip(items, scans):
-        path = os.path.join(folder, key(seed=seed, index=i, views=views, resolution=resolution,
-                                        extent=EXTENT, centre=CENTRE) + ".npz")
-        maps.append(cached(path, lambda: subject_normal_maps(seed, i, scan, views, resolution)))
+    if views < 1 or resolution < 8:
+        raise ValueError(f"views, resolution: expected >= 1 and >= 8, got {views}, {resolution}")
+    _, maps = per_scan("normal_maps", num_subjects, seed, first, cache_dir, progress,
+                       lambda i, scan: subject_normal_maps(seed, i, scan, views, resolution),
+                       views=views, resolution=resolution, extent=EXTENT, centre=CENTRE)
     return {"normals": torch.as_tensor(np.stack([m["normals"] for m in maps])).float(),
             "masks": torch.as_tensor(np.stack([m["masks"] for m in maps])),
             "azimuths": azimuths(views)}

@@ -38,3 +38,13 @@ def test_scans_command(tmp_path):
               cache=tmp_path)
     assert out.returncode == 0, out.stderr
     assert len(list((tmp_path / "scans").iterdir())) == 1
+
+
+def test_images_command(tmp_path):
+    out = run("images", "--subjects", "1", "--views", "2", "--out", str(tmp_path / "out"),
+              cache=tmp_path)
+    assert out.returncode == 0, out.stderr
+    import imageio.v2 as imageio
+    sheet = imageio.imread(tmp_path / "out" / "images.png")
+    assert sheet.shape == (2 * 2 * 128, 128, 3)          # 2 views x (RGB over normals)
+    assert len(list((tmp_path / "images").iterdir())) == 1

@@ -10,7 +10,8 @@ import trimesh
 from skimage.draw import polygon
 
 from avatarlib.normals import BACKGROUND
-from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
+from avatarlib.rasterize import (pixel_centres, pixel_rays, rasterize, rasterize_perspective,
+                                 view_rotation)
 from avatarlib.raymarch import near_points_only, raymarch
 
 
@@ -63,6 +64,28 @@ def test_a_sphere_mesh_rasterises_to_the_analytic_depth_and_disc():
     assert (frags.depth[frags.mask] - want).abs().max() < 3e-3
     area = frags.mask.sum().item() * (1.6 / 96) ** 2
     assert area == pytest.approx(math.pi * 0.36, rel=0.02)
+
+
+def test_a_pinhole_triangle_interpolates_perspective_correctly():
+    # a slanted triangle in front of the camera: each pixel's interpolated point must be the
+    # analytic intersection of its ray with the triangle's plane
+    res, focal = 48, 60.0
+    tri = torch.tensor([[-0.5, -0.4, -2.0], [0.6, -0.3, -3.5], [0.0, 0.6, -2.5]])
+    frags = rasterize_perspective(tri, torch.tensor([[0, 1, 2]]), res, focal)
+    corners = tri[:, :2] / -tri[:, 2:] * focal                                # pixel offsets
+    want = np.zeros((res, res), bool)
+    want[polygon(res / 2 - 0.5 - corners[:, 1].numpy(), corners[:, 0].numpy() + res / 2 - 0.5,
+                 (res, res))] = True
+    assert (frags.mask.numpy() != want).sum() <= 3 and frags.mask.sum() > 200
+    rays = pixel_rays(res, focal)[frags.mask]                                  # (M, 3)
+    normal = torch.linalg.cross(tri[1] - tri[0], tri[2] - tri[0])
+    t = (tri[0] @ normal) / (rays @ normal)
+    points = frags.interpolate(tri, torch.tensor([[0, 1, 2]]))
+    assert torch.allclose(points, t[:, None] * rays, atol=1e-5)
+    assert torch.allclose(frags.depth[frags.mask], points[:, 2], atol=1e-5)
+    # behind the camera: nothing is drawn
+    assert not rasterize_perspective(tri * torch.tensor([1.0, 1.0, -1.0]),
+                                     torch.tensor([[0, 1, 2]]), res, focal).mask.any()
 
 
 def test_view_rotation_turns_the_front_to_the_side():
