@@ -1,0 +1,104 @@
+"""Volume rendering of a density field along rays (NeRF; EG3D's renderer, as AG3D uses it).
+
+Along a ray with sorted sample depths t_1..t_N, densities sigma_i and values c_i (colour, normal,
+features), EG3D composites N - 1 intervals by the midpoint rule:
+
+    delta_i = t_{i+1} - t_i,  sigma_i' = (sigma_i + sigma_{i+1}) / 2,  c_i' likewise
+    alpha_i = 1 - exp(-sigma_i' delta_i)
+    T_i = prod_{j < i} (1 - alpha_j)                 (exclusive transmittance, T_1 = 1)
+    w_i = T_i alpha_i,    C = sum_i w_i c_i' (+ (1 - sum_i w_i) on a white background)
+
+so the weights sum to the ray's opacity, at most one. Samples: ``stratified_depths`` jitters a
+uniform grid (EG3D jitters every sample by U[0, 1) of a step); ``importance_depths`` draws more
+where the coarse weights are large, by inverting their piecewise-constant CDF after EG3D's blur
+(max-pool then average-pool over neighbours, plus 0.01).
+
+Legend: ``R`` rays, ``N`` samples per ray, ``C`` values per sample.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch.nn import functional as F
+
+from ._checks import check_tensor
+
+
+class Composite(NamedTuple):
+    values: torch.Tensor    # (R, C) the composited values (background added)
+    opacity: torch.Tensor   # (R,) sum of the weights, in [0, 1]
+    depth: torch.Tensor     # (R,) weighted mean interval midpoint (the far end where empty)
+    weights: torch.Tensor   # (R, N - 1) interval weights
+
+
+def stratified_depths(near: torch.Tensor, far: torch.Tensor, n: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+    """(R, n) depths: n evenly spaced from near (R,) to far (R,), each moved by U[0, 1) of a
+    step (EG3D's jitter; the last may pass ``far`` by up to a step)."""
+    dims = {}
+    check_tensor("near", near, ("R",), dims)
+    check_tensor("far", far, ("R",), dims)
+    if n < 2:
+        raise ValueError(f"n: expected >= 2, got {n}")
+    u = torch.linspace(0, 1, n, dtype=near.dtype)
+    step = (far - near) / (n - 1)
+    jitter = torch.rand(len(near), n, generator=generator, dtype=near.dtype)
+    return near[:, None] + (u * (n - 1) + jitter) * step[:, None]
+
+
+def composite(depths: torch.Tensor, density: torch.Tensor, values: torch.Tensor,
+              white_background: bool = False) -> Composite:
+    """Composite sorted samples: depths (R, N), density (R, N) >= 0, values (R, N, C)."""
+    dims = {}
+    check_tensor("depths", depths, ("R", "N"), dims)
+    check_tensor("density", density, ("R", "N"), dims)
+    check_tensor("values", values, ("R", "N", "C"), dims)
+    if depths.shape[1] < 2:
+        raise ValueError(f"depths: expected at least 2 samples per ray, got {depths.shape[1]}")
+    delta = depths[:, 1:] - depths[:, :-1]
+    if (delta < 0).any():
+        raise ValueError("depths: expected sorted along each ray")
+    mid = lambda a: (a[:, 1:] + a[:, :-1]) / 2  # noqa: E731
+    alpha = 1 - torch.exp(-mid(density) * delta)
+    transmittance = torch.cumprod(F.pad(1 - alpha + 1e-10, (1, 0), value=1.0), 1)[:, :-1]
+    weights = alpha * transmittance
+    opacity = weights.sum(1)
+    out = (weights[..., None] * mid(values)).sum(1)
+    if white_background:
+        out = out + (1 - opacity)[:, None]
+    depth = torch.where(opacity > 1e-8, (weights * mid(depths)).sum(1) / opacity.clamp_min(1e-8),
+                        depths[:, -1])
+    return Composite(out, opacity, depth, weights)
+
+
+def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, n: int,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+    """(R, n) depths drawn from the piecewise-constant density with ``weights`` (R, M) on the
+    intervals between ``bins`` (R, M + 1), by inverting its CDF."""
+    dims = {}
+    check_tensor("weights", weights, ("R", "M"), dims)
+    check_tensor("bins", bins, ("R", dims["M"] + 1), dims)
+    pdf = (weights + 1e-5) / (weights + 1e-5).sum(1, keepdim=True)
+    cdf = F.pad(torch.cumsum(pdf, 1), (1, 0))                                  # (R, M + 1)
+    cdf[:, -1] = 1.0
+    u = torch.rand(len(bins), n, generator=generator, dtype=bins.dtype)
+    k = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[1] - 1)    # interval k - 1
+    c0, c1 = cdf.gather(1, k - 1), cdf.gather(1, k)
+    b0, b1 = bins.gather(1, k - 1), bins.gather(1, k)
+    return b0 + (u - c0) / (c1 - c0).clamp_min(1e-8) * (b1 - b0)
+
+
+def importance_depths(depths: torch.Tensor, weights: torch.Tensor, n: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+    """(R, n) fine depths from coarse depths (R, N) and their interval weights (R, N - 1):
+    EG3D's blur (max-pool 2, average-pool 2) plus 0.01, then :func:`sample_pdf` with each
+    weight on its own interval (EG3D's code pairs them with the intervals between midpoints,
+    half an interval off). No gradient flows through them."""
+    dims = {}
+    check_tensor("depths", depths, ("R", "N"), dims)
+    check_tensor("weights", weights, ("R", dims["N"] - 1), dims)
+    with torch.no_grad():
+        w = F.max_pool1d(weights[:, None], 2, 1, padding=1)
+        w = F.avg_pool1d(w, 2, 1)[:, 0] + 0.01                                 # (R, N - 1)
+        return sample_pdf(depths, w, n, generator)
