@@ -102,3 +102,55 @@ def importance_depths(depths: torch.Tensor, weights: torch.Tensor, n: int,
         w = F.max_pool1d(weights[:, None], 2, 1, padding=1)
         w = F.avg_pool1d(w, 2, 1)[:, 0] + 0.01                                 # (R, N - 1)
         return sample_pdf(depths, w, n, generator)
+
+
+def ray_sphere(origins: torch.Tensor, directions: torch.Tensor, centre: torch.Tensor,
+               radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where rays (origins (R, 3), unit directions (R, 3)) cross the sphere around centre (3,):
+    near (R,), far (R,) and hit (R,) bool; near = far = 0 on rays that miss (EG3D's 'auto'
+    bounds use a box the same way)."""
+    dims = {}
+    check_tensor("origins", origins, ("R", 3), dims)
+    check_tensor("directions", directions, ("R", 3), dims)
+    oc = origins - centre
+    b = (oc * directions).sum(-1)
+    disc = b.square() - (oc.square().sum(-1) - radius ** 2)
+    hit = disc > 0
+    root = disc.clamp_min(0).sqrt()
+    near = torch.where(hit, (-b - root).clamp_min(0), torch.zeros_like(b))
+    return near, torch.where(hit, -b + root, torch.zeros_like(b)), hit
+
+
+class Rendering(NamedTuple):
+    composite: Composite
+    evaluations: int        # points the field was evaluated at
+
+
+def render_rays(field, origins: torch.Tensor, directions: torch.Tensor, near: torch.Tensor,
+                far: torch.Tensor, coarse: int = 36, fine: int = 36, keep=None,
+                white_background: bool = True,
+                generator: torch.Generator | None = None) -> Rendering:
+    """EG3D's two-pass renderer: ``coarse`` stratified samples, ``fine`` more by importance from
+    the coarse weights, the field evaluated once per sample, all samples composited sorted.
+
+    field: points (M, 3) -> (density (M,), values (M, C)); keep: None, or points (M, 3) -> (M,)
+    bool, the points worth evaluating (empty-space skipping: AG3D keeps points near the body);
+    the others get density 0 and values 0 without a call to the field.
+    """
+    def evaluate(t):                                  # depths (R, n) -> (R, n), (R, n, C), count
+        x = (origins[:, None] + t[..., None] * directions[:, None]).reshape(-1, 3)
+        mask = keep(x) if keep is not None else torch.ones(len(x), dtype=torch.bool)
+        density, values = field(x[mask])
+        d = density.new_zeros(len(x)).index_put((mask,), density)
+        v = values.new_zeros(len(x), values.shape[-1]).index_put((mask,), values)
+        return d.view(t.shape), v.view(*t.shape, -1), int(mask.sum())
+
+    t0 = stratified_depths(near, far, coarse, generator)
+    d0, v0, n0 = evaluate(t0)
+    weights = composite(t0, d0, v0).weights
+    t1 = importance_depths(t0, weights, fine, generator)
+    d1, v1, n1 = evaluate(t1)
+    t, order = torch.cat([t0, t1], 1).sort(1)
+    d = torch.cat([d0, d1], 1).gather(1, order)
+    v = torch.cat([v0, v1], 1).gather(1, order[..., None].expand(-1, -1, v0.shape[-1]))
+    return Rendering(composite(t, d, v, white_background), n0 + n1)

@@ -10,8 +10,8 @@ import torch
 
 from avatarlib.triplane import (PLANES, SdfDensity, TriplaneDecoder, eikonal_loss,
                                 sample_triplanes)
-from avatarlib.volume_rendering import (composite, importance_depths, sample_pdf,
-                                        stratified_depths)
+from avatarlib.volume_rendering import (composite, importance_depths, ray_sphere,
+                                        render_rays, sample_pdf, stratified_depths)
 
 
 def _bilinear(plane, u, v):
@@ -128,3 +128,43 @@ def test_the_eikonal_double_backward_runs_through_the_triplanes():
         (grad,) = torch.autograd.grad(d, points, create_graph=True)
         return eikonal_loss(grad)
     assert torch.autograd.gradcheck(loss, (planes,))
+
+
+def test_ray_sphere_bounds_are_the_analytic_crossings():
+    origins = torch.tensor([[0.0, 0.0, 3.0], [0.0, 2.0, 3.0], [0.3, 0.0, 0.0]])
+    directions = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    near, far, hit = ray_sphere(origins, directions, torch.zeros(3), 1.0)
+    assert hit.tolist() == [True, False, True]
+    assert torch.allclose(near[0], torch.tensor(2.0)) and torch.allclose(far[0], torch.tensor(4.0))
+    # from inside the sphere the ray starts at once
+    assert near[2] == 0 and far[2] == pytest.approx(math.sqrt(1 - 0.09))
+
+
+def test_empty_space_skipping_cuts_evaluations_and_keeps_the_image():
+    # a sphere of radius 0.5 (SDF positive inside, sharp density), seen by 32 x 32 parallel
+    # rays; skipping keeps only points within 0.1 of 400 points on its surface
+    g = torch.Generator().manual_seed(5)
+    density = SdfDensity(0.005)
+
+    def field(x):
+        sdf = 0.5 - x.norm(dim=-1)
+        return density(sdf), torch.stack([x[:, 0].abs(), x[:, 1].abs(), 0 * sdf + 0.5], -1)
+    anchors = torch.nn.functional.normalize(torch.randn(400, 3, generator=g), dim=-1) * 0.5
+    keep = lambda x: torch.cdist(x, anchors).amin(1) < 0.1  # noqa: E731
+    u = torch.linspace(-0.7, 0.7, 32)
+    y, x = torch.meshgrid(u, u, indexing="ij")
+    origins = torch.stack([x.flatten(), y.flatten(), torch.full((1024,), 2.0)], -1)
+    directions = torch.tensor([[0.0, 0.0, -1.0]]).expand(1024, 3)
+    near, far, hit = ray_sphere(origins, directions, torch.zeros(3), 0.7)
+    full = render_rays(field, origins, directions, near, far, 48, 48,
+                       generator=torch.Generator().manual_seed(6))
+    skipped = render_rays(field, origins, directions, near, far, 48, 48, keep=keep,
+                          generator=torch.Generator().manual_seed(6))
+    mse = (full.composite.values - skipped.composite.values).square().mean()
+    psnr = 10 * torch.log10(1 / mse.clamp_min(1e-12))
+    assert psnr > 40, psnr
+    assert full.evaluations >= 3 * skipped.evaluations, (full.evaluations, skipped.evaluations)
+    # and the picture is the sphere: opaque inside its disc, white outside
+    disc = (origins[:, :2].norm(dim=-1) < 0.45)
+    assert (full.composite.opacity[disc] > 0.99).all()
+    assert (full.composite.values[origins[:, :2].norm(dim=-1) > 0.55] > 0.99).all()
