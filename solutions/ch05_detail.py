@@ -392,18 +392,22 @@ axes[2].set_title("R1 (every 16 steps)")
 plt.show()
 
 # %% [markdown]
-# The shipped run's discriminator loss stayed a little below its value at chance, $2 \log 2$
-# (1.15 to 1.34 in 200-step means): neither network won, which is what a balanced GAN looks
-# like. Now the three kinds of normals on two training people, whole and on the torso. The real
-# wrinkles, waves 3 to 6 cm long sampled every 1.7 cm, show as a fine checked texture.
+# In the shipped run the discriminator won most of the time: in 200-step means its loss fell
+# from 1.34, near its value at chance ($2 \log 2 = 1.39$), to between 0.82 and 1.08, and the
+# generator's loss spiked to 9.1 around steps 400 to 600 before settling between 1.2 and 3.2.
+# It can always tell some fakes by their silhouettes, which belong to the frozen coarse shape
+# and which the normal field cannot change. Now the three kinds of normals on two training
+# people, whole and on the torso. The real wrinkles, waves 3 to 6 cm long sampled every 1.7
+# cm, show as a fine checked texture; the cosine field is smoother than the coarse shape, and
+# the adversarial field draws stripes where the clothes are.
 
 # %% tags=["experiment"]
 fields = {"coarse": (None, None)}
 fields.update({name: (f, c.codes) for name, (f, c, _) in shipped.items()})
-for person in range(min(2, SUBJECTS)):
-    image = torch.tensor([18 * person])
+for k in range(min(2, SUBJECTS)):
+    image = torch.tensor([18 * k])
     maps = [render_normal_maps(f, cache, image, c)[0].detach() for f, c in fields.values()]
-    maps.append(real_all[18 * person])
+    maps.append(real_all[18 * k])
     show(maps, [*fields, "real"])
     show(maps, [*fields, "real"], crop=torso, size=3.0)
 
