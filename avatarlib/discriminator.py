@@ -98,31 +98,44 @@ def minibatch_stddev(x: torch.Tensor, group: int = 4) -> torch.Tensor:
 
 
 class Discriminator(nn.Module):
-    """Normal maps (B, 3, H, W) -> realness logits (B,).
+    """Images (B, in_channels, H, W) [and conditions (B, condition_dim)] -> realness logits (B,).
 
     resolution: the image side (a power of two, >= 8); channels: the width after from_rgb at
-    each halving, until 4 x 4 (repeated if shorter).
+    each halving, until 4 x 4 (repeated if shorter); condition_dim > 0 makes it EG3D's
+    conditional discriminator: the last layer gives a vector, and the logit is its dot product
+    with an embedding of the condition (camera and pose), divided by sqrt of its size
+    (projection conditioning, Miyato and Koyama 2018).
     """
 
-    def __init__(self, resolution: int = 128, channels: tuple = (16, 32, 64, 128, 128, 128)):
+    def __init__(self, resolution: int = 128, channels: tuple = (16, 32, 64, 128, 128, 128),
+                 in_channels: int = 3, condition_dim: int = 0, embedding_dim: int = 64):
         super().__init__()
         blocks = int(math.log2(resolution)) - 2
         if resolution < 8 or 2 ** (blocks + 2) != resolution:
             raise ValueError(f"resolution: expected a power of two >= 8, got {resolution}")
         widths = list(channels) + [channels[-1]] * max(0, blocks + 1 - len(channels))
-        self.resolution = resolution
-        self.from_rgb = EqualConv2d(3, widths[0], 1)
+        self.resolution, self.in_channels = resolution, in_channels
+        self.condition_dim = condition_dim
+        self.from_rgb = EqualConv2d(in_channels, widths[0], 1)
         self.blocks = nn.ModuleList(ResBlock(widths[i], widths[i + 1]) for i in range(blocks))
         c = widths[blocks]
         self.final_conv = EqualConv2d(c + 1, c, 3, padding=1)
         self.final_linear = EqualLinear(c * 16, c)
-        self.out = EqualLinear(c, 1)
+        self.out = EqualLinear(c, embedding_dim if condition_dim else 1)
+        if condition_dim:
+            self.embed = nn.Sequential(EqualLinear(condition_dim, embedding_dim), nn.LeakyReLU(0.2),
+                                       EqualLinear(embedding_dim, embedding_dim))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        r = self.resolution
-        check_tensor("images", images, ("B", 3, r, r))
+    def forward(self, images: torch.Tensor, condition: torch.Tensor | None = None) -> torch.Tensor:
+        r, dims = self.resolution, {}
+        check_tensor("images", images, ("B", self.in_channels, r, r), dims)
+        if self.condition_dim:
+            check_tensor("condition", condition, ("B", self.condition_dim), dims)
         h = _act(self.from_rgb(images))
         for block in self.blocks:
             h = block(h)
         h = _act(self.final_conv(minibatch_stddev(h)))
-        return self.out(_act(self.final_linear(h.flatten(1))))[:, 0]
+        out = self.out(_act(self.final_linear(h.flatten(1))))
+        if not self.condition_dim:
+            return out[:, 0]
+        return (out * self.embed(condition)).sum(1) / math.sqrt(out.shape[1])

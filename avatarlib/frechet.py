@@ -76,7 +76,8 @@ class FeatureNet(nn.Module):
         check_tensor("images", images, ("B", 3, "H", "W"))
         out = []
         for x in images.split(chunk):
-            inside = (x != self.background).any(1, keepdim=True).float()
+            # a rendered map's edges fade into the background: within 0.01 of it counts as it
+            inside = ((x - self.background).abs() > 0.01).any(1, keepdim=True).float()
             k = 2 * self.erode + 1
             inside = -nn.functional.max_pool2d(-inside, k, 1, self.erode)         # erosion
             x = (x - nn.functional.avg_pool2d(x, 3, 1, 1, count_include_pad=False)) * inside

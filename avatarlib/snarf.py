@@ -79,14 +79,15 @@ def seed_points(posed: torch.Tensor, bones: torch.Tensor, seed_bones) -> torch.T
 def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: WeightsFn,
                     seed_bones=SNARF_SEED_BONES, init: str = "rotation", max_steps: int = 50,
                     cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0,
-                    chunk: int = 20000) -> Correspondences:
+                    chunk: int = 20000, seeds: torch.Tensor | None = None) -> Correspondences:
     """All canonical candidates of each posed point (no gradients; see :func:`implicit_points`).
 
     posed: (B, N, 3); bones: (B, J, 4, 4) bone transforms relative to the canonical pose;
     weights_fn: the canonical skinning field; seed_bones: the K bones that seed the search;
     init: ``"rotation"`` starts from the inverse of the blended rotation (SNARF at test time),
     ``"exact"`` from the inverse of the exact Jacobian (SNARF in training);
-    chunk: posed points searched at once (bounds memory).
+    chunk: posed points searched at once (bounds memory);
+    seeds: None, or (B, N, K, 3) canonical starting points given instead of ``seed_bones``.
     """
     dims = {}
     check_tensor("posed", posed, ("B", "N", 3), dims)
@@ -94,9 +95,12 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
     check_same("posed", posed, bones, "bones")
     if init not in ("rotation", "exact"):
         raise ValueError(f"init: expected 'rotation' or 'exact', got {init!r}")
-    if not seed_bones or not all(0 <= k < dims["J"] for k in seed_bones):
+    if seeds is not None:
+        check_tensor("seeds", seeds, ("B", "N", "K", 3), dims)
+    elif not seed_bones or not all(0 <= k < dims["J"] for k in seed_bones):
         raise ValueError(f"seed_bones: expected indices in [0, {dims['J']}), got {seed_bones}")
-    B, N, K = posed.shape[0], posed.shape[1], len(seed_bones)
+    B, N = posed.shape[0], posed.shape[1]
+    K = seeds.shape[2] if seeds is not None else len(seed_bones)
     if N == 0:
         return Correspondences(posed.new_zeros(B, 0, K, 3), torch.zeros(
             B, 0, K, dtype=torch.bool, device=posed.device), posed.new_zeros(B, 0, K))
@@ -105,7 +109,8 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
         for start in range(0, N, chunk):
             part = posed[:, start:start + chunk]
             n = part.shape[1]
-            x0 = seed_points(part, bones, seed_bones).reshape(-1, 3)
+            x0 = (seeds[:, start:start + chunk] if seeds is not None
+                  else seed_points(part, bones, seed_bones)).reshape(-1, 3)
             target = part[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
             batch = torch.arange(B, device=posed.device).repeat_interleave(n * K)
             if init == "exact":

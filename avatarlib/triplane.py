@@ -59,15 +59,23 @@ class TriplaneDecoder(nn.Module):
 
 
 class SdfDensity(nn.Module):
-    """sigma = sigmoid(d / beta) / beta, beta = |b| + 1e-4 learned (AG3D; d positive inside).
-    Deep inside the density is 1 / beta; it falls to zero outside over a few beta."""
+    """sigma = sigmoid(d / beta) / beta, beta = |b| + floor learned (AG3D: floor 1e-4; d
+    positive inside). Deep inside the density is 1 / beta; it falls to zero outside over a few
+    beta. A floor near the sample spacing keeps a learned beta from making the surface thinner
+    than the renderer can see."""
 
-    def __init__(self, beta: float = 0.1):
+    def __init__(self, beta: float = 0.1, floor: float = 1e-4):
         super().__init__()
-        self.beta = nn.Parameter(torch.tensor(float(beta)))
+        self.beta = nn.Parameter(torch.tensor(float(beta) - floor))
+        self.floor = floor
+
+    @property
+    def sharpness(self) -> torch.Tensor:
+        """The current beta."""
+        return self.beta.abs() + self.floor
 
     def forward(self, sdf: torch.Tensor) -> torch.Tensor:
-        beta = self.beta.abs() + 1e-4
+        beta = self.sharpness
         return torch.sigmoid(sdf / beta) / beta
 
 

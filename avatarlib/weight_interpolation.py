@@ -45,3 +45,34 @@ class VertexWeights:
         inv = 1.0 / d.clamp_min(1e-9)
         w = self.weights.to(x)[idx]                                          # (N, k, J)
         return (inv[..., None] * w).sum(1) / inv.sum(1, keepdim=True)
+
+
+class WeightGrid:
+    """AG3D's explicit canonical weights: :class:`VertexWeights` stored on a voxel grid over the
+    body's bounding box (grown by ``scale`` about its centre) and read by trilinear interpolation
+    (``align_corners=True``; outside the box, the nearest face's values). A lookup costs one
+    ``grid_sample`` instead of a k-d tree query, which makes root finding cheap.
+
+    resolution: (D, H, W) voxels along (z, y, x); AG3D uses 16 x 64 x 64 for SMPL.
+    Called like :class:`VertexWeights`: ``grid(x (N, 3), batch=None) -> (N, J)``.
+    """
+
+    def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
+                 resolution: tuple = (16, 64, 64), scale: float = 1.2):
+        field = VertexWeights(vertices, weights, k)
+        lo, hi = vertices.min(0).values, vertices.max(0).values
+        centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
+        self.lo, self.hi = centre - half, centre + half
+        D, H, W = resolution
+        axes = [torch.linspace(float(self.lo[i]), float(self.hi[i]), n)
+                for i, n in ((2, D), (1, H), (0, W))]
+        z, y, x = torch.meshgrid(*axes, indexing="ij")
+        points = torch.stack([x, y, z], -1).reshape(-1, 3)
+        self.grid = field(points).T.reshape(1, -1, D, H, W).contiguous()     # (1, J, D, H, W)
+
+    def __call__(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
+        check_tensor("x", x, ("N", 3))
+        u = (2 * (x - self.lo.to(x)) / (self.hi - self.lo).to(x) - 1).view(1, -1, 1, 1, 3)
+        w = torch.nn.functional.grid_sample(self.grid.to(x), u, mode="bilinear",
+                                            padding_mode="border", align_corners=True)
+        return w.view(self.grid.shape[1], -1).T

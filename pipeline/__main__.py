@@ -47,6 +47,16 @@ def build_parser() -> argparse.ArgumentParser:
     ablation = sub.add_parser("ablation", help="gDNA supp. Fig. 9 in miniature: coarse normals, "
                                                "detail without and with the adversarial loss")
     ablation.add_argument("--out", default="out")
+    ag3d = sub.add_parser("ag3d", help="train AG3D on the image collection, with and without "
+                                       "the normal discriminators (resumable; about 90 "
+                                       "minutes each, on one core each)")
+    ag3d.add_argument("--variant", choices=["normal", "no_normal", "both"], default="both")
+    ag3d.add_argument("--steps", type=_positive, default=None)
+    ag3d.add_argument("--subjects", type=_positive, default=None)
+    ag3d.add_argument("--work", default="out", help="folder of the resumable training states")
+    ag3d.add_argument("--out", default=None, help="folder to write ag3d.pt and "
+                                                  "ag3d_no_normal.pt to (default: the shipped "
+                                                  "checkpoints/)")
     return parser
 
 
@@ -97,6 +107,20 @@ def main(argv=None) -> int:
                     out = os.path.join(args.out, os.path.basename(out))
                 detail.save(out, field, codes, history)
                 os.remove(work)
+                print(f"wrote {out}")
+        elif args.command == "ag3d":
+            import dataclasses
+            import os
+
+            from . import ag3d
+            recipe = ag3d.RECIPE if args.steps is None else dataclasses.replace(
+                ag3d.RECIPE, steps=args.steps)
+            variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
+            for variant in variants:
+                out = ag3d.CHECKPOINTS[variant]
+                if args.out:
+                    out = os.path.join(args.out, os.path.basename(out))
+                ag3d.train(variant, recipe, args.subjects or ag3d.SUBJECTS, args.work, out)
                 print(f"wrote {out}")
         elif args.command == "ablation":
             from .detail import write_ablation

@@ -1,0 +1,93 @@
+"""AG3D's deformer: posed points to canonical points with the body model's canonical weights.
+
+AG3D's canonical skinning weights are not learned: each canonical point takes the inverse-
+distance average of the weights of its 10 nearest body-model vertices, stored on a voxel grid
+(:class:`avatarlib.weight_interpolation.WeightGrid`). A posed point x_d is sent back by chapter
+2's root finding, g(x_c) = sum_j w_j(x_c) A_j x_c - x_d = 0 (SNARF Eq. 5). Among its canonical
+candidates AG3D keeps the one where the field is most inside (the largest signed distance).
+
+Two of AG3D's shortcuts make this affordable:
+
+* **empty-space skipping**: only points within ``threshold`` of a subset of the posed body's
+  vertices (every ``every``-th; AG3D: every 10th, 0.12 m) are searched and evaluated; the rest
+  are empty;
+* **seeds from posed space**: instead of one seed per bone (SNARF's nine), the search starts from
+  the posed point moved back by its posed-space weights (inverse LBS with the inverse-distance
+  weights of the nearest posed vertices, AG3D's disabled ``smpl_nn`` route) and by the rigid
+  transforms of its two most-weighted bones. Where the posed-space weights are right, the first
+  seed is already the answer; where they are wrong (between legs in a skirt, where the nearest
+  vertices belong to the other leg), the search corrects it.
+
+Legend: ``B`` batch, ``N`` posed points, ``K`` seeds (3), ``V`` body vertices, ``J`` bones.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_same, check_tensor
+from .lbs import blend_transforms, lbs
+from .snarf import Correspondences, correspondences, unique_candidates
+from .weight_interpolation import WeightGrid
+
+
+class BodyDeformer:
+    """Canonical correspondences of posed points under bones, for one canonical body.
+
+    vertices (V, 3), weights (V, J): the canonical body mesh and its skinning weights.
+    """
+
+    def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
+                 threshold: float = 0.12, every: int = 10, resolution: tuple = (16, 64, 64),
+                 max_steps: int = 20, cvg_thresh: float = 1e-4):
+        dims = {}
+        check_tensor("vertices", vertices, ("V", 3), dims)
+        check_tensor("weights", weights, ("V", "J"), dims)
+        if threshold <= 0 or every < 1:
+            raise ValueError(f"threshold, every: expected > 0 and >= 1, got {threshold}, {every}")
+        self.vertices, self.weights = vertices.detach(), weights.detach()
+        self.field = WeightGrid(self.vertices, self.weights, k, resolution)
+        self.k, self.threshold, self.every = k, threshold, every
+        self.max_steps, self.cvg_thresh = max_steps, cvg_thresh
+
+    def posed_vertices(self, bones: torch.Tensor) -> torch.Tensor:
+        """(B, V / every, 3) the skipping subset of the body's vertices, posed by bones
+        (B, J, 4, 4)."""
+        check_tensor("bones", bones, ("B", self.weights.shape[1], 4, 4))
+        sub = slice(None, None, self.every)
+        points = self.vertices[sub].to(bones).expand(len(bones), -1, -1)
+        return lbs(points, self.weights[sub].to(bones), bones)
+
+    def near_body(self, x: torch.Tensor, posed_vertices: torch.Tensor) -> torch.Tensor:
+        """(B, N) bool: posed points x (B, N, 3) within ``threshold`` of a posed vertex."""
+        return torch.cdist(x, posed_vertices).amin(-1) < self.threshold
+
+    def seeds(self, x: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3, 3) starting points of x (B, N, 3): inverse LBS by posed-space weights,
+        then the rigid inverses of the two most-weighted bones."""
+        posed = self.posed_vertices(bones)
+        d, idx = torch.cdist(x, posed).topk(min(self.k, posed.shape[1]), largest=False)
+        inv = 1 / d.clamp_min(1e-6)
+        w_sub = self.weights[:: self.every].to(x)[idx]                          # (B, N, k, J)
+        w = (inv[..., None] * w_sub).sum(2) / inv.sum(-1, keepdim=True)
+        top = w.topk(2, -1).indices                                             # (B, N, 2)
+        one_hot = torch.zeros(*top.shape, w.shape[-1], dtype=x.dtype)
+        one_hot.scatter_(-1, top[..., None], 1)
+        weights = torch.cat([w[:, :, None], one_hot], 2)                        # (B, N, 3, J)
+        T = torch.linalg.inv(torch.einsum("bnkj,bjrc->bnkrc", weights, bones))
+        return (T[..., :3, :3] @ x[:, :, None, :, None])[..., 0] + T[..., :3, 3]
+
+    def canonical(self, x: torch.Tensor, bones: torch.Tensor) -> Correspondences:
+        """Canonical candidates (B, N, 3, 3) of posed points x (B, N, 3), duplicates invalid."""
+        dims = {}
+        check_tensor("x", x, ("B", "N", 3), dims)
+        check_tensor("bones", bones, ("B", self.weights.shape[1], 4, 4), dims)
+        check_same("x", x, bones, "bones")
+        corr = correspondences(x, bones, self.field, max_steps=self.max_steps,
+                               cvg_thresh=self.cvg_thresh, seeds=self.seeds(x, bones))
+        return unique_candidates(corr)
+
+    def blended(self, x_c: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+        """(B, N, 4, 4) the blended transforms at canonical points x_c (B, N, 3)."""
+        B, N, _ = x_c.shape
+        w = self.field(x_c.reshape(-1, 3)).view(B, N, -1)
+        return blend_transforms(w, bones)

@@ -1,0 +1,235 @@
+"""AG3D at CPU size on the world's image collection: data, model, training, measurements.
+
+    python -m pipeline ag3d                 # trains both shipped models (resumable)
+    python -m pipeline ag3d-measure         # the measurements of chapter 6's closing experiment
+
+The shipped models: ``checkpoints/ag3d.pt`` (all four discriminators) and
+``checkpoints/ag3d_no_normal.pt`` (the image and face discriminators only), the EMA generators
+with their training curves.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+
+import torch
+from torch.nn import functional as F
+
+from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, project
+from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.body_deformer import BodyDeformer
+from avatarlib.body_prior import BodySdf
+from data_synth import images
+from data_synth.body import stick_figure_body
+from data_synth.skeleton import DA_POSE, JOINT
+
+CONFIG = AG3DConfig()
+RECIPE = AG3DRecipe(steps=2300)
+SUBJECTS = 256          # training people, 4 views each
+HELD_OUT = (256, 32)    # first held-out person and how many
+VIEWS = 4
+FACE = 16               # face crop side (the crop window is a quarter of the image)
+HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
+CHECKPOINTS = {"normal": os.path.join(HERE, "ag3d.pt"),
+               "no_normal": os.path.join(HERE, "ag3d_no_normal.pt")}
+
+
+def canonical_body():
+    """The body model and its canonical body: mean shape in the Da-pose (AG3D: SMPL's T-pose)."""
+    body = stick_figure_body()
+    rest = body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
+    return body, rest
+
+
+@functools.lru_cache(maxsize=4)
+def _body_parts(threshold: float):
+    body, rest = canonical_body()
+    return (BodySdf(rest.vertices[0], body.faces),
+            BodyDeformer(rest.vertices[0], body.weights, threshold=threshold))
+
+
+def build(config: AG3DConfig = CONFIG, normal: bool = True, seed: int = 0):
+    """The model and its discriminators (the body's distance grid and deformer are built once
+    per process and shared)."""
+    body, rest = canonical_body()
+    torch.manual_seed(seed)
+    model = AG3D(rest.vertices[0], body.faces, body.weights, config,
+                 *_body_parts(config.threshold))
+    disc = AG3DDiscriminator(config.resolution, condition_dim(body), FACE, normal=normal)
+    return model, disc
+
+
+def condition_dim(body) -> int:
+    return 12 + 3 * body.num_joints + body.num_betas
+
+
+def labels(betas: torch.Tensor, poses: torch.Tensor, cameras: torch.Tensor,
+           config: AG3DConfig = CONFIG):
+    """Bones (N, J, 4, 4) from the canonical body, discriminator conditions (N, c) and face
+    centres (N, 2) of people with betas (N, K) and poses (N, J, 3) seen by cameras (N, 4, 4)."""
+    body, rest = canonical_body()
+    posed = body(betas, poses)
+    bones = posed.bones @ torch.linalg.inv(rest.bones)
+    head = posed.joints[:, JOINT["head"]] + posed.bones[:, JOINT["head"], :3, 1] * 0.08
+    faces = project(head, cameras, config.focal, config.resolution)
+    condition = torch.cat([cameras[:, :3].flatten(1), poses.flatten(1), betas], 1)
+    return bones, condition, faces
+
+
+def image_data(subjects: int = SUBJECTS, first: int = 0, views: int = VIEWS,
+               config: AG3DConfig = CONFIG, progress: bool = False) -> ImageData:
+    """The collection's images at twice the rendered side, normals at the rendered side."""
+    shots = images.image_set(subjects, views, first=first, resolution=2 * config.resolution,
+                             progress=progress)
+    bones, condition, faces = labels(shots["betas"], shots["poses"], shots["cameras"], config)
+    normals = F.avg_pool2d(shots["normals"].permute(0, 3, 1, 2), 2)
+    return ImageData(shots["rgb"].permute(0, 3, 1, 2).contiguous(), normals, bones,
+                     shots["cameras"], condition, faces)
+
+
+def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = SUBJECTS,
+          work: str = "out", out: str | None = None, progress: bool = True) -> dict:
+    """Train one shipped model (resumable through ``work``); returns its history."""
+    data = image_data(subjects, progress=progress)
+    model, disc = build(normal=variant == "normal")
+    state = os.path.join(work, f"ag3d_{variant}_train.pt")
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=recipe.steps, desc=f"AG3D ({variant})")
+
+    def log(step, history):
+        if bar is not None:
+            bar.n = step + 1
+            bar.set_postfix(g=f"{history['loss_g'][-1]:.2f}", d=f"{history['loss_d'][-1]:.2f}",
+                            refresh=False)
+            bar.update(0)
+    ema, history = train_ag3d(model, disc, data, recipe, state, log=log)
+    save(out or CHECKPOINTS[variant], ema, history, recipe, variant)
+    return history
+
+
+def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str) -> None:
+    from avatarlib.training import save_atomic
+    state = {k: v for k, v in model.state_dict().items()}
+    save_atomic(path, {"model": state, "config": dataclasses.asdict(model.config),
+                       "recipe": dataclasses.asdict(recipe), "history": history,
+                       "variant": variant})
+
+
+def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:
+    """A shipped EMA generator and its training history."""
+    state = torch.load(path or CHECKPOINTS[variant], weights_only=False)
+    model, _ = build(AG3DConfig(**state["config"]))
+    model.load_state_dict(state["model"])
+    return model.eval().requires_grad_(False), state["history"]
+
+
+def held_out_data(people: int = HELD_OUT[1], config: AG3DConfig = CONFIG) -> ImageData:
+    """Real images of people the models never saw (subjects 256..), from the same cameras."""
+    return image_data(people, first=HELD_OUT[0], config=config)
+
+
+def fixed_views(azimuth: float, people: int, first: int = HELD_OUT[0],
+                config: AG3DConfig = CONFIG) -> ImageData:
+    """Real pictures of each person from one camera at ``azimuth`` (0: the front, pi: the
+    back), level, cached; for measuring front and back separately."""
+    from data_synth.normal_maps import per_scan
+    from data_synth.scans import subject, subject_figure
+
+    def build(i, scan):
+        figure = subject_figure(subject(0, i), scan["pose"])
+        colours = torch.tensor(json.loads(str(scan["identity"]))["colours"], dtype=torch.float32)
+        rgb, _, normals = images.render_image(
+            figure, colours, torch.as_tensor(scan["vertices"]),
+            torch.as_tensor(scan["faces"]).long(), images.world_to_camera(azimuth, 0.0),
+            2 * config.resolution)
+        return {"rgb": rgb.numpy(), "normals": normals.numpy()}
+    scans, shots = per_scan("ag3d_views", people, 0, first, None, False, build,
+                            azimuth=round(azimuth, 6), resolution=2 * config.resolution,
+                            focal=images.FOCAL, distance=images.DISTANCE)
+    stack = lambda k: torch.stack([torch.as_tensor(s[k]) for s in shots]).permute(0, 3, 1, 2)  # noqa
+    betas = torch.stack([torch.as_tensor(s["betas"]) for s in scans]).float()
+    poses = torch.stack([torch.as_tensor(s["pose"]) for s in scans]).float()
+    cameras = images.world_to_camera(azimuth, 0.0).expand(people, 4, 4).clone()
+    bones, condition, faces = labels(betas, poses, cameras, config)
+    return ImageData(stack("rgb").contiguous(), F.avg_pool2d(stack("normals"), 2), bones,
+                     cameras, condition, faces)
+
+
+@torch.no_grad()
+def generate(model: AG3D, data: ImageData, seed: int = 0, batch: int = 8, **render):
+    """New people (random latents) rendered with the labels of ``data``: rgb (N, 3, 2r, 2r),
+    normals (N, 3, r, r)."""
+    g = torch.Generator().manual_seed(seed)
+    rgb, normals = [], []
+    for i in range(0, len(data.bones), batch):
+        j = slice(i, i + batch)
+        z = torch.randn(len(data.bones[j]), model.config.latent_dim, generator=g)
+        out = model(z, data.bones[j], data.cameras[j], generator=g, **render)
+        rgb.append(out.rgb.clamp(0, 1))
+        normals.append(out.normals)
+    return torch.cat(rgb), torch.cat(normals)
+
+
+def measure(models: dict, people: int = HELD_OUT[1], reference: int = 64,
+            progress: bool = False) -> dict:
+    """The closing experiment: for each model, the Frechet distance (FD) to held-out real
+    people of its images and of its normal maps (the collection's cameras), and of its normal
+    maps from the front and from the back separately; with real people (training subjects
+    0..) as the floor."""
+    from avatarlib.frechet import FeatureNet, frechet_distance
+    features = FeatureNet()
+    held = held_out_data(people)
+    views = {"front": 0.0, "back": float(torch.pi)}
+    real = {"images": features(held.rgb), "normals": features(held.normals)}
+    fixed = {v: fixed_views(a, people) for v, a in views.items()}
+    for v in views:
+        real[v] = features(fixed[v].normals)
+    train_people = image_data(reference)
+    rows = {"real (training people)": {
+        "images": frechet_distance(features(train_people.rgb), real["images"]),
+        "normals": frechet_distance(features(train_people.normals), real["normals"]),
+        **{v: frechet_distance(features(fixed_views(a, reference, first=0).normals), real[v])
+           for v, a in views.items()}}}
+    items = models.items()
+    if progress:
+        from tqdm.auto import tqdm
+        items = tqdm(items, desc="models")
+    for name, model in items:
+        rgb, normals = generate(model, held)
+        row = {"images": frechet_distance(features(rgb), real["images"]),
+               "normals": frechet_distance(features(normals), real["normals"])}
+        for v in views:
+            row[v] = frechet_distance(features(generate(model, fixed[v])[1]), real[v])
+        rows[name] = row
+    return rows
+
+
+def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dict:
+    """Empty-space skipping on ``count`` images: field evaluations per image, seconds per
+    image and PSNR against the plain renderer (one sphere, every sample), for skipping alone
+    (same samples) and for skipping with the body's ray bounds."""
+    import time
+    out = {}
+    z = torch.randn(count, model.config.latent_dim, generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        planes, w = model.generator(z)
+    for name, kw in (("plain", dict(skip=False, bounds="sphere")),
+                     ("skipping", dict(skip=True, bounds="sphere")),
+                     ("skipping + body bounds", dict(skip=True, bounds="body"))):
+        tic = time.perf_counter()
+        with torch.no_grad():
+            r = model.render(planes, w, data.bones[:count], data.cameras[:count],
+                             generator=torch.Generator().manual_seed(seed), **kw)
+        seconds = (time.perf_counter() - tic) / count
+        out[name] = {"evaluations": r.evaluations / count, "seconds": seconds,
+                     "rays_per_second": model.config.resolution ** 2 / seconds, "raw": r.raw}
+    reference = out["plain"]["raw"]
+    for row in out.values():
+        mse = float((row.pop("raw") - reference).square().mean())
+        row["psnr"] = float("inf") if mse == 0 else -10 * math.log10(mse)
+    return out

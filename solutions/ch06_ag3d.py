@@ -1,0 +1,597 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+#   course:
+#     chapter: ch06
+# ---
+
+# %% [markdown]
+# # Chapter 6: triplane volume rendering, AG3D learned from 2D images
+#
+# gDNA (chapters 4 and 5) learned people from 3D scans. Scans are rare and expensive;
+# photographs of people are everywhere. AG3D (Dong et al. 2023) learns a generator of 3D clothed
+# people from a collection of **2D images** alone, each labelled with the person's pose and the
+# camera. It is a 3D-aware GAN: the generator draws a person as a field in canonical space, the
+# body model's skinning poses it, a volume renderer photographs it with the real image's camera,
+# and discriminators compare the photographs with real ones. Nothing is ever compared in 3D.
+#
+# | exercise | function | points |
+# |---|---|---|
+# | 1 | `sample_triplanes`: features at 3D points from three planes | 2 |
+# | 2 | `composite`: the volume rendering equation, discretised | 2 |
+# | 3 | `sample_pdf`: importance sampling by the inverse CDF | 2 |
+# | 4 | `body_ray_bounds`: where each ray passes near the body (empty-space skipping) | 2 |
+# | 5 | `idw_weights`: canonical skinning weights from the body model | 2 |
+#
+# Do not call `avatarlib` or scipy in an exercise cell. `AVATAR_FAST=1` runs everything fast.
+
+# %%
+from course import setup_notebook
+
+FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
+
+import math
+import os
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
+from avatarlib import inverse_lbs, lbs
+from avatarlib.body_deformer import BodyDeformer
+from avatarlib.rasterize import pixel_rays
+from avatarlib.volume_rendering import importance_depths, render_rays, stratified_depths
+from course.checks.ch06 import check
+from data_synth import images as collection
+from data_synth.body import stick_figure_body
+from data_synth.poses import walk
+from data_synth.scans import subject, subject_figure
+from data_synth.skeleton import DA_POSE, JOINT
+from pipeline import ag3d
+
+OUT = "out/ch06"
+os.makedirs(OUT, exist_ok=True)
+PEOPLE = 4 if FAST else 16          # people per measurement in this notebook
+body = stick_figure_body()
+torch.manual_seed(0)
+print(f"fast mode: {FAST}")
+
+
+def show(images, titles=None, size=1.8, normals=False):
+    """Images (B, 3, H, W) in a row; normal maps are drawn as (n + 1) / 2."""
+    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size * 1.15),
+                             squeeze=False)
+    for k, (ax, im) in enumerate(zip(axes[0], images)):
+        im = im.permute(1, 2, 0)
+        ax.imshow(((im * 0.5 + 0.5) if normals else im).clamp(0, 1).numpy())
+        ax.axis("off")
+        if titles:
+            ax.set_title(titles[k], fontsize=8)
+    plt.show()
+
+
+# %% [markdown]
+# ## 1. The image collection
+#
+# `data_synth.images` photographs the world's clothed people in their scan poses: an RGB image
+# (each garment its colour, lit from the camera), a mask and a normal map, with the pose, body
+# shape and camera as labels. Like fashion photographs, the cameras look mostly at the front:
+# 80% of the azimuths come from a von Mises distribution around the front (about 30 degrees of
+# spread), the rest are uniform. The models below learn from 256 people x 4 photographs, at
+# 64 x 64 (their raw renders are 32 x 32, super-resolved by two).
+
+# %%
+data = ag3d.image_data(PEOPLE)
+show(data.rgb[:8], [f"person {i // 4}" for i in range(8)])
+show(data.normals[:8], normals=True)
+angles = collection.sample_cameras(np.random.default_rng(0), 20000)
+plt.figure(figsize=(4, 2.2))
+plt.hist(np.degrees(angles[:, 0]), bins=72)
+plt.xlabel("camera azimuth (degrees, 0 = front)")
+plt.ylabel("count")
+plt.title("the collection's cameras")
+plt.show()
+print(f"cameras within 45 degrees of the front: {np.mean(np.abs(angles[:, 0]) < np.pi / 4):.0%},"
+      f" within 45 degrees of the back: {np.mean(np.abs(angles[:, 0]) > 3 * np.pi / 4):.0%}")
+
+# %% [markdown]
+# ## 2. Triplanes
+#
+# A 3D feature volume of side R costs R^3 C numbers; EG3D's **triplane** stores three
+# axis-aligned planes instead, 3 R^2 C, which a 2D convolutional generator can produce. A point
+# is projected onto each plane, each plane is read by bilinear interpolation, and the three
+# features are combined; a small MLP decodes the result:
+#
+# $$f(x) = \tfrac{1}{3}\left(F_{xy}(x, y) + F_{xz}(x, z) + F_{zy}(z, y)\right)$$
+#
+# Two details matter. The third plane is (z, y): EG3D's released code reads (z, x) there, a bug
+# its authors kept for reproducibility (EG3D issue #67); AG3D fixed it. And EG3D's code
+# **averages** the planes where most write-ups say "sum". Coordinates are scaled by 2 / box into
+# `grid_sample`'s [-1, 1]; the first coordinate of each pair indexes the plane's width.
+#
+# **Exercise 1.** Write `sample_triplanes(planes, x, box)`: planes (B, 3, C, R, R), points
+# (B, N, 3) in the cube of side `box` around the origin -> mean features (B, N, C). Use
+# `F.grid_sample` with `mode="bilinear"`, `padding_mode="zeros"`, `align_corners=False`.
+
+# %%
+# EXERCISE triplanes
+def sample_triplanes(planes, x, box):
+    """Mean bilinear features (B, N, C) of planes (B, 3, C, R, R) at points x (B, N, 3)."""
+    # BEGIN SOLUTION
+    B, _, C, R, _ = planes.shape
+    pairs = ((0, 1), (0, 2), (2, 1))
+    grid = torch.stack([x[..., list(p)] for p in pairs], 1) * (2 / box)      # (B, 3, N, 2)
+    out = F.grid_sample(planes.reshape(B * 3, C, R, R), grid.reshape(B * 3, 1, -1, 2),
+                        mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.view(B, 3, C, -1).mean(1).transpose(1, 2)
+    # END SOLUTION
+
+
+# %%
+check("triplanes", sample_triplanes)
+
+# %% [markdown]
+# The shipped generator's planes for one new person (the first three of 16 channels as RGB),
+# and the person they hold. The body's canonical Da-pose is visible in the front plane (x, y);
+# the side plane (z, y) holds the body's depth profile.
+
+# %% tags=["experiment"]
+model, history = ag3d.load("normal")
+with torch.no_grad():
+    planes, w = model.generator(torch.randn(1, model.config.latent_dim,
+                                            generator=torch.Generator().manual_seed(3)))
+fig, axes = plt.subplots(1, 3, figsize=(7, 2.6))
+for ax, plane, name in zip(axes, planes[0], ("(x, y)", "(x, z)", "(z, y)")):
+    rgb = plane[:3].permute(1, 2, 0)
+    ax.imshow(((rgb - rgb.min()) / (rgb.max() - rgb.min())).numpy(), origin="lower")
+    ax.set_title(f"plane {name}", fontsize=9)
+    ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# ## 3. The volume rendering equation, discretised
+#
+# Along a camera ray x(t) = o + t d through a field of density sigma and colour c, the colour
+# the camera sees is (NeRF)
+#
+# $$C = \int T(t)\, \sigma(t)\, c(t)\, dt + T(t_f) c_{bg}, \qquad
+#   T(t) = \exp\left(-\int_{t_n}^{t} \sigma(s)\, ds\right).$$
+#
+# T is the transmittance, the chance that light travels from t to the camera unblocked. With
+# sorted samples t_1 < ... < t_N, EG3D composites the N - 1 intervals by the midpoint rule:
+# interval i has length delta_i = t_{i+1} - t_i, density and colour the means of its two ends,
+#
+# $$\alpha_i = 1 - e^{-\bar\sigma_i \delta_i}, \quad T_i = \prod_{j<i} (1 - \alpha_j), \quad
+#   w_i = T_i \alpha_i, \quad C = \sum_i w_i \bar c_i + \Big(1 - \sum_i w_i\Big) c_{bg}.$$
+#
+# The transmittance is *exclusive* (T_1 = 1), so the weights are non-negative and sum to the
+# opacity, at most one. AG3D's background is white, c_bg = 1 in every channel. In AG3D the
+# density comes from a signed distance d (positive inside): sigma = sigmoid(d / beta) / beta,
+# with beta learned; a small beta is a sharp surface.
+#
+# **Exercise 2.** Write `composite(depths, density, values, white_background)`: depths (R, N)
+# sorted, density (R, N) >= 0, values (R, N, C) -> (colour (R, C), opacity (R,), weights
+# (R, N - 1)).
+
+# %%
+# EXERCISE composite
+def composite(depths, density, values, white_background):
+    """Midpoint-rule compositing with exclusive transmittance; see the text."""
+    # BEGIN SOLUTION
+    delta = depths[:, 1:] - depths[:, :-1]
+    sigma = (density[:, 1:] + density[:, :-1]) / 2
+    colour = (values[:, 1:] + values[:, :-1]) / 2
+    alpha = 1 - torch.exp(-sigma * delta)
+    transmittance = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1]],
+                                            1), 1)
+    weights = transmittance * alpha
+    opacity = weights.sum(1)
+    out = (weights[..., None] * colour).sum(1)
+    if white_background:
+        out = out + (1 - opacity)[:, None]
+    return out, opacity, weights
+    # END SOLUTION
+
+
+# %%
+check("composite", composite)
+
+# %% [markdown]
+# A slab of constant density sigma and thickness d lets exp(-sigma d) of the light through. The
+# composited transmittance against that curve, for two sample counts: with 16 samples over
+# 1.5 m the slab's faces fall between samples, and the curve comes out in steps of a sample
+# spacing (the midpoint rule counts each face's interval at half density).
+
+# %%
+thickness = torch.linspace(0.02, 1.0, 50, dtype=torch.float64)
+fig, ax = plt.subplots(figsize=(4.2, 2.6))
+for n in (16, 256):
+    t = torch.linspace(0, 1.5, n, dtype=torch.float64).expand(50, n)
+    density = torch.where((t > 0.25) & (t < 0.25 + thickness[:, None]), 4.0, 0.0)
+    _, opacity, _ = composite(t, density.double(), torch.zeros(50, n, 1, dtype=torch.float64),
+                              False)
+    ax.plot(thickness, 1 - opacity, ".", label=f"{n} samples")
+ax.plot(thickness, torch.exp(-4 * thickness), "k-", lw=1, label="exp(-sigma d)")
+ax.set_xlabel("slab thickness d (sigma = 4)")
+ax.set_ylabel("transmittance")
+ax.legend(fontsize=8)
+plt.show()
+
+# %% [markdown]
+# ## 4. Importance sampling
+#
+# Most of a ray is empty; the weights of a first, coarse pass show where the surface is. EG3D
+# draws a second set of depths from those weights (smoothed: max-pool, average-pool, + 0.01), by
+# inverting their cumulative distribution: if the interval [b_k, b_{k+1}] carries probability
+# p_k, a uniform u falls in the interval where the CDF passes it, and lands inside by linear
+# interpolation. Both sets, sorted together, are composited; the network is evaluated once per
+# sample.
+#
+# **Exercise 3.** Write `sample_pdf(bins, weights, u)`: bin edges (R, M + 1), weights (R, M)
+# >= 0, uniforms u (R, n) in [0, 1) -> depths (R, n) with the piecewise-constant density
+# proportional to the weights.
+
+# %%
+# EXERCISE sample_pdf
+def sample_pdf(bins, weights, u):
+    """Inverse-CDF samples (R, n) of the piecewise-constant density ``weights`` on ``bins``."""
+    # BEGIN SOLUTION
+    pdf = (weights + 1e-5) / (weights + 1e-5).sum(1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, 1)], 1)
+    cdf[:, -1] = 1.0
+    k = torch.searchsorted(cdf, u.contiguous(), right=True).clamp(1, cdf.shape[1] - 1)
+    c0, c1 = cdf.gather(1, k - 1), cdf.gather(1, k)
+    b0, b1 = bins.gather(1, k - 1), bins.gather(1, k)
+    return b0 + (u - c0) / (c1 - c0).clamp_min(1e-8) * (b1 - b0)
+    # END SOLUTION
+
+
+# %%
+check("sample_pdf", sample_pdf)
+
+# %% [markdown]
+# One ray through the belly of a person drawn by the shipped model: the coarse pass's weights,
+# and where the library's `importance_depths` puts 36 fine samples (the surface the ray meets
+# first holds almost all the weight; EG3D's + 0.01 keeps a few samples everywhere).
+
+# %% tags=["experiment"]
+cam = collection.world_to_camera(0.0, 0.0)
+R_, t_ = cam[:3, :3], cam[:3, 3]
+origin = -R_.T @ t_
+bones = data.bones[:1]
+_, rest_body = ag3d.canonical_body()
+belly = bones[0, 0] @ torch.cat([rest_body.joints[0, 0] + torch.tensor([0.0, 0.1, 0.0]),
+                                 torch.ones(1)])                     # above the posed pelvis
+direction = F.normalize(belly[:3] - origin, dim=0)
+near, far = torch.tensor([collection.DISTANCE - 0.6]), torch.tensor([collection.DISTANCE + 0.6])
+t0 = stratified_depths(near, far, 36, torch.Generator().manual_seed(0))
+with torch.no_grad():
+    x = (origin + t0[0, :, None] * direction)
+    sdf, _, _, _ = model.posed_field(planes, bones, x)
+    weights = composite(t0, model.density(sdf)[None], torch.zeros(1, 36, 1), False)[2]
+t1 = importance_depths(t0, weights, 36, torch.Generator().manual_seed(1))
+fig, ax = plt.subplots(figsize=(5, 2.4))
+ax.bar((t0[0, 1:] + t0[0, :-1]) / 2, weights[0], width=(t0[0, 1:] - t0[0, :-1]), alpha=0.5,
+       label="coarse weights")
+ax.plot(t1[0], np.full(36, -0.05), "r|", ms=12, label="fine samples")
+ax.set_xlabel("depth along the ray (m)")
+ax.legend(fontsize=8)
+plt.show()
+
+# %% [markdown]
+# ## 5. Empty-space skipping
+#
+# A 32 x 32 image with 24 + 24 samples per ray is 49 152 points, each a trip through the
+# deformer's root finding and the decoder. Most are in empty space. AG3D evaluates a point only
+# if it lies within 0.12 m of one of every tenth SMPL vertex (here 0.15 m: the world's skirts
+# are loose); the rest are given zero density without a network call. This course also bounds
+# each ray to the stretch where it passes that close to the body, so that the samples are spent
+# where the body is (AG3D samples a fixed depth slab, +-0.3 m around the body's plane).
+#
+# For a ray o + t d and a sphere of radius r around p: with s = d . (p - o) the depth of p along
+# the ray and q^2 = |p - o|^2 - s^2 its squared distance from the ray, the ray crosses the sphere
+# where q < r, from s - sqrt(r^2 - q^2) to s + sqrt(r^2 - q^2).
+#
+# **Exercise 4.** Write `body_ray_bounds(origin, directions, points, radius)`: origin (3,),
+# unit directions (R, 3), sphere centres (S, 3) -> (near (R,), far (R,), hit (R,) bool): the
+# first entry into and last exit from the union of the spheres, counting only the part of each
+# ray in front of the camera (t > 0; near = 0 if the camera is inside a sphere), and
+# near = far = 0 where a ray misses every sphere.
+
+# %%
+# EXERCISE ray_bounds
+def body_ray_bounds(origin, directions, points, radius):
+    """(near, far, hit) of rays against the union of spheres around points."""
+    # BEGIN SOLUTION
+    rel = points - origin
+    s = directions @ rel.T                                             # (R, S)
+    q2 = rel.square().sum(-1) - s.square()
+    half = (radius ** 2 - q2).clamp_min(0).sqrt()
+    crossed = (q2 < radius ** 2) & (s + half > 0)
+    inf = torch.tensor(float("inf"), dtype=s.dtype)
+    near = torch.where(crossed, s - half, inf).amin(1)
+    far = torch.where(crossed, s + half, -inf).amax(1)
+    hit = crossed.any(1)
+    zero = torch.zeros_like(near)
+    return torch.where(hit, near, zero).clamp_min(0), torch.where(hit, far, zero), hit
+    # END SOLUTION
+
+
+# %%
+check("ray_bounds", body_ray_bounds)
+
+# %% [markdown]
+# What skipping saves on the shipped model, for four people from the collection's cameras: the
+# plain renderer (one sphere around the whole body, every sample evaluated), skipping alone
+# (the same samples, so the image should not change) and skipping with the body's ray bounds.
+
+# %% tags=["experiment"]
+skip = ag3d.skipping(model, data, count=2 if FAST else 4)
+print("| renderer | evaluations / image | rays / s | PSNR against plain (dB) |")
+print("|---|---|---|---|")
+for name, row in skip.items():
+    print(f"| {name} | {row['evaluations']:.0f} | {row['rays_per_second']:.0f} | "
+          f"{row['psnr']:.1f} |")
+print(f"skipping evaluates {skip['plain']['evaluations'] / skip['skipping']['evaluations']:.1f} "
+      "times fewer points")
+
+# %% [markdown]
+# ## 6. Skinning weights from the body model, and a skirt
+#
+# gDNA learned a canonical skinning field from scans. AG3D has no scans and takes the weights
+# from the body model: a canonical point gets the inverse-distance average of the weights of its
+# k = 10 nearest body vertices,
+#
+# $$w(x) = \frac{\sum_i w_i / \lVert x - v_i \rVert}{\sum_i 1 / \lVert x - v_i \rVert},$$
+#
+# stored on a voxel grid once (AG3D: 16 x 64 x 64), so that chapter 2's root finding reads it
+# with one trilinear lookup. The weights live in **canonical** space: a skirt's point takes the
+# weights of the canonical body near it, and is found in posed space by root finding.
+# The cheap alternative (AG3D's disabled `smpl_nn` route) takes weights in **posed** space from
+# the nearest posed vertices and inverts LBS with them; between the legs of a walking person
+# the nearest vertices belong to the other leg, and the skirt tears.
+#
+# **Exercise 5.** Write `idw_weights(x, vertices, weights, k)`: points (N, 3), vertices (V, 3),
+# their weights (V, J) -> (N, J), the inverse-distance average over the k nearest vertices
+# (clamp distances at 1e-9).
+
+# %%
+# EXERCISE idw
+def idw_weights(x, vertices, weights, k):
+    """Inverse-distance weights (N, J) of the k nearest vertices."""
+    # BEGIN SOLUTION
+    d, idx = torch.cdist(x, vertices).topk(k, largest=False)
+    inv = 1 / d.clamp_min(1e-9)
+    return (inv[..., None] * weights[idx]).sum(1) / inv.sum(1, keepdim=True)
+    # END SOLUTION
+
+
+# %%
+check("idw", idw_weights)
+
+# %% [markdown]
+# The skirt. Person 0 of the world wears one; in chapter 3 LBS of a fitted mesh folded it. Here
+# its exact canonical shape (Da-pose) is posed in a long stride in two ways: (a) canonical
+# weights, the posed point found by root finding (AG3D); (b) the weights of the nearest posed
+# body vertex, inverted by inverse LBS (nearest neighbours in posed space). Each is drawn as a
+# silhouette from the side (volume rendered) and as the occupancy of the body's middle plane
+# (x = 0, between the legs), and scored by IoU against the exact posed person.
+
+# %% tags=["experiment"]
+who = subject(0, 0)
+betas = torch.tensor([who.betas], dtype=torch.float32)
+stride = walk(0.25)
+stride[[JOINT["left_hip"], JOINT["right_hip"]], 0] *= 1.6              # a long step
+pose = torch.as_tensor(stride[None], dtype=torch.float32)
+rest = body(betas, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
+bones_s = body(betas, pose).bones @ torch.linalg.inv(rest.bones)
+deformer = BodyDeformer(rest.vertices[0], body.weights)
+canonical_figure = subject_figure(who, DA_POSE)
+posed_figure = subject_figure(who, pose[0].numpy())
+posed_body = lbs(rest.vertices, body.weights, bones_s)[0]
+
+
+def deepest(x):                                   # (a) canonical weights, root finding
+    corr = deformer.canonical(x[None], bones_s)
+    sdf = canonical_figure.sdf(corr.points[0].reshape(-1, 3)).view(corr.valid[0].shape)
+    return torch.where(corr.valid[0], sdf, torch.full_like(sdf, 1.0)).amin(1)
+
+
+def nearest_posed(x):                             # (b) the nearest posed vertex's weights
+    nearest = torch.cat([torch.cdist(c, posed_body).argmin(1) for c in x.split(8192)])
+    return canonical_figure.sdf(inverse_lbs(x[None], body.weights[nearest][None], bones_s)[0])
+
+
+routes = {"exact posed person": posed_figure.sdf, "(a) canonical weights": deepest,
+          "(b) nearest posed vertex": nearest_posed}
+res = 32 if FAST else 64
+camera = collection.world_to_camera(math.pi / 2, 0.0)
+R_, t_ = camera[:3, :3], camera[:3, 3]
+origin = -R_.T @ t_
+dirs = pixel_rays(res, 2.0 * res).reshape(-1, 3) @ R_       # the collection's field of view
+near, far, hit = body_ray_bounds(origin, dirs, deformer.posed_vertices(bones_s)[0], 0.25)
+density = lambda d: torch.sigmoid(-d / 0.005) / 0.005      # noqa: E731  (figure: negative inside)
+n = 48 if FAST else 96
+yy, zz = torch.meshgrid(torch.linspace(0.0, -1.0, n), torch.linspace(-0.6, 0.6, n), indexing="ij")
+plane = torch.stack([torch.zeros_like(yy), yy, zz], -1).reshape(-1, 3)
+pictures = {}
+for name, sdf_of in routes.items():
+    out = render_rays(lambda x: (density(sdf_of(x)), torch.zeros(len(x), 1)),
+                      origin.expand(int(hit.sum()), 3), dirs[hit], near[hit], far[hit], 48, 48,
+                      generator=torch.Generator().manual_seed(0))
+    silhouette = torch.zeros(res * res)
+    silhouette[hit] = out.composite.opacity
+    pictures[name] = (silhouette.view(res, res) > 0.5, (sdf_of(plane) < 0).view(n, n))
+truth = pictures["exact posed person"]
+iou = lambda a, b: float((a & b).sum() / (a | b).sum())   # noqa: E731
+fig, axes = plt.subplots(2, 3, figsize=(7, 4.8))
+for k, (name, (sil, cut)) in enumerate(pictures.items()):
+    scores = f"IoU {iou(sil, truth[0]):.3f} / {iou(cut, truth[1]):.3f}"
+    print(f"{name}: silhouette and middle-plane {scores}")
+    axes[0, k].imshow(sil.numpy(), cmap="gray_r")
+    axes[0, k].set_title(f"{name}\n{scores}", fontsize=7)
+    axes[1, k].imshow(cut.numpy(), cmap="gray_r")
+    for ax in axes[:, k]:
+        ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# Both skinned versions carry the hem with the swinging legs: a skirt point takes the weights of
+# the body near it in either space, while the world's skirt is a rigid cone on the pelvis, which
+# no weights taken from the body reproduce. In this run (student mode) both scored the same:
+# silhouette IoU 0.832 (a) and 0.836 (b), middle plane 0.667 and 0.669. They differ in
+# *continuity*: (b)'s outline is jagged where the nearest posed vertex switches from one leg to
+# the other, tearing the skirt along the seam; (a)'s weights vary smoothly in canonical space,
+# so its skirt stretches instead. A smooth deformation is what a generator can correct with its
+# residual; a tear that moves with every pose is not.
+
+# %% [markdown]
+# ## 7. The 3D-aware GAN
+#
+# The whole model (`avatarlib.ag3d`), at CPU size:
+#
+# - **generator**: z (64) -> mapping -> w -> a StyleGAN2 synthesis network (modulated 3 x 3
+#   convolutions from a 4 x 4 constant) -> 3 planes x 16 channels x 64 x 64;
+# - **field**: triplane features -> decoder (16 -> 64 -> 1 + 16); the signed distance is the
+#   body model's (precomputed on a 2 cm grid) plus a bounded residual (up to 15 cm outward for
+#   clothes and hair, 2 cm inward), and 16 colour features, RGB first;
+# - **deformer**: section 6's canonical weights, root finding from three seeds;
+# - **renderer**: section 3-5's, 24 + 24 samples per ray, 32 x 32 rays; normals from the
+#   distance's gradient, skinned (M^-T n) and composited like colours;
+# - **super-resolution**: two modulated blocks, 32 x 32 features -> 64 x 64 RGB;
+# - **discriminators**, conditioned on camera, pose and body shape (EG3D's projection): the
+#   64 x 64 image beside the upsampled raw image (6 channels), the 32 x 32 normal map, and
+#   16 x 16 and 8 x 8 crops around the head in both; their logits are summed;
+# - **losses**: non-saturating, R1 (gamma 1, every 16 steps), eikonal (0.1), Adam (0, 0.99),
+#   G 1e-3 (beta at a tenth of that), D 2e-3, an EMA of G (0.998 a step).
+#
+# A short run from scratch shows the beginning. The body is there from step 0 (the residual
+# starts at zero, so the first field *is* the body); what the GAN has to learn is colour,
+# clothing, hair and a sharper surface.
+
+# %% tags=["experiment"]
+run_model, run_disc = ag3d.build()
+recipe = AG3DRecipe(steps=2 if FAST else 80, batch=4)
+tic = time.perf_counter()
+ema, short = train_ag3d(run_model, run_disc, data, recipe)
+print(f"{recipe.steps} steps in {time.perf_counter() - tic:.0f} s")
+with torch.no_grad():
+    early = ema(torch.randn(4, 64, generator=torch.Generator().manual_seed(0)), data.bones[:4],
+                data.cameras[:4])
+show(early.rgb, [f"after {recipe.steps} steps"] * 4)
+
+# %% [markdown]
+# The shipped models were trained by `python -m pipeline ag3d` (2300 steps of batch 4, on one
+# core each). Their curves:
+
+# %% tags=["experiment"]
+no_normal, history_no_normal = ag3d.load("no_normal")
+
+
+def smooth(values, n=50):
+    v = np.asarray(values)
+    return np.convolve(v, np.ones(n) / n, mode="valid") if len(v) > n else v
+
+
+fig, axes = plt.subplots(1, 3, figsize=(10, 2.6))
+for name, h in (("all four D", history), ("no normal D", history_no_normal)):
+    axes[0].plot(smooth(h["loss_d"]), label=f"D, {name}")
+    axes[0].plot(smooth(h["loss_g"]), "--", label=f"G, {name}")
+    axes[1].plot(h["beta"], label=name)
+    axes[2].plot(smooth(h["opacity"]), label=name)
+axes[0].axhline(2 * math.log(2), color="k", lw=0.5)
+axes[0].set_title("losses (50-step means)", fontsize=9)
+axes[1].set_title("beta (surface sharpness, m)", fontsize=9)
+axes[2].set_title("mean opacity of the renders", fontsize=9)
+for ax in axes:
+    ax.set_xlabel("step")
+axes[0].legend(fontsize=6)
+plt.show()
+
+# %% [markdown]
+# New people from the shipped model, each seen from eight cameras around it (novel views;
+# the collection showed the front far more often than the back):
+
+# %% tags=["experiment"]
+z = torch.randn(3, 64, generator=torch.Generator().manual_seed(5))
+azimuths = torch.linspace(0, 2 * math.pi, 9)[:-1]
+cams = torch.stack([collection.world_to_camera(float(a), 0.0) for a in azimuths])
+for i in range(3):
+    with torch.no_grad():
+        turn = model(z[i:i + 1].expand(8, -1), data.bones[:1].expand(8, -1, -1, -1), cams)
+    show(turn.rgb, [f"{math.degrees(a):.0f} deg" for a in azimuths] if i == 0 else None)
+show(turn.normals, normals=True)
+
+# %% [markdown]
+# Novel poses: one new person walking (poses the collection never had: its people stand in
+# random poses).
+
+# %% tags=["experiment"]
+frames = 4 if FAST else 8
+poses = torch.as_tensor(np.stack([walk(i / frames) for i in range(frames)]), dtype=torch.float32)
+walk_bones, _, _ = ag3d.labels(torch.zeros(frames, body.num_betas), poses,
+                               collection.world_to_camera(0.6, 0.0).expand(frames, 4, 4))
+with torch.no_grad():
+    walking = model(z[:1].expand(frames, -1), walk_bones,
+                    collection.world_to_camera(0.6, 0.0).expand(frames, 4, 4).clone())
+show(walking.rgb)
+
+# %% [markdown]
+# ## 8. Closing experiment: what the normal discriminator adds, and the back
+#
+# AG3D's ablation (supp. Fig. 9) trains without the normal discriminators and finds worse
+# geometry. With real photographs the paper could only judge geometry by eye; here the world
+# has the ground truth. For each model, new people are rendered with the labels of held-out
+# people and compared by the Frechet distance (chapter 5's feature network) with those people's
+# real pictures: the collection's images and normal maps, and the normal maps from exactly the
+# front and exactly the back, separately. The first row is the floor: other real people.
+
+# %% tags=["experiment"]
+untrained, _ = ag3d.build()
+rows = ag3d.measure({"untrained (the body model, grey)": untrained.eval(),
+                     "AG3D, no normal discriminators": no_normal,
+                     "AG3D, all four discriminators": model},
+                    people=PEOPLE, reference=PEOPLE)
+print("| renders | FD images | FD normal maps | FD normals, front | FD normals, back |")
+print("|---|---|---|---|---|")
+for name, row in rows.items():
+    print(f"| {name} | {row['images']:.4f} | {row['normals']:.4f} | {row['front']:.4f} | "
+          f"{row['back']:.4f} |")
+
+# %% [markdown]
+# The shipped models' front and back, for the same new people (front row: 0 degrees, back
+# row: 180 degrees):
+
+# %% tags=["experiment"]
+front_back = torch.stack([collection.world_to_camera(0.0, 0.0),
+                          collection.world_to_camera(math.pi, 0.0)]).repeat(4, 1, 1)
+z4 = torch.randn(4, 64, generator=torch.Generator().manual_seed(7)).repeat_interleave(2, 0)
+with torch.no_grad():
+    fb = model(z4, data.bones[:1].expand(8, -1, -1, -1), front_back)
+show(fb.rgb[0::2], ["front"] * 4)
+show(fb.rgb[1::2], ["back"] * 4)
+show(fb.normals[1::2], normals=True)
+
+# %% [markdown]
+# ## Paper vs this course
+#
+# | | AG3D | this chapter |
+# |---|---|---|
+# | data | fashion photographs, estimated poses | 256 stick figures x 4 pictures, exact labels |
+# | triplanes | 3 x 32 x 256 x 256 | 3 x 16 x 64 x 64 |
+# | rendering | 256^2, 36 + 36 samples, super-resolved to 512^2 | 32^2, 24 + 24, to 64^2 |
+# | field | SMPL distance + residual | the body model's distance + a bounded residual |
+# | deformer | Fast-SNARF, 16 x 64 x 64 weight grid, 11 seeds | that grid, Broyden, 3 seeds |
+# | skipping | 0.12 m to every 10th SMPL vertex | 0.15 m to every 10th vertex, and per-ray bounds |
+# | training | several GPUs, days | 2300 steps, about 80 minutes on one core |
+#
+# Chapter 7 makes the deformer fast (Fast-SNARF): the search that costs about half of every
+# training step here.
