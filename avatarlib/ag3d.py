@@ -68,6 +68,11 @@ def body_ray_bounds(origin: torch.Tensor, directions: torch.Tensor, points: torc
     ``radius`` around points (S, 3), in front of the origin: near (R,) (0 if the origin is
     inside a sphere), far (R,), hit (R,) bool (near = far = 0 where not). AG3D samples a fixed
     depth slab around the body; these bounds hug the body along each ray."""
+    check_tensor("origin", origin, (3,))
+    check_tensor("directions", directions, ("R", 3))
+    check_tensor("points", points, ("S", 3))
+    if radius <= 0:
+        raise ValueError(f"radius: expected > 0, got {radius}")
     rel = points - origin                                                   # (S, 3)
     s = directions @ rel.T                                                  # (R, S) depth
     perp2 = rel.square().sum(-1) - s.square()
@@ -81,7 +86,11 @@ def body_ray_bounds(origin: torch.Tensor, directions: torch.Tensor, points: torc
 
 
 def project(points: torch.Tensor, cameras: torch.Tensor, focal: float, resolution: int):
-    """(B, 2) grid_sample coordinates in [-1, 1] (x right, y down) of world points (B, 3)."""
+    """(B, 2) grid_sample coordinates in [-1, 1] (x right, y down) of world points (B, 3) seen
+    by pinhole cameras (B, 4, 4) (world to camera) of ``focal`` pixels at ``resolution``."""
+    dims = {}
+    check_tensor("points", points, ("B", 3), dims)
+    check_tensor("cameras", cameras, ("B", 4, 4), dims)
     p = (cameras[:, :3, :3] @ points[..., None])[..., 0] + cameras[:, :3, 3]
     return torch.stack([p[:, 0], -p[:, 1]], 1) / -p[:, 2:] * (2 * focal / resolution)
 
@@ -89,6 +98,11 @@ def project(points: torch.Tensor, cameras: torch.Tensor, focal: float, resolutio
 def crop(images: torch.Tensor, centres: torch.Tensor, window: float, size: int) -> torch.Tensor:
     """(B, C, size, size) square crops of images (B, C, H, W) around centres (B, 2) in [-1, 1],
     ``window`` the crop's side as a fraction of the image's (AG3D's face crops)."""
+    dims = {}
+    check_tensor("images", images, ("B", "C", "H", "W"), dims)
+    check_tensor("centres", centres, ("B", 2), dims)
+    if not 0 < window <= 2 or size < 1:
+        raise ValueError(f"window, size: expected in (0, 2] and >= 1, got {window}, {size}")
     theta = torch.zeros(len(images), 2, 3, dtype=images.dtype)
     theta[:, 0, 0] = theta[:, 1, 1] = window
     theta[:, :, 2] = centres

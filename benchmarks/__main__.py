@@ -448,6 +448,52 @@ def bench_detail(repeats: int = 5) -> dict:
     return out
 
 
+def bench_ag3d(repeats: int = 3) -> dict:
+    from avatarlib.ag3d import discriminator_inputs
+    from avatarlib.triplane import eikonal_loss
+    from pipeline import ag3d
+
+    model, _ = ag3d.load("normal")
+    model.requires_grad_(True)
+    _, disc = ag3d.build()
+    data = ag3d.image_data(4)
+    B = 4
+    z = torch.randn(B, model.config.latent_dim, generator=torch.Generator().manual_seed(0))
+    search = {"s": 0.0}
+    canonical = model.deformer.canonical
+
+    def timed(*args, **kwargs):
+        start = time.perf_counter()
+        out = canonical(*args, **kwargs)
+        search["s"] += time.perf_counter() - start
+        return out
+    model.deformer.canonical = timed
+    parts = {k: [] for k in ("generation", "deformation", "rendering", "discriminators",
+                             "backward", "step")}
+    for _ in range(repeats):
+        search["s"] = 0.0
+        t0 = time.perf_counter()
+        planes, w = model.generator(z)
+        t1 = time.perf_counter()
+        out = model.render(planes, w, data.bones[:B], data.cameras[:B],
+                           generator=torch.Generator().manual_seed(1))
+        t2 = time.perf_counter()
+        logits = disc(discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[:B]),
+                      data.condition[:B])
+        loss = torch.nn.functional.softplus(-logits).mean() + 0.1 * eikonal_loss(out.gradients)
+        t3 = time.perf_counter()
+        loss.backward()
+        t4 = time.perf_counter()
+        for k, v in (("generation", t1 - t0), ("deformation", search["s"]),
+                     ("rendering", t2 - t1 - search["s"]), ("discriminators", t3 - t2),
+                     ("backward", t4 - t3), ("step", t4 - t0)):
+            parts[k].append(v)
+    model.deformer.canonical = canonical
+    out = {k: sorted(v)[len(v) // 2] for k, v in parts.items()}
+    out["skipping"] = ag3d.skipping(model.requires_grad_(False), data, count=B)
+    return out
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks")
     parser.add_argument("--only", default="lbs,scans")
@@ -517,6 +563,20 @@ def main(argv=None) -> None:
         print(f"detail cache for one person, 18 views: {r['cache_person_s']:.1f} s; ray "
               f"marching one 64^2 view through the deformer: {r['raymarch_view64_s']:.1f} s "
               f"(x 4 x 18 = {72 * r['raymarch_view64_s']:.0f} s for 18 views at 128^2)")
+    if "ag3d" in args.only:
+        r = bench_ag3d()
+        parts = ", ".join(f"{k} {r[k]:.2f} s" for k in ("generation", "deformation", "rendering",
+                                                          "discriminators", "backward"))
+        print(f"ag3d   generator step, 4 images of 32^2 (-> 64^2): {parts}; step {r['step']:.2f} s "
+              f"(forward parts: generation and discriminators, deformation = the root finding, "
+              f"rendering = the rest of the renderer)")
+        plain = r["skipping"]["plain"]
+        for name, row in r["skipping"].items():
+            print(f"ag3d   rendering, {name}: {row['evaluations']:.0f} evaluations per image "
+                  f"({plain['evaluations'] / row['evaluations']:.1f} x fewer than plain), "
+                  f"{row['rays_per_second']:.0f} rays/s "
+                  f"({row['rays_per_second'] / plain['rays_per_second']:.1f} x), PSNR against "
+                  f"plain {row['psnr']:.1f} dB (goal: >= 3 x fewer at >= 40 dB)")
 
 
 if __name__ == "__main__":

@@ -57,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     ag3d.add_argument("--out", default=None, help="folder to write ag3d.pt and "
                                                   "ag3d_no_normal.pt to (default: the shipped "
                                                   "checkpoints/)")
+    ag3d_measure = sub.add_parser("ag3d-measure", help="chapter 6's closing measurements of "
+                                                       "the shipped AG3D models (about 10 "
+                                                       "minutes)")
+    ag3d_measure.add_argument("--out", default="out")
+    ag3d_measure.add_argument("--people", type=_positive, default=64, help="held-out people")
     return parser
 
 
@@ -122,6 +127,9 @@ def main(argv=None) -> int:
                     out = os.path.join(args.out, os.path.basename(out))
                 ag3d.train(variant, recipe, args.subjects or ag3d.SUBJECTS, args.work, out)
                 print(f"wrote {out}")
+        elif args.command == "ag3d-measure":
+            from .ag3d import write_measurements
+            print(write_measurements(args.out, args.people))
         elif args.command == "ablation":
             from .detail import write_ablation
             print(write_ablation(args.out))

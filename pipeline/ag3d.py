@@ -109,6 +109,7 @@ def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = 
             bar.update(0)
     ema, history = train_ag3d(model, disc, data, recipe, state, log=log)
     save(out or CHECKPOINTS[variant], ema, history, recipe, variant)
+    os.remove(state)
     return history
 
 
@@ -233,3 +234,31 @@ def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dic
         mse = float((row.pop("raw") - reference).square().mean())
         row["psnr"] = float("inf") if mse == 0 else -10 * math.log10(mse)
     return out
+
+
+def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
+    """Measure both shipped models (and the untrained one, the body model in grey) and write
+    ``ag3d_measurements.{json,md}`` in ``out``; returns the markdown."""
+    models = {"untrained (the body model, grey)": build()[0].eval(),
+              "AG3D, no normal discriminators": load("no_normal")[0],
+              "AG3D, all four discriminators": load("normal")[0]}
+    rows = measure(models, people, people, progress=True)
+    skip = skipping(models["AG3D, all four discriminators"], held_out_data(4), count=4)
+    lines = [f"Frechet distance to {people} held-out people (collection cameras: "
+             f"{people * VIEWS} images; front and back: one each)", "",
+             "| renders | images | normal maps | normals, front | normals, back |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {name} | {r['images']:.4f} | {r['normals']:.4f} | {r['front']:.4f} | "
+              f"{r['back']:.4f} |" for name, r in rows.items()]
+    lines += ["", "Empty-space skipping (4 held-out labels, the shipped model)", "",
+              "| renderer | evaluations / image | rays / s | PSNR against plain (dB) |",
+              "|---|---|---|---|"]
+    lines += [f"| {name} | {r['evaluations']:.0f} | {r['rays_per_second']:.0f} | "
+              f"{r['psnr']:.1f} |" for name, r in skip.items()]
+    text = "\n".join(lines) + "\n"
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "ag3d_measurements.json"), "w") as f:
+        json.dump({"frechet": rows, "skipping": skip}, f, indent=1)
+    with open(os.path.join(out, "ag3d_measurements.md"), "w") as f:
+        f.write(text)
+    return text

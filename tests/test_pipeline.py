@@ -105,17 +105,33 @@ def test_cli_help_and_bad_arguments():
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
 
 
+def _train_into(tmp_path, command: str, subjects: int) -> None:
+    """Run a training command for 2 steps with its work files and checkpoints in tmp_path."""
+    out = subprocess.run([sys.executable, "-m", "pipeline", command, "--steps", "2",
+                          "--subjects", str(subjects), "--work", str(tmp_path), "--out",
+                          str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
 @pytest.mark.slow
 def test_the_detail_command_trains_both_variants_into_the_given_folder(tmp_path):
     from pipeline import detail
-    out = subprocess.run([sys.executable, "-m", "pipeline", "detail", "--steps", "2",
-                          "--subjects", "2", "--work", str(tmp_path), "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
+    _train_into(tmp_path, "detail", 2)
     for name in ("gdna_detail.pt", "gdna_detail_cosine.pt"):
         field, codes, history = detail.load(str(tmp_path / name))
         assert len(history) == 2 and codes.codes.shape == (2, detail.DETAIL_DIM)
         assert ("d" in history[0]) == (name == "gdna_detail.pt")  # the cosine run has no D
+    assert not list(tmp_path.glob("*_train.pt"))                 # the work files are gone
+
+
+@pytest.mark.slow
+def test_the_ag3d_command_trains_both_variants_into_the_given_folder(tmp_path):
+    from pipeline import ag3d
+    _train_into(tmp_path, "ag3d", 1)
+    for variant, name in (("normal", "ag3d.pt"), ("no_normal", "ag3d_no_normal.pt")):
+        model, history = ag3d.load(path=str(tmp_path / name))
+        assert len(history["loss_d"]) == 2
+        assert torch.load(tmp_path / name, weights_only=False)["variant"] == variant
     assert not list(tmp_path.glob("*_train.pt"))                 # the work files are gone
 
 

@@ -210,6 +210,11 @@ def check_ray_bounds(body_ray_bounds) -> str:
                               f"{want[i].item():.5f}: the {'first' if name == 'near' else 'last'}"
                               " crossing of any sphere, s -+ sqrt(r^2 - perp^2) with s the "
                               f"depth of the point.{hint}")
+    # spheres behind the camera do not count
+    behind = call("body_ray_bounds", body_ray_bounds, origin, -dirs[:2], centres[:2], radius)
+    if not isinstance(behind, tuple) or len(behind) != 3 or bool(behind[2][0]):
+        raise CheckFailed("a ray looking away from every sphere (they are all behind the "
+                          "camera) should miss: count only crossings at t > 0")
     return "near and far crossings of the union of spheres, hits where some sphere is crossed"
 
 
