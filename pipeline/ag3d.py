@@ -27,7 +27,7 @@ from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, JOINT
 
 CONFIG = AG3DConfig()
-RECIPE = AG3DRecipe(steps=2300)
+RECIPE = AG3DRecipe(steps=2000)
 SUBJECTS = 256          # training people, 4 views each
 HELD_OUT = (256, 32)    # first held-out person and how many
 VIEWS = 4

@@ -344,6 +344,13 @@ print(f"skipping evaluates {skip['plain']['evaluations'] / skip['skipping']['eva
       "times fewer points")
 
 # %% [markdown]
+# In this run (student mode, 4 people): 39 480 evaluations per image without skipping, 4 970
+# with it (7.9 times fewer) at 67 dB against the plain image, and 4.6 times the rays per second.
+# The body's ray bounds spend more evaluations (12 922: the samples now fall on the body rather
+# than in the empty sphere) for a sharper picture; their PSNR, 47.6 dB, measures a different
+# sampling of the same field, not an error.
+
+# %% [markdown]
 # ## 6. Skinning weights from the body model, and a skirt
 #
 # gDNA learned a canonical skinning field from scans. AG3D has no scans and takes the weights
@@ -489,7 +496,12 @@ with torch.no_grad():
 show(early.rgb, [f"after {recipe.steps} steps"] * 4)
 
 # %% [markdown]
-# The shipped models were trained by `python -m pipeline ag3d` (2300 steps of batch 4, on one
+# After 80 steps (146 s in this run) the EMA generator still draws the grey body: EMA weights
+# move slowly (0.998 a step keeps 85% of the start after 80 steps), and the raw generator has
+# only begun to colour the limbs.
+
+# %% [markdown]
+# The shipped models were trained by `python -m pipeline ag3d` (2000 steps of batch 4, on one
 # core each). Their curves:
 
 # %% tags=["experiment"]
@@ -517,6 +529,15 @@ axes[0].legend(fontsize=6)
 plt.show()
 
 # %% [markdown]
+# Both runs went the same way: the discriminators pulled ahead within 300 steps (D's loss fell
+# from 2 log 2 = 1.39 to about 0.63 and stayed there, G's rose to about 2.2) and did not collapse.
+# The renders' mean opacity stayed near the real images' 0.115: the bounded residual keeps the
+# body from being carved away, which is how the first attempts without the inward bound
+# collapsed to blank images within 100 steps. beta first sharpened from 0.01 to 0.018 and back,
+# and at the end the run without normal discriminators let it grow to 0.021: with nothing
+# judging the normals, a blurrier surface costs it nothing.
+
+# %% [markdown]
 # New people from the shipped model, each seen from eight cameras around it (novel views;
 # the collection showed the front far more often than the back):
 
@@ -529,6 +550,13 @@ for i in range(3):
         turn = model(z[i:i + 1].expand(8, -1), data.bones[:1].expand(8, -1, -1, -1), cams)
     show(turn.rgb, [f"{math.degrees(a):.0f} deg" for a in azimuths] if i == 0 else None)
 show(turn.normals, normals=True)
+
+# %% [markdown]
+# What 2000 steps learned: a head with hair and a face colour, skin-coloured arms, a top and
+# darker trousers, the same from every side; and not what the collection varies most: the
+# people are much alike (little diversity across latents), no skirts grew out of the body, and
+# faint lines run along the image borders where the super-resolution's convolutions meet their
+# zero padding.
 
 # %% [markdown]
 # Novel poses: one new person walking (poses the collection never had: its people stand in
@@ -567,7 +595,29 @@ for name, row in rows.items():
           f"{row['back']:.4f} |")
 
 # %% [markdown]
-# The shipped models' front and back, for the same new people (front row: 0 degrees, back
+# In this run (16 held-out people; `python -m pipeline ag3d-measure` measures 64):
+#
+# | renders | FD images | FD normal maps | normals, front | normals, back |
+# |---|---|---|---|---|
+# | real (training people) | 0.0009 | 0.0027 | 0.0068 | 0.0037 |
+# | untrained (the body model, grey) | 0.0023 | 0.1151 | 0.1462 | 0.1289 |
+# | AG3D, no normal discriminators | 0.0170 | 0.2313 | 0.2232 | 0.2623 |
+# | AG3D, all four discriminators | 0.0209 | 0.1761 | 0.1638 | 0.2001 |
+#
+# - **The normal discriminators help the geometry**, AG3D's finding: the normal maps are
+#   closer to real ones with them (0.176 against 0.231; on 64 people 0.159 against 0.213), from
+#   the front and from the back.
+# - **Neither trained model beats the untrained body** on this metric, in images or normals.
+#   The feature network looks at the high-pass residual inside the figure, and there the body
+#   model is smooth like the real people, while the trained fields add blotchy texture and the
+#   border lines above. A GAN judged after 2000 steps on CPU is early in its training; the
+#   metric says so plainly.
+# - **The back**: on these 16 people both trained models are worse from the back than from
+#   the front (0.200 against 0.164 with all four discriminators), the gap that frontal cameras
+#   predict; on 64 people the order flips (0.146 back, 0.158 front), so at this size the gap is
+#   within the noise of the measurement.
+#
+# The shipped model's front and back, for the same new people (front row: 0 degrees, back
 # row: 180 degrees):
 
 # %% tags=["experiment"]
@@ -591,7 +641,7 @@ show(fb.normals[1::2], normals=True)
 # | field | SMPL distance + residual | the body model's distance + a bounded residual |
 # | deformer | Fast-SNARF, 16 x 64 x 64 weight grid, 11 seeds | that grid, Broyden, 3 seeds |
 # | skipping | 0.12 m to every 10th SMPL vertex | 0.15 m to every 10th vertex, and per-ray bounds |
-# | training | several GPUs, days | 2300 steps, about 80 minutes on one core |
+# | training | several GPUs, days | 2000 steps of 4 images, 72 minutes on one core |
 #
 # Chapter 7 makes the deformer fast (Fast-SNARF): the search that costs about half of every
 # training step here.

@@ -136,6 +136,39 @@ def test_the_ag3d_command_trains_both_variants_into_the_given_folder(tmp_path):
 
 
 @pytest.mark.slow
+def test_the_normal_discriminators_bring_the_normal_maps_closer_to_real_ones():
+    # AG3D supp. Fig. 9's trend, on 16 held-out people x 4 pictures (measured: Frechet
+    # distance 0.176 with the normal discriminators against 0.231 without; 0.159 and 0.213 on
+    # 64 people, `python -m pipeline ag3d-measure`)
+    from avatarlib.frechet import FeatureNet, frechet_distance
+    from pipeline import ag3d
+    held = ag3d.held_out_data(16)
+    features = FeatureNet()
+    real = features(held.normals)
+    fd = {v: frechet_distance(features(ag3d.generate(ag3d.load(v)[0], held)[1]), real)
+          for v in ("normal", "no_normal")}
+    assert fd["normal"] < fd["no_normal"], fd
+
+
+@pytest.mark.slow
+def test_the_shipped_ag3d_model_paints_its_people():
+    # the untrained field is the grey body; the trained one has learned colours: the figure
+    # pixels' spread of colours across people and parts is far from grey's zero
+    from pipeline import ag3d
+    data = ag3d.image_data(2)
+    model, history = ag3d.load("normal")
+    assert len(history["loss_d"]) == ag3d.RECIPE.steps
+    rgb, normals = ag3d.generate(model, data)
+    untrained, _ = ag3d.build()
+    grey, _ = ag3d.generate(untrained.eval(), data)
+    figure = (rgb < 0.9).any(1)
+    assert figure.float().mean() > 0.05                        # people, not blank images
+    saturation = lambda im: (im.amax(1) - im.amin(1))[(im < 0.9).any(1)].mean()  # noqa: E731
+    assert saturation(rgb) > 0.1 and saturation(grey) < 0.02, (saturation(rgb), saturation(grey))
+    assert torch.isfinite(normals).all() and normals.abs().max() <= 1 + 1e-4
+
+
+@pytest.mark.slow
 def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
     # normal consistency with the world's exact normal maps, 2 training people x 18 views
     from avatarlib.detail import normal_consistency, render_normal_maps
