@@ -531,11 +531,12 @@ plt.show()
 # %% [markdown]
 # Both runs went the same way: the discriminators pulled ahead within 300 steps (D's loss fell
 # from 2 log 2 = 1.39 to about 0.63 and stayed there, G's rose to about 2.2) and did not collapse.
-# The renders' mean opacity stayed near the real images' 0.115: the bounded residual keeps the
-# body from being carved away, which is how the first attempts without the inward bound
-# collapsed to blank images within 100 steps. beta first sharpened from 0.01 to 0.018 and back,
-# and at the end the run without normal discriminators let it grow to 0.021: with nothing
-# judging the normals, a blurrier surface costs it nothing.
+# The renders' mean opacity stayed near the real images' 0.115: the residual's 2 cm inward
+# bound keeps the body from being carved away (a first attempt with a symmetric 15 cm bound
+# and beta learned at G's full rate erased its people to blank images within 100 steps). beta
+# rose from 0.01 to about 0.018 by step 300 (a blurrier surface), fell back to 0.011 by step
+# 900, and ended at 0.014 with all four discriminators and 0.021 without: with nothing judging
+# the normals, a blurrier surface costs that run nothing.
 
 # %% [markdown]
 # New people from the shipped model, each seen from eight cameras around it (novel views;
