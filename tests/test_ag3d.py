@@ -23,7 +23,7 @@ from avatarlib.volume_rendering import composite, sample_pdf
 from avatarlib.weight_interpolation import VertexWeights, WeightGrid
 from course.checks import ch06
 
-SMALL = AG3DConfig(channels=8, plane_resolution=16, features=8, resolution=24, focal=48.0,
+SMALL = AG3DConfig(channels=8, plane_resolution=16, features=8, resolution=16, focal=32.0,
                    coarse=16, fine=16)
 
 
@@ -101,6 +101,10 @@ def test_the_body_distance_of_a_sphere_is_analytic():
     want = (0.3 - x.norm(dim=-1)).clamp(-0.1, 0.1)                       # positive inside
     assert (sdf(x) - want).abs().max() < 3e-3
     assert sdf(torch.tensor([[2.0, 0.0, 0.0]])).item() == pytest.approx(-0.1)
+    # its gradient (central differences over a voxel): the outward radial direction, inward
+    shell = torch.nn.functional.normalize(torch.randn(200, 3, generator=g), dim=-1) * 0.28
+    cos = (sdf.gradient(shell) * -torch.nn.functional.normalize(shell, dim=-1)).sum(-1)
+    assert cos.min() > 0.99 and (sdf.gradient(shell).norm(dim=-1) - 1).abs().max() < 0.05
 
 
 def test_the_deformer_recovers_canonical_points_skinned_forward(body, rest, labels):
@@ -202,16 +206,20 @@ def test_empty_space_skipping_on_a_body(model, labels):
 
 
 def test_the_sdf_gradient_is_the_finite_difference(model):
+    """The field's gradient: the residual's by autograd (against finite differences), plus the
+    body distance's smoothed gradient (against the sphere's analytic one, above)."""
     planes = torch.randn(1, 3, SMALL.channels, 16, 16) * 0.5
-    model.decoder.net[-1].weight.data.normal_(0, 0.3)   # a non-zero residual, restored below
+    model.decoder.net[-1].weight.data.normal_(0, 0.01)  # a residual of a few cm (tanh unsaturated)
     try:
         x = model.deformer.vertices[::400] + 0.01
         sdf, _, grad = model.canonical_field(planes, x)
+        residual = lambda p: model.canonical_field(planes, p)[0] - model.prior(p)  # noqa: E731
         eps = 1e-3
-        fd = torch.stack([(model.canonical_field(planes, x + eps * e)[0]
-                           - model.canonical_field(planes, x - eps * e)[0]) / (2 * eps)
+        fd = torch.stack([(residual(x + eps * e) - residual(x - eps * e)) / (2 * eps)
                           for e in torch.eye(3)], -1)
-        assert torch.allclose(grad, fd, atol=2e-2), (grad - fd).abs().max()
+        g_res = grad - model.prior.gradient(x)
+        assert g_res.abs().max() > 0.05                              # not trivially zero
+        assert torch.allclose(g_res, fd, atol=2e-3), (g_res - fd).abs().max()
     finally:
         torch.nn.init.zeros_(model.decoder.net[-1].weight)
 
