@@ -9,7 +9,8 @@ discriminators judge the image, the normal map and their face crops, all conditi
 and pose.
 
     planes, w = G(z)                                    (B, 3, C, R, R)
-    d(x_c) = d_body(x_c) + b tanh(f(x_c) / b)           f: triplane decoder, b the bound
+    d(x_c) = d_body(x_c) + b tanh(f(x_c) / b)           f: triplane decoder; b: 15 cm if f > 0
+                                                        (clothes, hair), 2 cm if not
     sigma = sigmoid(d / beta) / beta                    AG3D's SDF density, beta learned
     n = -M^-T grad d / |.|                              posed unit normal (M blended rotation)
 

@@ -101,10 +101,17 @@ def test_inverse_cdf_sampling_reproduces_a_known_distribution():
 
 
 def test_sdf_density_and_the_eikonal_loss():
-    density = SdfDensity(0.1)
+    density = SdfDensity(0.1)                     # beta starts at 0.1, |b| + 1e-4 above it
     d = torch.tensor([-1.0, 0.0, 1.0])
-    assert torch.allclose(density(d), torch.sigmoid(d / 0.1001) / 0.1001)
-    assert density(torch.tensor([5.0])).item() == pytest.approx(1 / 0.1001, rel=1e-6)
+    assert torch.allclose(density(d), torch.sigmoid(d / 0.1) / 0.1)
+    assert density(torch.tensor([5.0])).item() == pytest.approx(1 / 0.1, rel=1e-6)
+    with torch.no_grad():
+        density.beta.fill_(-0.05)                 # learned below zero: |b| + floor
+    assert density.sharpness.item() == pytest.approx(0.0501)
+    sharp = SdfDensity(0.01, floor=0.004)
+    with torch.no_grad():
+        sharp.beta.zero_()
+    assert sharp(torch.tensor([1.0])).item() == pytest.approx(1 / 0.004, rel=1e-6)  # the floor
     x = torch.randn(100, 3, requires_grad=True)
     (g,) = torch.autograd.grad((0.7 - x.norm(dim=-1)).sum(), x)   # a sphere's distance
     assert eikonal_loss(g).item() == pytest.approx(0.0, abs=1e-10)
