@@ -22,6 +22,7 @@ from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, project
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.body_deformer import BodyDeformer
 from avatarlib.body_prior import BodySdf
+from avatarlib.training import save_atomic
 from data_synth import images
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, JOINT
@@ -29,7 +30,7 @@ from data_synth.skeleton import DA_POSE, JOINT
 CONFIG = AG3DConfig()
 RECIPE = AG3DRecipe(steps=2000)
 SUBJECTS = 256          # training people, 4 views each
-HELD_OUT = (256, 32)    # first held-out person and how many
+HELD_OUT = (256, 64)    # the first held-out person, and how many the measurements use
 VIEWS = 4
 FACE = 16               # face crop side (the crop window is a quarter of the image)
 HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
@@ -114,9 +115,8 @@ def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = 
 
 
 def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str) -> None:
-    from avatarlib.training import save_atomic
-    state = {k: v for k, v in model.state_dict().items()}
-    save_atomic(path, {"model": state, "config": dataclasses.asdict(model.config),
+    """A trained model (its weights and config), its training history, recipe and variant."""
+    save_atomic(path, {"model": model.state_dict(), "config": dataclasses.asdict(model.config),
                        "recipe": dataclasses.asdict(recipe), "history": history,
                        "variant": variant})
 
