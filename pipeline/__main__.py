@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                "detail without and with the adversarial loss")
     ablation.add_argument("--out", default="out")
     ag3d = sub.add_parser("ag3d", help="train AG3D on the image collection, with and without "
-                                       "the normal discriminators (resumable; about 90 "
+                                       "the normal discriminators (resumable; about 70 "
                                        "minutes each, on one core each)")
     ag3d.add_argument("--variant", choices=["normal", "no_normal", "both"], default="both")
     ag3d.add_argument("--steps", type=_positive, default=None)
