@@ -12,22 +12,7 @@ from avatarlib.triplane import (PLANES, SdfDensity, TriplaneDecoder, eikonal_los
                                 sample_triplanes)
 from avatarlib.volume_rendering import (composite, importance_depths, ray_sphere,
                                         render_rays, sample_pdf, stratified_depths)
-
-
-def _bilinear(plane, u, v):
-    """Hand-written bilinear read of plane (C, R, R) at [-1, 1] coordinates u (width), v
-    (height), align_corners=False, zeros outside."""
-    C, R, _ = plane.shape
-    fx, fy = (u + 1) * R / 2 - 0.5, (v + 1) * R / 2 - 0.5
-    x0, y0 = math.floor(fx), math.floor(fy)
-    out = np.zeros(C)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            x, y = x0 + dx, y0 + dy
-            w = (1 - abs(fx - x)) * (1 - abs(fy - y))
-            if 0 <= x < R and 0 <= y < R:
-                out += w * plane[:, y, x]
-    return out
+from course.checks.ch06 import triplanes_reference
 
 
 def test_triplane_lookup_matches_a_hand_written_bilinear_mean():
@@ -36,12 +21,9 @@ def test_triplane_lookup_matches_a_hand_written_bilinear_mean():
     box = 2.4
     x = (torch.rand(2, 7, 3, generator=g, dtype=torch.float64) - 0.5) * 1.3 * box  # some outside
     got = sample_triplanes(planes, x, box)
-    for b in range(2):
-        for n in range(7):
-            p = x[b, n].numpy() * 2 / box
-            want = np.mean([_bilinear(planes[b, k].numpy(), p[i], p[j])
-                            for k, (i, j) in enumerate(PLANES)], 0)
-            np.testing.assert_allclose(got[b, n].numpy(), want, atol=1e-10)
+    # the chapter check's hand-written bilinear mean over the three planes
+    want = triplanes_reference(planes.numpy(), x.numpy(), box)
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-10)
     assert PLANES == ((0, 1), (0, 2), (2, 1))         # AG3D's order: (x, y), (x, z), (z, y)
 
 

@@ -36,7 +36,9 @@ def _bilinear(plane: np.ndarray, u: float, v: float) -> np.ndarray:
     return out
 
 
-def _triplanes_reference(planes, x, box, axes=((0, 1), (0, 2), (2, 1)), reduce=np.mean):
+def triplanes_reference(planes, x, box, axes=((0, 1), (0, 2), (2, 1)), reduce=np.mean):
+    """(B, N, C) the planes (B, 3, C, R, R) read by hand at points x (B, N, 3), combined by
+    ``reduce`` (numpy arrays)."""
     B, N = x.shape[:2]
     out = np.zeros((B, N, planes.shape[2]))
     for b in range(B):
@@ -57,11 +59,11 @@ def check_triplanes(sample_triplanes) -> str:
     got = as_tensor("sample_triplanes", call("sample_triplanes", sample_triplanes, planes, x, box),
                     (2, 9, 4))
     P, X = planes.numpy(), x.numpy()
-    want = torch.as_tensor(_triplanes_reference(P, X, box))
+    want = torch.as_tensor(triplanes_reference(P, X, box))
     (b, n), err = worst(got, want)
     if err > 1e-6:
         row = got[b, n].numpy()
-        ref = lambda **kw: _triplanes_reference(P[b:b + 1], X[b:b + 1, n:n + 1], **kw)[0, 0]  # noqa
+        ref = lambda **kw: triplanes_reference(P[b:b + 1], X[b:b + 1, n:n + 1], **kw)[0, 0]  # noqa
         if np.allclose(row, ref(box=box, reduce=np.sum), atol=1e-6):
             hint = " That is the sum over the planes; AG3D's code averages them (the mean)."
         elif np.allclose(row, ref(box=box, axes=((0, 1), (0, 2), (2, 0))), atol=1e-6):
