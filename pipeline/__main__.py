@@ -7,6 +7,17 @@ import sys
 from data_synth.__main__ import _Parser, _positive
 
 
+def _training_command(sub, name: str, help: str, variants: tuple, files: str) -> None:
+    """A command that trains shipped checkpoints in variants, resumably."""
+    command = sub.add_parser(name, help=help)
+    command.add_argument("--variant", choices=[*variants, "both"], default="both")
+    command.add_argument("--steps", type=_positive, default=None)
+    command.add_argument("--subjects", type=_positive, default=None)
+    command.add_argument("--work", default="out", help="folder of the resumable training states")
+    command.add_argument("--out", default=None, help=f"folder to write {files} to (default: the "
+                                                     "shipped checkpoints/)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="python -m pipeline",
                      description="gDNA on the stick-figure world: train, sample, repose, render.")
@@ -34,29 +45,17 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--held-out", type=_positive, default=4, help="scans to fit")
     evaluate.add_argument("--steps", type=_positive, default=500, help="fitting steps")
     evaluate.add_argument("--samples", type=_positive, default=50)
-    detail = sub.add_parser("detail", help="train the detail stage (normal field) on the "
-                                           "shipped coarse model, with and without the "
-                                           "adversarial loss (resumable)")
-    detail.add_argument("--variant", choices=["adversarial", "cosine", "both"], default="both")
-    detail.add_argument("--steps", type=_positive, default=None)
-    detail.add_argument("--subjects", type=_positive, default=None)
-    detail.add_argument("--work", default="out", help="folder of the resumable training states")
-    detail.add_argument("--out", default=None, help="folder to write gdna_detail.pt and "
-                                                    "gdna_detail_cosine.pt to (default: the "
-                                                    "shipped checkpoints/)")
+    _training_command(sub, "detail", "train the detail stage (normal field) on the shipped "
+                                     "coarse model, with and without the adversarial loss "
+                                     "(resumable)", ("adversarial", "cosine"),
+                      "gdna_detail.pt and gdna_detail_cosine.pt")
     ablation = sub.add_parser("ablation", help="gDNA supp. Fig. 9 in miniature: coarse normals, "
                                                "detail without and with the adversarial loss")
     ablation.add_argument("--out", default="out")
-    ag3d = sub.add_parser("ag3d", help="train AG3D on the image collection, with and without "
-                                       "the normal discriminators (resumable; about 70 "
-                                       "minutes each, on one core each)")
-    ag3d.add_argument("--variant", choices=["normal", "no_normal", "both"], default="both")
-    ag3d.add_argument("--steps", type=_positive, default=None)
-    ag3d.add_argument("--subjects", type=_positive, default=None)
-    ag3d.add_argument("--work", default="out", help="folder of the resumable training states")
-    ag3d.add_argument("--out", default=None, help="folder to write ag3d.pt and "
-                                                  "ag3d_no_normal.pt to (default: the shipped "
-                                                  "checkpoints/)")
+    _training_command(sub, "ag3d", "train AG3D on the image collection, with and without the "
+                                   "normal discriminators (resumable; about 70 minutes each, "
+                                   "on one core each)", ("normal", "no_normal"),
+                      "ag3d.pt and ag3d_no_normal.pt")
     ag3d_measure = sub.add_parser("ag3d-measure", help="chapter 6's closing measurements of "
                                                        "the shipped AG3D models (about 10 "
                                                        "minutes)")
