@@ -18,12 +18,16 @@ Two of AG3D's shortcuts make this affordable:
   seed is already the answer; where they are wrong (between legs in a skirt, where the nearest
   vertices belong to the other leg), the search corrects it.
 
+``search="fast"`` swaps chapter 2's search for Fast-SNARF's (:mod:`avatarlib.fast_snarf`, chapter
+7) on the same grid and seeds: 10 steps, divergence at 0.5 m, a root valid only inside the grid.
+
 Legend: ``B`` batch, ``N`` posed points, ``K`` seeds (3), ``V`` body vertices, ``J`` bones.
 """
 from __future__ import annotations
 
 import torch
 
+from . import fast_snarf
 from ._checks import check_same, check_tensor
 from .lbs import blend_transforms, lbs
 from .snarf import Correspondences, correspondences, unique_candidates
@@ -33,21 +37,24 @@ from .weight_interpolation import WeightGrid
 class BodyDeformer:
     """Canonical correspondences of posed points under bones, for one canonical body.
 
-    vertices (V, 3), weights (V, J): the canonical body mesh and its skinning weights.
+    vertices (V, 3), weights (V, J): the canonical body mesh and its skinning weights;
+    search: ``"snarf"`` (chapter 2's Broyden, ``max_steps``) or ``"fast"`` (Fast-SNARF's).
     """
 
     def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
                  threshold: float = 0.12, every: int = 10, resolution: tuple = (16, 64, 64),
-                 max_steps: int = 20, cvg_thresh: float = 1e-4):
+                 max_steps: int = 20, cvg_thresh: float = 1e-4, search: str = "snarf"):
         dims = {}
         check_tensor("vertices", vertices, ("V", 3), dims)
         check_tensor("weights", weights, ("V", "J"), dims)
+        if search not in ("snarf", "fast"):
+            raise ValueError(f"search: expected 'snarf' or 'fast', got {search!r}")
         if threshold <= 0 or every < 1:
             raise ValueError(f"threshold, every: expected > 0 and >= 1, got {threshold}, {every}")
         self.vertices, self.weights = vertices.detach(), weights.detach()
-        self.field = WeightGrid(self.vertices, self.weights, k, resolution)
+        self.field = WeightGrid.from_body(self.vertices, self.weights, k, resolution)
         self.k, self.threshold, self.every = k, threshold, every
-        self.max_steps, self.cvg_thresh = max_steps, cvg_thresh
+        self.max_steps, self.cvg_thresh, self.search = max_steps, cvg_thresh, search
 
     def posed_vertices(self, bones: torch.Tensor) -> torch.Tensor:
         """(B, V / every, 3) the skipping subset of the body's vertices, posed by bones
@@ -82,8 +89,13 @@ class BodyDeformer:
         check_tensor("x", x, ("B", "N", 3), dims)
         check_tensor("bones", bones, ("B", self.weights.shape[1], 4, 4), dims)
         check_same("x", x, bones, "bones")
+        seeds = self.seeds(x, bones)
+        if self.search == "fast":
+            fast = fast_snarf.search(x, fast_snarf.transform_grid(self.field, bones), seeds,
+                                     cvg_thresh=self.cvg_thresh)
+            return unique_candidates(Correspondences(*fast[:3]))
         corr = correspondences(x, bones, self.field, max_steps=self.max_steps,
-                               cvg_thresh=self.cvg_thresh, seeds=self.seeds(x, bones))
+                               cvg_thresh=self.cvg_thresh, seeds=seeds)
         return unique_candidates(corr)
 
     def blended(self, x_c: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:

@@ -31,7 +31,7 @@ from .meshing import Mesh, extract_mesh
 from .occupancy import OccupancyNetwork, occupancy_loss
 from .sampling import sample_scans
 from .skinning_field import SkinningField
-from .snarf import SNARF_SEED_BONES, correspondences, implicit_points, unique_candidates
+from .snarf import SNARF_SEED_BONES, SnarfSearch
 from .snarf_avatar import EMPTY_LOGIT, PosedOccupancy, Recipe, bootstrap_terms, bootstrap_weight
 from .training import cosine_schedule, fit
 from .warp import WarpField, warp_loss
@@ -42,14 +42,16 @@ class CoarseModel(nn.Module):
 
     parents: (J,) kinematic tree; bounds: (2, 3) the box of the shape-neutral canonical body that
     the feature volume spans. The default networks are gDNA's sizes; pass smaller ones to train
-    on a CPU (chapter 4).
+    on a CPU (chapter 4). deformer: chapter 2's search (``seed_bones``, ``max_steps``) unless
+    given, e.g. :class:`~avatarlib.fast_snarf.FastSnarf` with ``per_subject=True`` (the skinning
+    field depends on each scan's code).
     """
 
     def __init__(self, parents, bounds: torch.Tensor, code_dim: int = 64,
                  generator: ShapeGenerator | None = None,
                  occupancy: OccupancyNetwork | None = None,
                  skinning: SkinningField | None = None, warp: WarpField | None = None,
-                 seed_bones=SNARF_SEED_BONES, max_steps: int = 50):
+                 seed_bones=SNARF_SEED_BONES, max_steps: int = 50, deformer=None):
         super().__init__()
         check_tensor("bounds", bounds, (2, 3))
         self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
@@ -66,7 +68,7 @@ class CoarseModel(nn.Module):
             raise ValueError(f"occupancy, skinning: expected cond_features {C} (the generator's "
                              f"channels) and {code_dim} (the code size), got "
                              f"{self.occupancy.cond_features} and {self.skinning.cond_features}")
-        self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
+        self.deformer = deformer if deformer is not None else SnarfSearch(seed_bones, max_steps)
 
     def canonical(self, x: torch.Tensor, z: torch.Tensor, betas: torch.Tensor,
                   volume: torch.Tensor | None = None) -> torch.Tensor:
@@ -97,10 +99,7 @@ class CoarseModel(nn.Module):
         check_tensor("z", z, ("B", self.code_dim), dims)
         check_tensor("betas", betas, ("B", self.warp.num_betas), dims)
         weights_fn = lambda x, batch: self.weights(x, z[batch])  # noqa: E731
-        corr = unique_candidates(correspondences(posed, bones, weights_fn, self.seed_bones,
-                                                 max_steps=self.max_steps))
-        points = (implicit_points(corr, posed, bones, weights_fn) if torch.is_grad_enabled()
-                  else corr.points)
+        corr, points = self.deformer(posed, bones, weights_fn)
         # the valid candidates of each scan first, padded to the largest count
         B, N, K, _ = points.shape
         valid = corr.valid.reshape(B, N * K)

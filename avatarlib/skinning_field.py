@@ -86,3 +86,37 @@ class SkinningField(nn.Module):
         if self.softmax is not None:
             return self.softmax(logits)
         return torch.softmax(logits, -1)
+
+
+def fit_to_body(field: SkinningField, vertices: torch.Tensor, faces: torch.Tensor,
+                weights: torch.Tensor, steps: int, lr: float = 3e-3,
+                seed: int = 0) -> float:
+    """Fit an unconditioned field to a body's weights around its canonical surface.
+
+    vertices (V, 3), faces (F, 3), weights (V, J): the canonical body. Targets: the vertex-weight
+    field (k = 10, float64) at the vertices and at 20 000 surface samples moved by up to 1 cm;
+    cross-entropy, Adam, batches of 1024. Returns the mean L1 weight error on those points (the
+    field is left frozen: ``requires_grad_(False)``).
+    """
+    import trimesh
+
+    from .weight_interpolation import VertexWeights
+
+    check_tensor("vertices", vertices, ("V", 3), dims := {})
+    check_tensor("weights", weights, ("V", field.num_bones), dims)
+    g = torch.Generator().manual_seed(seed)
+    mesh = trimesh.Trimesh(vertices.detach().numpy(), faces.numpy(), process=False)
+    samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=seed)
+    x = torch.cat([vertices.detach(), torch.tensor(samples, dtype=torch.float32)
+                   + 0.01 * torch.randn(20000, 3, generator=g)])
+    target = VertexWeights(vertices.double(), weights.double())(x.double()).float()
+    optimiser = torch.optim.Adam(field.parameters(), lr=lr)
+    for _ in range(steps):
+        i = torch.randint(len(x), (1024,), generator=g)
+        loss = -(target[i] * torch.log(field(x[i]).clamp_min(1e-8))).sum(-1).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    field.requires_grad_(False)
+    with torch.no_grad():
+        return (field(x) - target).abs().sum(-1).mean().item()

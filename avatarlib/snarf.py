@@ -160,3 +160,27 @@ def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Ten
     dg = (xd - xd.detach()) - (target - target.detach())      # zero in value, g's variation
     moved = x - (J_inv @ dg[..., None])[..., 0]
     return flat.index_put((rows,), moved).view(B, N, K, 3)
+
+
+class SnarfSearch:
+    """Chapter 2's search as a deformer: ``deformer(posed, bones, weights_fn) -> (corr, points)``.
+
+    The de-duplicated candidates of posed points (B, N, 3) under bones (B, J, 4, 4) and the
+    points (B, N, K, 3), carrying the implicit gradient when gradients are enabled. The avatars
+    of chapters 3 and 4 take a deformer; :class:`avatarlib.fast_snarf.FastSnarf` answers the same
+    call. seed_bones, max_steps, cvg_thresh, dvg_thresh: :func:`correspondences`.
+    """
+
+    def __init__(self, seed_bones=SNARF_SEED_BONES, max_steps: int = 50,
+                 cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0):
+        self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
+        self.cvg_thresh, self.dvg_thresh = cvg_thresh, dvg_thresh
+
+    def __call__(self, posed: torch.Tensor, bones: torch.Tensor, weights_fn: WeightsFn,
+                 seeds: torch.Tensor | None = None):
+        corr = unique_candidates(correspondences(
+            posed, bones, weights_fn, self.seed_bones, max_steps=self.max_steps,
+            cvg_thresh=self.cvg_thresh, dvg_thresh=self.dvg_thresh, seeds=seeds))
+        points = (implicit_points(corr, posed, bones, weights_fn) if torch.is_grad_enabled()
+                  else corr.points)
+        return corr, points

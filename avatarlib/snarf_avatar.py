@@ -31,8 +31,7 @@ from .aggregation import hard_max, soft_blend
 from .occupancy import OccupancyNetwork, occupancy_loss
 from .sampling import sample_scans
 from .skinning_field import SkinningField
-from .snarf import (SNARF_SEED_BONES, Correspondences, correspondences, implicit_points,
-                    unique_candidates)
+from .snarf import SNARF_SEED_BONES, Correspondences, SnarfSearch
 from .training import cosine_schedule, fit
 
 EMPTY_LOGIT = -1e4  # the logit of a posed point without any canonical correspondence
@@ -49,20 +48,22 @@ class SnarfAvatar(nn.Module):
 
     parents: (J,) kinematic tree (switches on the hierarchical softmax); occupancy, skinning:
     the two networks (defaults: :class:`OccupancyNetwork` and SNARF's 4 x 128 field);
-    seed_bones, max_steps: the search (SNARF: 9 seeds, 50 Broyden steps). An occupancy network
+    seed_bones, max_steps: the search (SNARF: 9 seeds, 50 Broyden steps); deformer: instead, any
+    deformer with :class:`~avatarlib.snarf.SnarfSearch`'s call, such as
+    :class:`~avatarlib.fast_snarf.FastSnarf` (chapter 7). An occupancy network
     with ``cond_features`` C > 0 is conditioned on the pose through a learned embedding of
     theta[1:] / pi to C numbers; the avatar then needs the poses wherever it is evaluated.
     """
 
     def __init__(self, parents, occupancy: nn.Module | None = None,
                  skinning: nn.Module | None = None, seed_bones=SNARF_SEED_BONES,
-                 max_steps: int = 50):
+                 max_steps: int = 50, deformer=None):
         super().__init__()
         self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
         self.occupancy = occupancy if occupancy is not None else OccupancyNetwork()
         self.skinning = (skinning if skinning is not None else
                          SkinningField(len(self.parents), parents=self.parents.tolist()))
-        self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
+        self.deformer = deformer if deformer is not None else SnarfSearch(seed_bones, max_steps)
         C = getattr(self.occupancy, "cond_features", 0)
         self.pose_embedding = nn.Linear(3 * (len(self.parents) - 1), C) if C else None
 
@@ -103,10 +104,7 @@ class SnarfAvatar(nn.Module):
         check_same("bones", bones, posed, "posed")
         if aggregate not in ("soft", "hard"):
             raise ValueError(f"aggregate: expected 'soft' or 'hard', got {aggregate!r}")
-        corr = unique_candidates(correspondences(posed, bones, self.weights, self.seed_bones,
-                                                 max_steps=self.max_steps))
-        points = (implicit_points(corr, posed, bones, self.weights) if torch.is_grad_enabled()
-                  else corr.points)
+        corr, points = self.deformer(posed, bones, self.weights)
         code = self.pose_code(poses)
         x = points[corr.valid]
         values = (self.occupancy(x) if code is None else

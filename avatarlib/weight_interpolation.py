@@ -48,31 +48,81 @@ class VertexWeights:
 
 
 class WeightGrid:
-    """AG3D's explicit canonical weights: :class:`VertexWeights` stored on a voxel grid over the
-    body's bounding box (grown by ``scale`` about its centre) and read by trilinear interpolation
-    (``align_corners=True``; outside the box, the nearest face's values). A lookup costs one
-    ``grid_sample`` instead of a k-d tree query, which makes root finding cheap.
+    """Skinning weights on a voxel grid, read by trilinear interpolation (``align_corners=True``;
+    outside the box, the nearest face's values). A lookup costs one ``grid_sample`` instead of a
+    k-d tree query or a network, which makes root finding cheap (AG3D, Fast-SNARF).
 
-    resolution: (D, H, W) voxels along (z, y, x); AG3D uses 16 x 64 x 64 for SMPL.
-    Called like :class:`VertexWeights`: ``grid(x (N, 3), batch=None) -> (N, J)``.
+    grid: (G, J, D, H, W) weights at the nodes, D, H, W along z, y, x; G = 1 (one body for the
+    whole batch) or one grid per batch element. lo, hi: (3,) the box's opposite corners.
+    Called like :class:`VertexWeights`: ``grid(x (N, 3), batch=None) -> (N, J)``, the row of
+    ``batch`` choosing the grid.
     """
 
-    def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
-                 resolution: tuple = (16, 64, 64), scale: float = 1.2):
-        field = VertexWeights(vertices, weights, k)
+    def __init__(self, grid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+        check_tensor("grid", grid, ("G", "J", "D", "H", "W"))
+        check_tensor("lo", lo, (3,))
+        check_tensor("hi", hi, (3,))
+        if not (hi > lo).all():
+            raise ValueError(f"lo, hi: expected lo < hi on every axis, got {lo.tolist()} and "
+                             f"{hi.tolist()}")
+        if min(grid.shape[2:]) < 2:
+            raise ValueError(f"grid: expected at least 2 nodes per axis, got {tuple(grid.shape)}")
+        self.grid, self.lo, self.hi = grid, lo, hi
+
+    @staticmethod
+    def box(vertices: torch.Tensor, scale: float = 1.2) -> tuple:
+        """(lo, hi): the bounding box of vertices (V, 3) grown by ``scale`` about its centre
+        (Fast-SNARF's ``global_scale`` 1.2)."""
         lo, hi = vertices.min(0).values, vertices.max(0).values
         centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
-        self.lo, self.hi = centre - half, centre + half
+        return centre - half, centre + half
+
+    @staticmethod
+    def nodes(lo: torch.Tensor, hi: torch.Tensor, resolution: tuple) -> torch.Tensor:
+        """(D H W, 3) the grid's nodes, x fastest, then y, then z."""
         D, H, W = resolution
-        axes = [torch.linspace(float(self.lo[i]), float(self.hi[i]), n)
-                for i, n in ((2, D), (1, H), (0, W))]
+        axes = [torch.linspace(float(lo[i]), float(hi[i]), n) for i, n in ((2, D), (1, H), (0, W))]
         z, y, x = torch.meshgrid(*axes, indexing="ij")
-        points = torch.stack([x, y, z], -1).reshape(-1, 3)
-        self.grid = field(points).T.reshape(1, -1, D, H, W).contiguous()     # (1, J, D, H, W)
+        return torch.stack([x, y, z], -1).reshape(-1, 3).to(lo)
+
+    @classmethod
+    def from_body(cls, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
+                  resolution: tuple = (16, 64, 64), scale: float = 1.2) -> "WeightGrid":
+        """AG3D's weights: :class:`VertexWeights` at the nodes of a grid over the body's box
+        (AG3D and Fast-SNARF: 16 x 64 x 64 for SMPL)."""
+        lo, hi = cls.box(vertices, scale)
+        values = VertexWeights(vertices, weights, k)(cls.nodes(lo, hi, resolution))
+        return cls(values.T.reshape(1, -1, *resolution).contiguous(), lo, hi)
+
+    @classmethod
+    def from_field(cls, weights_fn, lo: torch.Tensor, hi: torch.Tensor,
+                   resolution: tuple = (16, 64, 64), count: int = 1) -> "WeightGrid":
+        """A weights function (M, 3), (M,) -> (M, J), such as a skinning MLP, evaluated at the
+        nodes for batch rows 0 .. count - 1 (Fast-SNARF's ``mlp`` mode, recomputed every
+        training step). Differentiable in the function's parameters."""
+        nodes = cls.nodes(lo, hi, resolution)
+        batch = torch.arange(count, device=nodes.device).repeat_interleave(len(nodes))
+        values = weights_fn(nodes.repeat(count, 1), batch)                   # (count D H W, J)
+        return cls(values.view(count, -1, values.shape[-1]).transpose(1, 2)
+                   .reshape(count, -1, *resolution), lo, hi)
 
     def __call__(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
         check_tensor("x", x, ("N", 3))
-        u = (2 * (x - self.lo.to(x)) / (self.hi - self.lo).to(x) - 1).view(1, -1, 1, 1, 3)
-        w = torch.nn.functional.grid_sample(self.grid.to(x), u, mode="bilinear",
-                                            padding_mode="border", align_corners=True)
-        return w.view(self.grid.shape[1], -1).T
+        J, G = self.grid.shape[1], self.grid.shape[0]
+        u = 2 * (x - self.lo.to(x)) / (self.hi - self.lo).to(x) - 1
+        grid = self.grid.to(x)
+        if G == 1:
+            w = torch.nn.functional.grid_sample(grid, u.view(1, -1, 1, 1, 3), mode="bilinear",
+                                                padding_mode="border", align_corners=True)
+            return w.view(J, -1).T
+        if batch is None:
+            raise ValueError(f"batch: this grid holds {G} sets of weights; pass the batch index "
+                             "(N,) of each point")
+        out = x.new_zeros(len(x), J)
+        for b in torch.unique(batch).tolist():
+            sel = (batch == b).nonzero()[:, 0]
+            w = torch.nn.functional.grid_sample(grid[b:b + 1], u[sel].view(1, -1, 1, 1, 3),
+                                                mode="bilinear", padding_mode="border",
+                                                align_corners=True)
+            out = out.index_put((sel,), w.view(J, -1).T)
+        return out

@@ -102,35 +102,13 @@ def bench_scans(subjects: int = 64) -> dict:
                                           + workers * kib(resource.RUSAGE_CHILDREN)) / 1024}
 
 
-def _fit_skinning_field(vertices, weights, mesh, steps: int, width: int = 128, depth: int = 4):
-    """A SkinningField (SNARF's size) fitted to the body's weights around the Da-posed body.
+def _fit_skinning_field(vertices, faces, weights, steps: int):
+    """A SkinningField of SNARF's size (128 x 4) fitted to the body's weights."""
+    from avatarlib.skinning_field import SkinningField, fit_to_body
 
-    Targets: the vertex-weight field (k = 10, float64) at the vertices and at surface samples
-    moved by 1 cm; cross-entropy, Adam. Returns the field and its mean L1 weight error.
-    """
-    import trimesh
-
-    from avatarlib.skinning_field import SkinningField
-    from avatarlib.weight_interpolation import VertexWeights
-
-    g = torch.Generator().manual_seed(0)
-    samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
-    x = torch.cat([vertices, torch.tensor(samples, dtype=torch.float32)
-                   + 0.01 * torch.randn(20000, 3, generator=g)])
-    target = VertexWeights(vertices.double(), weights.double())(x.double()).float()
     torch.manual_seed(0)
-    field = SkinningField(width=width, depth=depth)
-    opt = torch.optim.Adam(field.parameters(), lr=3e-3)
-    for _ in range(steps):
-        i = torch.randint(len(x), (1024,), generator=g)
-        loss = -(target[i] * torch.log(field(x[i]).clamp_min(1e-8))).sum(-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    field.requires_grad_(False)
-    with torch.no_grad():
-        err = (field(x) - target).abs().sum(-1).mean().item()
-    return field, err
+    field = SkinningField()
+    return field, fit_to_body(field, vertices, faces, weights, steps)
 
 
 def _newton_correspondences(posed, bones, weights_fn, seed_bones, max_steps: int = 50,
@@ -195,7 +173,7 @@ def bench_snarf(points: int = 2000, throughput_points: int = 10_000, fit_steps: 
     vertices = canon.vertices[0]
     mesh = trimesh.Trimesh(vertices.numpy(), body.faces.numpy(), process=False)
     start = time.perf_counter()
-    field, fit_error = _fit_skinning_field(vertices, body.weights, mesh, fit_steps)
+    field, fit_error = _fit_skinning_field(vertices, body.faces, body.weights, fit_steps)
     out = {"fit_steps": fit_steps, "fit_seconds": time.perf_counter() - start,
            "fit_l1": fit_error, "comparisons": [], "throughput": []}
     pose = torch.tensor(sample_poses(np.random.default_rng(0), 1, spread=0.5), dtype=torch.float32)

@@ -72,7 +72,7 @@ def test_the_library_passes_the_chapter_checks():
 
 
 def test_the_weight_grid_reads_its_nodes_trilinearly(body, rest):
-    grid = WeightGrid(rest.vertices[0], body.weights, resolution=(6, 10, 8))
+    grid = WeightGrid.from_body(rest.vertices[0], body.weights, resolution=(6, 10, 8))
     field = VertexWeights(rest.vertices[0], body.weights)
     lo, hi = grid.lo, grid.hi
     # a node: the k-d tree's weights exactly
