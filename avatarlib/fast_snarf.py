@@ -44,6 +44,9 @@ from .weight_interpolation import WeightGrid
 
 #: Below this many active candidates a step runs eagerly (compiling for tiny sizes costs more).
 _COMPILE_MIN_ROWS = 256
+#: The active set is compacted when more than this share of it has finished (any share from 0
+#: to 1/2 measured the same; never compacting is 1.4x slower).
+_COMPACT = 0.25
 
 
 class TransformGrid(NamedTuple):
@@ -259,7 +262,7 @@ def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
                                          *grid, polish, dvg_thresh)
             if done.all():
                 break
-            if step < steps - 1 and done.sum() > len(rows) // 4:    # compact the active set
+            if step < steps - 1 and done.sum() > len(rows) * _COMPACT:
                 final[rows[done]] = state[done]
                 keep = ~done
                 state, rows, offset = state[keep], rows[keep], offset[keep]

@@ -26,6 +26,10 @@
          evaluation and its share per step); the whole step with and without the adversarial
          loss; and what the cache saves: building it for one person (18 views) against ray
          marching one 64^2 view through the deformer.
+- fast_snarf: Fast-SNARF's voxel search against chapter 2's MLP search, same 10k posed points
+         and 9 seeds (goal: 50 x faster); agreement with chapter 2 on the same (grid) field;
+         the grid's price against the MLP at three resolutions; Broyden's implicit gradient
+         against the exact one; AG3D's generator step with each search.
 """
 from __future__ import annotations
 
@@ -221,7 +225,7 @@ def bench_snarf(points: int = 2000, throughput_points: int = 10_000, fit_steps: 
             "broyden_recovered": recovered(corr.points, corr.valid, canonical),
             "newton_recovered": recovered(newton_points, newton_valid, canonical),
             "broyden_rows": evaluated["broyden"], "newton_rows": evaluated["newton"]})
-    canonical, posed = problem(field, throughput_points, 2)
+    canonical, posed = problem(lambda x, batch: field(x), throughput_points, 2)
     for seeds in (SNARF_SEED_BONES, tuple(range(24))):
         start = time.perf_counter()
         corr = correspondences(posed, bones, lambda x, batch: field(x), seeds)
@@ -426,15 +430,11 @@ def bench_detail(repeats: int = 5) -> dict:
     return out
 
 
-def bench_ag3d(repeats: int = 3) -> dict:
+def _ag3d_step_parts(model, disc, data, repeats: int) -> dict:
+    """Median times of the parts of one generator step of AG3D (4 images)."""
     from avatarlib.ag3d import discriminator_inputs
     from avatarlib.triplane import eikonal_loss
-    from pipeline import ag3d
 
-    model, _ = ag3d.load("normal")
-    model.requires_grad_(True)
-    _, disc = ag3d.build()
-    data = ag3d.image_data(4)
     B = 4
     z = torch.randn(B, model.config.latent_dim, generator=torch.Generator().manual_seed(0))
     search = {"s": 0.0}
@@ -466,9 +466,149 @@ def bench_ag3d(repeats: int = 3) -> dict:
                      ("rendering", t2 - t1 - search["s"]), ("discriminators", t3 - t2),
                      ("backward", t4 - t3), ("step", t4 - t0)):
             parts[k].append(v)
-    model.deformer.canonical = canonical
-    out = {k: sorted(v)[len(v) // 2] for k, v in parts.items()}
-    out["skipping"] = ag3d.skipping(model.requires_grad_(False), data, count=B)
+    del model.deformer.canonical
+    return {k: sorted(v)[len(v) // 2] for k, v in parts.items()}
+
+
+def bench_ag3d(repeats: int = 3) -> dict:
+    from pipeline import ag3d
+
+    model, _ = ag3d.load("normal")
+    _, disc = ag3d.build()
+    data = ag3d.image_data(4)
+    out = _ag3d_step_parts(model.requires_grad_(True), disc, data, repeats)
+    out["skipping"] = ag3d.skipping(model.requires_grad_(False), data, count=4)
+    return out
+
+
+def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 5) -> dict:
+    """Fast-SNARF's search against chapter 2's, on the same posed points and the same 9 seeds.
+
+    The MLP: a SkinningField of SNARF's size fitted to the body's weights; the grid: that MLP
+    at the nodes of a 16 x 64 x 64 grid over the body's box (x 1.2). Posed points: canonical
+    surface samples skinned forward with the MLP under a random pose, then moved by N(0, 1 cm),
+    so some leave the surface.
+    Timed, interleaved: chapter 2 with the MLP (the baseline), chapter 2 with the grid's weights,
+    the fast search uncompiled and compiled (precomputing the transforms included, seeds not).
+    Agreement: chapter 2 on the grid's weights (roots inside the box) against the fast search,
+    distinct roots within 1e-4 of each other. The grid's price: the fast search on grids of three
+    resolutions against chapter 2 on the MLP, roots within 1 mm. The implicit gradient with
+    Broyden's inverse Jacobian against the exact one (on the bones, float64). Then AG3D's
+    generator step with each search.
+    """
+    import copy
+
+    import trimesh
+
+    from avatarlib import fast_snarf
+    from avatarlib.body_deformer import BodyDeformer
+    from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, correspondences,
+                                 seed_points, skin_rows, unique_candidates)
+    from avatarlib.weight_interpolation import WeightGrid
+    from data_synth.body import stick_figure_body
+    from data_synth.poses import sample_poses
+    from data_synth.skeleton import DA_POSE
+    from pipeline import ag3d
+
+    body = stick_figure_body()
+    zeros = torch.zeros(1, 10)
+    canon = body(zeros, torch.tensor(DA_POSE, dtype=torch.float32)[None])
+    vertices = canon.vertices[0]
+    field, fit_error = _fit_skinning_field(vertices, body.faces, body.weights, fit_steps)
+    mlp = lambda x, batch: field(x)  # noqa: E731
+    pose = torch.tensor(sample_poses(np.random.default_rng(0), 1, spread=0.5), dtype=torch.float32)
+    bones = body(zeros, pose).bones @ torch.linalg.inv(canon.bones)
+    mesh = trimesh.Trimesh(vertices.numpy(), body.faces.numpy(), process=False)
+    samples, _ = trimesh.sample.sample_surface(mesh, points, seed=3)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        posed = skin_rows(torch.tensor(samples, dtype=torch.float32), mlp, bones,
+                          torch.zeros(points, dtype=torch.long))[None]
+        posed = posed + 0.01 * torch.randn(posed.shape, generator=g)
+    seeds = seed_points(posed, bones, SNARF_SEED_BONES)
+    lo, hi = WeightGrid.box(vertices)
+    out = {"points": points, "seeds": len(SNARF_SEED_BONES), "fit_l1": fit_error}
+    with torch.no_grad():
+        start = time.perf_counter()
+        grid = WeightGrid.from_field(mlp, lo, hi)
+        out["grid_fill_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        fast_snarf.search(posed, fast_snarf.transform_grid(grid, bones), seeds)
+        out["first_compiled_call_s"] = time.perf_counter() - start
+
+        def fast(compile):
+            return fast_snarf.search(posed, fast_snarf.transform_grid(grid, bones), seeds,
+                                     compile=compile)
+        runs = {"chapter 2, MLP": lambda: correspondences(posed, bones, mlp),
+                "chapter 2, grid weights": lambda: correspondences(posed, bones, grid),
+                "fast, plain PyTorch": lambda: fast(False),
+                "fast, compiled": lambda: fast(True)}
+        times = {k: [] for k in runs}
+        for _ in range(repeats):  # interleaved, so that machine noise hits all
+            for name, run in runs.items():
+                times[name].append(_median_time(run, 1))
+        out["times"] = {k: sorted(v)[repeats // 2] for k, v in times.items()}
+
+        def distinct(c):
+            return unique_candidates(Correspondences(*c[:3]), 1e-4)
+
+        def found(a, b, tol):
+            d = (a.points[..., :, None, :] - b.points[..., None, :, :]).norm(dim=-1)
+            d = d.masked_fill(~b.valid[..., None, :], float("inf")).amin(-1)[a.valid]
+            return (d < tol).double().mean().item(), d
+
+        ref = correspondences(posed, bones, grid)
+        inside = ((ref.points >= lo) & (ref.points <= hi)).all(-1)
+        ref = distinct(ref._replace(valid=ref.valid & inside))
+        result = distinct(fast(True))
+        out["agreement"] = {"fast_in_chapter2": found(result, ref, 1e-4)[0],
+                            "chapter2_in_fast": found(ref, result, 1e-4)[0],
+                            "fast_roots": int(result.valid.sum()),
+                            "chapter2_roots": int(ref.valid.sum())}
+        truth = distinct(correspondences(posed, bones, mlp))
+        in_box = ((truth.points >= lo) & (truth.points <= hi)).all(-1)
+        out["mlp_roots_outside_box"] = int((truth.valid & ~in_box).sum())
+        truth_in_box = truth._replace(valid=truth.valid & in_box)
+        out["grid_price"] = []
+        for resolution in ((8, 32, 32), (16, 64, 64), (32, 128, 128)):
+            on_grid = WeightGrid.from_field(mlp, lo, hi, resolution)
+            r = distinct(fast_snarf.search(posed, fast_snarf.transform_grid(on_grid, bones),
+                                           seeds))
+            share, d = found(r, truth, 1e-3)
+            d = d[torch.isfinite(d)]
+            out["grid_price"].append({
+                "resolution": resolution, "within_1mm": share, "median_mm": 1e3 * d.median().item(),
+                "worst_mm": 1e3 * d.max().item(), "mlp_roots_found": found(truth_in_box, r, 1e-3)[0]})
+    # the implicit gradient on the bones: Broyden's J_inv against the exact one (float64)
+    grid64 = WeightGrid(grid.grid.double(), lo.double(), hi.double())
+    bones64 = bones.double().requires_grad_(True)
+    few = posed[:, :500].double()
+    corr = fast_snarf.search(few, fast_snarf.transform_grid(grid64, bones64), seeds[:, :500].double(),
+                             compile=False)
+    direction = torch.randn(corr.points.shape, generator=g, dtype=torch.float64)
+    grads = {}
+    for jacobian in ("exact", "broyden"):
+        T = fast_snarf.transform_grid(grid64, bones64)
+        x = fast_snarf.implicit_points(corr, few, T, jacobian)
+        grads[jacobian], = torch.autograd.grad((x * direction).sum(), bones64)
+    out["gradient_relative_error"] = ((grads["broyden"] - grads["exact"]).norm()
+                                      / grads["exact"].norm()).item()
+    # AG3D's generator step with each deformer, interleaved
+    model, _ = ag3d.load("normal")
+    model.requires_grad_(True)
+    _, disc = ag3d.build()
+    data = ag3d.image_data(4)
+    snarf_deformer = model.deformer
+    fast_deformer = copy.copy(snarf_deformer)
+    fast_deformer.search = "fast"
+    assert isinstance(fast_deformer, BodyDeformer)
+    steps = {"snarf": [], "fast": []}
+    for _ in range(repeats):
+        for name, deformer in (("snarf", snarf_deformer), ("fast", fast_deformer)):
+            model.deformer = deformer
+            steps[name].append(_ag3d_step_parts(model, disc, data, 1))
+    out["ag3d"] = {name: {k: sorted(p[k] for p in parts)[repeats // 2] for k in parts[0]}
+                   for name, parts in steps.items()}
     return out
 
 
@@ -477,21 +617,26 @@ def main(argv=None) -> None:
     parser.add_argument("--only", default="lbs,scans")
     parser.add_argument("--subjects", type=int, default=64)
     args = parser.parse_args(argv)
+    only = set(args.only.split(","))
+    unknown = only - {"lbs", "scans", "snarf", "meshing", "avatar", "gdna", "detail", "fast_snarf",
+                      "ag3d"}
+    if unknown:
+        parser.error(f"--only: unknown benchmarks {sorted(unknown)}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"{os.cpu_count()} cores")
-    if "lbs" in args.only:
+    if "lbs" in only:
         for r in bench_lbs():
             print(f"lbs    batch {r['batch']}, {r['case']}: avatarlib {r['avatarlib_ms']:.2f} ms,"
                   f" smplx {r['smplx_ms']:.2f} ms, ratio {r['ratio']:.2f} (goal <= 1); "
                   f"max vertex difference {r['max_vertex_difference']:.1e} m")
-    if "scans" in args.only:
+    if "scans" in only:
         r = bench_scans(args.subjects)
         print(f"scans  {r['subjects']} subjects x {r['points_per_scan']} labelled points: "
               f"{r['seconds']:.1f} s ({r['seconds_per_subject']:.2f} s each, {r['workers']} "
               f"workers; goal 60 s for 64), peak memory {r['peak_parent_mb']:.0f} MB + "
               f"{r['workers']} x {r['peak_worker_mb']:.0f} MB "
               f"(<= {r['peak_total_mb_upper_bound']:.0f} MB; goal 2048)")
-    if "snarf" in args.only:
+    if "snarf" in only:
         r = bench_snarf()
         print(f"snarf  field: SkinningField 128x4 fitted {r['fit_steps']} steps to the body "
               f"weights ({r['fit_seconds']:.1f} s, mean L1 weight error {r['fit_l1']:.3f})")
@@ -507,7 +652,7 @@ def main(argv=None) -> None:
                   f"{t['seconds']:.2f} s, {t['points_per_s']:.0f} points/s; recovered "
                   f"{100 * t['recovered']:.2f}%, {t['valid_per_point']:.1f} valid candidates "
                   f"per point")
-    if "meshing" in args.only:
+    if "meshing" in only:
         for r in bench_meshing():
             print(f"meshing {r['resolution']}^3: dense {r['dense_evaluations']:,} evaluations "
                   f"{r['dense_s']:.1f} s, MISE {r['mise_evaluations']:,} {r['mise_s']:.1f} s: "
@@ -515,13 +660,13 @@ def main(argv=None) -> None:
                   f"(goal >= 10 at 256), time ratio {r['mise_s'] / r['dense_s']:.2f}; farthest "
                   f"MISE vertex from the dense mesh {r['max_gap_voxels']:.2f} voxels, dense from "
                   f"MISE {r['max_gap_back_voxels']:.2f} (goal < 1); {r['vertices']} vertices")
-    if "avatar" in args.only:
+    if "avatar" in only:
         for r in bench_avatar():
             print(f"avatar step, {r['batch']} scans x {r['points']} points: search "
                   f"{r['search_s']:.2f} s, networks {r['networks_s']:.2f} s, backward "
                   f"{r['backward_s']:.2f} s, step {r['step_s']:.2f} s; "
                   f"{r['candidates_per_point']:.2f} distinct candidates per point")
-    if "gdna" in args.only:
+    if "gdna" in only:
         r = bench_gdna()
         steps = ", ".join(f"{k} {v:.2f} s" for k, v in r["step_s"].items())
         print(f"gdna   training step, 4 scans x 562 points: {steps}; gDNA sizes / course (both "
@@ -530,7 +675,7 @@ def main(argv=None) -> None:
               f"({r['vertices_128']} vertices), {r['mesh_256_s']:.2f} s at 256^3 "
               f"({r['vertices_256']}); repose the 128^3 mesh {1e3 * r['repose_frame_s']:.1f} ms "
               f"per frame")
-    if "detail" in args.only:
+    if "detail" in only:
         r = bench_detail()
         print(f"detail step, 8 images of 128^2 ({r['pixels_per_image']:.0f} figure pixels each): "
               f"painting {1e3 * r['paint_s']:.1f} ms, normal field {1e3 * r['field_s']:.1f} ms, "
@@ -541,7 +686,33 @@ def main(argv=None) -> None:
         print(f"detail cache for one person, 18 views: {r['cache_person_s']:.1f} s; ray "
               f"marching one 64^2 view through the deformer: {r['raymarch_view64_s']:.1f} s "
               f"(x 4 x 18 = {72 * r['raymarch_view64_s']:.0f} s for 18 views at 128^2)")
-    if "ag3d" in args.only:
+    if "fast_snarf" in only:
+        r = bench_fast_snarf()
+        base = r["times"]["chapter 2, MLP"]
+        print(f"fast   {r['points']} posed points x {r['seeds']} seeds; the MLP fitted to the "
+              f"body (mean L1 weight error {r['fit_l1']:.3f}); its 16x64x64 grid filled in "
+              f"{1e3 * r['grid_fill_s']:.0f} ms; first compiled call {r['first_compiled_call_s']:.1f} s")
+        for name, t in r["times"].items():
+            print(f"fast   search, {name}: {1e3 * t:.1f} ms ({base / t:.1f} x faster than chapter "
+                  f"2 with the MLP; goal for the compiled search: >= 50 x)")
+        a = r["agreement"]
+        print(f"fast   agreement with chapter 2 on the grid's weights: {100 * a['fast_in_chapter2']:.2f}%"
+              f" of the fast search's {a['fast_roots']} roots within 1e-4 of chapter 2's, "
+              f"{100 * a['chapter2_in_fast']:.2f}% of chapter 2's {a['chapter2_roots']} within "
+              f"1e-4 of the fast search's (goal: >= 99% both ways)")
+        for p in r["grid_price"]:
+            print(f"fast   grid {'x'.join(map(str, p['resolution']))} against the MLP: "
+                  f"{100 * p['within_1mm']:.1f}% of roots within 1 mm, median {p['median_mm']:.2f}"
+                  f" mm, worst {p['worst_mm']:.1f} mm; {100 * p['mlp_roots_found']:.1f}% of the "
+                  f"MLP's roots in the box found within 1 mm")
+        print(f"fast   (the MLP search also found {r['mlp_roots_outside_box']} roots outside the "
+              f"grid's box, where the MLP extrapolates; the grid search rejects them)")
+        print(f"fast   implicit gradient (bones, 500 points): Broyden's inverse Jacobian against "
+              f"the exact one, relative error {r['gradient_relative_error']:.2e}")
+        for name, parts in r["ag3d"].items():
+            print(f"fast   AG3D generator step with the {name} search: step {parts['step']:.2f} s, "
+                  f"of which the search {parts['deformation']:.2f} s")
+    if "ag3d" in only:
         r = bench_ag3d()
         parts = ", ".join(f"{k} {r[k]:.2f} s" for k in ("generation", "deformation", "rendering",
                                                           "discriminators", "backward"))
