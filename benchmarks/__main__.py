@@ -575,10 +575,11 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
             r = distinct(fast_snarf.search(posed, fast_snarf.transform_grid(on_grid, bones),
                                            seeds))
             share, d = found(r, truth, 1e-3)
-            d = d[torch.isfinite(d)]
+            d = d.clamp_max(1.0) * 1e3       # mm; 1 m where the MLP has no root at all
             out["grid_price"].append({
-                "resolution": resolution, "within_1mm": share, "median_mm": 1e3 * d.median().item(),
-                "worst_mm": 1e3 * d.max().item(), "mlp_roots_found": found(truth_in_box, r, 1e-3)[0]})
+                "resolution": resolution, "within_1mm": share,
+                "within_1cm": (d < 10).double().mean().item(), "median_mm": d.median().item(),
+                "p99_mm": d.quantile(0.99).item(), "mlp_roots_found": found(truth_in_box, r, 1e-3)[0]})
     # the implicit gradient on the bones: Broyden's J_inv against the exact one (float64)
     grid64 = WeightGrid(grid.grid.double(), lo.double(), hi.double())
     bones64 = bones.double().requires_grad_(True)
@@ -702,8 +703,9 @@ def main(argv=None) -> None:
               f"1e-4 of the fast search's (goal: >= 99% both ways)")
         for p in r["grid_price"]:
             print(f"fast   grid {'x'.join(map(str, p['resolution']))} against the MLP: "
-                  f"{100 * p['within_1mm']:.1f}% of roots within 1 mm, median {p['median_mm']:.2f}"
-                  f" mm, worst {p['worst_mm']:.1f} mm; {100 * p['mlp_roots_found']:.1f}% of the "
+                  f"{100 * p['within_1mm']:.1f}% of roots within 1 mm of the MLP's, "
+                  f"{100 * p['within_1cm']:.1f}% within 1 cm, median {p['median_mm']:.2f} mm, 99% "
+                  f"within {p['p99_mm']:.1f} mm; {100 * p['mlp_roots_found']:.1f}% of the "
                   f"MLP's roots in the box found within 1 mm")
         print(f"fast   (the MLP search also found {r['mlp_roots_outside_box']} roots outside the "
               f"grid's box, where the MLP extrapolates; the grid search rejects them)")

@@ -54,8 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     ablation.add_argument("--out", default="out")
     _training_command(sub, "ag3d", "train AG3D on the image collection, with and without the "
                                    "normal discriminators (resumable; about 70 minutes each, "
-                                   "on one core each)", ("normal", "no_normal"),
-                      "ag3d.pt and ag3d_no_normal.pt")
+                                   "on one core each); 'fast': all four with Fast-SNARF's "
+                                   "search", ("normal", "no_normal", "fast"),
+                      "ag3d.pt, ag3d_no_normal.pt and ag3d_fast.pt")
     ag3d_measure = sub.add_parser("ag3d-measure", help="chapter 6's closing measurements of "
                                                        "the shipped AG3D models (about 10 "
                                                        "minutes)")

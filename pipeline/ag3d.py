@@ -1,11 +1,13 @@
 """AG3D at CPU size on the world's image collection: data, model, training, measurements.
 
     python -m pipeline ag3d                 # trains both shipped models (resumable)
+    python -m pipeline ag3d --variant fast  # the first again, with Fast-SNARF's search (ch. 7)
     python -m pipeline ag3d-measure         # the measurements of chapter 6's closing experiment
 
 The shipped models: ``checkpoints/ag3d.pt`` (all four discriminators) and
 ``checkpoints/ag3d_no_normal.pt`` (the image and face discriminators only), the EMA generators
-with their training curves.
+with their training curves; ``checkpoints/ag3d_fast.pt``, the first trained with Fast-SNARF's
+search in the deformer (chapter 7).
 """
 from __future__ import annotations
 
@@ -35,7 +37,8 @@ VIEWS = 4
 FACE = 16               # face crop side (the crop window is a quarter of the image)
 HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
 CHECKPOINTS = {"normal": os.path.join(HERE, "ag3d.pt"),
-               "no_normal": os.path.join(HERE, "ag3d_no_normal.pt")}
+               "no_normal": os.path.join(HERE, "ag3d_no_normal.pt"),
+               "fast": os.path.join(HERE, "ag3d_fast.pt")}
 
 
 def canonical_body():
@@ -45,20 +48,26 @@ def canonical_body():
     return body, rest
 
 
-@functools.lru_cache(maxsize=4)
-def _body_parts(threshold: float):
+@functools.lru_cache(maxsize=1)
+def _body_sdf():
     body, rest = canonical_body()
-    return (BodySdf(rest.vertices[0], body.faces),
-            BodyDeformer(rest.vertices[0], body.weights, threshold=threshold))
+    return BodySdf(rest.vertices[0], body.faces)
 
 
-def build(config: AG3DConfig = CONFIG, normal: bool = True, seed: int = 0):
+@functools.lru_cache(maxsize=4)
+def _body_deformer(threshold: float, search: str):
+    body, rest = canonical_body()
+    return BodyDeformer(rest.vertices[0], body.weights, threshold=threshold, search=search)
+
+
+def build(config: AG3DConfig = CONFIG, normal: bool = True, seed: int = 0,
+          search: str = "snarf"):
     """The model and its discriminators (the body's distance grid and deformer are built once
-    per process and shared)."""
+    per process and shared). search: the deformer's, chapter 2's or Fast-SNARF's (``"fast"``)."""
     body, rest = canonical_body()
     torch.manual_seed(seed)
-    model = AG3D(rest.vertices[0], body.faces, body.weights, config,
-                 *_body_parts(config.threshold))
+    model = AG3D(rest.vertices[0], body.faces, body.weights, config, _body_sdf(),
+                 _body_deformer(config.threshold, search))
     disc = AG3DDiscriminator(config.resolution, condition_dim(body), FACE, normal=normal)
     return model, disc
 
@@ -95,7 +104,7 @@ def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = 
           work: str = "out", out: str | None = None, progress: bool = True) -> dict:
     """Train one shipped model (resumable through ``work``); returns its history."""
     data = image_data(subjects, progress=progress)
-    model, disc = build(normal=variant == "normal")
+    model, disc = build(normal=variant != "no_normal", search=_search(variant))
     state = os.path.join(work, f"ag3d_{variant}_train.pt")
     bar = None
     if progress:
@@ -114,6 +123,12 @@ def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = 
     return history
 
 
+def _search(variant: str) -> str:
+    if variant not in CHECKPOINTS:
+        raise ValueError(f"variant: expected one of {sorted(CHECKPOINTS)}, got {variant!r}")
+    return "fast" if variant == "fast" else "snarf"
+
+
 def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str) -> None:
     """A trained model (its weights and config), its training history, recipe and variant."""
     save_atomic(path, {"model": model.state_dict(), "config": dataclasses.asdict(model.config),
@@ -124,7 +139,7 @@ def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str
 def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:
     """A shipped EMA generator and its training history."""
     state = torch.load(path or CHECKPOINTS[variant], weights_only=False)
-    model, _ = build(AG3DConfig(**state["config"]))
+    model, _ = build(AG3DConfig(**state["config"]), search=_search(state["variant"]))
     model.load_state_dict(state["model"])
     return model.eval().requires_grad_(False), state["history"]
 

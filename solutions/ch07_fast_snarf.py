@@ -1,0 +1,678 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+#   course:
+#     chapter: ch07
+# ---
+
+# %% [markdown]
+# # Chapter 7: Fast-SNARF, voxel skinning
+#
+# Chapter 2's search evaluates the skinning MLP at every Broyden step of every candidate: for
+# 10 000 posed points and 9 seeds that is about 300 000 network evaluations. It was most of a
+# training step in chapters 3 and 4, and half of AG3D's generator step in chapter 6.
+# Fast-SNARF (Chen et al. 2023) makes one step cost a table lookup and a few 3 x 3 products:
+#
+# 1. **voxel skinning weights**: the canonical weights on a 16 x 64 x 64 grid over the body's
+#    box, thin along depth (the body is flat);
+# 2. **precomputed skinning**: for the current pose, each node stores its blended transform
+#    $\sum_j w_j A_j$. Blending is linear in $w$, so interpolating the transforms equals
+#    blending the interpolated weights: the search solves the same equation as chapter 2;
+# 3. **a fixed, small budget of steps for all candidates at once** (10), which the official code
+#    runs as one CUDA thread per candidate. Ours is PyTorch: one step is one fused loop
+#    (`torch.compile`) over the candidates that are still active.
+#
+# | exercise | function | points |
+# |---|---|---|
+# | 1 | `precompute_transforms`: the blended transform at every voxel | 2 |
+# | 2 | `interpolate`: trilinear interpolation by hand | 2 |
+# | 3 | `inverse_3x3`: 3 x 3 inverses by the adjugate | 2 |
+# | 4 | `broyden_step`: one step on the precomputed transforms | 2 |
+# | 5 | `drop_duplicates`: one copy of each root | 2 |
+#
+# Do not call `avatarlib` or `torch.linalg` in an exercise cell. `AVATAR_FAST=1` runs
+# everything fast.
+
+# %%
+from course import setup_notebook
+
+FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch.loads; AVATAR_FAST
+
+import copy
+import os
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+import trimesh
+
+from avatarlib import fast_snarf
+from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
+from avatarlib.lbs import blend_transforms
+from avatarlib.skinning_field import SkinningField, fit_to_body
+from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, correspondences, seed_points,
+                             skin_rows, unique_candidates)
+from avatarlib.weight_interpolation import WeightGrid
+from course.checks.ch07 import check
+from data_synth.body import stick_figure_body
+from data_synth.poses import sample_poses
+from data_synth.skeleton import DA_POSE, JOINT_NAMES, PARENTS
+from pipeline import ag3d
+
+OUT = "out/ch07"
+os.makedirs(OUT, exist_ok=True)
+POINTS = 1000 if FAST else 10000     # posed points in the measurements
+torch.manual_seed(0)
+body = stick_figure_body()
+betas = torch.zeros(1, 10)
+canonical = body(betas, torch.tensor(DA_POSE[None], dtype=torch.float32))
+canonical_vertices = canonical.vertices[0]                             # (V, 3)
+
+
+def relative_bones(pose):
+    """Bone transforms (B, 24, 4, 4) that move the canonical Da-pose body into ``pose``."""
+    return body(betas.expand(len(pose), -1), pose).bones @ torch.linalg.inv(canonical.bones)
+
+
+# chapter 2's skinning MLP (4 x 128, hierarchical softmax), fitted to the body's weights
+field = SkinningField(parents=PARENTS)
+fit_error = fit_to_body(field, canonical_vertices, body.faces, body.weights,
+                        100 if FAST else 600)
+mlp = lambda x, batch: field(x)  # noqa: E731  (one field for the whole batch)
+
+# the test problem: canonical surface samples skinned forward by the MLP, moved by N(0, 1 cm)
+pose = torch.tensor(sample_poses(np.random.default_rng(3), 1, spread=0.5), dtype=torch.float32)
+bones = relative_bones(pose)
+mesh = trimesh.Trimesh(canonical_vertices.numpy(), body.faces.numpy(), process=False)
+samples, _ = trimesh.sample.sample_surface(mesh, POINTS, seed=3)
+with torch.no_grad():
+    posed = skin_rows(torch.tensor(samples, dtype=torch.float32), mlp, bones,
+                      torch.zeros(POINTS, dtype=torch.long))[None]
+    posed = posed + 0.01 * torch.randn(posed.shape, generator=torch.Generator().manual_seed(0))
+seeds = seed_points(posed, bones, SNARF_SEED_BONES)                    # (1, N, 9, 3)
+print(f"MLP fitted (mean L1 weight error {fit_error:.3f}); {POINTS} posed points x "
+      f"{seeds.shape[2]} seeds; fast mode: {FAST}")
+
+# %% [markdown]
+# ## 1. The voxel grid
+#
+# The grid spans the canonical body's bounding box grown by 1.2 about its centre (Fast-SNARF's
+# `global_scale`), with 64 nodes along x and y and 16 along z: the Da-posed body is about
+# 1.7 m wide and tall, and 0.3 m deep. A node's weights come from the body model
+# (inverse-distance over the 10 nearest vertices, as AG3D does) or from a skinning MLP
+# evaluated at the node (Fast-SNARF's default when the weights are learned, re-evaluated at
+# every training step).
+
+# %%
+lo, hi = WeightGrid.box(canonical_vertices)
+grid_body = WeightGrid.from_body(canonical_vertices, body.weights)
+tic = time.perf_counter()
+with torch.no_grad():
+    grid_mlp = WeightGrid.from_field(mlp, lo, hi)
+fill = time.perf_counter() - tic
+D, H, W = grid_mlp.grid.shape[2:]
+spacing = ((hi - lo) / torch.tensor([W - 1, H - 1, D - 1])) * 100
+print(f"grid {D} x {H} x {W} = {D * H * W} nodes x 24 bones, "
+      f"{grid_mlp.grid.numel() * 4 / 2**20:.1f} MB; node spacing (x, y, z) "
+      f"{spacing.numpy().round(1).tolist()} cm; the MLP at every node: {1e3 * fill:.0f} ms")
+
+# %% tags=["experiment"]
+colours = plt.get_cmap("tab20")(np.arange(24) % 20)[:, :3]
+fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+for ax, (name, grid) in zip(axes, (("body model (IDW, k = 10)", grid_body),
+                                   ("the MLP at the nodes", grid_mlp))):
+    w = grid.grid[0, :, D // 2]                                        # (24, H, W) middle slice
+    image = np.einsum("jhw,jc->hwc", w.numpy(), colours)
+    ax.imshow(image, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]))
+    near = canonical_vertices[(canonical_vertices[:, 2] - (lo[2] + hi[2]) / 2).abs() < 0.02]
+    ax.scatter(near[:, 0], near[:, 1], s=0.3, c="k")
+    ax.set_title(f"{name}: the middle depth slice", fontsize=9)
+plt.savefig(f"{OUT}/grid.png", dpi=120, bbox_inches="tight")
+plt.show()
+
+# %% [markdown]
+# Colours mix the bones by their weights; dots are body vertices near the slice. Both grids
+# agree on the body. Far from it, the body model's weights follow the nearest vertices while
+# the MLP extrapolates freely: those nodes matter only for points that are not on anyone.
+#
+# ## 2. Precomputed skinning
+#
+# For bones $A_j$ (B, J, 4, 4), the transform at node $v$ is $T(v) = \sum_j w_j(v)
+# A_j[{:}3, {:}4]$, twelve numbers. One einsum over the grid per pose replaces a network
+# evaluation per candidate and step.
+#
+# **Exercise 1.** Write `precompute_transforms(weights, bones)`: weights (J, D, H, W), bones
+# (B, J, 4, 4) -> (B, D, H, W, 12), the top three rows of the blend, row after row.
+
+# %%
+# EXERCISE precompute
+def precompute_transforms(weights, bones):
+    """(B, D, H, W, 12) the blended transform at every node."""
+    # BEGIN SOLUTION
+    return torch.einsum("jzyx,bjrc->bzyxrc", weights, bones[:, :, :3, :]).flatten(-2)
+    # END SOLUTION
+
+
+# %%
+check("precompute", precompute_transforms)
+
+# %% [markdown]
+# The library's `fast_snarf.transform_grid` does the same (and takes one grid per subject when
+# the weights depend on a code, as in gDNA). Trilinear interpolation is linear in the node
+# values, and so is the blend: interpolating the transforms gives exactly the blend of the
+# interpolated weights, at any point.
+
+# %%
+T = fast_snarf.transform_grid(grid_mlp, bones)
+x = canonical_vertices[::5][None] + 0.02 * torch.randn(1, len(canonical_vertices[::5]), 3)
+difference = (fast_snarf.lookup(T, x) - blend_transforms(grid_mlp(x[0]), bones)).abs().max()
+print(f"interpolated transforms against blended interpolated weights: largest difference "
+      f"{difference:.1e}")
+
+# %% [markdown]
+# ## 3. Trilinear interpolation, by hand
+#
+# A point's node index along each axis is $u = (x - lo) / (hi - lo) \cdot (n - 1)$; its cell's
+# corner is $\lfloor u \rfloor$ (at most $n - 2$) and $f = u - \lfloor u \rfloor$. Each of the
+# eight corners weighs the product of $f$ or $1 - f$ along the three axes. Outside the box, clamp
+# $u$ to $[0, n - 1]$: the face's values (`grid_sample`'s `padding_mode="border"`).
+#
+# **Exercise 2.** Write `interpolate(values, x, lo, hi)`: node values (D, H, W, C) over the box
+# lo, hi (3,), points (M, 3) in (x, y, z) order -> (M, C). x runs along W, z along D.
+
+# %%
+# EXERCISE interpolate
+def interpolate(values, x, lo, hi):
+    """(M, C) trilinear interpolation of node values (D, H, W, C) at points x (M, 3)."""
+    # BEGIN SOLUTION
+    D, H, W, _ = values.shape
+    size = torch.tensor([W, H, D], dtype=x.dtype)
+    u = torch.minimum(((x - lo) / (hi - lo) * (size - 1)).clamp(min=0), size - 1)
+    i = torch.minimum(u.floor(), size - 2)
+    f = u - i
+    i = i.long()
+    out = 0
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                weight = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                          * (f[:, 2] if dz else 1 - f[:, 2]))
+                out = out + weight[:, None] * values[i[:, 2] + dz, i[:, 1] + dy, i[:, 0] + dx]
+    return out
+    # END SOLUTION
+
+
+# %%
+check("interpolate", interpolate)
+
+# %% [markdown]
+# Why by hand, when `F.grid_sample` exists? The eight gathers and the weights are plain
+# element-wise code, which `torch.compile` can fuse with the Broyden update that follows into
+# one loop, each candidate's numbers staying in registers. `grid_sample` is a separate kernel
+# that writes its (M, 12) result to memory. The library's `fast_snarf.trilinear` is this
+# function, for several grids at once.
+
+# %%
+mine = interpolate(T.values[0], x[0], lo, hi).view(-1, 3, 4)
+print(f"your interpolation against the library's lookup: largest difference "
+      f"{(mine - fast_snarf.lookup(T, x)[0]).abs().max():.1e}")
+
+# %% [markdown]
+# ## 4. Broyden's method on the grid
+#
+# Chapter 2's search, with the network replaced by the lookup. Two pieces change:
+#
+# - **the first inverse Jacobian**: the inverse of the interpolated blended rotation
+#   $T(x_0)[{:}3, {:}3]$ at the seed. The official CUDA kernel uses its *transpose*, exact only
+#   for a rotation; a blend of rotations is not one (between two bones it shrinks), so we
+#   invert it. A 3 x 3 inverse by its adjugate is 9 cofactors and a determinant, all
+#   element-wise: cheap, and fusable.
+# - **the step**, $\Delta x = -J^{-1} g$, then $g$ at the new point by one lookup, then
+#   chapter 2's "good Broyden" update
+#   $J^{-1} \leftarrow J^{-1} + (\Delta x - J^{-1} \Delta g)(\Delta x^\top J^{-1}) /
+#   (\Delta x^\top J^{-1} \Delta g)$.
+#
+# **Exercise 3.** Write `inverse_3x3(A)`: (M, 3, 3) -> (M, 3, 3) by the adjugate, the
+# identity where $|\det A| \le 10^{-12}$ or A is not finite.
+
+# %%
+# EXERCISE inverse
+def inverse_3x3(A):
+    """(M, 3, 3) inverses adj(A) / det(A); the identity where A is singular."""
+    # BEGIN SOLUTION
+    a, b, c, d, e, f, g, h, i = A.flatten(-2).unbind(-1)
+    adjugate = torch.stack([e * i - f * h, c * h - b * i, b * f - c * e,
+                            f * g - d * i, a * i - c * g, c * d - a * f,
+                            d * h - e * g, b * g - a * h, a * e - b * d], -1).unflatten(-1, (3, 3))
+    det = a * adjugate[..., 0, 0] + b * adjugate[..., 1, 0] + c * adjugate[..., 2, 0]
+    ok = (det.abs() > 1e-12) & torch.isfinite(det)
+    eye = torch.eye(3, dtype=A.dtype).expand_as(A)
+    return torch.where(ok[..., None, None], adjugate / torch.where(ok, det, 1)[..., None, None],
+                       eye)
+    # END SOLUTION
+
+
+# %%
+check("inverse", inverse_3x3)
+
+# %% [markdown]
+# **Exercise 4.** Write `broyden_step(x, g, J_inv, target, transform_at)`: iterates x (M, 3),
+# their residuals g (M, 3), inverse Jacobians J_inv (M, 3, 3), the posed points target (M, 3),
+# and a function transform_at (M, 3) -> (M, 3, 4) (the lookup). Return x_new, g_new (the
+# residual $T(x) [x; 1] - x_d$ at x_new) and the updated J_inv.
+
+# %%
+# EXERCISE broyden_step
+def broyden_step(x, g, J_inv, target, transform_at):
+    """One Broyden step: (x_new, g_new, J_inv_new)."""
+    # BEGIN SOLUTION
+    dx = -(J_inv @ g[..., None])[..., 0]
+    x_new = x + dx
+    T = transform_at(x_new)
+    g_new = (T[..., :3] @ x_new[..., None])[..., 0] + T[..., 3] - target
+    J_dg = (J_inv @ (g_new - g)[..., None])[..., 0]
+    dx_J = (dx[:, None, :] @ J_inv)[:, 0]
+    denom = (dx * J_dg).sum(-1)
+    J_new = J_inv + (dx - J_dg)[..., None] * dx_J[:, None, :] / denom[:, None, None]
+    return x_new, g_new, J_new
+    # END SOLUTION
+
+
+# %%
+check("broyden_step", broyden_step)
+
+# %% [markdown]
+# Your two functions make a complete search: seeds, the first inverse Jacobian, ten steps,
+# candidates frozen once converged. Against the library's on the same points:
+
+# %%
+def my_search(posed, seeds, values, steps=10, cvg=1e-4, dvg=0.5):
+    """(points (M, 3), valid (M,)) from your functions; M = N K candidates of one body.
+    A candidate stops once |g| < cvg (converged) or |g| > dvg (diverged, and stays invalid)."""
+    K = seeds.shape[2]
+    target = posed[0, :, None].expand(-1, K, -1).reshape(-1, 3)
+    x = seeds[0].reshape(-1, 3)
+
+    def transform_at(p):
+        return interpolate(values, p, lo, hi).view(-1, 3, 4)
+    T0 = transform_at(x)
+    J_inv = inverse_3x3(T0[..., :3])
+    g = (T0[..., :3] @ x[..., None])[..., 0] + T0[..., 3] - target
+    for _ in range(steps):
+        norm = g.norm(dim=-1)
+        active = (norm >= cvg) & (norm <= dvg)
+        if not active.any():
+            break
+        x_a, g_a, J_a = broyden_step(x[active], g[active], J_inv[active], target[active],
+                                     transform_at)
+        x, g, J_inv = x.index_put((active,), x_a), g.index_put((active,), g_a), \
+            J_inv.index_put((active,), J_a)
+    inside = ((x >= lo) & (x <= hi)).all(-1)
+    return x, (g.norm(dim=-1) < cvg) & inside
+
+
+with torch.no_grad():
+    few = posed[:, :300]
+    mine, mine_valid = my_search(few, seeds[:, :300], T.values[0])
+    lib = fast_snarf.search(few, T, seeds[:, :300], polish=1e-4, compile=False)  # frozen at cvg
+lib_points, lib_valid = lib.points.reshape(-1, 3), lib.valid.reshape(-1)
+both = mine_valid & lib_valid
+print(f"valid candidates: yours {int(mine_valid.sum())}, the library's {int(lib_valid.sum())}; "
+      f"where both are valid they differ by at most "
+      f"{(mine - lib_points).norm(dim=-1)[both].max():.1e} m")
+
+# %% [markdown]
+# The library's `search` differs in three ways from yours:
+#
+# - each candidate's state is one row of 24 numbers (iterate, residual, inverse Jacobian, posed
+#   point, best iterate, best and current residual, steps), and one step is one compiled
+#   function of those rows (`fast_snarf.advance`);
+# - finished candidates stay in place until a quarter of the active set has finished; then the
+#   set is compacted in one gather;
+# - a converged candidate keeps stepping until its residual is under 1e-6 (`polish`),
+#   section 7 shows why.
+#
+# How many candidates are still active after each step, and what stopped the others:
+
+# %% tags=["experiment"]
+with torch.no_grad():
+    corr = fast_snarf.search(posed, T, seeds)
+counts = [(corr.steps >= s).sum().item() for s in range(11)]
+box_rejects = ((corr.residual < 1e-4) & ~corr.valid).sum().item()
+print("candidates still stepping after each step:", counts)
+print(f"valid {corr.valid.float().mean():.1%}; converged outside the box (rejected) "
+      f"{box_rejects}; diverged (|g| > 0.5) or not converged "
+      f"{(corr.residual >= 1e-4).float().mean():.1%}")
+
+# %% [markdown]
+# Half of the candidates are done within four steps: those whose seed bone owns the point
+# converge in two or three. The rest are seeds of other bones, which wander off and diverge,
+# or find a second root (an arm touching the body).
+#
+# ## 5. One copy of each root
+#
+# Nine seeds of one point often converge to the same root. Fast-SNARF keeps one copy: a valid
+# candidate within $10^{-4}$ of another valid one is dropped. Fewer candidates means less work
+# for the networks evaluated at them, and no root counted many times in a soft blend.
+#
+# **Exercise 5.** Write `drop_duplicates(points, valid, tol)`: candidates (B, N, K, 3) and their
+# validity (B, N, K) -> the validity with every valid candidate within tol of an *earlier* valid
+# candidate of the same point switched off.
+
+# %%
+# EXERCISE duplicates
+def drop_duplicates(points, valid, tol):
+    """(B, N, K) bool: valid, without later copies of a root."""
+    # BEGIN SOLUTION
+    K = points.shape[2]
+    d = (points[..., :, None, :] - points[..., None, :, :]).norm(dim=-1)       # (B, N, K, K)
+    earlier = torch.ones(K, K, dtype=torch.bool).tril(-1)                      # [k, j]: j < k
+    copy_of_earlier = ((d < tol) & valid[..., None, :] & earlier).any(-1)
+    return valid & ~copy_of_earlier
+    # END SOLUTION
+
+
+# %%
+check("duplicates", drop_duplicates)
+
+# %% tags=["experiment"]
+distinct = drop_duplicates(corr.points, corr.valid, 1e-4)
+per_point = np.bincount(distinct.sum(-1).flatten().numpy(), minlength=4)
+print(f"{corr.valid.sum(-1).float().mean():.2f} valid candidates per point, "
+      f"{distinct.sum(-1).float().mean():.2f} distinct roots; points with 0, 1, 2, 3 roots: "
+      f"{per_point[:4].tolist()}")
+
+# %% [markdown]
+# ## 6. Where its answers differ from chapter 2's, and why
+#
+# **The same field.** Give chapter 2's search the grid's interpolated weights as its skinning
+# field: both now solve the same equation, and every difference comes from the search.
+# Chapter 2 takes up to 50 steps, stops at $|g| < 10^{-5}$ and diverges at 1; the fast search
+# takes 10, accepts $10^{-4}$, diverges at 0.5, and rejects roots outside the box (where the
+# grid's values are only its faces'). Compare the distinct roots of each point, inside the box:
+
+# %% tags=["experiment"]
+def roots_found(a, b, tol):
+    """The share of a's valid candidates that have a valid candidate of b within tol, and the
+    distances (inf where b has none)."""
+    d = (a.points[..., :, None, :] - b.points[..., None, :, :]).norm(dim=-1)
+    d = d.masked_fill(~b.valid[..., None, :], float("inf")).amin(-1)[a.valid]
+    return (d < tol).double().mean().item(), d
+
+
+def distinct_roots(c):
+    return unique_candidates(Correspondences(*c[:3]), 1e-4)
+
+
+with torch.no_grad():
+    ref = correspondences(posed, bones, grid_mlp)
+    inside = ((ref.points >= lo) & (ref.points <= hi)).all(-1)
+    ref_roots = distinct_roots(ref._replace(valid=ref.valid & inside))
+    rows = []
+    for name, polish in (("polished to 1e-6 (the library)", 1e-6),
+                         ("frozen at 1e-4 (the official kernel)", 1e-4)):
+        fast_roots = distinct_roots(fast_snarf.search(posed, T, seeds, polish=polish))
+        rows.append((name, int(fast_roots.valid.sum()), roots_found(fast_roots, ref_roots, 1e-4)[0],
+                     roots_found(ref_roots, fast_roots, 1e-4)[0]))
+print(f"chapter 2 on the grid's weights: {int(ref_roots.valid.sum())} distinct roots in the box "
+      f"({int((ref.valid & ~inside).any(-1).sum())} points also had roots outside it)")
+print(f"{'fast search':>38} | roots | found by chapter 2 | finds chapter 2's (within 1e-4)")
+for name, n, a, b in rows:
+    print(f"{name:>38} | {n:5d} | {a:17.2%} | {b:.2%}")
+
+# %% [markdown]
+# Frozen at $|g| < 10^{-4}$, a root is only known to about $10^{-4}$: two seeds of one root can
+# stop $2 \cdot 10^{-4}$ apart, too far to be merged, and too far from chapter 2's sharper root.
+# One or two more Broyden steps take the residual from $10^{-4}$ to below $10^{-6}$ (the method
+# converges superlinearly), and in our compacted loop those steps cost only the few candidates
+# that take them. Polished, the two searches agree on more than 99.9% of their roots.
+#
+# **The grid's price.** Against chapter 2 *with the MLP*, the grid adds its own error: it
+# replaces the MLP by its trilinear interpolation. How far do the roots move, by resolution?
+
+# %% tags=["experiment"]
+with torch.no_grad():
+    truth = distinct_roots(correspondences(posed, bones, mlp))
+    in_box = ((truth.points >= lo) & (truth.points <= hi)).all(-1)
+    outside_box = int((truth.valid & ~in_box).sum())
+    truth_in_box = truth._replace(valid=truth.valid & in_box)
+    price = []
+    for resolution in ((8, 32, 32), (16, 64, 64), (32, 128, 128)):
+        g_res = WeightGrid.from_field(mlp, lo, hi, resolution)
+        r = distinct_roots(fast_snarf.search(posed, fast_snarf.transform_grid(g_res, bones),
+                                             seeds))
+        share, d = roots_found(r, truth, 1e-3)
+        d = d.clamp_max(1.0) * 1e3                  # mm; 1 m where the MLP has no root at all
+        price.append((resolution, share, (d < 10).double().mean().item(), d.median().item(),
+                      d.quantile(0.99).item(), roots_found(truth_in_box, r, 1e-3)[0], d.numpy()))
+print(f"{'grid':>12} | roots within 1 mm of the MLP's | within 1 cm | median mm | 99% within mm"
+      " | the MLP's roots found")
+for res, share, near, med, p99, found, _ in price:
+    print(f"{'x'.join(map(str, res)):>12} | {share:30.1%} | {near:11.1%} | {med:9.2f} | "
+          f"{p99:13.2f} | {found:.1%}")
+print(f"(the MLP search also found {outside_box} roots outside the box, where the MLP "
+      "extrapolates; the grid search rejects them)")
+fig, ax = plt.subplots(figsize=(5, 3))
+for res, *_, d in price:
+    ax.hist(np.log10(np.maximum(d, 1e-4)), bins=40, histtype="step",
+            label="x".join(map(str, res)))
+ax.set_xlabel("log10 distance to the MLP's root (mm)")
+ax.set_ylabel("roots")
+ax.legend(fontsize=8)
+plt.savefig(f"{OUT}/grid_price.png", dpi=120, bbox_inches="tight")
+plt.show()
+
+# %% [markdown]
+# The median error shrinks about fourfold per doubling of the resolution, as trilinear
+# interpolation's (second order) should. At 16 x 64 x 64 (node spacing 2-3 cm) most roots move
+# by a fraction of a millimetre, a few by millimetres, where the weights change fastest, in the
+# joints. Beyond 1 cm a root is not displaced but different: a far seed that converged on one
+# field and not on the other. For a learned field that is a real limit of the
+# representation; for AG3D, whose weights come from the body model, the grid *is* the field.
+#
+# ## 7. Implicit gradients for free
+#
+# Training needs $\partial x_c / \partial \theta$, chapter 2's implicit gradient
+# $-J^{-1} \partial g / \partial \theta$. Chapter 2 recomputed the Jacobian at every root with
+# three backward passes and inverted it. Fast-SNARF reuses **Broyden's own final inverse
+# Jacobian**: after the last steps it is a good estimate, and it is free. The library offers both
+# (`jacobian="broyden"` or `"exact"`). The exact one passes `gradcheck` against finite
+# differences of re-running the whole search (float64, gradient with respect to the bones):
+
+# %% tags=["experiment"]
+bones64 = bones.double().requires_grad_(True)
+grid64 = WeightGrid(grid_mlp.grid.double(), lo.double(), hi.double())
+with torch.no_grad():
+    T64 = fast_snarf.transform_grid(grid64, bones64)
+    xc5 = canonical_vertices[::997][:5].double()[None]                 # five canonical points
+    L5 = fast_snarf.lookup(T64, xc5)
+    xd5 = (L5[..., :3] @ xc5[..., None])[..., 0] + L5[..., 3]
+
+
+def roots_of(b):
+    T_b = fast_snarf.transform_grid(grid64, b)
+    c = fast_snarf.search(xd5, T_b, xc5[:, :, None] + 0.01, steps=30, cvg_thresh=1e-10,
+                          polish=1e-13, compile=False)
+    return fast_snarf.implicit_points(c, xd5, T_b, "exact")
+
+
+passed = torch.autograd.gradcheck(roots_of, (bones64,), eps=1e-6, atol=1e-6)
+print(f"gradcheck of the exact implicit gradient with respect to the bones: {passed}")
+
+# %% [markdown]
+# And Broyden's inverse Jacobian against the exact one, on the test problem:
+
+# %% tags=["experiment"]
+few = posed[:, :500].double()
+with torch.no_grad():
+    c64 = fast_snarf.search(few, fast_snarf.transform_grid(grid64, bones64),
+                            seeds[:, :500].double(), compile=False)
+direction = torch.randn(c64.points.shape, dtype=torch.float64,
+                        generator=torch.Generator().manual_seed(0))
+grads, seconds = {}, {}
+for jacobian in ("exact", "broyden"):
+    tic = time.perf_counter()
+    T_b = fast_snarf.transform_grid(grid64, bones64)
+    x_c = fast_snarf.implicit_points(c64, few, T_b, jacobian)
+    grads[jacobian], = torch.autograd.grad((x_c * direction).sum(), bones64)
+    seconds[jacobian] = time.perf_counter() - tic
+error = (grads["broyden"] - grads["exact"]).norm() / grads["exact"].norm()
+print(f"relative error of the Broyden-Jacobian gradient: {error:.1e}; time exact "
+      f"{1e3 * seconds['exact']:.0f} ms, Broyden {1e3 * seconds['broyden']:.0f} ms")
+
+# %% [markdown]
+# Some percent (4% in our benchmark's field, more for this notebook's rougher one): Broyden's
+# estimate is built from the steps the search took, so it is accurate along them and rougher
+# across. For a gradient that only has to point downhill that is harmless, and it costs a
+# fraction of the exact one's time; Fast-SNARF trains with it.
+#
+# ## 8. Speed
+#
+# Same posed points, same nine seeds, same process, each timed three times (the median).
+# "Chapter 2, grid weights" is chapter 2's search with the grid as its field: the network is
+# gone but the search is not compiled. The first compiled call, earlier in this notebook, paid
+# for the compilation (about 10 s, once per process).
+
+# %% tags=["experiment"]
+def median_time(run, repeats=3):
+    times = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - tic)
+    return sorted(times)[len(times) // 2]
+
+
+runs = {"chapter 2, MLP": lambda: correspondences(posed, bones, mlp),
+        "chapter 2, grid weights": lambda: correspondences(posed, bones, grid_mlp),
+        "fast, plain PyTorch": lambda: fast_snarf.search(
+            posed, fast_snarf.transform_grid(grid_mlp, bones), seeds, compile=False),
+        "fast, compiled": lambda: fast_snarf.search(
+            posed, fast_snarf.transform_grid(grid_mlp, bones), seeds)}
+with torch.no_grad():
+    speed = {name: median_time(run) for name, run in runs.items()}
+base = speed["chapter 2, MLP"]
+for name, t in speed.items():
+    print(f"{name:>24}: {1e3 * t:7.1f} ms  ({base / t:5.1f} x)")
+print(f"{'filling the grid (MLP)':>24}: {1e3 * fill:7.1f} ms, once per training step")
+
+# %% [markdown]
+# The official CUDA kernels report 150 times on a GPU. On two CPU cores the compiled PyTorch
+# search is about 20 times faster than chapter 2's with the MLP (10 000 points: 1.2 s against
+# 0.06 s in our benchmark), and the uncompiled one about 5 times. What is left is the step
+# itself: eight gathers of 12 numbers and the 3 x 3 algebra, about 25 ns per candidate and step
+# on two threads, plus the bookkeeping between steps.
+#
+# ## 9. Closing experiment: chapter 6 with Fast-SNARF
+#
+# AG3D's deformer (`BodyDeformer`) already keeps its weights on this grid; `search="fast"`
+# swaps chapter 2's search for this chapter's, same seeds. First, one generator step of the
+# shipped model with each:
+
+# %% tags=["experiment"]
+from avatarlib.ag3d import discriminator_inputs  # noqa: E402
+from avatarlib.triplane import eikonal_loss  # noqa: E402
+
+model, history = ag3d.load("normal")
+_, disc = ag3d.build()
+data = ag3d.image_data(4 if FAST else 16)
+snarf_deformer = model.deformer
+fast_deformer = copy.copy(snarf_deformer)        # the same grid and seeds
+fast_deformer.search = "fast"
+z = torch.randn(4, 64, generator=torch.Generator().manual_seed(0))
+
+
+def render(deformer):
+    model.deformer = deformer
+    return model.render(*model.generator(z), data.bones[:4], data.cameras[:4],
+                        generator=torch.Generator().manual_seed(1))
+
+
+def generator_step(deformer):
+    out = render(deformer)
+    logits = disc(discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[:4]),
+                  data.condition[:4])
+    (torch.nn.functional.softplus(-logits).mean() + 0.1 * eikonal_loss(out.gradients)).backward()
+    model.zero_grad()
+
+
+model.requires_grad_(True)
+step_time = {name: median_time(lambda: generator_step(d))
+             for name, d in (("chapter 2", snarf_deformer), ("Fast-SNARF", fast_deformer))}
+with torch.no_grad():
+    a, b = (render(d).rgb for d in (snarf_deformer, fast_deformer))
+model.deformer = snarf_deformer
+model.requires_grad_(False)
+print(f"one generator step (4 images): chapter 2's search {step_time['chapter 2']:.2f} s, "
+      f"Fast-SNARF {step_time['Fast-SNARF']:.2f} s; the same images to within "
+      f"{(a - b).abs().max():.1e}")
+
+# %% [markdown]
+# Then chapter 6's model trained again from scratch, the same seed and data, once with each
+# search (a short run here; `python -m pipeline ag3d --variant fast` trains the full 2000 steps):
+
+# %% tags=["experiment"]
+runs = {}
+for name, search in (("chapter 2", "snarf"), ("Fast-SNARF", "fast")):
+    run_model, run_disc = ag3d.build(search=search)
+    tic = time.perf_counter()
+    _, h = train_ag3d(run_model, run_disc, data, AG3DRecipe(steps=2 if FAST else 40, batch=4))
+    runs[name] = (h, time.perf_counter() - tic)
+fig, ax = plt.subplots(figsize=(5, 3))
+for name, (h, seconds) in runs.items():
+    ax.plot(h["loss_d"], label=f"D, {name}")
+    ax.plot(h["loss_g"], "--", label=f"G, {name}")
+    print(f"{name}: {len(h['loss_g'])} steps in {seconds:.0f} s, "
+          f"{np.mean(h['seconds']):.2f} s a step")
+ax.set_xlabel("step")
+ax.legend(fontsize=7)
+plt.savefig(f"{OUT}/ag3d_runs.png", dpi=120, bbox_inches="tight")
+plt.show()
+
+# %% [markdown]
+# The curves lie on each other for the first steps and then part: the roots agree to $10^{-4}$,
+# and a GAN amplifies small differences. What the search changes is the time.
+#
+# The full run with Fast-SNARF, against the shipped chapter 6 model (both 2000 steps of 4
+# images, on one core):
+
+# %% tags=["experiment"]
+path = ag3d.CHECKPOINTS["fast"]
+if os.path.exists(path):
+    fast_model, fast_history = ag3d.load("fast")
+    print(f"training time: chapter 2's search {sum(history['seconds']) / 60:.0f} min, "
+          f"Fast-SNARF {sum(fast_history['seconds']) / 60:.0f} min (summed step times)")
+    with torch.no_grad():
+        z8 = torch.randn(4, 64, generator=torch.Generator().manual_seed(3))
+        pictures = [m(z8, data.bones[:4], data.cameras[:4]).rgb for m in (model, fast_model)]
+    fig, axes = plt.subplots(2, 4, figsize=(7, 3.8))
+    for row, (name, rgb) in enumerate(zip(("chapter 2", "Fast-SNARF"), pictures)):
+        for k in range(4):
+            axes[row, k].imshow(rgb[k].permute(1, 2, 0).clamp(0, 1).numpy())
+            axes[row, k].axis("off")
+        axes[row, 0].set_title(f"trained with {name}'s search", fontsize=8, loc="left")
+    plt.savefig(f"{OUT}/ag3d_fast.png", dpi=120, bbox_inches="tight")
+    plt.show()
+else:
+    print(f"{path} is not there: run `python -m pipeline ag3d --variant fast` to train it")
+
+# %% [markdown]
+# ## Paper vs this course
+#
+# | | Fast-SNARF | this chapter |
+# |---|---|---|
+# | grid | 16 x 64 x 64 over SMPL's box x 1.2 | the same over the stick figure's |
+# | weights | an MLP at every node each step, or SMPL's nearest vertex, or a voxel parameter | the MLP at every node, or the body model (IDW, k = 10) |
+# | first inverse Jacobian | transpose of the blended rotation | its inverse (adjugate) |
+# | steps | 10, one CUDA thread per candidate | at most 10, a compiled PyTorch step over the active candidates |
+# | stopping | converged at 1e-4, frozen | valid at 1e-4, polished to 1e-6 |
+# | validity | converged, not diverged (0.5), inside the box | the same |
+# | duplicates | a later copy within 1e-4 removes the earlier | the earlier kept, later copies removed |
+# | gradient | Broyden's final inverse Jacobian | the same, or the exact inverse |
+# | speed | 150 x (GPU, CUDA) | about 20 x compiled, 5 x plain (2 CPU cores) |
