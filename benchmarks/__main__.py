@@ -29,7 +29,8 @@
 - fast_snarf: Fast-SNARF's voxel search against chapter 2's MLP search, same 10k posed points
          and 9 seeds (goal: 50 x faster); agreement with chapter 2 on the same (grid) field;
          the grid's price against the MLP at three resolutions; Broyden's implicit gradient
-         against the exact one; AG3D's generator step with each search.
+         against the exact one; a training step of chapter 3's avatar and AG3D's generator
+         step with each search.
 """
 from __future__ import annotations
 
@@ -282,11 +283,11 @@ def bench_meshing(resolutions=(128, 256)) -> list[dict]:
     return out
 
 
-def bench_avatar(repeats: int = 3) -> list[dict]:
-    from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
-    from avatarlib.sampling import sample_scans
+def _warm_avatar():
+    """Chapter 3's SNARF avatar and its 40 scans, after the bootstrapping warm-up (the state
+    the search meets in training)."""
+    from avatarlib.occupancy import OccupancyNetwork
     from avatarlib.skinning_field import SkinningField
-    from avatarlib.snarf import correspondences, unique_candidates
     from avatarlib.snarf_avatar import Recipe, SnarfAvatar, train_avatar
     from data_synth.skeleton import PARENTS
     from data_synth.subject import load_subject
@@ -295,9 +296,16 @@ def bench_avatar(repeats: int = 3) -> list[dict]:
     torch.manual_seed(0)
     model = SnarfAvatar(PARENTS, OccupancyNetwork(width=128, depth=5, skips=(2,)),
                         SkinningField(parents=PARENTS.tolist(), width=64))
-    # the state the search meets in training: after the bootstrapping warm-up
     train_avatar(model, scans, Recipe(steps=0, warmup=300), subject.canonical_joints,
                  progress=False)
+    return model, scans
+
+
+def bench_avatar(repeats: int = 3) -> list[dict]:
+    from avatarlib.occupancy import occupancy_loss
+    from avatarlib.sampling import sample_scans
+    from avatarlib.snarf import correspondences, unique_candidates
+    model, scans = _warm_avatar()
     out = []
     for batch, points in ((8, 2000), (4, 500)):
         rows = []
@@ -493,8 +501,9 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
     Agreement: chapter 2 on the grid's weights (roots inside the box) against the fast search,
     distinct roots within 1e-4 of each other. The grid's price: the fast search on grids of three
     resolutions against chapter 2 on the MLP, roots within 1 mm. The implicit gradient with
-    Broyden's inverse Jacobian against the exact one (on the bones, float64). Then AG3D's
-    generator step with each search.
+    Broyden's inverse Jacobian against the exact one (on the bones, float64). Then a training
+    step of chapter 3's avatar (the MLP at the grid's nodes every step) and AG3D's generator
+    step with each search.
     """
     import copy
 
@@ -579,13 +588,14 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
             out["grid_price"].append({
                 "resolution": resolution, "within_1mm": share,
                 "within_1cm": (d < 10).double().mean().item(), "median_mm": d.median().item(),
-                "p99_mm": d.quantile(0.99).item(), "mlp_roots_found": found(truth_in_box, r, 1e-3)[0]})
+                "p99_mm": d.quantile(0.99).item(),
+                "mlp_roots_found": found(truth_in_box, r, 1e-3)[0]})
     # the implicit gradient on the bones: Broyden's J_inv against the exact one (float64)
     grid64 = WeightGrid(grid.grid.double(), lo.double(), hi.double())
     bones64 = bones.double().requires_grad_(True)
     few = posed[:, :500].double()
-    corr = fast_snarf.search(few, fast_snarf.transform_grid(grid64, bones64), seeds[:, :500].double(),
-                             compile=False)
+    corr = fast_snarf.search(few, fast_snarf.transform_grid(grid64, bones64),
+                             seeds[:, :500].double(), compile=False)
     direction = torch.randn(corr.points.shape, generator=g, dtype=torch.float64)
     grads = {}
     for jacobian in ("exact", "broyden"):
@@ -594,6 +604,25 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
         grads[jacobian], = torch.autograd.grad((x * direction).sum(), bones64)
     out["gradient_relative_error"] = ((grads["broyden"] - grads["exact"]).norm()
                                       / grads["exact"].norm()).item()
+    # chapter 3's avatar, one training step (4 scans x 562 points) with each deformer
+    from avatarlib.occupancy import occupancy_loss
+    from avatarlib.sampling import sample_scans
+    from avatarlib.snarf import SnarfSearch
+    avatar, scans = _warm_avatar()
+    deformers = {"snarf": SnarfSearch(), "fast": fast_snarf.FastSnarf(
+        WeightGrid.box(vertices, 1.3))}
+    avatar_steps = {name: [] for name in deformers}
+    for _ in range(repeats):
+        frames = torch.randint(len(scans), (4,), generator=g)
+        x, inside = sample_scans(scans.near, scans.near_inside, scans.box, scans.box_inside,
+                                 frames, 500)
+        for name, deformer in deformers.items():
+            avatar.deformer = deformer
+            start = time.perf_counter()
+            occupancy_loss(avatar(x, scans.bones[frames]).logits.clamp_min(-50),
+                           inside).backward()
+            avatar_steps[name].append(time.perf_counter() - start)
+    out["avatar_step_s"] = {k: sorted(v)[repeats // 2] for k, v in avatar_steps.items()}
     # AG3D's generator step with each deformer, interleaved
     model, _ = ag3d.load("normal")
     model.requires_grad_(True)
@@ -692,13 +721,15 @@ def main(argv=None) -> None:
         base = r["times"]["chapter 2, MLP"]
         print(f"fast   {r['points']} posed points x {r['seeds']} seeds; the MLP fitted to the "
               f"body (mean L1 weight error {r['fit_l1']:.3f}); its 16x64x64 grid filled in "
-              f"{1e3 * r['grid_fill_s']:.0f} ms; first compiled call {r['first_compiled_call_s']:.1f} s")
+              f"{1e3 * r['grid_fill_s']:.0f} ms; first compiled call "
+              f"{r['first_compiled_call_s']:.1f} s")
         for name, t in r["times"].items():
             print(f"fast   search, {name}: {1e3 * t:.1f} ms ({base / t:.1f} x faster than chapter "
                   f"2 with the MLP; goal for the compiled search: >= 50 x)")
         a = r["agreement"]
-        print(f"fast   agreement with chapter 2 on the grid's weights: {100 * a['fast_in_chapter2']:.2f}%"
-              f" of the fast search's {a['fast_roots']} roots within 1e-4 of chapter 2's, "
+        print(f"fast   agreement with chapter 2 on the grid's weights: "
+              f"{100 * a['fast_in_chapter2']:.2f}% of the fast search's {a['fast_roots']} roots "
+              f"within 1e-4 of chapter 2's, "
               f"{100 * a['chapter2_in_fast']:.2f}% of chapter 2's {a['chapter2_roots']} within "
               f"1e-4 of the fast search's (goal: >= 99% both ways)")
         for p in r["grid_price"]:
@@ -711,6 +742,9 @@ def main(argv=None) -> None:
               f"grid's box, where the MLP extrapolates; the grid search rejects them)")
         print(f"fast   implicit gradient (bones, 500 points): Broyden's inverse Jacobian against "
               f"the exact one, relative error {r['gradient_relative_error']:.2e}")
+        for name, t in r["avatar_step_s"].items():
+            print(f"fast   chapter 3's avatar, one training step (4 scans x 562 points) with the "
+                  f"{name} search: {t:.2f} s")
         for name, parts in r["ag3d"].items():
             print(f"fast   AG3D generator step with the {name} search: step {parts['step']:.2f} s, "
                   f"of which the search {parts['deformation']:.2f} s")

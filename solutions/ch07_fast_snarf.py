@@ -62,7 +62,7 @@ from avatarlib.weight_interpolation import WeightGrid
 from course.checks.ch07 import check
 from data_synth.body import stick_figure_body
 from data_synth.poses import sample_poses
-from data_synth.skeleton import DA_POSE, JOINT_NAMES, PARENTS
+from data_synth.skeleton import DA_POSE, PARENTS
 from pipeline import ag3d
 
 OUT = "out/ch07"

@@ -159,7 +159,8 @@ def test_compiled_and_plain_searches_agree_and_compilation_fails_cleanly(world, 
 def _toy_roots(jacobian):
     """The toy's implicit roots as a function of its weight grid and bones."""
     grid0, bones0 = toy()
-    xc = torch.tensor([[[0.3, -0.2, 0.1], [-0.4, 0.4, -0.3], [0.1, 0.6, 0.5]]], dtype=F64)  # in cells
+    # inside cells: on a cell face the trilinear Jacobian jumps, and finite differences with it
+    xc = torch.tensor([[[0.3, -0.2, 0.1], [-0.4, 0.4, -0.3], [0.1, 0.6, 0.5]]], dtype=F64)
     T0 = lookup(transform_grid(grid0, bones0), xc)
     xd = (T0[..., :3] @ xc[..., None])[..., 0] + T0[..., 3]
 
@@ -251,3 +252,29 @@ def test_snarf_search_is_chapter_2s_search(world):
         corr, points = SnarfSearch()(xd, bones, fn)
         want = unique_candidates(correspondences(xd, bones, fn))
     assert torch.equal(corr.valid, want.valid) and torch.equal(points, want.points)
+
+
+def test_fast_snarf_is_a_drop_in_deformer_for_gdna():
+    """Chapter 4's coarse model with one grid per subject (the field depends on the code): the
+    same logits as chapter 2's search under a rigid field, and gradients reaching the codes."""
+    from test_gdna_parts import OneBoneConditioned, _small_coarse, rigid_bones
+    box = (-2 * torch.ones(3), 2 * torch.ones(3))
+    fast = FastSnarf(box, resolution=(8, 8, 8), per_subject=True, compile=False)
+    slow_model, fast_model = _small_coarse(OneBoneConditioned(4, 4)), _small_coarse(
+        OneBoneConditioned(4, 4))
+    fast_model.deformer = fast
+    bones, posed = rigid_bones(), 0.5 * torch.randn(2, 30, 3)
+    z, betas = torch.randn(2, 4), torch.randn(2, 10)
+    with torch.no_grad():
+        a, b = slow_model(posed, bones, z, betas), fast_model(posed, bones, z, betas)
+    assert torch.equal(a.correspondences.valid.any(-1), b.correspondences.valid.any(-1))
+    assert torch.allclose(a.logits, b.logits, atol=1e-4)
+
+    model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=16, depth=2,
+                                        cond_features=4))
+    model.deformer = fast
+    z = torch.randn(2, 4, requires_grad=True)
+    out = model(posed, bones, z, betas)
+    out.logits.sum().backward()
+    assert z.grad.abs().sum() > 0
+    assert sum(p.grad.abs().sum() for p in model.skinning.parameters()) > 0

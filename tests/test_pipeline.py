@@ -105,11 +105,11 @@ def test_cli_help_and_bad_arguments():
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
 
 
-def _train_into(tmp_path, command: str, subjects: int) -> None:
+def _train_into(tmp_path, command: str, subjects: int, *extra: str) -> None:
     """Run a training command for 2 steps with its work files and checkpoints in tmp_path."""
     out = subprocess.run([sys.executable, "-m", "pipeline", command, "--steps", "2",
                           "--subjects", str(subjects), "--work", str(tmp_path), "--out",
-                          str(tmp_path)], capture_output=True, text=True, timeout=600)
+                          str(tmp_path), *extra], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
 
 
@@ -133,6 +133,15 @@ def test_the_ag3d_command_trains_both_variants_into_the_given_folder(tmp_path):
         assert len(history["loss_d"]) == 2
         assert torch.load(tmp_path / name, weights_only=False)["variant"] == variant
     assert not list(tmp_path.glob("*_train.pt"))                 # the work files are gone
+
+
+@pytest.mark.slow
+def test_the_ag3d_command_trains_with_fast_snarf(tmp_path):
+    from pipeline import ag3d
+    _train_into(tmp_path, "ag3d", 1, "--variant", "fast")
+    model, history = ag3d.load(path=str(tmp_path / "ag3d_fast.pt"))
+    assert len(history["loss_d"]) == 2 and model.deformer.search == "fast"
+    assert ag3d.load("normal")[0].deformer.search == "snarf"     # its own deformer, not shared
 
 
 @pytest.mark.slow

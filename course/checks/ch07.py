@@ -39,12 +39,14 @@ def check_precompute(precompute_transforms) -> str:
         for z in range(D):
             for y in range(H):
                 for x in range(W):
-                    want[b, z, y, x] = sum(w[j, z, y, x] * A[b, j, :3, :4] for j in range(J)).ravel()
+                    blend = sum(w[j, z, y, x] * A[b, j, :3, :4] for j in range(J))
+                    want[b, z, y, x] = blend.ravel()
     (b, z, y, x), err = worst(got, torch.as_tensor(want))
     if err > 1e-9:
         row, ref = got[b, z, y, x].numpy(), want[b, z, y, x]
         if np.allclose(row, ref.reshape(3, 4).T.ravel(), atol=1e-9):
-            hint = " That is column-major: store the three rows of the 3 x 4 blend one after another."
+            hint = (" That is column-major: store the three rows of the 3 x 4 blend one after "
+                    "another.")
         else:
             hint = " Expected sum_j w_j(node) A_j[:3, :4], one 3 x 4 blend per node and batch."
         raise CheckFailed(f"batch {b}, node (z, y, x) = {(z, y, x)}: got {row.round(4).tolist()},"
