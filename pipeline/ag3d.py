@@ -252,11 +252,13 @@ def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dic
 
 
 def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
-    """Measure both shipped models (and the untrained one, the body model in grey) and write
+    """Measure the shipped models (and the untrained one, the body model in grey) and write
     ``ag3d_measurements.{json,md}`` in ``out``; returns the markdown."""
     models = {"untrained (the body model, grey)": build()[0].eval(),
               "AG3D, no normal discriminators": load("no_normal")[0],
               "AG3D, all four discriminators": load("normal")[0]}
+    if os.path.exists(CHECKPOINTS["fast"]):
+        models["AG3D, all four, trained with Fast-SNARF"] = load("fast")[0]
     rows = measure(models, people, people, progress=True)
     skip = skipping(models["AG3D, all four discriminators"], held_out_data(4), count=4)
     lines = [f"Frechet distance to {people} held-out people (collection cameras: "

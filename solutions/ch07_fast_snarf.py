@@ -527,10 +527,11 @@ print(f"relative error of the Broyden-Jacobian gradient: {error:.1e}; time exact
       f"{1e3 * seconds['exact']:.0f} ms, Broyden {1e3 * seconds['broyden']:.0f} ms")
 
 # %% [markdown]
-# Some percent (4% in our benchmark's field, more for this notebook's rougher one): Broyden's
-# estimate is built from the steps the search took, so it is accurate along them and rougher
-# across. For a gradient that only has to point downhill that is harmless, and it costs a
-# fraction of the exact one's time; Fast-SNARF trains with it.
+# Some percent: 4% in the benchmark's field (`python -m benchmarks --only fast_snarf`), 15% in
+# this notebook's in student mode. Broyden's estimate is built from the steps the search took,
+# so it is accurate along them and rougher across; the exact one costs three backward passes and
+# an inverse per root. For a gradient that only has to point downhill Fast-SNARF takes the free
+# one; `jacobian="exact"` is there when the gradient itself is what you study.
 #
 # ## 8. Speed
 #
@@ -564,10 +565,14 @@ print(f"{'filling the grid (MLP)':>24}: {1e3 * fill:7.1f} ms, once per training 
 
 # %% [markdown]
 # The official CUDA kernels report 150 times on a GPU. On two CPU cores the compiled PyTorch
-# search is about 20 times faster than chapter 2's with the MLP (10 000 points: 1.2 s against
-# 0.06 s in our benchmark), and the uncompiled one about 5 times. What is left is the step
-# itself: eight gathers of 12 numbers and the 3 x 3 algebra, about 25 ns per candidate and step
-# on two threads, plus the bookkeeping between steps.
+# search is about 19 times faster than chapter 2's with the MLP (10 000 points x 9 seeds: 0.92 s
+# against 0.049 s in the benchmark), and the uncompiled one about 5 times. Half of the compiled
+# search is the step itself (eight gathers of 12 numbers and the 3 x 3 algebra, about 1 ms per
+# 10 000 active candidates on two threads), the rest the bookkeeping between steps and the
+# first lookup. Where the MLP is re-evaluated at the 65 536 nodes every training step (a learned
+# field, chapter 3), that costs 0.1 s and its backward more: chapter 3's avatar trains no
+# faster (0.20 s against 0.19 s a step in the benchmark). With the body model's weights, as in
+# AG3D, the grid is built once.
 #
 # ## 9. Closing experiment: chapter 6 with Fast-SNARF
 #
@@ -610,8 +615,8 @@ with torch.no_grad():
 model.deformer = snarf_deformer
 model.requires_grad_(False)
 print(f"one generator step (4 images): chapter 2's search {step_time['chapter 2']:.2f} s, "
-      f"Fast-SNARF {step_time['Fast-SNARF']:.2f} s; the same images to within "
-      f"{(a - b).abs().max():.1e}")
+      f"Fast-SNARF {step_time['Fast-SNARF']:.2f} s; the images differ by at most "
+      f"{(a - b).abs().max():.3f} (mean {(a - b).abs().mean():.1e})")
 
 # %% [markdown]
 # Then chapter 6's model trained again from scratch, the same seed and data, once with each
@@ -637,10 +642,16 @@ plt.show()
 
 # %% [markdown]
 # The curves lie on each other for the first steps and then part: the roots agree to $10^{-4}$,
-# and a GAN amplifies small differences. What the search changes is the time.
+# and a GAN amplifies small differences. What the search changes is the time: in student mode
+# 1.24 s a step against 0.87 s. The search is now a fifth of the generator step; the posed-space
+# seeds (nearest posed vertices, a 4 x 4 inverse per seed) and the renderer are the rest.
 #
 # The full run with Fast-SNARF, against the shipped chapter 6 model (both 2000 steps of 4
-# images, on one core):
+# images, on one core with another job beside it): 72 minutes of steps against 50. Their curves
+# have the same shape (D's loss from 1.0 to 0.6, G's from 1.3 to about 2.2), beta ends at 0.014
+# in both. `python -m pipeline ag3d-measure` (64 held-out people, chapter 6's Frechet distances)
+# puts them close: normal maps 0.159 (chapter 2's search) and 0.164 (Fast-SNARF's), images
+# 0.019 and 0.022, both far from the model without normal discriminators (0.212).
 
 # %% tags=["experiment"]
 path = ag3d.CHECKPOINTS["fast"]
@@ -675,4 +686,4 @@ else:
 # | validity | converged, not diverged (0.5), inside the box | the same |
 # | duplicates | a later copy within 1e-4 removes the earlier | the earlier kept, later copies removed |
 # | gradient | Broyden's final inverse Jacobian | the same, or the exact inverse |
-# | speed | 150 x (GPU, CUDA) | about 20 x compiled, 5 x plain (2 CPU cores) |
+# | speed | 150 x (GPU, CUDA) | about 19 x compiled, 5 x plain (2 CPU cores) |
