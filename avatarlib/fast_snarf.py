@@ -14,9 +14,9 @@ step cost one trilinear lookup and a few 3x3 products:
        g(x_c) = T(x_c) [x_c; 1] - x_d = 0                             (SNARF Eq. 5)
 
 3. **a fixed budget of steps for all candidates at once** (Fast-SNARF: 10). The official CUDA
-   kernel runs one thread per candidate; here one Broyden step is a single fused loop over all
-   active candidates (``torch.compile`` of :func:`broyden_step`; plain PyTorch where no compiler
-   is present), and finished candidates leave the active set after each step.
+   kernel runs one thread per candidate; here one Broyden step of all active candidates is one
+   compiled function (``torch.compile`` of :func:`advance`; plain PyTorch where no compiler is
+   present), and finished candidates leave the active set once a quarter of it has finished.
 
 A candidate is valid when its residual fell under ``cvg_thresh`` (1e-4), it never exceeded
 ``dvg_thresh`` (0.5) and it lies inside the grid's box; valid candidates within 1e-4 of an
@@ -86,8 +86,8 @@ def trilinear(values: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, lo: t
               spacing: torch.Tensor) -> torch.Tensor:
     """(M, C) trilinear interpolation of node values at points x (M, 3), by hand.
 
-    values: (R, C) the nodes of one or more grids of D x H x W nodes, x fastest (a flattened
-    (G, D, H, W, C) tensor); offset: (M,) long, the first row of each point's grid;
+    values: (G, D, H, W, C) the node values of G grids; offset: (M,) long, the index of each
+    point's grid's first node in the flattened values (g D H W);
     lo: (3,) the box corner, spacing (3,) the node spacing along x, y, z. Outside the box the
     nearest face's values are used (``grid_sample``'s ``padding_mode="border"``).
     """

@@ -14,8 +14,9 @@
 # # Chapter 7: Fast-SNARF, voxel skinning
 #
 # Chapter 2's search evaluates the skinning MLP at every Broyden step of every candidate: for
-# 10 000 posed points and 9 seeds that is about 300 000 network evaluations. It was most of a
-# training step in chapters 3 and 4, and half of AG3D's generator step in chapter 6.
+# 10 000 posed points and 9 seeds about 570 000 network evaluations (57 per point, measured on
+# this notebook's kind of problem). It is a large part of a training step in chapters 3 and 4,
+# and was half of AG3D's generator step in chapter 6.
 # Fast-SNARF (Chen et al. 2023) makes one step cost a table lookup and a few 3 x 3 products:
 #
 # 1. **voxel skinning weights**: the canonical weights on a 16 x 64 x 64 grid over the body's
@@ -351,9 +352,9 @@ print(f"valid {corr.valid.float().mean():.1%}; converged outside the box (reject
       f"{(corr.residual >= 1e-4).float().mean():.1%}")
 
 # %% [markdown]
-# Half of the candidates are done within four steps: those whose seed bone owns the point
-# converge in two or three. The rest are seeds of other bones, which wander off and diverge,
-# or find a second root (an arm touching the body).
+# More than half of the candidates are done within five steps, the seeds of the bones that own
+# the point first. The rest are seeds of other bones, which wander off and diverge, or find a
+# second root (an arm touching the body).
 #
 # ## 5. One copy of each root
 #
@@ -431,7 +432,7 @@ for name, n, a, b in rows:
 # stop $2 \cdot 10^{-4}$ apart, too far to be merged, and too far from chapter 2's sharper root.
 # One or two more Broyden steps take the residual from $10^{-4}$ to below $10^{-6}$ (the method
 # converges superlinearly), and in our compacted loop those steps cost only the few candidates
-# that take them. Polished, the two searches agree on more than 99.9% of their roots.
+# that take them. Polished, the two searches agree on about 99.9% of their roots.
 #
 # **The grid's price.** Against chapter 2 *with the MLP*, the grid adds its own error: it
 # replaces the MLP by its trilinear interpolation. How far do the roots move, by resolution?
