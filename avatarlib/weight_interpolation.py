@@ -1,9 +1,13 @@
-"""Skinning weights anywhere in canonical space from the body model's vertex weights.
+"""Skinning weights anywhere in canonical space: from the body model's vertex weights, and on
+voxel grids.
 
 AG3D and Fast-SNARF take canonical weights from the body model: the weights of the nearest
 vertex, or an inverse-distance average over the k nearest (AG3D uses k = 10):
 
     w(x) = sum_i w_i / |x - v_i|  /  sum_i 1 / |x - v_i|      over the k nearest vertices v_i
+
+:class:`WeightGrid` keeps weights on a voxel grid (from the body, or from any weights function
+such as an MLP), :class:`LearnedWeightGrid` learns them node by node (Fast-SNARF's voxel mode).
 
 Legend: ``N`` points, ``V`` vertices, ``J`` bones.
 """
@@ -126,3 +130,31 @@ class WeightGrid:
                                                 align_corners=True)
             out = out.index_put((sel,), w.view(J, -1).T)
         return out
+
+
+class LearnedWeightGrid(torch.nn.Module):
+    """Fast-SNARF's ``voxel`` mode: the weights themselves are learned, one logit per bone and
+    node, ``w = softmax(scale * v)`` at each node (Fast-SNARF: logits initialised to 0.001, so
+    the weights start uniform, scale 20), kept smooth by :meth:`tv_loss`.
+
+    lo, hi: (3,) the box; resolution: (D, H, W). Calling it gives the current
+    :class:`WeightGrid`, differentiable in the logits (pass it to
+    :class:`avatarlib.fast_snarf.FastSnarf`).
+    """
+
+    def __init__(self, lo: torch.Tensor, hi: torch.Tensor, num_bones: int = 24,
+                 resolution: tuple = (16, 64, 64), scale: float = 20.0, init: float = 0.001):
+        super().__init__()
+        self.register_buffer("lo", lo.detach().clone())
+        self.register_buffer("hi", hi.detach().clone())
+        self.logits = torch.nn.Parameter(torch.full((1, num_bones, *resolution), init))
+        self.scale = scale
+
+    def forward(self) -> WeightGrid:
+        return WeightGrid(torch.softmax(self.scale * self.logits, 1), self.lo, self.hi)
+
+    def tv_loss(self) -> torch.Tensor:
+        """Total variation of the weights: the mean squared difference between neighbouring
+        nodes, summed over the three axes (a smoothness prior where no data reaches)."""
+        w = torch.softmax(self.scale * self.logits, 1)
+        return sum(w.diff(dim=axis).square().mean() for axis in (2, 3, 4))

@@ -680,7 +680,7 @@ else:
 # | | Fast-SNARF | this chapter |
 # |---|---|---|
 # | grid | 16 x 64 x 64 over SMPL's box x 1.2 | the same over the stick figure's |
-# | weights | an MLP at every node each step, or SMPL's nearest vertex, or a voxel parameter | the MLP at every node, or the body model (IDW, k = 10) |
+# | weights | an MLP at every node each step, or SMPL's nearest vertex, or a voxel parameter | the MLP at every node, or the body model (IDW, k = 10), or a voxel parameter (`LearnedWeightGrid`) |
 # | first inverse Jacobian | transpose of the blended rotation | its inverse (adjugate) |
 # | steps | 10, one CUDA thread per candidate | at most 10, a compiled PyTorch step over the active candidates |
 # | stopping | converged at 1e-4, frozen | valid at 1e-4, polished to 1e-6 |

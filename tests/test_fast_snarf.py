@@ -22,7 +22,7 @@ from avatarlib.skinning_field import SkinningField, fit_to_body
 from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, SnarfSearch, correspondences,
                              seed_points, unique_candidates)
 from avatarlib.snarf_avatar import SnarfAvatar
-from avatarlib.weight_interpolation import WeightGrid
+from avatarlib.weight_interpolation import LearnedWeightGrid, WeightGrid
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, PARENTS
 
@@ -278,3 +278,36 @@ def test_fast_snarf_is_a_drop_in_deformer_for_gdna():
     out.logits.sum().backward()
     assert z.grad.abs().sum() > 0
     assert sum(p.grad.abs().sum() for p in model.skinning.parameters()) > 0
+
+
+def test_a_learned_weight_grid_fits_the_body_and_learns_through_the_search(world, body):
+    """Fast-SNARF's voxel mode: uniform at the start, TV against a hand-written sum, fitted to
+    the body's weights at its vertices, and the implicit gradient reaching the logits."""
+    lo, hi = world["grid"].lo, world["grid"].hi
+    learned = LearnedWeightGrid(lo, hi, resolution=(4, 8, 8))
+    w0 = learned().grid
+    assert torch.allclose(w0, torch.full_like(w0, 1 / 24)) and learned.tv_loss() == 0
+    with torch.no_grad():
+        learned.logits.normal_(generator=torch.Generator().manual_seed(0))
+    w = torch.softmax(20 * learned.logits, 1)[0].double()
+    by_hand = sum(((w.narrow(a, 1, n - 1) - w.narrow(a, 0, n - 1)) ** 2).mean()
+                  for a, n in ((1, 4), (2, 8), (3, 8)))
+    assert torch.allclose(learned.tv_loss().double(), by_hand, rtol=1e-5)
+
+    learned = LearnedWeightGrid(lo, hi, resolution=(8, 32, 32))
+    optimiser = torch.optim.Adam(learned.parameters(), lr=0.05)
+    target = body.weights
+    for _ in range(150):
+        w = learned()(world["vertices"])
+        loss = -(target * torch.log(w + 1e-8)).sum(-1).mean() + 0.1 * learned.tv_loss()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    error = (learned()(world["vertices"]) - target).abs().sum(-1).mean()
+    print(f"mean L1 weight error after fitting: {error:.3f}")
+    assert error < 0.3                              # uniform weights: 2 - 2/24, about 1.9
+    learned.zero_grad(set_to_none=True)
+    xd, bones = world["xd"][:, :50], world["bones"]
+    _, points = FastSnarf(compile=False)(xd, bones, learned())
+    points.sum().backward()
+    assert learned.logits.grad is not None and learned.logits.grad.abs().sum() > 0
