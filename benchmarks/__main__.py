@@ -510,7 +510,6 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
     import trimesh
 
     from avatarlib import fast_snarf
-    from avatarlib.body_deformer import BodyDeformer
     from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, correspondences,
                                  seed_points, skin_rows, unique_candidates)
     from avatarlib.weight_interpolation import WeightGrid
@@ -631,7 +630,6 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
     snarf_deformer = model.deformer
     fast_deformer = copy.copy(snarf_deformer)
     fast_deformer.search = "fast"
-    assert isinstance(fast_deformer, BodyDeformer)
     steps = {"snarf": [], "fast": []}
     for _ in range(repeats):
         for name, deformer in (("snarf", snarf_deformer), ("fast", fast_deformer)):
