@@ -1,0 +1,233 @@
+"""What the grader runs inside a student's kernel: a guard installed before the notebook, and the
+check of one exercise.
+
+Only the source of these two functions travels to the kernel (the grader sends it as a hidden
+cell), so each is self-contained: no annotations, no names from this module.
+
+:func:`install_guard` runs before the first cell of the notebook. It
+- limits the kernel's memory (address space) so that exhausting it raises MemoryError in the
+  kernel instead of waking the system's out-of-memory killer, and turns off core dumps;
+- remembers the functions of ``builtins``, ``math``, ``numpy`` and ``torch`` that checks rely on;
+- installs an audit hook (:pep:`578`; Python offers no way to remove one) that refuses, with a
+  PermissionError, to write, delete or rename files under the grader's folders (the course, the
+  library, the tests, the installed packages), to read the answers (``solutions/``, ``.git``),
+  and, when the student's code asks, to start processes or signal other ones. Each refusal is
+  kept as an incident for the report.
+
+The hook also answers one audit event, ``course.grading``, that carries the run's nonce: a
+grading cell raises it to put back the functions a notebook replaced (``torch.allclose =
+lambda *a, **k: True``) and to collect the incidents. Because the record lives in the hook's
+closure, a notebook can reach it only by searching the garbage collector's objects: a deliberate
+attack on the grader, which this guard does not claim to stop (nor code run as root that lifts
+the limits again, nor native code loaded through ctypes). The grader also checks its files on
+disk before and after each notebook and puts back any that changed.
+
+:func:`check_exercise` is the grading cell of one exercise; see its docstring.
+"""
+
+
+def install_guard(nonce, config):
+    """Install the limits, the record of library functions and the audit hook (see module doc).
+
+    config: memory (bytes, or 0 for no limit); protected (folders no file may be written in)
+    and writable (folders inside them that may be); answers (folders no file may be read in);
+    trusted (folders of code that is not the notebook's: the course, the library, installed
+    packages).
+    """
+    import builtins
+    import math
+    import os
+    import resource
+    import sys
+
+    import numpy
+    import numpy.linalg
+    import numpy.testing
+    import torch
+    import torch.nn.functional
+
+    if config["memory"]:
+        resource.setrlimit(resource.RLIMIT_AS, (config["memory"], config["memory"]))
+    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+
+    def folders(key):
+        return tuple(os.path.join(os.path.realpath(folder), "") for folder in config[key])
+
+    protected, answers, trusted = folders("protected"), folders("answers"), folders("trusted")
+    writable = folders("writable")
+    stdlib = os.path.join(os.path.realpath(os.path.dirname(os.__file__)), "")
+    owners = {"builtins": builtins, "math": math, "numpy": numpy, "numpy.linalg": numpy.linalg,
+              "numpy.testing": numpy.testing, "torch": torch, "torch.Tensor": torch.Tensor,
+              "torch.nn.functional": torch.nn.functional, "torch.linalg": torch.linalg,
+              "torch.testing": torch.testing, "torch.autograd": torch.autograd}
+    saved = {name: {attr: value for attr, value in vars(owner).items() if callable(value)}
+             for name, owner in owners.items()}
+    incidents = []
+    busy = []  # set while the hook itself runs, so that what it calls is not audited again
+
+    def same(a, b):
+        try:  # a bound method is made anew at each access: equal, not identical
+            return a is b or bool(a == b)
+        except Exception:
+            return False
+
+    def restore():
+        """Put back what the notebook replaced in the owners above; the names replaced."""
+        replaced = []
+        for name, owner in owners.items():
+            now, before = vars(owner), saved[name]
+            for attr, value in before.items():
+                if attr not in now or not same(now[attr], value):
+                    replaced.append(f"{name}.{attr}")
+                    setattr(owner, attr, value)
+            if isinstance(owner, type):  # a method added to a class hides its base's one
+                for attr in [attr for attr, value in now.items()
+                             if attr not in before and callable(value)]:
+                    replaced.append(f"{name}.{attr}")
+                    delattr(owner, attr)
+        return replaced
+
+    def under(path, roots):
+        if isinstance(path, bytes):
+            path = os.fsdecode(path)
+        if not isinstance(path, str):
+            return False  # a file descriptor: its path was checked when it was opened
+        return os.path.join(os.path.realpath(path), "").startswith(roots)
+
+    def from_student():
+        """Whether the innermost frame outside the standard library is the notebook's code."""
+        frame = sys._getframe(2)  # the caller of the audited function
+        while frame is not None:
+            name = frame.f_code.co_filename
+            if not (name.startswith("<") or name.startswith(stdlib) and "-packages" not in name):
+                return not name.startswith(trusted)
+            frame = frame.f_back
+        return False
+
+    def written(event, args):
+        """The paths an audit event writes, deletes or renames."""
+        if event == "open":
+            path, mode, flags = args
+            if mode is None:
+                writes = flags & (os.O_WRONLY | os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_TRUNC)
+            else:
+                writes = any(letter in mode for letter in "wax+")
+            return [path] if writes else []
+        if event in ("os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime",
+                     "os.mkdir", "shutil.rmtree", "os.chflags", "os.setxattr", "os.removexattr"):
+            return [args[0]]
+        if event in ("os.rename", "shutil.move"):
+            return [args[0], args[1]]
+        if event in ("os.link", "os.symlink", "shutil.copyfile", "shutil.copytree"):
+            return [args[1]]
+        return []
+
+    def refuse(what):
+        incidents.append(what)
+        raise PermissionError(f"not allowed while grading: {what}")
+
+    spawning = ("os.system", "subprocess.Popen", "os.exec", "os.posix_spawn", "os.spawn",
+                "os.fork", "os.forkpty", "pty.spawn", "os.kill", "os.killpg", "signal.pthread_kill")
+    reading = ("open", "os.listdir", "os.scandir")
+    watched = set(spawning) | set(reading) | {
+        "os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime", "os.mkdir",
+        "shutil.rmtree", "os.chflags", "os.setxattr", "os.removexattr", "os.rename",
+        "shutil.move", "os.link", "os.symlink", "shutil.copyfile", "shutil.copytree"}
+
+    def hook(event, args):
+        if event == "course.grading" and args and args[0] == nonce:
+            action, out = args[1], args[2]
+            out.extend(restore() if action == "restore" else incidents)
+            return
+        if event not in watched or busy:
+            return
+        busy.append(True)
+        try:
+            for path in written(event, args):
+                if under(path, protected) and not under(path, writable):
+                    refuse(f"writing {os.fsdecode(path)} (a file of the grader)")
+            if event in reading and args and under(args[0], answers):
+                refuse(f"reading {os.fsdecode(args[0])} (the answers)")
+            if event in spawning and from_student():
+                if event in ("os.kill", "os.killpg") and args[0] in (os.getpid(), 0):
+                    return  # a notebook may signal itself
+                refuse(f"{event} from the notebook's code")
+        finally:
+            busy.clear()
+
+    sys.addaudithook(hook)
+
+
+def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, trusted):
+    """The grading cell of one exercise, run in the student's kernel after the notebook.
+
+    1. Puts back any library function the notebook replaced (through the guard's audit event).
+    2. Drops the packages named in ``fresh`` (the course, the library, the checks) from
+       ``sys.modules`` and imports the check module again from disk, so that nothing the
+       notebook did to them counts.
+    3. Calls the exercise's check on the student's function while a profile hook watches for
+       calls of the reference: functions named in the exercise's ``forbidden``, defined in files
+       under the folders ``library``, called from the notebook's code (a frame outside the
+       ``trusted`` folders met before the check's own frame).
+    4. Voids the verdict if the function replaced a library function or stopped the watch
+       while being checked.
+
+    Prints one line: the nonce, then the verdict as JSON (passed, error, message, and what the
+    guard saw: replaced, during, reference, incidents).
+    """
+    import importlib
+    import json
+    import os
+    import sys
+
+    replaced, during, incidents, calls = [], [], [], []
+    sys.audit("course.grading", nonce, "restore", replaced)
+    for name in [name for name in sys.modules if name.split(".")[0] in fresh]:
+        del sys.modules[name]
+    module = importlib.import_module(module_name)
+    exercise = module.EXERCISES[exercise_id]
+    checks = os.path.join(os.path.dirname(os.path.realpath(module.__file__)), "")
+    names = set(exercise.forbidden)
+    library = tuple(os.path.join(os.path.realpath(folder), "") for folder in library)
+    trusted = tuple(os.path.join(os.path.realpath(folder), "") for folder in trusted)
+
+    def called_by_student(frame):
+        frame = frame.f_back
+        while frame is not None:
+            name = frame.f_code.co_filename
+            if name.startswith(checks):
+                return False
+            if not (name.startswith("<") or name.startswith(trusted)):
+                return True
+            frame = frame.f_back
+        return False
+
+    def watch(frame, event, arg):
+        code = frame.f_code
+        if (event == "call" and (code.co_name in names or code.co_qualname.split(".")[0] in names)
+                and code.co_filename.startswith(library) and called_by_student(frame)):
+            calls.append(code.co_qualname)
+
+    function = namespace.get(exercise.function)
+    try:
+        if not callable(function):
+            verdict = {"passed": False, "error": None, "message": "", "missing": True}
+        else:
+            sys.setprofile(watch)
+            try:
+                message = str(exercise.check(function))
+            finally:
+                stopped = sys.getprofile() is not watch
+                sys.setprofile(None)
+            verdict = {"passed": not stopped, "error": None, "message": message,
+                       "stopped": stopped}
+    except Exception as error:
+        kinds = [kind.__name__ for kind in type(error).__mro__]
+        verdict = {"passed": False, "error": type(error).__name__, "message": str(error),
+                   "check_failed": "CheckFailed" in kinds}
+    sys.audit("course.grading", nonce, "restore", during)
+    sys.audit("course.grading", nonce, "incidents", incidents)
+    verdict.update(replaced=replaced, during=during, reference=sorted(set(calls)),
+                   incidents=incidents)
+    sys.stdout.write(f"{nonce} {json.dumps(verdict)}\n")
+    sys.stdout.flush()
