@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 PROG = "python -m course"
@@ -25,6 +26,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _gibibytes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of GiB, got {text!r}")
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number of GiB >= 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Release student notebooks and grade them.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -35,11 +46,20 @@ def build_parser() -> argparse.ArgumentParser:
                          help="the solution files chNN_*.py (default: solutions)")
     release.add_argument("--chapters", type=Path, default=Path("chapters"), metavar="DIR",
                          help="the student notebooks chNN_*.ipynb (default: chapters)")
-    grade = sub.add_parser("grade", help="grade a notebook (.ipynb, or a jupytext .py)")
-    grade.add_argument("notebook", type=Path, metavar="NOTEBOOK")
-    grade.add_argument("--json", type=Path, metavar="REPORT", help="also write the report here")
+    grade = sub.add_parser("grade", help="grade a notebook (.ipynb, or a jupytext .py), or every "
+                           ".ipynb of a folder into one table")
+    grade.add_argument("notebook", type=Path, metavar="NOTEBOOK_OR_FOLDER")
+    grade.add_argument("--json", type=Path, metavar="REPORT",
+                       help="also write the report (a folder's: the table and the reports) here")
+    grade.add_argument("--csv", type=Path, metavar="TABLE",
+                       help="also write the table here (one row per exercise and per notebook)")
+    grade.add_argument("--jobs", type=_positive, default=None, metavar="N",
+                       help="grade N notebooks of a folder at a time (default: one per core)")
     grade.add_argument("--timeout", type=_positive, default=120, metavar="SECONDS_PER_CELL",
                        help="interrupt a cell after this long (default: 120)")
+    grade.add_argument("--memory", type=_gibibytes, default=8, metavar="GIB",
+                       help="memory (address space) each kernel may use, 0 for no limit "
+                            "(default: 8)")
     grade.add_argument("--full", action="store_true",
                        help="run at full size (default: AVATAR_FAST=1)")
     return parser
@@ -62,10 +82,20 @@ def _release(args) -> int:
 
 
 def _grade(args) -> int:
-    """Grade one notebook, print the table, write the JSON report if asked; 0 once graded."""
+    """Grade a notebook or a folder, print the table, write the reports asked; 0 once graded."""
     from .grade import format_report, grade_notebook
-    report = grade_notebook(args.notebook, timeout=args.timeout, fast=not args.full)
+    from .gradebook import format_table, grade_folder, job_count, write_table
+    options = dict(timeout=args.timeout, fast=not args.full, memory=int(args.memory * 2 ** 30))
+    if args.notebook.is_dir():
+        start = time.perf_counter()
+        reports = grade_folder(args.notebook, jobs=args.jobs, **options)
+        print(format_table(reports, time.perf_counter() - start,
+                           job_count(args.jobs, len(reports))))
+        write_table(reports, args.csv, args.json)
+        return 0
+    report = grade_notebook(args.notebook, **options)
     print(format_report(report))
+    write_table([report], args.csv)
     if args.json:
         args.json.write_text(json.dumps(report, indent=1, ensure_ascii=False) + "\n",
                              encoding="utf-8")

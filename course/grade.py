@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import ast
 import copy
+import getpass
 import importlib
 import inspect
 import json
@@ -140,18 +141,26 @@ class GraderFiles:
                 for path in folder.rglob("*")
                 if path.is_file() and "__pycache__" not in path.parts}
 
-    def restore(self) -> list[str]:
-        """Put back changed and deleted files, delete new ones; the paths that differed."""
-        now, changed = self._read(), []
-        for path, data in self.saved.items():
-            if now.get(path) != data:
-                changed.append(str(path))
+    def restore(self) -> tuple[list[str], str | None]:
+        """Put back changed and deleted files, remove new ones.
+
+        returns: the paths that differed, and the folder where the changed and new files were
+        moved (in case someone edited the course while grading ran), or None.
+        """
+        now = self._read()
+        changed = sorted(path for path in self.saved.keys() | now.keys()
+                         if now.get(path) != self.saved.get(path))
+        if not changed:
+            return [], None
+        kept = Path(tempfile.mkdtemp(prefix="course-displaced-"))
+        for number, path in enumerate(changed):
+            if path in now:
+                (kept / f"{number}_{path.name}").write_bytes(now[path])
+                path.unlink()
+            if path in self.saved:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_bytes(data)
-        for path in now.keys() - self.saved.keys():
-            changed.append(str(path))
-            path.unlink()
-        return sorted(changed)
+                path.write_bytes(self.saved[path])
+        return [str(path) for path in changed], str(kept)
 
 
 def _cell_name(nb: nbformat.NotebookNode, index: int) -> str:
@@ -230,11 +239,13 @@ class Execution:
     kernels: int = 0  # how many kernels were started
 
 
-def kernel_env(fast: bool, threads: int | None = None) -> dict[str, str]:
+def kernel_env(fast: bool, threads: int | None = None, tmp: str | None = None) -> dict[str, str]:
     """The kernel's environment: the grader's own, fast mode (or not), matplotlib's Agg.
 
     PYTHONPATH is passed on with its folders made absolute, since the kernel runs elsewhere;
-    ``threads`` sets OMP_NUM_THREADS unless the grader's environment sets it.
+    ``threads`` sets OMP_NUM_THREADS unless the grader's environment sets it; ``tmp`` becomes
+    TMPDIR (so that temporary files go with the kernel's folder), while PyTorch's compile cache
+    stays where it is shared by every kernel.
     """
     path = [os.path.abspath(folder)
             for folder in os.environ.get("PYTHONPATH", "").split(os.pathsep) if folder]
@@ -244,6 +255,10 @@ def kernel_env(fast: bool, threads: int | None = None) -> dict[str, str]:
                PYTHONPATH=os.pathsep.join(path), PYDEVD_DISABLE_FILE_VALIDATION="1")
     if threads and "OMP_NUM_THREADS" not in os.environ:
         env["OMP_NUM_THREADS"] = str(threads)
+    if tmp:
+        env.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(
+            tempfile.gettempdir(), "torchinductor_" + getpass.getuser()))
+        env["TMPDIR"] = tmp
     return env
 
 
@@ -306,7 +321,9 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
 
     run.kernels += 1
     run.errors.clear()  # only the last kernel's run of the cells counts
-    with client.setup_kernel(env=kernel_env(fast, threads), cwd=workdir):
+    tmp = os.path.join(workdir, "tmp")
+    os.makedirs(tmp, exist_ok=True)
+    with client.setup_kernel(env=kernel_env(fast, threads, tmp), cwd=workdir):
         error = hidden(guard_source(nonce, config), max(timeout, 60))
         if error:
             raise RuntimeError(f"the grader's guard failed in the kernel ({error})")
@@ -424,9 +441,11 @@ def _score(name: str, exercise: Exercise, cells: list[int], nb: nbformat.Noteboo
         return False, (f"the exercise cell {_killing(killed[0])}; it was left out and the rest "
                        "graded in a fresh kernel")
     if name in run.died:
-        return False, (f"the kernel {run.died[name]} while checking `{exercise.function}` (a "
-                       "crash in the function, or os._exit?); the other exercises were checked "
-                       "in a fresh kernel")
+        how = run.died[name]
+        cause = "a crash in the function, or os._exit?" if how.startswith("died") else \
+            "a loop that catches KeyboardInterrupt?"
+        return False, (f"the kernel {how} while checking `{exercise.function}` ({cause}); the "
+                       "other exercises were checked in a fresh kernel")
     if name not in run.checks:
         return False, run.failure or "not checked"
     cell_errors = [run.errors[index] for index in cells if index in run.errors]
@@ -453,12 +472,15 @@ def _out_of_order(nb: nbformat.NotebookNode) -> str | None:
     return None
 
 
-def _notes(nb: nbformat.NotebookNode, run: Execution) -> list[str]:
+def _notes(nb: nbformat.NotebookNode, run: Execution, exercise_cells: set[int]) -> list[str]:
     """What an instructor should know beyond the exercises' rows, in words."""
     notes = []
     for index, how in sorted(run.killed.items()):
         notes.append(f"{_cell_name(nb, index)} {_killing(how)}; it was left out and the "
                      "notebook run again in a fresh kernel")
+    notes += [f"{_cell_name(nb, index)} {error.split(': ', 1)[1]}"
+              for index, error in sorted(run.errors.items())
+              if error.startswith(_TIMEOUT + ": ") and index not in exercise_cells]
     replaced, incidents = [], []
     for lines, _ in run.checks.values():
         try:
@@ -505,12 +527,14 @@ def grade_and_run(path: str | Path, timeout: int = DEFAULT_TIMEOUT, fast: bool =
         passed, message = _score(name, exercise, cells.get(name, []), nb, run, memory)
         rows.append({"id": name, "points": exercise.points if passed else 0,
                      "max_points": exercise.points, "passed": passed, "message": message})
-    notes = _notes(nb, run)
-    changed = files.restore()
+    notes = _notes(nb, run, {index for found in cells.values() for index in found})
+    changed, kept = files.restore()
     if changed:
         notes.append(f"the grader's files changed on disk while this notebook ran: "
-                     f"{', '.join(changed)}; they were put back")
-    return {"notebook": str(path), "total": sum(row["points"] for row in rows),
+                     f"{', '.join(changed)}; they were put back (the changed ones are kept in "
+                     f"{kept})")
+    return {"notebook": str(path), "chapter": chapter_of(nb, path),
+            "total": sum(row["points"] for row in rows),
             "max_total": sum(row["max_points"] for row in rows), "exercises": rows,
             "notes": notes}, run
 

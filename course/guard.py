@@ -11,15 +11,15 @@ cell), so each is self-contained: no annotations, no names from this module.
 - installs an audit hook (:pep:`578`; Python offers no way to remove one) that refuses, with a
   PermissionError, to write, delete or rename files under the grader's folders (the course, the
   library, the tests, the installed packages), to read the answers (``solutions/``, ``.git``),
-  and, when the student's code asks, to start processes or signal other ones. Each refusal is
-  kept as an incident for the report.
+  and, when the student's code asks, to start processes, signal other ones or look up a C
+  function by name through ctypes. Each refusal is kept as an incident for the report.
 
 The hook also answers one audit event, ``course.grading``, that carries the run's nonce: a
 grading cell raises it to put back the functions a notebook replaced (``torch.allclose =
 lambda *a, **k: True``) and to collect the incidents. Because the record lives in the hook's
 closure, a notebook can reach it only by searching the garbage collector's objects: a deliberate
 attack on the grader, which this guard does not claim to stop (nor code run as root that lifts
-the limits again, nor native code loaded through ctypes). The grader also checks its files on
+the limits again, nor raw memory writes through ctypes). The grader also checks its files on
 disk before and after each notebook and puts back any that changed.
 
 :func:`check_exercise` is the grading cell of one exercise; see its docstring.
@@ -127,7 +127,8 @@ def install_guard(nonce, config):
         raise PermissionError(f"not allowed while grading: {what}")
 
     spawning = ("os.system", "subprocess.Popen", "os.exec", "os.posix_spawn", "os.spawn",
-                "os.fork", "os.forkpty", "pty.spawn", "os.kill", "os.killpg", "signal.pthread_kill")
+                "os.fork", "os.forkpty", "pty.spawn", "os.kill", "os.killpg", "signal.pthread_kill",
+                "ctypes.dlsym")  # the last: a C function looked up by name, libc's system()...
     reading = ("open", "os.listdir", "os.scandir")
     watched = set(spawning) | set(reading) | {
         "os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime", "os.mkdir",

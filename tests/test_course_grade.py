@@ -19,7 +19,7 @@ from course.release import read_solution, student_notebook
 
 TOY = Path(__file__).parent / "data" / "toy_course"
 SOLUTION = TOY / "toy_solutions" / "ch99_toy.py"
-KEYS = {"notebook", "total", "max_total", "exercises"}
+KEYS = {"notebook", "chapter", "total", "max_total", "exercises", "notes"}
 ROW_KEYS = {"id", "points", "max_points", "passed", "message"}
 
 
@@ -132,6 +132,7 @@ def test_solution_gets_full_marks(solution_cli):
 def test_json_report_has_exactly_the_documented_keys(solution_cli):
     _, report = solution_cli
     assert set(report) == KEYS and report["notebook"] == str(SOLUTION)
+    assert report["chapter"] == "ch99" and report["notes"] == []
     order = list(chapter_exercises("ch99", "toy_checks"))
     assert [row["id"] for row in report["exercises"]] == order == ["square", "add"]
     assert all(set(row) == ROW_KEYS for row in report["exercises"])
@@ -171,14 +172,32 @@ def test_a_cell_that_times_out_is_interrupted_and_grading_goes_on(folder):
         "ran longer than 2 s and was interrupted")
 
 
-def test_a_dead_kernel_scores_zero_with_a_reason(folder):
+def test_a_cell_that_kills_the_kernel_is_left_out_and_the_rest_graded(folder):
     nb = read_solution(SOLUTION)
     nb.cells.append(nbformat.v4.new_code_cell("import os\nos._exit(1)"))
     report = grade(nb, folder, "dies")
-    assert report["total"] == 0
-    for row in report["exercises"]:
-        assert row["message"] == f"the kernel died while running cell {len(nb.cells)} " \
-                                 "(`import os`)", row
+    assert report["total"] == 5
+    assert report["notes"] == [f"cell {len(nb.cells)} (`import os`) killed the kernel (exit "
+                               "status 1); it was left out and the notebook run again in a "
+                               "fresh kernel"]
+
+
+def test_grader_files_changed_on_disk_are_put_back(tmp_path):
+    from course.grade import GraderFiles
+    (tmp_path / "checks").mkdir()
+    (tmp_path / "checks" / "a.py").write_text("right")
+    (tmp_path / "checks" / "b.py").write_text("kept")
+    files = GraderFiles([str(tmp_path / "checks")])
+    (tmp_path / "checks" / "a.py").write_text("tampered")
+    (tmp_path / "checks" / "b.py").unlink()
+    (tmp_path / "checks" / "c.py").write_text("planted")
+    changed, kept = files.restore()
+    assert changed == [str(tmp_path / "checks" / name) for name in ("a.py", "b.py", "c.py")]
+    assert (tmp_path / "checks" / "a.py").read_text() == "right"
+    assert (tmp_path / "checks" / "b.py").read_text() == "kept"
+    assert not (tmp_path / "checks" / "c.py").exists()
+    assert sorted(p.read_text() for p in Path(kept).iterdir()) == ["planted", "tampered"]
+    assert files.restore() == ([], None)
 
 
 @pytest.mark.parametrize("source, problem", [
