@@ -1,6 +1,7 @@
 """Killed at a random moment and restarted, training and data generation lose nothing.
 
-Each run is a separate process killed with SIGKILL (no clean-up code runs) at a random moment,
+Training (every chapter's ``fit``, and chapter 6's GAN loop) and scan generation. Each run is a
+separate process killed with SIGKILL (no clean-up code runs) at a random moment,
 then started again; its result must equal, bit for bit, that of a run never interrupted. The
 moment is drawn anew each time and printed in the failure message, so a failure can be
 replayed with ``KILL_AT``.
@@ -42,6 +43,33 @@ from data_synth.scans import scan_set
 scan_set(10, seed=11, n_near=3000, n_box=500, n_surface=500, cache_dir=sys.argv[1], workers=2)
 """
 
+AG3D_TRAIN = """
+import sys, numpy as np, torch
+from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator
+from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
+from data_synth.body import stick_figure_body
+from data_synth.images import world_to_camera
+from data_synth.poses import sample_poses
+from data_synth.skeleton import DA_POSE
+torch.set_num_threads(1)
+body = stick_figure_body()
+rest = body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
+poses = torch.as_tensor(sample_poses(np.random.default_rng(0), 2), dtype=torch.float32)
+bones = body(torch.zeros(2, body.num_betas), poses).bones @ torch.linalg.inv(rest.bones)
+cameras = torch.stack([world_to_camera(0.3, 0.05), world_to_camera(2.5, -0.05)])
+g = torch.Generator().manual_seed(4)
+data = ImageData(torch.rand(2, 3, 32, 32, generator=g), torch.rand(2, 3, 16, 16, generator=g),
+                 bones, cameras, torch.randn(2, 5, generator=g), torch.zeros(2, 2))
+torch.manual_seed(0)
+config = AG3DConfig(channels=8, plane_resolution=16, features=8, resolution=16, focal=32.0,
+                    coarse=16, fine=16)
+model = AG3D(rest.vertices[0], body.faces, body.weights, config)
+disc = AG3DDiscriminator(16, 5, 16, channels=(8, 8, 8))
+ema, history = train_ag3d(model, disc, data, AG3DRecipe(steps=20, batch=2, every=1, r1_every=2),
+                          sys.argv[1])
+torch.save({"ema": ema.state_dict(), "disc": disc.state_dict(), "history": history}, sys.argv[2])
+"""
+
 
 def _run(code: str, *args: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -78,6 +106,22 @@ def test_training_killed_at_a_random_moment_resumes_to_the_same_weights(tmp_path
     b = torch.load(tmp_path / "net.pt")
     for name in a:
         assert torch.equal(a[name], b[name]), f"{name} differs after a kill at {delay:.2f} s"
+
+
+def test_gan_training_killed_at_a_random_moment_resumes_to_the_same_models(tmp_path):
+    """Chapter 6's loop: generator, discriminator, EMA, both optimisers and the noise."""
+    straight = _run(AG3D_TRAIN, str(tmp_path / "straight.pt"), str(tmp_path / "straight_out.pt"))
+    _finish(straight)
+    killed = _run(AG3D_TRAIN, str(tmp_path / "run.pt"), str(tmp_path / "out.pt"))
+    delay = _kill_at_random(killed, (tmp_path / "run.pt").exists, 2.0)
+    _finish(_run(AG3D_TRAIN, str(tmp_path / "run.pt"), str(tmp_path / "out.pt")))
+    a, b = torch.load(tmp_path / "straight_out.pt"), torch.load(tmp_path / "out.pt")
+    for part in ("ema", "disc"):
+        for name in a[part]:
+            assert torch.equal(a[part][name], b[part][name]), \
+                f"{part}.{name} differs after a kill at {delay:.2f} s"
+    losses = ("loss_g", "loss_d", "r1", "beta")
+    assert [a["history"][k] for k in losses] == [b["history"][k] for k in losses]
 
 
 def test_scan_generation_killed_at_a_random_moment_resumes_to_the_same_scans(tmp_path):
