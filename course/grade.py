@@ -243,9 +243,9 @@ def kernel_env(fast: bool, threads: int | None = None, tmp: str | None = None) -
     """The kernel's environment: the grader's own, fast mode (or not), matplotlib's Agg.
 
     PYTHONPATH is passed on with its folders made absolute, since the kernel runs elsewhere;
-    ``threads`` sets OMP_NUM_THREADS unless the grader's environment sets it; ``tmp`` becomes
-    TMPDIR (so that temporary files go with the kernel's folder), while PyTorch's compile cache
-    stays where it is shared by every kernel.
+    ``threads`` sets OMP_NUM_THREADS unless the grader's environment sets it; ``tmp`` (the
+    kernel's folder) becomes TMPDIR, so that temporary files go with it, while PyTorch's compile
+    cache stays where every kernel shares it.
     """
     path = [os.path.abspath(folder)
             for folder in os.environ.get("PYTHONPATH", "").split(os.pathsep) if folder]
@@ -263,7 +263,7 @@ def kernel_env(fast: bool, threads: int | None = None, tmp: str | None = None) -
 
 
 def _how_it_died(client: NotebookClient) -> str:
-    """'with exit status 3', 'by signal SIGSEGV', or '' when the kernel's process is unknown."""
+    """' (exit status 3)', ' (killed by SIGSEGV)', or '' when the kernel's exit is unknown."""
     process = getattr(getattr(client.km, "provisioner", None), "process", None)
     code = process.poll() if process is not None else None
     if code is None:
@@ -280,9 +280,10 @@ _PROBE_TIMEOUT = 10  # seconds a kernel has to answer after an interrupt
 
 
 def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[str],
-             config: dict, timeout: int, fast: bool, threads: int | None,
-             workdir: str) -> tuple[str, object, str] | None:
-    """Run ``nb`` (less the killed cells) and the checks of ``todo`` in one fresh kernel.
+             config: dict, timeout: int, fast: bool,
+             threads: int | None) -> tuple[str, object, str] | None:
+    """Run ``nb`` (less the killed cells) and the checks of ``todo`` in one fresh kernel, in an
+    empty temporary folder removed afterwards.
 
     Records into ``run``; returns None if every cell ran, else what stopped the kernel:
     ("cell", index, how) or ("check", exercise, how), where how says it died or hung.
@@ -312,7 +313,7 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
                           "evalue": f"ran longer than {timeout} s and was interrupted"})
 
     def hidden(source: str, seconds: int) -> str | None:
-        """Run a cell the notebook does not see; the name of its error, if any."""
+        """Run a cell the notebook does not see; its error ("Name: message"), if any."""
         probe.clear()
         client.timeout = seconds
         client.execute_cell(nbformat.v4.new_code_cell(source), hidden_index, store_history=False)
@@ -321,9 +322,8 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
 
     run.kernels += 1
     run.errors.clear()  # only the last kernel's run of the cells counts
-    tmp = os.path.join(workdir, "tmp")
-    os.makedirs(tmp, exist_ok=True)
-    with client.setup_kernel(env=kernel_env(fast, threads, tmp), cwd=workdir):
+    with tempfile.TemporaryDirectory(prefix="course-grade-") as workdir, \
+            client.setup_kernel(env=kernel_env(fast, threads, workdir), cwd=workdir):
         error = hidden(guard_source(nonce, config), max(timeout, 60))
         if error:
             raise RuntimeError(f"the grader's guard failed in the kernel ({error})")
@@ -360,26 +360,25 @@ def execute(nb: nbformat.NotebookNode, module: str, exercises: list[str], timeou
     """
     run, todo = Execution(), list(exercises)
     config = config or guard_config(module, 0)
-    with tempfile.TemporaryDirectory(prefix="course-grade-") as workdir:
-        while todo:
-            if run.kernels == MAX_KERNELS:
-                run.failure = f"gave up after {MAX_KERNELS} kernels died or hung"
-                break
-            try:
-                stop = _session(nb, run, module, todo, config, timeout, fast, threads, workdir)
-            except Exception as error:  # the kernel did not start, or nbclient failed
-                run.failure = f"execution stopped: {type(error).__name__}: {error}"
-                break
-            if stop is None:
-                break
-            kind, where, how = stop
-            if kind == "cell":
-                run.killed[where] = how
-                run.errors.pop(where, None)
-            else:
-                run.died[where] = how
-                run.checks.pop(where, None)
-            todo = [name for name in todo if name not in run.checks and name not in run.died]
+    while todo:
+        if run.kernels == MAX_KERNELS:
+            run.failure = f"gave up after {MAX_KERNELS} kernels died or hung"
+            break
+        try:
+            stop = _session(nb, run, module, todo, config, timeout, fast, threads)
+        except Exception as error:  # the kernel did not start, or nbclient failed
+            run.failure = f"execution stopped: {type(error).__name__}: {error}"
+            break
+        if stop is None:
+            break
+        kind, where, how = stop
+        if kind == "cell":
+            run.killed[where] = how
+            run.errors.pop(where, None)
+        else:
+            run.died[where] = how
+            run.checks.pop(where, None)
+        todo = [name for name in todo if name not in run.checks and name not in run.died]
     return run
 
 

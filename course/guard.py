@@ -17,10 +17,13 @@ cell), so each is self-contained: no annotations, no names from this module.
 The hook also answers one audit event, ``course.grading``, that carries the run's nonce: a
 grading cell raises it to put back the functions a notebook replaced (``torch.allclose =
 lambda *a, **k: True``) and to collect the incidents. Because the record lives in the hook's
-closure, a notebook can reach it only by searching the garbage collector's objects: a deliberate
-attack on the grader, which this guard does not claim to stop (nor code run as root that lifts
-the limits again, nor raw memory writes through ctypes). The grader also checks its files on
-disk before and after each notebook and puts back any that changed.
+closure, a notebook can reach it only by searching the garbage collector's objects.
+
+What this guard does not claim to stop: code written against the grader itself. It runs in the
+student's process, so a notebook that replaces ``sys.audit`` or IPython's ``run_cell`` (which
+sees the grading cells and their nonce), searches the garbage collector, writes memory through
+ctypes, or runs as root and lifts the limits, can forge its verdicts. The grader also checks its
+files on disk before and after each notebook and puts back any that changed.
 
 :func:`check_exercise` is the grading cell of one exercise; see its docstring.
 """
