@@ -28,16 +28,25 @@ ADAM_BETAS = (0.0, 0.99)
 LEARNING_RATE = 2e-3
 
 
+def _check_batch(name: str, logits: torch.Tensor) -> None:
+    if len(logits) == 0:  # the mean of nothing is NaN
+        raise ValueError(f"{name}: expected at least one image, got none")
+
+
 def generator_loss(fake_logits: torch.Tensor) -> torch.Tensor:
-    """Eq. 6, the mean over the batch of softplus(-D(I)); fake_logits (B,)."""
+    """Eq. 6, the mean over the batch of softplus(-D(I)); fake_logits (B,), B >= 1."""
     check_tensor("fake_logits", fake_logits, ("B",))
+    _check_batch("fake_logits", fake_logits)
     return softplus(-fake_logits).mean()
 
 
 def discriminator_loss(real_logits: torch.Tensor, fake_logits: torch.Tensor) -> torch.Tensor:
-    """The mean over each batch of softplus(D(I)) + softplus(-D(I_real)); logits (B,), (B',)."""
+    """The mean over each batch of softplus(D(I)) + softplus(-D(I_real)); logits (B,), (B',),
+    B, B' >= 1."""
     check_tensor("real_logits", real_logits, ("B",))
     check_tensor("fake_logits", fake_logits, ("B",), {})
+    _check_batch("real_logits", real_logits)
+    _check_batch("fake_logits", fake_logits)
     return softplus(fake_logits).mean() + softplus(-real_logits).mean()
 
 

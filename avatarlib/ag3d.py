@@ -25,7 +25,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_device, check_tensor
 from .body_deformer import BodyDeformer
 from .body_prior import BodySdf
 from .discriminator import Discriminator
@@ -102,9 +102,10 @@ def crop(images: torch.Tensor, centres: torch.Tensor, window: float, size: int) 
     dims = {}
     check_tensor("images", images, ("B", "C", "H", "W"), dims)
     check_tensor("centres", centres, ("B", 2), dims)
+    check_device("centres", centres, images, "images")
     if not 0 < window <= 2 or size < 1:
         raise ValueError(f"window, size: expected in (0, 2] and >= 1, got {window}, {size}")
-    theta = torch.zeros(len(images), 2, 3, dtype=images.dtype)
+    theta = torch.zeros(len(images), 2, 3, dtype=images.dtype, device=images.device)
     theta[:, 0, 0] = theta[:, 1, 1] = window
     theta[:, :, 2] = centres
     grid = F.affine_grid(theta, (len(images), images.shape[1], size, size), align_corners=False)

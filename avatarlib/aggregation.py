@@ -1,12 +1,15 @@
 """Combining a value over the canonical candidates of each posed point (SNARF Sec. 3.4).
 
 Legend: ``B`` batch, ``N`` posed points, ``K`` candidates.
+
+Only valid candidates are read: the values of invalid ones may be anything, NaN included. A point
+without a valid candidate (K = 0 included) gets ``empty``.
 """
 from __future__ import annotations
 
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_device, check_tensor
 
 
 def _check(name: str, values: torch.Tensor, valid: torch.Tensor) -> None:
@@ -14,6 +17,7 @@ def _check(name: str, values: torch.Tensor, valid: torch.Tensor) -> None:
     check_tensor("valid", valid, ("B", "N", "K"), dims, floating=False)
     if valid.dtype != torch.bool:
         raise ValueError(f"valid: expected a bool tensor, got dtype {valid.dtype}")
+    check_device("valid", valid, values, name)
 
 
 def hard_max(values: torch.Tensor, valid: torch.Tensor, empty: float = -1e4) -> torch.Tensor:
@@ -23,6 +27,8 @@ def hard_max(values: torch.Tensor, valid: torch.Tensor, empty: float = -1e4) -> 
     correspondences is inside.  values, valid: (B, N, K).
     """
     _check("values", values, valid)
+    if values.shape[-1] == 0:
+        return values.new_full(values.shape[:-1], empty)
     masked = values.masked_fill(~valid, float("-inf")).amax(-1)
     return torch.where(valid.any(-1), masked, torch.full_like(masked, empty))
 
@@ -35,7 +41,7 @@ def soft_blend(logits: torch.Tensor, valid: torch.Tensor, sharpness: float = 5.0
     p = sum_k w_k p_k, returned as a logit. logits, valid: (B, N, K).
     """
     _check("logits", logits, valid)
-    p = torch.sigmoid(logits)
+    p = torch.sigmoid(logits.masked_fill(~valid, 0.0))  # invalid ones are weighed 0 below
     w = torch.softmax((sharpness * p).masked_fill(~valid, float("-inf")), -1)
     w = torch.nan_to_num(w, nan=0.0)  # rows without a valid candidate
     mixed = (w * p).sum(-1).clamp(1e-6, 1 - 1e-6)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import check_same, check_tensor
+from ._checks import check_device, check_index, check_same, check_tensor, check_weights
 from .kinematics import axis_angle_to_matrix, forward_kinematics
 from .lbs import lbs
 from .smpl_io import read_smpl_file, write_smpl_file
@@ -34,6 +34,9 @@ class BodyModel(nn.Module):
 
     v_template:  (V, 3)       shapedirs: (V, 3, K)     posedirs: (9 (J-1), 3 V) or None
     J_regressor: (J, V)       weights:   (V, J)        parents:  (J,)     faces: (F, 3)
+
+    The arrays are checked when the model is built: their sizes agree, the weights are skinning
+    weights (non-negative, rows summing to one) and the faces index the vertices.
     """
 
     def __init__(self, v_template, shapedirs, J_regressor, weights, parents, faces, posedirs=None):
@@ -58,8 +61,10 @@ class BodyModel(nn.Module):
         check_tensor("shapedirs", self.shapedirs, ("V", 3, "K"), dims)
         check_tensor("J_regressor", self.J_regressor, ("J", "V"), dims)
         check_tensor("weights", self.weights, ("V", "J"), dims)
+        check_weights("weights", self.weights)
         check_tensor("parents", self.parents, ("J",), dims, floating=False)
         check_tensor("faces", self.faces, ("F", 3), floating=False)
+        check_index("faces", self.faces, V, "vertex indices")
         if self.posedirs is not None:
             check_tensor("posedirs", self.posedirs, (9 * (J - 1), 3 * V))
         self.parents[0] = -1
@@ -111,7 +116,7 @@ class BodyModel(nn.Module):
         betas: (B, K') with K' <= K (missing shape parameters are zero)
         returns: vertices (B, V, 3), joints (B, J, 3)
         """
-        check_tensor("betas", betas, ("B", "K"))
+        check_tensor("betas", betas, ("B", "K"), finite=True)
         check_same("betas", betas, self.v_template, "the model")
         if betas.shape[1] > self.num_betas:
             raise ValueError(f"betas: expected at most {self.num_betas} shape parameters, "
@@ -127,11 +132,18 @@ class BodyModel(nn.Module):
         betas:  (B, K') shape parameters
         pose:   (B, J, 3) axis-angle per joint (joint 0 is the global orientation)
         transl: (B, 3) or None
+
+        All inputs are finite (a NaN would reach every vertex) and on the model's device, betas
+        and pose in its dtype (transl may be in another: it is added); an empty batch (B = 0)
+        gives empty outputs.
         """
         dims = {}
-        check_tensor("pose", pose, ("B", self.num_joints, 3), dims)
+        check_tensor("pose", pose, ("B", self.num_joints, 3), dims, finite=True)
         check_tensor("betas", betas, ("B", "K"), dims)
         check_same("pose", pose, self.v_template, "the model")
+        if transl is not None:
+            check_tensor("transl", transl, ("B", 3), dims, finite=True)
+            check_device("transl", transl, self.v_template, "the model")
         v, joints = self.shaped(betas)
         R = axis_angle_to_matrix(pose)
         if self.posedirs is not None:
@@ -140,7 +152,6 @@ class BodyModel(nn.Module):
         posed_joints, bones = forward_kinematics(R, joints, self.parents)
         verts = lbs(v, self.weights, bones)
         if transl is not None:
-            check_tensor("transl", transl, ("B", 3), dims)
             verts = verts + transl[:, None]
             posed_joints = posed_joints + transl[:, None]
             bones = bones.clone()

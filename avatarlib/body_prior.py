@@ -18,15 +18,26 @@ import torch
 from scipy.spatial import cKDTree
 from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_device, check_index, check_number, check_tensor
 
 
 def sample_surface(vertices: torch.Tensor, faces: torch.Tensor, n: int,
                    generator: torch.Generator | None = None):
-    """n points (n, 3) uniformly by area on a triangle mesh, and their face normals (n, 3)."""
+    """n points (n, 3) uniformly by area on a triangle mesh, and their face normals (n, 3).
+
+    vertices (V, 3) finite, faces (F, 3) indices in [0, V) on their device; the mesh needs a
+    positive area (zero-area faces are never sampled, but cannot all be); n >= 0."""
+    check_tensor("vertices", vertices, ("V", 3), finite=True)
+    check_tensor("faces", faces, ("F", 3), floating=False)
+    check_device("faces", faces, vertices, "vertices")
+    check_index("faces", faces, len(vertices), "vertex indices")
+    check_number("n", n, 0, integer=True)
     tri = vertices[faces]                                                     # (F, 3, 3)
     cross = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = cross.norm(dim=-1)
+    if not area.sum() > 0:
+        raise ValueError(f"faces: expected a mesh with a positive area, got {len(faces)} faces "
+                         f"of total area {float(area.sum() / 2):.3g}")
     face = torch.multinomial(area, n, replacement=True, generator=generator)
     u, v = torch.rand(2, n, 1, generator=generator)
     flip = (u + v) > 1
@@ -48,8 +59,9 @@ class BodySdf:
     def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, step: float = 0.02,
                  band: float = 0.2, samples: int = 400_000):
         dims = {}
-        check_tensor("vertices", vertices, ("V", 3), dims)
+        check_tensor("vertices", vertices, ("V", 3), dims, finite=True)
         check_tensor("faces", faces, ("F", 3), dims, floating=False)
+        check_index("faces", faces, len(vertices), "vertex indices")
         if step <= 0 or band <= 0:
             raise ValueError(f"step, band: expected > 0, got {step}, {band}")
         vertices = vertices.detach().float()

@@ -6,9 +6,10 @@ takes the quasi-Newton step x <- x - J_inv g(x), then the "good Broyden" rank-on
     J_inv <- J_inv + (dx - J_inv dg) (dx^T J_inv) / (dx^T J_inv dg)
 
 Rows stop when their best residual is under ``cvg_thresh`` (converged) or their current
-residual reaches ``dvg_thresh`` (diverged); only active rows are evaluated again. Nothing here
-returns NaN: a row whose iterate becomes non-finite stops, keeps its best finite iterate and is
-reported invalid.
+residual reaches ``dvg_thresh`` (diverged); only active rows are evaluated again. A row whose
+iterate becomes non-finite stops, keeps its best finite iterate and is reported invalid; a row
+whose start is not finite (or whose first residual is not) is invalid with residual inf and
+keeps its start. No rows (M = 0) give an empty result.
 
 Legend: ``M`` rows (points x seeds, flattened).
 """
@@ -18,7 +19,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_number, check_same, check_tensor
 
 
 class BroydenResult(NamedTuple):
@@ -33,14 +34,19 @@ def broyden(g: Callable, x0: torch.Tensor, J_inv0: torch.Tensor, max_steps: int 
     """Batched Broyden.
 
     g: callable (x (m, 3), rows (m,) long) -> residual (m, 3), evaluated on the listed rows only
-    x0: (M, 3) initial guesses; J_inv0: (M, 3, 3) initial inverse Jacobians
+    x0: (M, 3) initial guesses; J_inv0: (M, 3, 3) initial inverse Jacobians;
+    max_steps >= 0, 0 < cvg_thresh < dvg_thresh
     """
     dims = {}
     check_tensor("x0", x0, ("M", 3), dims)
     check_tensor("J_inv0", J_inv0, ("M", 3, 3), dims)
+    check_same("J_inv0", J_inv0, x0, "x0")
+    check_number("max_steps", max_steps, 0, integer=True)
+    check_number("cvg_thresh", cvg_thresh, 0, strict=True)
+    check_number("dvg_thresh", dvg_thresh, cvg_thresh, strict=True)
     x, J_inv = x0.detach().clone(), J_inv0.detach().clone()
     rows = torch.arange(len(x), device=x.device)
-    gx = g(x, rows)
+    gx = check_tensor("g", g(x, rows), ("M", 3), dims)
     norm = gx.norm(dim=-1)
     finite = torch.isfinite(norm)
     best_x, best = x.clone(), torch.where(finite, norm, torch.full_like(norm, float("inf")))

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_same, check_tensor
 
 
 class EqualConv2d(nn.Module):
@@ -129,8 +129,10 @@ class Discriminator(nn.Module):
     def forward(self, images: torch.Tensor, condition: torch.Tensor | None = None) -> torch.Tensor:
         r, dims = self.resolution, {}
         check_tensor("images", images, ("B", self.in_channels, r, r), dims)
+        check_same("images", images, self.from_rgb.weight, "the discriminator's weights")
         if self.condition_dim:
             check_tensor("condition", condition, ("B", self.condition_dim), dims)
+            check_same("condition", condition, images, "images")
         h = _act(self.from_rgb(images))
         for block in self.blocks:
             h = block(h)

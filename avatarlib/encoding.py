@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_number, check_same, check_tensor
 
 
 class PositionalEncoding(nn.Module):
@@ -17,6 +17,8 @@ class PositionalEncoding(nn.Module):
 
     def __init__(self, in_features: int = 3, frequencies: int = 4):
         super().__init__()
+        check_number("in_features", in_features, 1, integer=True)
+        check_number("frequencies", frequencies, 0, integer=True)
         self.in_features, self.frequencies = in_features, frequencies
         self.register_buffer("scales", 2.0 ** torch.arange(frequencies, dtype=torch.float32))
 
@@ -37,12 +39,14 @@ class PositionalEncoding(nn.Module):
 
 def encode_with_condition(encoding: PositionalEncoding, x: torch.Tensor,
                           cond: torch.Tensor | None, cond_features: int) -> torch.Tensor:
-    """The input of a conditioned field: gamma(x) (N, D') with cond (N, C) appended, checked."""
+    """The input of a conditioned field: gamma(x) (N, D') with cond (N, C) appended, checked
+    (cond with x's dtype and device)."""
     dims = {}
     check_tensor("x", x, ("N", 3), dims)
     h = encoding(x)
     if cond_features:
         check_tensor("cond", cond, ("N", cond_features), dims)
+        check_same("cond", cond, x, "x")
         return torch.cat([h, cond], -1)
     if cond is not None:
         raise ValueError("cond: this field has no conditioning (cond_features=0), got a tensor")

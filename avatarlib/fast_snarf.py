@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import torch
 
-from ._checks import check_same, check_tensor
+from ._checks import check_number, check_same, check_tensor
 from .snarf import SNARF_SEED_BONES, Correspondences, seed_points, unique_candidates
 from .weight_interpolation import WeightGrid
 
@@ -90,11 +90,12 @@ def trilinear(values: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, lo: t
     values: (G, D, H, W, C) the node values of G grids; offset: (M,) long, the index of each
     point's grid's first node in the flattened values (g D H W);
     lo: (3,) the box corner, spacing (3,) the node spacing along x, y, z. Outside the box the
-    nearest face's values are used (``grid_sample``'s ``padding_mode="border"``).
+    nearest face's values are used (``grid_sample``'s ``padding_mode="border"``); a NaN
+    coordinate reads the first node (rather than an index out of range).
     """
     size = torch.tensor(values.shape[-4:-1][::-1], dtype=x.dtype, device=x.device)  # W, H, D
     W, H = values.shape[-2], values.shape[-3]
-    p = torch.minimum(((x - lo) / spacing).clamp(min=0), size - 1)   # continuous node index
+    p = torch.minimum(((x - lo) / spacing).nan_to_num(0.0).clamp(min=0), size - 1)  # node index
     i = torch.minimum(p.floor(), size - 2)
     f = p - i                                                          # (M, 3) in [0, 1]
     i = i.long()
@@ -120,6 +121,7 @@ def _grid_geometry(transforms: TransformGrid, x: torch.Tensor):
 def lookup(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
     """(B, M, 3, 4) the interpolated transforms at canonical points x (B, M, 3)."""
     check_tensor("x", x, (transforms.values.shape[0], "M", 3))
+    check_same("x", x, transforms.values, "transforms.values")
     B, M, _ = x.shape
     D, H, W = transforms.values.shape[1:4]
     lo, _, spacing = _grid_geometry(transforms, x)
@@ -236,6 +238,8 @@ def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
     is the inverse of the interpolated blended rotation at the seed. compile: fuse each step
     with ``torch.compile`` (the first call compiles for a few seconds; without a working
     compiler it warns and runs uncompiled). No gradients (see :func:`implicit_points`).
+    A NaN or infinite posed point or seed gives an invalid candidate; empty batches (B = 0 or
+    N = 0) give empty results.
     """
     dims = {}
     check_tensor("posed", posed, ("B", "N", 3), dims)
@@ -243,9 +247,10 @@ def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
     check_tensor("transforms.values", transforms.values, ("B", "D", "H", "W", 12), dims)
     check_same("seeds", seeds, posed, "posed")
     check_same("transforms.values", transforms.values, posed, "posed")
-    if not 0 < polish <= cvg_thresh < dvg_thresh or steps < 0:
-        raise ValueError(f"expected 0 < polish <= cvg_thresh < dvg_thresh and steps >= 0, got "
-                         f"{polish}, {cvg_thresh}, {dvg_thresh} and {steps}")
+    if not 0 < polish <= cvg_thresh < dvg_thresh:
+        raise ValueError(f"polish, cvg_thresh, dvg_thresh: expected 0 < polish <= cvg_thresh < "
+                         f"dvg_thresh, got {polish}, {cvg_thresh} and {dvg_thresh}")
+    check_number("steps", steps, 0, integer=True)
     B, N, K = seeds.shape[:3]
     M = B * N * K
     with torch.no_grad():
@@ -298,6 +303,11 @@ def implicit_points(corr: FastCorrespondences, posed: torch.Tensor, transforms: 
     """
     if jacobian not in ("broyden", "exact"):
         raise ValueError(f"jacobian: expected 'broyden' or 'exact', got {jacobian!r}")
+    dims = {}
+    check_tensor("corr.points", corr.points, ("B", "N", "K", 3), dims)
+    check_tensor("corr.J_inv", corr.J_inv, ("B", "N", "K", 3, 3), dims)
+    check_tensor("posed", posed, ("B", "N", 3), dims)
+    check_same("posed", posed, transforms.values, "transforms.values")
     B, N, K, _ = corr.points.shape
     x = corr.points.detach().reshape(B, N * K, 3)
     J_inv = (corr.J_inv.reshape(B, N * K, 3, 3) if jacobian == "broyden" else

@@ -30,15 +30,17 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_device, check_same, check_tensor
 from .normals import BACKGROUND
 
 
 def frechet_distance(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Frechet distance between the Gaussians of features a (N, D) and b (M, D), N, M >= 2."""
+    """Frechet distance between the Gaussians of features a (N, D) and b (M, D), N, M >= 2,
+    finite, on one device (computed in float64 whatever their dtypes)."""
     dims = {}
     check_tensor("a", a, ("N", "D"), dims, finite=True)
     check_tensor("b", b, ("M", "D"), dims, finite=True)
+    check_device("b", b, a, "a")
     if len(a) < 2 or len(b) < 2:
         raise ValueError(f"a, b: expected at least 2 samples each, got {len(a)} and {len(b)}")
     a, b = a.double(), b.double()
@@ -52,7 +54,12 @@ def frechet_distance(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 class FeatureNet(nn.Module):
-    """Images (B, 3, H, W) -> features (B, 352), fixed random weights (see the module text)."""
+    """Images (B, 3, H, W) -> features (B, 352), fixed random weights (see the module text).
+
+    The images have the network's dtype and device, and enough pixels that the last layer's
+    map has at least two (a standard deviation of one value is NaN): more than 16 along H or W
+    with the default four layers. No images (B = 0) give (0, 352).
+    """
 
     def __init__(self, channels: tuple = (16, 32, 64, 64), seed: int = 0,
                  background: float = BACKGROUND, erode: int = 2):
@@ -74,6 +81,15 @@ class FeatureNet(nn.Module):
     @torch.no_grad()
     def forward(self, images: torch.Tensor, chunk: int = 64) -> torch.Tensor:
         check_tensor("images", images, ("B", 3, "H", "W"))
+        check_same("images", images, self.convs[0].weight, "the network's weights")
+        H, W = images.shape[2:]
+        for _ in self.convs:
+            H, W = (H + 1) // 2, (W + 1) // 2                 # a stride-2 3 x 3, padding 1
+        if H * W < 2:
+            raise ValueError(f"images: expected enough pixels for {len(self.convs)} stride-2 "
+                             f"layers to leave at least 2, got {tuple(images.shape)}")
+        if len(images) == 0:
+            return images.new_zeros(0, self.out_features)
         out = []
         for x in images.split(chunk):
             # a rendered map's edges fade into the background: within 0.01 of it counts as it

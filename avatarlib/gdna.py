@@ -22,7 +22,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_number, check_same, check_tensor
 from .aggregation import hard_max
 from .generator import ShapeGenerator, sample_volume
 from .latent_codes import LatentCodes
@@ -98,6 +98,8 @@ class CoarseModel(nn.Module):
         check_tensor("bones", bones, ("B", len(self.parents), 4, 4), dims)
         check_tensor("z", z, ("B", self.code_dim), dims)
         check_tensor("betas", betas, ("B", self.warp.num_betas), dims)
+        for name, t in (("bones", bones), ("z", z), ("betas", betas)):
+            check_same(name, t, posed, "posed")
         weights_fn = lambda x, batch: self.weights(x, z[batch])  # noqa: E731
         corr, points = self.deformer(posed, bones, weights_fn)
         # the valid candidates of each scan first, padded to the largest count
@@ -261,12 +263,16 @@ def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside:
     labelled posed points; bones_fn: betas (I, K) -> (I, J, 4, 4) the scan pose's bones for
     those body shapes (differentiable: beta moves the joints). Each step draws batch_points of
     the scan's points, shared by the starts. Pick the best start by comparing meshes (gDNA:
-    the lowest Chamfer distance to the scan).
+    the lowest Chamfer distance to the scan). steps, batch_points >= 1; at least one point.
     """
     dims = {}
     check_tensor("z0", z0, ("I", model.code_dim), dims)
     check_tensor("points", points, ("N", 3), dims)
     check_tensor("inside", inside, ("N",), dims, floating=False)
+    if dims["N"] == 0:
+        raise ValueError("points: expected at least one labelled point, got none")
+    check_number("steps", steps, 1, integer=True)       # the result holds the last step's BCE
+    check_number("batch_points", batch_points, 1, integer=True)
     z = z0.detach().clone().requires_grad_()
     betas = torch.zeros(len(z0), model.warp.num_betas, requires_grad=True)
     optimiser = torch.optim.Adam([z, betas], lr=lr)

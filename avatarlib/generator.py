@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_same, check_tensor
 
 
 class AdaIN(nn.Module):
@@ -68,6 +68,7 @@ class ShapeGenerator(nn.Module):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         check_tensor("z", z, ("B", self.code_dim))
+        check_same("z", z, self.constant, "the generator's weights")
         h = self.activation(self.style_in(self.constant.expand(len(z), -1, -1, -1, -1), z))
         for i, conv in enumerate(self.convs):
             h = nn.functional.interpolate(h, scale_factor=2, mode="trilinear", align_corners=True)
@@ -83,12 +84,16 @@ def sample_volume(volume: torch.Tensor, x: torch.Tensor, bounds: torch.Tensor) -
 
     bounds: (2, 3) the box the volume spans, its corner voxels' centres at the box corners
     (``align_corners=True``); axis x runs along W, y along H, z along D. Points outside the box
-    take the value of the nearest face.
+    take the value of the nearest face. volume and x share one dtype and device; bounds have
+    min < max on every axis.
     """
     dims = {}
     check_tensor("volume", volume, ("B", "C", "D", "H", "W"), dims)
     check_tensor("x", x, ("B", "N", 3), dims)
-    check_tensor("bounds", bounds, (2, 3))
+    check_tensor("bounds", bounds, (2, 3), finite=True)
+    check_same("x", x, volume, "volume")
+    if not (bounds[1] > bounds[0]).all():
+        raise ValueError(f"bounds: expected min < max on every axis, got {bounds.tolist()}")
     lo, hi = bounds[0].to(x), bounds[1].to(x)
     grid = (2 * (x - lo) / (hi - lo) - 1)[:, :, None, None]                 # (B, N, 1, 1, 3)
     out = nn.functional.grid_sample(volume, grid, mode="bilinear", padding_mode="border",

@@ -19,13 +19,15 @@ import functools
 import kornia
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_device, check_rotations, check_same, check_tensor
 
 
 def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices from axis-angle vectors (Rodrigues' formula, computed by kornia).
 
-    axis_angle: (..., 3) -> (..., 3, 3)
+    axis_angle: (..., 3) -> (..., 3, 3). The zero vector gives the identity; a non-finite
+    vector gives a non-finite matrix, the others are unaffected (:func:`forward_kinematics`
+    rejects non-finite rotations).
     """
     check_tensor("axis_angle", axis_angle, (..., 3))
     flat = axis_angle.reshape(-1, 3)
@@ -45,6 +47,10 @@ def tree_levels(parents: torch.Tensor) -> list[torch.Tensor]:
 @functools.lru_cache(maxsize=16)
 def _levels(parents: tuple) -> tuple:
     """Joint indices per depth (the root excluded), computed once per tree."""
+    if not parents:
+        raise ValueError("parents: expected at least one joint (the root), got none")
+    if parents[0] != -1:
+        raise ValueError(f"parents: expected -1 for the root (joint 0), got {parents[0]}")
     depth = [0] * len(parents)
     for j, p in enumerate(parents):
         if j == 0:
@@ -64,11 +70,19 @@ def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor, parents: t
     joints:    (B, J, 3) rest-pose joint positions
     parents:   (J,) parent index of each joint, -1 for the root, parents first
     returns:   posed joints (B, J, 3), bone transforms A (B, J, 4, 4) with A_j = G_j [I | -J_j]
+
+    The rotations must be rotations (R^T R = I within 1e-3, det R = 1): a scaled, sheared or
+    reflected matrix would scale the whole subtree below its joint and break the rigid bones
+    that skinning and its inverse assume, so it is an error, as are NaN or infinite values.
+    rotations and joints share one dtype; all three share one device.
     """
     dims = {}
-    check_tensor("rotations", rotations, ("B", "J", 3, 3), dims)
-    check_tensor("joints", joints, ("B", "J", 3), dims)
+    check_tensor("rotations", rotations, ("B", "J", 3, 3), dims, finite=True)
+    check_tensor("joints", joints, ("B", "J", 3), dims, finite=True)
     check_tensor("parents", parents, ("J",), dims, floating=False)
+    check_same("joints", joints, rotations, "rotations")
+    check_device("parents", parents, rotations, "rotations")
+    check_rotations("rotations", rotations)
     B, J = joints.shape[:2]
     offsets = joints.clone()
     offsets[:, 1:] = joints[:, 1:] - joints[:, parents[1:]]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_device, check_index, check_number, check_tensor
 
 
 class LatentCodes(nn.Module):
@@ -26,16 +26,17 @@ class LatentCodes(nn.Module):
         self.codes = nn.Parameter(torch.zeros(num_codes, dim))
 
     def forward(self, index: torch.Tensor) -> torch.Tensor:
-        """(B, Z) the codes of scans ``index`` (B,) long."""
+        """(B, Z) the codes of scans ``index`` (B,) long (not a bool mask), on the codes'
+        device; B = 0 gives (0, Z)."""
         check_tensor("index", index, ("B",), floating=False)
-        if len(index) and not (0 <= int(index.min()) and int(index.max()) < len(self.codes)):
-            raise ValueError(f"index: expected scan indices in [0, {len(self.codes)}), got "
-                             f"{int(index.min())} to {int(index.max())}")
+        check_device("index", index, self.codes, "the codes")
+        check_index("index", index, len(self.codes), "scan indices")
         return self.codes[index]
 
     def regulariser(self, index: torch.Tensor) -> torch.Tensor:
-        """Mean squared code of scans ``index`` (gDNA weights it 1e-3)."""
-        return self(index).square().mean()
+        """Mean squared code of scans ``index`` (gDNA weights it 1e-3); 0 for no scans."""
+        codes = self(index)
+        return codes.square().mean() if codes.numel() else codes.sum()
 
     def gaussian(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(Z,) mean and (Z,) standard deviation of the learned codes, per dimension."""
@@ -44,7 +45,10 @@ class LatentCodes(nn.Module):
 
     def sample(self, n: int, scale: float = 1.0,
                generator: torch.Generator | None = None) -> torch.Tensor:
-        """(n, Z) new codes from the fitted Gaussian; ``scale`` < 1 trades variety for quality."""
+        """(n, Z) new codes from the fitted Gaussian; ``scale`` < 1 trades variety for quality.
+        n >= 0, scale >= 0."""
+        check_number("n", n, 0, integer=True)
+        check_number("scale", scale, 0)
         mean, std = self.gaussian()
         eps = torch.randn(n, len(mean), generator=generator, dtype=mean.dtype)
         return mean + scale * std * eps.to(mean.device)

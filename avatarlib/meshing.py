@@ -11,7 +11,8 @@ evaluations.
 
 Legend: ``N`` points, ``R`` cells per axis, ``V`` vertices, ``F`` faces.
 A field is a callable (N, 3) -> (N,) whose level set is the surface (positive inside for
-occupancy logits).
+occupancy logits); it must give one value per point, and the grid's values must be finite
+(a NaN would silently hide the surface).
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ._checks import check_tensor
+from ._checks import check_number, check_tensor
 
 Field = Callable[[torch.Tensor], torch.Tensor]
 
@@ -48,22 +49,31 @@ def _check_bounds(bounds) -> torch.Tensor:
 
 
 def node_points(bounds, resolution: int, index: torch.Tensor) -> torch.Tensor:
-    """(M, 3) positions of grid nodes given by their integer indices (M, 3)."""
+    """(M, 3) positions of grid nodes given by their integer indices (M, 3); resolution >= 1."""
     bounds = _check_bounds(bounds)
+    check_number("resolution", resolution, 1, integer=True)
     return bounds[0] + index.float() * ((bounds[1] - bounds[0]) / resolution)
 
 
 def grid_points(bounds, resolution: int) -> torch.Tensor:
-    """((R+1)^3, 3) the nodes of a grid of R cells per axis over bounds (2, 3) = (min, max)."""
+    """((R+1)^3, 3) the nodes of a grid of R >= 1 cells per axis over bounds (2, 3) = (min, max)."""
+    check_number("resolution", resolution, 1, integer=True)
     axis = torch.arange(resolution + 1)
     index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     return node_points(bounds, resolution, index)
 
 
 def _evaluate(field: Field, points: torch.Tensor, chunk: int) -> torch.Tensor:
+    check_number("chunk", chunk, 1, integer=True)
+    out = [points.new_zeros(0)]
     with torch.no_grad():
-        return torch.cat([field(p).reshape(-1).float() for p in points.split(chunk)]
-                         + [points.new_zeros(0)])
+        for p in points.split(chunk):
+            values = field(p)
+            if values.numel() != len(p):
+                raise ValueError(f"field: expected one value per point, got shape "
+                                 f"{tuple(values.shape)} for {len(p)} points")
+            out.append(values.reshape(-1).float())
+    return torch.cat(out)
 
 
 def dense_grid(field: Field, bounds, resolution: int, chunk: int = 65536) -> Grid:
@@ -77,6 +87,8 @@ def dense_grid(field: Field, bounds, resolution: int, chunk: int = 65536) -> Gri
 def active_cells(values: torch.Tensor, level: float = 0.0) -> torch.Tensor:
     """(R, R, R) bool: cells whose eight corner values (R+1)^3 are not all on one side of level."""
     check_tensor("values", values, ("R1", "R1", "R1"))
+    if len(values) < 2:
+        raise ValueError(f"values: expected at least 2 nodes per axis, got {tuple(values.shape)}")
     inside = (values > level).float()[None, None]
     corners_inside = F.avg_pool3d(inside, 2, stride=1)[0, 0]     # fraction of corners inside
     return (corners_inside > 0) & (corners_inside < 1)
@@ -87,8 +99,9 @@ def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: 
     """The grid of ``resolution`` cells per axis, refined from ``initial`` only where needed.
 
     resolution / initial must be a power of two (SNARF and gDNA: 32 -> 256, three refinements);
-    margin: the cells within this many cells of an active cell are refined too.
+    margin >= 0: the cells within this many cells of an active cell are refined too.
     """
+    check_number("margin", margin, 0, integer=True)
     steps = int(round(np.log2(resolution / initial))) if resolution >= initial > 0 else -1
     if steps < 0 or initial * 2 ** steps != resolution:
         raise ValueError(f"resolution / initial: expected a power of two, got {resolution} / "
@@ -122,11 +135,14 @@ def marching_cubes(values: torch.Tensor, bounds, level: float = 0.0) -> tuple:
     """Vertices (V, 3) float32 and faces (F, 3) of the level set of grid values (R+1)^3.
 
     Faces are oriented for a field that is positive inside (occupancy logits): their normals
-    point outwards.
+    point outwards. Where the level is not crossed (a constant grid, say) the mesh is empty:
+    (0, 3) vertices and faces. NaN or infinite values are an error.
     """
     from skimage.measure import marching_cubes as skimage_marching_cubes
     bounds = _check_bounds(bounds)
-    check_tensor("values", values, ("R1", "R1", "R1"))
+    check_tensor("values", values, ("R1", "R1", "R1"), finite=True)
+    if len(values) < 2:
+        raise ValueError(f"values: expected at least 2 nodes per axis, got {tuple(values.shape)}")
     v = values.detach().cpu().numpy()
     if not (v.min() < level < v.max()):
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
@@ -137,9 +153,23 @@ def marching_cubes(values: torch.Tensor, bounds, level: float = 0.0) -> tuple:
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple:
-    """The connected component with the most faces (SNARF and gDNA drop floating pieces)."""
+    """The connected component with the most faces (SNARF and gDNA drop floating pieces).
+
+    vertices (V, 3), faces (F, 3) integer indices in [0, V) (numpy arrays); no faces: returned as
+    they are. Degenerate faces count like the others.
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+    faces = np.asarray(faces)
+    if len(np.shape(vertices)) != 2 or np.shape(vertices)[1] != 3:
+        raise ValueError(f"vertices: expected shape (V, 3), got {tuple(np.shape(vertices))}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces: expected shape (F, 3), got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"faces: expected integer vertex indices, got dtype {faces.dtype}")
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"faces: expected vertex indices in [0, {len(vertices)}), got "
+                         f"{faces.min()} to {faces.max()}")
     if len(faces) == 0:
         return vertices, faces
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
@@ -167,12 +197,17 @@ def extract_mesh(field: Field, bounds, resolution: int = 256, method: str = "mis
 
 
 def field_normals(field: Field, points: torch.Tensor, chunk: int = 32768) -> torch.Tensor:
-    """(N, 3) unit outward normals -grad f / |grad f| at points (N, 3), f positive inside."""
+    """(N, 3) unit outward normals -grad f / |grad f| at points (N, 3), f positive inside.
+    Where the gradient vanishes (or the field does not depend on the points) the normal is zero."""
     check_tensor("points", points, ("N", 3))
+    check_number("chunk", chunk, 1, integer=True)
     out = []
     for part in points.split(chunk):
         with torch.enable_grad():
             x = part.detach().requires_grad_(True)
-            grad, = torch.autograd.grad(field(x).sum(), x)
+            y = field(x).sum()
+            grad = (torch.autograd.grad(y, x, allow_unused=True)[0] if y.requires_grad
+                    else None)
+            grad = torch.zeros_like(x) if grad is None else grad
         out.append(-F.normalize(grad, dim=-1))
     return torch.cat(out) if out else points.new_zeros(0, 3)

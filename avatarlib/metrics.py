@@ -18,11 +18,12 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_number, check_same, check_tensor
 
 
 def iou(predicted: torch.Tensor, target: torch.Tensor) -> float:
-    """Intersection over union of two inside masks of the same shape (bool)."""
+    """Intersection over union of two inside masks of the same shape (bool); two empty masks
+    (nothing inside either) score 1."""
     check_tensor("predicted", predicted, (...,), floating=False)
     check_tensor("target", target, (...,), floating=False)
     if predicted.shape != target.shape:
@@ -35,10 +36,17 @@ def iou(predicted: torch.Tensor, target: torch.Tensor) -> float:
 
 def nearest(points: torch.Tensor, reference: torch.Tensor,
             chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
-    """Distance (N,) from each point (N, 3) to the nearest reference point (M, 3), and its index."""
+    """Distance (N,) from each point (N, 3) to the nearest reference point (M, 3), and its index.
+
+    Both share one dtype and device and are finite; M >= 1; no points (N = 0) give empty results.
+    """
     dims = {}
     check_tensor("points", points, ("N", 3), dims)
     check_tensor("reference", reference, ("M", 3), dims)
+    check_same("points", points, reference, "reference")
+    check_tensor("points", points, ("N", 3), finite=True)
+    check_tensor("reference", reference, ("M", 3), finite=True)
+    check_number("chunk", chunk, 1, integer=True)
     if len(reference) == 0:
         raise ValueError("reference: expected at least one point, got none")
     dist, index = [], []
@@ -60,12 +68,27 @@ class SurfaceDistances(NamedTuple):
 
 def surface_distances(points_a: torch.Tensor, normals_a: torch.Tensor, points_b: torch.Tensor,
                       normals_b: torch.Tensor, threshold: float = 0.01) -> SurfaceDistances:
-    """Chamfer, normal consistency and F-score between two sampled surfaces (N, 3), (M, 3)."""
+    """Chamfer, normal consistency and F-score between two sampled surfaces (N, 3), (M, 3).
+
+    Each surface has at least one point; points are finite, normals unit vectors (within 1e-3),
+    all on one device and dtype; threshold > 0.
+    """
     dims = {}
-    check_tensor("points_a", points_a, ("N", 3), dims)
+    check_tensor("points_a", points_a, ("N", 3), dims, finite=True)
     check_tensor("normals_a", normals_a, ("N", 3), dims)
-    check_tensor("points_b", points_b, ("M", 3), dims)
+    check_tensor("points_b", points_b, ("M", 3), dims, finite=True)
     check_tensor("normals_b", normals_b, ("M", 3), dims)
+    for name, x in (("normals_a", normals_a), ("points_b", points_b), ("normals_b", normals_b)):
+        check_same(name, x, points_a, "points_a")
+    for name, x in (("points_a", points_a), ("points_b", points_b)):
+        if len(x) == 0:
+            raise ValueError(f"{name}: expected at least one point, got none")
+    for name, n in (("normals_a", normals_a), ("normals_b", normals_b)):
+        length = n.norm(dim=-1)
+        if not ((length - 1).abs() <= 1e-3).all():
+            raise ValueError(f"{name}: expected unit vectors, got lengths from "
+                             f"{float(length.min()):.4g} to {float(length.max()):.4g}")
+    check_number("threshold", threshold, 0, strict=True)
     d_ab, i_ab = nearest(points_a, points_b)
     d_ba, i_ba = nearest(points_b, points_a)
     cos_ab = (normals_a * normals_b[i_ab]).sum(-1).abs()
@@ -79,12 +102,20 @@ def surface_distances(points_a: torch.Tensor, normals_a: torch.Tensor, points_b:
 
 def mesh_distances(mesh_a, mesh_b, samples: int = 20000, seed: int = 0,
                    threshold: float = 0.01) -> SurfaceDistances:
-    """:func:`surface_distances` between two trimesh meshes, area-uniform samples on each."""
+    """:func:`surface_distances` between two trimesh meshes, area-uniform samples on each.
+
+    Each mesh needs faces and a positive, finite area (zero-area faces alone cannot be
+    sampled; NaN vertices make the area NaN); samples >= 1.
+    """
     import trimesh
+    check_number("samples", samples, 1, integer=True)
     out = []
     for i, mesh in enumerate((mesh_a, mesh_b)):
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError(f"mesh_{'ab'[i]}: expected a non-empty trimesh.Trimesh")
+        if not 0 < mesh.area < float("inf"):
+            raise ValueError(f"mesh_{'ab'[i]}: expected a positive, finite surface area, got "
+                             f"{mesh.area}")
         points, face = trimesh.sample.sample_surface(mesh, samples, seed=seed + i)
         out += [torch.as_tensor(np.asarray(points), dtype=torch.float32),
                 torch.as_tensor(np.asarray(mesh.face_normals[face]), dtype=torch.float32)]

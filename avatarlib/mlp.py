@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_number, check_same, check_tensor
 
 
 class ImplicitMLP(nn.Module):
@@ -24,7 +24,8 @@ class ImplicitMLP(nn.Module):
     inside) -- pass ``inside_positive=True`` for occupancy logits (positive inside);
     raw_features: with geometric init, only the first ``raw_features`` inputs (the raw
     coordinates ahead of a positional encoding) start with non-zero first-layer weights, so the
-    initial function is still the sphere (IDR's rule).
+    initial function is still the sphere (IDR's rule). depth >= 1; inputs have the weights'
+    dtype and device.
     """
 
     def __init__(self, in_features: int, out_features: int, width: int = 128, depth: int = 4,
@@ -32,6 +33,7 @@ class ImplicitMLP(nn.Module):
                  radius: float = 1.0, inside_positive: bool = False, beta: float = 100.0,
                  raw_features: int | None = None):
         super().__init__()
+        check_number("depth", depth, 1, integer=True)
         self.in_features, self.skips = in_features, tuple(skips)
         sizes = [in_features] + [width] * (depth - 1) + [out_features]
         layers = []
@@ -60,6 +62,7 @@ class ImplicitMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         check_tensor("x", x, ("N", self.in_features))
+        check_same("x", x, self.layers[0].bias, "the network's weights")
         h = x
         for i, layer in enumerate(self.layers):
             if i in self.skips:

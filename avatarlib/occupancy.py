@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_device, check_tensor
 from .encoding import PositionalEncoding, encode_with_condition
 from .mlp import ImplicitMLP
 
@@ -39,10 +39,14 @@ class OccupancyNetwork(nn.Module):
 
 
 def occupancy_loss(logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
-    """Mean binary cross-entropy of occupancy logits (...) against inside labels (...) bool."""
+    """Mean binary cross-entropy of occupancy logits (...) against inside labels (...) bool, on
+    one device; 0 (with a gradient) for no points."""
     check_tensor("logits", logits, (...,))
     check_tensor("inside", inside, (...,), floating=False)
     if inside.shape != logits.shape:
         raise ValueError(f"inside: expected the shape of logits {tuple(logits.shape)}, got "
                          f"{tuple(inside.shape)}")
+    check_device("inside", inside, logits, "logits")
+    if logits.numel() == 0:
+        return logits.sum()
     return nn.functional.binary_cross_entropy_with_logits(logits, inside.to(logits.dtype))

@@ -7,6 +7,10 @@ and attributes are interpolated perspective-correctly. Row 0 is the top. Every f
 against the pixel centres of its bounding box, so the cost grows with the faces' size in pixels;
 faces are grouped by that size.
 
+Faces index the vertices (checked, on the vertices' device). Degenerate faces are not drawn:
+zero-area faces, faces with a NaN or infinite corner; no faces give an empty image (face -1,
+depth -inf everywhere).
+
 Legend: ``V`` vertices, ``F`` faces, ``H`` = ``W`` image side.
 """
 from __future__ import annotations
@@ -16,7 +20,7 @@ from typing import NamedTuple
 
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_device, check_index, check_number, check_tensor
 
 
 class Fragments(NamedTuple):
@@ -30,7 +34,14 @@ class Fragments(NamedTuple):
         return self.face >= 0
 
     def interpolate(self, values: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-        """Per-vertex values (V, C) at the seen pixels: (M, C), M = mask.sum(), row-major."""
+        """Per-vertex values (V, C) at the seen pixels: (M, C), M = mask.sum(), row-major; faces
+        (F, 3) those rasterised."""
+        if not isinstance(values, torch.Tensor) or values.dim() != 2:
+            raise ValueError(f"values: expected shape (V, C), got "
+                             f"{tuple(getattr(values, 'shape', ())) or type(values).__name__}")
+        check_tensor("faces", faces, ("F", 3), floating=False)
+        check_index("faces", faces, len(values), "vertex indices")
+        check_index("face", self.face[self.mask], len(faces), "face indices")
         corners = values[faces[self.face[self.mask]]]                          # (M, 3, C)
         return (self.barycentric[self.mask][..., None] * corners).sum(1)
 
@@ -43,7 +54,9 @@ def view_rotation(azimuth: float) -> torch.Tensor:
 
 
 def pixel_centres(resolution: int, extent: float, centre=(0.0, 0.0)) -> torch.Tensor:
-    """(H, W, 2) x, y of every pixel centre, row 0 at the top."""
+    """(H, W, 2) x, y of every pixel centre, row 0 at the top; resolution >= 1, extent > 0."""
+    check_number("resolution", resolution, 1, integer=True)
+    check_number("extent", extent, 0, strict=True)
     step = extent / resolution
     offsets = (torch.arange(resolution, dtype=torch.float32) + 0.5) * step - extent / 2
     y, x = torch.meshgrid(centre[1] - offsets, centre[0] + offsets, indexing="ij")
@@ -76,11 +89,11 @@ def rasterize_perspective(vertices: torch.Tensor, faces: torch.Tensor, resolutio
     depth (camera z, negative in front of the camera) at every pixel centre. Faces with a
     corner closer than ``near`` to the camera plane are skipped.
 
-    vertices: (V, 3) in camera axes; faces: (F, 3) long.
+    vertices: (V, 3) in camera axes; faces: (F, 3) long; focal > 0, near > 0.
     """
     _check(vertices, faces, resolution)
-    if focal <= 0:
-        raise ValueError(f"focal: expected > 0, got {focal}")
+    check_number("focal", focal, 0, strict=True)
+    check_number("near", near, 0, strict=True)
     v = vertices.detach().float()
     distance = -v[:, 2]
     kept = torch.where((distance[faces] > near).all(1))[0]
@@ -101,7 +114,9 @@ def rasterize_perspective(vertices: torch.Tensor, faces: torch.Tensor, resolutio
 
 def pixel_rays(resolution: int, focal: float) -> torch.Tensor:
     """(H, W, 3) unit directions in camera axes through every pixel centre of the pinhole
-    camera of :func:`rasterize_perspective`."""
+    camera of :func:`rasterize_perspective`; resolution >= 1, focal > 0."""
+    check_number("resolution", resolution, 1, integer=True)
+    check_number("focal", focal, 0, strict=True)
     k = (torch.arange(resolution, dtype=torch.float32) + 0.5 - resolution / 2) / focal
     y, x = torch.meshgrid(-k, k, indexing="ij")
     return torch.nn.functional.normalize(torch.stack([x, y, -torch.ones_like(x)], -1), dim=-1)
@@ -110,6 +125,8 @@ def pixel_rays(resolution: int, focal: float) -> torch.Tensor:
 def _check(vertices, faces, resolution):
     check_tensor("vertices", vertices, ("V", 3))
     check_tensor("faces", faces, ("F", 3), floating=False)
+    check_device("faces", faces, vertices, "vertices")
+    check_index("faces", faces, len(vertices), "vertex indices")
     if resolution < 1:
         raise ValueError(f"resolution: expected >= 1, got {resolution}")
 

@@ -14,7 +14,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_device, check_number, check_tensor
 
 OccupancyFn = Callable[[torch.Tensor], torch.Tensor]   # points (N, 3) -> logits (N,)
 
@@ -28,27 +28,40 @@ class RayHits(NamedTuple):
 def raymarch(occupancy: OccupancyFn, origins: torch.Tensor, directions: torch.Tensor,
              near: float, far: float, steps: int = 128, secant: int = 8, level: float = 0.0,
              chunk: int = 65536) -> RayHits:
-    """The first surface crossing of every ray (origins (R, 3), unit directions (R, 3))."""
+    """The first surface crossing of every ray (origins (R, 3), unit directions (R, 3)).
+
+    The occupancy gives one logit per point; a ray along which it is NaN (a NaN origin, say)
+    finds no crossing there. No rays (R = 0) give empty results.
+    """
     dims = {}
     check_tensor("origins", origins, ("R", 3), dims)
     check_tensor("directions", directions, ("R", 3), dims)
+    check_device("directions", directions, origins, "origins")
     if steps < 2 or secant < 0 or not far > near:
         raise ValueError(f"steps, secant, near, far: expected >= 2, >= 0, near < far, got "
                          f"{steps}, {secant}, {near}, {far}")
+    check_number("chunk", chunk, 1, integer=True)
+
+    def evaluate(x: torch.Tensor) -> torch.Tensor:
+        values = occupancy(x)
+        if values.numel() != len(x):
+            raise ValueError(f"occupancy: expected one logit per point, got shape "
+                             f"{tuple(values.shape)} for {len(x)} points")
+        return values.reshape(-1)
 
     def field(t: torch.Tensor) -> torch.Tensor:              # depths (R, T) -> logits (R, T)
         x = (origins[:, None] + t[..., None] * directions[:, None]).reshape(-1, 3)
         with torch.no_grad():
-            values = torch.cat([occupancy(c) for c in x.split(chunk)] + [x.new_zeros(0)])
+            values = torch.cat([evaluate(c) for c in x.split(chunk)] + [x.new_zeros(0)])
         return values.view(t.shape) - level
 
     R = len(origins)
-    t = torch.linspace(near, far, steps).expand(R, -1)
+    t = torch.linspace(near, far, steps, device=origins.device).expand(R, -1)
     f = field(t)
     crossing = (f[:, :-1] <= 0) & (f[:, 1:] > 0)                              # (R, T - 1)
     hit = crossing.any(1)
     first = crossing.float().argmax(1)                                        # 0 where no hit
-    rows = torch.arange(R)
+    rows = torch.arange(R, device=origins.device)
     t0, t1 = t[rows, first], t[rows, first + 1]
     f0, f1 = f[rows, first], f[rows, first + 1]
     for _ in range(secant):
@@ -65,8 +78,11 @@ def raymarch(occupancy: OccupancyFn, origins: torch.Tensor, directions: torch.Te
 def near_points_only(occupancy: OccupancyFn, anchors: torch.Tensor, radius: float = 0.1,
                      empty: float = -1000.0) -> OccupancyFn:
     """gDNA's shortcut: the occupancy evaluated only at points within ``radius`` of one of the
-    anchors (P, 3) (every 10th posed body vertex), ``empty`` elsewhere."""
+    anchors (P, 3) (every 10th posed body vertex), ``empty`` elsewhere; P >= 1, radius > 0."""
     check_tensor("anchors", anchors, ("P", 3))
+    if len(anchors) == 0:
+        raise ValueError("anchors: expected at least one point, got none")
+    check_number("radius", radius, 0, strict=True)
 
     def masked(x: torch.Tensor) -> torch.Tensor:
         near = torch.cdist(x, anchors).amin(1) < radius

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_tensor
+from ._checks import check_device, check_index, check_number, check_tensor
 
 
 def _check_count(name: str, n) -> None:
@@ -21,9 +21,10 @@ def _check_count(name: str, n) -> None:
 
 def near_surface_points(surface: torch.Tensor, n: int, sigma: float = 0.01,
                         generator: torch.Generator | None = None) -> torch.Tensor:
-    """(n, 3) random surface samples (S, 3), each moved by N(0, sigma^2) per axis."""
+    """(n, 3) random surface samples (S, 3), each moved by N(0, sigma^2) per axis; sigma >= 0."""
     check_tensor("surface", surface, ("S", 3))
     _check_count("n", n)
+    check_number("sigma", sigma, 0)
     if len(surface) == 0:
         raise ValueError("surface: expected at least one point, got none")
     pick = torch.randint(len(surface), (n,), generator=generator)
@@ -32,9 +33,11 @@ def near_surface_points(surface: torch.Tensor, n: int, sigma: float = 0.01,
 
 def box_points(bounds: torch.Tensor, n: int,
                generator: torch.Generator | None = None) -> torch.Tensor:
-    """(n, 3) points uniform in the box bounds (2, 3) = (min, max)."""
-    check_tensor("bounds", bounds, (2, 3))
+    """(n, 3) points uniform in the box bounds (2, 3) = (min, max), min <= max."""
+    check_tensor("bounds", bounds, (2, 3), finite=True)
     _check_count("n", n)
+    if not (bounds[0] <= bounds[1]).all():
+        raise ValueError(f"bounds: expected min <= max on every axis, got {bounds.tolist()}")
     u = torch.rand(n, 3, generator=generator, dtype=bounds.dtype)
     return bounds[0] + u * (bounds[1] - bounds[0])
 
@@ -53,6 +56,7 @@ def sample_scans(near: torch.Tensor, near_inside: torch.Tensor, box: torch.Tenso
     n near-surface and n // 8 box points with their labels.
 
     near (T, P, 3), near_inside (T, P) bool, box (T, Q, 3), box_inside (T, Q) bool, frames (B,)
+    scan indices in [0, T); P, Q >= 1; the stored tensors on one device;
     returns: points (B, n + n // 8, 3), inside (B, n + n // 8)
     """
     dims = {}
@@ -61,6 +65,12 @@ def sample_scans(near: torch.Tensor, near_inside: torch.Tensor, box: torch.Tenso
     check_tensor("box", box, ("T", "Q", 3), dims)
     check_tensor("box_inside", box_inside, ("T", "Q"), dims, floating=False)
     check_tensor("frames", frames, ("B",), floating=False)
+    for name, x in (("near_inside", near_inside), ("box", box), ("box_inside", box_inside)):
+        check_device(name, x, near, "near")
+    check_index("frames", frames, dims["T"], "scan indices")
+    if dims["P"] == 0 or dims["Q"] == 0:
+        raise ValueError(f"near, box: expected at least one stored point per scan, got "
+                         f"{dims['P']} and {dims['Q']}")
     _check_count("n", n)
     i = torch.randint(dims["P"], (len(frames), n), generator=generator)
     j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator)

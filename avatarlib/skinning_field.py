@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_index, check_number, check_tensor, check_weights
 from .encoding import PositionalEncoding, encode_with_condition
 from .mlp import ImplicitMLP
 
@@ -102,8 +102,12 @@ def fit_to_body(field: SkinningField, vertices: torch.Tensor, faces: torch.Tenso
 
     from .weight_interpolation import VertexWeights
 
-    check_tensor("vertices", vertices, ("V", 3), dims := {})
+    check_tensor("vertices", vertices, ("V", 3), dims := {}, finite=True)
     check_tensor("weights", weights, ("V", field.num_bones), dims)
+    check_weights("weights", weights)
+    check_tensor("faces", faces, ("F", 3), floating=False)
+    check_index("faces", faces, len(vertices), "vertex indices")
+    check_number("steps", steps, 0, integer=True)
     g = torch.Generator().manual_seed(seed)
     mesh = trimesh.Trimesh(vertices.detach().numpy(), faces.numpy(), process=False)
     samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=seed)

@@ -13,7 +13,9 @@ Gradients come from the implicit function theorem (SNARF Eq. 12-13): at a root,
 dx_c/dtheta = -J^{-1} dg/dtheta with J = dg/dx_c, so the search itself runs without autograd.
 
 Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``J`` bones, ``M`` rows (B N K).
-A weights function maps canonical points (M, 3) and the batch index of each (M,) to (M, J).
+A weights function maps canonical points (M, 3) and the batch index of each (M,) to (M, J);
+its rows are used as they come (they should sum to one: a skinning field's do), its shape is
+checked.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from ._checks import check_same, check_tensor
+from ._checks import check_number, check_same, check_tensor, has_values
 from .broyden import broyden
 
 #: SNARF's seeds: pelvis, hips, knees, shoulders, elbows.
@@ -47,10 +49,16 @@ def blended_rows(weights: torch.Tensor, bones: torch.Tensor, batch: torch.Tensor
     return T.view(-1, 3, 4)
 
 
+def _weights(weights_fn: WeightsFn, x: torch.Tensor, batch: torch.Tensor,
+             bones: torch.Tensor) -> torch.Tensor:
+    """weights_fn(x, batch), checked to be (M, J)."""
+    return check_tensor("weights_fn", weights_fn(x, batch), (len(x), bones.shape[1]))
+
+
 def skin_rows(x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor,
               batch: torch.Tensor) -> torch.Tensor:
     """Forward skinning of canonical rows x (M, 3) with the field's weights -> (M, 3)."""
-    T = blended_rows(weights_fn(x, batch), bones, batch)
+    T = blended_rows(_weights(weights_fn, x, batch, bones), bones, batch)
     return (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
 
 
@@ -71,8 +79,13 @@ def _safe_inverse(J: torch.Tensor) -> torch.Tensor:
 
 
 def seed_points(posed: torch.Tensor, bones: torch.Tensor, seed_bones) -> torch.Tensor:
-    """(B, N, K, 3): each posed point moved back rigidly by each seed bone, A_k^{-1} x_d."""
-    inv = torch.linalg.inv(bones[:, list(seed_bones)])                      # (B, K, 4, 4)
+    """(B, N, K, 3): each posed point moved back rigidly by each seed bone, A_k^{-1} x_d.
+    A singular seed bone is an error."""
+    inv, info = torch.linalg.inv_ex(bones[:, list(seed_bones)])            # (B, K, 4, 4)
+    if has_values(info) and (info != 0).any():
+        b, k = (int(i) for i in (info != 0).nonzero()[0])
+        raise ValueError(f"bones: expected invertible seed bones, got a singular bone "
+                         f"{list(seed_bones)[k]} in batch {b}")
     return torch.einsum("bkij,bnj->bnki", inv[..., :3, :3], posed) + inv[:, None, :, :3, 3]
 
 
@@ -88,15 +101,22 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
     ``"exact"`` from the inverse of the exact Jacobian (SNARF in training);
     chunk: posed points searched at once (bounds memory);
     seeds: None, or (B, N, K, 3) canonical starting points given instead of ``seed_bones``.
+
+    A posed point (or seed) that is NaN or infinite gets only invalid candidates; the other
+    points are searched as if it were not there. Empty batches (B = 0 or N = 0) give empty
+    results. max_steps >= 0, 0 < cvg_thresh < dvg_thresh and chunk >= 1 are checked.
     """
     dims = {}
     check_tensor("posed", posed, ("B", "N", 3), dims)
-    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims, finite=True)
     check_same("posed", posed, bones, "bones")
     if init not in ("rotation", "exact"):
         raise ValueError(f"init: expected 'rotation' or 'exact', got {init!r}")
+    _check_search(max_steps, cvg_thresh, dvg_thresh)
+    check_number("chunk", chunk, 1, integer=True)
     if seeds is not None:
         check_tensor("seeds", seeds, ("B", "N", "K", 3), dims)
+        check_same("seeds", seeds, posed, "posed")
     elif not seed_bones or not all(0 <= k < dims["J"] for k in seed_bones):
         raise ValueError(f"seed_bones: expected indices in [0, {dims['J']}), got {seed_bones}")
     B, N = posed.shape[0], posed.shape[1]
@@ -116,7 +136,7 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
             if init == "exact":
                 J = skinning_jacobian(x0, weights_fn, bones, batch)
             else:
-                J = blended_rows(weights_fn(x0, batch), bones, batch)[..., :3]
+                J = blended_rows(_weights(weights_fn, x0, batch, bones), bones, batch)[..., :3]
             g = lambda x, rows: skin_rows(x, weights_fn, bones, batch[rows]) - target[rows]  # noqa
             result = broyden(g, x0, _safe_inverse(J), max_steps, cvg_thresh, dvg_thresh)
             for acc, value in zip(out, (result.x.view(B, n, K, 3), result.valid.view(B, n, K),
@@ -125,14 +145,29 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
     return Correspondences(*(torch.cat(acc, 1) for acc in out))
 
 
+def _check_search(max_steps, cvg_thresh, dvg_thresh) -> None:
+    check_number("max_steps", max_steps, 0, integer=True)
+    check_number("cvg_thresh", cvg_thresh, 0, strict=True)
+    check_number("dvg_thresh", dvg_thresh, cvg_thresh, strict=True)
+
+
+def _check_corr(corr, dims: dict) -> None:
+    check_tensor("corr.points", corr.points, ("B", "N", "K", 3), dims)
+    check_tensor("corr.valid", corr.valid, ("B", "N", "K"), dims, floating=False)
+    if corr.valid.dtype != torch.bool:
+        raise ValueError(f"corr.valid: expected a bool tensor, got dtype {corr.valid.dtype}")
+
+
 def unique_candidates(corr: Correspondences, tol: float = 1e-3) -> Correspondences:
     """The same candidates, with each valid one that lies within ``tol`` of an earlier valid
     candidate of the same point flagged invalid (Fast-SNARF's de-duplication).
 
     Seeds often converge to the same root (about 8 of 9 near the middle of a limb); keeping one
     copy saves the networks and the implicit gradient that work, and stops a root found by many
-    seeds from outweighing the others in a soft blend.
+    seeds from outweighing the others in a soft blend. tol > 0.
     """
+    _check_corr(corr, {})
+    check_number("tol", tol, 0, strict=True)
     K = corr.points.shape[2]
     d = (corr.points[..., :, None, :] - corr.points[..., None, :, :]).norm(dim=-1)  # (B, N, K, K)
     earlier = torch.ones(K, K, dtype=torch.bool, device=d.device).tril(-1)  # [k, j]: j < k
@@ -149,6 +184,11 @@ def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Ten
     (dg/dtheta) with g = skin(x_c) - x_d and J the exact Jacobian at the root (SNARF Eq. 12-13).
     Invalid candidates are returned as they are, without a gradient (they are not roots).
     """
+    dims = {}
+    _check_corr(corr, dims)
+    check_tensor("posed", posed, ("B", "N", 3), dims)
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims)
+    check_same("posed", posed, bones, "bones")
     B, N, K, _ = corr.points.shape
     flat = corr.points.detach().reshape(-1, 3)
     rows = corr.valid.reshape(-1).nonzero()[:, 0]

@@ -14,12 +14,19 @@ from typing import Callable
 
 import torch
 
+from ._checks import check_number
+
 LossFn = Callable[[int], tuple]
 
 
 def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int, warmup: int = 0,
                     final: float = 0.05) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warm-up over ``warmup`` steps, then cosine decay to ``final`` times the rate."""
+    """Linear warm-up over ``warmup`` steps, then cosine decay to ``final`` times the rate.
+    steps >= 0, warmup >= 0, final in [0, 1]."""
+    check_number("steps", steps, 0, integer=True)
+    check_number("warmup", warmup, 0, integer=True)
+    check_number("final", final, 0, high=1)
+
     def factor(step: int) -> float:
         if step < warmup:
             return (step + 1) / warmup
@@ -42,14 +49,17 @@ def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossF
         config: dict | None = None) -> list[dict]:
     """Run ``steps`` optimisation steps and return the history (one dict of logs per step).
 
-    clip: the largest gradient norm (SNARF and gDNA clip at 0.1); ``None`` switches it off.
+    clip: the largest gradient norm (SNARF and gDNA clip at 0.1), > 0; ``None`` switches it off.
+    every: steps between checkpoints, >= 1.
     A loss that is not finite stops training with an error naming the step, instead of
     writing NaN into the weights. ``config`` (any picklable description of the run) is saved
     with the checkpoint, and resuming a checkpoint made with another config is an error rather
     than a silent mix of two runs.
     """
-    if steps < 0:
-        raise ValueError(f"steps: expected >= 0, got {steps}")
+    check_number("steps", steps, 0, integer=True)
+    check_number("every", every, 1, integer=True)
+    if clip is not None:
+        check_number("clip", clip, 0, strict=True)
     start, history = 0, []
     if checkpoint and os.path.exists(checkpoint):
         state = torch.load(checkpoint, weights_only=False)

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_same, check_tensor
 
 PLANES = ((0, 1), (0, 2), (2, 1))   # the coordinates read by each plane's (width, height) axes
 
@@ -25,18 +25,21 @@ def sample_triplanes(planes: torch.Tensor, x: torch.Tensor, box: float) -> torch
     """Mean feature (B, N, C) of planes (B, 3, C, R, R) at points x (B, N, 3).
 
     Coordinates are scaled by 2 / box into grid_sample's [-1, 1] (``align_corners=False``: the
-    plane's outer edges are the cube's faces); points outside the cube read zeros.
+    plane's outer edges are the cube's faces); points outside the cube read zeros, a point with
+    a NaN coordinate reads NaN (the other points are unaffected).
+    planes and x share one dtype and device; no points (N = 0) give (B, 0, C).
     """
     dims = {}
     check_tensor("planes", planes, ("B", 3, "C", "R", "R"), dims)
     check_tensor("x", x, ("B", "N", 3), dims)
+    check_same("x", x, planes, "planes")
     if box <= 0:
         raise ValueError(f"box: expected > 0, got {box}")
     B, _, C, R, _ = planes.shape
     grid = torch.stack([x[..., list(axes)] for axes in PLANES], 1) * (2 / box)    # (B, 3, N, 2)
-    out = F.grid_sample(planes.reshape(B * 3, C, R, R), grid.reshape(B * 3, 1, -1, 2),
+    out = F.grid_sample(planes.reshape(B * 3, C, R, R), grid.reshape(B * 3, 1, x.shape[1], 2),
                         mode="bilinear", padding_mode="zeros", align_corners=False)
-    return out.view(B, 3, C, -1).mean(1).transpose(1, 2)
+    return out.view(B, 3, C, x.shape[1]).mean(1).transpose(1, 2)
 
 
 class TriplaneDecoder(nn.Module):
@@ -54,6 +57,7 @@ class TriplaneDecoder(nn.Module):
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         check_tensor("features", features, (..., self.channels))
+        check_same("features", features, self.net[0].weight, "the decoder's weights")
         out = self.net(features)
         return out[..., 0], torch.sigmoid(out[..., 1:]) * (1 + 2e-3) - 1e-3
 
@@ -80,6 +84,9 @@ class SdfDensity(nn.Module):
 
 
 def eikonal_loss(gradients: torch.Tensor) -> torch.Tensor:
-    """Mean (|grad d| - 1)^2 of distance gradients (..., 3): zero for a true distance field."""
+    """Mean (|grad d| - 1)^2 of distance gradients (..., 3): zero for a true distance field,
+    and zero (with a gradient) for no gradients at all."""
     check_tensor("gradients", gradients, (..., 3))
+    if gradients.numel() == 0:
+        return gradients.sum()
     return (gradients.norm(dim=-1) - 1).square().mean()

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_same, check_tensor
 
 
 class ModulatedConv2d(nn.Module):
@@ -90,8 +90,10 @@ class TriplaneGenerator(nn.Module):
     def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None):
         dims = {}
         check_tensor("z", z, ("B", self.latent_dim), dims)
+        check_same("z", z, self.const, "the generator's weights")
         if self.pose_dim:
             check_tensor("pose", pose, ("B", self.pose_dim), dims)
+            check_same("pose", pose, z, "z")
             z = torch.cat([z, pose], 1)
         w = self.mapping(z)
         x = self.const.expand(len(z), -1, -1, -1)

@@ -14,6 +14,9 @@ where the coarse weights are large, by inverting their piecewise-constant CDF af
 (max-pool then average-pool over neighbours, plus 0.01).
 
 Legend: ``R`` rays, ``N`` samples per ray, ``C`` values per sample.
+
+The tensors of one call share a device (random numbers are drawn by ``generator``, on the CPU
+by default, and moved there); no rays (R = 0) give empty results.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ from typing import NamedTuple
 import torch
 from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_device, check_number, check_same, check_tensor, has_values
 
 
 class Composite(NamedTuple):
@@ -35,25 +38,45 @@ class Composite(NamedTuple):
 def stratified_depths(near: torch.Tensor, far: torch.Tensor, n: int,
                       generator: torch.Generator | None = None) -> torch.Tensor:
     """(R, n) depths: n evenly spaced from near (R,) to far (R,), each moved by U[0, 1) of a
-    step (EG3D's jitter; the last may pass ``far`` by up to a step)."""
+    step (EG3D's jitter; the last may pass ``far`` by up to a step). near <= far, both finite,
+    of one dtype and device (a ray that misses has near = far)."""
     dims = {}
-    check_tensor("near", near, ("R",), dims)
-    check_tensor("far", far, ("R",), dims)
+    check_tensor("near", near, ("R",), dims, finite=True)
+    check_tensor("far", far, ("R",), dims, finite=True)
+    check_same("far", far, near, "near")
     if n < 2:
         raise ValueError(f"n: expected >= 2, got {n}")
-    u = torch.linspace(0, 1, n, dtype=near.dtype)
+    if has_values(near) and not (far >= near).all():
+        raise ValueError("far: expected far >= near on every ray")
+    u = torch.linspace(0, 1, n, dtype=near.dtype, device=near.device)
     step = (far - near) / (n - 1)
-    jitter = torch.rand(len(near), n, generator=generator, dtype=near.dtype)
+    jitter = _rand(len(near), n, generator, near)
     return near[:, None] + (u * (n - 1) + jitter) * step[:, None]
+
+
+def _rand(rows: int, n: int, generator, like: torch.Tensor) -> torch.Tensor:
+    """U[0, 1) (rows, n) from ``generator`` (on its device), in like's dtype and on its device."""
+    device = generator.device if generator is not None else "cpu"
+    return torch.rand(rows, n, generator=generator, dtype=like.dtype, device=device).to(
+        like.device)
 
 
 def composite(depths: torch.Tensor, density: torch.Tensor, values: torch.Tensor,
               white_background: bool = False) -> Composite:
-    """Composite sorted samples: depths (R, N), density (R, N) >= 0, values (R, N, C)."""
+    """Composite sorted samples: depths (R, N), density (R, N) >= 0, values (R, N, C).
+
+    Depths and densities are checked to be finite (a NaN would spread along the whole ray
+    through the transmittance), densities to be non-negative (a negative one would make an
+    opacity above one or below zero).
+    """
     dims = {}
-    check_tensor("depths", depths, ("R", "N"), dims)
-    check_tensor("density", density, ("R", "N"), dims)
+    check_tensor("depths", depths, ("R", "N"), dims, finite=True)
+    check_tensor("density", density, ("R", "N"), dims, finite=True)
     check_tensor("values", values, ("R", "N", "C"), dims)
+    check_device("density", density, depths, "depths")
+    check_device("values", values, depths, "depths")
+    if has_values(density) and (density < 0).any():
+        raise ValueError(f"density: expected >= 0, got {float(density.min()):.4g}")
     if depths.shape[1] < 2:
         raise ValueError(f"depths: expected at least 2 samples per ray, got {depths.shape[1]}")
     delta = depths[:, 1:] - depths[:, :-1]
@@ -75,14 +98,26 @@ def composite(depths: torch.Tensor, density: torch.Tensor, values: torch.Tensor,
 def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, n: int,
                generator: torch.Generator | None = None) -> torch.Tensor:
     """(R, n) depths drawn from the piecewise-constant density with ``weights`` (R, M) on the
-    intervals between ``bins`` (R, M + 1), by inverting its CDF."""
+    intervals between ``bins`` (R, M + 1), by inverting its CDF.
+
+    weights >= 0 and finite (all zero: uniform, each weight is raised by 1e-5), M >= 1, bins
+    sorted along each ray, n >= 0.
+    """
     dims = {}
-    check_tensor("weights", weights, ("R", "M"), dims)
-    check_tensor("bins", bins, ("R", dims["M"] + 1), dims)
+    check_tensor("weights", weights, ("R", "M"), dims, finite=True)
+    check_tensor("bins", bins, ("R", dims["M"] + 1), dims, finite=True)
+    check_device("weights", weights, bins, "bins")
+    check_number("n", n, 0, integer=True)
+    if dims["M"] == 0:
+        raise ValueError("weights: expected at least one interval per ray, got none")
+    if has_values(weights) and (weights < 0).any():
+        raise ValueError(f"weights: expected >= 0, got {float(weights.min()):.4g}")
+    if has_values(bins) and (bins.diff(dim=1) < 0).any():
+        raise ValueError("bins: expected sorted along each ray")
     pdf = (weights + 1e-5) / (weights + 1e-5).sum(1, keepdim=True)
     cdf = F.pad(torch.cumsum(pdf, 1), (1, 0))                                  # (R, M + 1)
     cdf[:, -1] = 1.0
-    u = torch.rand(len(bins), n, generator=generator, dtype=bins.dtype)
+    u = _rand(len(bins), n, generator, bins)
     k = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[1] - 1)    # interval k - 1
     c0, c1 = cdf.gather(1, k - 1), cdf.gather(1, k)
     b0, b1 = bins.gather(1, k - 1), bins.gather(1, k)
@@ -108,10 +143,15 @@ def ray_sphere(origins: torch.Tensor, directions: torch.Tensor, centre: torch.Te
                radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where rays (origins (R, 3), unit directions (R, 3)) cross the sphere around centre (3,):
     near (R,), far (R,) and hit (R,) bool; near = far = 0 on rays that miss (EG3D's 'auto'
-    bounds use a box the same way)."""
+    bounds use a box the same way). radius > 0; the directions are not checked to be unit
+    (their length scales the depths)."""
     dims = {}
     check_tensor("origins", origins, ("R", 3), dims)
     check_tensor("directions", directions, ("R", 3), dims)
+    check_tensor("centre", centre, (3,))
+    check_device("directions", directions, origins, "origins")
+    check_device("centre", centre, origins, "origins")
+    check_number("radius", radius, 0, strict=True)
     oc = origins - centre
     b = (oc * directions).sum(-1)
     disc = b.square() - (oc.square().sum(-1) - radius ** 2)
@@ -136,14 +176,31 @@ def render_rays(field, origins: torch.Tensor, directions: torch.Tensor, near: to
     field: points (M, 3) -> (density (M,), values (M, C)); keep: None, or points (M, 3) -> (M,)
     bool, the points worth evaluating (empty-space skipping: AG3D keeps points near the body);
     the others get density 0 and values 0 without a call to the field.
+    origins, directions (R, 3), near, far (R,); coarse >= 2, fine >= 0.
     """
+    dims = {}
+    check_tensor("origins", origins, ("R", 3), dims)
+    check_tensor("directions", directions, ("R", 3), dims)
+    check_tensor("near", near, ("R",), dims)
+    check_tensor("far", far, ("R",), dims)
+    check_device("directions", directions, origins, "origins")
+    check_number("coarse", coarse, 2, integer=True)
+    check_number("fine", fine, 0, integer=True)
+
     def evaluate(t):                                  # depths (R, n) -> (R, n), (R, n, C), count
         x = (origins[:, None] + t[..., None] * directions[:, None]).reshape(-1, 3)
-        mask = keep(x) if keep is not None else torch.ones(len(x), dtype=torch.bool)
+        mask = (keep(x) if keep is not None else
+                torch.ones(len(x), dtype=torch.bool, device=x.device))
+        check_tensor("keep", mask, (len(x),), floating=False)
+        if mask.dtype != torch.bool:
+            raise ValueError(f"keep: expected a bool mask, got dtype {mask.dtype}")
+        count = int(mask.sum())
         density, values = field(x[mask])
+        check_tensor("field (density)", density, (count,))
+        check_tensor("field (values)", values, (count, "C"))
         d = density.new_zeros(len(x)).index_put((mask,), density)
         v = values.new_zeros(len(x), values.shape[-1]).index_put((mask,), values)
-        return d.view(t.shape), v.view(*t.shape, -1), int(mask.sum())
+        return d.view(t.shape), v.view(*t.shape, values.shape[-1]), count
 
     t0 = stratified_depths(near, far, coarse, generator)
     d0, v0, n0 = evaluate(t0)

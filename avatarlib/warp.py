@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_tensor
+from ._checks import check_same, check_tensor
 from .mlp import ImplicitMLP
 
 
@@ -40,6 +40,7 @@ class WarpField(nn.Module):
         dims = {}
         check_tensor("x", x, ("B", "N", 3), dims)
         check_tensor("betas", betas, ("B", self.num_betas), dims)
+        check_same("betas", betas, x, "x")
         cond = (betas / 10)[:, None].expand(-1, x.shape[1], -1)
         h = torch.cat([x, cond], -1).reshape(-1, 3 + self.num_betas)
         return x + self.mlp(h).view(x.shape)

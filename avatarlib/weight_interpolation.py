@@ -17,7 +17,21 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ._checks import check_tensor
+from ._checks import check_index, check_number, check_tensor, check_weights
+
+
+def _check_box(lo, hi) -> None:
+    check_tensor("lo", lo, (3,), finite=True)
+    check_tensor("hi", hi, (3,), finite=True)
+    if not (hi > lo).all():
+        raise ValueError(f"lo, hi: expected lo < hi on every axis, got {lo.tolist()} and "
+                         f"{hi.tolist()}")
+
+
+def _check_resolution(resolution) -> None:
+    if len(resolution) != 3 or not all(int(n) == n >= 2 for n in resolution):
+        raise ValueError(f"resolution: expected 3 node counts (D, H, W), each >= 2, got "
+                         f"{tuple(resolution)}")
 
 
 class VertexWeights:
@@ -26,13 +40,16 @@ class VertexWeights:
     Called as ``field(x (N, 3), batch=None) -> (N, J)``, the signature of a weights function of
     :mod:`avatarlib.snarf` (the batch index is ignored: one body for the whole batch). The
     neighbours come from a k-d tree (scipy); the weights are differentiable in x through the
-    distances, with the neighbours held fixed.
+    distances, with the neighbours held fixed. x may have any dtype and device (the tree is on
+    the CPU): the result has x's. A NaN or infinite x gets non-finite weights (a root search then
+    flags it); no points (N = 0) give (0, J).
     """
 
     def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10):
         dims = {}
-        check_tensor("vertices", vertices, ("V", 3), dims)
+        check_tensor("vertices", vertices, ("V", 3), dims, finite=True)
         check_tensor("weights", weights, ("V", "J"), dims)
+        check_weights("weights", weights)
         if not 1 <= k <= len(vertices):
             raise ValueError(f"k: expected 1 <= k <= {len(vertices)}, got {k}")
         self.vertices, self.weights, self.k = vertices, weights, k
@@ -59,18 +76,18 @@ class WeightGrid:
     grid: (G, J, D, H, W) weights at the nodes, D, H, W along z, y, x; G = 1 (one body for the
     whole batch) or one grid per batch element. lo, hi: (3,) the box's opposite corners.
     Called like :class:`VertexWeights`: ``grid(x (N, 3), batch=None) -> (N, J)``, the row of
-    ``batch`` choosing the grid.
+    ``batch`` (N,) choosing the grid. The node weights are checked to be skinning weights
+    (non-negative, summing to one over J). A NaN or infinite x reads the values of a node on the
+    grid at its border (``grid_sample``'s border padding): finite weights summing to one, which a
+    root search then rejects through the point's non-finite residual.
     """
 
     def __init__(self, grid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
         check_tensor("grid", grid, ("G", "J", "D", "H", "W"))
-        check_tensor("lo", lo, (3,))
-        check_tensor("hi", hi, (3,))
-        if not (hi > lo).all():
-            raise ValueError(f"lo, hi: expected lo < hi on every axis, got {lo.tolist()} and "
-                             f"{hi.tolist()}")
+        _check_box(lo, hi)
         if min(grid.shape[2:]) < 2:
             raise ValueError(f"grid: expected at least 2 nodes per axis, got {tuple(grid.shape)}")
+        check_weights("grid", grid, dim=1)
         self.grid, self.lo, self.hi = grid, lo, hi
 
     @staticmethod
@@ -83,7 +100,9 @@ class WeightGrid:
 
     @staticmethod
     def nodes(lo: torch.Tensor, hi: torch.Tensor, resolution: tuple) -> torch.Tensor:
-        """(D H W, 3) the grid's nodes, x fastest, then y, then z."""
+        """(D H W, 3) the grid's nodes, x fastest, then y, then z; resolution: (D, H, W), each
+        at least 2."""
+        _check_resolution(resolution)
         D, H, W = resolution
         axes = [torch.linspace(float(lo[i]), float(hi[i]), n) for i, n in ((2, D), (1, H), (0, W))]
         z, y, x = torch.meshgrid(*axes, indexing="ij")
@@ -122,6 +141,8 @@ class WeightGrid:
         if batch is None:
             raise ValueError(f"batch: this grid holds {G} sets of weights; pass the batch index "
                              "(N,) of each point")
+        check_tensor("batch", batch, (len(x),), floating=False)
+        check_index("batch", batch, G, "grid indices")
         out = x.new_zeros(len(x), J)
         for b in torch.unique(batch).tolist():
             sel = (batch == b).nonzero()[:, 0]
@@ -145,6 +166,9 @@ class LearnedWeightGrid(torch.nn.Module):
     def __init__(self, lo: torch.Tensor, hi: torch.Tensor, num_bones: int = 24,
                  resolution: tuple = (16, 64, 64), scale: float = 20.0, init: float = 0.001):
         super().__init__()
+        _check_box(lo, hi)
+        _check_resolution(resolution)
+        check_number("num_bones", num_bones, 1, integer=True)
         self.register_buffer("lo", lo.detach().clone())
         self.register_buffer("hi", hi.detach().clone())
         self.logits = torch.nn.Parameter(torch.full((1, num_bones, *resolution), init))
