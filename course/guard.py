@@ -42,6 +42,7 @@ def install_guard(nonce, config):
     import os
     import resource
     import sys
+    import threading
 
     import numpy
     import numpy.linalg
@@ -66,7 +67,7 @@ def install_guard(nonce, config):
     saved = {name: {attr: value for attr, value in vars(owner).items() if callable(value)}
              for name, owner in owners.items()}
     incidents = []
-    busy = []  # set while the hook itself runs, so that what it calls is not audited again
+    state = threading.local()  # state.busy: this thread is in the hook, whose calls are not audited
 
     def same(a, b):
         try:  # a bound method is made anew at each access: equal, not identical
@@ -107,6 +108,11 @@ def install_guard(nonce, config):
             frame = frame.f_back
         return False
 
+    first = ("os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime",
+             "os.mkdir", "shutil.rmtree", "os.chflags", "os.setxattr", "os.removexattr")
+    both = ("os.rename", "shutil.move")
+    second = ("os.link", "os.symlink", "shutil.copyfile", "shutil.copytree")
+
     def written(event, args):
         """The paths an audit event writes, deletes or renames."""
         if event == "open":
@@ -116,14 +122,8 @@ def install_guard(nonce, config):
             else:
                 writes = any(letter in mode for letter in "wax+")
             return [path] if writes else []
-        if event in ("os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime",
-                     "os.mkdir", "shutil.rmtree", "os.chflags", "os.setxattr", "os.removexattr"):
-            return [args[0]]
-        if event in ("os.rename", "shutil.move"):
-            return [args[0], args[1]]
-        if event in ("os.link", "os.symlink", "shutil.copyfile", "shutil.copytree"):
-            return [args[1]]
-        return []
+        return list(args[:1] if event in first else args[:2] if event in both else
+                    args[1:2] if event in second else [])
 
     def refuse(what):
         incidents.append(what)
@@ -133,19 +133,16 @@ def install_guard(nonce, config):
                 "os.fork", "os.forkpty", "pty.spawn", "os.kill", "os.killpg", "signal.pthread_kill",
                 "ctypes.dlsym")  # the last: a C function looked up by name, libc's system()...
     reading = ("open", "os.listdir", "os.scandir")
-    watched = set(spawning) | set(reading) | {
-        "os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime", "os.mkdir",
-        "shutil.rmtree", "os.chflags", "os.setxattr", "os.removexattr", "os.rename",
-        "shutil.move", "os.link", "os.symlink", "shutil.copyfile", "shutil.copytree"}
+    watched = set(spawning + reading + first + both + second)
 
     def hook(event, args):
         if event == "course.grading" and args and args[0] == nonce:
             action, out = args[1], args[2]
             out.extend(restore() if action == "restore" else incidents)
             return
-        if event not in watched or busy:
+        if event not in watched or getattr(state, "busy", False):
             return
-        busy.append(True)
+        state.busy = True
         try:
             for path in written(event, args):
                 if under(path, protected) and not under(path, writable):
@@ -157,7 +154,7 @@ def install_guard(nonce, config):
                     return  # a notebook may signal itself
                 refuse(f"{event} from the notebook's code")
         finally:
-            busy.clear()
+            state.busy = False
 
     sys.addaudithook(hook)
 
