@@ -19,6 +19,7 @@ import nbformat
 import pytest
 
 from course.release import exercise_id, read_solution, student_notebook
+from data_synth.body import stick_figure_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTION = ROOT / "solutions" / "ch01_lbs.py"
@@ -74,6 +75,7 @@ def graded(tmp_path_factory):
             path.write_text(entry["text"])
         else:
             nbformat.write(build(entry, base), path)
+    stick_figure_arrays()  # build the body model's cache now, not in the first kernels' time limit
     before, left = fingerprint(), leftovers()
     start = time.perf_counter()
     out = subprocess.run(
