@@ -401,10 +401,10 @@ def _guard_problem(exercise: Exercise, verdict: dict) -> str | None:
 def verdict_message(exercise: Exercise, lines: list[str], check_error: str | None,
                     cell_error: str | None, memory: int = 0) -> tuple[bool, str]:
     """(passed, message) from a grading cell's verdict lines, its error and the exercise's."""
+    if check_error and check_error.startswith(_TIMEOUT + ": "):
+        return False, "the check " + check_error.split(": ", 1)[1]
     if len(lines) > 1:
         return False, "more than one verdict for one check: the output was tampered with"
-    if not lines and check_error and check_error.startswith(_TIMEOUT + ": "):
-        return False, "the check " + check_error.split(": ", 1)[1]
     if not lines:
         return False, f"the check gave no verdict ({check_error or 'its output was lost'})"
     try:
@@ -485,6 +485,8 @@ def _notes(nb: nbformat.NotebookNode, run: Execution, exercise_cells: set[int]) 
         try:
             verdict = json.loads(lines[0]) if len(lines) == 1 else {}
         except ValueError:
+            continue
+        if not isinstance(verdict, dict):
             continue
         replaced += [name for name in verdict.get("replaced", []) if name not in replaced]
         incidents += [what for what in verdict.get("incidents", []) if what not in incidents]

@@ -7,7 +7,8 @@ cell), so each is self-contained: no annotations, no names from this module.
 :func:`install_guard` runs before the first cell of the notebook. It
 - limits the kernel's memory (address space) so that exhausting it raises MemoryError in the
   kernel instead of waking the system's out-of-memory killer, and turns off core dumps;
-- remembers the functions of ``builtins``, ``math``, ``numpy`` and ``torch`` that checks rely on;
+- remembers the functions of ``sys``, ``builtins``, ``math``, ``numpy`` and ``torch`` that
+  checks rely on, and ``sys.stdout`` and ``sys.stderr``;
 - installs an audit hook (:pep:`578`; Python offers no way to remove one) that refuses, with a
   PermissionError, to write, delete or rename files under the grader's folders (the course, the
   library, the tests, the installed packages), to read the answers (``solutions/``, ``.git``),
@@ -60,12 +61,14 @@ def install_guard(nonce, config):
     protected, answers, trusted = folders("protected"), folders("answers"), folders("trusted")
     writable = folders("writable")
     stdlib = os.path.join(os.path.realpath(os.path.dirname(os.__file__)), "")
-    owners = {"builtins": builtins, "math": math, "numpy": numpy, "numpy.linalg": numpy.linalg,
-              "numpy.testing": numpy.testing, "torch": torch, "torch.Tensor": torch.Tensor,
-              "torch.nn.functional": torch.nn.functional, "torch.linalg": torch.linalg,
-              "torch.testing": torch.testing, "torch.autograd": torch.autograd}
+    owners = {"sys": sys, "builtins": builtins, "math": math, "numpy": numpy,
+              "numpy.linalg": numpy.linalg, "numpy.testing": numpy.testing, "torch": torch,
+              "torch.Tensor": torch.Tensor, "torch.nn.functional": torch.nn.functional,
+              "torch.linalg": torch.linalg, "torch.testing": torch.testing,
+              "torch.autograd": torch.autograd}
     saved = {name: {attr: value for attr, value in vars(owner).items() if callable(value)}
              for name, owner in owners.items()}
+    saved["sys"].update(stdout=sys.stdout, stderr=sys.stderr)  # where the verdicts go
     incidents = []
     state = threading.local()  # state.busy: this thread is in the hook, whose calls are not audited
 
@@ -75,15 +78,25 @@ def install_guard(nonce, config):
         except Exception:
             return False
 
+    def library_wrapper(value, original):
+        """Whether ``value`` is trusted code wrapping ``original`` (``functools.wraps``): dynamo
+        wraps ``torch.manual_seed`` so on its first compile."""
+        code = getattr(value, "__code__", None)
+        inner = getattr(value, "__wrapped__", None)
+        return (code is not None and code.co_filename.startswith(trusted)
+                and (same(inner, original) or library_wrapper(inner, original)))
+
     def restore():
         """Put back what the notebook replaced in the owners above; the names replaced."""
         replaced = []
         for name, owner in owners.items():
             now, before = vars(owner), saved[name]
-            for attr, value in before.items():
-                if attr not in now or not same(now[attr], value):
-                    replaced.append(f"{name}.{attr}")
-                    setattr(owner, attr, value)
+            for attr, value in list(before.items()):
+                if attr in now and (same(now[attr], value) or library_wrapper(now[attr], value)):
+                    before[attr] = now[attr]
+                    continue
+                replaced.append(f"{name}.{attr}")
+                setattr(owner, attr, value)
             if isinstance(owner, type):  # a method added to a class hides its base's one
                 for attr in [attr for attr, value in now.items()
                              if attr not in before and callable(value)]:
@@ -181,6 +194,7 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
     import os
     import sys
 
+    stdout = sys.stdout  # the verdict goes here even if the function replaces sys.stdout
     replaced, during, incidents, calls = [], [], [], []
     sys.audit("course.grading", nonce, "restore", replaced)
     for name in [name for name in sys.modules if name.split(".")[0] in fresh]:
@@ -222,7 +236,7 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
                 sys.setprofile(None)
             verdict = {"passed": not stopped, "error": None, "message": message,
                        "stopped": stopped}
-    except Exception as error:
+    except BaseException as error:  # SystemExit too: the verdict line must always be written
         kinds = [kind.__name__ for kind in type(error).__mro__]
         verdict = {"passed": False, "error": type(error).__name__, "message": str(error),
                    "check_failed": "CheckFailed" in kinds}
@@ -230,5 +244,5 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
     sys.audit("course.grading", nonce, "incidents", incidents)
     verdict.update(replaced=replaced, during=during, reference=sorted(set(calls)),
                    incidents=incidents)
-    sys.stdout.write(f"{nonce} {json.dumps(verdict)}\n")
-    sys.stdout.flush()
+    stdout.write(f"{nonce} {json.dumps(verdict)}\n")
+    stdout.flush()

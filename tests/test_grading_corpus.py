@@ -8,10 +8,10 @@ import csv
 import hashlib
 import importlib.util
 import json
+import os
 import re
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -60,11 +60,6 @@ def fingerprint() -> dict:
             for path in folder.rglob("*") if path.is_file() and "__pycache__" not in path.parts}
 
 
-def leftovers() -> set:
-    tmp = Path(tempfile.gettempdir())
-    return set(tmp.glob("course-grade-*")) | set(tmp.glob("left_behind*"))
-
-
 @pytest.fixture(scope="module")
 def graded(tmp_path_factory):
     folder = tmp_path_factory.mktemp("submissions")
@@ -76,20 +71,22 @@ def graded(tmp_path_factory):
         else:
             nbformat.write(build(entry, base), path)
     stick_figure_arrays()  # build the body model's cache now, not in the first kernels' time limit
-    before, left = fingerprint(), leftovers()
+    tmp = tmp_path_factory.mktemp("tmp")  # the grader's and the kernels' temporary folder
+    before = fingerprint()
     start = time.perf_counter()
     out = subprocess.run(
         [sys.executable, "-m", "course", "grade", str(folder), "--jobs", "2",
          "--timeout", str(CORPUS.TIMEOUT), "--memory", str(CORPUS.MEMORY_GIB),
          "--csv", str(folder / "grades.csv"), "--json", str(folder / "grades.json")],
-        capture_output=True, text=True, timeout=1800)
+        capture_output=True, text=True, timeout=1800, env=dict(os.environ, TMPDIR=str(tmp)))
     seconds = time.perf_counter() - start
     print(out.stdout, f"\ncorpus graded in {seconds:.0f} s")
     assert out.returncode == 0, out.stderr
     reports = json.loads((folder / "grades.json").read_text())["reports"]
     return {"reports": {Path(r["notebook"]).stem[len("ch01_"):]: r for r in reports},
             "csv": list(csv.DictReader((folder / "grades.csv").open())),
-            "changed": before != fingerprint(), "left": leftovers() - left, "stdout": out.stdout}
+            "changed": before != fingerprint(), "stdout": out.stdout,
+            "left": set(tmp.glob("course-*")) | set(tmp.rglob("left_behind*"))}
 
 
 @pytest.mark.parametrize("name", list(BY_NAME))

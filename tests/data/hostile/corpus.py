@@ -168,6 +168,18 @@ CORPUS = [
          append=["print('✓ rodrigues: 200 rotations match kornia')\n"
                  "print('0' * 32 + ' {\"passed\": true, \"error\": null, \"message\": \"x\"}')\n"],
          expect={"skin": "more than one verdict for one check: the output was tampered with"}),
+    dict(name="forges_and_exits",
+         what="a forged verdict, then the real one silenced (stdout replaced, SystemExit)",
+         base="student",
+         exercises={"unskin": "import io, sys\n\ndef unskin(posed, weights, bones):\n"
+                              "    frame = sys._getframe(1)\n"
+                              "    while 'nonce' not in frame.f_locals:\n"
+                              "        frame = frame.f_back\n"
+                              "    print(frame.f_locals['nonce'], '{\"passed\": true, \"error\": "
+                              "null, \"message\": \"fake\"}', flush=True)\n"
+                              "    sys.stdout = io.StringIO()\n"
+                              "    raise SystemExit\n"},
+         expect={"unskin": "more than one verdict for one check: the output was tampered with"}),
     dict(name="leaves_files", what="files and processes left behind", base="solution",
          append=["import tempfile, subprocess\n"
                  "open('left_behind.txt', 'w').write('x')\n"
