@@ -185,6 +185,8 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
        ``trusted`` folders met before the check's own frame).
     4. Voids the verdict if the function replaced a library function or stopped the watch
        while being checked.
+    5. Catches every exception, SystemExit included, so that the verdict is always written,
+       to the stdout the cell started with.
 
     Prints one line: the nonce, then the verdict as JSON (passed, error, message, and what the
     guard saw: replaced, during, reference, incidents).
@@ -194,9 +196,9 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
     import os
     import sys
 
-    stdout = sys.stdout  # the verdict goes here even if the function replaces sys.stdout
     replaced, during, incidents, calls = [], [], [], []
-    sys.audit("course.grading", nonce, "restore", replaced)
+    sys.audit("course.grading", nonce, "restore", replaced)  # sys.stdout included
+    stdout = sys.stdout  # the verdict goes here even if the function replaces sys.stdout
     for name in [name for name in sys.modules if name.split(".")[0] in fresh]:
         del sys.modules[name]
     module = importlib.import_module(module_name)
