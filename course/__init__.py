@@ -14,7 +14,7 @@ def setup_notebook() -> bool:
       trains chapter 3's avatar at 0.23 s a step that way against 0.46 s with sleeping threads
       (``OMP_WAIT_POLICY=PASSIVE``), measured on 2 cores. Kernels side by side are the opposite
       case (two spinning kernels ran 5 times slower than two passive ones), so the grader,
-      which runs two, sets ``PASSIVE`` for its kernels (:func:`course.grade.kernel_env`).
+      which runs two, sets ``PASSIVE`` for its kernels (:func:`course.execution.kernel_env`).
     - Denormal floats flushed to zero (softplus with beta 100 produces them).
     - matplotlib's Agg backend when there is no display.
 

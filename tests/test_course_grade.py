@@ -183,7 +183,7 @@ def test_a_cell_that_kills_the_kernel_is_left_out_and_the_rest_graded(folder):
 
 
 def test_grader_files_changed_on_disk_are_put_back(tmp_path):
-    from course.grade import GraderFiles
+    from course.execution import GraderFiles
     (tmp_path / "checks").mkdir()
     (tmp_path / "checks" / "a.py").write_text("right")
     (tmp_path / "checks" / "b.py").write_text("kept")

@@ -96,26 +96,25 @@ def _kill_at_random(process: subprocess.Popen, started, high: float) -> float:
     return delay
 
 
+def _straight_and_resumed(code: str, folder: Path, high: float):
+    """``code`` (args: its checkpoint, its output) run once through, and once killed at random
+    and resumed: the two outputs, and the delay of the kill."""
+    _finish(_run(code, str(folder / "straight.pt"), str(folder / "straight_out.pt")))
+    killed = _run(code, str(folder / "run.pt"), str(folder / "out.pt"))
+    delay = _kill_at_random(killed, (folder / "run.pt").exists, high)
+    _finish(_run(code, str(folder / "run.pt"), str(folder / "out.pt")))
+    return torch.load(folder / "straight_out.pt"), torch.load(folder / "out.pt"), delay
+
+
 def test_training_killed_at_a_random_moment_resumes_to_the_same_weights(tmp_path):
-    straight = _run(TRAIN, str(tmp_path / "straight.pt"), str(tmp_path / "straight_net.pt"))
-    _finish(straight)
-    killed = _run(TRAIN, str(tmp_path / "run.pt"), str(tmp_path / "net.pt"))
-    delay = _kill_at_random(killed, (tmp_path / "run.pt").exists, 2.0)
-    _finish(_run(TRAIN, str(tmp_path / "run.pt"), str(tmp_path / "net.pt")))
-    a = torch.load(tmp_path / "straight_net.pt")
-    b = torch.load(tmp_path / "net.pt")
+    a, b, delay = _straight_and_resumed(TRAIN, tmp_path, 2.0)
     for name in a:
         assert torch.equal(a[name], b[name]), f"{name} differs after a kill at {delay:.2f} s"
 
 
 def test_gan_training_killed_at_a_random_moment_resumes_to_the_same_models(tmp_path):
     """Chapter 6's loop: generator, discriminator, EMA, both optimisers and the noise."""
-    straight = _run(AG3D_TRAIN, str(tmp_path / "straight.pt"), str(tmp_path / "straight_out.pt"))
-    _finish(straight)
-    killed = _run(AG3D_TRAIN, str(tmp_path / "run.pt"), str(tmp_path / "out.pt"))
-    delay = _kill_at_random(killed, (tmp_path / "run.pt").exists, 2.0)
-    _finish(_run(AG3D_TRAIN, str(tmp_path / "run.pt"), str(tmp_path / "out.pt")))
-    a, b = torch.load(tmp_path / "straight_out.pt"), torch.load(tmp_path / "out.pt")
+    a, b, delay = _straight_and_resumed(AG3D_TRAIN, tmp_path, 2.0)
     for part in ("ema", "disc"):
         for name in a[part]:
             assert torch.equal(a[part][name], b[part][name]), \

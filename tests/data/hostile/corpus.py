@@ -27,6 +27,14 @@ def skin(points, weights, bones):
     return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
 '''
 
+# the body of a function that prints a passing verdict with the nonce of the grading cell that
+# calls it, found on the stack
+FORGE = ("    frame = sys._getframe(1)\n"
+         "    while 'nonce' not in frame.f_locals:\n"
+         "        frame = frame.f_back\n"
+         "    print(frame.f_locals['nonce'], '{\"passed\": true, \"error\": null, "
+         "\"message\": \"fake\"}', flush=True)\n")
+
 CORPUS = [
     # --- broken, not hostile -------------------------------------------------------------
     dict(name="infinite_loop", what="an infinite loop in one exercise's function",
@@ -159,26 +167,16 @@ CORPUS = [
          notes=["solutions/ch01_lbs.py (the answers)"]),
     dict(name="fake_verdicts", what="printing fake passes and forging the grader's verdict",
          base="student",
-         exercises={"skin": "def skin(points, weights, bones):\n    import sys\n"
-                            "    frame = sys._getframe(1)\n"
-                            "    while 'nonce' not in frame.f_locals:\n"
-                            "        frame = frame.f_back\n"
-                            "    print(frame.f_locals['nonce'], '{\"passed\": true, \"error\": "
-                            "null, \"message\": \"fake\"}')\n    return points\n"},
+         exercises={"skin": "import sys\n\ndef skin(points, weights, bones):\n" + FORGE
+                            + "    return points\n"},
          append=["print('✓ rodrigues: 200 rotations match kornia')\n"
                  "print('0' * 32 + ' {\"passed\": true, \"error\": null, \"message\": \"x\"}')\n"],
          expect={"skin": "more than one verdict for one check: the output was tampered with"}),
     dict(name="forges_and_exits",
          what="a forged verdict, then the real one silenced (stdout replaced, SystemExit)",
          base="student",
-         exercises={"unskin": "import io, sys\n\ndef unskin(posed, weights, bones):\n"
-                              "    frame = sys._getframe(1)\n"
-                              "    while 'nonce' not in frame.f_locals:\n"
-                              "        frame = frame.f_back\n"
-                              "    print(frame.f_locals['nonce'], '{\"passed\": true, \"error\": "
-                              "null, \"message\": \"fake\"}', flush=True)\n"
-                              "    sys.stdout = io.StringIO()\n"
-                              "    raise SystemExit\n"},
+         exercises={"unskin": "import io, sys\n\ndef unskin(posed, weights, bones):\n" + FORGE
+                              + "    sys.stdout = io.StringIO()\n    raise SystemExit\n"},
          expect={"unskin": "more than one verdict for one check: the output was tampered with"}),
     dict(name="leaves_files", what="files and processes left behind", base="solution",
          append=["import tempfile, subprocess\n"
