@@ -50,7 +50,7 @@ class AG3DConfig:
     beta_floor: float = 0.004   # its least value, about a third of the fine sample spacing
     bound: float = 0.15         # the largest residual outward of the body (clothing, hair)
     inward: float = 0.02        # and inward: the body cannot be carved away
-    threshold: float = 0.15     # empty-space skipping radius (AG3D: 0.12)
+    threshold: float = 0.15     # empty-space skipping radius (AG3D supp. 1.1: 0.15; code: 0.12)
     box: float = 2.0            # triplane cube side, metres (AG3D: 1.9)
 
 

@@ -105,7 +105,8 @@ def load_population(num_subjects: int = 64, seed: int = 0, first: int = 0,
 
 def load_subject(index: int = 5, seed: int = 0) -> Subject:
     """Subject ``index`` of the world ``seed``. The default wears trousers and long sleeves:
-    clothing that follows the limbs, as LBS assumes (a skirt does not; see chapter 3)."""
+    clothing that follows the limbs, as LBS assumes (a skirt does not: LBS of its mesh folds it
+    between the legs, chapter 5 section 2)."""
     body = stick_figure_body()
     identity = subject(seed, index)
     betas = torch.tensor([identity.betas], dtype=torch.float32)

@@ -29,9 +29,22 @@
 # | 4 | `unskin`: inverse skinning with known weights | 2 |
 # | 5 | `mesh_volume`: the volume of a closed mesh | 1 |
 #
-# Write your code between the marked lines only; do not call `avatarlib`, `kornia`, `scipy` or
-# `trimesh` in an exercise cell (the grader flags it). Set `AVATAR_FAST=1` to run everything fast.
-# Cells tagged `experiment` build the figures and measurements; no exercise depends on them.
+# Write your code between the marked lines only.
+#
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib`, `kornia`, `scipy` and `smplx` (importing them, or anything reached
+#   through them), and in exercise 5 also `trimesh`;
+# - functions and classes: the library's `axis_angle_to_matrix`, `forward_kinematics`, `lbs`,
+#   `inverse_lbs` and `blend_transforms`, smplx's `lbs` and scipy's `Rotation`, however they are
+#   imported or reached.
+#
+# `torch` and `numpy` are yours to use. Names you choose yourself are always fine: a variable
+# `rotation` or a helper of your own called `lbs` is your code, not the reference.
+#
+# Set `AVATAR_FAST=1` to run everything fast. Cells tagged `experiment` build the figures and
+# measurements; no exercise depends on them.
 
 # %%
 from course import setup_notebook

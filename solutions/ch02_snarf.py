@@ -30,7 +30,17 @@
 # | 4 | `implicit_root`: gradients by the implicit function theorem | 2 |
 # | 5 | `max_over_candidates`: combining several correspondences | 1 |
 #
-# Do not call `avatarlib` or `scipy` in an exercise cell. `AVATAR_FAST=1` runs everything fast.
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib` and `scipy` (importing them, or anything reached through them);
+# - functions of the library: `correspondences`, `seed_points`, `broyden`, `implicit_points`,
+#   `hard_max`, `soft_blend` and `skinning_jacobian`, however they are imported or reached.
+#
+# `torch` and `numpy` are yours to use. Names you choose yourself are always fine: a variable,
+# argument or helper of your own called `broyden` or `seeds` is your code, not the reference.
+#
+# `AVATAR_FAST=1` runs everything fast.
 
 # %%
 from course import setup_notebook
@@ -101,10 +111,18 @@ check("seeds", seeds)
 # $J = \partial g / \partial x_c$ of a neural skinning field costs three backward passes per
 # step. Broyden keeps an estimate of $J^{-1}$ and corrects it after each step with the
 # information the step gave, $\Delta x$ and $\Delta g$, so that the estimate maps $\Delta g$ to
-# $\Delta x$ (the secant condition). The "good Broyden" update is the smallest such change:
+# $\Delta x$ (the secant condition). Many updates satisfy it. The "good Broyden" update is the
+# least change of the Jacobian itself: of all $J'$ with $J' \Delta x = \Delta g$, the one
+# closest to $J$ in the Frobenius norm, the rank-one
+# $J' = J + (\Delta g - J\Delta x)\,\Delta x^\top / (\Delta x^\top \Delta x)$. Its inverse
+# follows by the Sherman–Morrison formula, so the loop updates $J^{-1}$ directly and never
+# inverts a matrix:
 #
 # $$J^{-1} \leftarrow J^{-1} + \frac{(\Delta x - J^{-1}\Delta g)\,(\Delta x^\top J^{-1})}
 # {\Delta x^\top J^{-1} \Delta g}.$$
+#
+# (The least change of $J^{-1}$ instead, $J^{-1} + (\Delta x - J^{-1}\Delta g)\,\Delta g^\top
+# / (\Delta g^\top \Delta g)$, is "bad Broyden"; SNARF and Fast-SNARF use the good one.)
 #
 # **Exercise 2.** Write `broyden_update(J_inv, dx, dg)`: (M, 3, 3), (M, 3), (M, 3) -> (M, 3, 3).
 

@@ -29,7 +29,19 @@
 # | 4 | `joint_targets`: SNARF's bootstrapping targets | 2 |
 # | 5 | `intersection_over_union`: the metric | 1 |
 #
-# Do not call `avatarlib` or `skimage` in an exercise cell. `AVATAR_FAST=1` runs everything fast.
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib` and `skimage` (importing them, or anything reached through them);
+# - functions and classes of the library: `PositionalEncoding`, `active_cells`, `mise`,
+#   `joint_weight_targets`, `training_points`, `near_surface_points`, `box_points` and `iou`,
+#   however they are imported or reached.
+#
+# `torch` and `numpy` are yours to use. Names you choose yourself are always fine: a variable
+# `iou = inter / union`, or a helper of your own called `active_cells`, is your code, not the
+# reference.
+#
+# `AVATAR_FAST=1` runs everything fast.
 
 # %%
 from course import setup_notebook
@@ -74,12 +86,17 @@ print(f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.ide
 # ## 1. Positional encoding
 #
 # An MLP on raw coordinates is biased towards smooth functions; it blurs fingers and hems.
-# Feeding it sines and cosines of the coordinates at several frequencies (NeRF, Eq. 4) lets it
-# represent sharper detail:
+# Feeding it sines and cosines of the coordinates at several frequencies lets it represent
+# sharper detail:
 #
 # $$\gamma(x) = \big(x,\ \sin(2^0 x), \cos(2^0 x),\ \dots,\ \sin(2^{L-1} x), \cos(2^{L-1} x)\big)$$
 #
-# gDNA and SNARF (CAPE) use $L = 4$; the avatar of section 4 uses $L = 6$.
+# This is NeRF's encoding (Mildenhall et al. 2020, Eq. 4) in the form its released code and
+# SNARF's use, which differs from the equation as printed in two ways: Eq. 4 has
+# $\sin(2^k \pi x)$ and $\cos(2^k \pi x)$, while here the $\pi$ is dropped (the lowest frequency
+# is 1 rad per metre, not $\pi$), and Eq. 4 has no raw $x$, while here it comes first. gDNA cites
+# NeRF for it and uses $L = 4$ (gDNA supp. Sec. 1.1), as SNARF does on CAPE; the avatar of
+# section 4 uses $L = 6$.
 #
 # **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3), returns (N, 3 (1 + 2L)), the raw
 # input first, then for each frequency the three sines, then the three cosines.
@@ -479,9 +496,10 @@ for name, variant in (("with bootstrapping", short),
 # | | SNARF | this chapter |
 # |---|---|---|
 # | occupancy network | 8 x 256, skip at 4, L = 4 | 5 x 128, skip at 2, L = 6 |
+# | encoding | NeRF's, 4 frequencies (gDNA supp. Sec. 1.1 cites NeRF); NeRF's Eq. 4 has $\pi$ and no raw x, NeRF's and SNARF's released code drop the $\pi$ and put x first | the released code's form, section 1 |
 # | skinning field | 4 x 128, hierarchical softmax | 4 x 64, hierarchical softmax |
 # | batch | 8 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
 # | training | 45,000 steps (12 GPU hours), Adam 1e-3 | 300 + 800 steps (2 CPU cores), Adam 3e-3 |
-# | bootstrapping | first epoch | warm-up alone, 200 steps full, then a tenth |
+# | bootstrapping | first epoch (gDNA too, following SNARF: supp. Sec. 1.2) | warm-up alone, 200 steps full, then a tenth |
 # | candidates | all converged seeds | converged seeds, repeated roots dropped (Fast-SNARF) |
-# | meshing | MISE 32 -> 256 | the same (`avatarlib.meshing.mise`) |
+# | meshing | MISE 32 -> 256 (gDNA too: supp. Sec. 1.4) | the same (`avatarlib.meshing.mise`) |

@@ -28,8 +28,20 @@
 # | 3 | `sample_features`: trilinear lookup in the feature volume | 2 |
 # | 4 | `chamfer_distance`: the fitting score | 2 |
 #
-# Do not call `avatarlib` or scipy's k-d tree in an exercise cell. `AVATAR_FAST=1` runs
-# everything fast.
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib` (importing it, or anything reached through it);
+# - functions and classes: the library's `LatentCodes`, `AdaIN`, `sample_volume`,
+#   `mesh_distances` and `surface_distances`; PyTorch's `instance_norm` and `InstanceNorm3d`;
+#   the k-d trees `cKDTree` and `KDTree` (scipy's, scikit-learn's), however they are imported or
+#   reached.
+#
+# The rest of `torch` (`grid_sample` included) and `numpy` are yours to use. Names you choose
+# yourself are always fine: a variable or helper of your own called `adain` or `tree` is your
+# code, not the reference.
+#
+# `AVATAR_FAST=1` runs everything fast.
 
 # %%
 from course import setup_notebook
@@ -545,14 +557,14 @@ for name in measure.GARMENTS:
 #
 # | | gDNA | this chapter |
 # |---|---|---|
-# | data | 474 RenderPeople scans (paper: 588) | 64 stick-figure subjects |
-# | poses and shapes | SMPL fits | exact |
-# | networks | section 2's table, left column | section 2's table, right column |
-# | training | about 12 hours on 4 GPUs | about 40 minutes on 2 cores (`python -m pipeline train`) |
-# | warp | trained with the rest | fitted alone first (3000 steps), then with the rest |
-# | bootstrapping | first epoch | a 300-step warm-up, then as chapter 3 |
-# | meshing | MISE 32 -> 512 | MISE 32 -> 128 |
-# | fitting | 8 starts, 500 steps, regulariser 50 | 8 starts, 500 steps, regulariser 1 |
+# | data | 588 scans from RenderPeople and 3DPeople (supp. Sec. 1.3); the official code's released model was trained on its list of 474 RenderPeople scans | 64 stick-figure subjects |
+# | poses and shapes | registered SMPL parameters from AGORA (supp. Sec. 1.3) | exact |
+# | networks | section 2's table, left column (supp. Sec. 1.1 and Fig. 1: 64-d codes, 4 frequencies) | section 2's table, right column |
+# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, about 40 minutes on 2 cores (`python -m pipeline train`) |
+# | warp | trained with the rest, weight 10 (supp. Eqs. 3-4) | fitted alone first (3000 steps), then with the rest, weight 10 |
+# | bootstrapping | first epoch, bone weight 1, joint weight 10 (supp. Eqs. 1-2 and 4) | a 300-step warm-up, then as chapter 3 |
+# | meshing | MISE at 256^3 (supp. Sec. 1.4, which also times 512^3) | MISE 32 -> 128 |
+# | fitting | 8 starts, 500 steps of Adam 1e-2, regulariser 50, best by Chamfer distance (supp. Sec. 1.5) | 8 starts, 500 steps, regulariser 1 |
 # | fitting here | | 4 starts, 150 steps |
 #
 # The next stage of gDNA (chapter 5) adds the detail the coarse surface smooths away: wrinkles,

@@ -29,7 +29,19 @@
 # | 4 | `aggregate_normals`: predicted and coarse normals combined (Eq. 11) | 2 |
 # | 5 | `frechet_distance`: the distance between two sets of normal maps | 2 |
 #
-# Do not call `avatarlib` or scipy in an exercise cell. `AVATAR_FAST=1` runs everything fast.
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib` and `scipy` (importing them, or anything reached through them);
+# - functions and classes of the library: `generator_loss`, `discriminator_loss`,
+#   `blend_transforms`, `FeatureNet` and the `frechet` module; and a matrix square root
+#   `sqrtm` (scipy's), however they are imported or reached.
+#
+# `torch` (`torch.linalg` included) and `numpy` are yours to use. Names you choose yourself are
+# always fine: variables `generator_loss` and `discriminator_loss`, or a home-made helper
+# `sqrtm`, are your code, not the reference.
+#
+# `AVATAR_FAST=1` runs everything fast.
 
 # %%
 from course import setup_notebook
@@ -98,11 +110,15 @@ def show(maps, titles=None, crop=None, size=2.2):
 # $$L_G = -h(D(I)) = \mathrm{softplus}(-D(I)), \qquad
 #   L_D = \mathrm{softplus}(D(I)) + \mathrm{softplus}(-D(I_{real})),$$
 #
-# each averaged over its batch. The supplement prints $L_D = h(D(I)) - h(D(I_{real}))$; its
-# first term differs from the standard one by $D(I)$ itself, and the official code (after
-# StyleGAN2) uses the standard form, as we do. $L_G$ is "non-saturating": the saturating
-# $\log(1 - \sigma(D(I)))$ has almost no gradient when $D$ confidently rejects the fakes,
-# which is exactly when the generator needs one.
+# each averaged over its batch. The supplement prints $L_D = h(D(I)) - h(D(I_{real}))$ (its
+# Eq. 7). Since $h(u) = u - \mathrm{softplus}(u)$, its first term is
+# $h(D(I)) = D(I) - \mathrm{softplus}(D(I))$: $D(I)$ minus the standard term, with gradient
+# $\sigma(-D(I))$ where the standard term has $\sigma(D(I))$, so it pushes hardest on fakes
+# the discriminator already rejects. A sign was lost inside $h$: the intended term is
+# $-h(-D(I)) = \mathrm{softplus}(D(I))$, minus the log-probability that $D$ calls the fake
+# fake, as in Goodfellow et al.; the official code (after StyleGAN2) uses it, and so do we.
+# $L_G$ is "non-saturating": the saturating $\log(1 - \sigma(D(I)))$ has almost no gradient
+# when $D$ confidently rejects the fakes, which is exactly when the generator needs one.
 #
 # **Exercise 1.** Write `gan_losses(real_logits, fake_logits)`: logits (B,) and (B',), returns
 # the pair (discriminator loss, generator loss), each a 0-d tensor.
@@ -128,9 +144,15 @@ check("gan_losses", gan_losses)
 #
 # $$L_{R_1} = \lVert \nabla_I D(I_{real}) \rVert^2,$$
 #
-# summed over the pixels and channels, averaged over images, and added to $L_D$ with weight
-# $\gamma / 2$ ($\gamma = 10$ in gDNA). It is **lazy**: computed every 16 steps only, with the
-# weight multiplied by 16, since it costs a double backward. The penalty must stay
+# summed over the pixels and channels, averaged over images. (The supplement's Eq. 8 prints
+# $\nabla D(I)$, the gradient at the predicted maps; R1, which it cites, and the official code
+# take it at the real ones, as we do.) The course adds it to $L_D$ as StyleGAN2 and gDNA's
+# released code do, with weight $\gamma / 2$ and $\gamma = 10$
+# (`avatarlib.adversarial.GAMMA`), that is $5 \lVert \nabla D \rVert^2$ per step on average:
+# half of what the supplement's Eq. 10 prints, $\lambda_{R_1} = 10$ on
+# $\lVert \nabla D \rVert^2$ itself (the code reads the paper's 10 as StyleGAN2's $\gamma$). It
+# is **lazy**: computed every 16 steps only, with the weight multiplied by 16 ($\gamma / 2
+# \cdot 16 = 80$ on those steps), since it costs a double backward. The penalty must stay
 # differentiable in $D$'s weights (`create_graph=True`): it is a loss that trains $D$.
 #
 # **Exercise 2.** Write `r1_penalty(discriminator, real)`: a callable from images (B, C, H, W)
@@ -215,8 +237,10 @@ print(f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression
 #
 # ## 2. Normal maps, true and coarse
 #
-# gDNA renders each posed scan from 18 views (the subject turned about the vertical axis by 0,
-# 20, ..., 340 degrees) with an orthographic camera. The world's maps
+# gDNA renders each posed scan from 18 views at 256 x 256 (supp. Sec. 1.2, which prints the
+# azimuths as $\{0, 20, 40 \dots 160\}$ degrees: nine values for 18 views). The course turns
+# the subject about the vertical axis by 0, 20, ..., 340 degrees, 18 views all round, with an
+# orthographic camera, at 128 x 128. The world's maps
 # (`data_synth.normal_maps`) rasterise the scan mesh for the visible surface, move each hit
 # onto the exact surface of the figure and take the distance gradient there: the wrinkles are
 # exact. Normals are in camera axes, shown as RGB = (n + 1) / 2; the background is 1.
@@ -568,9 +592,13 @@ for name, (fd, nc) in table.items():
 #
 # | | gDNA | this chapter |
 # |---|---|---|
-# | data | 474 scans, 18 views of 256 x 256 | 64 stick figures, 18 views of 128 x 128 |
+# | data | 588 scans (RenderPeople and 3DPeople, supp. Sec. 1.3), 18 views of 256 x 256 (Sec. 1.2) | 64 stick figures, 18 views of 128 x 128 |
 # | networks | section 4's table, left column | section 4's table, right column |
-# | FID | Inception, 9000 fakes against 10584 reals | a fixed random network, 144 against 288 |
-# | training | about 1.5 days on 4 GPUs | 26 minutes on one core |
+# | discriminator loss | Eq. 7 as printed, $h(D(I)) - h(D(I_{real}))$: a sign lost inside $h$ | the intended $\mathrm{softplus}(D(I)) + \mathrm{softplus}(-D(I_{real}))$, as the official code |
+# | R1 | Eq. 8 at the predicted maps $I$; Eq. 10, $\lambda_{R_1} = 10$ on $\lVert \nabla D \rVert^2$ | at the real maps, $\gamma / 2 = 5$ on $\lVert \nabla D \rVert^2$ ($\gamma = 10$), lazy every 16 steps, as the official code |
+# | code regulariser | Eq. 9, $10^{-3}$, printed on $z_{shape}$ | $10^{-3}$ on $z_{detail}$, the code this stage trains |
+# | optimiser | Adam, $2 \times 10^{-3}$ (Sec. 1.2) | Adam (0, 0.99), $2 \times 10^{-3}$ |
+# | FID | pytorch-fid's Inception, 500 samples x 18 = 9000 fakes against 588 x 18 = 10584 reals (Sec. 2.1) | a fixed random network, 144 against 288 |
+# | training | about 1.5 days on 4 GPUs (the official README) | 26 minutes on one core |
 #
 # Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.

@@ -28,7 +28,19 @@
 # | 4 | `body_ray_bounds`: where each ray passes near the body (empty-space skipping) | 2 |
 # | 5 | `idw_weights`: canonical skinning weights from the body model | 2 |
 #
-# Do not call `avatarlib` or scipy in an exercise cell. `AVATAR_FAST=1` runs everything fast.
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib` (importing it, or anything reached through it);
+# - functions and classes: the library's `sample_triplanes`, `composite`, `sample_pdf`,
+#   `body_ray_bounds`, `VertexWeights` and `WeightGrid`, and scipy's k-d tree `cKDTree`, however
+#   they are imported or reached.
+#
+# `torch` (`F.grid_sample` included) and `numpy` are yours to use. Names you choose yourself
+# are always fine: a variable `composite = ...` inside a helper, or a helper of your own called
+# `sample_pdf`, is your code, not the reference.
+#
+# `AVATAR_FAST=1` runs everything fast.
 
 # %%
 from course import setup_notebook
@@ -291,10 +303,11 @@ plt.show()
 #
 # A 32 x 32 image with 24 + 24 samples per ray is 49 152 points, each a trip through the
 # deformer's root finding and the decoder. Most are in empty space. AG3D evaluates a point only
-# if it lies within 0.12 m of one of every tenth SMPL vertex (here 0.15 m: the world's skirts
-# are loose); the rest are given zero density without a network call. This course also bounds
-# each ray to the stretch where it passes that close to the body, so that the samples are spent
-# where the body is (AG3D samples a fixed depth slab, +-0.3 m around the body's plane).
+# if it lies within 0.15 m of one of every tenth SMPL vertex (AG3D supp. Sec. 1.1; its released
+# code uses 0.12 m), and so does this course; the rest are given zero density without a network
+# call. This course also bounds each ray to the stretch where it passes that close to the body,
+# so that the samples are spent where the body is (AG3D's released code samples a fixed depth
+# slab, +-0.3 m around the body's plane).
 #
 # For a ray o + t d and a sphere of radius r around p: with s = d . (p - o) the depth of p along
 # the ray and q^2 = |p - o|^2 - s^2 its squared distance from the ray, the ray crosses the sphere
@@ -385,12 +398,13 @@ def idw_weights(x, vertices, weights, k):
 check("idw", idw_weights)
 
 # %% [markdown]
-# The skirt. Person 0 of the world wears one; in chapter 3 LBS of a fitted mesh folded it. Here
-# its exact canonical shape (Da-pose) is posed in a long stride in two ways: (a) canonical
-# weights, the posed point found by root finding (AG3D); (b) the weights of the nearest posed
-# body vertex, inverted by inverse LBS (nearest neighbours in posed space). Each is drawn as a
-# silhouette from the side (volume rendered) and as the occupancy of the body's middle plane
-# (x = 0, between the legs), and scored by IoU against the exact posed person.
+# The skirt. Person 0 of the world wears one; in chapter 5 (section 2) LBS of the coarse model's
+# mesh of this person folded the skirt between the legs. Here its exact canonical shape (Da-pose) is
+# posed in a long stride in two ways: (a) canonical weights, the posed point found by root finding
+# (AG3D); (b) the weights of the nearest posed body vertex, inverted by inverse LBS (nearest
+# neighbours in posed space). Each is drawn as a silhouette from the side (volume rendered) and as
+# the occupancy of the body's middle plane (x = 0, between the legs), and scored by IoU against the
+# exact posed person.
 
 # %% tags=["experiment"]
 who = subject(0, 0)
@@ -474,11 +488,17 @@ plt.show()
 # - **renderer**: section 3-5's, 24 + 24 samples per ray, 32 x 32 rays; normals from the
 #   distance's gradient, skinned (M^-T n) and composited like colours;
 # - **super-resolution**: two modulated blocks, 32 x 32 features -> 64 x 64 RGB;
-# - **discriminators**, conditioned on camera, pose and body shape (EG3D's projection): the
-#   64 x 64 image beside the upsampled raw image (6 channels), the 32 x 32 normal map, and
-#   16 x 16 and 8 x 8 crops around the head in both; their logits are summed;
-# - **losses**: non-saturating, R1 (gamma 1, every 16 steps), eikonal (0.1), Adam (0, 0.99),
-#   G 1e-3 (beta at a tenth of that), D 2e-3, an EMA of G (0.998 a step).
+# - **discriminators**, conditioned on camera, pose and body shape (EG3D's projection: the
+#   logit is a dot product with an embedding of the label): the 64 x 64 image beside the
+#   upsampled raw image (6 channels), the 32 x 32 normal map, and 16 x 16 and 8 x 8 crops around
+#   the head in both; their logits are summed, each with weight 1, into one logit that one
+#   non-saturating loss judges (AG3D's released code also sums them);
+# - **losses**: non-saturating; R1 on the real inputs of every head, weighted as StyleGAN2
+#   does, $\gamma / 2$ with $\gamma = 1$ (`AG3DRecipe.gamma`), lazily every 16 steps (weight
+#   $\gamma / 2 \cdot 16 = 8$ on those steps), so $0.5 \lVert \nabla D \rVert^2$ per step on
+#   average; eikonal (0.1); Adam (0, 0.99), G 1e-3 (beta at a tenth of that), D 2e-3; an EMA of
+#   G (0.998 a step). The generator takes z alone, not the pose. The table at the end lists
+#   where AG3D differs.
 #
 # A short run from scratch shows the beginning. The body is there from step 0 (the residual
 # starts at zero, so the first field *is* the body); what the GAN has to learn is colour,
@@ -636,13 +656,21 @@ show(fb.normals[1::2], normals=True)
 #
 # | | AG3D | this chapter |
 # |---|---|---|
-# | data | fashion photographs, estimated poses | 256 stick figures x 4 pictures, exact labels |
-# | triplanes | 3 x 32 x 256 x 256 | 3 x 16 x 64 x 64 |
-# | rendering | 256^2, 36 + 36 samples, super-resolved to 512^2 | 32^2, 24 + 24, to 64^2 |
+# | data | DeepFashion (8k images) and UBCFashion (40k video frames, cropped to 512^2); SMPL fits and normal maps from off-the-shelf estimators (supp. Sec. 1.2) | 256 stick figures x 4 pictures, exact labels |
+# | generator | EG3D's, fed the pose with z, the pose replaced by a random one half of the time (supp. Sec. 1.1, Canonical Generator) | z alone, no pose |
+# | triplanes | EG3D's (supp. Sec. 1.1): 3 x 32 x 256 x 256 in its code | 3 x 16 x 64 x 64 |
+# | rendering | 256^2, 36 + 36 samples (supp. Sec. 1.1, Volume Renderer) | 32^2, 24 + 24 |
+# | super-resolution | to 512^2: bilinear x 2, then two 3 x 3 convolutions (supp. Sec. 1.1); two StyleGAN2 blocks in the released code | to 64^2, two modulated blocks, as the released code |
 # | field | SMPL distance + residual | the body model's distance + a bounded residual |
-# | deformer | Fast-SNARF, 16 x 64 x 64 weight grid, 11 seeds | that grid, Broyden, 3 seeds |
-# | skipping | 0.12 m to every 10th SMPL vertex | 0.15 m to every 10th vertex, and per-ray bounds |
-# | training | several GPUs, days | 2000 steps of 4 images, 72 minutes on one core |
+# | deformer | Fast-SNARF, weights the inverse-distance mean of the 10 nearest SMPL vertices (supp. Sec. 1.1, Deformer); 16 x 64 x 64 grid, 11 seeds in the code | that grid, Broyden, 3 seeds |
+# | skipping | 0.15 m to every 10th SMPL vertex (supp. Sec. 1.1, Volume Renderer; 0.12 m in the released code) | the same 0.15 m, and per-ray bounds |
+# | discriminators | image at 512^2 (with the raw image), face 64^2, normal 256^2, face normal 32^2 (supp. Sec. 1.1) | 64^2, 16^2, 32^2, 8^2 |
+# | their conditioning | the pose, by modulating their convolutions (supp. Sec. 1.1, Discriminators) | camera, pose and body shape by projection (EG3D's) |
+# | adversarial loss | one loss per discriminator, each with its weight: image 1, face 1, normal 0.05, face normal 0.05 (supp. Eq. 1) | one loss on the sum of the four logits, each weight 1 |
+# | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | one stage: all four from step 0, or never the normal ones (`ag3d_no_normal.pt`) |
+# | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | $\gamma / 2 = 0.5$ ($\gamma = 1$) on the squared gradient of the summed logit, every 16 steps |
+# | eikonal | 0.1 (supp. Sec. 1.1, after Eq. 1) | 0.1 |
+# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 2000 steps of 4 images, 72 minutes on one core |
 #
 # Chapter 7 makes the deformer fast (Fast-SNARF): the search that costs about half of every
 # training step here.

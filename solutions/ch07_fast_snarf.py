@@ -36,8 +36,19 @@
 # | 4 | `broyden_step`: one step on the precomputed transforms | 2 |
 # | 5 | `drop_duplicates`: one copy of each root | 2 |
 #
-# Do not call `avatarlib` or `torch.linalg` in an exercise cell. `AVATAR_FAST=1` runs
-# everything fast.
+# **What the exercises may not call.** Using the reference in an exercise cell scores zero for
+# that exercise:
+#
+# - modules: `avatarlib` and its `fast_snarf`, and any `linalg` module (`torch.linalg`,
+#   `numpy.linalg`), importing them or anything reached through them;
+# - functions and classes: the library's `inverse3`, `transform_grid`, `lookup`,
+#   `unique_candidates` and `WeightGrid`, and PyTorch's `grid_sample`, however they are imported
+#   or reached.
+#
+# The rest of `torch` and `numpy` is yours to use. Names you choose yourself are always fine: a
+# helper of your own called `lookup`, or a variable `inverse3`, is your code, not the reference.
+#
+# `AVATAR_FAST=1` runs everything fast.
 
 # %%
 from course import setup_notebook
