@@ -37,15 +37,23 @@ def subject_figure(identity, pose, transl=None) -> Figure:
 
 @functools.lru_cache(maxsize=1)
 def _body():
-    return stick_figure_body()
+    return stick_figure_body().double()
 
 
 def posed_body_bounds(betas, pose, margin: float = 0.15):
-    """Bounding box (2, 3) of the posed body model, grown by ``margin``."""
-    out = _body()(torch.tensor([betas], dtype=torch.float32), torch.tensor(pose[None],
-                                                                         dtype=torch.float32))
+    """Bounding box (2, 3) of the posed body model, grown by ``margin``, in whole millimetres.
+
+    The box places the meshing grid of a scan, so it must not depend on the process that builds
+    it: in float32 the body's matrix products round differently with one thread and with two,
+    the box moved by 1e-7 m, the mesh by 1e-5 m, and the area-weighted surface samples (which
+    pick faces by cumulative area) by up to 2 cm. Float64 and rounding outwards to millimetres
+    make it the same box in every process.
+    """
+    out = _body()(torch.tensor([betas], dtype=torch.float64), torch.tensor(pose[None],
+                                                                         dtype=torch.float64))
     v = out.vertices[0].numpy()
-    return np.stack([v.min(0) - margin, v.max(0) + margin])
+    return np.stack([np.floor((v.min(0) - margin) * 1e3), np.ceil((v.max(0) + margin) * 1e3)]
+                    ) / 1e3
 
 
 def make_scan(identity, pose, n_near: int = 80_000, n_box: int = 20_000,

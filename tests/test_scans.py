@@ -87,6 +87,23 @@ def test_scan_set_is_deterministic_and_cached(tmp_path):
     assert len(files) == 2 and not any(f.name.endswith(".tmp.npz") for f in files)
 
 
+def test_workers_build_the_scans_the_main_process_builds(tmp_path):
+    """Forked workers (one thread each) and the main process (two threads) build bit-identical
+    scans. Subject 8 of seed 11 differed before the meshing box was made thread-independent:
+    vertices by 1e-5 m, and so its area-sampled surface points by up to 2 cm."""
+    kwargs = dict(seed=11, first=8, n_near=2000, n_box=500, n_surface=500)
+    forked = scan_set(2, workers=2, cache_dir=str(tmp_path / "forked"), **kwargs)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        main = scan_set(2, workers=1, cache_dir=str(tmp_path / "main"), **kwargs)
+    finally:
+        torch.set_num_threads(threads)
+    for x, y in zip(forked, main):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
 def test_damaged_cache_entry_is_rebuilt(tmp_path):
     kwargs = dict(n_near=500, n_box=100, n_surface=100, workers=1, cache_dir=str(tmp_path))
     (first,) = scan_set(1, **kwargs)

@@ -233,6 +233,12 @@ def test_valid_candidates_match_scipy_roots(world, surface_search):
     candidates). The scipy problem therefore freezes the neighbour set at the candidate's own:
     the same function as the field around the candidate (checked), but smooth, so that its root
     near the candidate is unique.
+
+    The verdict is the root hybr reaches (residual below 1e-10, within 0.1 mm of the candidate),
+    not its ``success`` flag: with ``xtol`` 1e-13 hybr often reaches the rounding floor
+    (|f| ~ 1e-17) and then reports "not making good progress" because no step can shrink further
+    (1% of starts on this problem, so a test of 50 draws that trusted the flag failed on one
+    machine's rounding and not on another's).
     """
     canonical, posed, bones, corr = surface_search
     rng = np.random.default_rng(1)
@@ -248,7 +254,7 @@ def test_valid_candidates_match_scipy_roots(world, surface_search):
         step = rng.normal(size=3)
         sol = root(fun, x_c + 0.003 * step / np.linalg.norm(step), method="hybr",
                    options={"xtol": 1e-13})
-        assert sol.success and np.linalg.norm(sol.fun) < 1e-10, (i, k, sol.message)
+        assert np.linalg.norm(sol.fun) < 1e-10, (i, k, sol.message)
         assert np.linalg.norm(sol.x - x_c) < 1e-4, (i, k, sol.x, x_c)
 
 
