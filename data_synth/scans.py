@@ -30,9 +30,11 @@ MESH_STEP = 0.01     # marching cubes spacing of scan meshes (metres)
 BOX_PADDING = 0.1    # the uniform box is the body's bounding box grown by this
 
 
-def subject_figure(identity, pose, transl=None) -> Figure:
-    """The posed figure of a subject."""
-    return Figure(dress(identity), identity.betas, pose, shaped_joints, wrinkles(identity), transl)
+def subject_figure(identity, pose, transl=None, wrinkled: bool = True) -> Figure:
+    """The posed figure of a subject (``wrinkled=False``: its garments without their wrinkles,
+    to measure what the wrinkles add)."""
+    return Figure(dress(identity), identity.betas, pose, shaped_joints,
+                  wrinkles(identity) if wrinkled else None, transl)
 
 
 @functools.lru_cache(maxsize=1)
