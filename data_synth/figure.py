@@ -17,7 +17,7 @@ from avatarlib.kinematics import axis_angle_to_matrix, forward_kinematics
 
 from .sdf import Primitives, combine, primitive_distances
 from .shape_space import bone_affines
-from .skeleton import PARENTS, REST_JOINTS
+from .skeleton import JOINT, PARENTS, REST_JOINTS
 
 
 class Figure:
@@ -50,7 +50,31 @@ class Figure:
         P = len(T)
         # one matrix product gives every point in every primitive's frame, axis by axis
         xb = (T[:, :, :3].reshape(3 * P, 3) @ x.T + T[:, :, 3].reshape(3 * P, 1)).view(P, 3, -1)
+        for p in self.prims.follow.nonzero()[:, 0].tolist():
+            xb[p] = self._skirt_frame(x, xb[p], float(self.prims.follow[p]),
+                                      float(self.prims.clip_c[p])).T
         return primitive_distances(self.prims, xb[:, 0], xb[:, 1], xb[:, 2], self.wrinkles)
+
+    def _skirt_frame(self, x: torch.Tensor, rigid: torch.Tensor, follow: float, length: float
+                     ) -> torch.Tensor:
+        """Posed points (N, 3) in the neutral frame of a skirt that follows the thighs in part.
+
+        A rigid skirt on the pelvis would stand still while the legs swing through it. Cloth
+        hangs from the waist and is pushed by the thighs, so the skirt is skinned: a point's
+        transform blends the pelvis's with the thighs', the thighs' share growing from 0 at the
+        waist to ``follow`` at the hem (``length`` below the waist), split between the
+        left and right thigh by the side the point is on (a 3 cm logistic across the middle).
+        The weights are read at the point's rigid pelvis coordinates ``rigid`` (3, N), and the
+        blended transform is inverted (inverse LBS with smooth posed-space weights).
+        returns: (N, 3)
+        """
+        depth = (-rigid[1] / length).clamp(0, 1)                             # 0 waist, 1 hem
+        left = torch.sigmoid(rigid[0] / 0.03)                                # +x is the left
+        A = self.to_posed[[JOINT["pelvis"], JOINT["left_hip"], JOINT["right_hip"]]]
+        w = torch.stack([1 - follow * depth, follow * depth * left,
+                         follow * depth * (1 - left)], 1)                    # (N, 3)
+        M = torch.einsum("nj,jab->nab", w, A)                                # (N, 4, 4)
+        return torch.linalg.solve(M[:, :3, :3], (x - M[:, :3, 3])[..., None])[..., 0]
 
     def sdf(self, x: torch.Tensor, chunk: int = 32768) -> torch.Tensor:
         """Signed distance at posed points (negative inside).  x: (N, 3) -> (N,)."""

@@ -3,7 +3,8 @@
 An :class:`Identity` is a handful of numbers sampled from a seed; :func:`dress` turns it into
 primitives on the neutral skeleton: the body (with its face features), a top with sleeves, trousers,
 shorts or a skirt, hair, shoes. Garments are the body's primitives inflated by their thickness and
-looseness, cut at their hems; a skirt is one flared cone carried by the pelvis.
+looseness, cut at their hems; a skirt is one flared cone hung from the pelvis, its hem following the
+thighs in part.
 """
 from __future__ import annotations
 
@@ -19,6 +20,14 @@ from .skeleton import JOINT
 PARTS = ("skin", "eyes", "top", "bottom", "hair", "shoes")
 TOP, BOTTOM, HAIR, SHOES = 2, 3, 4, 5
 BOTTOMS = ("trousers", "shorts", "skirt")
+# Wrinkles are three plane waves per subject. Their wavelengths (m) are at least 4 pixels of the
+# 128 x 128 normal maps (2.2 m across, 1.7 cm a pixel), so that the maps resolve them: the world's
+# first waves, 3 to 6 cm, were 1.7 to 3.5 pixels a period and aliased into a checked texture.
+WRINKLE_WAVELENGTH = (0.07, 0.12)
+WRINKLE_AMPLITUDE = (0.004, 0.008)  # depth (m): slopes, amplitude 2 pi / wavelength, 0.2 to 0.7
+# A skirt hangs from the waist and is pushed by the thighs: its hem takes this share of their
+# motion (see :meth:`data_synth.figure.Figure._skirt_frame`).
+SKIRT_FOLLOW = 0.5
 
 
 @dataclass(frozen=True)
@@ -57,7 +66,7 @@ def sample_identity(rng: np.random.Generator, num_betas: int = 10) -> Identity:
     sleeve = float(rng.choice([0.0, rng.uniform(0.15, 0.45), rng.uniform(0.8, 1.0)]))
     directions = rng.normal(size=(3, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    waves = directions * (2 * np.pi / rng.uniform(0.03, 0.06, (3, 1)))
+    waves = directions * (2 * np.pi / rng.uniform(*WRINKLE_WAVELENGTH, (3, 1)))
     skin = np.array([0.95, 0.78, 0.65]) * rng.uniform(0.45, 1.0)
     colours = np.stack([skin, [0.08, 0.06, 0.05], rng.uniform(0.1, 0.95, 3),
                         rng.uniform(0.05, 0.7, 3), np.array([0.25, 0.15, 0.07]) *
@@ -69,7 +78,7 @@ def sample_identity(rng: np.random.Generator, num_betas: int = 10) -> Identity:
                                  else rng.uniform(0.25, 0.5)),
         skirt_hem=float(rng.uniform(0.3, 0.6)), skirt_flare=float(rng.uniform(0.03, 0.15)),
         hair=float(rng.uniform(0.008, 0.04)), long_hair=bool(rng.random() < 0.35),
-        nose=float(rng.uniform(0.8, 1.3)), wrinkle_amplitude=float(rng.uniform(0.002, 0.005)),
+        nose=float(rng.uniform(0.8, 1.3)), wrinkle_amplitude=float(rng.uniform(*WRINKLE_AMPLITUDE)),
         wrinkle_waves=tuple(map(tuple, np.c_[waves, rng.uniform(0, 2 * np.pi, 3)])),
         colours=tuple(map(tuple, colours)))
 
@@ -125,7 +134,7 @@ def dress(identity: Identity) -> Primitives:
         cloth.append(dict(kind=CAPSULE, bone=JOINT["pelvis"], a=(0, 0.02, -0.01),
                           b=(0, -identity.skirt_hem, -0.01), r=(0.165 + t, flare),
                           radii=(1.0, 1.0, 1.5), clip_n=(0, -1, 0), clip_c=identity.skirt_hem,
-                          group=CLOTH, part=BOTTOM, wrinkled=True))
+                          group=CLOTH, part=BOTTOM, wrinkled=True, follow=SKIRT_FOLLOW))
     else:
         cloth.append(_inflate(piece("pelvis"), t + 0.002, BOTTOM, cut=((0, 1, 0), 0.0)))
         leg = 0.0

@@ -33,6 +33,7 @@ class Primitives:
     group: torch.Tensor    # (P,) BODY, CLOTH or CARVE
     part: torch.Tensor     # (P,) colour part index
     wrinkled: torch.Tensor  # (P,) bool
+    follow: torch.Tensor    # (P,) share of the thigh's motion a skirt's hem takes (0: rigid)
 
     @classmethod
     def from_list(cls, items: list[dict]) -> "Primitives":
@@ -41,7 +42,7 @@ class Primitives:
         The primitives are ordered capsules first, so that each kind is one slice.
         """
         default = dict(b=(0, 0, 0), r=(0, 0), radii=(1, 1, 1), clip_n=(0, 0, 0), clip_c=NO_CLIP,
-                       group=BODY, wrinkled=False)
+                       group=BODY, wrinkled=False, follow=0.0)
         rows = sorted(({**default, **it} for it in items), key=lambda row: row["kind"])
         out = {}
         for f in fields(cls):

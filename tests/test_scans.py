@@ -1,13 +1,19 @@
 """Scans: watertight meshes, labels that agree with an independent inside test, exact normals,
 determinism, and a cache that survives damage."""
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 import torch
 import trimesh
 
 from data_synth import cache
+from data_synth.figure import Figure
+from data_synth.sdf import Primitives
+from data_synth.identity import SKIRT_FOLLOW, dress
 from data_synth.scans import make_scan, scan_set, subject, subject_figure
+from data_synth.skeleton import JOINT
 from data_synth.poses import sample_poses
 
 
@@ -102,6 +108,35 @@ def test_workers_build_the_scans_the_main_process_builds(tmp_path):
     for x, y in zip(forked, main):
         for k in x:
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+def _reach_of_skirt(follow, pose, x):
+    """How far forward (max z) the skirt of subject 0 reaches in the plane at ``x``, the skirt
+    alone (no body, whose swinging leg would reach further)."""
+    prims = dress(subject(0, 0))
+    skirt = prims.follow > 0
+    prims = Primitives(**{f.name: getattr(prims, f.name)[skirt] for f in fields(Primitives)})
+    prims.follow[:] = follow
+    figure = Figure(prims, np.zeros(10), pose)
+    y, z = torch.meshgrid(torch.linspace(-0.8, 0.1, 181), torch.linspace(-0.5, 0.7, 241),
+                          indexing="ij")
+    points = torch.stack([torch.full_like(y, x), y, z], -1).reshape(-1, 3)
+    return float(points[figure._distances(points)[0] < 0, 2].max())   # the one primitive
+
+
+def test_skirt_hem_follows_the_thighs_in_part():
+    """At rest the following skirt is the rigid one; with the left thigh swung forward, its left
+    side reaches forward by about SKIRT_FOLLOW of what a skirt skinned to the thigh at its hem
+    reaches, and its right side (the still thigh) hardly moves."""
+    rest, stride = np.zeros((24, 3)), np.zeros((24, 3))
+    stride[JOINT["left_hip"], 0] = -0.6                       # the left thigh forward
+    assert _reach_of_skirt(SKIRT_FOLLOW, rest, 0.12) == _reach_of_skirt(0.0, rest, 0.12)
+    moved = {f: _reach_of_skirt(f, stride, 0.12) - _reach_of_skirt(f, rest, 0.12)
+             for f in (0.0, SKIRT_FOLLOW, 1.0)}
+    assert moved[0.0] == 0.0 and moved[1.0] > 0.05, moved
+    assert 0.3 < moved[SKIRT_FOLLOW] / moved[1.0] < 0.7, moved
+    still = _reach_of_skirt(SKIRT_FOLLOW, stride, -0.12) - _reach_of_skirt(SKIRT_FOLLOW, rest, -0.12)
+    assert abs(still) < 0.15 * moved[1.0], (still, moved)
 
 
 def test_damaged_cache_entry_is_rebuilt(tmp_path):

@@ -1,0 +1,62 @@
+"""The radial power spectrum against analytic waves, and the world's wrinkles against it: the
+normal maps resolve them (at least 4 pixels a period)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from avatarlib.spectrum import dominant_wavelength, radial_power_spectrum
+from data_synth.identity import WRINKLE_WAVELENGTH
+from data_synth.normal_maps import EXTENT, RESOLUTION, azimuths, render_normal_map
+from data_synth.scans import make_scan, scan_poses, subject, subject_figure
+
+
+def wave(wavelength, angle, size=128):
+    y, x = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    phase = 2 * math.pi * (x * math.cos(angle) + y * math.sin(angle)) / wavelength
+    return torch.sin(phase)[None, ..., None].expand(1, size, size, 3).float()
+
+
+@pytest.mark.parametrize("wavelength, angle", [(3.0, 0.3), (5.0, 1.0), (8.0, 0.0), (16.0, 2.0)])
+def test_dominant_wavelength_of_a_plane_wave(wavelength, angle):
+    # the rings are 1 / 128 cycles a pixel wide: the peak is the ring nearest 1 / wavelength
+    ring = round(128 / wavelength)
+    assert dominant_wavelength(wave(wavelength, angle)) == pytest.approx(128 / ring)
+
+
+def test_mask_and_mean():
+    r = wave(8.0, 0.5) + 5.0                          # an offset is not detail
+    mask = torch.zeros(1, 128, 128, dtype=torch.bool)
+    mask[:, 32:96, 32:96] = True
+    frequencies, power = radial_power_spectrum(r, mask)
+    assert frequencies[0] == 1 / 128 and frequencies[-1] == 0.5 and len(power) == 64
+    assert dominant_wavelength(r, mask) == pytest.approx(8.0)
+    with pytest.raises(ValueError, match="mask"):
+        radial_power_spectrum(r, mask[:, :64])
+
+
+def test_world_wrinkles_are_resolved_by_the_normal_maps():
+    """Normal maps of two clothed subjects with and without their wrinkles, 3 views each: the
+    difference (the wrinkles' signal, away from the outline) peaks at a wavelength of at least
+    4 pixels, and little of its power lies at shorter ones."""
+    assert WRINKLE_WAVELENGTH[0] / (EXTENT / RESOLUTION) >= 4
+    residuals, masks = [], []
+    for index in (1, 2):
+        who, pose = subject(0, index), scan_poses(0, index, "random", 1)[0]
+        scan = make_scan(who, pose, n_near=0, n_box=0, n_surface=0)
+        v, f = torch.as_tensor(scan["vertices"]), torch.as_tensor(scan["faces"]).long()
+        for azimuth in azimuths()[::6]:
+            wrinkled, mask = render_normal_map(subject_figure(who, pose), v, f, float(azimuth))
+            smooth, _ = render_normal_map(subject_figure(who, pose, wrinkled=False), v, f,
+                                          float(azimuth))
+            residuals.append(wrinkled - smooth)
+            masks.append(mask)
+    r, mask = torch.stack(residuals), torch.stack(masks)
+    mask = -F.max_pool2d(-mask[:, None].float(), 5, 1, 2)[:, 0] > 0.5   # 2 pixels off the outline
+    mask &= r.abs().amax(-1) < 0.5               # a hit that moved onto another surface
+    frequencies, power = radial_power_spectrum(r, mask)
+    assert dominant_wavelength(r, mask) >= 4
+    assert float(power[frequencies > 0.25].sum() / power.sum()) < 0.2
+    assert np.isfinite(power.numpy()).all()
