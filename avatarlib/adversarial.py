@@ -6,9 +6,10 @@ With h(u) = -log(1 + exp(-u)) = -softplus(-u), the log-probability that D calls 
     discriminator  L_D = softplus(D(I)) + softplus(-D(I_real))
     R1             L_R1 = |grad_I D(I_real)|^2, summed over pixels, mean over images  (Eq. 8)
 
-The supplement prints Eq. 7 as h(D(I)) - h(D(I_real)); its first term, -softplus(-D(I)),
-differs from the standard softplus(D(I)) by D(I) itself. The official code (after StyleGAN2 and
-ML-GSN) uses the standard form, and so does this module.
+The supplement prints Eq. 7 as h(D(I)) - h(D(I_real)). Since h(u) = u - softplus(u), its fake
+term h(D(I)) is D(I) minus the standard softplus(D(I)) (gradient sigmoid(-D) for sigmoid(D)): a
+sign lost inside h, the intended term being -h(-D(I)) = softplus(D(I)). The official code (after
+StyleGAN2 and ML-GSN) uses it, and so does this module.
 
 R1 is lazy, as in StyleGAN2 and gDNA: computed every ``every`` steps only and weighted
 gamma / 2 * every, so that on average it weighs gamma / 2 per step (gDNA: gamma 10, every 16).
@@ -22,7 +23,7 @@ from torch.nn.functional import softplus
 
 from ._checks import check_tensor
 
-GAMMA = 10.0          # R1 weight (gDNA's lambda_R1)
+GAMMA = 10.0          # R1 weight, StyleGAN2's gamma (gamma / 2 on |grad D|^2; Eq. 10 prints 10)
 R1_EVERY = 16         # lazy regularisation interval (gDNA's d_reg_every)
 ADAM_BETAS = (0.0, 0.99)
 LEARNING_RATE = 2e-3

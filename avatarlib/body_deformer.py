@@ -9,8 +9,8 @@ candidates AG3D keeps the one where the field is most inside (the largest signed
 Two of AG3D's shortcuts make this affordable:
 
 * **empty-space skipping**: only points within ``threshold`` of a subset of the posed body's
-  vertices (every ``every``-th; AG3D: every 10th, 0.12 m) are searched and evaluated; the rest
-  are empty;
+  vertices (every ``every``-th; AG3D: every 10th, 0.15 m in its supp. Sec. 1.1, 0.12 m in its
+  released code) are searched and evaluated; the rest are empty;
 * **seeds from posed space**: instead of one seed per bone (SNARF's nine), the search starts from
   the posed point moved back by its posed-space weights (inverse LBS with the inverse-distance
   weights of the nearest posed vertices, AG3D's disabled ``smpl_nn`` route) and by the rigid

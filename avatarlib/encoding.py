@@ -1,4 +1,5 @@
-"""NeRF positional encoding (Mildenhall et al. 2020, Eq. 4), with the raw input kept.
+"""NeRF positional encoding (Mildenhall et al. 2020, Eq. 4) as NeRF's and SNARF's code write it:
+without Eq. 4's pi, and with the raw input kept first.
 
     gamma(x) = (x, sin(2^0 x), cos(2^0 x), ..., sin(2^(L-1) x), cos(2^(L-1) x))
 

@@ -57,17 +57,19 @@ import numpy as np
 import torch
 import trimesh
 from torch import nn
+from torch.nn import functional as F
 
 from avatarlib.detail import (DetailRecipe, camera_normals, normal_consistency, paint,
                               render_normal_maps, train_detail)
 from avatarlib.frechet import FeatureNet
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
+from avatarlib.spectrum import dominant_wavelength, radial_power_spectrum
 from avatarlib.raymarch import near_points_only, raymarch
 from course.checks.ch05 import check
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
-from data_synth.scans import subject
+from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
 from pipeline import coarse
 from pipeline import detail as stage
@@ -253,6 +255,49 @@ torso = (slice(25, 70), slice(40, 88))
 show(real_all[[0, 18 if SUBJECTS > 1 else 1]], ["subject 0", "subject 1"], crop=torso, size=3.5)
 
 # %% [markdown]
+# Can a model learn the wrinkles from these maps? A wave needs at least 2 pixels a period to be
+# seen at all (Nyquist) and about 4 to keep its shape. The world's wrinkles are three plane
+# waves per person, 7 to 12 cm long (`data_synth.identity.WRINKLE_WAVELENGTH`), at 1.7 cm a
+# pixel. Below: subject 1's map with and without its wrinkles (the same figure, the waves
+# left out), their difference, and the difference's power by spatial frequency
+# (`avatarlib.spectrum`, rings of equal |f| averaged), away from the outline.
+
+# %%
+scan_1 = scan_set(2, 0, "random", 1, 20_000, 2_500, 0)[1]   # the scan the maps above come from
+who, pose = subject(0, 1), scan_1["pose"]
+v_1, f_1 = torch.as_tensor(scan_1["vertices"]), torch.as_tensor(scan_1["faces"]).long()
+wrinkled, mask_1 = normal_maps.render_normal_map(subject_figure(who, pose), v_1, f_1, 0.0)
+smooth, _ = normal_maps.render_normal_map(subject_figure(who, pose, wrinkled=False), v_1, f_1, 0.0)
+residual = wrinkled - smooth
+inside = (-F.max_pool2d(-mask_1[None, None].float(), 5, 1, 2)[0, 0] > 0.5) & (
+    residual.abs().amax(-1) < 0.5)                     # 2 pixels off the outline
+frequencies, power = radial_power_spectrum(residual[None], inside[None])
+fig, axes = plt.subplots(1, 4, figsize=(13, 3.2))
+for ax, (title, image) in zip(axes, [("with wrinkles", wrinkled), ("without", smooth),
+                                     ("difference (x 3)", 0.5 + 1.5 * residual)]):
+    shown = (image + 1) / 2 if title != "difference (x 3)" else image
+    ax.imshow(shown[5:125, 24:104].clamp(0, 1).numpy())
+    ax.set_title(title)
+    ax.axis("off")
+axes[3].semilogy(1 / frequencies, power)
+axes[3].axvline(4, color="k", ls="--", lw=0.6)
+axes[3].axvline(2, color="r", ls=":", lw=0.6)
+axes[3].set_xscale("log")
+axes[3].set_xlabel("wavelength (pixels); dashed 4, dotted 2 (Nyquist)")
+axes[3].set_title("power of the difference")
+plt.tight_layout()
+plt.show()
+print(f"dominant wavelength {dominant_wavelength(residual[None], inside[None]):.1f} pixels; "
+      f"power below 4 pixels {power[frequencies > 0.25].sum() / power.sum():.1%}")
+
+# %% [markdown]
+# The difference's power peaks at the waves' own wavelength, 4 to 7 pixels, and little of it
+# lies below 4 pixels (outlines and surfaces seen edge-on, which compress any wave). The
+# world's first wrinkles were 3 to 6 cm, 1.7 to 3.5 pixels a period: aliased, they showed as a
+# fine checked texture that no model could learn from 128 x 128 maps (`tests/test_spectrum.py`
+# checks the world's wrinkles against both numbers).
+
+# %% [markdown]
 # The fake maps come from the frozen chapter 4 model. gDNA ray marches the posed occupancy
 # through the deformer once per training view (128 uniform steps, 8 secant steps, only near
 # the body), caches the canonical surface point of each pixel, and trains the normal field on
@@ -383,10 +428,11 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
 # shows the start; the shipped models ran 2000 steps on all 64.
 #
-# Nine encoding frequencies, not gDNA's four: the world's wrinkles have wavelengths of 3 to 6
-# cm (wave numbers up to 210 rad/m), and sin(2^l x) reaches 256 rad/m only at l = 8. With six,
-# 1100 steps of an adversarial run on all 64 people drew no texture at all; with nine, 300 steps
-# on 16 people began to draw fine stripes.
+# Nine encoding frequencies, not gDNA's four: the shipped models were trained on the world's
+# first wrinkles, 3 to 6 cm long (wave numbers up to 210 rad/m), and sin(2^l x) reaches 256
+# rad/m only at l = 8. With six, 1100 steps of an adversarial run on all 64 people drew no
+# texture at all; with nine, 300 steps on 16 people began to draw fine stripes. Today's
+# wrinkles, 7 to 12 cm, have wave numbers up to 90 rad/m (l = 7 reaches 128).
 
 # %% tags=["experiment"]
 cache = stage.population_cache(model, codes, SUBJECTS, progress=not FAST)
@@ -421,9 +467,10 @@ plt.show()
 # generator's loss spiked to 9.1 around steps 400 to 600 before settling between 1.2 and 3.2.
 # It can always tell some fakes by their silhouettes, which belong to the frozen coarse shape
 # and which the normal field cannot change. Now the three kinds of normals on two training
-# people, whole and on the torso. The real wrinkles, waves 3 to 6 cm long sampled every 1.7
-# cm, show as a fine checked texture; the cosine field is smoother than the coarse shape, and
-# the adversarial field draws stripes where the clothes are.
+# people, whole and on the torso. The real wrinkles are waves 7 to 12 cm long, 4 to 7 pixels a
+# period (section 2); the shipped fields learned from the world's first, aliased ones (3 to 6
+# cm, a checked texture at this resolution): the cosine field is smoother than the coarse
+# shape, and the adversarial field draws stripes where the clothes are.
 
 # %% tags=["experiment"]
 fields = {"coarse": (None, None)}

@@ -466,9 +466,12 @@ plt.show()
 
 # %% [markdown]
 # Both skinned versions carry the hem with the swinging legs: a skirt point takes the weights of
-# the body near it in either space, while the world's skirt is a rigid cone on the pelvis, which
-# no weights taken from the body reproduce. In this run (student mode) both scored the same:
-# silhouette IoU 0.832 (a) and 0.836 (b), middle plane 0.667 and 0.669. They differ in
+# the body near it in either space, the whole of the thigh's motion. The world's skirt hangs
+# from the pelvis and its hem takes half of it (`data_synth.identity.SKIRT_FOLLOW`), the two
+# halves of the skirt following their own thighs and its middle staying put, which no weights
+# taken from the body reproduce: both routes split the skirt between the legs (the V in the
+# middle plane). In this run (student mode) both scored about the same: silhouette IoU 0.837
+# (a) and 0.839 (b), middle plane 0.600 and 0.610. They differ in
 # *continuity*: (b)'s outline is jagged where the nearest posed vertex switches from one leg to
 # the other, tearing the skirt along the seam; (a)'s weights vary smoothly in canonical space,
 # so its skirt stretches instead. A smooth deformation is what a generator can correct with its

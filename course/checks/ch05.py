@@ -44,8 +44,9 @@ def check_gan_losses(gan_losses) -> str:
     want_g = _softplus(-f).mean()
     if abs(d - want_d) > 1e-6:
         if abs(d - (-_softplus(-f).mean() + _softplus(-r).mean())) < 1e-6:
-            hint = (" That is Eq. 7 as the supplement prints it, h(D(I)) - h(D(I_real)); use "
-                    "the standard softplus(D(I)) for the fake term, as the official code does.")
+            hint = (" That is Eq. 7 as the supplement prints it, h(D(I)) - h(D(I_real)), whose "
+                    "fake term h(D(I)) = D(I) - softplus(D(I)) lost a sign inside h: use "
+                    "-h(-D(I)) = softplus(D(I)), as the official code does.")
         elif abs(d - (_softplus(f) + _softplus(-r)).sum()) < 1e-6 or abs(
                 d - (_softplus(f).sum() + _softplus(-r).sum())) < 1e-6:
             hint = " Average each term over its batch instead of summing."
