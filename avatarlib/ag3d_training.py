@@ -29,7 +29,7 @@ from torch.nn.functional import softplus
 from ._checks import check_tensor
 from .ag3d import AG3D, AG3DDiscriminator, discriminator_inputs
 from .adversarial import ADAM_BETAS
-from .training import save_atomic
+from .checkpoint import applying, load_checkpoint, save_atomic
 from .triplane import eikonal_loss
 
 
@@ -90,13 +90,16 @@ def train_ag3d(model: AG3D, disc: AG3DDiscriminator, data: ImageData,
     history = {k: [] for k in ("loss_g", "loss_d", "eikonal", "r1", "beta", "opacity", "seconds")}
     start = 0
     if checkpoint and os.path.exists(checkpoint):
-        state = torch.load(checkpoint, weights_only=False)
-        model.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        disc.load_state_dict(state["disc"])
-        opt_g.load_state_dict(state["opt_g"])
-        opt_d.load_state_dict(state["opt_d"])
-        gen.set_state(state["rng"])
+        fix = "delete it to train from the start, or pass another path"
+        state = load_checkpoint(checkpoint, fix, keys=("model", "ema", "disc", "opt_g", "opt_d",
+                                                        "rng", "step", "history"))
+        with applying(checkpoint, fix):
+            model.load_state_dict(state["model"])
+            ema.load_state_dict(state["ema"])
+            disc.load_state_dict(state["disc"])
+            opt_g.load_state_dict(state["opt_g"])
+            opt_d.load_state_dict(state["opt_d"])
+            gen.set_state(state["rng"])
         start, history = state["step"], state["history"]
     for step in range(start, recipe.steps):
         tic = time.perf_counter()

@@ -47,7 +47,7 @@ from .meshing import field_normals
 from .normals import BACKGROUND, aggregate_normals
 from .mlp import ImplicitMLP
 from .rasterize import rasterize, view_rotation
-from .training import save_atomic
+from .checkpoint import applying, load_checkpoint, save_atomic
 
 
 
@@ -249,14 +249,16 @@ def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discrimi
     generator = torch.Generator().manual_seed(seed)
     start, history = 0, []
     if checkpoint and os.path.exists(checkpoint):
-        state = torch.load(checkpoint, weights_only=False)
+        fix = "delete it to train from the start, or pass another path"
+        state = load_checkpoint(checkpoint, fix, keys=("config", "rng", "step", "history"))
         if state["config"] != config:
             raise ValueError(f"checkpoint {checkpoint} was made by another run "
                              f"({state['config']}, not {config}): delete it, or pass another "
                              f"path")
-        for name, part in parts.items():
-            part.load_state_dict(state[name])
-        generator.set_state(state["rng"])
+        with applying(checkpoint, fix):
+            for name, part in parts.items():
+                part.load_state_dict(state[name])
+            generator.set_state(state["rng"])
         start, history = state["step"], state["history"]
 
     def save(step):

@@ -15,6 +15,7 @@ from typing import Callable
 import torch
 
 from ._checks import check_number
+from .checkpoint import applying, load_checkpoint, save_atomic
 
 LossFn = Callable[[int], tuple]
 
@@ -33,14 +34,6 @@ def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int, warmup: int = 
         t = min(1.0, (step - warmup) / max(1, steps - warmup))
         return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
     return torch.optim.lr_scheduler.LambdaLR(optimiser, factor)
-
-
-def save_atomic(path: str, state: dict) -> None:
-    """torch.save to a temporary file, then renamed over ``path``: never a half-written file."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
 
 
 def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossFn, steps: int,
@@ -62,16 +55,19 @@ def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossF
         check_number("clip", clip, 0, strict=True)
     start, history = 0, []
     if checkpoint and os.path.exists(checkpoint):
-        state = torch.load(checkpoint, weights_only=False)
+        fix = "delete it to train from the start, or pass another path"
+        state = load_checkpoint(checkpoint, fix, keys=("model", "optimiser", "scheduler",
+                                                        "rng", "step", "history"))
         if state.get("config") != config:
             raise ValueError(f"checkpoint {checkpoint} was made by another run "
                              f"({state.get('config')}"
                              f", not {config}): delete it, or pass another path")
-        model.load_state_dict(state["model"])
-        optimiser.load_state_dict(state["optimiser"])
-        if scheduler is not None:
-            scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["rng"])
+        with applying(checkpoint, fix):
+            model.load_state_dict(state["model"])
+            optimiser.load_state_dict(state["optimiser"])
+            if scheduler is not None:
+                scheduler.load_state_dict(state["scheduler"])
+            torch.set_rng_state(state["rng"])
         start, history = state["step"], state["history"]
 
     def save(step: int) -> None:

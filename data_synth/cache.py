@@ -2,8 +2,11 @@
 
 Each entry is one ``.npz`` holding its arrays and a SHA-256 checksum of them, named by a hash of
 its configuration and of the world's source code. Writing goes to a
-temporary file in the same folder, then ``os.replace``, so a reader sees the old entry or the
-new one, never half of one. An entry that fails to load or to match its checksum is rebuilt.
+temporary file in the same folder, flushed to disk, then ``os.replace``, so a reader sees the old
+entry or the new one, never half of one. An entry that fails to load or to match its checksum is
+damaged: being derivable, it is rebuilt (and replaces the damaged file atomically), with one line
+on stderr, ``warning: <path> is damaged (<reason>): rebuilding it``. (Checkpoints, which are
+not derivable in minutes, are an error instead: :mod:`avatarlib.checkpoint`.)
 """
 from __future__ import annotations
 
@@ -59,6 +62,8 @@ def save(path: str, arrays: dict) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays, **{CHECKSUM: np.array(_checksum(arrays))})
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -66,23 +71,38 @@ def save(path: str, arrays: dict) -> None:
         raise
 
 
-def load(path: str) -> dict | None:
-    """The arrays at ``path``, or None if the entry is missing or damaged."""
+def _read(path: str) -> tuple[dict | None, str | None]:
+    """(the arrays at ``path``, None), (None, None) when the entry is missing, or (None, why it
+    is damaged)."""
+    if not os.path.exists(path):
+        return None, None
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
-        return None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
+        from avatarlib.checkpoint import damage_reason
+        return None, damage_reason(path, error, "cache entry")
     stored = arrays.pop(CHECKSUM, None)
-    if stored is None or str(stored) != _checksum(arrays):
-        return None
-    return arrays
+    if stored is None:
+        return None, "no checksum"
+    if str(stored) != _checksum(arrays):
+        return None, "its arrays do not match their checksum"
+    return arrays, None
+
+
+def load(path: str) -> dict | None:
+    """The arrays at ``path``, or None if the entry is missing or damaged."""
+    return _read(path)[0]
 
 
 def cached(path: str, build) -> dict:
-    """The entry at ``path``, built by ``build()`` and saved when missing or damaged."""
-    arrays = load(path)
+    """The entry at ``path``, built by ``build()`` and saved when missing or damaged (a damaged
+    entry with a one-line warning on stderr)."""
+    arrays, damage = _read(path)
     if arrays is None:
+        if damage is not None:
+            from avatarlib.checkpoint import DamagedFileError, warn
+            warn(DamagedFileError(path, damage, "rebuilding it"))
         arrays = build()
         save(path, arrays)
     return arrays

@@ -39,12 +39,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--train", action="store_true",
                      help="train the model first (about 40 minutes) instead of loading it")
+    run.add_argument("--checkpoint", default=None, help="the coarse model to load (default: "
+                                                        "the shipped checkpoints/gdna_coarse.pt)")
     evaluate = sub.add_parser("evaluate", help="measure disentanglement, diversity and fitting "
                                                "of the trained model (about 20 minutes)")
     evaluate.add_argument("--out", default="out")
     evaluate.add_argument("--held-out", type=_positive, default=4, help="scans to fit")
     evaluate.add_argument("--steps", type=_positive, default=500, help="fitting steps")
     evaluate.add_argument("--samples", type=_positive, default=50)
+    evaluate.add_argument("--checkpoint", default=None, help="the coarse model to evaluate "
+                                                             "(default: the shipped one)")
     _training_command(sub, "detail", "train the detail stage (normal field) on the shipped "
                                      "coarse model, with and without the adversarial loss "
                                      "(resumable)", ("adversarial", "cosine"),
@@ -84,16 +88,20 @@ def main(argv=None) -> int:
             os.remove(args.work)
             print(f"wrote {out}")
         elif args.command == "run":
+            from . import coarse
             from .job import run
             report = run(args.out, args.avatars, args.frames, args.motion, args.resolution,
-                         args.seed, train=args.train)
+                         args.seed, checkpoint=args.checkpoint or coarse.CHECKPOINT,
+                         train=args.train)
             times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
             print(f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
                   f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})")
         elif args.command == "evaluate":
+            from . import coarse
             from .evaluate import evaluate, markdown
             print(markdown(evaluate(args.out, args.held_out, steps=args.steps,
-                                    samples=args.samples)))
+                                    samples=args.samples,
+                                    checkpoint=args.checkpoint or coarse.CHECKPOINT)))
         elif args.command == "detail":
             import dataclasses
             import os
@@ -133,7 +141,7 @@ def main(argv=None) -> int:
         elif args.command == "ablation":
             from .detail import write_ablation
             print(write_ablation(args.out))
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError) as error:  # a damaged file among them (DamagedFileError)
         sys.stderr.write(f"python -m pipeline: error: {error}\n")
         return 2
     return 0

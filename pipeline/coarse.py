@@ -12,6 +12,7 @@ import os
 
 import torch
 
+from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
 from avatarlib.gdna import CoarseModel, CoarseRecipe, train_coarse
 from avatarlib.generator import ShapeGenerator
 from avatarlib.latent_codes import LatentCodes
@@ -60,20 +61,30 @@ def train(scans, recipe: CoarseRecipe = RECIPE, checkpoint: str | None = None,
 
 
 def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recipe) -> None:
-    """The trained weights and codes alone (no optimiser state), with the recipe and losses."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    torch.save({"model": model.state_dict(), "codes": codes.state_dict(),
-                "recipe": vars(recipe), "history": history}, path)
+    """The trained weights and codes alone (no optimiser state), with the recipe and losses
+    (written atomically)."""
+    save_atomic(path, {"model": model.state_dict(), "codes": codes.state_dict(),
+                       "recipe": vars(recipe), "history": history})
+
+
+def remedy(path: str = CHECKPOINT) -> str:
+    """What to do when the coarse checkpoint at ``path`` is missing or damaged."""
+    command = "python -m pipeline train"
+    if os.path.abspath(path) != os.path.abspath(CHECKPOINT):
+        command += f" --out {path}"
+    return shipped_remedy(path, CHECKPOINT, command)
 
 
 def load(path: str = CHECKPOINT):
-    """(model, codes, info) from :func:`save`'s file; info holds the recipe and the losses."""
+    """(model, codes, info) from :func:`save`'s file; info holds the recipe and the losses.
+    A damaged file is a :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"no trained coarse model at {path}: train one with "
                                 f"`python -m pipeline train`")
-    state = torch.load(path, weights_only=False)
+    state = load_checkpoint(path, remedy(path), keys=("model", "codes", "recipe", "history"))
     model = build()
-    model.load_state_dict(state["model"])
-    codes = LatentCodes(len(state["codes"]["codes"]), CODE_DIM)
-    codes.load_state_dict(state["codes"])
+    with applying(path, remedy(path)):
+        model.load_state_dict(state["model"])
+        codes = LatentCodes(len(state["codes"]["codes"]), CODE_DIM)
+        codes.load_state_dict(state["codes"])
     return model.eval(), codes, {"recipe": state["recipe"], "history": state["history"]}

@@ -21,6 +21,8 @@ import torch
 
 from torch.nn.functional import normalize
 
+from avatarlib.checkpoint import (DamagedFileError, applying, load_checkpoint, save_atomic,
+                                  shipped_remedy, warn)
 from avatarlib.detail import (DetailRecipe, NormalField, SurfaceCache, normal_consistency,
                               render_normal_maps, surface_cache, train_detail)
 from avatarlib.discriminator import Discriminator
@@ -69,16 +71,20 @@ def population_cache(model, codes, subjects: int, checkpoint: str = coarse.CHECK
     caches = []
     for i in items:
         path = os.path.join(folder, f"subject{i}_r{normal_maps.RESOLUTION}.pt")
-        if os.path.exists(path):
-            caches.append(SurfaceCache(**torch.load(path)))
-            continue
+        if os.path.exists(path):  # a cache: a damaged entry is rebuilt, with a warning
+            try:
+                state = load_checkpoint(path, "rebuilding it", keys=SurfaceCache._fields,
+                                        weights_only=True)
+                with applying(path, "rebuilding it"):
+                    caches.append(SurfaceCache(**state))
+                continue
+            except DamagedFileError as error:
+                warn(error)
         z, betas = codes.codes[i:i + 1].detach(), scans.betas[i:i + 1]
         cache = surface_cache(model, z, betas, scans.bones[i:i + 1], azimuths,
                               coarse.body_bounds(body, betas), normal_maps.RESOLUTION,
                               normal_maps.EXTENT, normal_maps.CENTRE, subject=i)
-        tmp = f"{path}.tmp{os.getpid()}"
-        torch.save(cache._asdict(), tmp)
-        os.replace(tmp, path)
+        save_atomic(path, cache._asdict())
         caches.append(cache)
     return SurfaceCache.concatenate(caches)
 
@@ -104,21 +110,37 @@ def train(adversarial: bool = True, subjects: int = coarse.SUBJECTS,
 
 
 def save(path: str, field: NormalField, codes: LatentCodes, history: list) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    torch.save({"field": field.state_dict(), "codes": codes.state_dict(), "history": history},
-               path)
+    """The trained field and detail codes with their losses (written atomically)."""
+    save_atomic(path, {"field": field.state_dict(), "codes": codes.state_dict(),
+                       "history": history})
+
+
+def remedy(path: str) -> str:
+    """What to do when the detail checkpoint at ``path`` is missing or damaged."""
+    name = os.path.basename(path)
+    variant = next((v for v, p in CHECKPOINTS.items() if os.path.basename(p) == name),
+                   "adversarial")
+    shipped = CHECKPOINTS[variant]
+    command = f"python -m pipeline detail --variant {variant}"
+    if os.path.abspath(path) != os.path.abspath(shipped):
+        command += f" --out {os.path.dirname(path) or '.'}"
+    note = ("" if os.path.basename(path) == os.path.basename(shipped) else
+            f" (it writes {os.path.basename(shipped)} there)")
+    return shipped_remedy(path, shipped, command) + note
 
 
 def load(path: str) -> tuple[NormalField, LatentCodes, list]:
-    """(field, codes, history) from :func:`save`'s file."""
+    """(field, codes, history) from :func:`save`'s file. A damaged file is a
+    :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"no trained detail model at {path}: train one with "
                                 f"`python -m pipeline detail`")
-    state = torch.load(path, weights_only=False)
+    state = load_checkpoint(path, remedy(path), keys=("field", "codes", "history"))
     field, _ = build()
-    field.load_state_dict(state["field"])
-    codes = LatentCodes(len(state["codes"]["codes"]), DETAIL_DIM)
-    codes.load_state_dict(state["codes"])
+    with applying(path, remedy(path)):
+        field.load_state_dict(state["field"])
+        codes = LatentCodes(len(state["codes"]["codes"]), DETAIL_DIM)
+        codes.load_state_dict(state["codes"])
     return field.eval(), codes, state["history"]
 
 
