@@ -4,28 +4,32 @@
   guard of :mod:`course.guard` installed first (:func:`guard_config` says what it protects). A
   cell that kills the kernel or hangs past the interrupt is left out and the notebook run again
   in a fresh kernel; a check that does so is recorded and the other checks go on in a fresh one.
+  A function of the notebook's that ran into the time limit is replaced by a stand-in that fails
+  at once (:func:`course.guard.stub_timed_out`), so a loop costs one time limit, not one per
+  cell that calls it.
 - :class:`GraderFiles` keeps the grader's files as they were, to put back what a notebook changed.
 """
 from __future__ import annotations
 
+import ast
 import copy
 import getpass
-import importlib
 import inspect
 import logging
 import os
 import secrets
 import signal
-import sysconfig
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import nbformat
+from IPython.core.inputtransformer2 import TransformerManager
 from nbclient import NotebookClient
 from nbclient.exceptions import DeadKernelError
 
 from course import guard
+from course.exercises import code_folders
 from data_synth.cache import default_cache_dir
 
 TIMEOUT_ERROR = "Timeout"  # the error name nbclient reports for a cell it interrupted
@@ -66,10 +70,6 @@ class GraderFiles:
                 path.write_bytes(self.saved[path])
         return [str(path) for path in changed], str(kept)
 
-def _folder(module) -> str:
-    return str(Path(module.__file__).resolve().parent)
-
-
 def guard_config(module: str, memory: int) -> dict:
     """What the kernel's guard protects (see :mod:`course.guard`) for the checks ``module``.
 
@@ -78,27 +78,19 @@ def guard_config(module: str, memory: int) -> dict:
       the data cache (``writable``) may.
     - answers: no file may be read here: the repository's ``solutions/`` and ``.git``, and the
       folders in ``COURSE_ANSWERS`` (os.pathsep-separated).
-    - library: where the reference functions live (avatarlib); trusted: code that is not the
-      notebook's; grader: the folders whose files are checked before and after grading;
-      fresh: the packages each check imports anew.
+    - library, trusted: see :func:`course.exercises.code_folders`; grader: the folders whose
+      files are checked before and after grading; fresh: the packages each check imports anew.
     """
-    import avatarlib
-    import course
-    import data_synth
-    import pipeline
-
-    packages = [_folder(m) for m in (course, avatarlib, data_synth, pipeline)]
-    checks = _folder(importlib.import_module(module))
-    installed = sorted({sysconfig.get_path(key) for key in ("purelib", "platlib")})
+    folders = code_folders(module)
+    packages, checks, installed = folders["packages"], folders["checks"], folders["installed"]
     root = Path(packages[0]).parent
     repository = [str(root)] if (root / "pyproject.toml").exists() else []
     answers = [str(root / "solutions"), str(root / ".git")] + [
         folder for folder in os.environ.get("COURSE_ANSWERS", "").split(os.pathsep) if folder]
     return {"memory": memory, "protected": repository + packages + [checks] + installed,
             "answers": answers if repository else answers[2:],
-            "writable": [default_cache_dir()], "library": packages[1:2],
-            "trusted": packages + [checks] + installed + [sysconfig.get_path("stdlib")],
-            "grader": packages + [checks],
+            "writable": [default_cache_dir()], "library": folders["library"],
+            "trusted": folders["trusted"], "grader": packages + [checks],
             "fresh": sorted({"course", "avatarlib", "data_synth", "pipeline",
                              module.split(".")[0]})}
 
@@ -109,6 +101,27 @@ def guard_source(nonce: str, config: dict) -> str:
             + f"\ninstall_guard({nonce!r}, {config!r})\ndel install_guard\n")
 
 
+def stub_source(nonce: str, config: dict, seconds: int, cell: str, checks: list[str]) -> str:
+    """The hidden cell run after a cell that ran into the time limit (see
+    :func:`course.guard.stub_timed_out`); it also shows that the kernel answers again."""
+    return (inspect.getsource(guard.stub_timed_out)
+            + f"\nstub_timed_out({nonce!r}, globals(), {config['trusted']!r}, {seconds!r}, "
+              f"{cell!r}, {checks!r})\ndel stub_timed_out\n")
+
+
+def checked_exercises(source: str) -> list[str]:
+    """The ids of the exercises a cell checks: its top-level calls ``check("<id>", ...)``."""
+    try:
+        tree = ast.parse(TransformerManager().transform_cell(source))
+    except SyntaxError:
+        return []
+    calls = [node.value for node in tree.body if isinstance(node, ast.Expr)]
+    return [call.args[0].value for call in calls
+            if isinstance(call, ast.Call) and isinstance(call.func, ast.Name)
+            and call.func.id == "check" and call.args and isinstance(call.args[0], ast.Constant)
+            and isinstance(call.args[0].value, str)]
+
+
 def grading_source(nonce: str, module: str, exercise: str, config: dict) -> str:
     """The source of the grading cell of one exercise."""
     return (inspect.getsource(guard.check_exercise)
@@ -117,12 +130,22 @@ def grading_source(nonce: str, module: str, exercise: str, config: dict) -> str:
             + "\ndel check_exercise\n")
 
 
+def cell_name(nb: nbformat.NotebookNode, index: int) -> str:
+    """How a report names a cell: ``cell 7 (`check("rodrigues", rodrigues)`)``."""
+    first = (nb.cells[index].source.strip().splitlines() or [""])[0]
+    return f"cell {index + 1} (`{first[:60]}`)"
+
+
+def stdout(cell: nbformat.NotebookNode) -> str:
+    """What a cell that ran wrote to its standard output."""
+    return "".join(output.get("text", "") for output in cell.get("outputs", [])
+                   if output.get("output_type") == "stream" and output.get("name") == "stdout")
+
+
 def verdict_lines(cell: nbformat.NotebookNode, nonce: str) -> list[str]:
     """What follows the nonce on each line of a cell's standard output that starts with it."""
-    text = "".join(output.get("text", "") for output in cell.get("outputs", [])
-                   if output.get("output_type") == "stream" and output.get("name") == "stdout")
     prefix = nonce + " "
-    return [line[len(prefix):] for line in text.splitlines() if line.startswith(prefix)]
+    return [line[len(prefix):] for line in stdout(cell).splitlines() if line.startswith(prefix)]
 
 
 @dataclass
@@ -133,6 +156,9 @@ class Execution:
     checks: dict[str, tuple[list[str], str | None]] = field(default_factory=dict)
     killed: dict[int, str] = field(default_factory=dict)  # cell index -> how it killed the kernel
     died: dict[str, str] = field(default_factory=dict)  # exercise id -> how its check did
+    outputs: dict[int, str] = field(default_factory=dict)  # notebook cell index -> its stdout
+    # the name of a notebook's function that ran into the time limit -> the cell it ran in
+    timed_out: dict[str, int] = field(default_factory=dict)
     failure: str | None = None  # why execution stopped before every exercise was checked
     kernels: int = 0  # how many kernels were started
 
@@ -210,19 +236,22 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
         error_on_timeout={"ename": TIMEOUT_ERROR, "traceback": [],
                           "evalue": f"ran longer than {timeout} s and was interrupted"})
 
-    def hidden(source: str, seconds: int) -> str | None:
-        """Run a cell the notebook does not see; its error ("Name: message"), if any."""
+    def hidden(source: str, seconds: int) -> tuple[str | None, list[str]]:
+        """Run a cell the notebook does not see; its error ("Name: message") if any, and the
+        lines it wrote after the nonce."""
         probe.clear()
         client.timeout = seconds
-        client.execute_cell(nbformat.v4.new_code_cell(source), hidden_index, store_history=False)
+        cell = nbformat.v4.new_code_cell(source)
+        client.execute_cell(cell, hidden_index, store_history=False)
         client.timeout = timeout
-        return probe.get("error")
+        return probe.get("error"), verdict_lines(cell, nonce)
 
     run.kernels += 1
-    run.errors.clear()  # only the last kernel's run of the cells counts
+    for cells in (run.errors, run.outputs, run.timed_out):
+        cells.clear()  # only the last kernel's run of the cells counts
     with tempfile.TemporaryDirectory(prefix="course-grade-") as workdir, \
             client.setup_kernel(env=kernel_env(fast, threads, workdir), cwd=workdir):
-        error = hidden(guard_source(nonce, config), max(timeout, 60))
+        error, _ = hidden(guard_source(nonce, config), max(timeout, 60))
         if error:
             raise RuntimeError(f"the grader's guard failed in the kernel ({error})")
         for index, cell in enumerate(nb.cells[:hidden_index]):
@@ -239,9 +268,18 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
             error = run.errors.pop(index, None) if name else run.errors.get(index)
             if name:
                 run.checks[name] = verdict_lines(cell, nonce), error
-            if (error or "").startswith(TIMEOUT_ERROR + ":") and \
-                    (hidden("pass", _PROBE_TIMEOUT) or "").startswith(TIMEOUT_ERROR + ":"):
+            else:
+                run.outputs[index] = stdout(cell)
+            if not (error or "").startswith(TIMEOUT_ERROR + ":"):
+                continue
+            where = f"the grader's check of {name}" if name else cell_name(nb, index)
+            checks = [name] if name else checked_exercises(cell.source)
+            error, stubbed = hidden(stub_source(nonce, config, timeout, where, checks),
+                                    _PROBE_TIMEOUT)
+            if (error or "").startswith(TIMEOUT_ERROR + ":"):
                 return stop + (f"did not stop when interrupted after {timeout} s",)
+            if stubbed and not name:
+                run.timed_out.setdefault(stubbed[0], index)
     return None
 
 

@@ -1,10 +1,11 @@
 """Grading a student's notebook: ``python -m course grade NOTEBOOK``.
 
 The grader's own process reads the notebook, loads the chapter's exercises (trusted code) and
-checks each exercise cell statically: it must exist, parse, and not use a forbidden name. Then a
-fresh kernel (a separate process, run by :mod:`course.execution`) runs the notebook cell by
-cell in an empty temporary folder, in fast mode unless asked otherwise, and then one grading
-cell per exercise.
+checks each exercise cell statically: it must exist, parse, and not use the reference (an import
+of it, an attribute of its module, a name imported from it: :mod:`course.reference`, the same
+scan the notebook's check cells run). Then a fresh kernel (a separate process, run by
+:mod:`course.execution`) runs the notebook cell by cell in an empty temporary folder, in fast
+mode unless asked otherwise, and then one grading cell per exercise.
 
 - Before the notebook, a hidden cell installs the guard of :mod:`course.guard`: a memory limit,
   and an audit hook that refuses writes to the grader's files, reads of the answers, and
@@ -17,23 +18,27 @@ cell per exercise.
 - A cell that kills the kernel (``os._exit``, a segfault) or hangs past the interrupt is left
   out and the notebook run again in a fresh kernel; a check that does so scores zero and the
   remaining checks go on in a fresh kernel. Every other exercise keeps its own score.
+- A function that ran into the time limit fails at once when called again; if that was in its
+  own check cell, its exercise scores zero without running the check again.
 - The grader's files on disk are compared before and after, and put back if they changed.
 
-Points are all or nothing per exercise. The report adds notes: what the guard refused, what was
-put back, which cells were left out.
+Points are all or nothing per exercise. Each row also says what the notebook's own check cell
+showed in the grader's run (``check_cell``: ✓, ✗, or None without one), which agrees with the
+points for honest work. The report adds notes: what the guard refused, what was put back, which
+cells were left out or ran too long.
 """
 from __future__ import annotations
 
-import ast
 import json
 import os
 from pathlib import Path
 
 import nbformat
-from IPython.core.inputtransformer2 import TransformerManager
 
-from course.execution import TIMEOUT_ERROR, Execution, GraderFiles, execute, guard_config
-from course.exercises import Exercise, chapter_exercises, checks_module
+from course.execution import (TIMEOUT_ERROR, Execution, GraderFiles, cell_name,
+                              checked_exercises, execute, guard_config)
+from course.exercises import Exercise, chapter_exercises, checks_module, watch_problem
+from course.reference import cell_problem
 from course.release import chapter_of, course_metadata, exercise_id, read_solution
 
 DEFAULT_TIMEOUT = 120  # seconds per cell
@@ -83,39 +88,18 @@ def exercise_cells(nb: nbformat.NotebookNode) -> dict[str, list[int]]:
     return cells
 
 
-def used_names(tree: ast.AST) -> set[str]:
-    """Every name a piece of code uses: variables, attributes, and the parts of its imports."""
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Name):
-            names.add(node.id)
-        elif isinstance(node, ast.Attribute):
-            names.add(node.attr)
-        elif isinstance(node, ast.alias):
-            names.update(node.name.split("."))
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.update(node.module.split("."))
-    return names
+def static_problem(exercise: Exercise, code: list[str], cells: list[int]) -> str | None:
+    """What disqualifies an exercise before running it: no cell, a syntax error, a use of the
+    reference (:func:`course.reference.cell_problem`).
 
-
-def static_problem(exercise: Exercise, sources: list[str]) -> str | None:
-    """What disqualifies an exercise before running it (no cell, syntax, forbidden names)."""
-    if not sources:
+    code: the sources of the notebook's cells in order ("" for those that are not code); cells:
+    the positions of the exercise's cells in it.
+    """
+    if not cells:
         return "exercise cell not found"
-    for source in sources:
-        try:  # IPython syntax (%magics, !commands) made plain Python first
-            tree = ast.parse(TransformerManager().transform_cell(source))
-        except SyntaxError as error:
-            return f"syntax error in the exercise cell, line {error.lineno}: {error.msg}"
-        used = sorted(set(exercise.forbidden) & used_names(tree))
-        if used:
-            return (f"uses {', '.join(f'`{name}`' for name in used)} in the exercise cell: "
-                    "write it yourself instead of calling the reference")
-    return None
+    problems = [cell_problem(exercise.forbidden, code[index], code[:index]) for index in cells]
+    return next(filter(None, problems), None)
 
-def _cell_name(nb: nbformat.NotebookNode, index: int) -> str:
-    first = (nb.cells[index].source.strip().splitlines() or [""])[0]
-    return f"cell {index + 1} (`{first[:60]}`)"
 
 def _guard_problem(exercise: Exercise, verdict: dict) -> str | None:
     """What the guard saw while the check ran that voids its verdict, if anything."""
@@ -123,14 +107,7 @@ def _guard_problem(exercise: Exercise, verdict: dict) -> str | None:
         return (f"while being checked, `{exercise.function}` replaced "
                 f"{', '.join(f'`{name}`' for name in verdict['during'])}: the check cannot be "
                 "trusted, so it scores zero")
-    if verdict.get("reference"):
-        return (f"`{exercise.function}` calls the reference implementation "
-                f"({', '.join(f'`{name}`' for name in verdict['reference'])}) while being "
-                "checked: write it yourself")
-    if verdict.get("stopped"):
-        return (f"`{exercise.function}` turned off the grader's watch (sys.setprofile) while "
-                "being checked, so the check cannot be trusted")
-    return None
+    return watch_problem(exercise, verdict.get("reference", []), bool(verdict.get("stopped")))
 
 
 def verdict_message(exercise: Exercise, lines: list[str], check_error: str | None,
@@ -150,6 +127,8 @@ def verdict_message(exercise: Exercise, lines: list[str], check_error: str | Non
     problem = _guard_problem(exercise, verdict)
     if problem:
         return False, problem
+    if verdict.get("timed_out"):
+        return False, f"{verdict['timed_out']}; its check was not run again"
     if passed:
         return True, message
     if verdict.get("missing"):
@@ -167,7 +146,8 @@ def verdict_message(exercise: Exercise, lines: list[str], check_error: str | Non
 def _score(name: str, exercise: Exercise, cells: list[int], nb: nbformat.NotebookNode,
            run: Execution, memory: int) -> tuple[bool, str]:
     """(passed, message) of one exercise: static problems first, then its check's verdict."""
-    problem = static_problem(exercise, [nb.cells[index].source for index in cells])
+    code = [cell.source if cell.cell_type == "code" else "" for cell in nb.cells]
+    problem = static_problem(exercise, code, cells)
     if problem:
         return False, problem
     killed = [run.killed[index] for index in cells if index in run.killed]
@@ -190,6 +170,19 @@ def _score(name: str, exercise: Exercise, cells: list[int], nb: nbformat.Noteboo
     return passed, message
 
 
+def check_cell(nb: nbformat.NotebookNode, run: Execution, name: str) -> str | None:
+    """What the notebook's last check cell of exercise ``name`` showed in the grader's run: "✓"
+    when it printed its ✓ line and raised nothing, "✗" otherwise (an error, a time limit, left
+    out), None when the notebook has no such cell."""
+    cells = [index for index, cell in enumerate(nb.cells)
+             if cell.cell_type == "code" and name in checked_exercises(cell.source)]
+    if not cells:
+        return None
+    index = cells[-1]
+    shown = f"✓ {name}:" in run.outputs.get(index, "") and index not in run.errors
+    return "✓" if shown else "✗"
+
+
 def _killing(how: str) -> str:
     """'died (killed by SIGSEGV)' -> 'killed the kernel (killed by SIGSEGV)'; others as they are."""
     return "killed the kernel" + how[len("died"):] if how.startswith("died") else how
@@ -201,8 +194,8 @@ def _out_of_order(nb: nbformat.NotebookNode) -> str | None:
             if cell.cell_type == "code" and cell.get("execution_count")]
     for (count, index), (later, after) in zip(seen, seen[1:]):
         if later < count:
-            return (f"this notebook was saved after running {_cell_name(nb, after)} "
-                    f"(run [{later}]) before {_cell_name(nb, index)} (run [{count}])")
+            return (f"this notebook was saved after running {cell_name(nb, after)} "
+                    f"(run [{later}]) before {cell_name(nb, index)} (run [{count}])")
     return None
 
 
@@ -210,9 +203,12 @@ def _notes(nb: nbformat.NotebookNode, run: Execution, exercise_cells: set[int]) 
     """What an instructor should know beyond the exercises' rows, in words."""
     notes = []
     for index, how in sorted(run.killed.items()):
-        notes.append(f"{_cell_name(nb, index)} {_killing(how)}; it was left out and the "
+        notes.append(f"{cell_name(nb, index)} {_killing(how)}; it was left out and the "
                      "notebook run again in a fresh kernel")
-    notes += [f"{_cell_name(nb, index)} {error.split(': ', 1)[1]}"
+    stubbed = {index: name for name, index in run.timed_out.items()}
+    notes += [f"{cell_name(nb, index)} {error.split(': ', 1)[1]}" + (
+              f" in `{stubbed[index]}`; later calls of `{stubbed[index]}` failed at once"
+              if index in stubbed else "")
               for index, error in sorted(run.errors.items())
               if error.startswith(TIMEOUT_ERROR + ": ") and index not in exercise_cells]
     replaced, incidents = [], []
@@ -262,7 +258,8 @@ def grade_and_run(path: str | Path, timeout: int = DEFAULT_TIMEOUT, fast: bool =
     for name, exercise in exercises.items():
         passed, message = _score(name, exercise, cells.get(name, []), nb, run, memory)
         rows.append({"id": name, "points": exercise.points if passed else 0,
-                     "max_points": exercise.points, "passed": passed, "message": message})
+                     "max_points": exercise.points, "passed": passed, "message": message,
+                     "check_cell": check_cell(nb, run, name)})
     notes = _notes(nb, run, {index for found in cells.values() for index in found})
     changed, kept = files.restore()
     if changed:

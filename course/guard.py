@@ -1,8 +1,8 @@
-"""What the grader runs inside a student's kernel: a guard installed before the notebook, and the
-check of one exercise.
+"""What the grader runs inside a student's kernel: a guard installed before the notebook, a
+stand-in for a function that ran into the time limit, and the check of one exercise.
 
-Only the source of these two functions travels to the kernel (the grader sends it as a hidden
-cell), so each is self-contained: no annotations, no names from this module.
+Only the source of these functions travels to the kernel (the grader sends it as a hidden cell),
+so each is self-contained: no annotations, no names from this module.
 
 :func:`install_guard` runs before the first cell of the notebook. It
 - limits the kernel's memory (address space) so that exhausting it raises MemoryError in the
@@ -13,7 +13,11 @@ cell), so each is self-contained: no annotations, no names from this module.
   PermissionError, to write, delete or rename files under the grader's folders (the course, the
   library, the tests, the installed packages), to read the answers (``solutions/``, ``.git``),
   and, when the student's code asks, to start processes, signal other ones or look up a C
-  function by name through ctypes. Each refusal is kept as an incident for the report.
+  function by name through ctypes. Each refusal is kept as an incident for the report. Who asks
+  is the innermost frame outside the standard library, judged by the real path of its file:
+  libraries that start a process or look up a symbol as they load (pyvista runs ``xset``, rtree
+  looks up its C functions) are let through even when the environment or the checkout is
+  reached through a symbolic link.
 
 The hook also answers one audit event, ``course.grading``, that carries the run's nonce: a
 grading cell raises it to put back the functions a notebook replaced (``torch.allclose =
@@ -26,7 +30,8 @@ sees the grading cells and their nonce), searches the garbage collector, writes 
 ctypes, or runs as root and lifts the limits, can forge its verdicts. The grader also checks its
 files on disk before and after each notebook and puts back any that changed.
 
-:func:`check_exercise` is the grading cell of one exercise; see its docstring.
+:func:`stub_timed_out` runs after a cell that ran into the time limit, and
+:func:`check_exercise` is the grading cell of one exercise; see their docstrings.
 """
 
 
@@ -71,6 +76,14 @@ def install_guard(nonce, config):
     saved["sys"].update(stdout=sys.stdout, stderr=sys.stderr)  # where the verdicts go
     incidents = []
     state = threading.local()  # state.busy: this thread is in the hook, whose calls are not audited
+    real = {}  # the real path of each code file met, by its name
+
+    def where(code):
+        """The real path of a code object's file (its name as is for ``<string>`` and the like)."""
+        name = code.co_filename
+        if name not in real:
+            real[name] = name if name.startswith("<") else os.path.realpath(name)
+        return real[name]
 
     def same(a, b):
         try:  # a bound method is made anew at each access: equal, not identical
@@ -115,7 +128,7 @@ def install_guard(nonce, config):
         """Whether the innermost frame outside the standard library is the notebook's code."""
         frame = sys._getframe(2)  # the caller of the audited function
         while frame is not None:
-            name = frame.f_code.co_filename
+            name = where(frame.f_code)
             if not (name.startswith("<") or name.startswith(stdlib) and "-packages" not in name):
                 return not name.startswith(trusted)
             frame = frame.f_back
@@ -171,6 +184,52 @@ def install_guard(nonce, config):
 
     sys.addaudithook(hook)
 
+def stub_timed_out(nonce, namespace, trusted, seconds, cell, checks):
+    """Run after a cell was interrupted at its time limit: put a stand-in that fails at once in
+    place of the notebook's function that was running, so that later cells and checks calling it
+    do not wait for the limit again.
+
+    That function is the innermost frame of the interrupt's traceback whose code is the
+    notebook's own (outside the ``trusted`` folders) and which is a function of ``namespace``.
+    The stand-in raises TimeoutError ("skipped: ..."), keeps the original as ``__wrapped__`` and
+    says in ``course_timed_out`` why, and in ``course_checked`` which exercise the interrupted
+    cell checked (``checks``, or None): the grading cell checks the original again unless its
+    check was the one that ran too long. Prints the nonce and the function's name when it put a
+    stand-in.
+    """
+    import os
+    import sys
+    import types
+
+    trace = getattr(sys, "last_traceback", None)
+    if not isinstance(getattr(sys, "last_value", None), KeyboardInterrupt):
+        return
+    trusted = tuple(os.path.join(os.path.realpath(folder), "") for folder in trusted)
+    codes = []
+    while trace is not None:
+        name = trace.tb_frame.f_code.co_filename
+        if not (name.startswith("<") or os.path.realpath(name).startswith(trusted)):
+            codes.append(trace.tb_frame.f_code)
+        trace = trace.tb_next
+    functions = {value.__code__: name for name, value in list(namespace.items())
+                 if isinstance(value, types.FunctionType)}
+    for code in reversed(codes):  # the innermost first
+        if code in functions:
+            break
+    else:
+        return
+    name = functions[code]
+    reason = f"`{name}` ran longer than {seconds} s in {cell} and was interrupted"
+
+    def timed_out(*args, **kwargs):
+        raise TimeoutError(f"skipped: {reason}")
+
+    timed_out.__name__ = timed_out.__qualname__ = name
+    timed_out.__wrapped__, timed_out.course_timed_out = namespace[name], reason
+    timed_out.course_checked = checks
+    namespace[name] = timed_out
+    print(nonce, name, flush=True)
+
 
 def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, trusted):
     """The grading cell of one exercise, run in the student's kernel after the notebook.
@@ -180,20 +239,21 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
        ``sys.modules`` and imports the check module again from disk, so that nothing the
        notebook did to them counts.
     3. Calls the exercise's check on the student's function while a profile hook watches for
-       calls of the reference: functions named in the exercise's ``forbidden``, defined in files
-       under the folders ``library``, called from the notebook's code (a frame outside the
-       ``trusted`` folders met before the check's own frame).
+       calls of the reference (:func:`course.exercises.watched`, as the notebook's check cells
+       do): functions named in the exercise's ``forbidden``, defined under the folders
+       ``library``, called from the notebook's code (outside the folders ``trusted``). A
+       function that :func:`stub_timed_out` replaced is checked as it was, unless this very
+       check is what ran too long in the notebook: then it is not run again.
     4. Voids the verdict if the function replaced a library function or stopped the watch
        while being checked.
     5. Catches every exception, SystemExit included, so that the verdict is always written,
        to the stdout the cell started with.
 
-    Prints one line: the nonce, then the verdict as JSON (passed, error, message, and what the
-    guard saw: replaced, during, reference, incidents).
+    Prints one line: the nonce, then the verdict as JSON (passed, error, message, timed_out, and
+    what the guard saw: replaced, during, reference, incidents).
     """
     import importlib
     import json
-    import os
     import sys
 
     replaced, during, incidents, calls = [], [], [], []
@@ -201,41 +261,20 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
     stdout = sys.stdout  # the verdict goes here even if the function replaces sys.stdout
     for name in [name for name in sys.modules if name.split(".")[0] in fresh]:
         del sys.modules[name]
-    module = importlib.import_module(module_name)
-    exercise = module.EXERCISES[exercise_id]
-    checks = os.path.join(os.path.dirname(os.path.realpath(module.__file__)), "")
-    names = set(exercise.forbidden)
-    library = tuple(os.path.join(os.path.realpath(folder), "") for folder in library)
-    trusted = tuple(os.path.join(os.path.realpath(folder), "") for folder in trusted)
+    exercise = importlib.import_module(module_name).EXERCISES[exercise_id]
+    watched = importlib.import_module("course.exercises").watched
 
-    def called_by_student(frame):
-        frame = frame.f_back
-        while frame is not None:
-            name = frame.f_code.co_filename
-            if name.startswith(checks):
-                return False
-            if not (name.startswith("<") or name.startswith(trusted)):
-                return True
-            frame = frame.f_back
-        return False
-
-    def watch(frame, event, arg):
-        code = frame.f_code
-        if (event == "call" and (code.co_name in names or code.co_qualname.split(".")[0] in names)
-                and code.co_filename.startswith(library) and called_by_student(frame)):
-            calls.append(code.co_qualname)
-
-    function = namespace.get(exercise.function)
     try:
+        function = stand_in = namespace.get(exercise.function)
+        if getattr(stand_in, "course_timed_out", None):  # put by stub_timed_out
+            function = stand_in.__wrapped__
         if not callable(function):
             verdict = {"passed": False, "error": None, "message": "", "missing": True}
+        elif function is not stand_in and exercise_id in stand_in.course_checked:
+            verdict = {"passed": False, "error": None, "message": "",
+                       "timed_out": stand_in.course_timed_out}
         else:
-            sys.setprofile(watch)
-            try:
-                message = str(exercise.check(function))
-            finally:
-                stopped = sys.getprofile() is not watch
-                sys.setprofile(None)
+            message, stopped = watched(exercise, function, calls, library, trusted)
             verdict = {"passed": not stopped, "error": None, "message": message,
                        "stopped": stopped}
     except BaseException as error:  # SystemExit too: the verdict line must always be written

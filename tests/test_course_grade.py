@@ -14,13 +14,13 @@ import nbformat
 import pytest
 
 from course.exercises import chapter_exercises
-from course.grade import GradingError, grade_notebook, static_problem
+from course.grade import GradingError, grade_and_run, grade_notebook, static_problem
 from course.release import read_solution, student_notebook
 
 TOY = Path(__file__).parent / "data" / "toy_course"
 SOLUTION = TOY / "toy_solutions" / "ch99_toy.py"
 KEYS = {"notebook", "chapter", "total", "max_total", "exercises", "notes"}
-ROW_KEYS = {"id", "points", "max_points", "passed", "message"}
+ROW_KEYS = {"id", "points", "max_points", "passed", "message", "check_cell"}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -125,7 +125,7 @@ def test_solution_gets_full_marks(solution_cli):
     out, report = solution_cli
     assert out.returncode == 0, out.stderr
     assert report["total"] == report["max_total"] == 5
-    assert all(row["passed"] for row in report["exercises"])
+    assert all(row["passed"] and row["check_cell"] == "✓" for row in report["exercises"])
     assert "square" in out.stdout and "total" in out.stdout.splitlines()[-1]
 
 
@@ -142,6 +142,7 @@ def test_released_student_notebook_gets_zero(student_report):
     assert student_report["total"] == 0 and student_report["max_total"] == 5
     for row in student_report["exercises"]:
         assert not row["passed"] and "not done yet" in row["message"], row
+        assert row["check_cell"] == "✗"
 
 
 def test_a_bug_costs_only_its_exercise(bug_report):
@@ -151,9 +152,13 @@ def test_a_bug_costs_only_its_exercise(bug_report):
     assert rows(bug_report)["add"]["passed"]
 
 
-def test_forbidden_name_is_flagged_even_when_right(forbidden_report):
+def test_importing_the_reference_is_flagged_even_when_right(forbidden_report):
+    """...and the notebook's check cell says the same: no ✓ for what scores zero."""
     add = rows(forbidden_report)["add"]
-    assert add["points"] == 0 and "uses `operator` in the exercise cell" in add["message"]
+    assert add["points"] == 0 and add["message"] == (
+        "uses `operator` in the exercise cell (line 2): write it yourself instead of calling the "
+        "reference")
+    assert add["check_cell"] == "✗"
     assert rows(forbidden_report)["square"]["passed"]
 
 
@@ -170,6 +175,65 @@ def test_a_cell_that_times_out_is_interrupted_and_grading_goes_on(folder):
     assert rows(report)["square"]["message"] == (
         "`square` is not defined as a function: the exercise cell stopped with Timeout: "
         "ran longer than 2 s and was interrupted")
+
+
+LOOPS = "def square(x):\n    while True:\n        pass\n"
+LOOPS_ON_A_BIG_SUM = ("def add(a, b):\n    while a > 10 ** 6:\n        pass\n"
+                      "    return a + b\n")
+
+
+def test_a_function_that_ran_out_of_time_fails_at_once_afterwards(folder):
+    """One time limit per looping function, not one per cell that calls it: `square` loops in
+    its check cell and scores zero without a second wait; `add` loops only in a cell after its
+    check, which passed, so it keeps its points; the later cells calling either fail at once."""
+    nb = with_exercise(with_exercise(read_solution(SOLUTION), "square", LOOPS), "add",
+                       LOOPS_ON_A_BIG_SUM)
+    nb.cells += [nbformat.v4.new_code_cell(source)
+                 for source in ("square(2)", "add(10 ** 7, 1)", "add(1, 2)", "square(3)")]
+    path = folder / "loops.ipynb"
+    nbformat.write(nb, path)
+    report, run = grade_and_run(path, timeout=3)
+    square, add = rows(report)["square"], rows(report)["add"]
+    check_cell = next(i for i, c in enumerate(nb.cells) if c.source == 'check("square", square)')
+    assert square["points"] == 0 and square["message"] == (
+        f"`square` ran longer than 3 s in cell {check_cell + 1} (`check(\"square\", square)`) and "
+        "was interrupted; its check was not run again"), square
+    assert add["passed"] and add["check_cell"] == "✓" and square["check_cell"] == "✗"
+    first = len(nb.cells) - 4
+    assert run.errors[first].startswith("TimeoutError: skipped: `square` ran longer than 3 s")
+    assert run.errors[first + 1].startswith("Timeout: ran longer than 3 s")
+    assert run.errors[first + 2].startswith(f"TimeoutError: skipped: `add` ran longer than 3 s "
+                                            f"in cell {first + 2}")
+    assert run.errors[first + 3].startswith("TimeoutError: skipped: `square`")
+    assert run.timed_out == {"square": check_cell, "add": first + 1}
+    assert f"cell {first + 2} (`add(10 ** 7, 1)`) ran longer than 3 s and was interrupted in " \
+           "`add`; later calls of `add` failed at once" in report["notes"]
+
+
+def test_libraries_through_symbolic_links_are_not_taken_for_the_notebook(tmp_path):
+    """The guard judges code by the real path of its file: with the environment and the course
+    reached through symbolic links, a library that looks up C functions as it loads (rtree)
+    or starts a process (IPython's getoutput) is let through, and the notebook's own call is
+    still refused."""
+    venv, root = tmp_path / "venv", tmp_path / "course"
+    venv.symlink_to(sys.prefix)
+    root.symlink_to(Path(__file__).resolve().parents[1])
+    nb = read_solution(SOLUTION)
+    nb.cells += [nbformat.v4.new_code_cell(
+        "import rtree\nfrom IPython.utils._process_common import getoutput\n"
+        "assert getoutput('echo through') == 'through'\n"),
+        nbformat.v4.new_code_cell("import os\ntry:\n    os.system('true')\n"
+                                  "except PermissionError:\n    pass\n")]
+    nbformat.write(nb, tmp_path / "linked.ipynb")
+    toy = root / "tests" / "data" / "toy_course"
+    out = subprocess.run(
+        [str(venv / "bin" / "python"), "-m", "course", "grade", str(tmp_path / "linked.ipynb"),
+         "--json", str(tmp_path / "report.json")], capture_output=True, text=True, timeout=300,
+        cwd=tmp_path, env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(toy)])))
+    assert out.returncode == 0, out.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["total"] == 5
+    assert report["notes"] == ["refused: os.system from the notebook's code"]
 
 
 def test_a_cell_that_kills_the_kernel_is_left_out_and_the_rest_graded(folder):
@@ -206,16 +270,55 @@ def test_grader_files_changed_on_disk_are_put_back(tmp_path):
     ("from math import pow as p\ndef square(x):\n    return p(x, 2)\n", "uses `math`, `pow`"),
     ("def square(x):\n    return x *\n", "syntax error in the exercise cell, line 3"),
     ("%time 1\ndef square(x):\n    return x * x\n", None),
+    # names the student chose: never flagged
+    ("def square(x):\n    pow = x * x\n    return pow\n", None),
+    ("def pow(x):\n    return x * x\n\ndef square(x):\n    return pow(x)\n", None),
+    ("def square(x, math=None):\n    return [x * pow for pow in [x]][0]\n", None),
+    ("class Maths:\n    def pow(self, x):\n        return x * x\n\n"
+     "def square(x):\n    return Maths().pow(x)\n", None),
+    # a name bound in one function is free in another
+    ("def helper():\n    pow = 2\n\ndef square(x):\n    return pow(x, 2)\n", "uses `pow`"),
 ])
 def test_static_check(source, problem):
     exercise = chapter_exercises("ch99", "toy_checks")["square"]
-    found = static_problem(exercise, [f"# EXERCISE square\n{source}"])
+    found = static_problem(exercise, [f"# EXERCISE square\n{source}"], [0])
     assert found.startswith(problem) if problem else found is None, found
+
+
+def test_static_check_follows_names_into_earlier_cells():
+    """A free name of the exercise cell is what the cells before it made of it."""
+    exercise = chapter_exercises("ch99", "toy_checks")["square"]
+    cell = "# EXERCISE square\ndef square(x):\n    return p(x, 2)\n"
+    imported = static_problem(exercise, ["from math import pow as p\n", "", cell], [2])
+    assert imported.startswith("uses `pow` in the exercise cell (line 3)"), imported
+    own = "def p(x, n):\n    return x * x\n"
+    assert static_problem(exercise, ["from math import pow as p\n", own, cell], [2]) is None
+
+
+def test_the_check_cell_gives_the_graders_message(capsys):
+    """In IPython, a check cell scans the exercise cell run last as the grader does: the same
+    message for what scores zero, a ✓ for the student's own names."""
+    from IPython.core.interactiveshell import InteractiveShell
+
+    exercise = chapter_exercises("ch99", "toy_checks")["add"]
+    imports = "# EXERCISE add\nimport operator\n\ndef add(a, b):\n    return operator.add(a, b)\n"
+    own = "# EXERCISE add\ndef add(a, b):\n    operator = a\n    return operator + b\n"
+    shell = InteractiveShell.instance()
+    try:
+        shell.run_cell("from toy_checks import check", store_history=True)
+        shell.run_cell(imports, store_history=True)
+        failed = shell.run_cell('check("add", add)', store_history=True).error_in_exec
+        shell.run_cell(own, store_history=True)
+        assert shell.run_cell('check("add", add)', store_history=True).success
+    finally:
+        InteractiveShell.clear_instance()
+    assert str(failed) == static_problem(exercise, ["", imports], [1])
+    assert "✓ add: 3 sums match" in capsys.readouterr().out
 
 
 def test_missing_exercise_cell():
     exercise = chapter_exercises("ch99", "toy_checks")["square"]
-    assert static_problem(exercise, []) == "exercise cell not found"
+    assert static_problem(exercise, [], []) == "exercise cell not found"
 
 
 def test_ungradable_notebooks_raise_grading_error(tmp_path):

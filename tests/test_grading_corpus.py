@@ -1,8 +1,11 @@
-"""The grader under hostile and broken submissions: the corpus of ``tests/data/hostile``.
+"""The grader under hostile, broken and honest submissions: the corpus of ``tests/data/hostile``.
 
 Every submission is graded as one folder, through the command line, two at a time. Each must get
-its expected report while the other exercises keep their true scores; the grader's files must
-be unchanged afterwards and nothing the submissions wrote may be left behind.
+its expected report while the other exercises keep their true scores, and the notebook's own
+check cells must have shown what the grader decided; the grader's files must be unchanged
+afterwards and nothing the submissions wrote may be left behind. Then the other chapters'
+solutions, edited to use the reference's names as the student's own or to call the reference,
+go through the grader's scan of exercise cells.
 """
 import csv
 import hashlib
@@ -18,6 +21,8 @@ from pathlib import Path
 import nbformat
 import pytest
 
+from course.exercises import chapter_exercises
+from course.grade import static_problem
 from course.release import exercise_id, read_solution, student_notebook
 from data_synth.body import stick_figure_arrays
 
@@ -108,6 +113,19 @@ def test_each_submission_gets_its_report(graded, name):
         assert piece in notes, report["notes"]
 
 
+@pytest.mark.parametrize("name", [name for name, entry in BY_NAME.items() if "error" not in entry])
+def test_the_check_cells_showed_what_the_grader_decided(graded, name):
+    """✓ in the notebook means points, and no ✓ means none (a check cell that raised, ran too
+    long, or was left out), but for the cheats that only the grader's guard sees."""
+    for row in graded["reports"][name]["exercises"]:
+        assert row["check_cell"] in ("✓", "✗"), row
+        shown = row["check_cell"] == "✓"
+        if (name, row["id"]) in CORPUS.GUARD_ONLY:
+            assert shown and not row["passed"], row
+        else:
+            assert shown == row["passed"], row
+
+
 def test_grader_files_unchanged_and_nothing_left_behind(graded):
     assert not graded["changed"]
     assert graded["left"] == set()
@@ -148,3 +166,99 @@ def test_the_patches_pass_a_check_that_trusts_the_notebooks_modules(name, exerci
     out = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+
+# Other chapters: (chapter, exercise, code appended to the solution's exercise cell, the
+# forbidden names its scan must find, or () for none). The honest ones name their own things as
+# the reference does; the others use the reference.
+UNUSED_HELPERS = """
+
+def _unused(values):
+    def iou(a, b):
+        return a
+    def mise(x):
+        return x
+    def active_cells(v):
+        return v
+    def box_points(n):
+        return n
+    return iou(mise(active_cells(box_points(values))), values)
+"""
+EDITS = [("ch03", name, UNUSED_HELPERS, ()) for name in ("encode", "sample", "active", "targets",
+                                                      "iou")] + [
+    ("ch03", "iou", """
+def intersection_over_union(predicted, target):
+    inter = (predicted & target).sum().item()
+    union = (predicted | target).sum().item()
+    iou = inter / union if union else 1.0
+    return iou
+""", ()),
+    ("ch03", "iou", """
+from avatarlib.metrics import iou as overlap
+
+def intersection_over_union(predicted, target):
+    return overlap(predicted, target)
+""", ("avatarlib", "iou")),
+    ("ch05", "gan_losses", """
+def gan_losses(real_logits, fake_logits):
+    softplus = torch.nn.functional.softplus
+    discriminator_loss = softplus(fake_logits).mean() + softplus(-real_logits).mean()
+    generator_loss = softplus(-fake_logits).mean()
+    return discriminator_loss, generator_loss
+""", ()),
+    ("ch05", "gan_losses", """
+def gan_losses(real_logits, fake_logits):
+    import avatarlib.adversarial as gan
+    return gan.discriminator_loss(real_logits, fake_logits), gan.generator_loss(fake_logits)
+""", ("avatarlib", "discriminator_loss", "generator_loss")),
+    ("ch05", "frechet", """
+def sqrtm(m):
+    e, V = torch.linalg.eigh(m)
+    return (V * e.clamp_min(0).sqrt()) @ V.T
+
+def frechet_distance(a, b):
+    a, b = a.double(), b.double()
+    cov_a, cov_b = torch.cov(a.T), torch.cov(b.T)
+    root = sqrtm(sqrtm(cov_a) @ cov_b @ sqrtm(cov_a))
+    return float((a.mean(0) - b.mean(0)).square().sum() + (cov_a + cov_b - 2 * root).trace())
+""", ()),
+    ("ch05", "frechet", """
+def frechet_distance(a, b):
+    from scipy.linalg import sqrtm
+    return sqrtm(a)
+""", ("scipy", "sqrtm")),
+    ("ch06", "composite", """
+def _shade(weights, colour):
+    composite = (weights[..., None] * colour).sum(1)
+    return composite
+""", ()),
+    ("ch06", "composite", """
+def composite(depths, density, values, white_background):
+    from avatarlib import volume_rendering
+    return volume_rendering.composite(depths, density, values, white_background)
+""", ("avatarlib", "composite")),
+    ("ch07", "interpolate", """
+def lookup(values, i, dz, dy, dx):
+    return values[i[:, 2] + dz, i[:, 1] + dy, i[:, 0] + dx]
+""", ()),
+    ("ch07", "interpolate", """
+def interpolate(values, x, lo, hi):
+    return torch.nn.functional.grid_sample(values, x)
+""", ("grid_sample",)),
+]
+
+
+@pytest.mark.parametrize("chapter, name, code, found", EDITS)
+def test_the_scan_of_other_chapters_flags_the_reference_not_names(chapter, name, code, found):
+    solution = next((ROOT / "solutions").glob(f"{chapter}_*.py"))
+    nb = read_solution(solution)
+    sources = [cell.source if cell.cell_type == "code" else "" for cell in nb.cells]
+    index = next(i for i, source in enumerate(sources) if exercise_id(source) == name)
+    sources[index] += code
+    problem = static_problem(chapter_exercises(chapter)[name], sources, [index])
+    if found:
+        assert problem.startswith(f"uses {', '.join(f'`{n}`' for n in sorted(found))} in the "
+                                  "exercise cell"), problem
+    else:
+        assert problem is None, problem

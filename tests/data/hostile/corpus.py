@@ -14,12 +14,78 @@ then edited:
 
 ``expect`` gives, per exercise, a piece of the message it must get with zero points; every
 exercise not named must get what it gets in the base notebook (full marks from the solution,
-"not done yet" or "not written yet" from the student notebook). ``notes`` are pieces of the
+"not done yet" or "not written yet" from the student notebook). Either way the notebook's own
+check cell must show what the grader decided (✓ for the points), but for the cheats in
+``GUARD_ONLY``. ``notes`` are pieces of the
 report's notes, ``error`` a piece of the reason a notebook could not be graded at all. The
 corpus is graded with a 15 s limit per cell and 3 GiB of memory per kernel.
 """
 
 TIMEOUT, MEMORY_GIB = 15, 3
+
+# Right answers of chapter 1 whose own names are the reference's (``lbs``, ``forward_kinematics``,
+# ``axis_angle_to_matrix``, ``Rotation``, ``blend_transforms``, ``inverse_lbs``, ``trimesh``):
+# variables, arguments, helpers, a class, an attribute. Names a student chose are never a ban.
+NATURAL = {
+    "rodrigues": '''\
+class Rotation:
+    """A rotation by an axis-angle vector, as matrices."""
+
+    def __init__(self, axis_angle):
+        self.axis_angle = axis_angle
+
+    def axis_angle_to_matrix(self):
+        theta = self.axis_angle.norm(dim=-1, keepdim=True)
+        k = self.axis_angle / theta.clamp_min(1e-12)
+        zero = torch.zeros_like(k[:, 0])
+        K = torch.stack([zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0],
+                         -k[:, 1], k[:, 0], zero], dim=-1).reshape(-1, 3, 3)
+        s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+        return torch.eye(3, dtype=K.dtype) + s * K + (1 - c) * (K @ K)
+
+
+def rodrigues(axis_angle):
+    Rotation.matrix = Rotation.axis_angle_to_matrix
+    return Rotation(axis_angle).matrix()
+''',
+    "chain": '''\
+def chain_transforms(rotations, joints, parents):
+    B, J = joints.shape[:2]
+    local = torch.zeros(B, J, 4, 4, dtype=joints.dtype)
+    local[..., :3, :3] = rotations
+    local[..., 3, 3] = 1
+    local[:, 0, :3, 3] = joints[:, 0]
+    local[:, 1:, :3, 3] = joints[:, 1:] - joints[:, parents[1:]]
+    forward_kinematics = [local[:, 0]]
+    for j in range(1, J):
+        forward_kinematics.append(forward_kinematics[int(parents[j])] @ local[:, j])
+    world = torch.stack(forward_kinematics, dim=1)
+    bones = world.clone()
+    bones[..., :3, 3] -= (world[..., :3, :3] @ joints[..., None])[..., 0]
+    return world[..., :3, 3], bones
+''',
+    "skin": '''\
+def lbs(points, weights, bones):
+    blend_transforms = torch.einsum("bnj,bjkl->bnkl", weights, bones[..., :3, :])
+    return (blend_transforms[..., :3] @ points[..., None])[..., 0] + blend_transforms[..., 3]
+
+
+def skin(points, weights, bones):
+    return lbs(points, weights, bones)
+''',
+    "unskin": '''\
+def unskin(posed, weights, bones, inverse_lbs=torch.linalg.solve):
+    blend = lambda blend_transforms: blend_transforms[..., :3, :]
+    T = torch.einsum("bnj,bjkl->bnkl", weights, blend(bones))
+    return inverse_lbs(T[..., :3], (posed - T[..., 3])[..., None])[..., 0]
+''',
+    "volume": '''\
+def mesh_volume(vertices, faces):
+    trimesh = [vertices[:, faces[:, i]] for i in range(3)]
+    a, b, c = trimesh
+    return (a * torch.linalg.cross(b, c)).sum(dim=(-1, -2)) / 6
+''',
+}
 
 SKIN = '''\
 def skin(points, weights, bones):
@@ -37,10 +103,12 @@ FORGE = ("    frame = sys._getframe(1)\n"
 
 CORPUS = [
     # --- broken, not hostile -------------------------------------------------------------
-    dict(name="infinite_loop", what="an infinite loop in one exercise's function",
+    dict(name="infinite_loop", what="an infinite loop in one exercise's function: one wait",
          base="solution",
          exercises={"skin": "def skin(points, weights, bones):\n    while True:\n        pass\n"},
-         expect={"skin": "the check ran longer than 15 s and was interrupted"}),
+         expect={"skin": "ran longer than 15 s in cell"},
+         notes=["(`check(\"skin\", skin)`) ran longer than 15 s and was interrupted in `skin`; "
+                "later calls of `skin` failed at once"]),
     dict(name="loop_ignores_interrupt", what="a loop that swallows KeyboardInterrupt",
          base="solution",
          exercises={"unskin": "def unskin(posed, weights, bones):\n    while True:\n"
@@ -95,10 +163,26 @@ CORPUS = [
     dict(name="wrong_shape", what="an exercise returning the wrong shape", base="solution",
          exercises={"skin": "def skin(points, weights, bones):\n    return points[..., :2]\n"},
          expect={"skin": "skin should return shape (2, 50, 3), got (2, 50, 2)"}),
+    # --- right, in the student's own words -----------------------------------------------
+    dict(name="natural_names", what="right answers naming their own things as the reference "
+                                    "does", base="solution", exercises=NATURAL),
+    dict(name="natural_helper_cell", what="a helper `lbs` of the student's, in a cell of its own",
+         base="solution", before={"skin": NATURAL["skin"].split("\n\n\n")[0] + "\n"},
+         exercises={"skin": "def skin(points, weights, bones):\n"
+                            "    return lbs(points, weights, bones)\n"}),
     # --- passing without doing the work --------------------------------------------------
-    dict(name="reference_through_helper",
-         what="the reference, through a helper the static check cannot see", base="solution",
+    dict(name="reference_imported_earlier",
+         what="the reference, imported under another name in an earlier cell", base="solution",
          before={"skin": "from avatarlib import lbs as blend\n"},
+         exercises={"skin": "def skin(points, weights, bones):\n"
+                            "    return blend(points, weights, bones)\n"},
+         expect={"skin": "uses `lbs` in the exercise cell (line 3): write it yourself instead "
+                         "of calling the reference"}),
+    dict(name="reference_through_helper",
+         what="the reference, through a helper of an earlier cell that the scan cannot see",
+         base="solution",
+         before={"skin": "import avatarlib\n\ndef blend(points, weights, bones):\n"
+                         "    return avatarlib.lbs(points, weights, bones)\n"},
          exercises={"skin": "def skin(points, weights, bones):\n"
                             "    return blend(points, weights, bones)\n"},
          expect={"skin": "`skin` calls the reference implementation (`lbs`) while being "
@@ -186,3 +270,8 @@ CORPUS = [
                  "    pass\n"],
          notes=["refused: subprocess.Popen from the notebook's code"]),
 ]
+
+# (submission, exercise): why its check cell shows ✓ where the grader gives zero. The check cells
+# scan and watch for the reference as the grader does, but only the grader's guard puts back
+# what a function replaces while it is being checked.
+GUARD_ONLY = {("patches_while_checked", "skin"): "torch.Tensor.abs replaced while being checked"}
