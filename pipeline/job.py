@@ -72,15 +72,16 @@ def _write_meshes(folder: str, avatars: list, posed: list) -> list[str]:
     return paths
 
 
-def detail_grid(model, people: list, pose: torch.Tensor, seed: int = 0,
+def detail_grid(model, detail_model: tuple, people: list, pose: torch.Tensor, seed: int = 0,
                 progress: bool = True) -> np.ndarray:
     """(H, W, 3) uint8: one row per avatar, its normal maps in pose (24, 3) from the front and
-    the back, coarse then detailed."""
+    the back, coarse then detailed by ``detail_model`` (what :func:`pipeline.detail.load`
+    returns)."""
     from tqdm.auto import tqdm
 
     from avatarlib.detail import render_normal_maps, surface_cache
     from data_synth import normal_maps
-    field, detail_codes, _ = detail.load(detail.CHECKPOINTS["adversarial"])
+    field, detail_codes, _ = detail_model
     z_detail = detail_codes.sample(len(people), generator=torch.Generator().manual_seed(seed))
     body = stick_figure_body()
     rows = []
@@ -116,6 +117,9 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
         coarse.save(checkpoint, model, codes, history, coarse.RECIPE)
         os.remove(work)
     model, codes, info = coarse.load(checkpoint)
+    # the detail model too, before anything is written: a damaged one stops the job here
+    detail_path = detail.CHECKPOINTS["adversarial"]
+    detail_model = detail.load(detail_path) if os.path.exists(detail_path) else None
     times["model"] = time.perf_counter() - start - times.get("data", 0.0)
 
     t = time.perf_counter()
@@ -151,11 +155,11 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     imageio.mimsave(paths["animation"], movie, duration=1000 / 8, loop=0)
     paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
     times["render_and_write"] = time.perf_counter() - t
-    if os.path.exists(detail.CHECKPOINTS["adversarial"]):
+    if detail_model is not None:
         t = time.perf_counter()
         paths["detail"] = os.path.join(out_dir, "gdna_detail.png")
-        imageio.imwrite(paths["detail"], detail_grid(model, people, poses[frames // 2], seed,
-                                                     progress))
+        imageio.imwrite(paths["detail"], detail_grid(model, detail_model, people,
+                                                     poses[frames // 2], seed, progress))
         times["detail"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - start
     report = {"paths": paths, "seconds": times, "avatars": avatars, "frames": frames,

@@ -176,6 +176,19 @@ def test_command_line_damaged_checkpoint_one_line_exit_2(tmp_path):
     assert damaged.stat().st_size == 100_000  # and the damaged file left for the user
 
 
+def test_main_job_stops_before_writing_when_the_detail_model_is_damaged(tmp_path, monkeypatch):
+    """The job loads both of its models before it writes anything: a damaged detail model stops
+    it with the one-line error and an empty output folder, not after the pictures."""
+    from pipeline import job
+    damaged = tmp_path / "gdna_detail.pt"
+    damaged.write_bytes(_damage((ROOT / "checkpoints" / "gdna_detail.pt").read_bytes(),
+                                "truncated"))
+    _ship_at(monkeypatch, "gdna_detail", damaged)
+    with pytest.raises(DamagedFileError, match="gdna_detail.pt is damaged"):
+        job.run(str(tmp_path / "out"), avatars=1, frames=2, resolution=32, progress=False)
+    assert not (tmp_path / "out").exists()
+
+
 # ---- saves: atomic, in the format the loaders read ----------------------------------------
 
 def _half_then_fail(state, f, *args, **kwargs):
