@@ -82,6 +82,21 @@ def test_solution_gets_full_marks(graded, chapter):
 
 
 @pytest.mark.parametrize("chapter", CHAPTERS)
+def test_solution_is_graded_without_notes(graded, chapter):
+    """No alarms on honest work: nothing refused, put back, left out or out of time."""
+    report, _ = graded[(chapter, "solution")]
+    assert report["notes"] == [], report["notes"]
+
+
+def test_check_cells_showed_what_the_grader_decided(graded):
+    """A ✓ in a check cell for every exercise with points, and for no other, in the solutions,
+    the student notebooks and the planted bugs."""
+    for (chapter, name), (report, _) in graded.items():
+        for row in report["exercises"]:
+            assert (row["check_cell"] == "✓") == row["passed"], (chapter, name, row)
+
+
+@pytest.mark.parametrize("chapter", CHAPTERS)
 def test_student_notebook_gets_zero(graded, chapter):
     report, _ = graded[(chapter, "student")]
     assert report["total"] == 0, report
