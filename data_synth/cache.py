@@ -10,6 +10,7 @@ not derivable in minutes, are an error instead: :mod:`avatarlib.checkpoint`.)
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -95,14 +96,28 @@ def load(path: str) -> dict | None:
     return _read(path)[0]
 
 
+@contextlib.contextmanager
+def one_thread():
+    """Run torch on one thread inside: its reductions and matrix products round differently
+    with one thread and with two, and the world must be the same bits whoever builds it."""
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def cached(path: str, build) -> dict:
-    """The entry at ``path``, built by ``build()`` and saved when missing or damaged (a damaged
-    entry with a one-line warning on stderr)."""
+    """The entry at ``path``, built by ``build()`` on one thread (:func:`one_thread`) and saved
+    when missing or damaged (a damaged entry with a one-line warning on stderr)."""
     arrays, damage = _read(path)
     if arrays is None:
         if damage is not None:
             from avatarlib.checkpoint import DamagedFileError, warn
             warn(DamagedFileError(path, damage, "rebuilding it"))
-        arrays = build()
+        with one_thread():
+            arrays = build()
         save(path, arrays)
     return arrays

@@ -109,8 +109,7 @@ def _job(args) -> dict:
 
 
 def _worker_init():
-    torch.set_num_threads(1)  # one process per core beats two threads per process here
-    torch.set_flush_denormal(True)
+    torch.set_flush_denormal(True)  # (each build runs on one thread: cache.one_thread)
 
 
 def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: int = 1,

@@ -153,4 +153,6 @@ def test_true_normal_maps_lie_on_the_figure_and_match_trimesh_rays():
     rendered = normals.reshape(-1, 3)[pixels[seen]]
     cos = (rendered * (want[order][seen] @ R.T)).sum(1)
     assert seen.float().mean() > 0.99
-    assert cos.mean() > 0.99 and (cos > 0.95).float().mean() > 0.97, cos.quantile(0.03)
+    # a few grazing pixels on the folds of a wrinkle (4 of 360 here) land on either side of it
+    # by the two routes: the median and the share that agree, not the mean, which they drag
+    assert cos.median() > 0.999 and (cos > 0.95).float().mean() > 0.97, cos.quantile(0.03)
