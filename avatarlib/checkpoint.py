@@ -55,6 +55,23 @@ def shipped_remedy(path, shipped, command: str) -> str:
     return fix
 
 
+def variant_remedy(path, shipped: dict, command: str, default: str) -> str:
+    """What to do about a damaged checkpoint ``path`` of a command that trains variants
+    (``shipped``: variant -> its shipped file): the variant whose file has ``path``'s name (else
+    ``default``), retrained by ``<command> --variant <variant>``, into ``path``'s folder when it
+    is not the shipped file; or restored from git when it is."""
+    path = os.fspath(path)
+    variant = next((v for v, p in shipped.items()
+                    if os.path.basename(p) == os.path.basename(path)), default)
+    ships = shipped[variant]
+    command = f"{command} --variant {variant}"
+    if os.path.abspath(path) != os.path.abspath(ships):
+        command += f" --out {os.path.dirname(path) or '.'}"
+    note = ("" if os.path.basename(path) == os.path.basename(ships) else
+            f" (it writes {os.path.basename(ships)} there)")
+    return shipped_remedy(path, ships, command) + note
+
+
 def save_atomic(path, state) -> None:
     """``torch.save(state)`` to a temporary file in ``path``'s folder, flushed to disk, then
     renamed over ``path``: never a half-written checkpoint. The temporary file is removed when

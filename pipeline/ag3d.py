@@ -24,7 +24,7 @@ from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, project
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.body_deformer import BodyDeformer
 from avatarlib.body_prior import BodySdf
-from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
+from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, variant_remedy
 from data_synth import images
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, JOINT
@@ -139,16 +139,8 @@ def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str
 def remedy(variant: str = "normal", path: str | None = None) -> str:
     """What to do when the checkpoint of ``variant`` at ``path`` (default: the shipped one) is
     missing or damaged."""
-    path = path or CHECKPOINTS[variant]
-    variant = next((v for v, p in CHECKPOINTS.items()     # a copy named like a shipped file
-                    if os.path.basename(p) == os.path.basename(path)), variant)
-    shipped = CHECKPOINTS[variant]
-    command = f"python -m pipeline ag3d --variant {variant}"
-    if os.path.abspath(path) != os.path.abspath(shipped):
-        command += f" --out {os.path.dirname(path) or '.'}"
-    note = ("" if os.path.basename(path) == os.path.basename(shipped) else
-            f" (it writes {os.path.basename(shipped)} there)")
-    return shipped_remedy(path, shipped, command) + note
+    return variant_remedy(path or CHECKPOINTS[variant], CHECKPOINTS, "python -m pipeline ag3d",
+                          variant)
 
 
 def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:

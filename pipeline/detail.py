@@ -22,7 +22,7 @@ import torch
 from torch.nn.functional import normalize
 
 from avatarlib.checkpoint import (DamagedFileError, applying, load_checkpoint, save_atomic,
-                                  shipped_remedy, warn)
+                                  variant_remedy, warn)
 from avatarlib.detail import (DetailRecipe, NormalField, SurfaceCache, normal_consistency,
                               render_normal_maps, surface_cache, train_detail)
 from avatarlib.discriminator import Discriminator
@@ -117,16 +117,7 @@ def save(path: str, field: NormalField, codes: LatentCodes, history: list) -> No
 
 def remedy(path: str) -> str:
     """What to do when the detail checkpoint at ``path`` is missing or damaged."""
-    name = os.path.basename(path)
-    variant = next((v for v, p in CHECKPOINTS.items() if os.path.basename(p) == name),
-                   "adversarial")
-    shipped = CHECKPOINTS[variant]
-    command = f"python -m pipeline detail --variant {variant}"
-    if os.path.abspath(path) != os.path.abspath(shipped):
-        command += f" --out {os.path.dirname(path) or '.'}"
-    note = ("" if os.path.basename(path) == os.path.basename(shipped) else
-            f" (it writes {os.path.basename(shipped)} there)")
-    return shipped_remedy(path, shipped, command) + note
+    return variant_remedy(path, CHECKPOINTS, "python -m pipeline detail", "adversarial")
 
 
 def load(path: str) -> tuple[NormalField, LatentCodes, list]:
