@@ -115,6 +115,7 @@ dependencies:
       - rfc3987-syntax==1.1.0
       - rich==15.0.0
       - rich-rst==2.2.0
+      - ruff==0.17.7
       - rpds-py==2026.9.1
       - rtree==1.4.1
       - scikit-image==0.26.0

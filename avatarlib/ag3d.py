@@ -2,7 +2,7 @@
 
 The generator draws canonical triplanes from a latent code; the field at a canonical point is the
 body model's signed distance plus a bounded learned residual (positive inside), and colour
-features; posed points are sent to canonical space by :class:`~avatarlib.body_deformer.
+features; posed points are sent to canonical space by :class:`~avatarlib.ag3d_deformer.
 BodyDeformer`; the volume renderer (:mod:`avatarlib.volume_rendering`) composites colour
 features and normals along camera rays; super-resolution doubles the raw image; four
 discriminators judge the image, the normal map and their face crops, all conditioned on camera
@@ -26,13 +26,13 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._checks import check_device, check_tensor
-from .body_deformer import BodyDeformer
-from .body_prior import BodySdf
+from .ag3d_deformer import BodyDeformer
+from .ag3d_body_sdf import BodySdf
 from .discriminator import Discriminator
 from .normals import BACKGROUND, skin_normals
 from .rasterize import pixel_rays
 from .triplane import SdfDensity, TriplaneDecoder, sample_triplanes
-from .triplane_generator import SuperResolution, TriplaneGenerator
+from .ag3d_generator import SuperResolution, TriplaneGenerator
 from .volume_rendering import render_rays
 
 

@@ -4,9 +4,9 @@ SNARF evaluates its skinning MLP at every Broyden step of every candidate. Fast-
 step cost one trilinear lookup and a few 3x3 products:
 
 1. **voxel skinning weights**: the canonical weights live on a grid over the canonical body's box
-   (:class:`~avatarlib.weight_interpolation.WeightGrid`; Fast-SNARF: 16 x 64 x 64, thin along
+   (:class:`~avatarlib.weight_grid.WeightGrid`; Fast-SNARF: 16 x 64 x 64, thin along
    depth), taken from the body model, from a skinning MLP evaluated at the nodes, or learned
-   node by node (:class:`~avatarlib.weight_interpolation.LearnedWeightGrid`);
+   node by node (:class:`~avatarlib.weight_grid.LearnedWeightGrid`);
 2. **precomputed skinning**: for the current bones, every node stores its blended transform
    T(v) = sum_j w_j(v) A_j[:3, :4] (12 numbers). Blending is linear in w, so the trilinear
    interpolation of T *is* the blend of the trilinear weights: the search solves exactly
@@ -41,7 +41,7 @@ import torch
 
 from ._checks import check_number, check_same, check_tensor
 from .snarf import SNARF_SEED_BONES, Correspondences, seed_points, unique_candidates
-from .weight_interpolation import WeightGrid
+from .weight_grid import WeightGrid
 
 #: Below this many active candidates a step runs eagerly (compiling for tiny sizes costs more).
 _COMPILE_MIN_ROWS = 256
@@ -325,7 +325,7 @@ class FastSnarf:
     same call as :class:`avatarlib.snarf.SnarfSearch` (chapter 2's search).
 
     weights: a :class:`WeightGrid` (the body model's weights, or a learned grid's current
-    ones: :class:`~avatarlib.weight_interpolation.LearnedWeightGrid`), or a weights function
+    ones: :class:`~avatarlib.weight_grid.LearnedWeightGrid`), or a weights function
     (M, 3), (M,) -> (M, J) such as a skinning MLP, evaluated at the nodes of a ``resolution`` grid
     over ``box`` at every call (Fast-SNARF's ``mlp`` mode), once for the whole batch, or once per
     batch element if ``per_subject`` (a field conditioned on each subject's code, as in gDNA).

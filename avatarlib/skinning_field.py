@@ -100,7 +100,7 @@ def fit_to_body(field: SkinningField, vertices: torch.Tensor, faces: torch.Tenso
     """
     import trimesh
 
-    from .weight_interpolation import VertexWeights
+    from .weight_grid import VertexWeights
 
     check_tensor("vertices", vertices, ("V", 3), dims := {}, finite=True)
     check_tensor("weights", weights, ("V", field.num_bones), dims)

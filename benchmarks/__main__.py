@@ -167,7 +167,7 @@ def bench_snarf(points: int = 2000, throughput_points: int = 10_000, fit_steps: 
     import trimesh
 
     from avatarlib.snarf import SNARF_SEED_BONES, correspondences, skin_rows
-    from avatarlib.weight_interpolation import VertexWeights
+    from avatarlib.weight_grid import VertexWeights
     from data_synth.body import stick_figure_body
     from data_synth.poses import sample_poses
     from data_synth.skeleton import DA_POSE
@@ -334,7 +334,7 @@ def bench_avatar(repeats: int = 3) -> list[dict]:
 
 
 def bench_gdna(repeats: int = 3) -> dict:
-    from avatarlib.gdna import CoarseModel, CoarseRecipe, train_coarse
+    from avatarlib.gdna_coarse import CoarseModel, CoarseRecipe, train_coarse
     from avatarlib.latent_codes import LatentCodes
     from data_synth.body import stick_figure_body
     from data_synth.identity import sample_betas
@@ -385,7 +385,7 @@ def bench_gdna(repeats: int = 3) -> dict:
 
 def bench_detail(repeats: int = 5) -> dict:
     from avatarlib import adversarial as gan
-    from avatarlib.detail import (DetailRecipe, cosine_loss, render_normal_maps, surface_cache,
+    from avatarlib.gdna_detail import (DetailRecipe, cosine_loss, render_normal_maps, surface_cache,
                                   train_detail)
     from avatarlib.latent_codes import LatentCodes
     from avatarlib.rasterize import pixel_centres
@@ -512,7 +512,7 @@ def bench_fast_snarf(points: int = 10_000, fit_steps: int = 300, repeats: int = 
     from avatarlib import fast_snarf
     from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, correspondences,
                                  seed_points, skin_rows, unique_candidates)
-    from avatarlib.weight_interpolation import WeightGrid
+    from avatarlib.weight_grid import WeightGrid
     from data_synth.body import stick_figure_body
     from data_synth.poses import sample_poses
     from data_synth.skeleton import DA_POSE

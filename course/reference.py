@@ -5,14 +5,14 @@ A zero for "calling the reference" is for using it, never for a name the student
 flags, in an exercise cell, against the exercise's ``forbidden`` names:
 
 - an import whose module or imported name has a forbidden part: ``import kornia``,
-  ``from avatarlib.metrics import iou``, ``from torch.linalg import inv`` (chapter 7 bans
+  ``from avatarlib.shape_metrics import iou``, ``from torch.linalg import inv`` (chapter 7 bans
   ``linalg``);
 - an attribute of a module, when the attribute is forbidden: ``avatarlib.lbs``,
   ``torch.linalg.inv``, ``F.grid_sample`` after ``import torch.nn.functional as F``;
 - a name the cell reads without binding it (a free name of the cell) that an earlier cell
   imported with a forbidden name (``from avatarlib import lbs as blend``, then ``blend(...)``),
   or that is forbidden and was not defined by an earlier cell (``iou`` after
-  ``from avatarlib.metrics import *``).
+  ``from avatarlib.shape_metrics import *``).
 
 Never a variable, argument, function or class that the cell or an earlier cell defines, nor an
 attribute of one (``iou = inter / union``, ``def lookup(...)``, ``self.composite``,

@@ -18,6 +18,7 @@ import os
 import numpy as np
 import torch
 import trimesh
+from avatarlib.runtime import flush_denormals
 
 from .body import shaped_joints, stick_figure_body
 from .cache import cached, default_cache_dir, key
@@ -108,8 +109,6 @@ def _job(args) -> dict:
                                           seed=scan_seed))
 
 
-def _worker_init():
-    torch.set_flush_denormal(True)  # (each build runs on one thread: cache.one_thread)
 
 
 def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: int = 1,
@@ -142,7 +141,7 @@ def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: in
         results = map(_job, jobs)
         pool = None
     else:
-        pool = multiprocessing.get_context("fork").Pool(workers, initializer=_worker_init)
+        pool = multiprocessing.get_context("fork").Pool(workers, initializer=flush_denormals)
         results = pool.imap(_job, jobs)
     if progress:
         from tqdm.auto import tqdm

@@ -22,8 +22,8 @@ from torch.nn import functional as F
 
 from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, project
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-from avatarlib.body_deformer import BodyDeformer
-from avatarlib.body_prior import BodySdf
+from avatarlib.ag3d_deformer import BodyDeformer
+from avatarlib.ag3d_body_sdf import BodySdf
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, variant_remedy
 from data_synth import images
 from data_synth.body import stick_figure_body

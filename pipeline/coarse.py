@@ -13,12 +13,12 @@ import os
 import torch
 
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
-from avatarlib.gdna import CoarseModel, CoarseRecipe, train_coarse
-from avatarlib.generator import ShapeGenerator
+from avatarlib.gdna_coarse import CoarseModel, CoarseRecipe, train_coarse
+from avatarlib.gdna_generator import ShapeGenerator
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.occupancy import OccupancyNetwork
 from avatarlib.skinning_field import SkinningField
-from avatarlib.warp import WarpField
+from avatarlib.gdna_warp import WarpField
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 

@@ -5,7 +5,7 @@
 gDNA's normal field is 8 x 256 with 4 encoding frequencies on 64-d detail codes with 256 x 256
 maps; the course's is 4 x 128 with 9 frequencies (the world's wrinkles have wave numbers up to
 210 rad/m, and sin(2^l x) reaches 256 rad/m at l = 8) on 32-d codes with 128 x 128 maps
-(:mod:`avatarlib.detail` lists the other differences). The
+(:mod:`avatarlib.gdna_detail` lists the other differences). The
 ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the field trained with
 ``1 - cos`` alone, and with the adversarial loss as well; each scored by the Frechet distance of
 its normal maps (sampled new people, and the training people) to the real ones, and by normal
@@ -23,7 +23,7 @@ from torch.nn.functional import normalize
 
 from avatarlib.checkpoint import (DamagedFileError, applying, load_checkpoint, save_atomic,
                                   variant_remedy, warn)
-from avatarlib.detail import (DetailRecipe, NormalField, SurfaceCache, normal_consistency,
+from avatarlib.gdna_detail import (DetailRecipe, NormalField, SurfaceCache, normal_consistency,
                               render_normal_maps, surface_cache, train_detail)
 from avatarlib.discriminator import Discriminator
 from avatarlib.frechet import FeatureNet, frechet_distance

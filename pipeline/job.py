@@ -79,7 +79,7 @@ def detail_grid(model, detail_model: tuple, people: list, pose: torch.Tensor, se
     returns)."""
     from tqdm.auto import tqdm
 
-    from avatarlib.detail import render_normal_maps, surface_cache
+    from avatarlib.gdna_detail import render_normal_maps, surface_cache
     from data_synth import normal_maps
     field, detail_codes, _ = detail_model
     z_detail = detail_codes.sample(len(people), generator=torch.Generator().manual_seed(seed))

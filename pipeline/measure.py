@@ -115,11 +115,11 @@ def fit_coarse(model, codes, scan: dict, starts: int = 8, steps: int = 500,
                progress: bool = False) -> dict:
     """gDNA's fit of the coarse model to one posed scan (a dict of
     :func:`data_synth.scans.make_scan`; its pose is known): ``starts`` codes from the codes'
-    Gaussian, each fitted with its body shape (:func:`avatarlib.gdna.fit_scan`), meshed,
+    Gaussian, each fitted with its body shape (:func:`avatarlib.gdna_coarse.fit_scan`), meshed,
     reposed and compared with the scan; the start of lowest Chamfer distance wins.
-    returns: its mesh (posed), code, betas and :class:`avatarlib.metrics.SurfaceDistances`."""
-    from avatarlib.gdna import fit_scan
-    from avatarlib.metrics import mesh_distances
+    returns: its mesh (posed), code, betas and :class:`avatarlib.shape_metrics.SurfaceDistances`."""
+    from avatarlib.gdna_coarse import fit_scan
+    from avatarlib.shape_metrics import mesh_distances
     from data_synth.subject import canonical_bones
 
     from .coarse import body_bounds
@@ -154,7 +154,7 @@ def fit_naked_body(scan: dict, steps: int = 300, lr: float = 0.05, points: int =
     symmetric Chamfer distance between its vertices and the scan's surface points."""
     import trimesh
 
-    from avatarlib.metrics import mesh_distances
+    from avatarlib.shape_metrics import mesh_distances
     body = stick_figure_body()
     pose = torch.as_tensor(scan["pose"], dtype=torch.float32)[None]
     target = _trimesh(scan["vertices"], scan["faces"])

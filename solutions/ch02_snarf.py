@@ -189,7 +189,7 @@ check("broyden", solve_broyden)
 
 # %% tags=["experiment"]
 mesh = trimesh.Trimesh(canonical_vertices.numpy(), body.faces.numpy(), process=False)
-from avatarlib.weight_interpolation import VertexWeights
+from avatarlib.weight_grid import VertexWeights
 
 body_weights = VertexWeights(canonical_vertices, body.weights, k=10)
 surface = torch.tensor(mesh.sample(20000, seed=0), dtype=torch.float32)

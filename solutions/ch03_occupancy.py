@@ -63,7 +63,7 @@ from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
 from avatarlib.skinning_field import SkinningField
 from avatarlib.snarf import correspondences
 from avatarlib.snarf_avatar import PoseOccupancy, Recipe, SnarfAvatar, train_avatar
-from avatarlib.weight_interpolation import VertexWeights
+from avatarlib.weight_grid import VertexWeights
 from course.checks.ch03 import check
 from data_synth.poses import motion
 from data_synth.render import render_meshes

@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from avatarlib.gdna import CoarseRecipe
+from avatarlib.gdna_coarse import CoarseRecipe
 from course.checks.ch04 import check
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
@@ -255,7 +255,7 @@ def sample_features(volume, x, bounds):
 check("sample_features", sample_features)
 
 # %% [markdown]
-# `avatarlib.generator` holds the same two pieces (`AdaIN`, `sample_volume`) and the generator.
+# `avatarlib.gdna_generator` holds the same two pieces (`AdaIN`, `sample_volume`) and the generator.
 # The course trains it on a CPU, so everything is scaled down from gDNA (`pipeline.coarse`):
 #
 # | | gDNA | this course |
@@ -296,10 +296,10 @@ plt.show()
 # each canonical point of a body of shape $\beta$ to the neutral body's space first, with a
 # learned residual field $x_n = x + d(x, \beta / 10)$, and reads the volume there. The warp is
 # trained alongside, with weight 10, to map the body model's vertices of shape $\beta$ onto the
-# neutral ones (the warp loss, `avatarlib.warp.warp_loss`); the clothes then ride along.
+# neutral ones (the warp loss, `avatarlib.gdna_warp.warp_loss`); the clothes then ride along.
 #
 # The warp depends on the body model alone, so the course fits it alone first
-# (`avatarlib.gdna.fit_warp`, 3000 steps, half a minute, down to 3 mm of mean vertex error).
+# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps, half a minute, down to 3 mm of mean vertex error).
 # Then it trains with the rest, as in gDNA. How well does the shipped model's warp do?
 # Vertices of 200 random body shapes, Da-pose:
 
@@ -326,7 +326,7 @@ print(f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwar
 #
 # ## 4. Training the coarse stage
 #
-# One training step (`avatarlib.gdna.train_coarse`): draw a batch of scans and their codes, run
+# One training step (`avatarlib.gdna_coarse.train_coarse`): draw a batch of scans and their codes, run
 # the generator once, and sum
 #
 # - the posed occupancy BCE: each posed point's canonical candidates from the SNARF search with
@@ -458,7 +458,7 @@ for name in measure.GARMENTS:
 # A scan of a person the model never saw, in a known pose: find the code and the body size whose
 # posed occupancy matches the scan's labelled points (gDNA supp. Sec. 1.5). Adam at $10^{-2}$ on
 # $(z, \beta)$ against the BCE plus $\lambda\,\|z\|^2$, the networks fixed, from 8 random codes
-# at once (`avatarlib.gdna.fit_scan`); then each of the 8 is meshed, reposed and compared with
+# at once (`avatarlib.gdna_coarse.fit_scan`); then each of the 8 is meshed, reposed and compared with
 # the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50; with
 # our BCE (a mean over points) that pulls every fit to the mean person (15.5 mm of Chamfer
 # distance on a held-out scan, against 7.7 mm with $\lambda = 1$, the course's default). The

@@ -59,7 +59,7 @@ import trimesh
 from torch import nn
 from torch.nn import functional as F
 
-from avatarlib.detail import (DetailRecipe, camera_normals, normal_consistency, paint,
+from avatarlib.gdna_detail import (DetailRecipe, camera_normals, normal_consistency, paint,
                               render_normal_maps, train_detail)
 from avatarlib.frechet import FeatureNet
 from avatarlib.latent_codes import LatentCodes
@@ -344,7 +344,7 @@ print(f"subject {person}: ray marching {march_time:.1f} s, mesh + rasterising {m
 # faces that LBS folded between the legs, which the search through the deformer does not see.
 # At 128 x 128 and 18 views, ray marching would take about 160 s a person (`python -m
 # benchmarks --only detail` times one 64 x 64 view, 2.3 s); the mesh route takes 2.2 s, so the
-# course caches with it (`avatarlib.detail.surface_cache`) and keeps the ray marcher for
+# course caches with it (`avatarlib.gdna_detail.surface_cache`) and keeps the ray marcher for
 # checking.
 #
 # ## 3. Skinning normals
@@ -402,7 +402,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 #
 # ## 4. The detail stage
 #
-# The normal field (`avatarlib.detail.NormalField`) takes the positional encoding of the
+# The normal field (`avatarlib.gdna_detail.NormalField`) takes the positional encoding of the
 # shape-neutral point $x_n$, the detail code, the feature volume's features there and the
 # coarse normal, and predicts a correction to the coarse normal; its last layer starts at zero,
 # so training starts from the coarse shape. Skinned (section 3) and turned to the view, its

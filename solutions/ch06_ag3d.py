@@ -58,7 +58,7 @@ from torch.nn import functional as F
 
 from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
 from avatarlib import inverse_lbs, lbs
-from avatarlib.body_deformer import BodyDeformer
+from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.rasterize import pixel_rays
 from avatarlib.volume_rendering import importance_depths, render_rays, stratified_depths
 from course.checks.ch06 import check

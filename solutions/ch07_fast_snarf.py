@@ -70,7 +70,7 @@ from avatarlib.lbs import blend_transforms
 from avatarlib.skinning_field import SkinningField, fit_to_body
 from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, correspondences, seed_points,
                              skin_rows, unique_candidates)
-from avatarlib.weight_interpolation import WeightGrid
+from avatarlib.weight_grid import WeightGrid
 from course.checks.ch07 import check
 from data_synth.body import stick_figure_body
 from data_synth.poses import sample_poses

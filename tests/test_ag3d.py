@@ -13,14 +13,14 @@ from torch.nn import functional as F
 
 from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, body_ray_bounds, crop, project
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-from avatarlib.body_deformer import BodyDeformer
-from avatarlib.body_prior import BodySdf
+from avatarlib.ag3d_deformer import BodyDeformer
+from avatarlib.ag3d_body_sdf import BodySdf
 from avatarlib.lbs import lbs
 from avatarlib.rasterize import rasterize_perspective
 from avatarlib.triplane import sample_triplanes
-from avatarlib.triplane_generator import ModulatedConv2d, TriplaneGenerator
+from avatarlib.ag3d_generator import ModulatedConv2d, TriplaneGenerator
 from avatarlib.volume_rendering import composite, sample_pdf
-from avatarlib.weight_interpolation import VertexWeights, WeightGrid
+from avatarlib.weight_grid import VertexWeights, WeightGrid
 from course.checks import ch06
 
 SMALL = AG3DConfig(channels=8, plane_resolution=16, features=8, resolution=16, focal=32.0,

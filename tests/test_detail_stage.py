@@ -11,7 +11,7 @@ import scipy.linalg
 import torch
 
 from avatarlib import adversarial as gan
-from avatarlib.detail import (DetailRecipe, NormalField, SurfaceCache, cosine_loss,
+from avatarlib.gdna_detail import (DetailRecipe, NormalField, SurfaceCache, cosine_loss,
                               render_normal_maps, train_detail)
 from avatarlib.discriminator import Discriminator, minibatch_stddev
 from avatarlib.frechet import FeatureNet, frechet_distance

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from avatarlib import fast_snarf
-from avatarlib.body_deformer import BodyDeformer
+from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.fast_snarf import (FastSnarf, implicit_points, inverse3, lookup, search,
                                   transform_grid)
 from avatarlib.lbs import blend_transforms
@@ -22,7 +22,7 @@ from avatarlib.skinning_field import SkinningField, fit_to_body
 from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, SnarfSearch, correspondences,
                              seed_points, unique_candidates)
 from avatarlib.snarf_avatar import SnarfAvatar
-from avatarlib.weight_interpolation import LearnedWeightGrid, WeightGrid
+from avatarlib.weight_grid import LearnedWeightGrid, WeightGrid
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, PARENTS
 

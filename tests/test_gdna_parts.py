@@ -8,12 +8,12 @@ import torch
 
 from test_snarf_avatar import rigid_bones
 
-from avatarlib.gdna import CoarseModel
-from avatarlib.generator import AdaIN, ShapeGenerator, sample_volume
+from avatarlib.gdna_coarse import CoarseModel
+from avatarlib.gdna_generator import AdaIN, ShapeGenerator, sample_volume
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
 from avatarlib.skinning_field import SkinningField
-from avatarlib.warp import WarpField, warp_loss
+from avatarlib.gdna_warp import WarpField, warp_loss
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
@@ -174,7 +174,7 @@ def test_coarse_model_loss_reaches_codes_skinning_warp_and_generator():
 
 
 def test_coarse_training_lowers_every_loss(tmp_path):
-    from avatarlib.gdna import CoarseRecipe, train_coarse
+    from avatarlib.gdna_coarse import CoarseRecipe, train_coarse
     from data_synth.subject import load_population
     scans = load_population(3, n_near=2000, n_box=250)
     assert scans.bones.shape == (3, 24, 4, 4) and scans.joints.shape == (3, 24, 3)
@@ -198,7 +198,7 @@ def test_coarse_training_lowers_every_loss(tmp_path):
 
 
 def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
-    from avatarlib.gdna import fit_warp
+    from avatarlib.gdna_coarse import fit_warp
     body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
     g = torch.Generator().manual_seed(0)
     pool, unseen = torch.randn(64, 10, generator=g), torch.randn(16, 10, generator=g)

@@ -195,7 +195,7 @@ def intersection_over_union(predicted, target):
     return iou
 """, ()),
     ("ch03", "iou", """
-from avatarlib.metrics import iou as overlap
+from avatarlib.shape_metrics import iou as overlap
 
 def intersection_over_union(predicted, target):
     return overlap(predicted, target)

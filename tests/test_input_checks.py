@@ -25,23 +25,23 @@ import torch
 from avatarlib import BodyModel, axis_angle_to_matrix, blend_transforms, forward_kinematics
 from avatarlib import inverse_lbs, lbs
 from avatarlib import adversarial, aggregation, broyden, encoding, fast_snarf, frechet, meshing
-from avatarlib import metrics, normals, occupancy, rasterize, raymarch, sampling, snarf
+from avatarlib import shape_metrics as metrics, normals, occupancy, rasterize, raymarch, sampling, snarf
 from avatarlib import latent_codes, training, triplane, volume_rendering as vr
 from avatarlib.ag3d import body_ray_bounds, crop
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-from avatarlib.body_deformer import BodyDeformer
-from avatarlib.body_prior import BodySdf, sample_surface
-from avatarlib.detail import NormalField, SurfaceCache, cosine_loss, render_normal_maps
-from avatarlib.detail import train_detail
+from avatarlib.ag3d_deformer import BodyDeformer
+from avatarlib.ag3d_body_sdf import BodySdf, sample_surface
+from avatarlib.gdna_detail import NormalField, SurfaceCache, cosine_loss, render_normal_maps
+from avatarlib.gdna_detail import train_detail
 from avatarlib.discriminator import Discriminator
-from avatarlib.gdna import CoarseModel, fit_scan, train_coarse
-from avatarlib.generator import ShapeGenerator, sample_volume
+from avatarlib.gdna_coarse import CoarseModel, fit_scan, train_coarse
+from avatarlib.gdna_generator import ShapeGenerator, sample_volume
 from avatarlib.mlp import ImplicitMLP
 from avatarlib.skinning_field import HierarchicalSoftmax, SkinningField, fit_to_body
 from avatarlib.snarf_avatar import PoseOccupancy, SnarfAvatar, bone_points, train_avatar
-from avatarlib.triplane_generator import SuperResolution, TriplaneGenerator
-from avatarlib.warp import WarpField, warp_loss
-from avatarlib.weight_interpolation import LearnedWeightGrid, VertexWeights, WeightGrid
+from avatarlib.ag3d_generator import SuperResolution, TriplaneGenerator
+from avatarlib.gdna_warp import WarpField, warp_loss
+from avatarlib.weight_grid import LearnedWeightGrid, VertexWeights, WeightGrid
 
 META = torch.device("meta")
 NAN, INF = float("nan"), float("inf")
@@ -1345,14 +1345,14 @@ CASES = [
     case("discriminator-condition-missing",
          lambda: Discriminator(8, (4, 4), condition_dim=2)(torch.zeros(2, 3, 8, 8)),
          Raises("condition", "expected a torch.Tensor of shape (B, 2), got NoneType")),
-    case("triplane_generator-resolution-not-power-of-two",
+    case("ag3d_generator-resolution-not-power-of-two",
          lambda: TriplaneGenerator(resolution=12), Raises("resolution", "expected a power of two")),
-    case("triplane_generator-pose-missing", lambda: TRIGEN(torch.zeros(2, 4)),
+    case("ag3d_generator-pose-missing", lambda: TRIGEN(torch.zeros(2, 4)),
          Raises("pose", "expected a torch.Tensor of shape (B, 3)")),
-    case("triplane_generator-pose-wrong-device",
+    case("ag3d_generator-pose-wrong-device",
          lambda: TRIGEN(torch.zeros(2, 4), meta(torch.zeros(2, 3))),
          Raises("pose", "expected device cpu (that of z), got meta")),
-    case("triplane_generator-code-float64", lambda: TRIGEN(torch.zeros(2, 4, dtype=F64),
+    case("ag3d_generator-code-float64", lambda: TRIGEN(torch.zeros(2, 4, dtype=F64),
                                                            torch.zeros(2, 3, dtype=F64)),
          Raises("z", "expected dtype torch.float32 (that of the generator's weights)")),
     case("superres-features-wrong-channels",

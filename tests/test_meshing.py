@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from avatarlib.meshing import (active_cells, dense_grid, extract_mesh, field_normals, grid_points,
                                largest_component, marching_cubes, mise)
-from avatarlib.metrics import iou, mesh_distances, nearest, surface_distances
+from avatarlib.shape_metrics import iou, mesh_distances, nearest, surface_distances
 
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 

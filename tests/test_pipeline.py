@@ -9,7 +9,7 @@ import pytest
 import torch
 import trimesh
 
-from avatarlib.gdna import fit_scan
+from avatarlib.gdna_coarse import fit_scan
 from data_synth.body import stick_figure_body
 from data_synth.scans import subject
 from pipeline import coarse, measure
@@ -79,7 +79,7 @@ def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
     # nearest-point matching lets height trade against leg and torso length, so the shape is
     # not recovered exactly; the surface nearly is (measured: 20 mm from the mean body, 4.6 mm
     # after the fit)
-    from avatarlib.metrics import mesh_distances
+    from avatarlib.shape_metrics import mesh_distances
     body = stick_figure_body()
     true = torch.zeros(1, 10)
     true[0, :3] = torch.tensor([1.5, -1.0, 0.8])
@@ -180,7 +180,7 @@ def test_the_shipped_ag3d_model_paints_its_people():
 @pytest.mark.slow
 def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
     # normal consistency with the world's exact normal maps, 2 training people x 18 views
-    from avatarlib.detail import normal_consistency, render_normal_maps
+    from avatarlib.gdna_detail import normal_consistency, render_normal_maps
     from pipeline import detail
     model, codes, _ = coarse.load()
     cache, real = detail.population_cache(model, codes, 2), detail.real_maps(2)
@@ -200,7 +200,7 @@ def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
     # the cache's route (canonical mesh posed by LBS, rasterised) against gDNA's (ray marching
     # the posed occupancy through the deformer), on subject 1 (trousers), two views at 32 x 32;
     # the posed normal by autograd through the search is the reference for the cached normals
-    from avatarlib.detail import camera_normals, surface_cache
+    from avatarlib.gdna_detail import camera_normals, surface_cache
     from avatarlib.rasterize import pixel_centres, view_rotation
     from avatarlib.raymarch import near_points_only, raymarch
     from data_synth import normal_maps

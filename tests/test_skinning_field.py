@@ -11,7 +11,7 @@ import torch
 from avatarlib.encoding import PositionalEncoding
 from avatarlib.mlp import ImplicitMLP
 from avatarlib.skinning_field import HierarchicalSoftmax, SkinningField
-from avatarlib.weight_interpolation import VertexWeights
+from avatarlib.weight_grid import VertexWeights
 from data_synth.skeleton import DA_POSE, PARENTS
 
 F64 = torch.float64

@@ -23,7 +23,7 @@ from avatarlib.broyden import broyden
 from avatarlib.skinning_field import SkinningField
 from avatarlib.snarf import (SNARF_SEED_BONES, correspondences, implicit_points, seed_points,
                              skin_rows)
-from avatarlib.weight_interpolation import VertexWeights
+from avatarlib.weight_grid import VertexWeights
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, JOINT
 

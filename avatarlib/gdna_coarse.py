@@ -5,9 +5,9 @@ and the bone transforms of its pose. The occupancy of a posed point x_d (gDNA su
 
 1. its canonical correspondences x_c: the roots of forward skinning with a skinning field
    conditioned on z, w(x_c, z) (the SNARF search, :mod:`avatarlib.snarf`);
-2. each moved to the shape-neutral space, x_n = x_c + d(x_c, beta / 10) (:mod:`avatarlib.warp`);
+2. each moved to the shape-neutral space, x_n = x_c + d(x_c, beta / 10) (:mod:`avatarlib.gdna_warp`);
 3. its occupancy f(gamma(x_n), F_z(x_n)), F_z = G(z) the generator's feature volume read by
-   trilinear interpolation (:mod:`avatarlib.generator`);
+   trilinear interpolation (:mod:`avatarlib.gdna_generator`);
 4. the largest over the candidates (gDNA takes the hard max in training as well).
 
 Legend: ``B`` batch, ``N`` posed points, ``K`` candidates, ``J`` bones, ``Z`` code size,
@@ -24,7 +24,7 @@ from torch import nn
 
 from ._checks import check_number, check_same, check_tensor
 from .aggregation import hard_max
-from .generator import ShapeGenerator, sample_volume
+from .gdna_generator import ShapeGenerator, sample_volume
 from .latent_codes import LatentCodes
 from .lbs import lbs
 from .meshing import Mesh, extract_mesh
@@ -34,7 +34,7 @@ from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, SnarfSearch
 from .snarf_avatar import EMPTY_LOGIT, PosedOccupancy, Recipe, bootstrap_terms, bootstrap_weight
 from .training import cosine_schedule, fit
-from .warp import WarpField, warp_loss
+from .gdna_warp import WarpField, warp_loss
 
 
 class CoarseModel(nn.Module):
@@ -156,7 +156,7 @@ def fit_warp(warp: WarpField, body, canonical_pose: torch.Tensor, betas: torch.T
     the warp as well), so the head start does not last on its own.
 
     Body shapes are drawn from the per-dimension Gaussian of the training scans' betas (T, K);
-    the loss is :func:`avatarlib.warp.warp_loss` on every ``every``-th vertex of the bodies in
+    the loss is :func:`avatarlib.gdna_warp.warp_loss` on every ``every``-th vertex of the bodies in
     canonical_pose (J, 3); Adam with a cosine decay. Returns the last loss.
     """
     check_tensor("betas", betas, ("T", warp.num_betas))

@@ -40,7 +40,7 @@ from . import adversarial as gan
 from ._checks import check_tensor
 from .discriminator import Discriminator
 from .encoding import PositionalEncoding
-from .generator import sample_volume
+from .gdna_generator import sample_volume
 from .latent_codes import LatentCodes
 from .lbs import blend_transforms
 from .meshing import field_normals
@@ -129,7 +129,7 @@ def surface_cache(model, z: torch.Tensor, betas: torch.Tensor, bones: torch.Tens
                   mesh=None) -> SurfaceCache:
     """The surface seen by every pixel of one posed coarse avatar from several views.
 
-    model: a :class:`avatarlib.gdna.CoarseModel`; z (1, Z) shape code, betas (1, K), bones
+    model: a :class:`avatarlib.gdna_coarse.CoarseModel`; z (1, Z) shape code, betas (1, K), bones
     (1, J, 4, 4) of the pose; azimuths (V,) radians; bounds (2, 3) of its canonical space for
     meshing (MISE at ``mesh_resolution``), or ``mesh`` = (vertices (V, 3), faces (F, 3)) if
     already extracted; the camera as in :func:`avatarlib.rasterize.rasterize`.

@@ -2,7 +2,7 @@
 
 AG3D's canonical skinning weights are not learned: each canonical point takes the inverse-
 distance average of the weights of its 10 nearest body-model vertices, stored on a voxel grid
-(:class:`avatarlib.weight_interpolation.WeightGrid`). A posed point x_d is sent back by chapter
+(:class:`avatarlib.weight_grid.WeightGrid`). A posed point x_d is sent back by chapter
 2's root finding, g(x_c) = sum_j w_j(x_c) A_j x_c - x_d = 0 (SNARF Eq. 5). Among its canonical
 candidates AG3D keeps the one where the field is most inside (the largest signed distance).
 
@@ -33,7 +33,7 @@ from . import fast_snarf
 from ._checks import check_same, check_tensor
 from .lbs import blend_transforms, lbs
 from .snarf import Correspondences, correspondences, unique_candidates
-from .weight_interpolation import WeightGrid
+from .weight_grid import WeightGrid
 
 
 def _nearest(x: torch.Tensor, points: torch.Tensor, k: int, bound: float = float("inf")):
