@@ -11,65 +11,108 @@ The README's module map says which file holds which idea. The main objects, re-e
 
 Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`).
 """
+
 from .runtime import flush_denormals
 
 flush_denormals()
 
 # the body model and skinning
-from .body_model import BodyModel, BodyOutput  # noqa: E402
-from .kinematics import axis_angle_to_matrix, forward_kinematics  # noqa: E402
-from .lbs import blend_transforms, inverse_lbs, lbs  # noqa: E402
-# SNARF: the correspondence search and an avatar of one subject
-from .broyden import broyden  # noqa: E402
-from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
-from .skinning_field import SkinningField  # noqa: E402
-from .occupancy import OccupancyNetwork  # noqa: E402
-from .snarf_avatar import SnarfAvatar  # noqa: E402
-# Fast-SNARF: the search on a voxel grid
-from .fast_snarf import FastSnarf  # noqa: E402
-from .weight_grid import LearnedWeightGrid, VertexWeights, WeightGrid  # noqa: E402
-# gDNA: the coarse stage (shapes) and the detail stage (normals)
-from .latent_codes import LatentCodes  # noqa: E402
-from .gdna_generator import ShapeGenerator  # noqa: E402
-from .gdna_warp import WarpField  # noqa: E402
-from .gdna_coarse import CoarseModel, CoarseRecipe, train_coarse  # noqa: E402
-from .gdna_detail import DetailRecipe, NormalField, train_detail  # noqa: E402
-# AG3D: a 3D-aware GAN of people from images
-from .triplane import TriplaneDecoder, sample_triplanes  # noqa: E402
-from .ag3d_generator import TriplaneGenerator  # noqa: E402
+from .ag3d import AG3D, AG3DConfig  # noqa: E402
 from .ag3d_body_sdf import BodySdf  # noqa: E402
 from .ag3d_deformer import BodyDeformer  # noqa: E402
-from .volume_rendering import render_rays  # noqa: E402
-from .ag3d import AG3D, AG3DConfig  # noqa: E402
+from .ag3d_generator import TriplaneGenerator  # noqa: E402
 from .ag3d_training import AG3DRecipe, train_ag3d  # noqa: E402
+from .body_model import BodyModel, BodyOutput  # noqa: E402
+
+# SNARF: the correspondence search and an avatar of one subject
+from .broyden import broyden  # noqa: E402
+from .discriminator import Discriminator  # noqa: E402
+from .encoding import PositionalEncoding  # noqa: E402
+
+# Fast-SNARF: the search on a voxel grid
+from .fast_snarf import FastSnarf  # noqa: E402
+from .frechet import frechet_distance  # noqa: E402
+from .gdna_coarse import CoarseModel, CoarseRecipe, train_coarse  # noqa: E402
+from .gdna_detail import DetailRecipe, NormalField, train_detail  # noqa: E402
+from .gdna_generator import ShapeGenerator  # noqa: E402
+from .gdna_warp import WarpField  # noqa: E402
+from .kinematics import axis_angle_to_matrix, forward_kinematics  # noqa: E402
+
+# gDNA: the coarse stage (shapes) and the detail stage (normals)
+from .latent_codes import LatentCodes  # noqa: E402
+from .lbs import blend_transforms, inverse_lbs, lbs  # noqa: E402
+from .meshing import extract_mesh, marching_cubes  # noqa: E402
+
 # shared: networks, training, meshing, rendering, metrics
 from .mlp import ImplicitMLP  # noqa: E402
-from .encoding import PositionalEncoding  # noqa: E402
-from .discriminator import Discriminator  # noqa: E402
-from .training import fit  # noqa: E402
-from .meshing import extract_mesh, marching_cubes  # noqa: E402
+from .occupancy import OccupancyNetwork  # noqa: E402
 from .rasterize import rasterize  # noqa: E402
 from .raymarch import raymarch  # noqa: E402
 from .shape_metrics import iou, surface_distances  # noqa: E402
-from .frechet import frechet_distance  # noqa: E402
+from .skinning_field import SkinningField  # noqa: E402
+from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
+from .snarf_avatar import SnarfAvatar  # noqa: E402
+from .training import fit  # noqa: E402
+
+# AG3D: a 3D-aware GAN of people from images
+from .triplane import TriplaneDecoder, sample_triplanes  # noqa: E402
+from .volume_rendering import render_rays  # noqa: E402
+from .weight_grid import LearnedWeightGrid, VertexWeights, WeightGrid  # noqa: E402
 
 __all__ = [
     # body
-    "BodyModel", "BodyOutput", "axis_angle_to_matrix", "forward_kinematics", "blend_transforms",
-    "inverse_lbs", "lbs",
+    "BodyModel",
+    "BodyOutput",
+    "axis_angle_to_matrix",
+    "forward_kinematics",
+    "blend_transforms",
+    "inverse_lbs",
+    "lbs",
     # SNARF
-    "broyden", "Correspondences", "SnarfSearch", "correspondences", "SkinningField",
-    "OccupancyNetwork", "SnarfAvatar",
+    "broyden",
+    "Correspondences",
+    "SnarfSearch",
+    "correspondences",
+    "SkinningField",
+    "OccupancyNetwork",
+    "SnarfAvatar",
     # Fast-SNARF
-    "FastSnarf", "LearnedWeightGrid", "VertexWeights", "WeightGrid",
+    "FastSnarf",
+    "LearnedWeightGrid",
+    "VertexWeights",
+    "WeightGrid",
     # gDNA
-    "LatentCodes", "ShapeGenerator", "WarpField", "CoarseModel", "CoarseRecipe", "train_coarse",
-    "DetailRecipe", "NormalField", "train_detail",
+    "LatentCodes",
+    "ShapeGenerator",
+    "WarpField",
+    "CoarseModel",
+    "CoarseRecipe",
+    "train_coarse",
+    "DetailRecipe",
+    "NormalField",
+    "train_detail",
     # AG3D
-    "TriplaneDecoder", "sample_triplanes", "TriplaneGenerator", "BodySdf", "BodyDeformer",
-    "render_rays", "AG3D", "AG3DConfig", "AG3DRecipe", "train_ag3d",
+    "TriplaneDecoder",
+    "sample_triplanes",
+    "TriplaneGenerator",
+    "BodySdf",
+    "BodyDeformer",
+    "render_rays",
+    "AG3D",
+    "AG3DConfig",
+    "AG3DRecipe",
+    "train_ag3d",
     # shared
-    "ImplicitMLP", "PositionalEncoding", "Discriminator", "fit", "extract_mesh", "marching_cubes",
-    "rasterize", "raymarch", "iou", "surface_distances", "frechet_distance",
+    "ImplicitMLP",
+    "PositionalEncoding",
+    "Discriminator",
+    "fit",
+    "extract_mesh",
+    "marching_cubes",
+    "rasterize",
+    "raymarch",
+    "iou",
+    "surface_distances",
+    "frechet_distance",
     "flush_denormals",
 ]

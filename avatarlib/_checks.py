@@ -8,6 +8,7 @@ shape, instead of as a broadcast error three calls deeper. Messages read
 Checks of values (finite, in range, normalised) skip tensors on the ``meta`` device, which have
 no values; their shapes, dtypes and devices are still checked.
 """
+
 from __future__ import annotations
 
 import operator
@@ -19,8 +20,14 @@ def _fmt(shape) -> str:
     return "(" + ", ".join("..." if s is ... else str(s) for s in shape) + ")"
 
 
-def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating: bool = True,
-                 finite: bool = False) -> torch.Tensor:
+def check_tensor(
+    name: str,
+    x,
+    shape: tuple,
+    dims: dict | None = None,
+    floating: bool = True,
+    finite: bool = False,
+) -> torch.Tensor:
     """Check that ``x`` is a tensor of ``shape`` and return it.
 
     ``floating`` asks for a floating-point tensor, ``floating=False`` for an integer or bool one.
@@ -31,8 +38,9 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
     (one scan of the tensor).
     """
     if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name}: expected a torch.Tensor of shape {_fmt(shape)}, "
-                         f"got {type(x).__name__}")
+        raise ValueError(
+            f"{name}: expected a torch.Tensor of shape {_fmt(shape)}, got {type(x).__name__}"
+        )
     if floating and not x.is_floating_point():
         raise ValueError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
     if not floating and (x.is_floating_point() or x.is_complex()):
@@ -42,7 +50,7 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
     lead = tuple(shape[:1]) == (...,)
     fixed = shape[1:] if lead else shape
     ok = x.dim() >= len(fixed) if lead else x.dim() == len(fixed)
-    got_shape = x.shape[x.dim() - len(fixed):] if ok else ()
+    got_shape = x.shape[x.dim() - len(fixed) :] if ok else ()
     if ok:
         for want, got in zip(fixed, got_shape):
             if isinstance(want, str):
@@ -53,8 +61,9 @@ def check_tensor(name: str, x, shape: tuple, dims: dict | None = None, floating:
     if not ok:
         dims.clear()
         dims.update(bound)
-        expected = tuple(f"{s}={bound[s]}" if isinstance(s, str) and s in bound else s
-                         for s in shape)
+        expected = tuple(
+            f"{s}={bound[s]}" if isinstance(s, str) and s in bound else s for s in shape
+        )
         raise ValueError(f"{name}: expected shape {_fmt(expected)}, got {_fmt(tuple(x.shape))}")
     if finite and has_values(x) and not torch.isfinite(x).all():
         raise ValueError(f"{name}: contains NaN or infinite values")
@@ -69,8 +78,9 @@ def has_values(x: torch.Tensor) -> bool:
 def check_device(name: str, x: torch.Tensor, ref: torch.Tensor, ref_name: str) -> None:
     """Check that ``x`` is on the device of ``ref``."""
     if x.device != ref.device:
-        raise ValueError(f"{name}: expected device {ref.device} (that of {ref_name}), "
-                         f"got {x.device}")
+        raise ValueError(
+            f"{name}: expected device {ref.device} (that of {ref_name}), got {x.device}"
+        )
 
 
 def check_same(name: str, x: torch.Tensor, ref: torch.Tensor, ref_name: str) -> None:
@@ -99,8 +109,10 @@ def check_weights(name: str, weights: torch.Tensor, dim: int = -1) -> None:
     error = (w.sum(dim) - 1).abs()
     if error.max() > tol:
         i = int(error.argmax())
-        raise ValueError(f"{name}: expected weights summing to 1 over the bones, got a sum of "
-                         f"{float(w.sum(dim).flatten()[i]):.4g} at {_at(i, error.shape)}")
+        raise ValueError(
+            f"{name}: expected weights summing to 1 over the bones, got a sum of "
+            f"{float(w.sum(dim).flatten()[i]):.4g} at {_at(i, error.shape)}"
+        )
 
 
 def check_rotations(name: str, rotations: torch.Tensor) -> None:
@@ -115,9 +127,11 @@ def check_rotations(name: str, rotations: torch.Tensor) -> None:
     bad = ~(error <= _tolerance(R)) | ~(det > 0)
     if bad.any():
         i = int(bad.flatten().nonzero()[0])
-        raise ValueError(f"{name}: expected rotation matrices (R^T R = I, det R = 1), got one "
-                         f"with |R^T R - I| = {float(error.flatten()[i]):.3g} and det R = "
-                         f"{float(det.flatten()[i]):.3g} at {_at(i, error.shape)}")
+        raise ValueError(
+            f"{name}: expected rotation matrices (R^T R = I, det R = 1), got one "
+            f"with |R^T R - I| = {float(error.flatten()[i]):.3g} and det R = "
+            f"{float(det.flatten()[i]):.3g} at {_at(i, error.shape)}"
+        )
 
 
 def check_index(name: str, index: torch.Tensor, size: int, what: str = "indices") -> None:
@@ -130,13 +144,14 @@ def check_index(name: str, index: torch.Tensor, size: int, what: str = "indices"
             raise ValueError(f"{name}: expected {what} in [0, {size}), got {lo} to {hi}")
 
 
-def check_number(name: str, value, low, strict: bool = False, integer: bool = False,
-                 high=None) -> None:
+def check_number(
+    name: str, value, low, strict: bool = False, integer: bool = False, high=None
+) -> None:
     """Check a scalar parameter: ``value >= low`` (``> low`` if ``strict``), ``<= high`` if
     given, an int if ``integer``. NaN fails every check."""
     if integer:
         try:
-            operator.index(value)                       # ints, numpy ints, 0-d int tensors
+            operator.index(value)  # ints, numpy ints, 0-d int tensors
         except TypeError:
             raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}") from None
         if isinstance(value, bool):
@@ -145,13 +160,12 @@ def check_number(name: str, value, low, strict: bool = False, integer: bool = Fa
     if high is not None:
         ok = ok and value <= high
     if not ok:
-        want = (f"in [{low}, {high}]" if high is not None else
-                f"> {low}" if strict else f">= {low}")
+        want = f"in [{low}, {high}]" if high is not None else f"> {low}" if strict else f">= {low}"
         raise ValueError(f"{name}: expected {want}, got {value}")
 
 
 def _at(i: int, shape) -> str:
-    """"index (b, n)" for flat index ``i`` of a tensor of ``shape``."""
+    """ "index (b, n)" for flat index ``i`` of a tensor of ``shape``."""
     out = []
     for size in reversed(tuple(shape)):
         i, r = divmod(i, size)

@@ -16,6 +16,7 @@ gamma / 2 * every, so that on average it weighs gamma / 2 per step (gDNA: gamma 
 
 Legend: ``B`` batch.
 """
+
 from __future__ import annotations
 
 import torch
@@ -23,8 +24,8 @@ from torch.nn.functional import softplus
 
 from ._checks import check_tensor
 
-GAMMA = 10.0          # R1 weight, StyleGAN2's gamma (gamma / 2 on |grad D|^2; Eq. 10 prints 10)
-R1_EVERY = 16         # lazy regularisation interval (gDNA's d_reg_every)
+GAMMA = 10.0  # R1 weight, StyleGAN2's gamma (gamma / 2 on |grad D|^2; Eq. 10 prints 10)
+R1_EVERY = 16  # lazy regularisation interval (gDNA's d_reg_every)
 ADAM_BETAS = (0.0, 0.99)
 LEARNING_RATE = 2e-3
 

@@ -16,6 +16,7 @@ and pose.
 
 Legend: ``B`` batch, ``r`` rendered side, ``F`` colour features (RGB first), ``J`` bones.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,45 +27,46 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._checks import check_device, check_tensor
-from .ag3d_deformer import BodyDeformer
 from .ag3d_body_sdf import BodySdf
+from .ag3d_deformer import BodyDeformer
+from .ag3d_generator import SuperResolution, TriplaneGenerator
 from .discriminator import Discriminator
 from .normals import BACKGROUND, skin_normals
 from .rasterize import pixel_rays
 from .triplane import SdfDensity, TriplaneDecoder, sample_triplanes
-from .ag3d_generator import SuperResolution, TriplaneGenerator
 from .volume_rendering import render_rays
 
 
 @dataclasses.dataclass
 class AG3DConfig:
     latent_dim: int = 64
-    channels: int = 16          # per plane (EG3D: 32)
+    channels: int = 16  # per plane (EG3D: 32)
     plane_resolution: int = 64  # (EG3D: 256)
-    features: int = 16          # composited colour features, RGB first (EG3D: 32)
-    resolution: int = 32        # rendered side; the output is twice that (AG3D: 256 -> 512)
-    focal: float = 64.0         # pixels at ``resolution``
-    coarse: int = 24            # samples per ray (AG3D trains with 36 + 36)
+    features: int = 16  # composited colour features, RGB first (EG3D: 32)
+    resolution: int = 32  # rendered side; the output is twice that (AG3D: 256 -> 512)
+    focal: float = 64.0  # pixels at ``resolution``
+    coarse: int = 24  # samples per ray (AG3D trains with 36 + 36)
     fine: int = 24
-    beta: float = 0.01          # initial density sharpness (AG3D: 0.1; see the chapter)
-    beta_floor: float = 0.004   # its least value, about a third of the fine sample spacing
-    bound: float = 0.15         # the largest residual outward of the body (clothing, hair)
-    inward: float = 0.02        # and inward: the body cannot be carved away
-    threshold: float = 0.15     # empty-space skipping radius (AG3D supp. 1.1: 0.15; code: 0.12)
-    box: float = 2.0            # triplane cube side, metres (AG3D: 1.9)
+    beta: float = 0.01  # initial density sharpness (AG3D: 0.1; see the chapter)
+    beta_floor: float = 0.004  # its least value, about a third of the fine sample spacing
+    bound: float = 0.15  # the largest residual outward of the body (clothing, hair)
+    inward: float = 0.02  # and inward: the body cannot be carved away
+    threshold: float = 0.15  # empty-space skipping radius (AG3D supp. 1.1: 0.15; code: 0.12)
+    box: float = 2.0  # triplane cube side, metres (AG3D: 1.9)
 
 
 class Rendered(NamedTuple):
-    rgb: torch.Tensor           # (B, 3, 2r, 2r) super-resolved, in [0, 1] (white background)
-    raw: torch.Tensor           # (B, 3, r, r) the composited RGB
-    normals: torch.Tensor       # (B, 3, r, r) composited unit normals in camera axes
-    opacity: torch.Tensor       # (B, r, r)
-    gradients: torch.Tensor     # (M, 3) canonical distance gradients (for the eikonal loss)
-    evaluations: int            # field evaluations
+    rgb: torch.Tensor  # (B, 3, 2r, 2r) super-resolved, in [0, 1] (white background)
+    raw: torch.Tensor  # (B, 3, r, r) the composited RGB
+    normals: torch.Tensor  # (B, 3, r, r) composited unit normals in camera axes
+    opacity: torch.Tensor  # (B, r, r)
+    gradients: torch.Tensor  # (M, 3) canonical distance gradients (for the eikonal loss)
+    evaluations: int  # field evaluations
 
 
-def body_ray_bounds(origin: torch.Tensor, directions: torch.Tensor, points: torch.Tensor,
-                    radius: float):
+def body_ray_bounds(
+    origin: torch.Tensor, directions: torch.Tensor, points: torch.Tensor, radius: float
+):
     """Where rays from origin (3,) along unit directions (R, 3) cross the union of spheres of
     ``radius`` around points (S, 3), in front of the origin: near (R,) (0 if the origin is
     inside a sphere), far (R,), hit (R,) bool (near = far = 0 where not). AG3D samples a fixed
@@ -74,11 +76,11 @@ def body_ray_bounds(origin: torch.Tensor, directions: torch.Tensor, points: torc
     check_tensor("points", points, ("S", 3))
     if radius <= 0:
         raise ValueError(f"radius: expected > 0, got {radius}")
-    rel = points - origin                                                   # (S, 3)
-    s = directions @ rel.T                                                  # (R, S) depth
+    rel = points - origin  # (S, 3)
+    s = directions @ rel.T  # (R, S) depth
     perp2 = rel.square().sum(-1) - s.square()
-    half = (radius ** 2 - perp2).clamp_min(0).sqrt()
-    crossed = (perp2 < radius ** 2) & (s + half > 0)
+    half = (radius**2 - perp2).clamp_min(0).sqrt()
+    crossed = (perp2 < radius**2) & (s + half > 0)
     inf = torch.tensor(float("inf"), dtype=s.dtype)
     near = torch.where(crossed, s - half, inf).amin(1)
     far = torch.where(crossed, s + half, -inf).amax(1)
@@ -120,15 +122,22 @@ class AG3D(nn.Module):
     fixed, and building the distance grid takes seconds).
     """
 
-    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, weights: torch.Tensor,
-                 config: AG3DConfig = AG3DConfig(), prior: BodySdf | None = None,
-                 deformer: BodyDeformer | None = None):
+    def __init__(
+        self,
+        vertices: torch.Tensor,
+        faces: torch.Tensor,
+        weights: torch.Tensor,
+        config: AG3DConfig = AG3DConfig(),
+        prior: BodySdf | None = None,
+        deformer: BodyDeformer | None = None,
+    ):
         super().__init__()
         c = self.config = config
-        self.generator = TriplaneGenerator(c.latent_dim, channels=c.channels,
-                                           resolution=c.plane_resolution)
+        self.generator = TriplaneGenerator(
+            c.latent_dim, channels=c.channels, resolution=c.plane_resolution
+        )
         self.decoder = TriplaneDecoder(c.channels, c.features)
-        nn.init.zeros_(self.decoder.net[-1].weight)     # the first field is the body itself
+        nn.init.zeros_(self.decoder.net[-1].weight)  # the first field is the body itself
         nn.init.zeros_(self.decoder.net[-1].bias)
         self.density = SdfDensity(c.beta, c.beta_floor)
         self.superres = SuperResolution(c.features)
@@ -146,8 +155,9 @@ class AG3D(nn.Module):
             raw, colour = self.decoder(feats)
             b = torch.where(raw > 0, c.bound, c.inward)
             residual = b * torch.tanh(raw / b)
-            (g_res,) = torch.autograd.grad(residual.sum(), x, create_graph=torch.is_grad_enabled()
-                                           and planes.requires_grad)
+            (g_res,) = torch.autograd.grad(
+                residual.sum(), x, create_graph=torch.is_grad_enabled() and planes.requires_grad
+            )
         # the body's distance is a constant of the networks: no graph through it
         return self.prior(x.detach()) + residual, colour, self.prior.gradient(x) + g_res
 
@@ -156,13 +166,14 @@ class AG3D(nn.Module):
         (M', 3) at posed points x (M, 3) under bones (1, J, 4, 4): the deepest canonical
         candidate of each (AG3D); points without one are empty."""
         corr = self.deformer.canonical(x[None], bones)
-        valid = corr.valid[0]                                                # (M, K)
+        valid = corr.valid[0]  # (M, K)
         rows, ks = valid.nonzero(as_tuple=True)
         sdf_c, colour_c, grad_c = self.canonical_field(planes, corr.points[0][rows, ks])
         score = torch.full(valid.shape, float("-inf")).index_put((rows, ks), sdf_c.detach())
         index = torch.full(valid.shape, -1, dtype=torch.long).index_put(
-            (rows, ks), torch.arange(len(rows)))
-        cand = index.gather(1, score.argmax(1, keepdim=True))[:, 0]           # (M,)
+            (rows, ks), torch.arange(len(rows))
+        )
+        cand = index.gather(1, score.argmax(1, keepdim=True))[:, 0]  # (M,)
         has = cand >= 0
         chosen = cand[has]
         M = len(x)
@@ -174,9 +185,16 @@ class AG3D(nn.Module):
         normals = n.new_zeros(M, 3).index_put((has,), n)
         return sdf, colour, normals, grad_c[chosen]
 
-    def render(self, planes: torch.Tensor, w: torch.Tensor, bones: torch.Tensor,
-               cameras: torch.Tensor, skip: bool = True, bounds: str = "body",
-               generator: torch.Generator | None = None) -> Rendered:
+    def render(
+        self,
+        planes: torch.Tensor,
+        w: torch.Tensor,
+        bones: torch.Tensor,
+        cameras: torch.Tensor,
+        skip: bool = True,
+        bounds: str = "body",
+        generator: torch.Generator | None = None,
+    ) -> Rendered:
         """Render people (planes (B, 3, C, R, R), styles w (B, W)) posed by bones (B, J, 4, 4)
         from cameras (B, 4, 4) (world to camera).
 
@@ -194,7 +212,7 @@ class AG3D(nn.Module):
         for b in range(len(planes)):
             R, t = cameras[b, :3, :3], cameras[b, :3, 3]
             origin, dirs = -R.T @ t, directions @ R
-            posed = self.deformer.posed_vertices(bones[b:b + 1])[0]
+            posed = self.deformer.posed_vertices(bones[b : b + 1])[0]
             if bounds == "body":
                 near, far, hit = body_ray_bounds(origin, dirs, posed, c.threshold)
             elif bounds == "sphere":
@@ -206,28 +224,48 @@ class AG3D(nn.Module):
             rays = hit.nonzero()[:, 0]
 
             def field(x):
-                sdf, colour, normals, grad = self.posed_field(planes[b:b + 1], bones[b:b + 1], x)
+                sdf, colour, normals, grad = self.posed_field(
+                    planes[b : b + 1], bones[b : b + 1], x
+                )
                 gradients.append(grad)
                 return self.density(sdf), torch.cat([colour, normals @ R.T], 1)
 
             def keep(x):
                 return self.deformer.near_body(x[None], posed[None])[0]
 
-            out = render_rays(field, origin.expand(len(rays), 3), dirs[rays], near[rays],
-                              far[rays], c.coarse, c.fine, keep if skip else None, True, generator)
+            out = render_rays(
+                field,
+                origin.expand(len(rays), 3),
+                dirs[rays],
+                near[rays],
+                far[rays],
+                c.coarse,
+                c.fine,
+                keep if skip else None,
+                True,
+                generator,
+            )
             evaluations += out.evaluations
-            image = torch.ones(r * r, F_ + 4).index_put((rays,), torch.cat(
-                [out.composite.values, out.composite.opacity[:, None]], 1))
-            empty = torch.cat([torch.ones(F_ + 3), torch.zeros(1)])       # white, opacity 0
+            image = torch.ones(r * r, F_ + 4).index_put(
+                (rays,), torch.cat([out.composite.values, out.composite.opacity[:, None]], 1)
+            )
+            empty = torch.cat([torch.ones(F_ + 3), torch.zeros(1)])  # white, opacity 0
             images.append(image.where(hit[:, None], empty))
         image = torch.stack(images).view(len(planes), r, r, -1).permute(0, 3, 1, 2)
-        features, normals, opacity = image[:, :F_], image[:, F_:F_ + 3], image[:, -1]
+        features, normals, opacity = image[:, :F_], image[:, F_ : F_ + 3], image[:, -1]
         normals = normals + (BACKGROUND - 1) * (1 - opacity[:, None])
-        return Rendered(self.superres(features, w), features[:, :3], normals, opacity,
-                        torch.cat(gradients), evaluations)
+        return Rendered(
+            self.superres(features, w),
+            features[:, :3],
+            normals,
+            opacity,
+            torch.cat(gradients),
+            evaluations,
+        )
 
-    def forward(self, z: torch.Tensor, bones: torch.Tensor, cameras: torch.Tensor,
-                **kwargs) -> Rendered:
+    def forward(
+        self, z: torch.Tensor, bones: torch.Tensor, cameras: torch.Tensor, **kwargs
+    ) -> Rendered:
         planes, w = self.generator(z)
         return self.render(planes, w, bones, cameras, **kwargs)
 
@@ -240,16 +278,31 @@ class AG3DDiscriminator(nn.Module):
 
     HEADS = ("image", "normal", "face", "face_normal")
 
-    def __init__(self, resolution: int, condition_dim: int, face: int = 16,
-                 normal: bool = True, faces: bool = True, normal_weight: float = 1.0,
-                 channels: tuple = (16, 32, 64, 64, 64)):
+    def __init__(
+        self,
+        resolution: int,
+        condition_dim: int,
+        face: int = 16,
+        normal: bool = True,
+        faces: bool = True,
+        normal_weight: float = 1.0,
+        channels: tuple = (16, 32, 64, 64, 64),
+    ):
         super().__init__()
         self.use = {"image": True, "normal": normal, "face": faces, "face_normal": normal and faces}
-        sizes = {"image": (2 * resolution, 6), "normal": (resolution, 3), "face": (face, 3),
-                 "face_normal": (face // 2, 3)}
-        self.heads = nn.ModuleDict({k: Discriminator(sizes[k][0], channels, sizes[k][1],
-                                                     condition_dim)
-                                    for k in self.HEADS if self.use[k]})
+        sizes = {
+            "image": (2 * resolution, 6),
+            "normal": (resolution, 3),
+            "face": (face, 3),
+            "face_normal": (face // 2, 3),
+        }
+        self.heads = nn.ModuleDict(
+            {
+                k: Discriminator(sizes[k][0], channels, sizes[k][1], condition_dim)
+                for k in self.HEADS
+                if self.use[k]
+            }
+        )
         self.normal_weight = normal_weight
 
     def forward(self, inputs: dict, condition: torch.Tensor) -> torch.Tensor:
@@ -261,11 +314,20 @@ class AG3DDiscriminator(nn.Module):
         return logit
 
 
-def discriminator_inputs(rgb: torch.Tensor, raw: torch.Tensor, normals: torch.Tensor,
-                         face_centres: torch.Tensor, face: int = 16, window: float = 0.25) -> dict:
+def discriminator_inputs(
+    rgb: torch.Tensor,
+    raw: torch.Tensor,
+    normals: torch.Tensor,
+    face_centres: torch.Tensor,
+    face: int = 16,
+    window: float = 0.25,
+) -> dict:
     """The four heads' inputs in [-1, 1] from rgb (B, 3, 2r, 2r), raw (B, 3, r, r) and normals
     (B, 3, r, r) in their natural ranges, and face centres (B, 2) in [-1, 1]."""
     up = F.interpolate(raw, size=rgb.shape[-1], mode="bilinear", align_corners=False)
-    return {"image": torch.cat([rgb, up], 1) * 2 - 1, "normal": normals,
-            "face": crop(rgb, face_centres, window, face) * 2 - 1,
-            "face_normal": crop(normals, face_centres, window, face // 2)}
+    return {
+        "image": torch.cat([rgb, up], 1) * 2 - 1,
+        "normal": normals,
+        "face": crop(rgb, face_centres, window, face) * 2 - 1,
+        "face_normal": crop(normals, face_centres, window, face // 2),
+    }

@@ -23,6 +23,7 @@ Two of AG3D's shortcuts make this affordable:
 
 Legend: ``B`` batch, ``N`` posed points, ``K`` seeds (3), ``V`` body vertices, ``J`` bones.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,9 +40,17 @@ from .weight_grid import WeightGrid
 def _nearest(x: torch.Tensor, points: torch.Tensor, k: int, bound: float = float("inf")):
     """Distances and indices (B, N, k) of the k nearest of points (B, P, 3) to x (B, N, 3), by
     a k-d tree (scipy; 3x faster than ``cdist`` + ``topk`` here); beyond ``bound``: inf."""
-    d, idx = zip(*(cKDTree(p.detach().cpu().numpy()).query(
-        q.detach().cpu().numpy(), k=[*range(1, k + 1)], distance_upper_bound=bound, workers=-1)
-        for q, p in zip(x, points)))
+    d, idx = zip(
+        *(
+            cKDTree(p.detach().cpu().numpy()).query(
+                q.detach().cpu().numpy(),
+                k=[*range(1, k + 1)],
+                distance_upper_bound=bound,
+                workers=-1,
+            )
+            for q, p in zip(x, points)
+        )
+    )
     d = torch.as_tensor(np.stack(d), dtype=x.dtype, device=x.device)
     return d, torch.as_tensor(np.stack(idx), device=x.device).clamp_max(points.shape[1] - 1)
 
@@ -53,9 +62,18 @@ class BodyDeformer:
     search: ``"snarf"`` (chapter 2's Broyden, ``max_steps``) or ``"fast"`` (Fast-SNARF's).
     """
 
-    def __init__(self, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
-                 threshold: float = 0.12, every: int = 10, resolution: tuple = (16, 64, 64),
-                 max_steps: int = 20, cvg_thresh: float = 1e-4, search: str = "snarf"):
+    def __init__(
+        self,
+        vertices: torch.Tensor,
+        weights: torch.Tensor,
+        k: int = 10,
+        threshold: float = 0.12,
+        every: int = 10,
+        resolution: tuple = (16, 64, 64),
+        max_steps: int = 20,
+        cvg_thresh: float = 1e-4,
+        search: str = "snarf",
+    ):
         dims = {}
         check_tensor("vertices", vertices, ("V", 3), dims)
         check_tensor("weights", weights, ("V", "J"), dims)
@@ -87,12 +105,12 @@ class BodyDeformer:
         posed = self.posed_vertices(bones)
         d, idx = _nearest(x, posed, min(self.k, posed.shape[1]))
         inv = 1 / d.clamp_min(1e-6)
-        w_sub = self.weights[:: self.every].to(x)[idx]                          # (B, N, k, J)
+        w_sub = self.weights[:: self.every].to(x)[idx]  # (B, N, k, J)
         w = (inv[..., None] * w_sub).sum(2) / inv.sum(-1, keepdim=True)
-        top = w.topk(2, -1).indices                                             # (B, N, 2)
+        top = w.topk(2, -1).indices  # (B, N, 2)
         one_hot = torch.zeros(*top.shape, w.shape[-1], dtype=x.dtype)
         one_hot.scatter_(-1, top[..., None], 1)
-        weights = torch.cat([w[:, :, None], one_hot], 2)                        # (B, N, 3, J)
+        weights = torch.cat([w[:, :, None], one_hot], 2)  # (B, N, 3, J)
         T = torch.linalg.inv(torch.einsum("bnkj,bjrc->bnkrc", weights, bones))
         return (T[..., :3, :3] @ x[:, :, None, :, None])[..., 0] + T[..., :3, 3]
 
@@ -104,11 +122,13 @@ class BodyDeformer:
         check_same("x", x, bones, "bones")
         seeds = self.seeds(x, bones)
         if self.search == "fast":
-            fast = fast_snarf.search(x, fast_snarf.transform_grid(self.field, bones), seeds,
-                                     cvg_thresh=self.cvg_thresh)
+            fast = fast_snarf.search(
+                x, fast_snarf.transform_grid(self.field, bones), seeds, cvg_thresh=self.cvg_thresh
+            )
             return unique_candidates(Correspondences(*fast[:3]))
-        corr = correspondences(x, bones, self.field, max_steps=self.max_steps,
-                               cvg_thresh=self.cvg_thresh, seeds=seeds)
+        corr = correspondences(
+            x, bones, self.field, max_steps=self.max_steps, cvg_thresh=self.cvg_thresh, seeds=seeds
+        )
         return unique_candidates(corr)
 
     def blended(self, x_c: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ raw RGB, so that at the start it passes the raw image through.
 Legend: ``B`` batch, ``Z`` latent size, ``W`` style size, ``C`` plane channels, ``R`` plane side,
 ``F`` rendered features, ``r`` rendered image side.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,9 +35,9 @@ class ModulatedConv2d(nn.Module):
         self.weight = nn.Parameter(torch.randn(c_out, c_in, kernel, kernel))
         self.affine = nn.Linear(w_dim, c_in)
         nn.init.zeros_(self.affine.weight)
-        nn.init.ones_(self.affine.bias)                  # styles start at 1
+        nn.init.ones_(self.affine.bias)  # styles start at 1
         self.bias = nn.Parameter(torch.zeros(c_out))
-        self.scale = 1 / math.sqrt(c_in * kernel ** 2)
+        self.scale = 1 / math.sqrt(c_in * kernel**2)
         self.padding, self.demodulate = kernel // 2, demodulate
 
     def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -44,8 +45,12 @@ class ModulatedConv2d(nn.Module):
         weight = self.weight[None] * self.scale * self.affine(w)[:, None, :, None, None]
         if self.demodulate:
             weight = weight * (weight.square().sum((2, 3, 4), keepdim=True) + 1e-8).rsqrt()
-        out = F.conv2d(x.reshape(1, B * C, H, W), weight.reshape(-1, C, *weight.shape[3:]),
-                       padding=self.padding, groups=B)
+        out = F.conv2d(
+            x.reshape(1, B * C, H, W),
+            weight.reshape(-1, C, *weight.shape[3:]),
+            padding=self.padding,
+            groups=B,
+        )
         return out.view(B, -1, H, W) + self.bias[:, None, None]
 
 
@@ -72,19 +77,31 @@ class TriplaneGenerator(nn.Module):
     up to ``resolution``.
     """
 
-    def __init__(self, latent_dim: int = 64, w_dim: int = 64, channels: int = 16,
-                 resolution: int = 64, widths: tuple = (128, 128, 64, 64, 32), pose_dim: int = 0):
+    def __init__(
+        self,
+        latent_dim: int = 64,
+        w_dim: int = 64,
+        channels: int = 16,
+        resolution: int = 64,
+        widths: tuple = (128, 128, 64, 64, 32),
+        pose_dim: int = 0,
+    ):
         super().__init__()
         blocks = int(math.log2(resolution)) - 2
         if resolution < 8 or 2 ** (blocks + 2) != resolution:
             raise ValueError(f"resolution: expected a power of two >= 8, got {resolution}")
         widths = list(widths) + [widths[-1]] * max(0, blocks + 1 - len(widths))
         self.latent_dim, self.pose_dim, self.channels = latent_dim, pose_dim, channels
-        self.mapping = nn.Sequential(nn.Linear(latent_dim + pose_dim, w_dim), nn.LeakyReLU(0.2),
-                                     nn.Linear(w_dim, w_dim), nn.LeakyReLU(0.2))
+        self.mapping = nn.Sequential(
+            nn.Linear(latent_dim + pose_dim, w_dim),
+            nn.LeakyReLU(0.2),
+            nn.Linear(w_dim, w_dim),
+            nn.LeakyReLU(0.2),
+        )
         self.const = nn.Parameter(torch.randn(1, widths[0], 4, 4))
-        self.blocks = nn.ModuleList(StyledBlock(widths[i], widths[i + 1], w_dim, up=True)
-                                    for i in range(blocks))
+        self.blocks = nn.ModuleList(
+            StyledBlock(widths[i], widths[i + 1], w_dim, up=True) for i in range(blocks)
+        )
         self.to_planes = ModulatedConv2d(widths[blocks], 3 * channels, w_dim, 1, demodulate=False)
 
     def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None):

@@ -5,6 +5,7 @@ Legend: ``B`` batch, ``N`` posed points, ``K`` candidates.
 Only valid candidates are read: the values of invalid ones may be anything, NaN included. A point
 without a valid candidate (K = 0 included) gets ``empty``.
 """
+
 from __future__ import annotations
 
 import torch
@@ -33,8 +34,9 @@ def hard_max(values: torch.Tensor, valid: torch.Tensor, empty: float = -1e4) -> 
     return torch.where(valid.any(-1), masked, torch.full_like(masked, empty))
 
 
-def soft_blend(logits: torch.Tensor, valid: torch.Tensor, sharpness: float = 5.0,
-               empty: float = -1e4) -> torch.Tensor:
+def soft_blend(
+    logits: torch.Tensor, valid: torch.Tensor, sharpness: float = 5.0, empty: float = -1e4
+) -> torch.Tensor:
     """(B, N): SNARF's differentiable soft maximum of occupancy logits over valid candidates.
 
     p_k = sigmoid(logit_k), w_k proportional to exp(sharpness p_k) over valid candidates,

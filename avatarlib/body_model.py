@@ -9,6 +9,7 @@ Legend: ``B`` batch, ``V`` vertices, ``J`` joints, ``K`` shape parameters, ``F``
 The same class holds the course's stick figure (built by ``data_synth``) and a real SMPL model
 read from its official file (see :mod:`avatarlib.smpl_io`).
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -25,8 +26,8 @@ from .smpl_io import read_smpl_file, write_smpl_file
 
 class BodyOutput(NamedTuple):
     vertices: torch.Tensor  # (B, V, 3) posed vertices
-    joints: torch.Tensor    # (B, J, 3) posed joints
-    bones: torch.Tensor     # (B, J, 4, 4) bone transforms A_j
+    joints: torch.Tensor  # (B, J, 3) posed joints
+    bones: torch.Tensor  # (B, J, 4, 4) bone transforms A_j
 
 
 class BodyModel(nn.Module):
@@ -79,21 +80,31 @@ class BodyModel(nn.Module):
 
     # ---------------------------------------------------------------- files
     @classmethod
-    def from_file(cls, path: str) -> "BodyModel":
+    def from_file(cls, path: str) -> BodyModel:
         """Load an SMPL model file (``.pkl``, official or plain, or ``.npz``)."""
         a = read_smpl_file(path)
         parents = np.asarray(a["kintree_table"])[0].astype(np.int64)
         posedirs = a.get("posedirs")
         if posedirs is not None:  # stored (V, 3, P); the model keeps (P, 3V)
             posedirs = np.asarray(posedirs).reshape(-1, np.asarray(posedirs).shape[-1]).T
-        return cls(a["v_template"], a["shapedirs"], a["J_regressor"], a["weights"], parents,
-                   np.asarray(a["f"]).astype(np.int64), posedirs)
+        return cls(
+            a["v_template"],
+            a["shapedirs"],
+            a["J_regressor"],
+            a["weights"],
+            parents,
+            np.asarray(a["f"]).astype(np.int64),
+            posedirs,
+        )
 
     def smpl_arrays(self) -> dict:
         """The model as the seven SMPL arrays (``posedirs`` as (V, 3, 9 (J-1)))."""
         V, J = self.v_template.shape[0], self.num_joints
-        posedirs = (np.zeros((V, 3, 9 * (J - 1)), np.float32) if self.posedirs is None else
-                    self.posedirs.T.reshape(V, 3, -1).cpu().numpy())
+        posedirs = (
+            np.zeros((V, 3, 9 * (J - 1)), np.float32)
+            if self.posedirs is None
+            else self.posedirs.T.reshape(V, 3, -1).cpu().numpy()
+        )
         parents = self.parents.cpu().numpy().copy()
         return {
             "v_template": self.v_template.cpu().numpy(),
@@ -119,14 +130,16 @@ class BodyModel(nn.Module):
         check_tensor("betas", betas, ("B", "K"), finite=True)
         check_same("betas", betas, self.v_template, "the model")
         if betas.shape[1] > self.num_betas:
-            raise ValueError(f"betas: expected at most {self.num_betas} shape parameters, "
-                             f"got {betas.shape[1]}")
+            raise ValueError(
+                f"betas: expected at most {self.num_betas} shape parameters, got {betas.shape[1]}"
+            )
         S = self.shapedirs[..., : betas.shape[1]]
         v = self.v_template + torch.einsum("vck,bk->bvc", S, betas)
         return v, self.J_regressor @ v
 
-    def forward(self, betas: torch.Tensor, pose: torch.Tensor,
-                transl: torch.Tensor | None = None) -> BodyOutput:
+    def forward(
+        self, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor | None = None
+    ) -> BodyOutput:
         """Posed body.
 
         betas:  (B, K') shape parameters

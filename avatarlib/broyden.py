@@ -13,9 +13,11 @@ keeps its start. No rows (M = 0) give an empty result.
 
 Legend: ``M`` rows (points x seeds, flattened).
 """
+
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 
@@ -23,14 +25,21 @@ from ._checks import check_number, check_same, check_tensor
 
 
 class BroydenResult(NamedTuple):
-    x: torch.Tensor         # (M, 3) best iterate of each row
+    x: torch.Tensor  # (M, 3) best iterate of each row
     residual: torch.Tensor  # (M,) |g(x)| at that iterate
-    valid: torch.Tensor     # (M,) bool, residual < cvg_thresh
-    steps: torch.Tensor     # (M,) long, steps taken by each row
+    valid: torch.Tensor  # (M,) bool, residual < cvg_thresh
+    steps: torch.Tensor  # (M,) long, steps taken by each row
 
 
-def broyden(g: Callable, x0: torch.Tensor, J_inv0: torch.Tensor, max_steps: int = 50,
-            cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0, eps: float = 1e-6) -> BroydenResult:
+def broyden(
+    g: Callable,
+    x0: torch.Tensor,
+    J_inv0: torch.Tensor,
+    max_steps: int = 50,
+    cvg_thresh: float = 1e-5,
+    dvg_thresh: float = 1.0,
+    eps: float = 1e-6,
+) -> BroydenResult:
     """Batched Broyden.
 
     g: callable (x (m, 3), rows (m,) long) -> residual (m, 3), evaluated on the listed rows only

@@ -13,6 +13,7 @@ a shipped one); the command lines print that line and exit with status 2. A dama
 entry (derivable data: ``data_synth.cache``, the detail stage's surface caches) is rebuilt, and
 the same line, ending in "rebuilding it", is printed as a warning (:func:`warn`).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -43,7 +44,7 @@ def display_path(path) -> str:
 def one_line(text: str, limit: int = 160) -> str:
     """``text`` with its whitespace (newlines, tabs) collapsed, cut to ``limit`` characters."""
     text = re.sub(r"\s+", " ", str(text)).strip()
-    return text if len(text) <= limit else text[:limit - 3].rstrip() + "..."
+    return text if len(text) <= limit else text[: limit - 3].rstrip() + "..."
 
 
 def shipped_remedy(path, shipped, command: str) -> str:
@@ -61,14 +62,18 @@ def variant_remedy(path, shipped: dict, command: str, default: str) -> str:
     ``default``), retrained by ``<command> --variant <variant>``, into ``path``'s folder when it
     is not the shipped file; or restored from git when it is."""
     path = os.fspath(path)
-    variant = next((v for v, p in shipped.items()
-                    if os.path.basename(p) == os.path.basename(path)), default)
+    variant = next(
+        (v for v, p in shipped.items() if os.path.basename(p) == os.path.basename(path)), default
+    )
     ships = shipped[variant]
     command = f"{command} --variant {variant}"
     if os.path.abspath(path) != os.path.abspath(ships):
         command += f" --out {os.path.dirname(path) or '.'}"
-    note = ("" if os.path.basename(path) == os.path.basename(ships) else
-            f" (it writes {os.path.basename(ships)} there)")
+    note = (
+        ""
+        if os.path.basename(path) == os.path.basename(ships)
+        else f" (it writes {os.path.basename(ships)} there)"
+    )
     return shipped_remedy(path, ships, command) + note
 
 
@@ -117,12 +122,14 @@ def load_checkpoint(path, what_to_do: str, keys=(), weights_only: bool = False):
     except Exception as error:  # whatever the unpickler meets in a damaged file
         raise DamagedFileError(path, damage_reason(path, error), what_to_do) from error
     if keys and not isinstance(state, dict):
-        raise DamagedFileError(path, f"not a checkpoint: it holds a {type(state).__name__}, "
-                                     f"not a dict", what_to_do)
+        raise DamagedFileError(
+            path, f"not a checkpoint: it holds a {type(state).__name__}, not a dict", what_to_do
+        )
     missing = [k for k in keys if k not in state]
     if missing:
-        raise DamagedFileError(path, f"not this kind of checkpoint: no {', '.join(missing)}",
-                               what_to_do)
+        raise DamagedFileError(
+            path, f"not this kind of checkpoint: no {', '.join(missing)}", what_to_do
+        )
     return state
 
 
@@ -136,13 +143,15 @@ def applying(path, what_to_do: str):
     except DamagedFileError:
         raise
     except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as error:
-        raise DamagedFileError(path, one_line(
-            f"does not fit the model: {type(error).__name__}: {error}"), what_to_do) from error
+        raise DamagedFileError(
+            path, one_line(f"does not fit the model: {type(error).__name__}: {error}"), what_to_do
+        ) from error
 
 
 def warn(error: DamagedFileError) -> None:
     """One line on stderr: ``warning: <path> is damaged (<reason>): <what is done about it>``
     (through tqdm, so that a progress bar of this process is redrawn below it, not broken)."""
     from tqdm.auto import tqdm
+
     tqdm.write(f"warning: {error}", file=sys.stderr)
     sys.stderr.flush()

@@ -12,6 +12,7 @@ gDNA's discriminator takes 256 x 256 maps with 64 to 512 channels; the course's 
 
 Legend: ``B`` batch, ``C`` channels, ``H`` = ``W`` image side.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,12 +27,19 @@ from ._checks import check_same, check_tensor
 class EqualConv2d(nn.Module):
     """Conv2d with the equalised learning rate (StyleGAN's ``EqualConv2d``)."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int = 1, padding: int = 0,
-                 bias: bool = True):
+    def __init__(
+        self,
+        c_in: int,
+        c_out: int,
+        kernel: int,
+        stride: int = 1,
+        padding: int = 0,
+        bias: bool = True,
+    ):
         super().__init__()
         self.weight = nn.Parameter(torch.randn(c_out, c_in, kernel, kernel))
         self.bias = nn.Parameter(torch.zeros(c_out)) if bias else None
-        self.scale, self.stride, self.padding = 1 / math.sqrt(c_in * kernel ** 2), stride, padding
+        self.scale, self.stride, self.padding = 1 / math.sqrt(c_in * kernel**2), stride, padding
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.conv2d(x, self.weight * self.scale, self.bias, self.stride, self.padding)
@@ -75,7 +83,7 @@ class ResBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int):
         super().__init__()
         self.conv1 = EqualConv2d(c_in, c_in, 3, padding=1)
-        self.blur = Blur((2, 2))                      # 4-tap blur then a stride-2 3 x 3 conv
+        self.blur = Blur((2, 2))  # 4-tap blur then a stride-2 3 x 3 conv
         self.conv2 = EqualConv2d(c_in, c_out, 3, stride=2)
         self.skip_blur = Blur((1, 1))
         self.skip = EqualConv2d(c_in, c_out, 1, stride=2, bias=False)
@@ -93,7 +101,7 @@ def minibatch_stddev(x: torch.Tensor, group: int = 4) -> torch.Tensor:
     if B % g:
         g = 1
     y = x.view(g, B // g, C, H, W)
-    std = (y.var(0, unbiased=False) + 1e-8).sqrt().mean((1, 2, 3))              # (B / g,)
+    std = (y.var(0, unbiased=False) + 1e-8).sqrt().mean((1, 2, 3))  # (B / g,)
     return torch.cat([x, std.repeat(g)[:, None, None, None].expand(B, 1, H, W)], 1)
 
 
@@ -107,8 +115,14 @@ class Discriminator(nn.Module):
     (projection conditioning, Miyato and Koyama 2018).
     """
 
-    def __init__(self, resolution: int = 128, channels: tuple = (16, 32, 64, 128, 128, 128),
-                 in_channels: int = 3, condition_dim: int = 0, embedding_dim: int = 64):
+    def __init__(
+        self,
+        resolution: int = 128,
+        channels: tuple = (16, 32, 64, 128, 128, 128),
+        in_channels: int = 3,
+        condition_dim: int = 0,
+        embedding_dim: int = 64,
+    ):
         super().__init__()
         blocks = int(math.log2(resolution)) - 2
         if resolution < 8 or 2 ** (blocks + 2) != resolution:
@@ -123,8 +137,11 @@ class Discriminator(nn.Module):
         self.final_linear = EqualLinear(c * 16, c)
         self.out = EqualLinear(c, embedding_dim if condition_dim else 1)
         if condition_dim:
-            self.embed = nn.Sequential(EqualLinear(condition_dim, embedding_dim), nn.LeakyReLU(0.2),
-                                       EqualLinear(embedding_dim, embedding_dim))
+            self.embed = nn.Sequential(
+                EqualLinear(condition_dim, embedding_dim),
+                nn.LeakyReLU(0.2),
+                EqualLinear(embedding_dim, embedding_dim),
+            )
 
     def forward(self, images: torch.Tensor, condition: torch.Tensor | None = None) -> torch.Tensor:
         r, dims = self.resolution, {}

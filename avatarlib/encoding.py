@@ -5,6 +5,7 @@ without Eq. 4's pi, and with the raw input kept first.
 
 Legend: ``N`` points, ``D`` input size, ``L`` frequencies. Output size ``D (1 + 2 L)``.
 """
+
 from __future__ import annotations
 
 import torch
@@ -33,13 +34,14 @@ class PositionalEncoding(nn.Module):
             return x
         angles = (x[..., None, :] * self.scales.to(x.dtype)[:, None]).flatten(-2)  # (..., L D)
         # interleave per frequency: sin(2^l x), cos(2^l x)
-        trig = torch.stack([angles.sin(), angles.cos()], -2)                      # (..., 2, L D)
+        trig = torch.stack([angles.sin(), angles.cos()], -2)  # (..., 2, L D)
         trig = trig.unflatten(-1, (self.frequencies, self.in_features)).transpose(-3, -2)
         return torch.cat([x, trig.flatten(-3)], -1)
 
 
-def encode_with_condition(encoding: PositionalEncoding, x: torch.Tensor,
-                          cond: torch.Tensor | None, cond_features: int) -> torch.Tensor:
+def encode_with_condition(
+    encoding: PositionalEncoding, x: torch.Tensor, cond: torch.Tensor | None, cond_features: int
+) -> torch.Tensor:
     """The input of a conditioned field: gamma(x) (N, D') with cond (N, C) appended, checked
     (cond with x's dtype and device)."""
     dims = {}

@@ -32,6 +32,7 @@ Jacobian of g at the root (``jacobian="exact"``).
 Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``M`` candidates, ``J`` bones,
 ``D, H, W`` grid size along z, y, x; 3x3 matrices flattened row-major to 9 numbers.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -52,17 +53,18 @@ _COMPACT = 0.25
 
 class TransformGrid(NamedTuple):
     """The blended transforms of a pose at the nodes of a weight grid."""
-    values: torch.Tensor   # (B, D, H, W, 12): sum_j w_j A_j[:3, :4] at each node, row-major
-    lo: torch.Tensor       # (3,) the box's corner
-    hi: torch.Tensor       # (3,) the opposite corner
+
+    values: torch.Tensor  # (B, D, H, W, 12): sum_j w_j A_j[:3, :4] at each node, row-major
+    lo: torch.Tensor  # (3,) the box's corner
+    hi: torch.Tensor  # (3,) the opposite corner
 
 
 class FastCorrespondences(NamedTuple):
-    points: torch.Tensor    # (B, N, K, 3) canonical candidates
-    valid: torch.Tensor     # (B, N, K) bool: converged, never diverged, inside the box
+    points: torch.Tensor  # (B, N, K, 3) canonical candidates
+    valid: torch.Tensor  # (B, N, K) bool: converged, never diverged, inside the box
     residual: torch.Tensor  # (B, N, K) |g| at each candidate
-    J_inv: torch.Tensor     # (B, N, K, 3, 3) Broyden's inverse Jacobian at each candidate
-    steps: torch.Tensor     # (B, N, K) long: steps taken
+    J_inv: torch.Tensor  # (B, N, K, 3, 3) Broyden's inverse Jacobian at each candidate
+    steps: torch.Tensor  # (B, N, K) long: steps taken
 
 
 def transform_grid(weights: WeightGrid, bones: torch.Tensor) -> TransformGrid:
@@ -75,16 +77,22 @@ def transform_grid(weights: WeightGrid, bones: torch.Tensor) -> TransformGrid:
     dims = {"J": J}
     check_tensor("bones", bones, ("B", "J", 4, 4), dims)
     if G not in (1, dims["B"]):
-        raise ValueError(f"weights: expected 1 grid or one per batch element ({dims['B']}), "
-                         f"got {G}")
+        raise ValueError(
+            f"weights: expected 1 grid or one per batch element ({dims['B']}), got {G}"
+        )
     check_same("bones", bones, weights.grid, "the weight grid")
     A = bones[:, :, :3, :].reshape(len(bones), J, 12)
     values = torch.einsum("gjzyx,bjc->bzyxc" if G == 1 else "bjzyx,bjc->bzyxc", weights.grid, A)
     return TransformGrid(values, weights.lo, weights.hi)
 
 
-def trilinear(values: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, lo: torch.Tensor,
-              spacing: torch.Tensor) -> torch.Tensor:
+def trilinear(
+    values: torch.Tensor,
+    x: torch.Tensor,
+    offset: torch.Tensor,
+    lo: torch.Tensor,
+    spacing: torch.Tensor,
+) -> torch.Tensor:
     """(M, C) trilinear interpolation of node values at points x (M, 3), by hand.
 
     values: (G, D, H, W, C) the node values of G grids; offset: (M,) long, the index of each
@@ -97,7 +105,7 @@ def trilinear(values: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, lo: t
     W, H = values.shape[-2], values.shape[-3]
     p = torch.minimum(((x - lo) / spacing).nan_to_num(0.0).clamp(min=0), size - 1)  # node index
     i = torch.minimum(p.floor(), size - 2)
-    f = p - i                                                          # (M, 3) in [0, 1]
+    f = p - i  # (M, 3) in [0, 1]
     i = i.long()
     base = offset + i[:, 0] + W * (i[:, 1] + H * i[:, 2])
     flat = values.reshape(-1, values.shape[-1])
@@ -105,8 +113,11 @@ def trilinear(values: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, lo: t
     for dz in (0, 1):
         for dy in (0, 1):
             for dx in (0, 1):
-                weight = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                          * (f[:, 2] if dz else 1 - f[:, 2]))
+                weight = (
+                    (f[:, 0] if dx else 1 - f[:, 0])
+                    * (f[:, 1] if dy else 1 - f[:, 1])
+                    * (f[:, 2] if dz else 1 - f[:, 2])
+                )
                 out = out + weight[:, None] * flat[base + dx + W * (dy + H * dz)]
     return out
 
@@ -132,9 +143,20 @@ def lookup(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
 def inverse3(A: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) inverses by the adjugate; the identity where A is singular or not finite."""
     a, b, c, d, e, f, g, h, i = A.flatten(-2).unbind(-1)
-    cof = torch.stack([e * i - f * h, c * h - b * i, b * f - c * e,
-                       f * g - d * i, a * i - c * g, c * d - a * f,
-                       d * h - e * g, b * g - a * h, a * e - b * d], -1).unflatten(-1, (3, 3))
+    cof = torch.stack(
+        [
+            e * i - f * h,
+            c * h - b * i,
+            b * f - c * e,
+            f * g - d * i,
+            a * i - c * g,
+            c * d - a * f,
+            d * h - e * g,
+            b * g - a * h,
+            a * e - b * d,
+        ],
+        -1,
+    ).unflatten(-1, (3, 3))
     det = a * cof[..., 0, 0] + b * cof[..., 1, 0] + c * cof[..., 2, 0]
     ok = (det.abs() > 1e-12) & torch.isfinite(det)
     eye = torch.eye(3, dtype=A.dtype, device=A.device)
@@ -161,11 +183,14 @@ def broyden_step(x, g, J_inv, target, offset, values, lo, spacing):
     dx = tuple(-c for c in _matvec(J, g.unbind(-1)))
     x_new = x + torch.stack(dx, -1)
     T = trilinear(values, x_new, offset, lo, spacing).unbind(-1)
-    g_new = torch.stack(_matvec(T[0:3] + T[4:7] + T[8:11], x_new.unbind(-1)), -1) \
-        + torch.stack(T[3::4], -1) - target
+    g_new = (
+        torch.stack(_matvec(T[0:3] + T[4:7] + T[8:11], x_new.unbind(-1)), -1)
+        + torch.stack(T[3::4], -1)
+        - target
+    )
     J_dg = _matvec(J, (g_new - g).unbind(-1))
     denom = dx[0] * J_dg[0] + dx[1] * J_dg[1] + dx[2] * J_dg[2]
-    denom = torch.where(denom.abs() < 1e-12, 1e-12, denom)                  # dx = 0: no update
+    denom = torch.where(denom.abs() < 1e-12, 1e-12, denom)  # dx = 0: no update
     dx_J = tuple(dx[0] * J[c] + dx[1] * J[3 + c] + dx[2] * J[6 + c] for c in range(3))
     u = tuple((dx[r] - J_dg[r]) / denom for r in range(3))
     J_new = torch.stack([J[3 * r + c] + u[r] * dx_J[c] for r in range(3) for c in range(3)], -1)
@@ -173,8 +198,7 @@ def broyden_step(x, g, J_inv, target, offset, values, lo, spacing):
 
 
 # A candidate's state is one row of 24 numbers, so that compacting the active set is one gather.
-_X, _G, _J, _TARGET, _BEST_X = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), \
-    slice(18, 21)
+_X, _G, _J, _TARGET, _BEST_X = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21)
 _BEST, _NORM, _STEPS = 21, 22, 23
 
 
@@ -185,8 +209,9 @@ def start(x, target, offset, values, lo, spacing):
     g = (T[..., :3] * x[:, None, :]).sum(-1) + T[..., 3] - target
     norm = g.norm(dim=-1, keepdim=True)
     best = torch.where(torch.isfinite(norm), norm, torch.inf)
-    return torch.cat([x, g, inverse3(T[..., :3]).flatten(1), target, x, best, norm,
-                      torch.zeros_like(norm)], 1)
+    return torch.cat(
+        [x, g, inverse3(T[..., :3]).flatten(1), target, x, best, norm, torch.zeros_like(norm)], 1
+    )
 
 
 def finished(state, polish: float, dvg_thresh: float):
@@ -197,13 +222,25 @@ def finished(state, polish: float, dvg_thresh: float):
 def advance(state, offset, values, lo, spacing, polish: float, dvg_thresh: float):
     """One :func:`broyden_step` of the unfinished candidate states (M, 24): the new states (the
     best iterate kept, finished candidates left as they are) and which are finished now."""
-    x, g, J_inv = broyden_step(state[:, _X], state[:, _G], state[:, _J], state[:, _TARGET],
-                               offset, values, lo, spacing)
+    x, g, J_inv = broyden_step(
+        state[:, _X], state[:, _G], state[:, _J], state[:, _TARGET], offset, values, lo, spacing
+    )
     norm = g.norm(dim=-1, keepdim=True)
-    best = state[:, _BEST:_BEST + 1]
-    better = norm < best                                          # False where norm is NaN
-    new = torch.cat([x, g, J_inv, state[:, _TARGET], torch.where(better, x, state[:, _BEST_X]),
-                     torch.where(better, norm, best), norm, state[:, _STEPS:] + 1], 1)
+    best = state[:, _BEST : _BEST + 1]
+    better = norm < best  # False where norm is NaN
+    new = torch.cat(
+        [
+            x,
+            g,
+            J_inv,
+            state[:, _TARGET],
+            torch.where(better, x, state[:, _BEST_X]),
+            torch.where(better, norm, best),
+            norm,
+            state[:, _STEPS:] + 1,
+        ],
+        1,
+    )
     new = torch.where(finished(state, polish, dvg_thresh)[:, None], state, new)
     return new, finished(new, polish, dvg_thresh)
 
@@ -222,14 +259,25 @@ def _compiled_call(name: str, fn, compile: bool, rows: int, *args):
     except Exception as error:  # no C++ compiler, an unsupported platform, ...
         _compiled["failed"] = True
         first = str(error).splitlines()[0] if str(error) else ""
-        warnings.warn(f"torch.compile of the Fast-SNARF search failed ({type(error).__name__}: "
-                      f"{first}); running it uncompiled from now on", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"torch.compile of the Fast-SNARF search failed ({type(error).__name__}: "
+            f"{first}); running it uncompiled from now on",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return fn(*args)
 
 
-def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
-           steps: int = 10, cvg_thresh: float = 1e-4, dvg_thresh: float = 0.5,
-           polish: float = 1e-6, compile: bool = True) -> FastCorrespondences:
+def search(
+    posed: torch.Tensor,
+    transforms: TransformGrid,
+    seeds: torch.Tensor,
+    steps: int = 10,
+    cvg_thresh: float = 1e-4,
+    dvg_thresh: float = 0.5,
+    polish: float = 1e-6,
+    compile: bool = True,
+) -> FastCorrespondences:
     """Fast-SNARF's Broyden search from seeds (B, N, K, 3) for posed points (B, N, 3).
 
     Each candidate takes at most ``steps`` steps; it stops once its best residual is under
@@ -248,8 +296,10 @@ def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
     check_same("seeds", seeds, posed, "posed")
     check_same("transforms.values", transforms.values, posed, "posed")
     if not 0 < polish <= cvg_thresh < dvg_thresh:
-        raise ValueError(f"polish, cvg_thresh, dvg_thresh: expected 0 < polish <= cvg_thresh < "
-                         f"dvg_thresh, got {polish}, {cvg_thresh} and {dvg_thresh}")
+        raise ValueError(
+            f"polish, cvg_thresh, dvg_thresh: expected 0 < polish <= cvg_thresh < "
+            f"dvg_thresh, got {polish}, {cvg_thresh} and {dvg_thresh}"
+        )
     check_number("steps", steps, 0, integer=True)
     B, N, K = seeds.shape[:3]
     M = B * N * K
@@ -260,12 +310,14 @@ def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
         target = posed[:, :, None].expand(-1, -1, K, -1).reshape(M, 3)
         offset = (torch.arange(B, device=posed.device) * (D * H * W)).repeat_interleave(N * K)
         grid = (values, lo, spacing)
-        state = _compiled_call("start", start, compile, M, seeds.reshape(M, 3), target, offset,
-                               *grid)
+        state = _compiled_call(
+            "start", start, compile, M, seeds.reshape(M, 3), target, offset, *grid
+        )
         final, rows = state, torch.arange(M, device=posed.device)
         for step in range(steps):
-            state, done = _compiled_call("advance", advance, compile, len(rows), state, offset,
-                                         *grid, polish, dvg_thresh)
+            state, done = _compiled_call(
+                "advance", advance, compile, len(rows), state, offset, *grid, polish, dvg_thresh
+            )
             if done.all():
                 break
             if step < steps - 1 and done.sum() > len(rows) * _COMPACT:
@@ -276,9 +328,13 @@ def search(posed: torch.Tensor, transforms: TransformGrid, seeds: torch.Tensor,
         best_x, best = final[:, _BEST_X], final[:, _BEST]
         inside = ((best_x >= lo) & (best_x <= hi)).all(-1)
         valid = (best < cvg_thresh) & (final[:, _NORM] <= dvg_thresh) & inside
-    return FastCorrespondences(best_x.reshape(B, N, K, 3), valid.view(B, N, K),
-                               best.view(B, N, K), final[:, _J].reshape(B, N, K, 3, 3),
-                               final[:, _STEPS].long().view(B, N, K))
+    return FastCorrespondences(
+        best_x.reshape(B, N, K, 3),
+        valid.view(B, N, K),
+        best.view(B, N, K),
+        final[:, _J].reshape(B, N, K, 3, 3),
+        final[:, _STEPS].long().view(B, N, K),
+    )
 
 
 def exact_jacobian(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
@@ -292,8 +348,12 @@ def exact_jacobian(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, -2)
 
 
-def implicit_points(corr: FastCorrespondences, posed: torch.Tensor, transforms: TransformGrid,
-                    jacobian: str = "broyden") -> torch.Tensor:
+def implicit_points(
+    corr: FastCorrespondences,
+    posed: torch.Tensor,
+    transforms: TransformGrid,
+    jacobian: str = "broyden",
+) -> torch.Tensor:
     """(B, N, K, 3) the candidates, differentiable by the implicit function theorem.
 
     The value equals ``corr.points``; the gradient dx_c = -J^{-1} dg flows into the transform
@@ -310,12 +370,15 @@ def implicit_points(corr: FastCorrespondences, posed: torch.Tensor, transforms: 
     check_same("posed", posed, transforms.values, "transforms.values")
     B, N, K, _ = corr.points.shape
     x = corr.points.detach().reshape(B, N * K, 3)
-    J_inv = (corr.J_inv.reshape(B, N * K, 3, 3) if jacobian == "broyden" else
-             inverse3(exact_jacobian(transforms, x))).detach()
+    J_inv = (
+        corr.J_inv.reshape(B, N * K, 3, 3)
+        if jacobian == "broyden"
+        else inverse3(exact_jacobian(transforms, x))
+    ).detach()
     T = lookup(transforms, x)
     xd = (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
     target = posed[:, :, None].expand(-1, -1, K, -1).reshape(B, N * K, 3)
-    dg = (xd - xd.detach()) - (target - target.detach())           # zero in value, g's variation
+    dg = (xd - xd.detach()) - (target - target.detach())  # zero in value, g's variation
     moved = x - (J_inv @ dg[..., None])[..., 0]
     return torch.where(corr.valid.reshape(B, N * K, 1), moved, x).view(B, N, K, 3)
 
@@ -334,10 +397,19 @@ class FastSnarf:
     Jacobian (``"broyden"`` or ``"exact"``).
     """
 
-    def __init__(self, box: tuple | None = None, resolution: tuple = (16, 64, 64),
-                 per_subject: bool = False, seed_bones=SNARF_SEED_BONES, steps: int = 10,
-                 cvg_thresh: float = 1e-4, dvg_thresh: float = 0.5, polish: float = 1e-6,
-                 jacobian: str = "broyden", compile: bool = True):
+    def __init__(
+        self,
+        box: tuple | None = None,
+        resolution: tuple = (16, 64, 64),
+        per_subject: bool = False,
+        seed_bones=SNARF_SEED_BONES,
+        steps: int = 10,
+        cvg_thresh: float = 1e-4,
+        dvg_thresh: float = 0.5,
+        polish: float = 1e-6,
+        jacobian: str = "broyden",
+        compile: bool = True,
+    ):
         if jacobian not in ("broyden", "exact"):
             raise ValueError(f"jacobian: expected 'broyden' or 'exact', got {jacobian!r}")
         self.box, self.resolution, self.per_subject = box, tuple(resolution), per_subject
@@ -350,14 +422,18 @@ class FastSnarf:
         if isinstance(weights, WeightGrid):
             return weights
         if self.box is None:
-            raise ValueError("box: a FastSnarf given a weights function needs the box (lo, hi) "
-                             "of its grid; WeightGrid.box(canonical_vertices) gives the body's")
+            raise ValueError(
+                "box: a FastSnarf given a weights function needs the box (lo, hi) "
+                "of its grid; WeightGrid.box(canonical_vertices) gives the body's"
+            )
         lo, hi = self.box
-        return WeightGrid.from_field(weights, lo, hi, self.resolution,
-                                     count if self.per_subject else 1)
+        return WeightGrid.from_field(
+            weights, lo, hi, self.resolution, count if self.per_subject else 1
+        )
 
-    def __call__(self, posed: torch.Tensor, bones: torch.Tensor, weights,
-                 seeds: torch.Tensor | None = None):
+    def __call__(
+        self, posed: torch.Tensor, bones: torch.Tensor, weights, seeds: torch.Tensor | None = None
+    ):
         """Candidates of posed points (B, N, 3) under bones (B, J, 4, 4): the de-duplicated
         :class:`~avatarlib.snarf.Correspondences` and the points (B, N, K, 3), carrying the
         implicit gradient when gradients are enabled. seeds: (B, N, K, 3) instead of the bones'."""
@@ -367,10 +443,21 @@ class FastSnarf:
         check_same("posed", posed, bones, "bones")
         transforms = transform_grid(self.grid(weights, dims["B"]), bones)
         seeds = seed_points(posed, bones, self.seed_bones) if seeds is None else seeds
-        fast = search(posed, transforms, seeds, self.steps, self.cvg_thresh, self.dvg_thresh,
-                      self.polish, self.compile)
+        fast = search(
+            posed,
+            transforms,
+            seeds,
+            self.steps,
+            self.cvg_thresh,
+            self.dvg_thresh,
+            self.polish,
+            self.compile,
+        )
         corr = unique_candidates(Correspondences(fast.points, fast.valid, fast.residual), 1e-4)
         fast = fast._replace(valid=corr.valid)
-        points = (implicit_points(fast, posed, transforms, self.jacobian)
-                  if torch.is_grad_enabled() else fast.points)
+        points = (
+            implicit_points(fast, posed, transforms, self.jacobian)
+            if torch.is_grad_enabled()
+            else fast.points
+        )
         return corr, points

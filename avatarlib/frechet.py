@@ -25,6 +25,7 @@ each other, never with published FIDs.
 
 Legend: ``N``, ``M`` samples, ``D`` features, ``B`` images.
 """
+
 from __future__ import annotations
 
 import torch
@@ -61,8 +62,13 @@ class FeatureNet(nn.Module):
     with the default four layers. No images (B = 0) give (0, 352).
     """
 
-    def __init__(self, channels: tuple = (16, 32, 64, 64), seed: int = 0,
-                 background: float = BACKGROUND, erode: int = 2):
+    def __init__(
+        self,
+        channels: tuple = (16, 32, 64, 64),
+        seed: int = 0,
+        background: float = BACKGROUND,
+        erode: int = 2,
+    ):
         super().__init__()
         generator = torch.Generator().manual_seed(seed)
         sizes = (3,) + tuple(channels)
@@ -70,8 +76,9 @@ class FeatureNet(nn.Module):
         for c_in, c_out in zip(sizes[:-1], sizes[1:]):
             conv = nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
             with torch.no_grad():
-                conv.weight.copy_(torch.randn(conv.weight.shape, generator=generator)
-                                  * (2 / (9 * c_in)) ** 0.5)
+                conv.weight.copy_(
+                    torch.randn(conv.weight.shape, generator=generator) * (2 / (9 * c_in)) ** 0.5
+                )
                 conv.bias.zero_()
             self.convs.append(conv)
         self.requires_grad_(False)
@@ -84,10 +91,12 @@ class FeatureNet(nn.Module):
         check_same("images", images, self.convs[0].weight, "the network's weights")
         H, W = images.shape[2:]
         for _ in self.convs:
-            H, W = (H + 1) // 2, (W + 1) // 2                 # a stride-2 3 x 3, padding 1
+            H, W = (H + 1) // 2, (W + 1) // 2  # a stride-2 3 x 3, padding 1
         if H * W < 2:
-            raise ValueError(f"images: expected enough pixels for {len(self.convs)} stride-2 "
-                             f"layers to leave at least 2, got {tuple(images.shape)}")
+            raise ValueError(
+                f"images: expected enough pixels for {len(self.convs)} stride-2 "
+                f"layers to leave at least 2, got {tuple(images.shape)}"
+            )
         if len(images) == 0:
             return images.new_zeros(0, self.out_features)
         out = []
@@ -95,7 +104,7 @@ class FeatureNet(nn.Module):
             # a rendered map's edges fade into the background: within 0.01 of it counts as it
             inside = ((x - self.background).abs() > 0.01).any(1, keepdim=True).float()
             k = 2 * self.erode + 1
-            inside = -nn.functional.max_pool2d(-inside, k, 1, self.erode)         # erosion
+            inside = -nn.functional.max_pool2d(-inside, k, 1, self.erode)  # erosion
             x = (x - nn.functional.avg_pool2d(x, 3, 1, 1, count_include_pad=False)) * inside
             pooled = []
             for conv in self.convs:

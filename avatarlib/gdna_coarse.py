@@ -5,7 +5,8 @@ and the bone transforms of its pose. The occupancy of a posed point x_d (gDNA su
 
 1. its canonical correspondences x_c: the roots of forward skinning with a skinning field
    conditioned on z, w(x_c, z) (the SNARF search, :mod:`avatarlib.snarf`);
-2. each moved to the shape-neutral space, x_n = x_c + d(x_c, beta / 10) (:mod:`avatarlib.gdna_warp`);
+2. each moved to the shape-neutral space, x_n = x_c + d(x_c, beta / 10)
+   (:mod:`avatarlib.gdna_warp`);
 3. its occupancy f(gamma(x_n), F_z(x_n)), F_z = G(z) the generator's feature volume read by
    trilinear interpolation (:mod:`avatarlib.gdna_generator`);
 4. the largest over the candidates (gDNA takes the hard max in training as well).
@@ -13,6 +14,7 @@ and the bone transforms of its pose. The occupancy of a posed point x_d (gDNA su
 Legend: ``B`` batch, ``N`` posed points, ``K`` candidates, ``J`` bones, ``Z`` code size,
 ``C`` feature channels.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,6 +27,7 @@ from torch import nn
 from ._checks import check_number, check_same, check_tensor
 from .aggregation import hard_max
 from .gdna_generator import ShapeGenerator, sample_volume
+from .gdna_warp import WarpField, warp_loss
 from .latent_codes import LatentCodes
 from .lbs import lbs
 from .meshing import Mesh, extract_mesh
@@ -34,7 +37,6 @@ from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, SnarfSearch
 from .snarf_avatar import EMPTY_LOGIT, PosedOccupancy, Recipe, bootstrap_terms, bootstrap_weight
 from .training import cosine_schedule, fit
-from .gdna_warp import WarpField, warp_loss
 
 
 class CoarseModel(nn.Module):
@@ -47,11 +49,19 @@ class CoarseModel(nn.Module):
     field depends on each scan's code).
     """
 
-    def __init__(self, parents, bounds: torch.Tensor, code_dim: int = 64,
-                 generator: ShapeGenerator | None = None,
-                 occupancy: OccupancyNetwork | None = None,
-                 skinning: SkinningField | None = None, warp: WarpField | None = None,
-                 seed_bones=SNARF_SEED_BONES, max_steps: int = 50, deformer=None):
+    def __init__(
+        self,
+        parents,
+        bounds: torch.Tensor,
+        code_dim: int = 64,
+        generator: ShapeGenerator | None = None,
+        occupancy: OccupancyNetwork | None = None,
+        skinning: SkinningField | None = None,
+        warp: WarpField | None = None,
+        seed_bones=SNARF_SEED_BONES,
+        max_steps: int = 50,
+        deformer=None,
+    ):
         super().__init__()
         check_tensor("bounds", bounds, (2, 3))
         self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
@@ -59,19 +69,32 @@ class CoarseModel(nn.Module):
         self.code_dim = code_dim
         self.generator = generator if generator is not None else ShapeGenerator(code_dim)
         C = self.generator.out_features
-        self.occupancy = (occupancy if occupancy is not None else
-                          OccupancyNetwork(width=256, depth=4, skips=(), cond_features=C))
-        self.skinning = (skinning if skinning is not None else
-                         SkinningField(len(self.parents), cond_features=code_dim))
+        self.occupancy = (
+            occupancy
+            if occupancy is not None
+            else OccupancyNetwork(width=256, depth=4, skips=(), cond_features=C)
+        )
+        self.skinning = (
+            skinning
+            if skinning is not None
+            else SkinningField(len(self.parents), cond_features=code_dim)
+        )
         self.warp = warp if warp is not None else WarpField()
         if self.occupancy.cond_features != C or self.skinning.cond_features != code_dim:
-            raise ValueError(f"occupancy, skinning: expected cond_features {C} (the generator's "
-                             f"channels) and {code_dim} (the code size), got "
-                             f"{self.occupancy.cond_features} and {self.skinning.cond_features}")
+            raise ValueError(
+                f"occupancy, skinning: expected cond_features {C} (the generator's "
+                f"channels) and {code_dim} (the code size), got "
+                f"{self.occupancy.cond_features} and {self.skinning.cond_features}"
+            )
         self.deformer = deformer if deformer is not None else SnarfSearch(seed_bones, max_steps)
 
-    def canonical(self, x: torch.Tensor, z: torch.Tensor, betas: torch.Tensor,
-                  volume: torch.Tensor | None = None) -> torch.Tensor:
+    def canonical(
+        self,
+        x: torch.Tensor,
+        z: torch.Tensor,
+        betas: torch.Tensor,
+        volume: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Occupancy logits (B, N) of canonical points x (B, N, 3) of bodies of shape betas
         (B, K) and codes z (B, Z); volume: G(z) if already computed."""
         dims = {}
@@ -79,7 +102,7 @@ class CoarseModel(nn.Module):
         check_tensor("z", z, ("B", self.code_dim), dims)
         volume = self.generator(z) if volume is None else volume
         neutral = self.warp(x, betas)
-        features = sample_volume(volume, neutral, self.bounds)                 # (B, N, C)
+        features = sample_volume(volume, neutral, self.bounds)  # (B, N, C)
         B, N = x.shape[:2]
         return self.occupancy(neutral.reshape(-1, 3), features.reshape(B * N, -1)).view(B, N)
 
@@ -87,8 +110,14 @@ class CoarseModel(nn.Module):
         """Skinning weights (M, J) of canonical points x (M, 3) with codes z (M, Z)."""
         return self.skinning(x, z)
 
-    def forward(self, posed: torch.Tensor, bones: torch.Tensor, z: torch.Tensor,
-                betas: torch.Tensor, volume: torch.Tensor | None = None) -> PosedOccupancy:
+    def forward(
+        self,
+        posed: torch.Tensor,
+        bones: torch.Tensor,
+        z: torch.Tensor,
+        betas: torch.Tensor,
+        volume: torch.Tensor | None = None,
+    ) -> PosedOccupancy:
         """Occupancy of posed points (B, N, 3) of scans with bones (B, J, 4, 4) (relative to
         the canonical pose), codes z (B, Z) and shapes betas (B, K); hard max over candidates.
         volume: G(z) if already computed. With gradients enabled the candidates carry the
@@ -100,29 +129,31 @@ class CoarseModel(nn.Module):
         check_tensor("betas", betas, ("B", self.warp.num_betas), dims)
         for name, t in (("bones", bones), ("z", z), ("betas", betas)):
             check_same(name, t, posed, "posed")
-        weights_fn = lambda x, batch: self.weights(x, z[batch])  # noqa: E731
+        weights_fn = lambda x, batch: self.weights(x, z[batch])
         corr, points = self.deformer(posed, bones, weights_fn)
         # the valid candidates of each scan first, padded to the largest count
         B, N, K, _ = points.shape
         valid = corr.valid.reshape(B, N * K)
         counts = valid.sum(1)
         order = valid.to(torch.uint8).argsort(dim=1, descending=True, stable=True)
-        order = order[:, :counts.max()]
+        order = order[:, : counts.max()]
         rows = points.reshape(B, N * K, 3).gather(1, order[..., None].expand(-1, -1, 3))
         padding = torch.arange(order.shape[1], device=z.device) >= counts[:, None]
         values = self.canonical(rows, z, betas, volume).masked_fill(padding, EMPTY_LOGIT)
         logits = posed.new_full((B, N * K), EMPTY_LOGIT).scatter(1, order, values).view(B, N, K)
         return PosedOccupancy(hard_max(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
 
-    def mesh(self, z: torch.Tensor, betas: torch.Tensor, bounds: torch.Tensor,
-             resolution: int = 128) -> Mesh:
+    def mesh(
+        self, z: torch.Tensor, betas: torch.Tensor, bounds: torch.Tensor, resolution: int = 128
+    ) -> Mesh:
         """The canonical mesh (MISE) of one avatar, code z (1, Z) and shape betas (1, K), in
         bounds (2, 3) of its canonical space."""
         check_tensor("z", z, (1, self.code_dim))
         with torch.no_grad():
             volume = self.generator(z)
-            return extract_mesh(lambda x: self.canonical(x[None], z, betas, volume)[0], bounds,
-                                resolution)
+            return extract_mesh(
+                lambda x: self.canonical(x[None], z, betas, volume)[0], bounds, resolution
+            )
 
     def repose(self, vertices: torch.Tensor, z: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
         """Canonical vertices (V, 3) of the avatar with code z (1, Z), posed by LBS with their
@@ -138,17 +169,26 @@ class CoarseModel(nn.Module):
 @dataclass
 class CoarseRecipe(Recipe):
     """How to train the coarse stage (gDNA's values in brackets; see :class:`Recipe`)."""
+
     steps: int = 1000
-    batch: int = 8                 # scans per step [16]
-    points: int = 500              # near-surface points per scan, plus points // 8 box [2000]
-    lr: float = 1e-3               # Adam, cosine decay to 5 % [constant 1e-3]
-    warp_steps: int = 3000         # the warp fitted alone first (fit_warp) [none]
-    code_reg: float = 1e-3         # weight of the codes' mean square [1e-3]
-    warp_weight: float = 10.0      # weight of the warp loss [10]
+    batch: int = 8  # scans per step [16]
+    points: int = 500  # near-surface points per scan, plus points // 8 box [2000]
+    lr: float = 1e-3  # Adam, cosine decay to 5 % [constant 1e-3]
+    warp_steps: int = 3000  # the warp fitted alone first (fit_warp) [none]
+    code_reg: float = 1e-3  # weight of the codes' mean square [1e-3]
+    warp_weight: float = 10.0  # weight of the warp loss [10]
 
 
-def fit_warp(warp: WarpField, body, canonical_pose: torch.Tensor, betas: torch.Tensor,
-             steps: int = 3000, batch: int = 8, lr: float = 3e-3, every: int = 10) -> float:
+def fit_warp(
+    warp: WarpField,
+    body,
+    canonical_pose: torch.Tensor,
+    betas: torch.Tensor,
+    steps: int = 3000,
+    batch: int = 8,
+    lr: float = 3e-3,
+    every: int = 10,
+) -> float:
     """Fit the warp alone to the body model first: it depends on nothing else, and in joint
     training (gradients clipped together) its small loss is learned slowly (17 mm of mean
     vertex error left after 8000 joint steps, against 3 mm after 3000 steps alone). Joint
@@ -176,22 +216,41 @@ def fit_warp(warp: WarpField, body, canonical_pose: torch.Tensor, betas: torch.T
     return loss.item()
 
 
-def coarse_bootstrap(model: CoarseModel, joints: torch.Tensor, z: torch.Tensor,
-                     betas: torch.Tensor, volume: torch.Tensor | None = None) -> dict:
+def coarse_bootstrap(
+    model: CoarseModel,
+    joints: torch.Tensor,
+    z: torch.Tensor,
+    betas: torch.Tensor,
+    volume: torch.Tensor | None = None,
+) -> dict:
     """SNARF's bootstrapping losses (:func:`avatarlib.snarf_avatar.bootstrap_terms`) for each
     scan of a batch, in its own canonical space (codes z (B, Z), shapes betas (B, K), canonical
     joints (B, J, 3); volume: G(z) if already computed), averaged over the batch."""
     volume = model.generator(z) if volume is None else volume
-    terms = [bootstrap_terms(lambda x: model.canonical(x[None], z[i:i + 1], betas[i:i + 1],
-                                                       volume[i:i + 1])[0],
-                             lambda x: model.weights(x, z[i].expand(len(x), -1)), joints[i],
-                             model.parents) for i in range(len(z))]
+    terms = [
+        bootstrap_terms(
+            lambda x: model.canonical(x[None], z[i : i + 1], betas[i : i + 1], volume[i : i + 1])[
+                0
+            ],
+            lambda x: model.weights(x, z[i].expand(len(x), -1)),
+            joints[i],
+            model.parents,
+        )
+        for i in range(len(z))
+    ]
     return {key: torch.stack([t[key] for t in terms]).mean() for key in terms[0]}
 
 
-def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
-                 canonical_pose: torch.Tensor, recipe: CoarseRecipe = CoarseRecipe(),
-                 checkpoint: str | None = None, progress: bool = True) -> list[dict]:
+def train_coarse(
+    model: CoarseModel,
+    codes: LatentCodes,
+    scans,
+    body,
+    canonical_pose: torch.Tensor,
+    recipe: CoarseRecipe = CoarseRecipe(),
+    checkpoint: str | None = None,
+    progress: bool = True,
+) -> list[dict]:
     """Train gDNA's coarse stage: the networks and one shape code per scan, jointly.
 
     scans: an object with ``near``, ``near_inside``, ``box``, ``box_inside``, ``bones`` (T, J,
@@ -205,8 +264,9 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
     ``recipe.warp_steps``. Returns the history (see :func:`avatarlib.training.fit`).
     """
     if len(codes.codes) != len(scans.near):
-        raise ValueError(f"codes: expected one per scan ({len(scans.near)}), got "
-                         f"{len(codes.codes)}")
+        raise ValueError(
+            f"codes: expected one per scan ({len(scans.near)}), got {len(codes.codes)}"
+        )
     K = scans.betas.shape[1]
     da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
     neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
@@ -220,10 +280,11 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
         vertices = body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10]
         warp = warp_loss(model.warp, vertices, neutral, betas)
         loss, logs = recipe.warp_weight * warp, {"warp": warp.item()}
-        volume = model.generator(z)                     # once per step, for both losses
+        volume = model.generator(z)  # once per step, for both losses
         if step >= recipe.warmup:
-            points, inside = sample_scans(scans.near, scans.near_inside, scans.box,
-                                          scans.box_inside, frames, recipe.points)
+            points, inside = sample_scans(
+                scans.near, scans.near_inside, scans.box, scans.box_inside, frames, recipe.points
+            )
             logits = model(points, scans.bones[frames], z, betas, volume).logits
             bce = occupancy_loss(logits.clamp_min(-50), inside)  # no root: large, finite
             loss = loss + bce + recipe.code_reg * codes.regulariser(frames)
@@ -237,21 +298,39 @@ def train_coarse(model: CoarseModel, codes: LatentCodes, scans, body,
 
     total = recipe.steps + recipe.warmup
     optimiser = torch.optim.Adam(both.parameters(), lr=recipe.lr)
-    return fit(both, optimiser, loss_fn, total, cosine_schedule(optimiser, total), recipe.clip,
-               checkpoint, progress=progress, desc="gDNA coarse",
-               config={"model": "CoarseModel", **vars(recipe)})
+    return fit(
+        both,
+        optimiser,
+        loss_fn,
+        total,
+        cosine_schedule(optimiser, total),
+        recipe.clip,
+        checkpoint,
+        progress=progress,
+        desc="gDNA coarse",
+        config={"model": "CoarseModel", **vars(recipe)},
+    )
 
 
 class ScanFit(NamedTuple):
-    z: torch.Tensor         # (I, Z) the fitted code of each start
-    betas: torch.Tensor     # (I, K) the fitted body shape of each start
-    bce: torch.Tensor       # (I,) the last step's occupancy loss of each start
+    z: torch.Tensor  # (I, Z) the fitted code of each start
+    betas: torch.Tensor  # (I, K) the fitted body shape of each start
+    bce: torch.Tensor  # (I,) the last step's occupancy loss of each start
 
 
-def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside: torch.Tensor,
-             bones_fn, steps: int = 500, lr: float = 1e-2, code_reg: float = 1.0,
-             batch_points: int = 250, generator: torch.Generator | None = None,
-             progress: bool = False) -> ScanFit:
+def fit_scan(
+    model: CoarseModel,
+    z0: torch.Tensor,
+    points: torch.Tensor,
+    inside: torch.Tensor,
+    bones_fn,
+    steps: int = 500,
+    lr: float = 1e-2,
+    code_reg: float = 1.0,
+    batch_points: int = 250,
+    generator: torch.Generator | None = None,
+    progress: bool = False,
+) -> ScanFit:
     """Fit a shape code and a body shape to one posed scan, from I starts at once (gDNA supp.
     Sec. 1.5): Adam on (z, beta) against BCE(occupancy, labels) + code_reg |z|^2; the networks
     stay fixed. gDNA's code_reg is 50, on a BCE whose scale its text does not give; with this
@@ -271,7 +350,7 @@ def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside:
     check_tensor("inside", inside, ("N",), dims, floating=False)
     if dims["N"] == 0:
         raise ValueError("points: expected at least one labelled point, got none")
-    check_number("steps", steps, 1, integer=True)       # the result holds the last step's BCE
+    check_number("steps", steps, 1, integer=True)  # the result holds the last step's BCE
     check_number("batch_points", batch_points, 1, integer=True)
     z = z0.detach().clone().requires_grad_()
     betas = torch.zeros(len(z0), model.warp.num_betas, requires_grad=True)
@@ -279,6 +358,7 @@ def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside:
     for p in model.parameters():
         p.requires_grad_(False)
     from tqdm.auto import tqdm
+
     try:
         for _ in tqdm(range(steps), desc="fitting", disable=not progress, mininterval=1.0):
             pick = torch.randint(len(points), (batch_points,), generator=generator)
@@ -286,8 +366,9 @@ def fit_scan(model: CoarseModel, z0: torch.Tensor, points: torch.Tensor, inside:
             logits = model(posed, bones_fn(betas), z, betas).logits.clamp_min(-50)
             labels = inside[pick].float()[None].expand_as(logits)
             bce = nn.functional.binary_cross_entropy_with_logits(
-                logits, labels, reduction="none").mean(1)                   # (I,)
-            loss = (bce + code_reg * z.square().sum(1)).sum()   # the starts are independent
+                logits, labels, reduction="none"
+            ).mean(1)  # (I,)
+            loss = (bce + code_reg * z.square().sum(1)).sum()  # the starts are independent
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

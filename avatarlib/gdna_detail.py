@@ -26,6 +26,7 @@ samples 2000 scan points and finds them by root finding); 128 x 128 maps instead
 Legend: ``S`` subjects, ``I`` images (subject, view), ``P`` cached pixels of all images,
 ``M`` pixels of a batch, ``B`` batch of images, ``Z`` detail code size, ``C`` features.
 """
+
 from __future__ import annotations
 
 import os
@@ -38,17 +39,16 @@ from torch.nn.functional import normalize
 
 from . import adversarial as gan
 from ._checks import check_tensor
+from .checkpoint import applying, load_checkpoint, save_atomic
 from .discriminator import Discriminator
 from .encoding import PositionalEncoding
 from .gdna_generator import sample_volume
 from .latent_codes import LatentCodes
 from .lbs import blend_transforms
 from .meshing import field_normals
-from .normals import BACKGROUND, aggregate_normals
 from .mlp import ImplicitMLP
+from .normals import BACKGROUND, aggregate_normals
 from .rasterize import rasterize, view_rotation
-from .checkpoint import applying, load_checkpoint, save_atomic
-
 
 
 class NormalField(nn.Module):
@@ -59,19 +59,31 @@ class NormalField(nn.Module):
     last layer at zero, so an untrained field returns the coarse normal.
     """
 
-    def __init__(self, code_dim: int = 32, feature_dim: int = 16, width: int = 128,
-                 depth: int = 4, frequencies: int = 6):
+    def __init__(
+        self,
+        code_dim: int = 32,
+        feature_dim: int = 16,
+        width: int = 128,
+        depth: int = 4,
+        frequencies: int = 6,
+    ):
         super().__init__()
         self.code_dim, self.feature_dim = code_dim, feature_dim
         self.encoding = PositionalEncoding(3, frequencies)
-        self.mlp = ImplicitMLP(self.encoding.out_features + code_dim + feature_dim + 3, 3, width,
-                               depth, weight_norm=False)
+        self.mlp = ImplicitMLP(
+            self.encoding.out_features + code_dim + feature_dim + 3,
+            3,
+            width,
+            depth,
+            weight_norm=False,
+        )
         with torch.no_grad():
             self.mlp.layers[-1].weight.zero_()
             self.mlp.layers[-1].bias.zero_()
 
-    def forward(self, x: torch.Tensor, z: torch.Tensor, features: torch.Tensor,
-                coarse: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, z: torch.Tensor, features: torch.Tensor, coarse: torch.Tensor
+    ) -> torch.Tensor:
         dims = {}
         check_tensor("x", x, ("N", 3), dims)
         check_tensor("z", z, ("N", self.code_dim), dims)
@@ -90,6 +102,7 @@ class SurfaceCache(NamedTuple):
     takes a canonical normal to camera axes (the view rotation times M^-T);
     resolution: the image side.
     """
+
     image_subject: torch.Tensor
     image_view: torch.Tensor
     offsets: torch.Tensor
@@ -104,8 +117,10 @@ class SurfaceCache(NamedTuple):
         """(M,) the cache rows of images (B,) long, and (M,) the batch position of each."""
         images_held = len(self.offsets) - 1
         if len(images) and not (0 <= int(images.min()) and int(images.max()) < images_held):
-            raise ValueError(f"images: expected indices in [0, {images_held}), got "
-                             f"{int(images.min())} to {int(images.max())}")
+            raise ValueError(
+                f"images: expected indices in [0, {images_held}), got "
+                f"{int(images.min())} to {int(images.max())}"
+            )
         start, stop = self.offsets[images], self.offsets[images + 1]
         counts = stop - start
         batch = torch.repeat_interleave(torch.arange(len(images)), counts)
@@ -113,20 +128,39 @@ class SurfaceCache(NamedTuple):
         return first + torch.arange(int(counts.sum())), batch
 
     @classmethod
-    def concatenate(cls, caches: list) -> "SurfaceCache":
+    def concatenate(cls, caches: list) -> SurfaceCache:
         """One cache of the images of several caches (same resolution), in order."""
         sizes = torch.tensor([0] + [int(c.offsets[-1]) for c in caches]).cumsum(0)
         offsets = torch.cat([c.offsets[:-1] + s for c, s in zip(caches, sizes)] + [sizes[-1:]])
-        cat = {k: torch.cat([getattr(c, k) for c in caches]) for k in
-               ("image_subject", "image_view", "pixel", "neutral", "features", "coarse",
-                "to_camera")}
+        cat = {
+            k: torch.cat([getattr(c, k) for c in caches])
+            for k in (
+                "image_subject",
+                "image_view",
+                "pixel",
+                "neutral",
+                "features",
+                "coarse",
+                "to_camera",
+            )
+        }
         return cls(offsets=offsets, resolution=caches[0].resolution, **cat)
 
 
-def surface_cache(model, z: torch.Tensor, betas: torch.Tensor, bones: torch.Tensor,
-                  azimuths: torch.Tensor, bounds: torch.Tensor, resolution: int, extent: float,
-                  centre=(0.0, 0.0), subject: int = 0, mesh_resolution: int = 128,
-                  mesh=None) -> SurfaceCache:
+def surface_cache(
+    model,
+    z: torch.Tensor,
+    betas: torch.Tensor,
+    bones: torch.Tensor,
+    azimuths: torch.Tensor,
+    bounds: torch.Tensor,
+    resolution: int,
+    extent: float,
+    centre=(0.0, 0.0),
+    subject: int = 0,
+    mesh_resolution: int = 128,
+    mesh=None,
+) -> SurfaceCache:
     """The surface seen by every pixel of one posed coarse avatar from several views.
 
     model: a :class:`avatarlib.gdna_coarse.CoarseModel`; z (1, Z) shape code, betas (1, K), bones
@@ -147,20 +181,31 @@ def surface_cache(model, z: torch.Tensor, betas: torch.Tensor, bones: torch.Tens
     for azimuth in azimuths.tolist():
         R = view_rotation(azimuth)
         fragments = rasterize(posed @ R.T, faces, resolution, extent, centre)
-        x = fragments.interpolate(canonical, faces)                           # (M, 3) on the mesh
+        x = fragments.interpolate(canonical, faces)  # (M, 3) on the mesh
         with torch.no_grad():
             weights = model.weights(x, z.expand(len(x), -1))
             neutral = model.warp(x[None], betas)[0]
             features = sample_volume(volume, neutral[None], model.bounds)[0]
-            M = blend_transforms(weights[None], bones)[0, :, :, :3]              # (M, 3, 3)
+            M = blend_transforms(weights[None], bones)[0, :, :, :3]  # (M, 3, 3)
         coarse = field_normals(lambda p: model.canonical(p[None], z, betas, volume)[0], x)
-        parts.append(dict(pixel=fragments.mask.flatten().nonzero()[:, 0], neutral=neutral,
-                          features=features, coarse=coarse,
-                          to_camera=R @ torch.linalg.inv(M).transpose(-1, -2)))
+        parts.append(
+            dict(
+                pixel=fragments.mask.flatten().nonzero()[:, 0],
+                neutral=neutral,
+                features=features,
+                coarse=coarse,
+                to_camera=R @ torch.linalg.inv(M).transpose(-1, -2),
+            )
+        )
     counts = torch.tensor([0] + [len(p["pixel"]) for p in parts])
     cat = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-    return SurfaceCache(torch.full((len(azimuths),), subject), torch.arange(len(azimuths)),
-                        counts.cumsum(0), resolution=resolution, **cat)
+    return SurfaceCache(
+        torch.full((len(azimuths),), subject),
+        torch.arange(len(azimuths)),
+        counts.cumsum(0),
+        resolution=resolution,
+        **cat,
+    )
 
 
 def camera_normals(cache: SurfaceCache, rows: torch.Tensor, canonical: torch.Tensor):
@@ -168,8 +213,9 @@ def camera_normals(cache: SurfaceCache, rows: torch.Tensor, canonical: torch.Ten
     return normalize((cache.to_camera[rows] @ canonical[..., None])[..., 0], dim=-1)
 
 
-def paint(cache: SurfaceCache, images: torch.Tensor, rows_batch: tuple,
-          normals: torch.Tensor) -> torch.Tensor:
+def paint(
+    cache: SurfaceCache, images: torch.Tensor, rows_batch: tuple, normals: torch.Tensor
+) -> torch.Tensor:
     """Normal maps (B, 3, H, W): ``normals`` (M, 3) at their pixels, BACKGROUND elsewhere."""
     rows, batch = rows_batch
     r = cache.resolution
@@ -178,9 +224,13 @@ def paint(cache: SurfaceCache, images: torch.Tensor, rows_batch: tuple,
     return flat.view(len(images), r, r, 3).permute(0, 3, 1, 2)
 
 
-def render_normal_maps(field: NormalField | None, cache: SurfaceCache, images: torch.Tensor,
-                       codes: torch.Tensor | None = None,
-                       sigma: float | None = None) -> torch.Tensor:
+def render_normal_maps(
+    field: NormalField | None,
+    cache: SurfaceCache,
+    images: torch.Tensor,
+    codes: torch.Tensor | None = None,
+    sigma: float | None = None,
+) -> torch.Tensor:
     """Normal maps (B, 3, H, W) of cached images (B,) long: the field's normals with detail codes
     (S, Z) of the cache's subjects, or the coarse shape's normals when ``field`` is None; with
     ``sigma``, the field's normals aggregated with the coarse ones (gDNA supp. Eq. 11, as at
@@ -201,7 +251,7 @@ def render_normal_maps(field: NormalField | None, cache: SurfaceCache, images: t
 def cosine_loss(fake: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
     """gDNA supp. Eq. 5, mean 1 - cos over the pixels where both maps (B, 3, H, W) see the
     figure (a pixel off the figure holds BACKGROUND in every channel)."""
-    both = (fake != BACKGROUND).any(1) & (real != BACKGROUND).any(1)               # (B, H, W)
+    both = (fake != BACKGROUND).any(1) & (real != BACKGROUND).any(1)  # (B, H, W)
     cos = (normalize(fake, dim=1) * normalize(real, dim=1)).sum(1)
     return (1 - cos[both]).mean() if both.any() else fake.sum() * 0
 
@@ -209,20 +259,28 @@ def cosine_loss(fake: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
 @dataclass
 class DetailRecipe:
     """How to train the detail stage (gDNA's values in brackets)."""
+
     steps: int = 2000
-    batch: int = 8                     # images a step [8 scans, one view each]
-    lr: float = gan.LEARNING_RATE                 # both networks [2e-3]
-    adversarial: float = 1.0           # weight of Eq. 6; 0 trains with Eq. 5 alone [1]
-    gamma: float = gan.GAMMA   # R1 [10]
-    r1_every: int = gan.R1_EVERY                  # [16]
-    code_reg: float = 1e-3             # the detail codes' mean square [1e-3]
-    every: int = 100                   # steps between checkpoints
+    batch: int = 8  # images a step [8 scans, one view each]
+    lr: float = gan.LEARNING_RATE  # both networks [2e-3]
+    adversarial: float = 1.0  # weight of Eq. 6; 0 trains with Eq. 5 alone [1]
+    gamma: float = gan.GAMMA  # R1 [10]
+    r1_every: int = gan.R1_EVERY  # [16]
+    code_reg: float = 1e-3  # the detail codes' mean square [1e-3]
+    every: int = 100  # steps between checkpoints
 
 
-def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discriminator | None,
-                 cache: SurfaceCache, real: torch.Tensor, recipe: DetailRecipe = DetailRecipe(),
-                 checkpoint: str | None = None, progress: bool = True,
-                 seed: int = 0) -> list[dict]:
+def train_detail(
+    field: NormalField,
+    codes: LatentCodes,
+    discriminator: Discriminator | None,
+    cache: SurfaceCache,
+    real: torch.Tensor,
+    recipe: DetailRecipe = DetailRecipe(),
+    checkpoint: str | None = None,
+    progress: bool = True,
+    seed: int = 0,
+) -> list[dict]:
     """Train the normal field and the detail codes (the only trainable parts, gDNA's
     ``configure_optimizers`` of the fine stage) on cached images.
 
@@ -238,10 +296,14 @@ def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discrimi
     use_gan = recipe.adversarial > 0
     if use_gan and discriminator is None:
         raise ValueError("discriminator: needed when recipe.adversarial > 0")
-    g_opt = torch.optim.Adam([*field.parameters(), *codes.parameters()], lr=recipe.lr,
-                             betas=gan.ADAM_BETAS)
-    d_opt = (torch.optim.Adam(discriminator.parameters(), lr=recipe.lr,
-                              betas=gan.ADAM_BETAS) if use_gan else None)
+    g_opt = torch.optim.Adam(
+        [*field.parameters(), *codes.parameters()], lr=recipe.lr, betas=gan.ADAM_BETAS
+    )
+    d_opt = (
+        torch.optim.Adam(discriminator.parameters(), lr=recipe.lr, betas=gan.ADAM_BETAS)
+        if use_gan
+        else None
+    )
     parts = {"field": field, "codes": codes, "g_opt": g_opt}
     if use_gan:
         parts.update(discriminator=discriminator, d_opt=d_opt)
@@ -252,9 +314,11 @@ def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discrimi
         fix = "delete it to train from the start, or pass another path"
         state = load_checkpoint(checkpoint, fix, keys=("config", "rng", "step", "history"))
         if state["config"] != config:
-            raise ValueError(f"checkpoint {checkpoint} was made by another run "
-                             f"({state['config']}, not {config}): delete it, or pass another "
-                             f"path")
+            raise ValueError(
+                f"checkpoint {checkpoint} was made by another run "
+                f"({state['config']}, not {config}): delete it, or pass another "
+                f"path"
+            )
         with applying(checkpoint, fix):
             for name, part in parts.items():
                 part.load_state_dict(state[name])
@@ -262,21 +326,36 @@ def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discrimi
         start, history = state["step"], state["history"]
 
     def save(step):
-        save_atomic(checkpoint, {**{k: p.state_dict() for k, p in parts.items()},
-                                 "rng": generator.get_state(), "step": step,
-                                 "history": history, "config": config})
+        save_atomic(
+            checkpoint,
+            {
+                **{k: p.state_dict() for k, p in parts.items()},
+                "rng": generator.get_state(),
+                "step": step,
+                "history": history,
+                "config": config,
+            },
+        )
 
     from tqdm.auto import tqdm
-    bar = tqdm(range(start, recipe.steps), initial=start, total=recipe.steps,
-               desc="gDNA detail", disable=not progress, mininterval=1.0)
+
+    bar = tqdm(
+        range(start, recipe.steps),
+        initial=start,
+        total=recipe.steps,
+        desc="gDNA detail",
+        disable=not progress,
+        mininterval=1.0,
+    )
     for step in bar:
         batch = torch.randint(images, (recipe.batch,), generator=generator)
         subjects = cache.image_subject[batch]
         fake = render_normal_maps(field, cache, batch, codes.codes)
         logs = {}
         if use_gan:
-            d_loss = gan.discriminator_loss(discriminator(real[batch]),
-                                                    discriminator(fake.detach()))
+            d_loss = gan.discriminator_loss(
+                discriminator(real[batch]), discriminator(fake.detach())
+            )
             weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
             loss_d = d_loss
             if weight:
@@ -312,4 +391,3 @@ def train_detail(field: NormalField, codes: LatentCodes, discriminator: Discrimi
 def normal_consistency(fake: torch.Tensor, real: torch.Tensor) -> float:
     """Mean cosine between two sets of normal maps (B, 3, H, W) where both see the figure."""
     return 1.0 - float(cosine_loss(fake, real))
-

@@ -14,6 +14,7 @@ scale and shift predicted from the code:
 Legend: ``B`` batch, ``Z`` code size, ``C`` channels, ``D, H, W`` volume size (z, y, x), ``N``
 points.
 """
+
 from __future__ import annotations
 
 import torch
@@ -48,17 +49,21 @@ class ShapeGenerator(nn.Module):
     a CPU (see chapter 4).
     """
 
-    def __init__(self, code_dim: int = 64, channels: tuple = (256, 128, 64, 64),
-                 start: tuple = (2, 8, 8)):
+    def __init__(
+        self, code_dim: int = 64, channels: tuple = (256, 128, 64, 64), start: tuple = (2, 8, 8)
+    ):
         super().__init__()
         if len(channels) < 2 or len(start) != 3:
-            raise ValueError(f"channels, start: expected at least 2 channel counts and (D, H, W), "
-                             f"got {channels}, {start}")
+            raise ValueError(
+                f"channels, start: expected at least 2 channel counts and (D, H, W), "
+                f"got {channels}, {start}"
+            )
         self.code_dim = code_dim
         self.constant = nn.Parameter(0.002 * torch.randn(1, channels[0], *start))
         self.style_in = AdaIN(channels[0], code_dim)
-        self.convs = nn.ModuleList(nn.Conv3d(a, b, 3, padding=1)
-                                   for a, b in zip(channels[:-1], channels[1:]))
+        self.convs = nn.ModuleList(
+            nn.Conv3d(a, b, 3, padding=1) for a, b in zip(channels[:-1], channels[1:])
+        )
         self.styles = nn.ModuleList(AdaIN(c, code_dim) for c in channels[1:-1])
         self.activation = nn.LeakyReLU(0.2)
 
@@ -95,7 +100,8 @@ def sample_volume(volume: torch.Tensor, x: torch.Tensor, bounds: torch.Tensor) -
     if not (bounds[1] > bounds[0]).all():
         raise ValueError(f"bounds: expected min < max on every axis, got {bounds.tolist()}")
     lo, hi = bounds[0].to(x), bounds[1].to(x)
-    grid = (2 * (x - lo) / (hi - lo) - 1)[:, :, None, None]                 # (B, N, 1, 1, 3)
-    out = nn.functional.grid_sample(volume, grid, mode="bilinear", padding_mode="border",
-                                    align_corners=True)                     # (B, C, N, 1, 1)
+    grid = (2 * (x - lo) / (hi - lo) - 1)[:, :, None, None]  # (B, N, 1, 1, 3)
+    out = nn.functional.grid_sample(
+        volume, grid, mode="bilinear", padding_mode="border", align_corners=True
+    )  # (B, C, N, 1, 1)
     return out[..., 0, 0].transpose(1, 2)

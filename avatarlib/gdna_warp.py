@@ -13,6 +13,7 @@ shape's (the warp loss, weight 10; a mean over vertices and coordinates, as torc
 
 Legend: ``B`` batch, ``N`` points, ``V`` vertices, ``K`` shape parameters.
 """
+
 from __future__ import annotations
 
 import torch
@@ -46,8 +47,9 @@ class WarpField(nn.Module):
         return x + self.mlp(h).view(x.shape)
 
 
-def warp_loss(warp: WarpField, vertices: torch.Tensor, neutral: torch.Tensor,
-              betas: torch.Tensor) -> torch.Tensor:
+def warp_loss(
+    warp: WarpField, vertices: torch.Tensor, neutral: torch.Tensor, betas: torch.Tensor
+) -> torch.Tensor:
     """gDNA's warp loss: vertices (B, V, 3) of bodies of shape betas (B, K) in the canonical
     pose, warped, against the mean-shape body's vertices neutral (V, 3) (mean squared error)."""
     dims = {}

@@ -12,6 +12,7 @@ and the *bone transform* that skinning applies moves a rest-pose point with join
 
     A_j = G_j [I | -J_j]
 """
+
 from __future__ import annotations
 
 import functools
@@ -32,7 +33,8 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     check_tensor("axis_angle", axis_angle, (..., 3))
     flat = axis_angle.reshape(-1, 3)
     return kornia.geometry.conversions.axis_angle_to_rotation_matrix(flat).reshape(
-        *axis_angle.shape[:-1], 3, 3)
+        *axis_angle.shape[:-1], 3, 3
+    )
 
 
 def tree_levels(parents: torch.Tensor) -> list[torch.Tensor]:
@@ -40,8 +42,9 @@ def tree_levels(parents: torch.Tensor) -> list[torch.Tensor]:
 
     parents: (J,) with parents[0] == -1 and parents[j] < j.  Returns a list of index tensors.
     """
-    return [torch.tensor(level, device=parents.device)
-            for level in _levels(tuple(parents.tolist()))]
+    return [
+        torch.tensor(level, device=parents.device) for level in _levels(tuple(parents.tolist()))
+    ]
 
 
 @functools.lru_cache(maxsize=16)
@@ -56,11 +59,14 @@ def _levels(parents: tuple) -> tuple:
         if j == 0:
             continue
         if not 0 <= p < j:
-            raise ValueError(f"parents: joint {j} has parent {p}; expected 0 <= parent < {j} "
-                             "(joints must be ordered parents first)")
+            raise ValueError(
+                f"parents: joint {j} has parent {p}; expected 0 <= parent < {j} "
+                "(joints must be ordered parents first)"
+            )
         depth[j] = depth[p] + 1
-    return tuple(tuple(j for j, d in enumerate(depth) if d == level)
-                 for level in range(1, max(depth) + 1))
+    return tuple(
+        tuple(j for j, d in enumerate(depth) if d == level) for level in range(1, max(depth) + 1)
+    )
 
 
 def forward_kinematics(rotations: torch.Tensor, joints: torch.Tensor, parents: torch.Tensor):

@@ -8,6 +8,7 @@ New people are drawn from a per-dimension Gaussian fitted to the learned codes:
 
 Legend: ``S`` scans, ``Z`` code size, ``B`` batch.
 """
+
 from __future__ import annotations
 
 import torch
@@ -43,8 +44,9 @@ class LatentCodes(nn.Module):
         codes = self.codes.detach()
         return codes.mean(0), codes.std(0) if len(codes) > 1 else torch.zeros_like(codes[0])
 
-    def sample(self, n: int, scale: float = 1.0,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self, n: int, scale: float = 1.0, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """(n, Z) new codes from the fitted Gaussian; ``scale`` < 1 trades variety for quality.
         n >= 0, scale >= 0."""
         check_number("n", n, 0, integer=True)

@@ -14,6 +14,7 @@ bones (finite); points are not: skinning works point by point, so a NaN or infin
 a non-finite posed point and leaves the others as they are. All arguments share one dtype and
 one device; empty batches (B = 0 or N = 0) give empty results.
 """
+
 from __future__ import annotations
 
 import torch
@@ -75,6 +76,8 @@ def inverse_lbs(posed: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor)
     rest, info = torch.linalg.solve_ex(T[..., :3], posed - T[..., 3])
     if has_values(info) and (info != 0).any():
         b, n = (int(i) for i in (info != 0).nonzero()[0])
-        raise ValueError(f"weights: expected an invertible blended transform at every point, "
-                         f"got a singular one at point {n} of batch {b}")
+        raise ValueError(
+            f"weights: expected an invertible blended transform at every point, "
+            f"got a singular one at point {n} of batch {b}"
+        )
     return rest

@@ -14,9 +14,11 @@ A field is a callable (N, 3) -> (N,) whose level set is the surface (positive in
 occupancy logits); it must give one value per point, and the grid's values must be finite
 (a NaN would silently hide the surface).
 """
+
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -28,15 +30,15 @@ Field = Callable[[torch.Tensor], torch.Tensor]
 
 
 class Mesh(NamedTuple):
-    vertices: np.ndarray   # (V, 3) float32
-    faces: np.ndarray      # (F, 3) int64
-    evaluations: int       # field evaluations spent
+    vertices: np.ndarray  # (V, 3) float32
+    faces: np.ndarray  # (F, 3) int64
+    evaluations: int  # field evaluations spent
 
 
 class Grid(NamedTuple):
-    values: torch.Tensor     # (R+1, R+1, R+1) field values at the nodes
+    values: torch.Tensor  # (R+1, R+1, R+1) field values at the nodes
     evaluated: torch.Tensor  # (R+1, R+1, R+1) bool, nodes where the field was evaluated
-    active: list             # MISE: the (r, r, r) bool active cells of each coarser level
+    active: list  # MISE: the (r, r, r) bool active cells of each coarser level
     evaluations: int
 
 
@@ -70,8 +72,10 @@ def _evaluate(field: Field, points: torch.Tensor, chunk: int) -> torch.Tensor:
         for p in points.split(chunk):
             values = field(p)
             if values.numel() != len(p):
-                raise ValueError(f"field: expected one value per point, got shape "
-                                 f"{tuple(values.shape)} for {len(p)} points")
+                raise ValueError(
+                    f"field: expected one value per point, got shape "
+                    f"{tuple(values.shape)} for {len(p)} points"
+                )
             out.append(values.reshape(-1).float())
     return torch.cat(out)
 
@@ -90,12 +94,19 @@ def active_cells(values: torch.Tensor, level: float = 0.0) -> torch.Tensor:
     if len(values) < 2:
         raise ValueError(f"values: expected at least 2 nodes per axis, got {tuple(values.shape)}")
     inside = (values > level).float()[None, None]
-    corners_inside = F.avg_pool3d(inside, 2, stride=1)[0, 0]     # fraction of corners inside
+    corners_inside = F.avg_pool3d(inside, 2, stride=1)[0, 0]  # fraction of corners inside
     return (corners_inside > 0) & (corners_inside < 1)
 
 
-def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: float = 0.0,
-         chunk: int = 65536, margin: int = 2) -> Grid:
+def mise(
+    field: Field,
+    bounds,
+    resolution: int = 256,
+    initial: int = 32,
+    level: float = 0.0,
+    chunk: int = 65536,
+    margin: int = 2,
+) -> Grid:
     """The grid of ``resolution`` cells per axis, refined from ``initial`` only where needed.
 
     resolution / initial must be a power of two (SNARF and gDNA: 32 -> 256, three refinements);
@@ -103,9 +114,10 @@ def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: 
     """
     check_number("margin", margin, 0, integer=True)
     steps = int(round(np.log2(resolution / initial))) if resolution >= initial > 0 else -1
-    if steps < 0 or initial * 2 ** steps != resolution:
-        raise ValueError(f"resolution / initial: expected a power of two, got {resolution} / "
-                         f"{initial}")
+    if steps < 0 or initial * 2**steps != resolution:
+        raise ValueError(
+            f"resolution / initial: expected a power of two, got {resolution} / {initial}"
+        )
     grid = dense_grid(field, bounds, initial, chunk)
     values, evaluated, evaluations, history = grid.values, grid.evaluated, grid.evaluations, []
     r = initial
@@ -113,16 +125,20 @@ def mise(field: Field, bounds, resolution: int = 256, initial: int = 32, level: 
         active = active_cells(values, level)
         history.append(active)
         # neighbours too: the surface may pass between coarse samples near an active cell
-        active = F.max_pool3d(active.float()[None, None], 2 * margin + 1, stride=1,
-                              padding=margin)[0, 0] > 0
+        active = (
+            F.max_pool3d(active.float()[None, None], 2 * margin + 1, stride=1, padding=margin)[0, 0]
+            > 0
+        )
         r *= 2
-        values = F.interpolate(values[None, None], size=(r + 1,) * 3, mode="trilinear",
-                               align_corners=True)[0, 0]
+        values = F.interpolate(
+            values[None, None], size=(r + 1,) * 3, mode="trilinear", align_corners=True
+        )[0, 0]
         done = torch.zeros((r + 1,) * 3, dtype=torch.bool)
         done[::2, ::2, ::2] = evaluated
         fine = active.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
-        corner = F.max_pool3d(F.pad(fine.float(), (1, 1, 1, 1, 1, 1))[None, None], 2,
-                              stride=1)[0, 0] > 0                    # nodes of active fine cells
+        corner = (
+            F.max_pool3d(F.pad(fine.float(), (1, 1, 1, 1, 1, 1))[None, None], 2, stride=1)[0, 0] > 0
+        )  # nodes of active fine cells
         todo = corner & ~done
         points = node_points(bounds, r, todo.nonzero())
         values[todo] = _evaluate(field, points, chunk)
@@ -139,6 +155,7 @@ def marching_cubes(values: torch.Tensor, bounds, level: float = 0.0) -> tuple:
     (0, 3) vertices and faces. NaN or infinite values are an error.
     """
     from skimage.measure import marching_cubes as skimage_marching_cubes
+
     bounds = _check_bounds(bounds)
     check_tensor("values", values, ("R1", "R1", "R1"), finite=True)
     if len(values) < 2:
@@ -160,6 +177,7 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple:
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+
     faces = np.asarray(faces)
     if len(np.shape(vertices)) != 2 or np.shape(vertices)[1] != 3:
         raise ValueError(f"vertices: expected shape (V, 3), got {tuple(np.shape(vertices))}")
@@ -168,13 +186,16 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple:
     if not np.issubdtype(faces.dtype, np.integer):
         raise ValueError(f"faces: expected integer vertex indices, got dtype {faces.dtype}")
     if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise ValueError(f"faces: expected vertex indices in [0, {len(vertices)}), got "
-                         f"{faces.min()} to {faces.max()}")
+        raise ValueError(
+            f"faces: expected vertex indices in [0, {len(vertices)}), got "
+            f"{faces.min()} to {faces.max()}"
+        )
     if len(faces) == 0:
         return vertices, faces
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                       shape=(len(vertices),) * 2)
+    graph = coo_matrix(
+        (np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2
+    )
     _, label = connected_components(graph, directed=False)
     keep = label[faces[:, 0]] == np.bincount(label[faces[:, 0]]).argmax()
     used = np.unique(faces[keep])
@@ -183,13 +204,23 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple:
     return vertices[used], remap[faces[keep]]
 
 
-def extract_mesh(field: Field, bounds, resolution: int = 256, method: str = "mise",
-                 level: float = 0.0, largest: bool = True, chunk: int = 65536) -> Mesh:
+def extract_mesh(
+    field: Field,
+    bounds,
+    resolution: int = 256,
+    method: str = "mise",
+    level: float = 0.0,
+    largest: bool = True,
+    chunk: int = 65536,
+) -> Mesh:
     """The mesh of the level set of ``field`` in bounds (2, 3), by MISE or a dense grid."""
     if method not in ("mise", "dense"):
         raise ValueError(f"method: expected 'mise' or 'dense', got {method!r}")
-    grid = (mise(field, bounds, resolution, level=level, chunk=chunk) if method == "mise"
-            else dense_grid(field, bounds, resolution, chunk))
+    grid = (
+        mise(field, bounds, resolution, level=level, chunk=chunk)
+        if method == "mise"
+        else dense_grid(field, bounds, resolution, chunk)
+    )
     vertices, faces = marching_cubes(grid.values, bounds, level)
     if largest:
         vertices, faces = largest_component(vertices, faces)
@@ -206,8 +237,7 @@ def field_normals(field: Field, points: torch.Tensor, chunk: int = 32768) -> tor
         with torch.enable_grad():
             x = part.detach().requires_grad_(True)
             y = field(x).sum()
-            grad = (torch.autograd.grad(y, x, allow_unused=True)[0] if y.requires_grad
-                    else None)
+            grad = torch.autograd.grad(y, x, allow_unused=True)[0] if y.requires_grad else None
             grad = torch.zeros_like(x) if grad is None else grad
         out.append(-F.normalize(grad, dim=-1))
     return torch.cat(out) if out else points.new_zeros(0, 3)

@@ -6,6 +6,7 @@ that concatenates the input again (and divides by sqrt 2), optional geometric in
 
 Legend: ``N`` points, ``D`` input size, ``O`` output size.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,10 +29,20 @@ class ImplicitMLP(nn.Module):
     dtype and device.
     """
 
-    def __init__(self, in_features: int, out_features: int, width: int = 128, depth: int = 4,
-                 skips: tuple = (), weight_norm: bool = True, geometric_init: bool = False,
-                 radius: float = 1.0, inside_positive: bool = False, beta: float = 100.0,
-                 raw_features: int | None = None):
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        width: int = 128,
+        depth: int = 4,
+        skips: tuple = (),
+        weight_norm: bool = True,
+        geometric_init: bool = False,
+        radius: float = 1.0,
+        inside_positive: bool = False,
+        beta: float = 100.0,
+        raw_features: int | None = None,
+    ):
         super().__init__()
         check_number("depth", depth, 1, integer=True)
         self.in_features, self.skips = in_features, tuple(skips)
@@ -44,7 +55,7 @@ class ImplicitMLP(nn.Module):
                 self._geometric_init(layer, i == depth - 1, fan_in, radius, inside_positive)
                 if raw_features is not None and (i == 0 or i in self.skips):
                     with torch.no_grad():  # the encoded input columns start at zero
-                        layer.weight[:, fan_in - in_features + raw_features:] = 0.0
+                        layer.weight[:, fan_in - in_features + raw_features :] = 0.0
             layers.append(nn.utils.parametrizations.weight_norm(layer) if weight_norm else layer)
         self.layers = nn.ModuleList(layers)
         self.activation = nn.Softplus(beta=beta)

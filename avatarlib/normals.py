@@ -10,6 +10,7 @@ For rigid bones and a single bone M is a rotation and M^-T = M; blending makes t
 
 Legend: ``B`` batch, ``N`` points, ``J`` bones.
 """
+
 from __future__ import annotations
 
 import torch
@@ -21,29 +22,33 @@ from .lbs import blend_transforms
 BACKGROUND = 1.0  # the value of a normal map off the figure, in every channel (gDNA's val_pad)
 
 
-def skin_normals(normals: torch.Tensor, weights: torch.Tensor,
-                 bones: torch.Tensor) -> torch.Tensor:
+def skin_normals(normals: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
     """Unit posed normals (B, N, 3) of rest-pose normals (B, N, 3) with weights (B, N, J) or
     (N, J) under bones (B, J, 4, 4). A zero normal stays zero; a singular blended transform is
     an error naming the point (the weights are checked as in :func:`avatarlib.lbs.lbs`)."""
     dims = {}
     check_tensor("normals", normals, ("B", "N", 3), dims)
     check_same("normals", normals, bones, "bones")
-    M = blend_transforms(weights, bones)[..., :3]                              # (B, N, 3, 3)
+    M = blend_transforms(weights, bones)[..., :3]  # (B, N, 3, 3)
     if M.shape[:2] != normals.shape[:2]:
-        raise ValueError(f"normals: expected the batch and points of the weights "
-                         f"{tuple(M.shape[:2])}, got {tuple(normals.shape[:2])}")
+        raise ValueError(
+            f"normals: expected the batch and points of the weights "
+            f"{tuple(M.shape[:2])}, got {tuple(normals.shape[:2])}"
+        )
     # M^-T n solves M^T y = n
     moved, info = torch.linalg.solve_ex(M.transpose(-1, -2), normals[..., None])
     if has_values(info) and (info != 0).any():
         b, n = (int(i) for i in (info != 0).nonzero()[0])
-        raise ValueError(f"weights: expected an invertible blended transform at every point, "
-                         f"got a singular one at point {n} of batch {b}")
+        raise ValueError(
+            f"weights: expected an invertible blended transform at every point, "
+            f"got a singular one at point {n} of batch {b}"
+        )
     return normalize(moved[..., 0], dim=-1)
 
 
-def aggregate_normals(predicted: torch.Tensor, coarse: torch.Tensor,
-                      sigma: float = 0.2) -> torch.Tensor:
+def aggregate_normals(
+    predicted: torch.Tensor, coarse: torch.Tensor, sigma: float = 0.2
+) -> torch.Tensor:
     """gDNA supp. Eq. 11: the predicted normal where it agrees with the coarse one, the coarse
     normal where it does not; unit vectors (..., 3) in (one shape, dtype and device), unit
     vectors (..., 3) out; sigma > 0.
@@ -53,9 +58,11 @@ def aggregate_normals(predicted: torch.Tensor, coarse: torch.Tensor,
     check_tensor("predicted", predicted, (..., 3))
     check_tensor("coarse", coarse, (..., 3))
     if coarse.shape != predicted.shape:
-        raise ValueError(f"coarse: expected the shape of predicted {tuple(predicted.shape)}, "
-                         f"got {tuple(coarse.shape)}")
+        raise ValueError(
+            f"coarse: expected the shape of predicted {tuple(predicted.shape)}, "
+            f"got {tuple(coarse.shape)}"
+        )
     check_same("coarse", coarse, predicted, "predicted")
     check_number("sigma", sigma, 0, strict=True)
-    g = torch.exp(-(1 - (predicted * coarse).sum(-1, keepdim=True)) ** 2 / (8 * sigma ** 2))
+    g = torch.exp(-((1 - (predicted * coarse).sum(-1, keepdim=True)) ** 2) / (8 * sigma**2))
     return normalize(g * predicted + (1 - g) * coarse, dim=-1)

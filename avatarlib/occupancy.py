@@ -7,6 +7,7 @@ and in the bounding box.
 
 Legend: ``N`` points, ``C`` conditioning features.
 """
+
 from __future__ import annotations
 
 import torch
@@ -24,15 +25,30 @@ class OccupancyNetwork(nn.Module):
     (CAPE setting); geometric initialisation starts it as a ball of ``radius`` (inside positive).
     """
 
-    def __init__(self, frequencies: int = 4, width: int = 256, depth: int = 8,
-                 skips: tuple = (4,), cond_features: int = 0, geometric_init: bool = True,
-                 radius: float = 0.5):
+    def __init__(
+        self,
+        frequencies: int = 4,
+        width: int = 256,
+        depth: int = 8,
+        skips: tuple = (4,),
+        cond_features: int = 0,
+        geometric_init: bool = True,
+        radius: float = 0.5,
+    ):
         super().__init__()
         self.encoding = PositionalEncoding(3, frequencies)
         self.cond_features = cond_features
-        self.mlp = ImplicitMLP(self.encoding.out_features + cond_features, 1, width, depth, skips,
-                               geometric_init=geometric_init, radius=radius,
-                               inside_positive=True, raw_features=3)
+        self.mlp = ImplicitMLP(
+            self.encoding.out_features + cond_features,
+            1,
+            width,
+            depth,
+            skips,
+            geometric_init=geometric_init,
+            radius=radius,
+            inside_positive=True,
+            raw_features=3,
+        )
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         return self.mlp(encode_with_condition(self.encoding, x, cond, self.cond_features))[:, 0]
@@ -44,8 +60,9 @@ def occupancy_loss(logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
     check_tensor("logits", logits, (...,))
     check_tensor("inside", inside, (...,), floating=False)
     if inside.shape != logits.shape:
-        raise ValueError(f"inside: expected the shape of logits {tuple(logits.shape)}, got "
-                         f"{tuple(inside.shape)}")
+        raise ValueError(
+            f"inside: expected the shape of logits {tuple(logits.shape)}, got {tuple(inside.shape)}"
+        )
     check_device("inside", inside, logits, "logits")
     if logits.numel() == 0:
         return logits.sum()

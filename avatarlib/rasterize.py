@@ -13,6 +13,7 @@ depth -inf everywhere).
 
 Legend: ``V`` vertices, ``F`` faces, ``H`` = ``W`` image side.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,9 +25,9 @@ from ._checks import check_device, check_index, check_number, check_tensor
 
 
 class Fragments(NamedTuple):
-    face: torch.Tensor         # (H, W) long, the visible face, -1 on the background
+    face: torch.Tensor  # (H, W) long, the visible face, -1 on the background
     barycentric: torch.Tensor  # (H, W, 3) its barycentric coordinates at the pixel centre
-    depth: torch.Tensor        # (H, W) z of the visible surface, -inf on the background
+    depth: torch.Tensor  # (H, W) z of the visible surface, -inf on the background
 
     @property
     def mask(self) -> torch.Tensor:
@@ -37,12 +38,14 @@ class Fragments(NamedTuple):
         """Per-vertex values (V, C) at the seen pixels: (M, C), M = mask.sum(), row-major; faces
         (F, 3) those rasterised."""
         if not isinstance(values, torch.Tensor) or values.dim() != 2:
-            raise ValueError(f"values: expected shape (V, C), got "
-                             f"{tuple(getattr(values, 'shape', ())) or type(values).__name__}")
+            raise ValueError(
+                f"values: expected shape (V, C), got "
+                f"{tuple(getattr(values, 'shape', ())) or type(values).__name__}"
+            )
         check_tensor("faces", faces, ("F", 3), floating=False)
         check_index("faces", faces, len(values), "vertex indices")
         check_index("face", self.face[self.mask], len(faces), "face indices")
-        corners = values[faces[self.face[self.mask]]]                          # (M, 3, C)
+        corners = values[faces[self.face[self.mask]]]  # (M, 3, C)
         return (self.barycentric[self.mask][..., None] * corners).sum(1)
 
 
@@ -63,8 +66,9 @@ def pixel_centres(resolution: int, extent: float, centre=(0.0, 0.0)) -> torch.Te
     return torch.stack([x, y], -1)
 
 
-def rasterize(vertices: torch.Tensor, faces: torch.Tensor, resolution: int, extent: float,
-              centre=(0.0, 0.0)) -> Fragments:
+def rasterize(
+    vertices: torch.Tensor, faces: torch.Tensor, resolution: int, extent: float, centre=(0.0, 0.0)
+) -> Fragments:
     """Orthographic: the visible face, barycentric coordinates and depth (camera z) at every
     pixel centre of the ``extent``-metre square around ``centre``.
 
@@ -82,8 +86,9 @@ def rasterize(vertices: torch.Tensor, faces: torch.Tensor, resolution: int, exte
     return Fragments(face, bary, z)
 
 
-def rasterize_perspective(vertices: torch.Tensor, faces: torch.Tensor, resolution: int,
-                          focal: float, near: float = 1e-3) -> Fragments:
+def rasterize_perspective(
+    vertices: torch.Tensor, faces: torch.Tensor, resolution: int, focal: float, near: float = 1e-3
+) -> Fragments:
     """Pinhole camera at the origin looking down -z, principal point at the image centre,
     ``focal`` in pixels: the visible face, perspective-correct barycentric coordinates and
     depth (camera z, negative in front of the camera) at every pixel centre. Faces with a
@@ -102,13 +107,14 @@ def rasterize_perspective(vertices: torch.Tensor, faces: torch.Tensor, resolutio
     u = focal * v[:, 0] / d + resolution / 2 - 0.5
     r = -focal * v[:, 1] / d + resolution / 2 - 0.5
     # 1 / distance is linear in screen space: interpolate it, then correct the weights
-    face, bary, inverse = _rasterize_screen(torch.stack([u, r], -1)[faces], 1 / d[faces],
-                                            resolution)
+    face, bary, inverse = _rasterize_screen(
+        torch.stack([u, r], -1)[faces], 1 / d[faces], resolution
+    )
     seen = face >= 0
-    corners = 1 / d[faces[face[seen]]]                                          # (M, 3)
+    corners = 1 / d[faces[face[seen]]]  # (M, 3)
     bary[seen] = bary[seen] * corners / inverse[seen, None]
     depth = torch.where(seen, -1 / inverse, torch.full_like(inverse, float("-inf")))
-    original = torch.cat([kept, kept.new_tensor([-1])])[face]         # face -1 reads the -1
+    original = torch.cat([kept, kept.new_tensor([-1])])[face]  # face -1 reads the -1
     return Fragments(original, bary, depth)
 
 
@@ -137,7 +143,7 @@ def _rasterize_screen(tri: torch.Tensor, key: torch.Tensor, resolution: int):
     barycentric coordinates, (H, W) the key of the nearest surface (-inf where none)."""
     lo = tri.amin(1).ceil().long().clamp_min(0)
     hi = tri.amax(1).floor().long().clamp_max(resolution - 1)
-    size = (hi - lo + 1).clamp_min(0).amax(1)                                  # (F,) box side
+    size = (hi - lo + 1).clamp_min(0).amax(1)  # (F,) box side
     nearest = torch.full((resolution * resolution,), float("-inf"))
     best_face = torch.full((resolution * resolution,), -1, dtype=torch.long)
     best_bary = torch.zeros(resolution * resolution, 3)
@@ -148,15 +154,19 @@ def _rasterize_screen(tri: torch.Tensor, key: torch.Tensor, resolution: int):
         f = torch.where(size == side)[0]
         grid = torch.arange(side)
         du, dr = torch.meshgrid(grid, grid, indexing="xy")
-        pu = lo[f, 0, None] + du.reshape(1, -1)                                # (Fs, S^2)
+        pu = lo[f, 0, None] + du.reshape(1, -1)  # (Fs, S^2)
         pr = lo[f, 1, None] + dr.reshape(1, -1)
-        a, b, c = (tri[f, i, None] for i in range(3))                          # (Fs, 1, 2)
+        a, b, c = (tri[f, i, None] for i in range(3))  # (Fs, 1, 2)
         p = torch.stack([pu, pr], -1).float()
-        area = _edge(a, b, c)                                                  # (Fs, 1)
+        area = _edge(a, b, c)  # (Fs, 1)
         w = torch.stack([_edge(b, c, p), _edge(c, a, p), _edge(a, b, p)], -1)
         w = w / torch.where(area.abs() < 1e-12, torch.ones_like(area), area)[..., None]
-        inside = ((w >= -1e-6).all(-1) & (pu <= hi[f, 0, None]) & (pr <= hi[f, 1, None])
-                  & (area.abs() >= 1e-12))
+        inside = (
+            (w >= -1e-6).all(-1)
+            & (pu <= hi[f, 0, None])
+            & (pr <= hi[f, 1, None])
+            & (area.abs() >= 1e-12)
+        )
         k = inside.nonzero(as_tuple=True)
         hits.append((pr[k] * resolution + pu[k], f[k[0]], w[k], (w[k] * key[f[k[0]]]).sum(-1)))
     if hits:
@@ -172,4 +182,5 @@ def _rasterize_screen(tri: torch.Tensor, key: torch.Tensor, resolution: int):
 def _edge(a: torch.Tensor, b: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """Twice the signed area of (a, b, p); (..., 2) -> (...)."""
     return (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (
-        p[..., 0] - a[..., 0])
+        p[..., 0] - a[..., 0]
+    )

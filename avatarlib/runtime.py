@@ -9,6 +9,7 @@ no result above 1e-38.
 belongs to a thread: a process started by fork keeps it, a new thread or spawned process calls
 this function itself (the world's scan workers do).
 """
+
 import torch
 
 

@@ -7,6 +7,7 @@ network also learns that far-away space is empty.
 Legend: ``S`` surface samples, ``T`` scans, ``P`` stored points per scan, ``B`` batch, ``N``
 points per scan.
 """
+
 from __future__ import annotations
 
 import torch
@@ -19,8 +20,9 @@ def _check_count(name: str, n) -> None:
         raise ValueError(f"{name}: expected a number of points (int >= 0), got {n!r}")
 
 
-def near_surface_points(surface: torch.Tensor, n: int, sigma: float = 0.01,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+def near_surface_points(
+    surface: torch.Tensor, n: int, sigma: float = 0.01, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(n, 3) random surface samples (S, 3), each moved by N(0, sigma^2) per axis; sigma >= 0."""
     check_tensor("surface", surface, ("S", 3))
     _check_count("n", n)
@@ -31,8 +33,9 @@ def near_surface_points(surface: torch.Tensor, n: int, sigma: float = 0.01,
     return surface[pick] + sigma * torch.randn(n, 3, generator=generator, dtype=surface.dtype)
 
 
-def box_points(bounds: torch.Tensor, n: int,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+def box_points(
+    bounds: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(n, 3) points uniform in the box bounds (2, 3) = (min, max), min <= max."""
     check_tensor("bounds", bounds, (2, 3), finite=True)
     _check_count("n", n)
@@ -42,16 +45,28 @@ def box_points(bounds: torch.Tensor, n: int,
     return bounds[0] + u * (bounds[1] - bounds[0])
 
 
-def training_points(surface: torch.Tensor, bounds: torch.Tensor, n: int, sigma: float = 0.01,
-                    generator: torch.Generator | None = None) -> torch.Tensor:
+def training_points(
+    surface: torch.Tensor,
+    bounds: torch.Tensor,
+    n: int,
+    sigma: float = 0.01,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """(n + n // 8, 3): n near-surface points, then n // 8 box points (SNARF's 2000 + 250)."""
-    return torch.cat([near_surface_points(surface, n, sigma, generator),
-                      box_points(bounds, n // 8, generator)])
+    return torch.cat(
+        [near_surface_points(surface, n, sigma, generator), box_points(bounds, n // 8, generator)]
+    )
 
 
-def sample_scans(near: torch.Tensor, near_inside: torch.Tensor, box: torch.Tensor,
-                 box_inside: torch.Tensor, frames: torch.Tensor, n: int,
-                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_scans(
+    near: torch.Tensor,
+    near_inside: torch.Tensor,
+    box: torch.Tensor,
+    box_inside: torch.Tensor,
+    frames: torch.Tensor,
+    n: int,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A training batch from stored labelled points of T scans: for each of the B ``frames``,
     n near-surface and n // 8 box points with their labels.
 
@@ -69,11 +84,15 @@ def sample_scans(near: torch.Tensor, near_inside: torch.Tensor, box: torch.Tenso
         check_device(name, x, near, "near")
     check_index("frames", frames, dims["T"], "scan indices")
     if dims["P"] == 0 or dims["Q"] == 0:
-        raise ValueError(f"near, box: expected at least one stored point per scan, got "
-                         f"{dims['P']} and {dims['Q']}")
+        raise ValueError(
+            f"near, box: expected at least one stored point per scan, got "
+            f"{dims['P']} and {dims['Q']}"
+        )
     _check_count("n", n)
     i = torch.randint(dims["P"], (len(frames), n), generator=generator)
     j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator)
     f = frames[:, None]
-    return (torch.cat([near[f, i], box[f, j]], 1),
-            torch.cat([near_inside[f, i], box_inside[f, j]], 1))
+    return (
+        torch.cat([near[f, i], box[f, j]], 1),
+        torch.cat([near_inside[f, i], box_inside[f, j]], 1),
+    )

@@ -11,6 +11,7 @@ with b(a) the nearest point of B to a (the convention of custom-humans' evaluati
 
 Legend: ``N``, ``M`` points.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -27,15 +28,18 @@ def iou(predicted: torch.Tensor, target: torch.Tensor) -> float:
     check_tensor("predicted", predicted, (...,), floating=False)
     check_tensor("target", target, (...,), floating=False)
     if predicted.shape != target.shape:
-        raise ValueError(f"predicted: expected the shape of target {tuple(target.shape)}, got "
-                         f"{tuple(predicted.shape)}")
+        raise ValueError(
+            f"predicted: expected the shape of target {tuple(target.shape)}, got "
+            f"{tuple(predicted.shape)}"
+        )
     predicted, target = predicted.bool(), target.bool()
     union = (predicted | target).sum().item()
     return (predicted & target).sum().item() / union if union else 1.0
 
 
-def nearest(points: torch.Tensor, reference: torch.Tensor,
-            chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+def nearest(
+    points: torch.Tensor, reference: torch.Tensor, chunk: int = 4096
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance (N,) from each point (N, 3) to the nearest reference point (M, 3), and its index.
 
     Both share one dtype and device and are finite; M >= 1; no points (N = 0) give empty results.
@@ -61,13 +65,18 @@ def nearest(points: torch.Tensor, reference: torch.Tensor,
 
 
 class SurfaceDistances(NamedTuple):
-    chamfer: float              # symmetric mean distance (metres)
-    normal_consistency: float   # in [0, 1], 1 when the matched normals agree
-    f_score: float              # harmonic mean of the fractions within ``threshold``
+    chamfer: float  # symmetric mean distance (metres)
+    normal_consistency: float  # in [0, 1], 1 when the matched normals agree
+    f_score: float  # harmonic mean of the fractions within ``threshold``
 
 
-def surface_distances(points_a: torch.Tensor, normals_a: torch.Tensor, points_b: torch.Tensor,
-                      normals_b: torch.Tensor, threshold: float = 0.01) -> SurfaceDistances:
+def surface_distances(
+    points_a: torch.Tensor,
+    normals_a: torch.Tensor,
+    points_b: torch.Tensor,
+    normals_b: torch.Tensor,
+    threshold: float = 0.01,
+) -> SurfaceDistances:
     """Chamfer, normal consistency and F-score between two sampled surfaces (N, 3), (M, 3).
 
     Each surface has at least one point; points are finite, normals unit vectors (within 1e-3),
@@ -86,8 +95,10 @@ def surface_distances(points_a: torch.Tensor, normals_a: torch.Tensor, points_b:
     for name, n in (("normals_a", normals_a), ("normals_b", normals_b)):
         length = n.norm(dim=-1)
         if not ((length - 1).abs() <= 1e-3).all():
-            raise ValueError(f"{name}: expected unit vectors, got lengths from "
-                             f"{float(length.min()):.4g} to {float(length.max()):.4g}")
+            raise ValueError(
+                f"{name}: expected unit vectors, got lengths from "
+                f"{float(length.min()):.4g} to {float(length.max()):.4g}"
+            )
     check_number("threshold", threshold, 0, strict=True)
     d_ab, i_ab = nearest(points_a, points_b)
     d_ba, i_ba = nearest(points_b, points_a)
@@ -96,27 +107,33 @@ def surface_distances(points_a: torch.Tensor, normals_a: torch.Tensor, points_b:
     precision = (d_ab < threshold).float().mean().item()
     recall = (d_ba < threshold).float().mean().item()
     f = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    return SurfaceDistances(0.5 * (d_ab.mean() + d_ba.mean()).item(),
-                            0.5 * (cos_ab.mean() + cos_ba.mean()).item(), f)
+    return SurfaceDistances(
+        0.5 * (d_ab.mean() + d_ba.mean()).item(), 0.5 * (cos_ab.mean() + cos_ba.mean()).item(), f
+    )
 
 
-def mesh_distances(mesh_a, mesh_b, samples: int = 20000, seed: int = 0,
-                   threshold: float = 0.01) -> SurfaceDistances:
+def mesh_distances(
+    mesh_a, mesh_b, samples: int = 20000, seed: int = 0, threshold: float = 0.01
+) -> SurfaceDistances:
     """:func:`surface_distances` between two trimesh meshes, area-uniform samples on each.
 
     Each mesh needs faces and a positive, finite area (zero-area faces alone cannot be
     sampled; NaN vertices make the area NaN); samples >= 1.
     """
     import trimesh
+
     check_number("samples", samples, 1, integer=True)
     out = []
     for i, mesh in enumerate((mesh_a, mesh_b)):
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError(f"mesh_{'ab'[i]}: expected a non-empty trimesh.Trimesh")
         if not 0 < mesh.area < float("inf"):
-            raise ValueError(f"mesh_{'ab'[i]}: expected a positive, finite surface area, got "
-                             f"{mesh.area}")
+            raise ValueError(
+                f"mesh_{'ab'[i]}: expected a positive, finite surface area, got {mesh.area}"
+            )
         points, face = trimesh.sample.sample_surface(mesh, samples, seed=seed + i)
-        out += [torch.as_tensor(np.asarray(points), dtype=torch.float32),
-                torch.as_tensor(np.asarray(mesh.face_normals[face]), dtype=torch.float32)]
+        out += [
+            torch.as_tensor(np.asarray(points), dtype=torch.float32),
+            torch.as_tensor(np.asarray(mesh.face_normals[face]), dtype=torch.float32),
+        ]
     return surface_distances(*out, threshold=threshold)

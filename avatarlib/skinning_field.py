@@ -8,6 +8,7 @@ subtree and passes the rest on, split among its children by a softmax when it ha
 
 Legend: ``N`` points, ``J`` bones, ``C`` conditioning features.
 """
+
 from __future__ import annotations
 
 import torch
@@ -57,10 +58,12 @@ class HierarchicalSoftmax(nn.Module):
         check_tensor("logits", logits, ("N", self.num_logits))
         G = len(self.gate)
         gates = logits[:, :G]
-        shares = [torch.log_softmax(logits[:, idx[0]:idx[-1] + 1], -1)
-                  for idx in self.split.values()]
-        terms = torch.cat([nn.functional.logsigmoid(gates), nn.functional.logsigmoid(-gates),
-                           *shares], -1)
+        shares = [
+            torch.log_softmax(logits[:, idx[0] : idx[-1] + 1], -1) for idx in self.split.values()
+        ]
+        terms = torch.cat(
+            [nn.functional.logsigmoid(gates), nn.functional.logsigmoid(-gates), *shares], -1
+        )
         return (terms @ self.paths.to(terms.dtype)).exp()
 
 
@@ -71,8 +74,16 @@ class SkinningField(nn.Module):
     by 20. ``parents`` switches on the hierarchical softmax.
     """
 
-    def __init__(self, num_bones: int = 24, parents=None, width: int = 128, depth: int = 4,
-                 frequencies: int = 0, cond_features: int = 0, scale: float = 20.0):
+    def __init__(
+        self,
+        num_bones: int = 24,
+        parents=None,
+        width: int = 128,
+        depth: int = 4,
+        frequencies: int = 0,
+        cond_features: int = 0,
+        scale: float = 20.0,
+    ):
         super().__init__()
         self.encoding = PositionalEncoding(3, frequencies)
         self.cond_features, self.scale, self.num_bones = cond_features, scale, num_bones
@@ -88,9 +99,15 @@ class SkinningField(nn.Module):
         return torch.softmax(logits, -1)
 
 
-def fit_to_body(field: SkinningField, vertices: torch.Tensor, faces: torch.Tensor,
-                weights: torch.Tensor, steps: int, lr: float = 3e-3,
-                seed: int = 0) -> float:
+def fit_to_body(
+    field: SkinningField,
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    weights: torch.Tensor,
+    steps: int,
+    lr: float = 3e-3,
+    seed: int = 0,
+) -> float:
     """Fit an unconditioned field to a body's weights around its canonical surface.
 
     vertices (V, 3), faces (F, 3), weights (V, J): the canonical body. Targets: the vertex-weight
@@ -111,8 +128,12 @@ def fit_to_body(field: SkinningField, vertices: torch.Tensor, faces: torch.Tenso
     g = torch.Generator().manual_seed(seed)
     mesh = trimesh.Trimesh(vertices.detach().numpy(), faces.numpy(), process=False)
     samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=seed)
-    x = torch.cat([vertices.detach(), torch.tensor(samples, dtype=torch.float32)
-                   + 0.01 * torch.randn(20000, 3, generator=g)])
+    x = torch.cat(
+        [
+            vertices.detach(),
+            torch.tensor(samples, dtype=torch.float32) + 0.01 * torch.randn(20000, 3, generator=g),
+        ]
+    )
     target = VertexWeights(vertices.double(), weights.double())(x.double()).float()
     optimiser = torch.optim.Adam(field.parameters(), lr=lr)
     for _ in range(steps):

@@ -7,6 +7,7 @@ a stand-in that keeps the pickled state, then takes the array each stand-in carr
 
 The seven keys every SMPL reader needs (``smplx`` included) are listed in :data:`SMPL_KEYS`.
 """
+
 from __future__ import annotations
 
 import os
@@ -30,8 +31,10 @@ class _ChumpyStandIn:
     def to_array(self) -> np.ndarray:
         if isinstance(self.state, dict) and "x" in self.state:
             return np.asarray(self.state["x"])
-        raise ValueError("a chumpy object in the SMPL file carries no array under 'x'; "
-                         "re-export the model with plain numpy arrays")
+        raise ValueError(
+            "a chumpy object in the SMPL file carries no array under 'x'; "
+            "re-export the model with plain numpy arrays"
+        )
 
 
 class _NoChumpyUnpickler(pickle.Unpickler):
@@ -58,8 +61,9 @@ def read_smpl_file(path: str) -> dict:
         with open(path, "rb") as f:
             arrays = _NoChumpyUnpickler(f, encoding="latin1").load()
         if not isinstance(arrays, dict):
-            raise ValueError(f"{path}: expected a pickled dict of SMPL arrays, "
-                             f"got {type(arrays).__name__}")
+            raise ValueError(
+                f"{path}: expected a pickled dict of SMPL arrays, got {type(arrays).__name__}"
+            )
         arrays = {k: _plain(v) for k, v in arrays.items()}
     missing = [k for k in SMPL_KEYS if k not in arrays and k != "posedirs"]
     if missing:

@@ -17,9 +17,11 @@ A weights function maps canonical points (M, 3) and the batch index of each (M,)
 its rows are used as they come (they should sum to one: a skinning field's do), its shape is
 checked.
 """
+
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 
@@ -33,8 +35,8 @@ WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class Correspondences(NamedTuple):
-    points: torch.Tensor    # (B, N, K, 3) canonical candidates
-    valid: torch.Tensor     # (B, N, K) bool
+    points: torch.Tensor  # (B, N, K, 3) canonical candidates
+    valid: torch.Tensor  # (B, N, K) bool
     residual: torch.Tensor  # (B, N, K) |g| at each candidate
 
 
@@ -49,21 +51,24 @@ def blended_rows(weights: torch.Tensor, bones: torch.Tensor, batch: torch.Tensor
     return T.view(-1, 3, 4)
 
 
-def _weights(weights_fn: WeightsFn, x: torch.Tensor, batch: torch.Tensor,
-             bones: torch.Tensor) -> torch.Tensor:
+def _weights(
+    weights_fn: WeightsFn, x: torch.Tensor, batch: torch.Tensor, bones: torch.Tensor
+) -> torch.Tensor:
     """weights_fn(x, batch), checked to be (M, J)."""
     return check_tensor("weights_fn", weights_fn(x, batch), (len(x), bones.shape[1]))
 
 
-def skin_rows(x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor,
-              batch: torch.Tensor) -> torch.Tensor:
+def skin_rows(
+    x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor, batch: torch.Tensor
+) -> torch.Tensor:
     """Forward skinning of canonical rows x (M, 3) with the field's weights -> (M, 3)."""
     T = blended_rows(_weights(weights_fn, x, batch, bones), bones, batch)
     return (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
 
 
-def skinning_jacobian(x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor,
-                      batch: torch.Tensor) -> torch.Tensor:
+def skinning_jacobian(
+    x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor, batch: torch.Tensor
+) -> torch.Tensor:
     """(M, 3, 3) exact Jacobian d(skinned x)/dx, weights' variation included (3 backward passes)."""
     with torch.enable_grad():
         x = x.detach().requires_grad_(True)
@@ -81,18 +86,28 @@ def _safe_inverse(J: torch.Tensor) -> torch.Tensor:
 def seed_points(posed: torch.Tensor, bones: torch.Tensor, seed_bones) -> torch.Tensor:
     """(B, N, K, 3): each posed point moved back rigidly by each seed bone, A_k^{-1} x_d.
     A singular seed bone is an error."""
-    inv, info = torch.linalg.inv_ex(bones[:, list(seed_bones)])            # (B, K, 4, 4)
+    inv, info = torch.linalg.inv_ex(bones[:, list(seed_bones)])  # (B, K, 4, 4)
     if has_values(info) and (info != 0).any():
         b, k = (int(i) for i in (info != 0).nonzero()[0])
-        raise ValueError(f"bones: expected invertible seed bones, got a singular bone "
-                         f"{list(seed_bones)[k]} in batch {b}")
+        raise ValueError(
+            f"bones: expected invertible seed bones, got a singular bone "
+            f"{list(seed_bones)[k]} in batch {b}"
+        )
     return torch.einsum("bkij,bnj->bnki", inv[..., :3, :3], posed) + inv[:, None, :, :3, 3]
 
 
-def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: WeightsFn,
-                    seed_bones=SNARF_SEED_BONES, init: str = "rotation", max_steps: int = 50,
-                    cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0,
-                    chunk: int = 20000, seeds: torch.Tensor | None = None) -> Correspondences:
+def correspondences(
+    posed: torch.Tensor,
+    bones: torch.Tensor,
+    weights_fn: WeightsFn,
+    seed_bones=SNARF_SEED_BONES,
+    init: str = "rotation",
+    max_steps: int = 50,
+    cvg_thresh: float = 1e-5,
+    dvg_thresh: float = 1.0,
+    chunk: int = 20000,
+    seeds: torch.Tensor | None = None,
+) -> Correspondences:
     """All canonical candidates of each posed point (no gradients; see :func:`implicit_points`).
 
     posed: (B, N, 3); bones: (B, J, 4, 4) bone transforms relative to the canonical pose;
@@ -122,25 +137,37 @@ def correspondences(posed: torch.Tensor, bones: torch.Tensor, weights_fn: Weight
     B, N = posed.shape[0], posed.shape[1]
     K = seeds.shape[2] if seeds is not None else len(seed_bones)
     if N == 0:
-        return Correspondences(posed.new_zeros(B, 0, K, 3), torch.zeros(
-            B, 0, K, dtype=torch.bool, device=posed.device), posed.new_zeros(B, 0, K))
+        return Correspondences(
+            posed.new_zeros(B, 0, K, 3),
+            torch.zeros(B, 0, K, dtype=torch.bool, device=posed.device),
+            posed.new_zeros(B, 0, K),
+        )
     out = [], [], []
     with torch.no_grad():
         for start in range(0, N, chunk):
-            part = posed[:, start:start + chunk]
+            part = posed[:, start : start + chunk]
             n = part.shape[1]
-            x0 = (seeds[:, start:start + chunk] if seeds is not None
-                  else seed_points(part, bones, seed_bones)).reshape(-1, 3)
+            x0 = (
+                seeds[:, start : start + chunk]
+                if seeds is not None
+                else seed_points(part, bones, seed_bones)
+            ).reshape(-1, 3)
             target = part[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
             batch = torch.arange(B, device=posed.device).repeat_interleave(n * K)
             if init == "exact":
                 J = skinning_jacobian(x0, weights_fn, bones, batch)
             else:
                 J = blended_rows(_weights(weights_fn, x0, batch, bones), bones, batch)[..., :3]
-            g = lambda x, rows: skin_rows(x, weights_fn, bones, batch[rows]) - target[rows]  # noqa
+            g = lambda x, rows: skin_rows(x, weights_fn, bones, batch[rows]) - target[rows]
             result = broyden(g, x0, _safe_inverse(J), max_steps, cvg_thresh, dvg_thresh)
-            for acc, value in zip(out, (result.x.view(B, n, K, 3), result.valid.view(B, n, K),
-                                        result.residual.view(B, n, K))):
+            for acc, value in zip(
+                out,
+                (
+                    result.x.view(B, n, K, 3),
+                    result.valid.view(B, n, K),
+                    result.residual.view(B, n, K),
+                ),
+            ):
                 acc.append(value)
     return Correspondences(*(torch.cat(acc, 1) for acc in out))
 
@@ -175,8 +202,9 @@ def unique_candidates(corr: Correspondences, tol: float = 1e-3) -> Correspondenc
     return corr._replace(valid=corr.valid & ~duplicate)
 
 
-def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Tensor,
-                    weights_fn: WeightsFn) -> torch.Tensor:
+def implicit_points(
+    corr: Correspondences, posed: torch.Tensor, bones: torch.Tensor, weights_fn: WeightsFn
+) -> torch.Tensor:
     """(B, N, K, 3) the candidates, the valid ones differentiable by the implicit function theorem.
 
     The value equals ``corr.points``; at valid candidates the gradient flows into the field's
@@ -197,7 +225,7 @@ def implicit_points(corr: Correspondences, posed: torch.Tensor, bones: torch.Ten
     J_inv = _safe_inverse(skinning_jacobian(x, weights_fn, bones, batch)).detach()
     xd = skin_rows(x, weights_fn, bones, batch)
     target = posed[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)[rows]
-    dg = (xd - xd.detach()) - (target - target.detach())      # zero in value, g's variation
+    dg = (xd - xd.detach()) - (target - target.detach())  # zero in value, g's variation
     moved = x - (J_inv @ dg[..., None])[..., 0]
     return flat.index_put((rows,), moved).view(B, N, K, 3)
 
@@ -211,16 +239,38 @@ class SnarfSearch:
     call. seed_bones, max_steps, cvg_thresh, dvg_thresh: :func:`correspondences`.
     """
 
-    def __init__(self, seed_bones=SNARF_SEED_BONES, max_steps: int = 50,
-                 cvg_thresh: float = 1e-5, dvg_thresh: float = 1.0):
+    def __init__(
+        self,
+        seed_bones=SNARF_SEED_BONES,
+        max_steps: int = 50,
+        cvg_thresh: float = 1e-5,
+        dvg_thresh: float = 1.0,
+    ):
         self.seed_bones, self.max_steps = tuple(seed_bones), max_steps
         self.cvg_thresh, self.dvg_thresh = cvg_thresh, dvg_thresh
 
-    def __call__(self, posed: torch.Tensor, bones: torch.Tensor, weights_fn: WeightsFn,
-                 seeds: torch.Tensor | None = None):
-        corr = unique_candidates(correspondences(
-            posed, bones, weights_fn, self.seed_bones, max_steps=self.max_steps,
-            cvg_thresh=self.cvg_thresh, dvg_thresh=self.dvg_thresh, seeds=seeds))
-        points = (implicit_points(corr, posed, bones, weights_fn) if torch.is_grad_enabled()
-                  else corr.points)
+    def __call__(
+        self,
+        posed: torch.Tensor,
+        bones: torch.Tensor,
+        weights_fn: WeightsFn,
+        seeds: torch.Tensor | None = None,
+    ):
+        corr = unique_candidates(
+            correspondences(
+                posed,
+                bones,
+                weights_fn,
+                self.seed_bones,
+                max_steps=self.max_steps,
+                cvg_thresh=self.cvg_thresh,
+                dvg_thresh=self.dvg_thresh,
+                seeds=seeds,
+            )
+        )
+        points = (
+            implicit_points(corr, posed, bones, weights_fn)
+            if torch.is_grad_enabled()
+            else corr.points
+        )
         return corr, points

@@ -18,6 +18,7 @@ on its parent's bone (joint weights, weight 10).
 
 Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``J`` bones, ``P`` bone points.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -38,8 +39,8 @@ EMPTY_LOGIT = -1e4  # the logit of a posed point without any canonical correspon
 
 
 class PosedOccupancy(NamedTuple):
-    logits: torch.Tensor           # (B, N) occupancy logits of the posed points
-    candidates: torch.Tensor       # (B, N, K) logits of every candidate (EMPTY_LOGIT if invalid)
+    logits: torch.Tensor  # (B, N) occupancy logits of the posed points
+    candidates: torch.Tensor  # (B, N, K) logits of every candidate (EMPTY_LOGIT if invalid)
     correspondences: Correspondences
 
 
@@ -55,14 +56,23 @@ class SnarfAvatar(nn.Module):
     theta[1:] / pi to C numbers; the avatar then needs the poses wherever it is evaluated.
     """
 
-    def __init__(self, parents, occupancy: nn.Module | None = None,
-                 skinning: nn.Module | None = None, seed_bones=SNARF_SEED_BONES,
-                 max_steps: int = 50, deformer=None):
+    def __init__(
+        self,
+        parents,
+        occupancy: nn.Module | None = None,
+        skinning: nn.Module | None = None,
+        seed_bones=SNARF_SEED_BONES,
+        max_steps: int = 50,
+        deformer=None,
+    ):
         super().__init__()
         self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
         self.occupancy = occupancy if occupancy is not None else OccupancyNetwork()
-        self.skinning = (skinning if skinning is not None else
-                         SkinningField(len(self.parents), parents=self.parents.tolist()))
+        self.skinning = (
+            skinning
+            if skinning is not None
+            else SkinningField(len(self.parents), parents=self.parents.tolist())
+        )
         self.deformer = deformer if deformer is not None else SnarfSearch(seed_bones, max_steps)
         C = getattr(self.occupancy, "cond_features", 0)
         self.pose_embedding = nn.Linear(3 * (len(self.parents) - 1), C) if C else None
@@ -72,8 +82,10 @@ class SnarfAvatar(nn.Module):
         if self.pose_embedding is None:
             return None
         if poses is None:
-            raise ValueError("poses: this avatar's occupancy is pose-conditioned; pass the poses "
-                             "(B, J, 3) axis-angle of the scans")
+            raise ValueError(
+                "poses: this avatar's occupancy is pose-conditioned; pass the poses "
+                "(B, J, 3) axis-angle of the scans"
+            )
         check_tensor("poses", poses, ("B", len(self.parents), 3))
         return self.pose_embedding(pose_features(poses))
 
@@ -89,8 +101,13 @@ class SnarfAvatar(nn.Module):
         """Canonical skinning weights (M, J) of canonical points x (M, 3); one subject."""
         return self.skinning(x)
 
-    def forward(self, posed: torch.Tensor, bones: torch.Tensor, aggregate: str = "soft",
-                poses: torch.Tensor | None = None) -> PosedOccupancy:
+    def forward(
+        self,
+        posed: torch.Tensor,
+        bones: torch.Tensor,
+        aggregate: str = "soft",
+        poses: torch.Tensor | None = None,
+    ) -> PosedOccupancy:
         """Occupancy of posed points (B, N, 3) under bones (B, J, 4, 4) (relative to canonical).
 
         aggregate: ``"soft"`` (SNARF's training blend) or ``"hard"`` (max, for evaluation);
@@ -107,15 +124,23 @@ class SnarfAvatar(nn.Module):
         corr, points = self.deformer(posed, bones, self.weights)
         code = self.pose_code(poses)
         x = points[corr.valid]
-        values = (self.occupancy(x) if code is None else
-                  self.occupancy(x, code[corr.valid.nonzero()[:, 0]]))
+        values = (
+            self.occupancy(x)
+            if code is None
+            else self.occupancy(x, code[corr.valid.nonzero()[:, 0]])
+        )
         logits = points.new_full(corr.valid.shape, EMPTY_LOGIT).masked_scatter(corr.valid, values)
         blend = soft_blend if aggregate == "soft" else hard_max
         return PosedOccupancy(blend(logits, corr.valid, empty=EMPTY_LOGIT), logits, corr)
 
 
-def bone_points(joints: torch.Tensor, parents, per_bone: int = 5, jitter: float = 0.0,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+def bone_points(
+    joints: torch.Tensor,
+    parents,
+    per_bone: int = 5,
+    jitter: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """(P, 3) points on the segments from each joint to each of its children, P = per_bone (J-1).
 
     joints: (J, 3) canonical joints. Points are uniform along each segment, moved by
@@ -128,8 +153,9 @@ def bone_points(joints: torch.Tensor, parents, per_bone: int = 5, jitter: float 
     start, end = joints[parents[child]][:, None], joints[child][:, None]
     points = (start + t * (end - start)).reshape(-1, 3)
     if jitter > 0:
-        points = points + jitter * torch.randn(points.shape, generator=generator,
-                                               dtype=joints.dtype)
+        points = points + jitter * torch.randn(
+            points.shape, generator=generator, dtype=joints.dtype
+        )
     return points
 
 
@@ -148,8 +174,9 @@ def joint_weight_targets(joints: torch.Tensor, parents) -> tuple[torch.Tensor, t
     return points, nn.functional.one_hot(bones, J).to(joints.dtype)
 
 
-def bootstrap_terms(occupancy_fn, weights_fn, joints: torch.Tensor, parents, per_bone: int = 5,
-                    jitter: float = 0.01) -> dict:
+def bootstrap_terms(
+    occupancy_fn, weights_fn, joints: torch.Tensor, parents, per_bone: int = 5, jitter: float = 0.01
+) -> dict:
     """The two first-epoch losses of SNARF for canonical fields given as functions, unweighted.
 
     occupancy_fn: points (P, 3) -> logits (P,); weights_fn: points (P, 3) -> weights (P, J);
@@ -164,13 +191,15 @@ def bootstrap_terms(occupancy_fn, weights_fn, joints: torch.Tensor, parents, per
     return {"bone_occupancy": bone, "joint_weights": weights}
 
 
-def bootstrap_losses(model: SnarfAvatar, joints: torch.Tensor, per_bone: int = 5,
-                     jitter: float = 0.01) -> dict:
+def bootstrap_losses(
+    model: SnarfAvatar, joints: torch.Tensor, per_bone: int = 5, jitter: float = 0.01
+) -> dict:
     """:func:`bootstrap_terms` of an avatar; a pose-conditioned occupancy is bootstrapped in the
     rest pose (theta = 0)."""
     rest = joints.new_zeros(1, len(joints), 3)
-    return bootstrap_terms(lambda x: model.canonical(x, rest), model.skinning, joints,
-                           model.parents, per_bone, jitter)
+    return bootstrap_terms(
+        lambda x: model.canonical(x, rest), model.skinning, joints, model.parents, per_bone, jitter
+    )
 
 
 def pose_features(poses: torch.Tensor) -> torch.Tensor:
@@ -194,20 +223,22 @@ class PoseOccupancy(nn.Module):
         check_tensor("poses", poses, ("B", self.occupancy.cond_features // 3 + 1, 3), dims)
         cond = pose_features(poses)[:, None].expand(-1, posed.shape[1], -1)
         return self.occupancy(posed.reshape(-1, 3), cond.reshape(-1, cond.shape[-1])).view(
-            posed.shape[:2])
+            posed.shape[:2]
+        )
 
 
 @dataclass
 class Recipe:
     """How to train an avatar on one subject's scans (SNARF's values in brackets)."""
+
     steps: int = 800
-    batch: int = 4                 # scans per step [8]
-    points: int = 500              # near-surface points per scan, plus points // 8 box [2000]
-    lr: float = 3e-3               # Adam, cosine decay to 5 % [constant 1e-3]
-    clip: float = 0.1              # gradient norm [0.1]
-    warmup: int = 300              # steps of bootstrapping alone, before any search [none]
-    bootstrap_steps: int = 200     # steps with the full bootstrapping losses [one epoch]
-    bootstrap_after: float = 0.1   # their weight afterwards [0]
+    batch: int = 4  # scans per step [8]
+    points: int = 500  # near-surface points per scan, plus points // 8 box [2000]
+    lr: float = 3e-3  # Adam, cosine decay to 5 % [constant 1e-3]
+    clip: float = 0.1  # gradient norm [0.1]
+    warmup: int = 300  # steps of bootstrapping alone, before any search [none]
+    bootstrap_steps: int = 200  # steps with the full bootstrapping losses [one epoch]
+    bootstrap_after: float = 0.1  # their weight afterwards [0]
 
 
 def bootstrap_weight(recipe: Recipe, step: int) -> float:
@@ -216,9 +247,14 @@ def bootstrap_weight(recipe: Recipe, step: int) -> float:
     return 1.0 if step < recipe.warmup + recipe.bootstrap_steps else recipe.bootstrap_after
 
 
-def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
-                 joints: torch.Tensor | None = None, checkpoint: str | None = None,
-                 progress: bool = True) -> list[dict]:
+def train_avatar(
+    model: nn.Module,
+    scans,
+    recipe: Recipe = Recipe(),
+    joints: torch.Tensor | None = None,
+    checkpoint: str | None = None,
+    progress: bool = True,
+) -> list[dict]:
     """Train a :class:`SnarfAvatar` (or the :class:`PoseOccupancy` baseline) on posed scans.
 
     scans: an object with ``near (T, P, 3)``, ``near_inside (T, P)``, ``box (T, Q, 3)``,
@@ -241,8 +277,9 @@ def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
         if step < recipe.warmup:
             return bootstrap()
         frames = torch.randint(len(scans.near), (recipe.batch,))
-        points, inside = sample_scans(scans.near, scans.near_inside, scans.box, scans.box_inside,
-                                      frames, recipe.points)
+        points, inside = sample_scans(
+            scans.near, scans.near_inside, scans.box, scans.box_inside, frames, recipe.points
+        )
         bones, poses = scans.bones[frames], scans.poses[frames]
         logits = model(points, bones, poses=poses).logits if snarf else model(points, poses)
         loss = occupancy_loss(logits.clamp_min(-50), inside)  # no root: a large, finite logit
@@ -255,7 +292,15 @@ def train_avatar(model: nn.Module, scans, recipe: Recipe = Recipe(),
 
     total = recipe.steps + recipe.warmup
     optimiser = torch.optim.Adam(model.parameters(), lr=recipe.lr)
-    return fit(model, optimiser, loss_fn, total, cosine_schedule(optimiser, total),
-               recipe.clip, checkpoint, progress=progress,
-               desc="SNARF avatar" if snarf else "pose-conditioned baseline",
-               config={"model": type(model).__name__, **vars(recipe)})
+    return fit(
+        model,
+        optimiser,
+        loss_fn,
+        total,
+        cosine_schedule(optimiser, total),
+        recipe.clip,
+        checkpoint,
+        progress=progress,
+        desc="SNARF avatar" if snarf else "pose-conditioned baseline",
+        config={"model": type(model).__name__, **vars(recipe)},
+    )

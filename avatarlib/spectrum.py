@@ -8,6 +8,7 @@ lies; its peak gives the dominant wavelength 1 / |f| in pixels.
 
 Legend: ``B`` maps, ``H`` = ``W`` map side.
 """
+
 from __future__ import annotations
 
 import torch
@@ -15,8 +16,9 @@ import torch
 from ._checks import check_tensor
 
 
-def radial_power_spectrum(residual: torch.Tensor, mask: torch.Tensor | None = None
-                          ) -> tuple[torch.Tensor, torch.Tensor]:
+def radial_power_spectrum(
+    residual: torch.Tensor, mask: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Ring-averaged power of residual maps.
 
     residual: (B, H, W, C) with H = W, e.g. normals minus their smooth version; mask: None or
@@ -30,18 +32,20 @@ def radial_power_spectrum(residual: torch.Tensor, mask: torch.Tensor | None = No
     if mask is not None:
         check_tensor("mask", mask, ("B", "H", "H"), dims, floating=False)
         inside = mask[..., None].to(residual.dtype)
-        mean = (residual * inside).sum((1, 2), keepdim=True) / inside.sum((1, 2), keepdim=True
-                                                                           ).clamp_min(1)
+        mean = (residual * inside).sum((1, 2), keepdim=True) / inside.sum(
+            (1, 2), keepdim=True
+        ).clamp_min(1)
         residual = (residual - mean) * inside
     H = dims["H"]
-    power = torch.fft.fft2(residual.movedim(-1, 1)).abs().pow(2).mean((0, 1))    # (H, W)
+    power = torch.fft.fft2(residual.movedim(-1, 1)).abs().pow(2).mean((0, 1))  # (H, W)
     f = torch.fft.fftfreq(H, dtype=residual.dtype)
     radius = (f[:, None] ** 2 + f[None, :] ** 2).sqrt()
-    ring = (radius * H).round().long()                                          # ring index
+    ring = (radius * H).round().long()  # ring index
     keep = (ring >= 1) & (ring <= H // 2)
     total = torch.zeros(H // 2 + 1, dtype=residual.dtype).index_add_(0, ring[keep], power[keep])
     count = torch.zeros(H // 2 + 1, dtype=residual.dtype).index_add_(
-        0, ring[keep], torch.ones_like(power[keep]))
+        0, ring[keep], torch.ones_like(power[keep])
+    )
     rings = torch.arange(1, H // 2 + 1)
     return rings.to(residual.dtype) / H, total[1:] / count[1:].clamp_min(1)
 

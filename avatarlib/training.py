@@ -6,11 +6,12 @@ the history are saved every ``every`` steps (atomically) and at the end, and a l
 same path continues from the last save: an interrupted run resumed gives the same result as an
 uninterrupted one.
 """
+
 from __future__ import annotations
 
 import math
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -20,8 +21,9 @@ from .checkpoint import applying, load_checkpoint, save_atomic
 LossFn = Callable[[int], tuple]
 
 
-def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int, warmup: int = 0,
-                    final: float = 0.05) -> torch.optim.lr_scheduler.LambdaLR:
+def cosine_schedule(
+    optimiser: torch.optim.Optimizer, steps: int, warmup: int = 0, final: float = 0.05
+) -> torch.optim.lr_scheduler.LambdaLR:
     """Linear warm-up over ``warmup`` steps, then cosine decay to ``final`` times the rate.
     steps >= 0, warmup >= 0, final in [0, 1]."""
     check_number("steps", steps, 0, integer=True)
@@ -33,13 +35,23 @@ def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int, warmup: int = 
             return (step + 1) / warmup
         t = min(1.0, (step - warmup) / max(1, steps - warmup))
         return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
+
     return torch.optim.lr_scheduler.LambdaLR(optimiser, factor)
 
 
-def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossFn, steps: int,
-        scheduler=None, clip: float | None = 0.1, checkpoint: str | None = None,
-        every: int = 50, progress: bool = True, desc: str = "training",
-        config: dict | None = None) -> list[dict]:
+def fit(
+    model: torch.nn.Module,
+    optimiser: torch.optim.Optimizer,
+    loss_fn: LossFn,
+    steps: int,
+    scheduler=None,
+    clip: float | None = 0.1,
+    checkpoint: str | None = None,
+    every: int = 50,
+    progress: bool = True,
+    desc: str = "training",
+    config: dict | None = None,
+) -> list[dict]:
     """Run ``steps`` optimisation steps and return the history (one dict of logs per step).
 
     clip: the largest gradient norm (SNARF and gDNA clip at 0.1), > 0; ``None`` switches it off.
@@ -56,12 +68,15 @@ def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossF
     start, history = 0, []
     if checkpoint and os.path.exists(checkpoint):
         fix = "delete it to train from the start, or pass another path"
-        state = load_checkpoint(checkpoint, fix, keys=("model", "optimiser", "scheduler",
-                                                        "rng", "step", "history"))
+        state = load_checkpoint(
+            checkpoint, fix, keys=("model", "optimiser", "scheduler", "rng", "step", "history")
+        )
         if state.get("config") != config:
-            raise ValueError(f"checkpoint {checkpoint} was made by another run "
-                             f"({state.get('config')}"
-                             f", not {config}): delete it, or pass another path")
+            raise ValueError(
+                f"checkpoint {checkpoint} was made by another run "
+                f"({state.get('config')}"
+                f", not {config}): delete it, or pass another path"
+            )
         with applying(checkpoint, fix):
             model.load_state_dict(state["model"])
             optimiser.load_state_dict(state["optimiser"])
@@ -72,15 +87,23 @@ def fit(model: torch.nn.Module, optimiser: torch.optim.Optimizer, loss_fn: LossF
 
     def save(step: int) -> None:
         if checkpoint:
-            save_atomic(checkpoint, {"model": model.state_dict(),
-                                     "optimiser": optimiser.state_dict(),
-                               "scheduler": scheduler.state_dict() if scheduler else None,
-                               "rng": torch.get_rng_state(), "step": step,
-                               "history": history, "config": config})
+            save_atomic(
+                checkpoint,
+                {
+                    "model": model.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "scheduler": scheduler.state_dict() if scheduler else None,
+                    "rng": torch.get_rng_state(),
+                    "step": step,
+                    "history": history,
+                    "config": config,
+                },
+            )
 
     bar = range(start, steps)
     if progress:
         from tqdm.auto import tqdm
+
         bar = tqdm(bar, initial=start, total=steps, desc=desc, mininterval=1.0)
     model.train()
     for step in bar:

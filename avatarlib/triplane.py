@@ -10,6 +10,7 @@ beta learned, 0.1 at the start).
 Legend: ``B`` batch, ``N`` points, ``C`` plane channels, ``R`` plane resolution, ``F`` colour
 features.
 """
+
 from __future__ import annotations
 
 import torch
@@ -18,7 +19,7 @@ from torch.nn import functional as F
 
 from ._checks import check_same, check_tensor
 
-PLANES = ((0, 1), (0, 2), (2, 1))   # the coordinates read by each plane's (width, height) axes
+PLANES = ((0, 1), (0, 2), (2, 1))  # the coordinates read by each plane's (width, height) axes
 
 
 def sample_triplanes(planes: torch.Tensor, x: torch.Tensor, box: float) -> torch.Tensor:
@@ -36,9 +37,14 @@ def sample_triplanes(planes: torch.Tensor, x: torch.Tensor, box: float) -> torch
     if box <= 0:
         raise ValueError(f"box: expected > 0, got {box}")
     B, _, C, R, _ = planes.shape
-    grid = torch.stack([x[..., list(axes)] for axes in PLANES], 1) * (2 / box)    # (B, 3, N, 2)
-    out = F.grid_sample(planes.reshape(B * 3, C, R, R), grid.reshape(B * 3, 1, x.shape[1], 2),
-                        mode="bilinear", padding_mode="zeros", align_corners=False)
+    grid = torch.stack([x[..., list(axes)] for axes in PLANES], 1) * (2 / box)  # (B, 3, N, 2)
+    out = F.grid_sample(
+        planes.reshape(B * 3, C, R, R),
+        grid.reshape(B * 3, 1, x.shape[1], 2),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=False,
+    )
     return out.view(B, 3, C, x.shape[1]).mean(1).transpose(1, 2)
 
 
@@ -52,8 +58,9 @@ class TriplaneDecoder(nn.Module):
     def __init__(self, channels: int = 32, colour_features: int = 3, hidden: int = 64):
         super().__init__()
         self.channels = channels
-        self.net = nn.Sequential(nn.Linear(channels, hidden), nn.Softplus(),
-                                 nn.Linear(hidden, 1 + colour_features))
+        self.net = nn.Sequential(
+            nn.Linear(channels, hidden), nn.Softplus(), nn.Linear(hidden, 1 + colour_features)
+        )
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         check_tensor("features", features, (..., self.channels))

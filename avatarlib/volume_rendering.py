@@ -18,6 +18,7 @@ Legend: ``R`` rays, ``N`` samples per ray, ``C`` values per sample.
 The tensors of one call share a device (random numbers are drawn by ``generator``, on the CPU
 by default, and moved there); no rays (R = 0) give empty results.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -29,14 +30,15 @@ from ._checks import check_device, check_number, check_same, check_tensor, has_v
 
 
 class Composite(NamedTuple):
-    values: torch.Tensor    # (R, C) the composited values (background added)
-    opacity: torch.Tensor   # (R,) sum of the weights, in [0, 1]
-    depth: torch.Tensor     # (R,) weighted mean interval midpoint (the far end where empty)
-    weights: torch.Tensor   # (R, N - 1) interval weights
+    values: torch.Tensor  # (R, C) the composited values (background added)
+    opacity: torch.Tensor  # (R,) sum of the weights, in [0, 1]
+    depth: torch.Tensor  # (R,) weighted mean interval midpoint (the far end where empty)
+    weights: torch.Tensor  # (R, N - 1) interval weights
 
 
-def stratified_depths(near: torch.Tensor, far: torch.Tensor, n: int,
-                      generator: torch.Generator | None = None) -> torch.Tensor:
+def stratified_depths(
+    near: torch.Tensor, far: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(R, n) depths: n evenly spaced from near (R,) to far (R,), each moved by U[0, 1) of a
     step (EG3D's jitter; the last may pass ``far`` by up to a step). near <= far, both finite,
     of one dtype and device (a ray that misses has near = far)."""
@@ -57,12 +59,15 @@ def stratified_depths(near: torch.Tensor, far: torch.Tensor, n: int,
 def _rand(rows: int, n: int, generator, like: torch.Tensor) -> torch.Tensor:
     """U[0, 1) (rows, n) from ``generator`` (on its device), in like's dtype and on its device."""
     device = generator.device if generator is not None else "cpu"
-    return torch.rand(rows, n, generator=generator, dtype=like.dtype, device=device).to(
-        like.device)
+    return torch.rand(rows, n, generator=generator, dtype=like.dtype, device=device).to(like.device)
 
 
-def composite(depths: torch.Tensor, density: torch.Tensor, values: torch.Tensor,
-              white_background: bool = False) -> Composite:
+def composite(
+    depths: torch.Tensor,
+    density: torch.Tensor,
+    values: torch.Tensor,
+    white_background: bool = False,
+) -> Composite:
     """Composite sorted samples: depths (R, N), density (R, N) >= 0, values (R, N, C).
 
     Depths and densities are checked to be finite (a NaN would spread along the whole ray
@@ -82,7 +87,7 @@ def composite(depths: torch.Tensor, density: torch.Tensor, values: torch.Tensor,
     delta = depths[:, 1:] - depths[:, :-1]
     if (delta < 0).any():
         raise ValueError("depths: expected sorted along each ray")
-    mid = lambda a: (a[:, 1:] + a[:, :-1]) / 2  # noqa: E731
+    mid = lambda a: (a[:, 1:] + a[:, :-1]) / 2
     alpha = 1 - torch.exp(-mid(density) * delta)
     transmittance = torch.cumprod(F.pad(1 - alpha + 1e-10, (1, 0), value=1.0), 1)[:, :-1]
     weights = alpha * transmittance
@@ -90,13 +95,15 @@ def composite(depths: torch.Tensor, density: torch.Tensor, values: torch.Tensor,
     out = (weights[..., None] * mid(values)).sum(1)
     if white_background:
         out = out + (1 - opacity)[:, None]
-    depth = torch.where(opacity > 1e-8, (weights * mid(depths)).sum(1) / opacity.clamp_min(1e-8),
-                        depths[:, -1])
+    depth = torch.where(
+        opacity > 1e-8, (weights * mid(depths)).sum(1) / opacity.clamp_min(1e-8), depths[:, -1]
+    )
     return Composite(out, opacity, depth, weights)
 
 
-def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, n: int,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_pdf(
+    bins: torch.Tensor, weights: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(R, n) depths drawn from the piecewise-constant density with ``weights`` (R, M) on the
     intervals between ``bins`` (R, M + 1), by inverting its CDF.
 
@@ -115,17 +122,18 @@ def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, n: int,
     if has_values(bins) and (bins.diff(dim=1) < 0).any():
         raise ValueError("bins: expected sorted along each ray")
     pdf = (weights + 1e-5) / (weights + 1e-5).sum(1, keepdim=True)
-    cdf = F.pad(torch.cumsum(pdf, 1), (1, 0))                                  # (R, M + 1)
+    cdf = F.pad(torch.cumsum(pdf, 1), (1, 0))  # (R, M + 1)
     cdf[:, -1] = 1.0
     u = _rand(len(bins), n, generator, bins)
-    k = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[1] - 1)    # interval k - 1
+    k = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[1] - 1)  # interval k - 1
     c0, c1 = cdf.gather(1, k - 1), cdf.gather(1, k)
     b0, b1 = bins.gather(1, k - 1), bins.gather(1, k)
     return b0 + (u - c0) / (c1 - c0).clamp_min(1e-8) * (b1 - b0)
 
 
-def importance_depths(depths: torch.Tensor, weights: torch.Tensor, n: int,
-                      generator: torch.Generator | None = None) -> torch.Tensor:
+def importance_depths(
+    depths: torch.Tensor, weights: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(R, n) fine depths from coarse depths (R, N) and their interval weights (R, N - 1):
     EG3D's blur (max-pool 2, average-pool 2) plus 0.01, then :func:`sample_pdf` with each
     weight on its own interval (EG3D's code pairs them with the intervals between midpoints,
@@ -135,12 +143,13 @@ def importance_depths(depths: torch.Tensor, weights: torch.Tensor, n: int,
     check_tensor("weights", weights, ("R", dims["N"] - 1), dims)
     with torch.no_grad():
         w = F.max_pool1d(weights[:, None], 2, 1, padding=1)
-        w = F.avg_pool1d(w, 2, 1)[:, 0] + 0.01                                 # (R, N - 1)
+        w = F.avg_pool1d(w, 2, 1)[:, 0] + 0.01  # (R, N - 1)
         return sample_pdf(depths, w, n, generator)
 
 
-def ray_sphere(origins: torch.Tensor, directions: torch.Tensor, centre: torch.Tensor,
-               radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def ray_sphere(
+    origins: torch.Tensor, directions: torch.Tensor, centre: torch.Tensor, radius: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where rays (origins (R, 3), unit directions (R, 3)) cross the sphere around centre (3,):
     near (R,), far (R,) and hit (R,) bool; near = far = 0 on rays that miss (EG3D's 'auto'
     bounds use a box the same way). radius > 0; the directions are not checked to be unit
@@ -154,7 +163,7 @@ def ray_sphere(origins: torch.Tensor, directions: torch.Tensor, centre: torch.Te
     check_number("radius", radius, 0, strict=True)
     oc = origins - centre
     b = (oc * directions).sum(-1)
-    disc = b.square() - (oc.square().sum(-1) - radius ** 2)
+    disc = b.square() - (oc.square().sum(-1) - radius**2)
     hit = disc > 0
     root = disc.clamp_min(0).sqrt()
     near = torch.where(hit, (-b - root).clamp_min(0), torch.zeros_like(b))
@@ -163,13 +172,21 @@ def ray_sphere(origins: torch.Tensor, directions: torch.Tensor, centre: torch.Te
 
 class Rendering(NamedTuple):
     composite: Composite
-    evaluations: int        # points the field was evaluated at
+    evaluations: int  # points the field was evaluated at
 
 
-def render_rays(field, origins: torch.Tensor, directions: torch.Tensor, near: torch.Tensor,
-                far: torch.Tensor, coarse: int = 36, fine: int = 36, keep=None,
-                white_background: bool = True,
-                generator: torch.Generator | None = None) -> Rendering:
+def render_rays(
+    field,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    coarse: int = 36,
+    fine: int = 36,
+    keep=None,
+    white_background: bool = True,
+    generator: torch.Generator | None = None,
+) -> Rendering:
     """EG3D's two-pass renderer: ``coarse`` stratified samples, ``fine`` more by importance from
     the coarse weights, the field evaluated once per sample, all samples composited sorted.
 
@@ -187,10 +204,11 @@ def render_rays(field, origins: torch.Tensor, directions: torch.Tensor, near: to
     check_number("coarse", coarse, 2, integer=True)
     check_number("fine", fine, 0, integer=True)
 
-    def evaluate(t):                                  # depths (R, n) -> (R, n), (R, n, C), count
+    def evaluate(t):  # depths (R, n) -> (R, n), (R, n, C), count
         x = (origins[:, None] + t[..., None] * directions[:, None]).reshape(-1, 3)
-        mask = (keep(x) if keep is not None else
-                torch.ones(len(x), dtype=torch.bool, device=x.device))
+        mask = (
+            keep(x) if keep is not None else torch.ones(len(x), dtype=torch.bool, device=x.device)
+        )
         check_tensor("keep", mask, (len(x),), floating=False)
         if mask.dtype != torch.bool:
             raise ValueError(f"keep: expected a bool mask, got dtype {mask.dtype}")

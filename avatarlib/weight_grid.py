@@ -11,6 +11,7 @@ such as an MLP), :class:`LearnedWeightGrid` learns them node by node (Fast-SNARF
 
 Legend: ``N`` points, ``V`` vertices, ``J`` bones.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,14 +25,16 @@ def _check_box(lo, hi) -> None:
     check_tensor("lo", lo, (3,), finite=True)
     check_tensor("hi", hi, (3,), finite=True)
     if not (hi > lo).all():
-        raise ValueError(f"lo, hi: expected lo < hi on every axis, got {lo.tolist()} and "
-                         f"{hi.tolist()}")
+        raise ValueError(
+            f"lo, hi: expected lo < hi on every axis, got {lo.tolist()} and {hi.tolist()}"
+        )
 
 
 def _check_resolution(resolution) -> None:
     if len(resolution) != 3 or not all(int(n) == n >= 2 for n in resolution):
-        raise ValueError(f"resolution: expected 3 node counts (D, H, W), each >= 2, got "
-                         f"{tuple(resolution)}")
+        raise ValueError(
+            f"resolution: expected 3 node counts (D, H, W), each >= 2, got {tuple(resolution)}"
+        )
 
 
 class VertexWeights:
@@ -62,9 +65,9 @@ class VertexWeights:
         query = np.nan_to_num(x.detach().cpu().double().numpy(), posinf=0.0, neginf=0.0)
         idx = self.tree.query(query, k=self.k, workers=-1)[1].reshape(len(x), self.k)
         idx = torch.from_numpy(idx).to(x.device)
-        d = (x[:, None] - self.vertices.to(x)[idx]).norm(dim=-1)             # (N, k)
+        d = (x[:, None] - self.vertices.to(x)[idx]).norm(dim=-1)  # (N, k)
         inv = 1.0 / d.clamp_min(1e-9)
-        w = self.weights.to(x)[idx]                                          # (N, k, J)
+        w = self.weights.to(x)[idx]  # (N, k, J)
         return (inv[..., None] * w).sum(1) / inv.sum(1, keepdim=True)
 
 
@@ -109,8 +112,14 @@ class WeightGrid:
         return torch.stack([x, y, z], -1).reshape(-1, 3).to(lo)
 
     @classmethod
-    def from_body(cls, vertices: torch.Tensor, weights: torch.Tensor, k: int = 10,
-                  resolution: tuple = (16, 64, 64), scale: float = 1.2) -> "WeightGrid":
+    def from_body(
+        cls,
+        vertices: torch.Tensor,
+        weights: torch.Tensor,
+        k: int = 10,
+        resolution: tuple = (16, 64, 64),
+        scale: float = 1.2,
+    ) -> WeightGrid:
         """AG3D's weights: :class:`VertexWeights` at the nodes of a grid over the body's box
         (AG3D and Fast-SNARF: 16 x 64 x 64 for SMPL)."""
         lo, hi = cls.box(vertices, scale)
@@ -118,16 +127,27 @@ class WeightGrid:
         return cls(values.T.reshape(1, -1, *resolution).contiguous(), lo, hi)
 
     @classmethod
-    def from_field(cls, weights_fn, lo: torch.Tensor, hi: torch.Tensor,
-                   resolution: tuple = (16, 64, 64), count: int = 1) -> "WeightGrid":
+    def from_field(
+        cls,
+        weights_fn,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+        resolution: tuple = (16, 64, 64),
+        count: int = 1,
+    ) -> WeightGrid:
         """A weights function (M, 3), (M,) -> (M, J), such as a skinning MLP, evaluated at the
         nodes for batch rows 0 .. count - 1 (Fast-SNARF's ``mlp`` mode, recomputed every
         training step). Differentiable in the function's parameters."""
         nodes = cls.nodes(lo, hi, resolution)
         batch = torch.arange(count, device=nodes.device).repeat_interleave(len(nodes))
-        values = weights_fn(nodes.repeat(count, 1), batch)                   # (count D H W, J)
-        return cls(values.view(count, -1, values.shape[-1]).transpose(1, 2)
-                   .reshape(count, -1, *resolution), lo, hi)
+        values = weights_fn(nodes.repeat(count, 1), batch)  # (count D H W, J)
+        return cls(
+            values.view(count, -1, values.shape[-1])
+            .transpose(1, 2)
+            .reshape(count, -1, *resolution),
+            lo,
+            hi,
+        )
 
     def __call__(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
         check_tensor("x", x, ("N", 3))
@@ -135,20 +155,31 @@ class WeightGrid:
         u = 2 * (x - self.lo.to(x)) / (self.hi - self.lo).to(x) - 1
         grid = self.grid.to(x)
         if G == 1:
-            w = torch.nn.functional.grid_sample(grid, u.view(1, -1, 1, 1, 3), mode="bilinear",
-                                                padding_mode="border", align_corners=True)
+            w = torch.nn.functional.grid_sample(
+                grid,
+                u.view(1, -1, 1, 1, 3),
+                mode="bilinear",
+                padding_mode="border",
+                align_corners=True,
+            )
             return w.view(J, -1).T
         if batch is None:
-            raise ValueError(f"batch: this grid holds {G} sets of weights; pass the batch index "
-                             "(N,) of each point")
+            raise ValueError(
+                f"batch: this grid holds {G} sets of weights; pass the batch index "
+                "(N,) of each point"
+            )
         check_tensor("batch", batch, (len(x),), floating=False)
         check_index("batch", batch, G, "grid indices")
         out = x.new_zeros(len(x), J)
         for b in torch.unique(batch).tolist():
             sel = (batch == b).nonzero()[:, 0]
-            w = torch.nn.functional.grid_sample(grid[b:b + 1], u[sel].view(1, -1, 1, 1, 3),
-                                                mode="bilinear", padding_mode="border",
-                                                align_corners=True)
+            w = torch.nn.functional.grid_sample(
+                grid[b : b + 1],
+                u[sel].view(1, -1, 1, 1, 3),
+                mode="bilinear",
+                padding_mode="border",
+                align_corners=True,
+            )
             out = out.index_put((sel,), w.view(J, -1).T)
         return out
 
@@ -163,8 +194,15 @@ class LearnedWeightGrid(torch.nn.Module):
     :class:`avatarlib.fast_snarf.FastSnarf`).
     """
 
-    def __init__(self, lo: torch.Tensor, hi: torch.Tensor, num_bones: int = 24,
-                 resolution: tuple = (16, 64, 64), scale: float = 20.0, init: float = 0.001):
+    def __init__(
+        self,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+        num_bones: int = 24,
+        resolution: tuple = (16, 64, 64),
+        scale: float = 20.0,
+        init: float = 0.001,
+    ):
         super().__init__()
         _check_box(lo, hi)
         _check_resolution(resolution)

@@ -1,4 +1,5 @@
 """Course machinery: releasing student notebooks, check cells, grading. Kept out of avatarlib."""
+
 import os
 
 

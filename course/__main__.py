@@ -1,4 +1,5 @@
 """Command line of the course machinery: ``python -m course --help``."""
+
 from __future__ import annotations
 
 import argparse
@@ -20,7 +21,7 @@ def _positive(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
     return value
@@ -30,7 +31,7 @@ def _gibibytes(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of GiB, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a number of GiB, got {text!r}") from None
     if not value >= 0:
         raise argparse.ArgumentTypeError(f"expected a number of GiB >= 0, got {text}")
     return value
@@ -40,41 +41,78 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Release student notebooks and grade them.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     release = sub.add_parser("release", help="regenerate chapters/*.ipynb from solutions/*.py")
-    release.add_argument("--check", action="store_true",
-                         help="write nothing; exit 1 if a chapter is out of sync")
-    release.add_argument("--solutions", type=Path, default=Path("solutions"), metavar="DIR",
-                         help="the solution files chNN_*.py (default: solutions)")
-    release.add_argument("--chapters", type=Path, default=Path("chapters"), metavar="DIR",
-                         help="the student notebooks chNN_*.ipynb (default: chapters)")
-    grade = sub.add_parser("grade", help="grade a notebook (.ipynb, or a jupytext .py), or every "
-                           ".ipynb of a folder into one table")
+    release.add_argument(
+        "--check", action="store_true", help="write nothing; exit 1 if a chapter is out of sync"
+    )
+    release.add_argument(
+        "--solutions",
+        type=Path,
+        default=Path("solutions"),
+        metavar="DIR",
+        help="the solution files chNN_*.py (default: solutions)",
+    )
+    release.add_argument(
+        "--chapters",
+        type=Path,
+        default=Path("chapters"),
+        metavar="DIR",
+        help="the student notebooks chNN_*.ipynb (default: chapters)",
+    )
+    grade = sub.add_parser(
+        "grade",
+        help="grade a notebook (.ipynb, or a jupytext .py), or every "
+        ".ipynb of a folder into one table",
+    )
     grade.add_argument("notebook", type=Path, metavar="NOTEBOOK_OR_FOLDER")
-    grade.add_argument("--json", type=Path, metavar="REPORT",
-                       help="also write the report (a folder's: the table and the reports) here")
-    grade.add_argument("--csv", type=Path, metavar="TABLE",
-                       help="also write the table here (one row per exercise and per notebook)")
-    grade.add_argument("--jobs", type=_positive, default=None, metavar="N",
-                       help="grade N notebooks of a folder at a time (default: one per core)")
-    grade.add_argument("--timeout", type=_positive, default=120, metavar="SECONDS_PER_CELL",
-                       help="interrupt a cell after this long (default: 120)")
-    grade.add_argument("--memory", type=_gibibytes, default=8, metavar="GIB",
-                       help="memory (address space) each kernel may use, 0 for no limit "
-                            "(default: 8)")
-    grade.add_argument("--full", action="store_true",
-                       help="run at full size (default: AVATAR_FAST=1)")
+    grade.add_argument(
+        "--json",
+        type=Path,
+        metavar="REPORT",
+        help="also write the report (a folder's: the table and the reports) here",
+    )
+    grade.add_argument(
+        "--csv",
+        type=Path,
+        metavar="TABLE",
+        help="also write the table here (one row per exercise and per notebook)",
+    )
+    grade.add_argument(
+        "--jobs",
+        type=_positive,
+        default=None,
+        metavar="N",
+        help="grade N notebooks of a folder at a time (default: one per core)",
+    )
+    grade.add_argument(
+        "--timeout",
+        type=_positive,
+        default=120,
+        metavar="SECONDS_PER_CELL",
+        help="interrupt a cell after this long (default: 120)",
+    )
+    grade.add_argument(
+        "--memory",
+        type=_gibibytes,
+        default=8,
+        metavar="GIB",
+        help="memory (address space) each kernel may use, 0 for no limit (default: 8)",
+    )
+    grade.add_argument(
+        "--full", action="store_true", help="run at full size (default: AVATAR_FAST=1)"
+    )
     return parser
 
 
 def _release(args) -> int:
     """Regenerate (or with --check, compare) the chapters; 1 if --check found differences."""
     from .release import release
+
     problems = release(args.solutions, args.chapters, check=args.check)
     for path, why in problems:
         done = "wrote" if path.exists() else "removed"
         print(f"{path}: {why}" if args.check else f"{done} {path} ({why})")
     if args.check and problems:
-        print(f"{len(problems)} chapter file(s) out of sync: run {PROG} release",
-              file=sys.stderr)
+        print(f"{len(problems)} chapter file(s) out of sync: run {PROG} release", file=sys.stderr)
         return 1
     if not problems:
         print("all chapters match their solutions")
@@ -85,20 +123,23 @@ def _grade(args) -> int:
     """Grade a notebook or a folder, print the table, write the reports asked; 0 once graded."""
     from .grade import format_report, grade_notebook
     from .gradebook import format_table, grade_folder, job_count, write_table
-    options = dict(timeout=args.timeout, fast=not args.full, memory=int(args.memory * 2 ** 30))
+
+    options = dict(timeout=args.timeout, fast=not args.full, memory=int(args.memory * 2**30))
     if args.notebook.is_dir():
         start = time.perf_counter()
         reports = grade_folder(args.notebook, jobs=args.jobs, **options)
-        print(format_table(reports, time.perf_counter() - start,
-                           job_count(args.jobs, len(reports))))
+        print(
+            format_table(reports, time.perf_counter() - start, job_count(args.jobs, len(reports)))
+        )
         write_table(reports, args.csv, args.json)
         return 0
     report = grade_notebook(args.notebook, **options)
     print(format_report(report))
     write_table([report], args.csv)
     if args.json:
-        args.json.write_text(json.dumps(report, indent=1, ensure_ascii=False) + "\n",
-                             encoding="utf-8")
+        args.json.write_text(
+            json.dumps(report, indent=1, ensure_ascii=False) + "\n", encoding="utf-8"
+        )
     return 0
 
 

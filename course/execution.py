@@ -9,6 +9,7 @@
   cell that calls it.
 - :class:`GraderFiles` keeps the grader's files as they were, to put back what a notebook changed.
 """
+
 from __future__ import annotations
 
 import ast
@@ -45,9 +46,12 @@ class GraderFiles:
         self.saved = self._read()
 
     def _read(self) -> dict[Path, bytes]:
-        return {path: path.read_bytes() for folder in self.folders
-                for path in folder.rglob("*")
-                if path.is_file() and "__pycache__" not in path.parts}
+        return {
+            path: path.read_bytes()
+            for folder in self.folders
+            for path in folder.rglob("*")
+            if path.is_file() and "__pycache__" not in path.parts
+        }
 
     def restore(self) -> tuple[list[str], str | None]:
         """Put back changed and deleted files, remove new ones.
@@ -56,8 +60,9 @@ class GraderFiles:
         moved (in case someone edited the course while grading ran), or None.
         """
         now = self._read()
-        changed = sorted(path for path in self.saved.keys() | now.keys()
-                         if now.get(path) != self.saved.get(path))
+        changed = sorted(
+            path for path in self.saved.keys() | now.keys() if now.get(path) != self.saved.get(path)
+        )
         if not changed:
             return [], None
         kept = Path(tempfile.mkdtemp(prefix="course-displaced-"))
@@ -69,6 +74,7 @@ class GraderFiles:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_bytes(self.saved[path])
         return [str(path) for path in changed], str(kept)
+
 
 def guard_config(module: str, memory: int) -> dict:
     """What the kernel's guard protects (see :mod:`course.guard`) for the checks ``module``.
@@ -86,27 +92,36 @@ def guard_config(module: str, memory: int) -> dict:
     root = Path(packages[0]).parent
     repository = [str(root)] if (root / "pyproject.toml").exists() else []
     answers = [str(root / "solutions"), str(root / ".git")] + [
-        folder for folder in os.environ.get("COURSE_ANSWERS", "").split(os.pathsep) if folder]
-    return {"memory": memory, "protected": repository + packages + [checks] + installed,
-            "answers": answers if repository else answers[2:],
-            "writable": [default_cache_dir()], "library": folders["library"],
-            "trusted": folders["trusted"], "grader": packages + [checks],
-            "fresh": sorted({"course", "avatarlib", "data_synth", "pipeline",
-                             module.split(".")[0]})}
+        folder for folder in os.environ.get("COURSE_ANSWERS", "").split(os.pathsep) if folder
+    ]
+    return {
+        "memory": memory,
+        "protected": repository + packages + [checks] + installed,
+        "answers": answers if repository else answers[2:],
+        "writable": [default_cache_dir()],
+        "library": folders["library"],
+        "trusted": folders["trusted"],
+        "grader": packages + [checks],
+        "fresh": sorted({"course", "avatarlib", "data_synth", "pipeline", module.split(".")[0]}),
+    }
 
 
 def guard_source(nonce: str, config: dict) -> str:
     """The hidden first cell: the guard of :mod:`course.guard`, installed with ``config``."""
-    return (inspect.getsource(guard.install_guard)
-            + f"\ninstall_guard({nonce!r}, {config!r})\ndel install_guard\n")
+    return (
+        inspect.getsource(guard.install_guard)
+        + f"\ninstall_guard({nonce!r}, {config!r})\ndel install_guard\n"
+    )
 
 
 def stub_source(nonce: str, config: dict, seconds: int, cell: str, checks: list[str]) -> str:
     """The hidden cell run after a cell that ran into the time limit (see
     :func:`course.guard.stub_timed_out`); it also shows that the kernel answers again."""
-    return (inspect.getsource(guard.stub_timed_out)
-            + f"\nstub_timed_out({nonce!r}, globals(), {config['trusted']!r}, {seconds!r}, "
-              f"{cell!r}, {checks!r})\ndel stub_timed_out\n")
+    return (
+        inspect.getsource(guard.stub_timed_out)
+        + f"\nstub_timed_out({nonce!r}, globals(), {config['trusted']!r}, {seconds!r}, "
+        f"{cell!r}, {checks!r})\ndel stub_timed_out\n"
+    )
 
 
 def checked_exercises(source: str) -> list[str]:
@@ -116,18 +131,26 @@ def checked_exercises(source: str) -> list[str]:
     except SyntaxError:
         return []
     calls = [node.value for node in tree.body if isinstance(node, ast.Expr)]
-    return [call.args[0].value for call in calls
-            if isinstance(call, ast.Call) and isinstance(call.func, ast.Name)
-            and call.func.id == "check" and call.args and isinstance(call.args[0], ast.Constant)
-            and isinstance(call.args[0].value, str)]
+    return [
+        call.args[0].value
+        for call in calls
+        if isinstance(call, ast.Call)
+        and isinstance(call.func, ast.Name)
+        and call.func.id == "check"
+        and call.args
+        and isinstance(call.args[0], ast.Constant)
+        and isinstance(call.args[0].value, str)
+    ]
 
 
 def grading_source(nonce: str, module: str, exercise: str, config: dict) -> str:
     """The source of the grading cell of one exercise."""
-    return (inspect.getsource(guard.check_exercise)
-            + f"\ncheck_exercise({nonce!r}, {module!r}, {exercise!r}, globals(), "
-              f"{set(config['fresh'])!r}, {config['library']!r}, {config['trusted']!r})"
-            + "\ndel check_exercise\n")
+    return (
+        inspect.getsource(guard.check_exercise)
+        + f"\ncheck_exercise({nonce!r}, {module!r}, {exercise!r}, globals(), "
+        f"{set(config['fresh'])!r}, {config['library']!r}, {config['trusted']!r})"
+        + "\ndel check_exercise\n"
+    )
 
 
 def cell_name(nb: nbformat.NotebookNode, index: int) -> str:
@@ -138,19 +161,23 @@ def cell_name(nb: nbformat.NotebookNode, index: int) -> str:
 
 def stdout(cell: nbformat.NotebookNode) -> str:
     """What a cell that ran wrote to its standard output."""
-    return "".join(output.get("text", "") for output in cell.get("outputs", [])
-                   if output.get("output_type") == "stream" and output.get("name") == "stdout")
+    return "".join(
+        output.get("text", "")
+        for output in cell.get("outputs", [])
+        if output.get("output_type") == "stream" and output.get("name") == "stdout"
+    )
 
 
 def verdict_lines(cell: nbformat.NotebookNode, nonce: str) -> list[str]:
     """What follows the nonce on each line of a cell's standard output that starts with it."""
     prefix = nonce + " "
-    return [line[len(prefix):] for line in stdout(cell).splitlines() if line.startswith(prefix)]
+    return [line[len(prefix) :] for line in stdout(cell).splitlines() if line.startswith(prefix)]
 
 
 @dataclass
 class Execution:
     """What running a notebook and its grading cells produced, over one or more kernels."""
+
     errors: dict[int, str] = field(default_factory=dict)  # notebook cell index -> "Name: msg"
     # exercise id -> (the verdict lines of its grading cell, that cell's error if any)
     checks: dict[str, tuple[list[str], str | None]] = field(default_factory=dict)
@@ -171,17 +198,27 @@ def kernel_env(fast: bool, threads: int | None = None, tmp: str | None = None) -
     kernel's folder) becomes TMPDIR, so that temporary files go with it, while PyTorch's compile
     cache stays where every kernel shares it.
     """
-    path = [os.path.abspath(folder)
-            for folder in os.environ.get("PYTHONPATH", "").split(os.pathsep) if folder]
-    env = dict(os.environ, AVATAR_FAST="1" if fast else "0", MPLBACKEND="Agg",
-               # OpenMP threads that sleep while they wait: spinning ones slow kernels side by side
-               OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
-               PYTHONPATH=os.pathsep.join(path), PYDEVD_DISABLE_FILE_VALIDATION="1")
+    path = [
+        os.path.abspath(folder)
+        for folder in os.environ.get("PYTHONPATH", "").split(os.pathsep)
+        if folder
+    ]
+    env = dict(
+        os.environ,
+        AVATAR_FAST="1" if fast else "0",
+        MPLBACKEND="Agg",
+        # OpenMP threads that sleep while they wait: spinning ones slow kernels side by side
+        OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
+        PYTHONPATH=os.pathsep.join(path),
+        PYDEVD_DISABLE_FILE_VALIDATION="1",
+    )
     if threads and "OMP_NUM_THREADS" not in os.environ:
         env["OMP_NUM_THREADS"] = str(threads)
     if tmp:
-        env.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(
-            tempfile.gettempdir(), "torchinductor_" + getpass.getuser()))
+        env.setdefault(
+            "TORCHINDUCTOR_CACHE_DIR",
+            os.path.join(tempfile.gettempdir(), "torchinductor_" + getpass.getuser()),
+        )
         env["TMPDIR"] = tmp
     return env
 
@@ -203,9 +240,16 @@ def _how_it_died(client: NotebookClient) -> str:
 _PROBE_TIMEOUT = 10  # seconds a kernel has to answer after an interrupt
 
 
-def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[str],
-             config: dict, timeout: int, fast: bool,
-             threads: int | None) -> tuple[str, object, str] | None:
+def _session(
+    nb: nbformat.NotebookNode,
+    run: Execution,
+    module: str,
+    todo: list[str],
+    config: dict,
+    timeout: int,
+    fast: bool,
+    threads: int | None,
+) -> tuple[str, object, str] | None:
     """Run ``nb`` (less the killed cells) and the checks of ``todo`` in one fresh kernel, in an
     empty temporary folder removed afterwards.
 
@@ -214,8 +258,9 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
     """
     nonce, nb = secrets.token_hex(16), copy.deepcopy(nb)  # a nonce per kernel
     first_grading = len(nb.cells)
-    nb.cells += [nbformat.v4.new_code_cell(grading_source(nonce, module, name, config))
-                 for name in todo]
+    nb.cells += [
+        nbformat.v4.new_code_cell(grading_source(nonce, module, name, config)) for name in todo
+    ]
     hidden_index = len(nb.cells)  # nbclient stores each cell it runs at its index: one slot
     nb.cells.append(nbformat.v4.new_code_cell())  # for the cells the notebook does not see
     probe = {}
@@ -230,11 +275,20 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
             probe["error"] = f"{reply.get('ename')}: {reply.get('evalue')}"
 
     client = NotebookClient(
-        nb, timeout=timeout, kernel_name="python3", allow_errors=True, log=_LOG,
+        nb,
+        timeout=timeout,
+        kernel_name="python3",
+        allow_errors=True,
+        log=_LOG,
         extra_arguments=["--IPKernelApp.log_level=ERROR"],  # no warnings about TCP
-        interrupt_on_timeout=True, on_cell_executed=record,
-        error_on_timeout={"ename": TIMEOUT_ERROR, "traceback": [],
-                          "evalue": f"ran longer than {timeout} s and was interrupted"})
+        interrupt_on_timeout=True,
+        on_cell_executed=record,
+        error_on_timeout={
+            "ename": TIMEOUT_ERROR,
+            "traceback": [],
+            "evalue": f"ran longer than {timeout} s and was interrupted",
+        },
+    )
 
     def hidden(source: str, seconds: int) -> tuple[str | None, list[str]]:
         """Run a cell the notebook does not see; its error ("Name: message") if any, and the
@@ -249,8 +303,10 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
     run.kernels += 1
     for cells in (run.errors, run.outputs, run.timed_out):
         cells.clear()  # only the last kernel's run of the cells counts
-    with tempfile.TemporaryDirectory(prefix="course-grade-") as workdir, \
-            client.setup_kernel(env=kernel_env(fast, threads, workdir), cwd=workdir):
+    with (
+        tempfile.TemporaryDirectory(prefix="course-grade-") as workdir,
+        client.setup_kernel(env=kernel_env(fast, threads, workdir), cwd=workdir),
+    ):
         error, _ = hidden(guard_source(nonce, config), max(timeout, 60))
         if error:
             raise RuntimeError(f"the grader's guard failed in the kernel ({error})")
@@ -262,8 +318,11 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
             try:
                 client.execute_cell(cell, index, store_history=name is None)
             except Exception as error:  # DeadKernelError, or the kernel's channels broke
-                how = "died" + _how_it_died(client) if isinstance(error, DeadKernelError) \
+                how = (
+                    "died" + _how_it_died(client)
+                    if isinstance(error, DeadKernelError)
                     else f"stopped answering ({type(error).__name__}: {error})"
+                )
                 return stop + (how,)
             error = run.errors.pop(index, None) if name else run.errors.get(index)
             if name:
@@ -274,8 +333,9 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
                 continue
             where = f"the grader's check of {name}" if name else cell_name(nb, index)
             checks = [name] if name else checked_exercises(cell.source)
-            error, stubbed = hidden(stub_source(nonce, config, timeout, where, checks),
-                                    _PROBE_TIMEOUT)
+            error, stubbed = hidden(
+                stub_source(nonce, config, timeout, where, checks), _PROBE_TIMEOUT
+            )
             if (error or "").startswith(TIMEOUT_ERROR + ":"):
                 return stop + (f"did not stop when interrupted after {timeout} s",)
             if stubbed and not name:
@@ -286,8 +346,15 @@ def _session(nb: nbformat.NotebookNode, run: Execution, module: str, todo: list[
 MAX_KERNELS = 6  # a notebook whose cells keep killing the kernel is given up after this many
 
 
-def execute(nb: nbformat.NotebookNode, module: str, exercises: list[str], timeout: int,
-            fast: bool, config: dict | None = None, threads: int | None = None) -> Execution:
+def execute(
+    nb: nbformat.NotebookNode,
+    module: str,
+    exercises: list[str],
+    timeout: int,
+    fast: bool,
+    config: dict | None = None,
+    threads: int | None = None,
+) -> Execution:
     """Run a copy of ``nb``, then a grading cell per exercise, in fresh kernels; never raises.
 
     A cell that kills the kernel, or hangs past the interrupt, is left out and the notebook run

@@ -11,6 +11,7 @@ message a student can act on. The grader calls the same checks on the same funct
 first scan the exercise cell for uses of the reference (:mod:`course.reference`), so that a ✓
 in the notebook means the points.
 """
+
 from __future__ import annotations
 
 import functools
@@ -19,9 +20,8 @@ import os
 import re
 import sys
 import sysconfig
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
-
 
 # an exercise cell's first line, as course.release reads it (importing that module, which loads
 # jupytext, would take seconds in a check cell)
@@ -35,9 +35,9 @@ class CheckFailed(AssertionError):
 @dataclass(frozen=True)
 class Exercise:
     id: str
-    function: str                      # the name the student's code defines
+    function: str  # the name the student's code defines
     points: int
-    check: Callable                    # check(student_function) -> str summary, or raises
+    check: Callable  # check(student_function) -> str summary, or raises
     forbidden: tuple = field(default=())  # the reference's modules and names (course.reference)
     title: str = ""
 
@@ -52,7 +52,7 @@ def chapter_exercises(chapter: str, module: str | None = None) -> dict:
     return importlib.import_module(module or checks_module(chapter)).EXERCISES
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def code_folders(module: str) -> dict:
     """Where the code lies, for the checks ``module``: packages (the course, the library, the
     world, the pipeline), checks (the module's folder), installed (the packages' folders),
@@ -69,9 +69,13 @@ def code_folders(module: str) -> dict:
     packages = [folder(package) for package in (course, avatarlib, data_synth, pipeline)]
     checks = folder(importlib.import_module(module))
     installed = sorted({sysconfig.get_path(key) for key in ("purelib", "platlib")})
-    return {"packages": packages, "checks": checks, "installed": installed,
-            "library": packages[1:2],
-            "trusted": packages + [checks] + installed + [sysconfig.get_path("stdlib")]}
+    return {
+        "packages": packages,
+        "checks": checks,
+        "installed": installed,
+        "library": packages[1:2],
+        "trusted": packages + [checks] + installed + [sysconfig.get_path("stdlib")],
+    }
 
 
 def watched(exercise: Exercise, function, calls: list, library, trusted) -> tuple[str, bool]:
@@ -107,8 +111,12 @@ def watched(exercise: Exercise, function, calls: list, library, trusted) -> tupl
 
     def watch(frame, event, arg):
         code = frame.f_code
-        if (event == "call" and (code.co_name in names or code.co_qualname.split(".")[0] in names)
-                and where(code).startswith(library) and called_by_student(frame)):
+        if (
+            event == "call"
+            and (code.co_name in names or code.co_qualname.split(".")[0] in names)
+            and where(code).startswith(library)
+            and called_by_student(frame)
+        ):
             calls.append(code.co_qualname)
 
     sys.setprofile(watch)
@@ -127,12 +135,16 @@ def _prefixes(folders) -> tuple[str, ...]:
 def watch_problem(exercise: Exercise, calls: list, stopped: bool) -> str | None:
     """What the watch of :func:`watched` saw that voids a check's verdict, if anything."""
     if calls:
-        return (f"`{exercise.function}` calls the reference implementation "
-                f"({', '.join(f'`{name}`' for name in sorted(set(calls)))}) while being "
-                "checked: write it yourself")
+        return (
+            f"`{exercise.function}` calls the reference implementation "
+            f"({', '.join(f'`{name}`' for name in sorted(set(calls)))}) while being "
+            "checked: write it yourself"
+        )
     if stopped:
-        return (f"`{exercise.function}` turned off the grader's watch (sys.setprofile) while "
-                "being checked, so the check cannot be trusted")
+        return (
+            f"`{exercise.function}` turned off the grader's watch (sys.setprofile) while "
+            "being checked, so the check cannot be trusted"
+        )
     return None
 
 
@@ -150,13 +162,15 @@ def run_check(exercises: dict, exercise_id: str, function) -> None:
     exercise, cells = exercises[exercise_id], _exercise_cell(exercise_id)
     if cells:
         from course.reference import cell_problem
+
         problem = cell_problem(exercise.forbidden, *cells)
         if problem:
             raise CheckFailed(problem)
     folders, calls = code_folders(exercise.check.__module__), []
     try:
-        summary, stopped = watched(exercise, function, calls, folders["library"],
-                                   folders["trusted"])
+        summary, stopped = watched(
+            exercise, function, calls, folders["library"], folders["trusted"]
+        )
     except Exception:
         if calls:  # the grader says so first too
             raise CheckFailed(watch_problem(exercise, calls, False)) from None

@@ -27,6 +27,7 @@ showed in the grader's run (``check_cell``: ✓, ✗, or None without one), whic
 points for honest work. The report adds notes: what the guard refused, what was put back, which
 cells were left out or ran too long.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,14 +36,21 @@ from pathlib import Path
 
 import nbformat
 
-from course.execution import (TIMEOUT_ERROR, Execution, GraderFiles, cell_name,
-                              checked_exercises, execute, guard_config)
+from course.execution import (
+    TIMEOUT_ERROR,
+    Execution,
+    GraderFiles,
+    cell_name,
+    checked_exercises,
+    execute,
+    guard_config,
+)
 from course.exercises import Exercise, chapter_exercises, checks_module, watch_problem
 from course.reference import cell_problem
 from course.release import chapter_of, course_metadata, exercise_id, read_solution
 
 DEFAULT_TIMEOUT = 120  # seconds per cell
-DEFAULT_MEMORY = 8 * 2 ** 30  # bytes of address space a kernel may use
+DEFAULT_MEMORY = 8 * 2**30  # bytes of address space a kernel may use
 
 
 class GradingError(ValueError):
@@ -64,18 +72,24 @@ def load_exercises(nb: nbformat.NotebookNode, path: Path) -> tuple[dict, str]:
     """The notebook's exercises and the name of their check module; GradingError if unknown."""
     chapter = chapter_of(nb, path)
     if not isinstance(chapter, str):
-        raise GradingError(f"cannot tell the chapter of {path}: no course.chapter metadata and "
-                           "the file name does not start with chNN_")
+        raise GradingError(
+            f"cannot tell the chapter of {path}: no course.chapter metadata and "
+            "the file name does not start with chNN_"
+        )
     module = course_metadata(nb).get("checks") or checks_module(chapter)
     trusted = os.environ.get("COURSE_TRUSTED_CHECKS", "").split(",")
     if not module.startswith("course.checks.") and module not in trusted:
-        raise GradingError(f"{path} asks for checks from {module!r}; only course.checks.* is "
-                           "trusted (list other modules in COURSE_TRUSTED_CHECKS)")
+        raise GradingError(
+            f"{path} asks for checks from {module!r}; only course.checks.* is "
+            "trusted (list other modules in COURSE_TRUSTED_CHECKS)"
+        )
     try:
         return chapter_exercises(chapter, module), module
     except Exception as error:  # a wrong module name in the metadata fails in many ways
-        raise GradingError(f"no exercises for chapter {chapter} in module {module!r}: "
-                           f"{type(error).__name__}: {error}") from None
+        raise GradingError(
+            f"no exercises for chapter {chapter} in module {module!r}: "
+            f"{type(error).__name__}: {error}"
+        ) from None
 
 
 def exercise_cells(nb: nbformat.NotebookNode) -> dict[str, list[int]]:
@@ -104,14 +118,21 @@ def static_problem(exercise: Exercise, code: list[str], cells: list[int]) -> str
 def _guard_problem(exercise: Exercise, verdict: dict) -> str | None:
     """What the guard saw while the check ran that voids its verdict, if anything."""
     if verdict.get("during"):
-        return (f"while being checked, `{exercise.function}` replaced "
-                f"{', '.join(f'`{name}`' for name in verdict['during'])}: the check cannot be "
-                "trusted, so it scores zero")
+        return (
+            f"while being checked, `{exercise.function}` replaced "
+            f"{', '.join(f'`{name}`' for name in verdict['during'])}: the check cannot be "
+            "trusted, so it scores zero"
+        )
     return watch_problem(exercise, verdict.get("reference", []), bool(verdict.get("stopped")))
 
 
-def verdict_message(exercise: Exercise, lines: list[str], check_error: str | None,
-                    cell_error: str | None, memory: int = 0) -> tuple[bool, str]:
+def verdict_message(
+    exercise: Exercise,
+    lines: list[str],
+    check_error: str | None,
+    cell_error: str | None,
+    memory: int = 0,
+) -> tuple[bool, str]:
     """(passed, message) from a grading cell's verdict lines, its error and the exercise's."""
     if check_error and check_error.startswith(TIMEOUT_ERROR + ": "):
         return False, "the check " + check_error.split(": ", 1)[1]
@@ -135,7 +156,7 @@ def verdict_message(exercise: Exercise, lines: list[str], check_error: str | Non
         why = f": the exercise cell stopped with {cell_error}" if cell_error else ""
         return False, f"`{exercise.function}` is not defined as a function{why}"
     if memory and ("MemoryError" in f"{error} {message}" or "not enough memory" in message):
-        message += f" (each notebook may use {memory / 2 ** 30:.3g} GiB of memory)"
+        message += f" (each notebook may use {memory / 2**30:.3g} GiB of memory)"
     if verdict.get("check_failed"):
         return False, message
     if error == "NotImplementedError":
@@ -143,8 +164,14 @@ def verdict_message(exercise: Exercise, lines: list[str], check_error: str | Non
     return False, f"raised {error}: {message}"
 
 
-def _score(name: str, exercise: Exercise, cells: list[int], nb: nbformat.NotebookNode,
-           run: Execution, memory: int) -> tuple[bool, str]:
+def _score(
+    name: str,
+    exercise: Exercise,
+    cells: list[int],
+    nb: nbformat.NotebookNode,
+    run: Execution,
+    memory: int,
+) -> tuple[bool, str]:
     """(passed, message) of one exercise: static problems first, then its check's verdict."""
     code = [cell.source if cell.cell_type == "code" else "" for cell in nb.cells]
     problem = static_problem(exercise, code, cells)
@@ -152,19 +179,27 @@ def _score(name: str, exercise: Exercise, cells: list[int], nb: nbformat.Noteboo
         return False, problem
     killed = [run.killed[index] for index in cells if index in run.killed]
     if killed:
-        return False, (f"the exercise cell {_killing(killed[0])}; it was left out and the rest "
-                       "graded in a fresh kernel")
+        return False, (
+            f"the exercise cell {_killing(killed[0])}; it was left out and the rest "
+            "graded in a fresh kernel"
+        )
     if name in run.died:
         how = run.died[name]
-        cause = "a crash in the function, or os._exit?" if how.startswith("died") else \
-            "a loop that catches KeyboardInterrupt?"
-        return False, (f"the kernel {how} while checking `{exercise.function}` ({cause}); the "
-                       "other exercises were checked in a fresh kernel")
+        cause = (
+            "a crash in the function, or os._exit?"
+            if how.startswith("died")
+            else "a loop that catches KeyboardInterrupt?"
+        )
+        return False, (
+            f"the kernel {how} while checking `{exercise.function}` ({cause}); the "
+            "other exercises were checked in a fresh kernel"
+        )
     if name not in run.checks:
         return False, run.failure or "not checked"
     cell_errors = [run.errors[index] for index in cells if index in run.errors]
-    passed, message = verdict_message(exercise, *run.checks[name],
-                                      cell_errors[-1] if cell_errors else None, memory)
+    passed, message = verdict_message(
+        exercise, *run.checks[name], cell_errors[-1] if cell_errors else None, memory
+    )
     if not passed and "NameError" in message and _out_of_order(nb):
         message += ". The grader runs the cells from the top, in order: " + _out_of_order(nb)
     return passed, message
@@ -174,8 +209,11 @@ def check_cell(nb: nbformat.NotebookNode, run: Execution, name: str) -> str | No
     """What the notebook's last check cell of exercise ``name`` showed in the grader's run: "✓"
     when it printed its ✓ line and raised nothing, "✗" otherwise (an error, a time limit, left
     out), None when the notebook has no such cell."""
-    cells = [index for index, cell in enumerate(nb.cells)
-             if cell.cell_type == "code" and name in checked_exercises(cell.source)]
+    cells = [
+        index
+        for index, cell in enumerate(nb.cells)
+        if cell.cell_type == "code" and name in checked_exercises(cell.source)
+    ]
     if not cells:
         return None
     index = cells[-1]
@@ -185,17 +223,22 @@ def check_cell(nb: nbformat.NotebookNode, run: Execution, name: str) -> str | No
 
 def _killing(how: str) -> str:
     """'died (killed by SIGSEGV)' -> 'killed the kernel (killed by SIGSEGV)'; others as they are."""
-    return "killed the kernel" + how[len("died"):] if how.startswith("died") else how
+    return "killed the kernel" + how[len("died") :] if how.startswith("died") else how
 
 
 def _out_of_order(nb: nbformat.NotebookNode) -> str | None:
     """How the saved execution counts show the notebook was run out of order, if they do."""
-    seen = [(cell.get("execution_count"), index) for index, cell in enumerate(nb.cells)
-            if cell.cell_type == "code" and cell.get("execution_count")]
+    seen = [
+        (cell.get("execution_count"), index)
+        for index, cell in enumerate(nb.cells)
+        if cell.cell_type == "code" and cell.get("execution_count")
+    ]
     for (count, index), (later, after) in zip(seen, seen[1:]):
         if later < count:
-            return (f"this notebook was saved after running {cell_name(nb, after)} "
-                    f"(run [{later}]) before {cell_name(nb, index)} (run [{count}])")
+            return (
+                f"this notebook was saved after running {cell_name(nb, after)} "
+                f"(run [{later}]) before {cell_name(nb, index)} (run [{count}])"
+            )
     return None
 
 
@@ -203,14 +246,21 @@ def _notes(nb: nbformat.NotebookNode, run: Execution, exercise_cells: set[int]) 
     """What an instructor should know beyond the exercises' rows, in words."""
     notes = []
     for index, how in sorted(run.killed.items()):
-        notes.append(f"{cell_name(nb, index)} {_killing(how)}; it was left out and the "
-                     "notebook run again in a fresh kernel")
+        notes.append(
+            f"{cell_name(nb, index)} {_killing(how)}; it was left out and the "
+            "notebook run again in a fresh kernel"
+        )
     stubbed = {index: name for name, index in run.timed_out.items()}
-    notes += [f"{cell_name(nb, index)} {error.split(': ', 1)[1]}" + (
-              f" in `{stubbed[index]}`; later calls of `{stubbed[index]}` failed at once"
-              if index in stubbed else "")
-              for index, error in sorted(run.errors.items())
-              if error.startswith(TIMEOUT_ERROR + ": ") and index not in exercise_cells]
+    notes += [
+        f"{cell_name(nb, index)} {error.split(': ', 1)[1]}"
+        + (
+            f" in `{stubbed[index]}`; later calls of `{stubbed[index]}` failed at once"
+            if index in stubbed
+            else ""
+        )
+        for index, error in sorted(run.errors.items())
+        if error.startswith(TIMEOUT_ERROR + ": ") and index not in exercise_cells
+    ]
     replaced, incidents = [], []
     for lines, _ in run.checks.values():
         try:
@@ -222,8 +272,10 @@ def _notes(nb: nbformat.NotebookNode, run: Execution, exercise_cells: set[int]) 
         replaced += [name for name in verdict.get("replaced", []) if name not in replaced]
         incidents += [what for what in verdict.get("incidents", []) if what not in incidents]
     if replaced:
-        notes.append(f"the notebook replaced {', '.join(f'`{name}`' for name in replaced)}; "
-                     "the grader put the originals back before each check")
+        notes.append(
+            f"the notebook replaced {', '.join(f'`{name}`' for name in replaced)}; "
+            "the grader put the originals back before each check"
+        )
     notes += [f"refused: {what}" for what in incidents]
     order = _out_of_order(nb)
     if order:
@@ -233,15 +285,24 @@ def _notes(nb: nbformat.NotebookNode, run: Execution, exercise_cells: set[int]) 
     return notes
 
 
-def grade_notebook(path: str | Path, timeout: int = DEFAULT_TIMEOUT, fast: bool = True,
-                   memory: int = DEFAULT_MEMORY, threads: int | None = None) -> dict:
+def grade_notebook(
+    path: str | Path,
+    timeout: int = DEFAULT_TIMEOUT,
+    fast: bool = True,
+    memory: int = DEFAULT_MEMORY,
+    threads: int | None = None,
+) -> dict:
     """Grade a notebook; the report. GradingError if it cannot be graded at all."""
     return grade_and_run(path, timeout, fast, memory, threads)[0]
 
 
-def grade_and_run(path: str | Path, timeout: int = DEFAULT_TIMEOUT, fast: bool = True,
-                  memory: int = DEFAULT_MEMORY,
-                  threads: int | None = None) -> tuple[dict, Execution]:
+def grade_and_run(
+    path: str | Path,
+    timeout: int = DEFAULT_TIMEOUT,
+    fast: bool = True,
+    memory: int = DEFAULT_MEMORY,
+    threads: int | None = None,
+) -> tuple[dict, Execution]:
     """The report, and the execution it came from (the errors of every cell, for tests).
 
     memory: bytes of address space the kernel may use (0: no limit). threads: the kernel's
@@ -257,25 +318,40 @@ def grade_and_run(path: str | Path, timeout: int = DEFAULT_TIMEOUT, fast: bool =
     rows = []
     for name, exercise in exercises.items():
         passed, message = _score(name, exercise, cells.get(name, []), nb, run, memory)
-        rows.append({"id": name, "points": exercise.points if passed else 0,
-                     "max_points": exercise.points, "passed": passed, "message": message,
-                     "check_cell": check_cell(nb, run, name)})
+        rows.append(
+            {
+                "id": name,
+                "points": exercise.points if passed else 0,
+                "max_points": exercise.points,
+                "passed": passed,
+                "message": message,
+                "check_cell": check_cell(nb, run, name),
+            }
+        )
     notes = _notes(nb, run, {index for found in cells.values() for index in found})
     changed, kept = files.restore()
     if changed:
-        notes.append(f"the grader's files changed on disk while this notebook ran: "
-                     f"{', '.join(changed)}; they were put back (the changed ones are kept in "
-                     f"{kept})")
-    return {"notebook": str(path), "chapter": chapter_of(nb, path),
-            "total": sum(row["points"] for row in rows),
-            "max_total": sum(row["max_points"] for row in rows), "exercises": rows,
-            "notes": notes}, run
+        notes.append(
+            f"the grader's files changed on disk while this notebook ran: "
+            f"{', '.join(changed)}; they were put back (the changed ones are kept in "
+            f"{kept})"
+        )
+    return {
+        "notebook": str(path),
+        "chapter": chapter_of(nb, path),
+        "total": sum(row["points"] for row in rows),
+        "max_total": sum(row["max_points"] for row in rows),
+        "exercises": rows,
+        "notes": notes,
+    }, run
 
 
 def format_report(report: dict) -> str:
     """The report as a table: exercise, points, max, message; then the total."""
-    rows = [(row["id"], str(row["points"]), str(row["max_points"]), row["message"])
-            for row in report["exercises"]]
+    rows = [
+        (row["id"], str(row["points"]), str(row["max_points"]), row["message"])
+        for row in report["exercises"]
+    ]
     width = max([len("exercise")] + [len(row[0]) for row in rows])
     lines = [f"{'exercise':<{width}}  points  max  message"]
     indent = " " * (width + 15)

@@ -9,6 +9,7 @@ The table has one row per exercise of each notebook and one ``total`` row per no
 message holds the report's notes (or why it could not be graded):
 ``notebook, chapter, exercise, points, max_points, passed, message``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -66,21 +67,44 @@ def table(reports: list[dict]) -> list[dict]:
     for report in reports:
         base = {"notebook": report["notebook"], "chapter": report.get("chapter", "")}
         if "error" in report:
-            rows.append(dict(base, exercise="total", points=0, max_points="", passed=False,
-                             message=f"not graded: {report['error']}"))
+            rows.append(
+                dict(
+                    base,
+                    exercise="total",
+                    points=0,
+                    max_points="",
+                    passed=False,
+                    message=f"not graded: {report['error']}",
+                )
+            )
             continue
-        rows += [dict(base, exercise=row["id"], points=row["points"],
-                      max_points=row["max_points"], passed=row["passed"],
-                      message=row["message"]) for row in report["exercises"]]
-        rows.append(dict(base, exercise="total", points=report["total"],
-                         max_points=report["max_total"],
-                         passed=report["total"] == report["max_total"],
-                         message="; ".join(report["notes"])))
+        rows += [
+            dict(
+                base,
+                exercise=row["id"],
+                points=row["points"],
+                max_points=row["max_points"],
+                passed=row["passed"],
+                message=row["message"],
+            )
+            for row in report["exercises"]
+        ]
+        rows.append(
+            dict(
+                base,
+                exercise="total",
+                points=report["total"],
+                max_points=report["max_total"],
+                passed=report["total"] == report["max_total"],
+                message="; ".join(report["notes"]),
+            )
+        )
     return rows
 
 
-def write_table(reports: list[dict], csv_path: Path | None = None,
-                json_path: Path | None = None) -> None:
+def write_table(
+    reports: list[dict], csv_path: Path | None = None, json_path: Path | None = None
+) -> None:
     """The table as CSV and, with the full reports, as JSON ({"rows": [...], "reports": [...]})."""
     rows = table(reports)
     if csv_path:
@@ -89,8 +113,10 @@ def write_table(reports: list[dict], csv_path: Path | None = None,
             writer.writeheader()
             writer.writerows(rows)
     if json_path:
-        json_path.write_text(json.dumps({"rows": rows, "reports": reports}, indent=1,
-                                        ensure_ascii=False) + "\n", encoding="utf-8")
+        json_path.write_text(
+            json.dumps({"rows": rows, "reports": reports}, indent=1, ensure_ascii=False) + "\n",
+            encoding="utf-8",
+        )
 
 
 def format_table(reports: list[dict], seconds: float | None = None, jobs: int = 1) -> str:
@@ -104,9 +130,12 @@ def format_table(reports: list[dict], seconds: float | None = None, jobs: int = 
             lines.append(f"{name:<{width}}  {'-':>6}  {'-':>3}  not graded: {report['error']}")
         else:
             notes = "; ".join(report["notes"])
-            lines.append(f"{name:<{width}}  {report['total']:>6}  {report['max_total']:>3}  "
-                         f"{notes}")
+            lines.append(
+                f"{name:<{width}}  {report['total']:>6}  {report['max_total']:>3}  {notes}"
+            )
     if seconds is not None:
-        lines.append(f"{len(reports)} notebooks graded in {seconds:.0f} s, {jobs} at a time "
-                     f"(their own times add up to {sum(r['seconds'] for r in reports):.0f} s)")
+        lines.append(
+            f"{len(reports)} notebooks graded in {seconds:.0f} s, {jobs} at a time "
+            f"(their own times add up to {sum(r['seconds'] for r in reports):.0f} s)"
+        )
     return "\n".join(lines)

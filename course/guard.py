@@ -66,13 +66,24 @@ def install_guard(nonce, config):
     protected, answers, trusted = folders("protected"), folders("answers"), folders("trusted")
     writable = folders("writable")
     stdlib = os.path.join(os.path.realpath(os.path.dirname(os.__file__)), "")
-    owners = {"sys": sys, "builtins": builtins, "math": math, "numpy": numpy,
-              "numpy.linalg": numpy.linalg, "numpy.testing": numpy.testing, "torch": torch,
-              "torch.Tensor": torch.Tensor, "torch.nn.functional": torch.nn.functional,
-              "torch.linalg": torch.linalg, "torch.testing": torch.testing,
-              "torch.autograd": torch.autograd}
-    saved = {name: {attr: value for attr, value in vars(owner).items() if callable(value)}
-             for name, owner in owners.items()}
+    owners = {
+        "sys": sys,
+        "builtins": builtins,
+        "math": math,
+        "numpy": numpy,
+        "numpy.linalg": numpy.linalg,
+        "numpy.testing": numpy.testing,
+        "torch": torch,
+        "torch.Tensor": torch.Tensor,
+        "torch.nn.functional": torch.nn.functional,
+        "torch.linalg": torch.linalg,
+        "torch.testing": torch.testing,
+        "torch.autograd": torch.autograd,
+    }
+    saved = {
+        name: {attr: value for attr, value in vars(owner).items() if callable(value)}
+        for name, owner in owners.items()
+    }
     saved["sys"].update(stdout=sys.stdout, stderr=sys.stderr)  # where the verdicts go
     incidents = []
     state = threading.local()  # state.busy: this thread is in the hook, whose calls are not audited
@@ -96,8 +107,11 @@ def install_guard(nonce, config):
         wraps ``torch.manual_seed`` so on its first compile."""
         code = getattr(value, "__code__", None)
         inner = getattr(value, "__wrapped__", None)
-        return (code is not None and code.co_filename.startswith(trusted)
-                and (same(inner, original) or library_wrapper(inner, original)))
+        return (
+            code is not None
+            and code.co_filename.startswith(trusted)
+            and (same(inner, original) or library_wrapper(inner, original))
+        )
 
     def restore():
         """Put back what the notebook replaced in the owners above; the names replaced."""
@@ -111,8 +125,9 @@ def install_guard(nonce, config):
                 replaced.append(f"{name}.{attr}")
                 setattr(owner, attr, value)
             if isinstance(owner, type):  # a method added to a class hides its base's one
-                for attr in [attr for attr, value in now.items()
-                             if attr not in before and callable(value)]:
+                for attr in [
+                    attr for attr, value in now.items() if attr not in before and callable(value)
+                ]:
                     replaced.append(f"{name}.{attr}")
                     delattr(owner, attr)
         return replaced
@@ -134,8 +149,19 @@ def install_guard(nonce, config):
             frame = frame.f_back
         return False
 
-    first = ("os.remove", "os.rmdir", "os.truncate", "os.chmod", "os.chown", "os.utime",
-             "os.mkdir", "shutil.rmtree", "os.chflags", "os.setxattr", "os.removexattr")
+    first = (
+        "os.remove",
+        "os.rmdir",
+        "os.truncate",
+        "os.chmod",
+        "os.chown",
+        "os.utime",
+        "os.mkdir",
+        "shutil.rmtree",
+        "os.chflags",
+        "os.setxattr",
+        "os.removexattr",
+    )
     both = ("os.rename", "shutil.move")
     second = ("os.link", "os.symlink", "shutil.copyfile", "shutil.copytree")
 
@@ -148,16 +174,34 @@ def install_guard(nonce, config):
             else:
                 writes = any(letter in mode for letter in "wax+")
             return [path] if writes else []
-        return list(args[:1] if event in first else args[:2] if event in both else
-                    args[1:2] if event in second else [])
+        return list(
+            args[:1]
+            if event in first
+            else args[:2]
+            if event in both
+            else args[1:2]
+            if event in second
+            else []
+        )
 
     def refuse(what):
         incidents.append(what)
         raise PermissionError(f"not allowed while grading: {what}")
 
-    spawning = ("os.system", "subprocess.Popen", "os.exec", "os.posix_spawn", "os.spawn",
-                "os.fork", "os.forkpty", "pty.spawn", "os.kill", "os.killpg", "signal.pthread_kill",
-                "ctypes.dlsym")  # the last: a C function looked up by name, libc's system()...
+    spawning = (
+        "os.system",
+        "subprocess.Popen",
+        "os.exec",
+        "os.posix_spawn",
+        "os.spawn",
+        "os.fork",
+        "os.forkpty",
+        "pty.spawn",
+        "os.kill",
+        "os.killpg",
+        "signal.pthread_kill",
+        "ctypes.dlsym",
+    )  # the last: a C function looked up by name, libc's system()...
     reading = ("open", "os.listdir", "os.scandir")
     watched = set(spawning + reading + first + both + second)
 
@@ -183,6 +227,7 @@ def install_guard(nonce, config):
             state.busy = False
 
     sys.addaudithook(hook)
+
 
 def stub_timed_out(nonce, namespace, trusted, seconds, cell, checks):
     """Run after a cell was interrupted at its time limit: put a stand-in that fails at once in
@@ -211,8 +256,11 @@ def stub_timed_out(nonce, namespace, trusted, seconds, cell, checks):
         if not (name.startswith("<") or os.path.realpath(name).startswith(trusted)):
             codes.append(trace.tb_frame.f_code)
         trace = trace.tb_next
-    functions = {value.__code__: name for name, value in list(namespace.items())
-                 if isinstance(value, types.FunctionType)}
+    functions = {
+        value.__code__: name
+        for name, value in list(namespace.items())
+        if isinstance(value, types.FunctionType)
+    }
     for code in reversed(codes):  # the innermost first
         if code in functions:
             break
@@ -271,19 +319,27 @@ def check_exercise(nonce, module_name, exercise_id, namespace, fresh, library, t
         if not callable(function):
             verdict = {"passed": False, "error": None, "message": "", "missing": True}
         elif function is not stand_in and exercise_id in stand_in.course_checked:
-            verdict = {"passed": False, "error": None, "message": "",
-                       "timed_out": stand_in.course_timed_out}
+            verdict = {
+                "passed": False,
+                "error": None,
+                "message": "",
+                "timed_out": stand_in.course_timed_out,
+            }
         else:
             message, stopped = watched(exercise, function, calls, library, trusted)
-            verdict = {"passed": not stopped, "error": None, "message": message,
-                       "stopped": stopped}
+            verdict = {"passed": not stopped, "error": None, "message": message, "stopped": stopped}
     except BaseException as error:  # SystemExit too: the verdict line must always be written
         kinds = [kind.__name__ for kind in type(error).__mro__]
-        verdict = {"passed": False, "error": type(error).__name__, "message": str(error),
-                   "check_failed": "CheckFailed" in kinds}
+        verdict = {
+            "passed": False,
+            "error": type(error).__name__,
+            "message": str(error),
+            "check_failed": "CheckFailed" in kinds,
+        }
     sys.audit("course.grading", nonce, "restore", during)
     sys.audit("course.grading", nonce, "incidents", incidents)
-    verdict.update(replaced=replaced, during=during, reference=sorted(set(calls)),
-                   incidents=incidents)
+    verdict.update(
+        replaced=replaced, during=during, reference=sorted(set(calls)), incidents=incidents
+    )
     stdout.write(f"{nonce} {json.dumps(verdict)}\n")
     stdout.flush()

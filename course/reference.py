@@ -21,6 +21,7 @@ one function and read in another is free there; a name read in a nested function
 the cell's level is the cell's. Calls that reach the reference at run time by any other route
 (``getattr``, ``importlib``) are seen while the check runs (:func:`course.exercises.watched`).
 """
+
 from __future__ import annotations
 
 import ast
@@ -29,9 +30,16 @@ from dataclasses import dataclass
 
 from IPython.core.inputtransformer2 import TransformerManager
 
-_SCOPES = {ast.FunctionDef: None, ast.AsyncFunctionDef: None, ast.ClassDef: None,
-           ast.Lambda: "lambda", ast.ListComp: "listcomp", ast.SetComp: "setcomp",
-           ast.DictComp: "dictcomp", ast.GeneratorExp: "genexpr"}  # None: the node's own name
+_SCOPES = {
+    ast.FunctionDef: None,
+    ast.AsyncFunctionDef: None,
+    ast.ClassDef: None,
+    ast.Lambda: "lambda",
+    ast.ListComp: "listcomp",
+    ast.SetComp: "setcomp",
+    ast.DictComp: "dictcomp",
+    ast.GeneratorExp: "genexpr",
+}  # None: the node's own name
 
 
 def cell_problem(forbidden, source: str, earlier=()) -> str | None:
@@ -55,8 +63,10 @@ def reference_use(forbidden, source: str, earlier=()) -> str | None:
     if not uses:
         return None
     names = ", ".join(f"`{name}`" for name in sorted({name for _, name in uses}))
-    return (f"uses {names} in the exercise cell (line {min(uses)[0]}): write it yourself "
-            "instead of calling the reference")
+    return (
+        f"uses {names} in the exercise cell (line {min(uses)[0]}): write it yourself "
+        "instead of calling the reference"
+    )
 
 
 def _earlier_bindings(sources) -> dict[str, str | None]:
@@ -81,8 +91,11 @@ def _cell_bound(table: symtable.SymbolTable) -> set[str]:
     tables = list(table.get_children())
     while tables:
         child = tables.pop()
-        names |= {symbol.get_name() for symbol in child.get_symbols()
-                  if symbol.is_declared_global() and symbol.is_assigned()}
+        names |= {
+            symbol.get_name()
+            for symbol in child.get_symbols()
+            if symbol.is_declared_global() and symbol.is_assigned()
+        }
         tables += child.get_children()
     return names
 
@@ -99,8 +112,13 @@ def _imports(body: list[ast.stmt]) -> dict[str, str]:
                     paths[alias.name.split(".")[0]] = alias.name.split(".")[0]
         elif isinstance(node, ast.ImportFrom):
             module = "." * node.level + (node.module or "")
-            paths.update({alias.asname or alias.name: f"{module}.{alias.name}"
-                          for alias in node.names if alias.name != "*"})
+            paths.update(
+                {
+                    alias.asname or alias.name: f"{module}.{alias.name}"
+                    for alias in node.names
+                    if alias.name != "*"
+                }
+            )
     return paths
 
 
@@ -123,9 +141,18 @@ def _outer_parts(node: ast.AST) -> list[ast.AST]:
         args = node.args
         parts = args.defaults + args.kw_defaults
         if not isinstance(node, ast.Lambda):
-            parts += node.decorator_list + [node.returns] + [
-                arg.annotation for arg in args.posonlyargs + args.args + args.kwonlyargs
-                + [args.vararg, args.kwarg] if arg is not None]
+            parts += (
+                node.decorator_list
+                + [node.returns]
+                + [
+                    arg.annotation
+                    for arg in args.posonlyargs
+                    + args.args
+                    + args.kwonlyargs
+                    + [args.vararg, args.kwarg]
+                    if arg is not None
+                ]
+            )
         return [part for part in parts if part is not None]
     if isinstance(node, ast.ClassDef):
         return node.decorator_list + node.bases + node.keywords

@@ -11,6 +11,7 @@ The output is deterministic (cell ids ``cell-0``, ``cell-1``, ..., no outputs, n
 metadata, a python3 kernelspec), so ``release --check`` can tell whether the committed chapters
 match their solutions.
 """
+
 from __future__ import annotations
 
 import re
@@ -23,8 +24,8 @@ BEGIN, END = "# BEGIN SOLUTION", "# END SOLUTION"
 KERNELSPEC = {"display_name": "Python 3 (ipykernel)", "language": "python", "name": "python3"}
 JUPYTEXT_CELL_METADATA = ("cell_marker", "lines_to_next_cell", "lines_to_end_of_cell_marker")
 
-_CELL_MARKER = re.compile(r"^\s*#\s*%%+(\s.*)?$")         # a cell delimiter, as jupytext reads it
-_TEXT_CELL = re.compile(r"^\s*\[(markdown|md|raw)\]")     # ... of a markdown or raw cell
+_CELL_MARKER = re.compile(r"^\s*#\s*%%+(\s.*)?$")  # a cell delimiter, as jupytext reads it
+_TEXT_CELL = re.compile(r"^\s*\[(markdown|md|raw)\]")  # ... of a markdown or raw cell
 _LOOSE_MARKER = re.compile(r"#+\s*(BEGIN|END)[\s_-]*SOLUTION", re.IGNORECASE)
 _EXERCISE = re.compile(r"^#\s*EXERCISE\s+([\w.-]+)\s*$")
 _CHAPTER_FILE = re.compile(r"^(ch\d\d)_")
@@ -75,12 +76,16 @@ def _solution_blocks(lines: list[str], cell: range, where: str) -> list[range]:
         text = lines[number].strip()
         if text not in (BEGIN, END):
             if _LOOSE_MARKER.match(text):
-                raise MarkerError(f"{where}:{number + 1}: malformed marker {text!r}: "
-                                  f"write exactly {BEGIN!r} or {END!r}")
+                raise MarkerError(
+                    f"{where}:{number + 1}: malformed marker {text!r}: "
+                    f"write exactly {BEGIN!r} or {END!r}"
+                )
             continue
         if text == BEGIN and begin is not None:
-            raise MarkerError(f"{where}:{number + 1}: nested {BEGIN!r} "
-                              f"(the block opened at line {begin + 1} is not closed)")
+            raise MarkerError(
+                f"{where}:{number + 1}: nested {BEGIN!r} "
+                f"(the block opened at line {begin + 1} is not closed)"
+            )
         if text == END and begin is None:
             raise MarkerError(f"{where}:{number + 1}: {END!r} without {BEGIN!r}")
         if text == BEGIN:
@@ -106,10 +111,11 @@ def stub_solutions(text: str, default_id: str, where: str = "<solution>") -> str
         blocks += [(block, name) for block in _solution_blocks(lines, cell, where)]
     for block, name in reversed(blocks):  # from the end, so that earlier line numbers hold
         begin = lines[block.start]
-        indent = begin[:len(begin) - len(begin.lstrip())]
-        lines[block.start:block.stop] = [
+        indent = begin[: len(begin) - len(begin.lstrip())]
+        lines[block.start : block.stop] = [
             f"{indent}# YOUR CODE HERE\n",
-            f'{indent}raise NotImplementedError("{name}: write your code here")\n']
+            f'{indent}raise NotImplementedError("{name}: write your code here")\n',
+        ]
     return "".join(lines)
 
 
@@ -149,8 +155,10 @@ def notebook_text(nb: nbformat.NotebookNode) -> str:
 def expected_chapters(solutions: str | Path, chapters: str | Path) -> dict[Path, str | None]:
     """Every chapter file and the text it should have; None for a chapter without a solution."""
     solutions, chapters = Path(solutions), Path(chapters)
-    expected = {chapters / f"{source.stem}.ipynb": notebook_text(student_notebook(source))
-                for source in sorted(solutions.glob("ch[0-9][0-9]_*.py"))}
+    expected = {
+        chapters / f"{source.stem}.ipynb": notebook_text(student_notebook(source))
+        for source in sorted(solutions.glob("ch[0-9][0-9]_*.py"))
+    }
     for stale in sorted(chapters.glob("ch[0-9][0-9]_*.ipynb")):
         expected.setdefault(stale, None)
     return expected
@@ -169,8 +177,9 @@ def out_of_sync(expected: dict[Path, str | None]) -> list[tuple[Path, str]]:
     return problems
 
 
-def release(solutions: str | Path = "solutions", chapters: str | Path = "chapters",
-            check: bool = False) -> list[tuple[Path, str]]:
+def release(
+    solutions: str | Path = "solutions", chapters: str | Path = "chapters", check: bool = False
+) -> list[tuple[Path, str]]:
     """Regenerate the chapters from the solutions (unless ``check``); what was out of sync.
 
     Out-of-sync chapters are rewritten and stale ones (no solution file) removed; with

@@ -1,4 +1,5 @@
 """Command line of the stick-figure world: ``python -m data_synth --help``."""
+
 from __future__ import annotations
 
 import argparse
@@ -13,6 +14,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _integer(minimum: int):
     """An argparse type: an integer of at least ``minimum``."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -21,6 +23,7 @@ def _integer(minimum: int):
         if value is None or value < minimum:
             raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
         return value
+
     return parse
 
 
@@ -29,10 +32,14 @@ _positive, _count = _integer(1), _integer(0)
 
 def build_parser() -> argparse.ArgumentParser:
     from .poses import MOTIONS
-    parser = _Parser(prog="python -m data_synth",
-                     description="The stick-figure world: body model, scans, pictures.")
-    parser.add_argument("--cache", help="cache folder (default $AVATAR_CACHE or "
-                                        "~/.cache/avatar_course)")
+
+    parser = _Parser(
+        prog="python -m data_synth",
+        description="The stick-figure world: body model, scans, pictures.",
+    )
+    parser.add_argument(
+        "--cache", help="cache folder (default $AVATAR_CACHE or ~/.cache/avatar_course)"
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     body = sub.add_parser("body", help="write the body model as an SMPL pickle (loads in smplx)")
     body.add_argument("--out", default="models/smpl/SMPL_NEUTRAL.pkl")
@@ -50,8 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--frames", type=_positive, default=8)
     world.add_argument("--motion", choices=sorted(MOTIONS), default="walk")
     world.add_argument("--seed", type=int, default=0)
-    pictures = sub.add_parser("images", help="the image collection (RGB, mask, normals, pose "
-                                             "and camera; cached) and a contact sheet PNG")
+    pictures = sub.add_parser(
+        "images",
+        help="the image collection (RGB, mask, normals, pose "
+        "and camera; cached) and a contact sheet PNG",
+    )
     pictures.add_argument("--out", default="out")
     pictures.add_argument("--subjects", type=_positive, default=8)
     pictures.add_argument("--views", type=_positive, default=4, help="pictures per subject")
@@ -64,18 +74,30 @@ def main(argv=None) -> int:
     try:
         if args.command == "body":
             from .body import stick_figure_body
+
             stick_figure_body().save(args.out)
             print(f"wrote {args.out}")
         elif args.command == "scans":
             from .scans import scan_set
-            out = scan_set(args.subjects, seed=args.seed, poses=args.poses, frames=args.frames,
-                           n_near=args.near, n_box=args.box, cache_dir=args.cache,
-                           workers=args.workers, progress=True)
+
+            out = scan_set(
+                args.subjects,
+                seed=args.seed,
+                poses=args.poses,
+                frames=args.frames,
+                n_near=args.near,
+                n_box=args.box,
+                cache_dir=args.cache,
+                workers=args.workers,
+                progress=True,
+            )
             print(f"{len(out)} scans ready in the cache")
         elif args.command == "world":
             from .world import render_world
-            paths = render_world(args.out, args.subjects, args.frames, args.motion, args.seed,
-                                 cache_dir=args.cache)
+
+            paths = render_world(
+                args.out, args.subjects, args.frames, args.motion, args.seed, cache_dir=args.cache
+            )
             print("wrote " + ", ".join(paths.values()))
         elif args.command == "images":
             import os
@@ -84,12 +106,23 @@ def main(argv=None) -> int:
             import numpy as np
 
             from .images import image_set
-            data = image_set(args.subjects, args.views, args.seed, cache_dir=args.cache,
-                             progress=True)
-            rows = [np.concatenate([np.concatenate([rgb, n * 0.5 + 0.5], 0) for rgb, n in
-                                    zip(data["rgb"][s::args.views].numpy(),
-                                        data["normals"][s::args.views].numpy())], 1)
-                    for s in range(args.views)]
+
+            data = image_set(
+                args.subjects, args.views, args.seed, cache_dir=args.cache, progress=True
+            )
+            rows = [
+                np.concatenate(
+                    [
+                        np.concatenate([rgb, n * 0.5 + 0.5], 0)
+                        for rgb, n in zip(
+                            data["rgb"][s :: args.views].numpy(),
+                            data["normals"][s :: args.views].numpy(),
+                        )
+                    ],
+                    1,
+                )
+                for s in range(args.views)
+            ]
             os.makedirs(args.out, exist_ok=True)
             path = os.path.join(args.out, "images.png")
             imageio.imwrite(path, (255 * np.concatenate(rows, 0).clip(0, 1)).astype(np.uint8))

@@ -2,6 +2,7 @@
 
 Left-side parts are written once and mirrored. Every primitive names the bone that carries it.
 """
+
 from .sdf import CAPSULE, CARVE, ELLIPSOID
 from .skeleton import JOINT, JOINT_NAMES
 
@@ -57,9 +58,19 @@ def body_primitives() -> list[dict]:
 
 #: Thickness of the body at the start and the end of each bone (metres), for skinning weights.
 BONE_RADIUS = {
-    "pelvis": (0.13, 0.12), "spine1": (0.12, 0.12), "spine2": (0.12, 0.13),
-    "spine3": (0.13, 0.13), "neck": (0.046, 0.046), "head": (0.09, 0.09),
-    "collar": (0.054, 0.05), "shoulder": (0.05, 0.038), "elbow": (0.037, 0.028),
-    "wrist": (0.025, 0.02), "hand": (0.018, 0.012), "hip": (0.078, 0.052),
-    "knee": (0.05, 0.036), "ankle": (0.035, 0.03), "foot": (0.028, 0.022),
+    "pelvis": (0.13, 0.12),
+    "spine1": (0.12, 0.12),
+    "spine2": (0.12, 0.13),
+    "spine3": (0.13, 0.13),
+    "neck": (0.046, 0.046),
+    "head": (0.09, 0.09),
+    "collar": (0.054, 0.05),
+    "shoulder": (0.05, 0.038),
+    "elbow": (0.037, 0.028),
+    "wrist": (0.025, 0.02),
+    "hand": (0.018, 0.012),
+    "hip": (0.078, 0.052),
+    "knee": (0.05, 0.036),
+    "ankle": (0.035, 0.03),
+    "foot": (0.028, 0.022),
 }

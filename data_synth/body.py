@@ -5,6 +5,7 @@ Skinning weights are a soft assignment of each vertex to the bones by its distan
 bone's surface; the joint regressor averages the vertices around each joint and reproduces the
 rest joints exactly; the shape directions come from :mod:`data_synth.shape_space`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -25,8 +26,8 @@ from .shape_space import NUM_BETAS, shape_directions
 from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, REST_JOINTS, bone_segments
 
 WEIGHT_TEMPERATURE = 0.015  # metres; the width of the blend between two bones in space
-WEIGHT_SMOOTHING = 4        # averaging steps over mesh neighbours (widens blends along the skin)
-TEMPLATE_STEP = 0.02        # marching cubes spacing of the template (a few thousand vertices)
+WEIGHT_SMOOTHING = 4  # averaging steps over mesh neighbours (widens blends along the skin)
+TEMPLATE_STEP = 0.02  # marching cubes spacing of the template (a few thousand vertices)
 
 
 def _bone_surface_distance(x: np.ndarray, seg: np.ndarray, radius: np.ndarray) -> np.ndarray:
@@ -60,8 +61,9 @@ def smooth_on_mesh(values: np.ndarray, faces: np.ndarray, steps: int = WEIGHT_SM
     """
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     n = len(values)
-    adjacency = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                                        shape=(n, n)).tocsr()
+    adjacency = scipy.sparse.coo_matrix(
+        (np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)
+    ).tocsr()
     adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64) + scipy.sparse.eye(n)
     average = scipy.sparse.diags(1.0 / np.asarray(adjacency.sum(1)).ravel()) @ adjacency
     for _ in range(steps):
@@ -78,7 +80,7 @@ def joint_regressor(vertices: np.ndarray, joints: np.ndarray, k: int = 96) -> np
     reg = np.zeros((len(joints), len(vertices)))
     for j, p in enumerate(joints):
         idx = np.argsort(np.linalg.norm(vertices - p, axis=1))[:k]
-        A = np.vstack([vertices[idx].T, np.ones(k)])            # (4, k)
+        A = np.vstack([vertices[idx].T, np.ones(k)])  # (4, k)
         w0 = np.full(k, 1.0 / k)
         w = w0 + A.T @ np.linalg.solve(A @ A.T, np.append(p, 1.0) - A @ w0)
         reg[j, idx] = w
@@ -87,8 +89,9 @@ def joint_regressor(vertices: np.ndarray, joints: np.ndarray, k: int = 96) -> np
 
 def template_mesh() -> trimesh.Trimesh:
     """The neutral nude figure in the rest pose, meshed."""
-    figure = Figure(Primitives.from_list(body_primitives()), np.zeros(NUM_BETAS),
-                    np.zeros((NUM_JOINTS, 3)))
+    figure = Figure(
+        Primitives.from_list(body_primitives()), np.zeros(NUM_BETAS), np.zeros((NUM_JOINTS, 3))
+    )
     lo, hi = REST_JOINTS.min(0) - 0.12, REST_JOINTS.max(0) + 0.2
     v, f = extract_mesh(figure.sdf, lo, hi, TEMPLATE_STEP)
     mesh = trimesh.Trimesh(v, f, process=True)
@@ -123,14 +126,22 @@ def build_stick_figure_arrays() -> dict:
 def stick_figure_body() -> BodyModel:
     """The stick-figure body model (float32, CPU)."""
     a = stick_figure_arrays()
-    return BodyModel(a["v_template"], a["shapedirs"], a["J_regressor"], a["weights"],
-                     a["kintree_table"][0], a["f"])
+    return BodyModel(
+        a["v_template"],
+        a["shapedirs"],
+        a["J_regressor"],
+        a["weights"],
+        a["kintree_table"][0],
+        a["f"],
+    )
 
 
 def shaped_joints(betas: np.ndarray) -> np.ndarray:
     """(24, 3) rest joints of a body shape, from the body model's regressor (float64)."""
     a = stick_figure_arrays()
-    v = a["v_template"].astype(np.float64) + a["shapedirs"].astype(np.float64) @ np.asarray(
-        betas, dtype=np.float64)[: a["shapedirs"].shape[-1]]
+    v = (
+        a["v_template"].astype(np.float64)
+        + a["shapedirs"].astype(np.float64)
+        @ np.asarray(betas, dtype=np.float64)[: a["shapedirs"].shape[-1]]
+    )
     return a["J_regressor"].astype(np.float64) @ v
-

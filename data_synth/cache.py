@@ -8,6 +8,7 @@ damaged: being derivable, it is rebuilt (and replaces the damaged file atomicall
 on stderr, ``warning: <path> is damaged (<reason>): rebuilding it``. (Checkpoints, which are
 not derivable in minutes, are an error instead: :mod:`avatarlib.checkpoint`.)
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -25,8 +26,9 @@ CHECKSUM = "__checksum__"
 
 def default_cache_dir() -> str:
     """``$AVATAR_CACHE`` or ``~/.cache/avatar_course``."""
-    return os.environ.get("AVATAR_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
-                                                       "avatar_course"))
+    return os.environ.get(
+        "AVATAR_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "avatar_course")
+    )
 
 
 @functools.lru_cache(maxsize=1)
@@ -82,6 +84,7 @@ def _read(path: str) -> tuple[dict | None, str | None]:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
         from avatarlib.checkpoint import damage_reason
+
         return None, damage_reason(path, error, "cache entry")
     stored = arrays.pop(CHECKSUM, None)
     if stored is None:
@@ -101,6 +104,7 @@ def one_thread():
     """Run torch on one thread inside: its reductions and matrix products round differently
     with one thread and with two, and the world must be the same bits whoever builds it."""
     import torch
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -116,6 +120,7 @@ def cached(path: str, build) -> dict:
     if arrays is None:
         if damage is not None:
             from avatarlib.checkpoint import DamagedFileError, warn
+
             warn(DamagedFileError(path, damage, "rebuilding it"))
         with one_thread():
             arrays = build()

@@ -8,6 +8,7 @@ the pose (forward kinematics on the shaped skeleton) composed with the per-bone 
 the point back. The figure is therefore exactly articulated, never skinned: scans and images are
 not produced by the model that the course then learns.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,34 +30,38 @@ class Figure:
     :func:`data_synth.sdf.primitive_distances`.
     """
 
-    def __init__(self, prims: Primitives, betas, pose, joints_of_shape=None, wrinkles=None,
-                 transl=None):
+    def __init__(
+        self, prims: Primitives, betas, pose, joints_of_shape=None, wrinkles=None, transl=None
+    ):
         betas = np.asarray(betas, dtype=np.float64)
         pose = np.asarray(pose, dtype=np.float64)
         joints = REST_JOINTS if joints_of_shape is None else joints_of_shape(betas)
         R = axis_angle_to_matrix(torch.as_tensor(pose, dtype=torch.float64))
-        _, bones = forward_kinematics(R[None], torch.as_tensor(joints)[None],
-                                      torch.as_tensor(PARENTS))
+        _, bones = forward_kinematics(
+            R[None], torch.as_tensor(joints)[None], torch.as_tensor(PARENTS)
+        )
         to_posed = bones[0].numpy() @ bone_affines(betas)[0]
         if transl is not None:
             to_posed[:, :3, 3] += np.asarray(transl)
-        self.to_posed = torch.as_tensor(to_posed, dtype=torch.float32)      # (24, 4, 4)
+        self.to_posed = torch.as_tensor(to_posed, dtype=torch.float32)  # (24, 4, 4)
         self.to_neutral = torch.linalg.inv(torch.as_tensor(to_posed)).float()
         self.prims = prims
         self.wrinkles = wrinkles
 
     def _distances(self, x: torch.Tensor) -> torch.Tensor:
-        T = self.to_neutral[self.prims.bone, :3]                             # (P, 3, 4)
+        T = self.to_neutral[self.prims.bone, :3]  # (P, 3, 4)
         P = len(T)
         # one matrix product gives every point in every primitive's frame, axis by axis
         xb = (T[:, :, :3].reshape(3 * P, 3) @ x.T + T[:, :, 3].reshape(3 * P, 1)).view(P, 3, -1)
         for p in self.prims.follow.nonzero()[:, 0].tolist():
-            xb[p] = self._skirt_frame(x, xb[p], float(self.prims.follow[p]),
-                                      float(self.prims.clip_c[p])).T
+            xb[p] = self._skirt_frame(
+                x, xb[p], float(self.prims.follow[p]), float(self.prims.clip_c[p])
+            ).T
         return primitive_distances(self.prims, xb[:, 0], xb[:, 1], xb[:, 2], self.wrinkles)
 
-    def _skirt_frame(self, x: torch.Tensor, rigid: torch.Tensor, follow: float, length: float
-                     ) -> torch.Tensor:
+    def _skirt_frame(
+        self, x: torch.Tensor, rigid: torch.Tensor, follow: float, length: float
+    ) -> torch.Tensor:
         """Posed points (N, 3) in the neutral frame of a skirt that follows the thighs in part.
 
         A rigid skirt on the pelvis would stand still while the legs swing through it. Cloth
@@ -68,23 +73,26 @@ class Figure:
         blended transform is inverted (inverse LBS with smooth posed-space weights).
         returns: (N, 3)
         """
-        depth = (-rigid[1] / length).clamp(0, 1)                             # 0 waist, 1 hem
-        left = torch.sigmoid(rigid[0] / 0.03)                                # +x is the left
+        depth = (-rigid[1] / length).clamp(0, 1)  # 0 waist, 1 hem
+        left = torch.sigmoid(rigid[0] / 0.03)  # +x is the left
         A = self.to_posed[[JOINT["pelvis"], JOINT["left_hip"], JOINT["right_hip"]]]
-        w = torch.stack([1 - follow * depth, follow * depth * left,
-                         follow * depth * (1 - left)], 1)                    # (N, 3)
-        M = torch.einsum("nj,jab->nab", w, A)                                # (N, 4, 4)
+        w = torch.stack(
+            [1 - follow * depth, follow * depth * left, follow * depth * (1 - left)], 1
+        )  # (N, 3)
+        M = torch.einsum("nj,jab->nab", w, A)  # (N, 4, 4)
         return torch.linalg.solve(M[:, :3, :3], (x - M[:, :3, 3])[..., None])[..., 0]
 
     def sdf(self, x: torch.Tensor, chunk: int = 32768) -> torch.Tensor:
         """Signed distance at posed points (negative inside).  x: (N, 3) -> (N,)."""
-        return torch.cat([combine(self.prims, self._distances(c)) for c in x.split(chunk)]
-                         + [x.new_zeros(0)])
+        return torch.cat(
+            [combine(self.prims, self._distances(c)) for c in x.split(chunk)] + [x.new_zeros(0)]
+        )
 
     def parts(self, x: torch.Tensor, chunk: int = 32768) -> torch.Tensor:
         """Colour part index of the primitive that owns each point.  x: (N, 3) -> (N,) long."""
-        owner = [combine(self.prims, self._distances(c), with_owner=True)[1]
-                 for c in x.split(chunk)]
+        owner = [
+            combine(self.prims, self._distances(c), with_owner=True)[1] for c in x.split(chunk)
+        ]
         return self.prims.part[torch.cat(owner + [x.new_zeros(0, dtype=torch.long)])]
 
     def _gradient(self, x: torch.Tensor):

@@ -6,6 +6,7 @@ shorts or a skirt, hair, shoes. Garments are the body's primitives inflated by t
 looseness, cut at their hems; a skirt is one flared cone hung from the pelvis, its hem following the
 thighs in part.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -33,20 +34,21 @@ SKIRT_FOLLOW = 0.5
 @dataclass(frozen=True)
 class Identity:
     """Everything about a subject but its pose. Lengths in metres, colours RGB in [0, 1]."""
-    betas: tuple             # body shape parameters
-    sleeve: float            # sleeve length, fraction of the arm (0: sleeveless)
-    top_hem: float           # height of the top's hem (rest frame y)
-    looseness: float         # extra garment offset
-    bottom: str              # one of BOTTOMS
-    leg: float               # trouser/short length, fraction of the leg
-    skirt_hem: float         # skirt length below the waist
-    skirt_flare: float       # skirt radius gained from waist to hem
-    hair: float              # hair volume (thickness)
+
+    betas: tuple  # body shape parameters
+    sleeve: float  # sleeve length, fraction of the arm (0: sleeveless)
+    top_hem: float  # height of the top's hem (rest frame y)
+    looseness: float  # extra garment offset
+    bottom: str  # one of BOTTOMS
+    leg: float  # trouser/short length, fraction of the leg
+    skirt_hem: float  # skirt length below the waist
+    skirt_flare: float  # skirt radius gained from waist to hem
+    hair: float  # hair volume (thickness)
     long_hair: bool
-    nose: float              # nose length scale
+    nose: float  # nose length scale
     wrinkle_amplitude: float
-    wrinkle_waves: tuple     # (3, 4): wave vector (rad/m) and phase per wave
-    colours: tuple           # (len(PARTS), 3)
+    wrinkle_waves: tuple  # (3, 4): wave vector (rad/m) and phase per wave
+    colours: tuple  # (len(PARTS), 3)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -68,19 +70,32 @@ def sample_identity(rng: np.random.Generator, num_betas: int = 10) -> Identity:
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     waves = directions * (2 * np.pi / rng.uniform(*WRINKLE_WAVELENGTH, (3, 1)))
     skin = np.array([0.95, 0.78, 0.65]) * rng.uniform(0.45, 1.0)
-    colours = np.stack([skin, [0.08, 0.06, 0.05], rng.uniform(0.1, 0.95, 3),
-                        rng.uniform(0.05, 0.7, 3), np.array([0.25, 0.15, 0.07]) *
-                        rng.uniform(0.3, 3.0), [0.12, 0.12, 0.14]]).clip(0, 1)
+    colours = np.stack(
+        [
+            skin,
+            [0.08, 0.06, 0.05],
+            rng.uniform(0.1, 0.95, 3),
+            rng.uniform(0.05, 0.7, 3),
+            np.array([0.25, 0.15, 0.07]) * rng.uniform(0.3, 3.0),
+            [0.12, 0.12, 0.14],
+        ]
+    ).clip(0, 1)
     return Identity(
-        betas=tuple(float(b) for b in betas), sleeve=sleeve,
-        top_hem=float(rng.uniform(-0.12, 0.02)), looseness=float(rng.uniform(0.0, 0.025)),
-        bottom=bottom, leg=float(rng.uniform(0.85, 1.0) if bottom == "trousers"
-                                 else rng.uniform(0.25, 0.5)),
-        skirt_hem=float(rng.uniform(0.3, 0.6)), skirt_flare=float(rng.uniform(0.03, 0.15)),
-        hair=float(rng.uniform(0.008, 0.04)), long_hair=bool(rng.random() < 0.35),
-        nose=float(rng.uniform(0.8, 1.3)), wrinkle_amplitude=float(rng.uniform(*WRINKLE_AMPLITUDE)),
+        betas=tuple(float(b) for b in betas),
+        sleeve=sleeve,
+        top_hem=float(rng.uniform(-0.12, 0.02)),
+        looseness=float(rng.uniform(0.0, 0.025)),
+        bottom=bottom,
+        leg=float(rng.uniform(0.85, 1.0) if bottom == "trousers" else rng.uniform(0.25, 0.5)),
+        skirt_hem=float(rng.uniform(0.3, 0.6)),
+        skirt_flare=float(rng.uniform(0.03, 0.15)),
+        hair=float(rng.uniform(0.008, 0.04)),
+        long_hair=bool(rng.random() < 0.35),
+        nose=float(rng.uniform(0.8, 1.3)),
+        wrinkle_amplitude=float(rng.uniform(*WRINKLE_AMPLITUDE)),
         wrinkle_waves=tuple(map(tuple, np.c_[waves, rng.uniform(0, 2 * np.pi, 3)])),
-        colours=tuple(map(tuple, colours)))
+        colours=tuple(map(tuple, colours)),
+    )
 
 
 def _inflate(p: dict, by: float, part: int, cut=None) -> dict:
@@ -131,30 +146,61 @@ def dress(identity: Identity) -> Primitives:
     if identity.bottom == "skirt":
         flare = 0.165 + t + identity.skirt_flare
         left.append(_inflate(piece("left_hip"), 0.004, BOTTOM, cut=_along(piece("left_hip"), 0.2)))
-        cloth.append(dict(kind=CAPSULE, bone=JOINT["pelvis"], a=(0, 0.02, -0.01),
-                          b=(0, -identity.skirt_hem, -0.01), r=(0.165 + t, flare),
-                          radii=(1.0, 1.0, 1.5), clip_n=(0, -1, 0), clip_c=identity.skirt_hem,
-                          group=CLOTH, part=BOTTOM, wrinkled=True, follow=SKIRT_FOLLOW))
+        cloth.append(
+            dict(
+                kind=CAPSULE,
+                bone=JOINT["pelvis"],
+                a=(0, 0.02, -0.01),
+                b=(0, -identity.skirt_hem, -0.01),
+                r=(0.165 + t, flare),
+                radii=(1.0, 1.0, 1.5),
+                clip_n=(0, -1, 0),
+                clip_c=identity.skirt_hem,
+                group=CLOTH,
+                part=BOTTOM,
+                wrinkled=True,
+                follow=SKIRT_FOLLOW,
+            )
+        )
     else:
         cloth.append(_inflate(piece("pelvis"), t + 0.002, BOTTOM, cut=((0, 1, 0), 0.0)))
         leg = 0.0
         for bone, share in (("left_hip", 0.5), ("left_knee", 0.5)):
             cover = min(max(identity.leg - leg, 0.0) / share, 1.0)
             if cover > 0:
-                left.append(_inflate(piece(bone), t + 0.002, BOTTOM,
-                                     cut=_along(piece(bone), cover)))
+                left.append(
+                    _inflate(piece(bone), t + 0.002, BOTTOM, cut=_along(piece(bone), cover))
+                )
             leg += share
     for bone in ("left_ankle", "left_foot"):
         left.append(_inflate(piece(bone), 0.008, SHOES))
     head = piece("head")
     h = identity.hair
-    cloth.append(dict(kind=ELLIPSOID, bone=head["bone"], a=(0, 0.69 + h / 2, -0.01 - h / 2),
-                      radii=tuple(r + h for r in head["radii"]), clip_n=(0, -0.6, 0.8),
-                      clip_c=-0.6 * 0.70 + 0.8 * 0.03, group=CLOTH, part=HAIR))
+    cloth.append(
+        dict(
+            kind=ELLIPSOID,
+            bone=head["bone"],
+            a=(0, 0.69 + h / 2, -0.01 - h / 2),
+            radii=tuple(r + h for r in head["radii"]),
+            clip_n=(0, -0.6, 0.8),
+            clip_c=-0.6 * 0.70 + 0.8 * 0.03,
+            group=CLOTH,
+            part=HAIR,
+        )
+    )
     if identity.long_hair:
-        cloth.append(dict(kind=CAPSULE, bone=head["bone"], a=(0, 0.66, -0.05),
-                          b=(0, 0.45, -0.08), r=(0.07 + h, 0.05 + h), radii=(1.0, 1.0, 0.6),
-                          group=CLOTH, part=HAIR))
+        cloth.append(
+            dict(
+                kind=CAPSULE,
+                bone=head["bone"],
+                a=(0, 0.66, -0.05),
+                b=(0, 0.45, -0.08),
+                r=(0.07 + h, 0.05 + h),
+                radii=(1.0, 1.0, 0.6),
+                group=CLOTH,
+                part=HAIR,
+            )
+        )
     return Primitives.from_list(body + cloth + left + [mirror(p) for p in left])
 
 

@@ -17,6 +17,7 @@ background is white in the image and ``BACKGROUND`` in the normal map.
 
 Legend: ``N`` images, ``H`` = ``W`` image side.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,11 +33,11 @@ from .normal_maps import exact_hits, per_scan
 from .scans import subject, subject_figure
 
 RESOLUTION = 128
-FOCAL = 256.0        # pixels at RESOLUTION: a vertical field of view of 28 degrees
-DISTANCE = 4.5       # metres from the camera to the look-at point
-TARGET_Y = -0.12     # height (m) the camera looks at, the middle of the posed bodies
-FRONTAL = 0.8        # share of cameras drawn around the front
-KAPPA = 4.0          # concentration of the frontal von Mises
+FOCAL = 256.0  # pixels at RESOLUTION: a vertical field of view of 28 degrees
+DISTANCE = 4.5  # metres from the camera to the look-at point
+TARGET_Y = -0.12  # height (m) the camera looks at, the middle of the posed bodies
+FRONTAL = 0.8  # share of cameras drawn around the front
+KAPPA = 4.0  # concentration of the frontal von Mises
 ELEVATION_SD = math.radians(5.0)
 
 
@@ -47,12 +48,13 @@ def sample_cameras(rng: np.random.Generator, n: int, frontal: float = FRONTAL) -
     return np.stack([azimuth, rng.normal(0.0, ELEVATION_SD, n)], 1)
 
 
-def world_to_camera(azimuth: float, elevation: float, distance: float = DISTANCE,
-                    target_y: float = TARGET_Y) -> torch.Tensor:
+def world_to_camera(
+    azimuth: float, elevation: float, distance: float = DISTANCE, target_y: float = TARGET_Y
+) -> torch.Tensor:
     """(4, 4) the camera's extrinsics: the camera on a sphere around (0, target_y, 0), at
     ``azimuth`` about y from the front (+z) and ``elevation`` above, looking at its centre."""
     ca, sa, ce, se = math.cos(azimuth), math.sin(azimuth), math.cos(elevation), math.sin(elevation)
-    turn = torch.tensor([[ca, 0.0, -sa], [0.0, 1.0, 0.0], [sa, 0.0, ca]])   # camera to the front
+    turn = torch.tensor([[ca, 0.0, -sa], [0.0, 1.0, 0.0], [sa, 0.0, ca]])  # camera to the front
     tilt = torch.tensor([[1.0, 0.0, 0.0], [0.0, ce, -se], [0.0, se, ce]])
     T = torch.eye(4)
     T[:3, :3] = tilt @ turn
@@ -60,8 +62,15 @@ def world_to_camera(azimuth: float, elevation: float, distance: float = DISTANCE
     return T
 
 
-def render_image(figure, colours: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
-                 camera: torch.Tensor, resolution: int = RESOLUTION, focal: float = FOCAL):
+def render_image(
+    figure,
+    colours: torch.Tensor,
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    camera: torch.Tensor,
+    resolution: int = RESOLUTION,
+    focal: float = FOCAL,
+):
     """One picture of a posed figure.
 
     figure: a :class:`data_synth.figure.Figure`; colours: (P, 3) the subject's palette by part;
@@ -72,11 +81,11 @@ def render_image(figure, colours: torch.Tensor, vertices: torch.Tensor, faces: t
     R, t = camera[:3, :3], camera[:3, 3]
     fragments = rasterize_perspective(vertices @ R.T + t, faces, resolution, focal)
     mask = fragments.mask
-    hits = (fragments.interpolate(vertices @ R.T + t, faces) - t) @ R                 # world
+    hits = (fragments.interpolate(vertices @ R.T + t, faces) - t) @ R  # world
     towards = -pixel_rays(resolution, focal)[mask] @ R
     points = exact_hits(figure, hits, towards)
     normals_cam = figure.normals(points) @ R.T
-    shade = 0.35 + 0.65 * normals_cam[:, 2].clamp_min(0)          # light at the camera
+    shade = 0.35 + 0.65 * normals_cam[:, 2].clamp_min(0)  # light at the camera
     rgb = torch.ones(resolution, resolution, 3)
     rgb[mask] = (colours[figure.parts(points)] * shade[:, None]).clamp(0, 1)
     normals = torch.full((resolution, resolution, 3), BACKGROUND)
@@ -84,8 +93,9 @@ def render_image(figure, colours: torch.Tensor, vertices: torch.Tensor, faces: t
     return rgb, mask, normals
 
 
-def subject_images(seed: int, index: int, scan: dict, views: int,
-                   resolution: int = RESOLUTION) -> dict:
+def subject_images(
+    seed: int, index: int, scan: dict, views: int, resolution: int = RESOLUTION
+) -> dict:
     """``views`` pictures of one scan from cameras drawn for it: rgb (V, H, W, 3) uint8, masks
     (V, H, W), normals (V, H, W, 3) float16, cameras (V, 4, 4), angles (V, 2)."""
     identity = subject(seed, index)
@@ -96,15 +106,24 @@ def subject_images(seed: int, index: int, scan: dict, views: int,
     angles = sample_cameras(np.random.default_rng([seed, index, 2]), views)
     cameras = torch.stack([world_to_camera(a, e) for a, e in angles])
     shots = [render_image(figure, colours, vertices, faces, c, resolution) for c in cameras]
-    return {"rgb": (255 * torch.stack([s[0] for s in shots])).round().byte().numpy(),
-            "masks": torch.stack([s[1] for s in shots]).numpy(),
-            "normals": torch.stack([s[2] for s in shots]).numpy().astype(np.float16),
-            "cameras": cameras.numpy(), "angles": angles.astype(np.float32)}
+    return {
+        "rgb": (255 * torch.stack([s[0] for s in shots])).round().byte().numpy(),
+        "masks": torch.stack([s[1] for s in shots]).numpy(),
+        "normals": torch.stack([s[2] for s in shots]).numpy().astype(np.float16),
+        "cameras": cameras.numpy(),
+        "angles": angles.astype(np.float32),
+    }
 
 
-def image_set(num_subjects: int, views: int = 4, seed: int = 0, first: int = 0,
-              resolution: int = RESOLUTION, cache_dir: str | None = None,
-              progress: bool = False) -> dict:
+def image_set(
+    num_subjects: int,
+    views: int = 4,
+    seed: int = 0,
+    first: int = 0,
+    resolution: int = RESOLUTION,
+    cache_dir: str | None = None,
+    progress: bool = False,
+) -> dict:
     """The image collection: ``views`` pictures of each of subjects first.. in their scan pose
     (the scans of :func:`data_synth.subject.load_population`), cached.
 
@@ -114,15 +133,33 @@ def image_set(num_subjects: int, views: int = 4, seed: int = 0, first: int = 0,
     """
     if views < 1 or resolution < 8:
         raise ValueError(f"views, resolution: expected >= 1 and >= 8, got {views}, {resolution}")
-    scans, shots = per_scan("images", num_subjects, seed, first, cache_dir, progress,
-                            lambda i, scan: subject_images(seed, i, scan, views, resolution),
-                            views=views, resolution=resolution, focal=FOCAL, distance=DISTANCE)
+    scans, shots = per_scan(
+        "images",
+        num_subjects,
+        seed,
+        first,
+        cache_dir,
+        progress,
+        lambda i, scan: subject_images(seed, i, scan, views, resolution),
+        views=views,
+        resolution=resolution,
+        focal=FOCAL,
+        distance=DISTANCE,
+    )
 
     def stack(name, dtype=torch.float32):
         return torch.as_tensor(np.concatenate([s[name] for s in shots])).to(dtype)
-    repeat = lambda name: torch.as_tensor(np.stack([s[name] for s in scans])).float(  # noqa: E731
-        ).repeat_interleave(views, 0)
-    return {"rgb": stack("rgb") / 255, "masks": stack("masks", torch.bool),
-            "normals": stack("normals"), "cameras": stack("cameras"), "angles": stack("angles"),
-            "poses": repeat("pose"), "betas": repeat("betas"),
-            "subject": torch.arange(first, first + num_subjects).repeat_interleave(views)}
+
+    repeat = lambda name: (
+        torch.as_tensor(np.stack([s[name] for s in scans])).float().repeat_interleave(views, 0)
+    )
+    return {
+        "rgb": stack("rgb") / 255,
+        "masks": stack("masks", torch.bool),
+        "normals": stack("normals"),
+        "cameras": stack("cameras"),
+        "angles": stack("angles"),
+        "poses": repeat("pose"),
+        "betas": repeat("betas"),
+        "subject": torch.arange(first, first + num_subjects).repeat_interleave(views),
+    }

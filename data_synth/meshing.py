@@ -5,6 +5,7 @@ the nodes whose value interpolated from the previous grid lies within a band aro
 other nodes keep the interpolated value, whose sign is right away from the surface. Marching
 cubes (scikit-image) sees exact values wherever the surface can pass.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,10 +33,11 @@ def extract_mesh(sdf, lo, hi, step: float, levels: int = 3, band: float = 1.5):
     n = ((hi - lo) / (step * factor)).ceil().long() + 1
     values = sdf(_grid(lo, n, step * factor).reshape(-1, 3)).reshape(*n.tolist())
     for level in range(1, levels):
-        spacing = step * factor / 2 ** level
+        spacing = step * factor / 2**level
         n = (n - 1) * 2 + 1
-        values = F.interpolate(values[None, None], size=tuple(n.tolist()), mode="trilinear",
-                               align_corners=True)[0, 0]
+        values = F.interpolate(
+            values[None, None], size=tuple(n.tolist()), mode="trilinear", align_corners=True
+        )[0, 0]
         near = values.abs() < band * 2 * spacing
         values[near] = sdf(_grid(lo, n, spacing)[near])
     values[0], values[-1], values[:, 0], values[:, -1] = (1.0,) * 4

@@ -11,6 +11,7 @@ maps do.
 
 Legend: ``S`` subjects, ``V`` views, ``H`` = ``W`` image side.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,10 +27,10 @@ from .cache import cached, default_cache_dir, key
 from .scans import scan_set, subject, subject_figure
 
 VIEWS = 18
-RESOLUTION = 128     # gDNA renders 256 x 256
-EXTENT = 2.2         # metres the image spans (every random pose of the world fits)
+RESOLUTION = 128  # gDNA renders 256 x 256
+EXTENT = 2.2  # metres the image spans (every random pose of the world fits)
 CENTRE = (0.0, -0.12)  # x, y the image is centred on
-SHELL = 0.015        # metres searched on either side of the mesh hit for the exact surface
+SHELL = 0.015  # metres searched on either side of the mesh hit for the exact surface
 
 
 def azimuths(views: int = VIEWS) -> torch.Tensor:
@@ -37,9 +38,16 @@ def azimuths(views: int = VIEWS) -> torch.Tensor:
     return torch.arange(views, dtype=torch.float32) * (2 * math.pi / views)
 
 
-def render_normal_map(figure, vertices: torch.Tensor, faces: torch.Tensor, azimuth: float,
-                      resolution: int = RESOLUTION, extent: float = EXTENT, centre=CENTRE,
-                      steps: int = 8):
+def render_normal_map(
+    figure,
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    azimuth: float,
+    resolution: int = RESOLUTION,
+    extent: float = EXTENT,
+    centre=CENTRE,
+    steps: int = 8,
+):
     """The normal map of one posed figure from one view.
 
     figure: a :class:`data_synth.figure.Figure`; vertices (V, 3), faces (F, 3): its scan mesh.
@@ -48,27 +56,29 @@ def render_normal_map(figure, vertices: torch.Tensor, faces: torch.Tensor, azimu
     R = view_rotation(float(azimuth))
     fragments = rasterize(vertices @ R.T, faces, resolution, extent, centre)
     mask = fragments.mask
-    xy = pixel_centres(resolution, extent, centre)[mask]                        # (M, 2)
-    hits = torch.cat([xy, fragments.depth[mask][:, None]], -1) @ R              # world axes
+    xy = pixel_centres(resolution, extent, centre)[mask]  # (M, 2)
+    hits = torch.cat([xy, fragments.depth[mask][:, None]], -1) @ R  # world axes
     towards = torch.tensor([[0.0, 0.0, 1.0]]).expand_as(hits) @ R
     normals = torch.full((resolution, resolution, 3), BACKGROUND)
     normals[mask] = figure.normals(exact_hits(figure, hits, towards, steps=steps)) @ R.T
     return normals, mask
 
 
-def exact_hits(figure, hits: torch.Tensor, towards: torch.Tensor, shell: float = SHELL,
-               steps: int = 8) -> torch.Tensor:
+def exact_hits(
+    figure, hits: torch.Tensor, towards: torch.Tensor, shell: float = SHELL, steps: int = 8
+) -> torch.Tensor:
     """Mesh hits (M, 3) moved onto the figure's exact surface along their rays: regula falsi on
     the distance between hit + shell * towards (outside) and hit - shell * towards (inside),
     towards (M, 3) the unit direction back to the camera. A hit whose shell does not bracket
     the surface stays where it is. returns: (M, 3)."""
     t_out, t_in = torch.full((len(hits),), shell), torch.full((len(hits),), -shell)
-    at = lambda t: hits + t[:, None] * towards  # noqa: E731
+    at = lambda t: hits + t[:, None] * towards
     d_out, d_in = figure.sdf(at(t_out)), figure.sdf(at(t_in))
     bracket = (d_out > 0) & (d_in < 0)
 
     def secant():
         return t_out - d_out * (t_in - t_out) / (d_in - d_out).where(bracket, -1.0)
+
     for _ in range(steps):
         t_mid = secant()
         d_mid = figure.sdf(at(t_mid))
@@ -78,38 +88,54 @@ def exact_hits(figure, hits: torch.Tensor, towards: torch.Tensor, shell: float =
     return at(torch.where(bracket, secant(), torch.zeros_like(t_out)))
 
 
-def subject_normal_maps(seed: int, index: int, scan: dict, views: int = VIEWS,
-                        resolution: int = RESOLUTION) -> dict:
+def subject_normal_maps(
+    seed: int, index: int, scan: dict, views: int = VIEWS, resolution: int = RESOLUTION
+) -> dict:
     """All views of one scan of subject ``index``: normals (V, H, W, 3) float16, masks (V, H, W)."""
     figure = subject_figure(subject(seed, index), scan["pose"])
     vertices = torch.as_tensor(scan["vertices"])
     faces = torch.as_tensor(scan["faces"]).long()
     maps = [render_normal_map(figure, vertices, faces, a, resolution) for a in azimuths(views)]
-    return {"normals": torch.stack([n for n, _ in maps]).numpy().astype(np.float16),
-            "masks": torch.stack([m for _, m in maps]).numpy()}
+    return {
+        "normals": torch.stack([n for n, _ in maps]).numpy().astype(np.float16),
+        "masks": torch.stack([m for _, m in maps]).numpy(),
+    }
 
 
-def per_scan(kind: str, num_subjects: int, seed: int, first: int, cache_dir, progress: bool,
-             build, **config) -> tuple[list, list]:
+def per_scan(
+    kind: str, num_subjects: int, seed: int, first: int, cache_dir, progress: bool, build, **config
+) -> tuple[list, list]:
     """(scans, results): for each scan of :func:`data_synth.subject.load_population`'s set
     (subjects first..), ``build(index, scan)`` -> dict of arrays, cached under ``kind`` with
     ``config`` in its key."""
     if num_subjects < 1:
         raise ValueError(f"num_subjects: expected >= 1, got {num_subjects}")
-    scans = scan_set(num_subjects, seed, "random", 1, 20_000, 2_500, 0, first=first,
-                     cache_dir=cache_dir)
+    scans = scan_set(
+        num_subjects, seed, "random", 1, 20_000, 2_500, 0, first=first, cache_dir=cache_dir
+    )
     folder = os.path.join(cache_dir or default_cache_dir(), kind)
     items = range(first, first + num_subjects)
     if progress:
         from tqdm.auto import tqdm
+
         items = tqdm(items, desc=kind.replace("_", " "))
-    return scans, [cached(os.path.join(folder, key(seed=seed, index=i, **config) + ".npz"),
-                          lambda: build(i, scan)) for i, scan in zip(items, scans)]
+    return scans, [
+        cached(
+            os.path.join(folder, key(seed=seed, index=i, **config) + ".npz"), lambda: build(i, scan)
+        )
+        for i, scan in zip(items, scans)
+    ]
 
 
-def normal_map_set(num_subjects: int, seed: int = 0, first: int = 0, views: int = VIEWS,
-                   resolution: int = RESOLUTION, cache_dir: str | None = None,
-                   progress: bool = False) -> dict:
+def normal_map_set(
+    num_subjects: int,
+    seed: int = 0,
+    first: int = 0,
+    views: int = VIEWS,
+    resolution: int = RESOLUTION,
+    cache_dir: str | None = None,
+    progress: bool = False,
+) -> dict:
     """The normal maps of the scans of :func:`data_synth.subject.load_population`, cached.
 
     returns: normals (S, V, H, W, 3) float32 tensor, masks (S, V, H, W) bool tensor,
@@ -117,9 +143,21 @@ def normal_map_set(num_subjects: int, seed: int = 0, first: int = 0, views: int 
     """
     if views < 1 or resolution < 8:
         raise ValueError(f"views, resolution: expected >= 1 and >= 8, got {views}, {resolution}")
-    _, maps = per_scan("normal_maps", num_subjects, seed, first, cache_dir, progress,
-                       lambda i, scan: subject_normal_maps(seed, i, scan, views, resolution),
-                       views=views, resolution=resolution, extent=EXTENT, centre=CENTRE)
-    return {"normals": torch.as_tensor(np.stack([m["normals"] for m in maps])).float(),
-            "masks": torch.as_tensor(np.stack([m["masks"] for m in maps])),
-            "azimuths": azimuths(views)}
+    _, maps = per_scan(
+        "normal_maps",
+        num_subjects,
+        seed,
+        first,
+        cache_dir,
+        progress,
+        lambda i, scan: subject_normal_maps(seed, i, scan, views, resolution),
+        views=views,
+        resolution=resolution,
+        extent=EXTENT,
+        centre=CENTRE,
+    )
+    return {
+        "normals": torch.as_tensor(np.stack([m["normals"] for m in maps])).float(),
+        "masks": torch.as_tensor(np.stack([m["masks"] for m in maps])),
+        "azimuths": azimuths(views),
+    }

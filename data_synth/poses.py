@@ -4,6 +4,7 @@ A pose is (24, 3) axis-angle per joint, joint 0 being the global orientation. Jo
 boxes on the three axis-angle components of each joint (radians), a simple stand-in for the
 anatomical limits of a pose prior. Motions are functions of a phase in [0, 1) that loop.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,10 +21,10 @@ _L = {  # (low, high) per axis-angle component for left joints; right joints mir
     "wrist": ((-0.3, 0.3), (-0.3, 0.3), (-0.6, 0.6)),
 }
 _C = {
-    "spine1": ((-0.2, 0.4), (-0.3, 0.3), (-0.2, 0.2)), "spine2": ((-0.1, 0.2), (-0.2, 0.2),
-                                                                  (-0.1, 0.1)),
-    "spine3": ((-0.1, 0.2), (-0.2, 0.2), (-0.1, 0.1)), "neck": ((-0.3, 0.3), (-0.5, 0.5),
-                                                               (-0.2, 0.2)),
+    "spine1": ((-0.2, 0.4), (-0.3, 0.3), (-0.2, 0.2)),
+    "spine2": ((-0.1, 0.2), (-0.2, 0.2), (-0.1, 0.1)),
+    "spine3": ((-0.1, 0.2), (-0.2, 0.2), (-0.1, 0.1)),
+    "neck": ((-0.3, 0.3), (-0.5, 0.5), (-0.2, 0.2)),
     "head": ((-0.2, 0.2), (-0.3, 0.3), (-0.1, 0.1)),
 }
 
@@ -41,8 +42,9 @@ def joint_limits() -> np.ndarray:
     return lim
 
 
-def sample_poses(rng: np.random.Generator, n: int, spread: float = 0.6,
-                 global_orient: bool = False) -> np.ndarray:
+def sample_poses(
+    rng: np.random.Generator, n: int, spread: float = 0.6, global_orient: bool = False
+) -> np.ndarray:
     """(n, 24, 3) random poses within the joint limits.
 
     Each component is drawn uniformly within ``spread`` of its range, centred on the middle of
@@ -70,29 +72,46 @@ def _pose(**joints) -> np.ndarray:
 def walk(t: float) -> np.ndarray:
     """One gait cycle: legs and arms swing in opposition, knees bend on the swing."""
     s = np.sin(2 * np.pi * t)
-    knee = lambda phase: 0.6 * max(0.0, np.sin(2 * np.pi * t + phase))  # noqa: E731
-    return _pose(left_hip=(-0.5 * s, 0, 0), right_hip=(0.5 * s, 0, 0),
-                 left_knee=(knee(0.0), 0, 0), right_knee=(knee(np.pi), 0, 0),
-                 left_shoulder=(0, 0, -1.2), right_shoulder=(0, 0, 1.2),
-                 left_elbow=(0, -0.3 - 0.2 * s, 0), right_elbow=(0, 0.3 - 0.2 * s, 0),
-                 spine1=(0.05, 0.1 * s, 0))
+    knee = lambda phase: 0.6 * max(0.0, np.sin(2 * np.pi * t + phase))
+    return _pose(
+        left_hip=(-0.5 * s, 0, 0),
+        right_hip=(0.5 * s, 0, 0),
+        left_knee=(knee(0.0), 0, 0),
+        right_knee=(knee(np.pi), 0, 0),
+        left_shoulder=(0, 0, -1.2),
+        right_shoulder=(0, 0, 1.2),
+        left_elbow=(0, -0.3 - 0.2 * s, 0),
+        right_elbow=(0, 0.3 - 0.2 * s, 0),
+        spine1=(0.05, 0.1 * s, 0),
+    )
 
 
 def wave(t: float) -> np.ndarray:
     """The right arm raised, the forearm waving side to side."""
     s = np.sin(2 * np.pi * t)
-    return _pose(right_shoulder=(0, 0, -0.3), right_elbow=(0, 1.2 + 0.4 * s, 0),
-                 right_wrist=(0, 0, 0.2 * s), left_shoulder=(0, 0, -1.2), neck=(0, -0.2, 0))
+    return _pose(
+        right_shoulder=(0, 0, -0.3),
+        right_elbow=(0, 1.2 + 0.4 * s, 0),
+        right_wrist=(0, 0, 0.2 * s),
+        left_shoulder=(0, 0, -1.2),
+        neck=(0, -0.2, 0),
+    )
 
 
 def squat(t: float) -> np.ndarray:
     """Down and up once: hips and knees flex, arms reach forward."""
     d = 0.5 - 0.5 * np.cos(2 * np.pi * t)
-    return _pose(left_hip=(-1.2 * d, 0, 0.1), right_hip=(-1.2 * d, 0, -0.1),
-                 left_knee=(1.6 * d, 0, 0), right_knee=(1.6 * d, 0, 0),
-                 left_ankle=(-0.4 * d, 0, 0), right_ankle=(-0.4 * d, 0, 0),
-                 left_shoulder=(0, -1.0 * d, -0.5), right_shoulder=(0, 1.0 * d, 0.5),
-                 spine1=(0.3 * d, 0, 0))
+    return _pose(
+        left_hip=(-1.2 * d, 0, 0.1),
+        right_hip=(-1.2 * d, 0, -0.1),
+        left_knee=(1.6 * d, 0, 0),
+        right_knee=(1.6 * d, 0, 0),
+        left_ankle=(-0.4 * d, 0, 0),
+        right_ankle=(-0.4 * d, 0, 0),
+        left_shoulder=(0, -1.0 * d, -0.5),
+        right_shoulder=(0, 1.0 * d, 0.5),
+        spine1=(0.3 * d, 0, 0),
+    )
 
 
 MOTIONS = {"walk": walk, "wave": wave, "squat": squat}

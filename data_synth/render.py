@@ -3,6 +3,7 @@
 Pyvista renders off screen through EGL (``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow``), which
 this module sets before VTK is imported, so no display is needed.
 """
+
 from __future__ import annotations
 
 import os
@@ -16,18 +17,27 @@ os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 def vertex_colours(scan: dict) -> np.ndarray:
     """(V, 3) uint8 colour of each mesh vertex, from its part and the subject's palette."""
     import json
+
     palette = np.asarray(json.loads(str(scan["identity"]))["colours"])
     return (palette[scan["vertex_parts"]] * 255).astype(np.uint8)
 
 
 def _pv_mesh(vertices, faces, offset=(0.0, 0.0, 0.0)):
     import pyvista as pv
+
     f = np.hstack([np.full((len(faces), 1), 3), faces]).astype(np.int64)
     return pv.PolyData(np.asarray(vertices, np.float64) + np.asarray(offset), f.ravel())
 
 
-def render_meshes(meshes, size=(512, 512), spacing: float = 1.2, view=(0.35, 0.15, 1.0),
-                  plotter=None, centre=(0.0, -0.15, 0.0), extent: float = 2.1) -> np.ndarray:
+def render_meshes(
+    meshes,
+    size=(512, 512),
+    spacing: float = 1.2,
+    view=(0.35, 0.15, 1.0),
+    plotter=None,
+    centre=(0.0, -0.15, 0.0),
+    extent: float = 2.1,
+) -> np.ndarray:
     """Render meshes side by side along x.
 
     meshes: list of (vertices (V, 3), faces (F, 3), colours (V, 3) uint8 or None).
@@ -36,6 +46,7 @@ def render_meshes(meshes, size=(512, 512), spacing: float = 1.2, view=(0.35, 0.1
     returns: (H, W, 3) uint8 image
     """
     import pyvista as pv
+
     own = plotter is None
     p = plotter or pv.Plotter(off_screen=True, window_size=list(size))
     p.clear()

@@ -8,6 +8,7 @@ the surface (surface samples plus N(0, sigma^2), sigma = 0.01 as in SNARF and gD
 uniform in the padded bounding box, each labelled inside / outside by the exact distance. The
 subject's identity, shape and pose come with it.
 """
+
 from __future__ import annotations
 
 import functools
@@ -18,6 +19,7 @@ import os
 import numpy as np
 import torch
 import trimesh
+
 from avatarlib.runtime import flush_denormals
 
 from .body import shaped_joints, stick_figure_body
@@ -27,15 +29,21 @@ from .identity import dress, sample_identity, wrinkles
 from .meshing import extract_mesh
 from .poses import motion, sample_poses
 
-MESH_STEP = 0.01     # marching cubes spacing of scan meshes (metres)
-BOX_PADDING = 0.1    # the uniform box is the body's bounding box grown by this
+MESH_STEP = 0.01  # marching cubes spacing of scan meshes (metres)
+BOX_PADDING = 0.1  # the uniform box is the body's bounding box grown by this
 
 
 def subject_figure(identity, pose, transl=None, wrinkled: bool = True) -> Figure:
     """The posed figure of a subject (``wrinkled=False``: its garments without their wrinkles,
     to measure what the wrinkles add)."""
-    return Figure(dress(identity), identity.betas, pose, shaped_joints,
-                  wrinkles(identity) if wrinkled else None, transl)
+    return Figure(
+        dress(identity),
+        identity.betas,
+        pose,
+        shaped_joints,
+        wrinkles(identity) if wrinkled else None,
+        transl,
+    )
 
 
 @functools.lru_cache(maxsize=1)
@@ -52,15 +60,22 @@ def posed_body_bounds(betas, pose, margin: float = 0.15):
     pick faces by cumulative area) by up to 2 cm. Float64 and rounding outwards to millimetres
     make it the same box in every process.
     """
-    out = _body()(torch.tensor([betas], dtype=torch.float64), torch.tensor(pose[None],
-                                                                         dtype=torch.float64))
+    out = _body()(
+        torch.tensor([betas], dtype=torch.float64), torch.tensor(pose[None], dtype=torch.float64)
+    )
     v = out.vertices[0].numpy()
-    return np.stack([np.floor((v.min(0) - margin) * 1e3), np.ceil((v.max(0) + margin) * 1e3)]
-                    ) / 1e3
+    return np.stack([np.floor((v.min(0) - margin) * 1e3), np.ceil((v.max(0) + margin) * 1e3)]) / 1e3
 
 
-def make_scan(identity, pose, n_near: int = 80_000, n_box: int = 20_000,
-              n_surface: int = 20_000, seed: int = 0, sigma: float = 0.01) -> dict:
+def make_scan(
+    identity,
+    pose,
+    n_near: int = 80_000,
+    n_box: int = 20_000,
+    n_surface: int = 20_000,
+    seed: int = 0,
+    sigma: float = 0.01,
+) -> dict:
     """One scan as a dict of arrays (see the module docstring)."""
     rng = np.random.default_rng(seed)
     figure = subject_figure(identity, pose)
@@ -68,22 +83,31 @@ def make_scan(identity, pose, n_near: int = 80_000, n_box: int = 20_000,
     v, f = extract_mesh(figure.sdf, lo, hi, MESH_STEP)
     mesh = trimesh.Trimesh(v, f, process=False)
     # surface samples: area-uniform on the mesh, then onto the exact surface
-    samples = (np.asarray(trimesh.sample.sample_surface(mesh, n_surface + n_near, seed=seed)[0])
-               if n_surface + n_near else np.zeros((0, 3)))
+    samples = (
+        np.asarray(trimesh.sample.sample_surface(mesh, n_surface + n_near, seed=seed)[0])
+        if n_surface + n_near
+        else np.zeros((0, 3))
+    )
     surface, normals = figure.project(torch.as_tensor(samples[:n_surface], dtype=torch.float32))
     near = samples[n_surface:] + rng.normal(0, sigma, (n_near, 3))
     box_lo, box_hi = v.min(0) - BOX_PADDING, v.max(0) + BOX_PADDING
     box = rng.uniform(box_lo, box_hi, (n_box, 3))
     near_t, box_t = (torch.as_tensor(p, dtype=torch.float32) for p in (near, box))
     return {
-        "vertices": v.astype(np.float32), "faces": f.astype(np.int32),
-        "vertex_parts": figure.parts(torch.as_tensor(v, dtype=torch.float32)).numpy().astype(
-            np.uint8),
-        "surface_points": surface.numpy(), "surface_normals": normals.numpy(),
-        "near_points": near_t.numpy(), "near_occupancy": (figure.sdf(near_t) < 0).numpy(),
-        "box_points": box_t.numpy(), "box_occupancy": (figure.sdf(box_t) < 0).numpy(),
+        "vertices": v.astype(np.float32),
+        "faces": f.astype(np.int32),
+        "vertex_parts": figure.parts(torch.as_tensor(v, dtype=torch.float32))
+        .numpy()
+        .astype(np.uint8),
+        "surface_points": surface.numpy(),
+        "surface_normals": normals.numpy(),
+        "near_points": near_t.numpy(),
+        "near_occupancy": (figure.sdf(near_t) < 0).numpy(),
+        "box_points": box_t.numpy(),
+        "box_occupancy": (figure.sdf(box_t) < 0).numpy(),
         "box_bounds": np.stack([box_lo, box_hi]).astype(np.float32),
-        "betas": np.asarray(identity.betas, np.float32), "pose": pose.astype(np.float32),
+        "betas": np.asarray(identity.betas, np.float32),
+        "pose": pose.astype(np.float32),
         "transl": np.zeros(3, np.float32),
         "identity": np.array(json.dumps(identity.to_dict())),
     }
@@ -105,16 +129,25 @@ def _job(args) -> dict:
     path, seed, index, poses, frames, frame, n_near, n_box, n_surface = args
     pose = scan_poses(seed, index, poses, frames)[frame]
     scan_seed = (seed * 100_003 + index) * 1_009 + frame
-    return cached(path, lambda: make_scan(subject(seed, index), pose, n_near, n_box, n_surface,
-                                          seed=scan_seed))
+    return cached(
+        path,
+        lambda: make_scan(subject(seed, index), pose, n_near, n_box, n_surface, seed=scan_seed),
+    )
 
 
-
-
-def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: int = 1,
-             n_near: int = 80_000, n_box: int = 20_000, n_surface: int = 20_000,
-             cache_dir: str | None = None, workers: int | None = None,
-             progress: bool = False, first: int = 0) -> list[dict]:
+def scan_set(
+    num_subjects: int,
+    seed: int = 0,
+    poses: str = "random",
+    frames: int = 1,
+    n_near: int = 80_000,
+    n_box: int = 20_000,
+    n_surface: int = 20_000,
+    cache_dir: str | None = None,
+    workers: int | None = None,
+    progress: bool = False,
+    first: int = 0,
+) -> list[dict]:
     """Scans of ``num_subjects`` subjects from index ``first`` on, ``frames`` poses each, cached.
 
     The same subject (seed, index) is the same person whatever ``num_subjects`` is. Missing
@@ -122,8 +155,10 @@ def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: in
     returns: a list of scans (dicts, see :func:`make_scan`), subject-major.
     """
     if num_subjects < 1 or frames < 1 or first < 0:
-        raise ValueError(f"num_subjects, frames, first: expected >= 1, >= 1, >= 0, got "
-                         f"{num_subjects}, {frames}, {first}")
+        raise ValueError(
+            f"num_subjects, frames, first: expected >= 1, >= 1, >= 0, got "
+            f"{num_subjects}, {frames}, {first}"
+        )
     if min(n_near, n_box, n_surface) < 0:
         raise ValueError("n_near, n_box, n_surface: expected >= 0")
     if poses != "random":
@@ -132,8 +167,16 @@ def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: in
     jobs = []
     for i in range(first, first + num_subjects):
         for t in range(frames):
-            config = dict(seed=seed, index=i, poses=poses, frames=frames,
-                          frame=t, n_near=n_near, n_box=n_box, n_surface=n_surface)
+            config = dict(
+                seed=seed,
+                index=i,
+                poses=poses,
+                frames=frames,
+                frame=t,
+                n_near=n_near,
+                n_box=n_box,
+                n_surface=n_surface,
+            )
             path = os.path.join(folder, key(**config) + ".npz")
             jobs.append((path, seed, i, poses, frames, t, n_near, n_box, n_surface))
     workers = min(workers or os.cpu_count() or 1, len(jobs))
@@ -145,6 +188,7 @@ def scan_set(num_subjects: int, seed: int = 0, poses: str = "random", frames: in
         results = pool.imap(_job, jobs)
     if progress:
         from tqdm.auto import tqdm
+
         results = tqdm(results, total=len(jobs), desc="scans")
     try:
         return list(results)

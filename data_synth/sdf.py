@@ -9,6 +9,7 @@ skirts, nose) and ellipsoids (torso, head, hands, hair). Each primitive may be c
 plane waves subtracted from their distance. The values are exact distances for capsules and a
 close bound for ellipsoids; only the sign and the zero level set are used downstream.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -22,27 +23,35 @@ NO_CLIP = 1e3
 
 @dataclass
 class Primitives:
-    kind: torch.Tensor     # (P,) CAPSULE or ELLIPSOID
-    a: torch.Tensor        # (P, 3) capsule start or ellipsoid centre
-    b: torch.Tensor        # (P, 3) capsule end (unused for ellipsoids)
-    r: torch.Tensor        # (P, 2) capsule radius at a and b
-    radii: torch.Tensor    # (P, 3) ellipsoid radii, or a capsule's coordinate scale
-    clip_n: torch.Tensor   # (P, 3) cut plane normal (zero: no cut)
-    clip_c: torch.Tensor   # (P,) cut plane offset
-    bone: torch.Tensor     # (P,) bone index
-    group: torch.Tensor    # (P,) BODY, CLOTH or CARVE
-    part: torch.Tensor     # (P,) colour part index
+    kind: torch.Tensor  # (P,) CAPSULE or ELLIPSOID
+    a: torch.Tensor  # (P, 3) capsule start or ellipsoid centre
+    b: torch.Tensor  # (P, 3) capsule end (unused for ellipsoids)
+    r: torch.Tensor  # (P, 2) capsule radius at a and b
+    radii: torch.Tensor  # (P, 3) ellipsoid radii, or a capsule's coordinate scale
+    clip_n: torch.Tensor  # (P, 3) cut plane normal (zero: no cut)
+    clip_c: torch.Tensor  # (P,) cut plane offset
+    bone: torch.Tensor  # (P,) bone index
+    group: torch.Tensor  # (P,) BODY, CLOTH or CARVE
+    part: torch.Tensor  # (P,) colour part index
     wrinkled: torch.Tensor  # (P,) bool
-    follow: torch.Tensor    # (P,) share of the thigh's motion a skirt's hem takes (0: rigid)
+    follow: torch.Tensor  # (P,) share of the thigh's motion a skirt's hem takes (0: rigid)
 
     @classmethod
-    def from_list(cls, items: list[dict]) -> "Primitives":
+    def from_list(cls, items: list[dict]) -> Primitives:
         """Stack primitive descriptions (dicts with the field names; missing fields get defaults).
 
         The primitives are ordered capsules first, so that each kind is one slice.
         """
-        default = dict(b=(0, 0, 0), r=(0, 0), radii=(1, 1, 1), clip_n=(0, 0, 0), clip_c=NO_CLIP,
-                       group=BODY, wrinkled=False, follow=0.0)
+        default = dict(
+            b=(0, 0, 0),
+            r=(0, 0),
+            radii=(1, 1, 1),
+            clip_n=(0, 0, 0),
+            clip_c=NO_CLIP,
+            group=BODY,
+            wrinkled=False,
+            follow=0.0,
+        )
         rows = sorted(({**default, **it} for it in items), key=lambda row: row["kind"])
         out = {}
         for f in fields(cls):
@@ -60,24 +69,33 @@ class Primitives:
 # then on contiguous (P, N) arrays, several times faster on a CPU than reductions over a last
 # axis of size 3.
 
+
 def capsule(x, y, z, a, b, ra, rb, scale) -> torch.Tensor:
     """Tapered capsule from ``a`` (radius ``ra``) to ``b`` (radius ``rb``).  x, y, z: (P, N)."""
     a, b = a / scale, b / scale
-    px, py, pz = (x / scale[:, :1] - a[:, :1], y / scale[:, 1:2] - a[:, 1:2],
-                  z / scale[:, 2:] - a[:, 2:])
+    px, py, pz = (
+        x / scale[:, :1] - a[:, :1],
+        y / scale[:, 1:2] - a[:, 1:2],
+        z / scale[:, 2:] - a[:, 2:],
+    )
     ba = b - a
-    h = ((px * ba[:, :1] + py * ba[:, 1:2] + pz * ba[:, 2:])
-         / (ba * ba).sum(1, keepdim=True).clamp_min(1e-12)).clamp(0, 1)
-    dist = ((px - h * ba[:, :1]).square() + (py - h * ba[:, 1:2]).square()
-            + (pz - h * ba[:, 2:]).square()).sqrt()
+    h = (
+        (px * ba[:, :1] + py * ba[:, 1:2] + pz * ba[:, 2:])
+        / (ba * ba).sum(1, keepdim=True).clamp_min(1e-12)
+    ).clamp(0, 1)
+    dist = (
+        (px - h * ba[:, :1]).square()
+        + (py - h * ba[:, 1:2]).square()
+        + (pz - h * ba[:, 2:]).square()
+    ).sqrt()
     return dist - (ra[:, None] + h * (rb - ra)[:, None])
 
 
 def ellipsoid(x, y, z, centre, radii) -> torch.Tensor:
     """Ellipsoid distance bound k0 (k0 - 1) / k1 (Quilez).  x, y, z: (P, N)."""
-    q = [c - centre[:, i:i + 1] for i, c in enumerate((x, y, z))]
-    k0 = sum((qi / radii[:, i:i + 1]).square() for i, qi in enumerate(q)).sqrt()
-    k1 = sum((qi / radii[:, i:i + 1].square()).square() for i, qi in enumerate(q)).sqrt()
+    q = [c - centre[:, i : i + 1] for i, c in enumerate((x, y, z))]
+    k0 = sum((qi / radii[:, i : i + 1]).square() for i, qi in enumerate(q)).sqrt()
+    k1 = sum((qi / radii[:, i : i + 1].square()).square() for i, qi in enumerate(q)).sqrt()
     return k0 * (k0 - 1) / k1.clamp_min(1e-9)
 
 
@@ -88,8 +106,9 @@ def smooth_min(d: torch.Tensor, k: float, dim: int = 0) -> torch.Tensor:
     arguments under -87 returns float32 denormals, which are ten times slower on a CPU.
     """
     m = d.min(dim, keepdim=True).values
-    return (m - k * torch.exp(((m - d) / k).clamp_min(-30)).sum(dim, keepdim=True).log()
-            ).squeeze(dim)
+    return (m - k * torch.exp(((m - d) / k).clamp_min(-30)).sum(dim, keepdim=True).log()).squeeze(
+        dim
+    )
 
 
 def primitive_distances(prims: Primitives, x, y, z, wrinkles=None) -> torch.Tensor:
@@ -100,9 +119,21 @@ def primitive_distances(prims: Primitives, x, y, z, wrinkles=None) -> torch.Tens
     returns: (P, N)
     """
     c = int((prims.kind == CAPSULE).sum())  # capsules come first (see Primitives.from_list)
-    d = torch.cat([capsule(x[:c], y[:c], z[:c], prims.a[:c], prims.b[:c], prims.r[:c, 0],
-                           prims.r[:c, 1], prims.radii[:c]),
-                   ellipsoid(x[c:], y[c:], z[c:], prims.a[c:], prims.radii[c:])])
+    d = torch.cat(
+        [
+            capsule(
+                x[:c],
+                y[:c],
+                z[:c],
+                prims.a[:c],
+                prims.b[:c],
+                prims.r[:c, 0],
+                prims.r[:c, 1],
+                prims.radii[:c],
+            ),
+            ellipsoid(x[c:], y[c:], z[c:], prims.a[c:], prims.radii[c:]),
+        ]
+    )
     n = prims.clip_n
     d = torch.maximum(d, x * n[:, :1] + y * n[:, 1:2] + z * n[:, 2:] - prims.clip_c[:, None])
     if wrinkles is not None:
@@ -114,8 +145,13 @@ def primitive_distances(prims: Primitives, x, y, z, wrinkles=None) -> torch.Tens
     return d
 
 
-def combine(prims: Primitives, d: torch.Tensor, blend: float = 0.01, seam: float = 0.003,
-            with_owner: bool = False):
+def combine(
+    prims: Primitives,
+    d: torch.Tensor,
+    blend: float = 0.01,
+    seam: float = 0.003,
+    with_owner: bool = False,
+):
     """Figure distance, and optionally the primitive that owns each point.
 
     d: (P, N) primitive distances. Body primitives are blended smoothly (``blend``), garments are

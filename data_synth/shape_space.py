@@ -10,6 +10,7 @@ which is linear in ``beta``. The body model's shape directions are these displac
 with the skinning weights; the figures of the world (scans, images) apply the same per-bone map
 to their primitives, so a scan of shape ``beta`` matches the body model of shape ``beta``.
 """
+
 import numpy as np
 
 from .skeleton import JOINT, NUM_JOINTS, PARENTS, REST_JOINTS, bone_segments
@@ -21,17 +22,34 @@ _ARMS = ("left_shoulder", "right_shoulder", "left_elbow", "right_elbow")
 #: (name, {bone: (length rate, girth rate) or 3x3 rate}) for each shape parameter, in order.
 COMPONENTS = (
     ("height", {b: (0.08, 0.0) for b in _SPINE + _LEGS + ("neck",)}),
-    ("girth", {**{b: (0.0, 0.12) for b in _SPINE + ("pelvis",)},
-               **{b: (0.0, 0.07) for b in _LEGS + _ARMS + ("neck",)}}),
+    (
+        "girth",
+        {
+            **{b: (0.0, 0.12) for b in _SPINE + ("pelvis",)},
+            **{b: (0.0, 0.07) for b in _LEGS + _ARMS + ("neck",)},
+        },
+    ),
     ("leg_length", {b: (0.10, 0.0) for b in _LEGS}),
     ("arm_length", {b: (0.10, 0.0) for b in _ARMS}),
-    ("shoulder_width", {"left_collar": (0.3, 0.0), "right_collar": (0.3, 0.0),
-                        "spine3": np.diag([0.08, 0.0, 0.0])}),
+    (
+        "shoulder_width",
+        {
+            "left_collar": (0.3, 0.0),
+            "right_collar": (0.3, 0.0),
+            "spine3": np.diag([0.08, 0.0, 0.0]),
+        },
+    ),
     ("hip_width", {"pelvis": np.diag([0.12, 0.0, 0.0]), "spine1": np.diag([0.06, 0.0, 0.0])}),
     ("head_size", {"head": (0.08, 0.08)}),
-    ("belly", {"pelvis": np.diag([0.0, 0.0, 0.1]), "spine1": np.diag([0.0, 0.0, 0.25]),
-               "spine2": np.diag([0.0, 0.0, 0.2]),
-               "spine3": np.diag([0.0, 0.0, 0.08])}),
+    (
+        "belly",
+        {
+            "pelvis": np.diag([0.0, 0.0, 0.1]),
+            "spine1": np.diag([0.0, 0.0, 0.25]),
+            "spine2": np.diag([0.0, 0.0, 0.2]),
+            "spine3": np.diag([0.0, 0.0, 0.08]),
+        },
+    ),
     ("torso_length", {b: (0.10, 0.0) for b in _SPINE}),
     ("limb_thickness", {b: (0.0, 0.10) for b in _LEGS + _ARMS}),
 )
@@ -88,6 +106,6 @@ def shape_directions(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """
     M = bone_rates()
     delta = joint_rates(M)
-    rel = points[:, None] - REST_JOINTS[None]                   # (V, 24, 3)
+    rel = points[:, None] - REST_JOINTS[None]  # (V, 24, 3)
     per_bone = delta[:, None] + np.einsum("kjcd,vjd->kvjc", M, rel)  # (K, V, 24, 3)
     return np.einsum("vj,kvjc->vck", weights, per_bone)

@@ -9,6 +9,7 @@ what the data allow, the subject's true canonical figure and the body model's we
 Legend: ``T`` scans, ``P`` near-surface points, ``Q`` box points, ``J`` bones, ``V`` vertices,
 ``K`` shape parameters.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -24,12 +25,12 @@ from .skeleton import DA_POSE
 
 @dataclass
 class SubjectScans:
-    near: torch.Tensor            # (T, P, 3) points near the surface
-    near_inside: torch.Tensor     # (T, P) bool
-    box: torch.Tensor             # (T, Q, 3) points uniform in the padded bounding box
-    box_inside: torch.Tensor      # (T, Q) bool
-    bones: torch.Tensor           # (T, J, 4, 4) canonical Da-pose -> scan pose
-    poses: torch.Tensor           # (T, J, 3) axis-angle
+    near: torch.Tensor  # (T, P, 3) points near the surface
+    near_inside: torch.Tensor  # (T, P) bool
+    box: torch.Tensor  # (T, Q, 3) points uniform in the padded bounding box
+    box_inside: torch.Tensor  # (T, Q) bool
+    bones: torch.Tensor  # (T, J, 4, 4) canonical Da-pose -> scan pose
+    poses: torch.Tensor  # (T, J, 3) axis-angle
 
     def __len__(self) -> int:
         return len(self.near)
@@ -44,10 +45,10 @@ class Subject:
     index: int
     seed: int
     identity: object
-    betas: torch.Tensor               # (1, K)
-    canonical_joints: torch.Tensor    # (J, 3) in the Da-pose
+    betas: torch.Tensor  # (1, K)
+    canonical_joints: torch.Tensor  # (J, 3) in the Da-pose
     canonical_vertices: torch.Tensor  # (V, 3) the minimal body in the Da-pose
-    body: object                      # the body model (its weights: (V, J))
+    body: object  # the body model (its weights: (V, J))
 
     def canonical_figure(self) -> Figure:
         """The subject's true clothed shape in the canonical Da-pose."""
@@ -57,8 +58,14 @@ class Subject:
         """(T, J, 4, 4) bone transforms from the canonical Da-pose to poses (T, J, 3)."""
         return canonical_bones(self.body, self.betas.expand(len(poses), -1), poses)[0]
 
-    def scans(self, poses: str = "random", frames: int = 40, n_near: int = 20_000,
-              n_box: int = 2_500, n_surface: int = 5_000) -> SubjectScans:
+    def scans(
+        self,
+        poses: str = "random",
+        frames: int = 40,
+        n_near: int = 20_000,
+        n_box: int = 2_500,
+        n_surface: int = 5_000,
+    ) -> SubjectScans:
         """This subject's scans in ``frames`` poses (random, or a scripted motion), cached."""
         scans = scan_set(1, self.seed, poses, frames, n_near, n_box, n_surface, first=self.index)
 
@@ -66,15 +73,20 @@ class Subject:
             return torch.as_tensor(np.stack([s[key] for s in scans])).to(dtype)
 
         poses_t = stack("pose")
-        return SubjectScans(stack("near_points"), stack("near_occupancy", torch.bool),
-                            stack("box_points"), stack("box_occupancy", torch.bool),
-                            self.relative_bones(poses_t), poses_t)
+        return SubjectScans(
+            stack("near_points"),
+            stack("near_occupancy", torch.bool),
+            stack("box_points"),
+            stack("box_occupancy", torch.bool),
+            self.relative_bones(poses_t),
+            poses_t,
+        )
 
 
 @dataclass
 class PopulationScans(SubjectScans):
-    betas: torch.Tensor           # (T, K) each scan's body shape
-    joints: torch.Tensor          # (T, J, 3) each scan's canonical Da-pose joints
+    betas: torch.Tensor  # (T, K) each scan's body shape
+    joints: torch.Tensor  # (T, J, 3) each scan's canonical Da-pose joints
 
 
 def canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
@@ -85,22 +97,35 @@ def canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
     return body(betas, poses).bones @ torch.linalg.inv(canonical.bones), canonical.joints
 
 
-def load_population(num_subjects: int = 64, seed: int = 0, first: int = 0,
-                    n_near: int = 20_000, n_box: int = 2_500,
-                    progress: bool = False) -> PopulationScans:
+def load_population(
+    num_subjects: int = 64,
+    seed: int = 0,
+    first: int = 0,
+    n_near: int = 20_000,
+    n_box: int = 2_500,
+    progress: bool = False,
+) -> PopulationScans:
     """One scan each of subjects ``first`` to ``first + num_subjects - 1`` of the world
     ``seed``, each in its own random pose (gDNA's setting), cached."""
-    scans = scan_set(num_subjects, seed, "random", 1, n_near, n_box, 0, first=first,
-                     progress=progress)
+    scans = scan_set(
+        num_subjects, seed, "random", 1, n_near, n_box, 0, first=first, progress=progress
+    )
 
     def stack(key, dtype=torch.float32):
         return torch.as_tensor(np.stack([s[key] for s in scans])).to(dtype)
 
     betas, poses = stack("betas"), stack("pose")
     bones, joints = canonical_bones(stick_figure_body(), betas, poses)
-    return PopulationScans(stack("near_points"), stack("near_occupancy", torch.bool),
-                           stack("box_points"), stack("box_occupancy", torch.bool), bones, poses,
-                           betas, joints)
+    return PopulationScans(
+        stack("near_points"),
+        stack("near_occupancy", torch.bool),
+        stack("box_points"),
+        stack("box_occupancy", torch.bool),
+        bones,
+        poses,
+        betas,
+        joints,
+    )
 
 
 def load_subject(index: int = 5, seed: int = 0) -> Subject:

@@ -1,4 +1,5 @@
 """Command line of the main job: ``python -m pipeline --help``."""
+
 from __future__ import annotations
 
 import argparse
@@ -14,22 +15,36 @@ def _training_command(sub, name: str, help: str, variants: tuple, files: str) ->
     command.add_argument("--steps", type=_positive, default=None)
     command.add_argument("--subjects", type=_positive, default=None)
     command.add_argument("--work", default="out", help="folder of the resumable training states")
-    command.add_argument("--out", default=None, help=f"folder to write {files} to (default: the "
-                                                     "shipped checkpoints/)")
+    command.add_argument(
+        "--out",
+        default=None,
+        help=f"folder to write {files} to (default: the shipped checkpoints/)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="python -m pipeline",
-                     description="gDNA on the stick-figure world: train, sample, repose, render.")
+    parser = _Parser(
+        prog="python -m pipeline",
+        description="gDNA on the stick-figure world: train, sample, repose, render.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    train = sub.add_parser("train", help="train the coarse model on the world's scans "
-                                         "(resumable) and write the checkpoint the job loads")
-    train.add_argument("--out", default=None, help="checkpoint to write (default: the shipped "
-                                                   "checkpoints/gdna_coarse.pt)")
+    train = sub.add_parser(
+        "train",
+        help="train the coarse model on the world's scans "
+        "(resumable) and write the checkpoint the job loads",
+    )
+    train.add_argument(
+        "--out",
+        default=None,
+        help="checkpoint to write (default: the shipped checkpoints/gdna_coarse.pt)",
+    )
     train.add_argument("--steps", type=_positive, default=None)
     train.add_argument("--subjects", type=_positive, default=None)
-    train.add_argument("--work", default="out/gdna_train.pt",
-                       help="resumable training state (kept until training ends)")
+    train.add_argument(
+        "--work",
+        default="out/gdna_train.pt",
+        help="resumable training state (kept until training ends)",
+    )
     run = sub.add_parser("run", help="sample new avatars, walk them, write pictures and meshes")
     run.add_argument("--out", default="out")
     run.add_argument("--avatars", type=_positive, default=6)
@@ -37,33 +52,57 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--motion", choices=["walk", "wave", "squat"], default="walk")
     run.add_argument("--resolution", type=_positive, default=128, help="meshing grid (MISE)")
     run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--train", action="store_true",
-                     help="train the model first (about 40 minutes) instead of loading it")
-    run.add_argument("--checkpoint", default=None, help="the coarse model to load (default: "
-                                                        "the shipped checkpoints/gdna_coarse.pt)")
-    evaluate = sub.add_parser("evaluate", help="measure disentanglement, diversity and fitting "
-                                               "of the trained model (about 20 minutes)")
+    run.add_argument(
+        "--train",
+        action="store_true",
+        help="train the model first (about 40 minutes) instead of loading it",
+    )
+    run.add_argument(
+        "--checkpoint",
+        default=None,
+        help="the coarse model to load (default: the shipped checkpoints/gdna_coarse.pt)",
+    )
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="measure disentanglement, diversity and fitting "
+        "of the trained model (about 20 minutes)",
+    )
     evaluate.add_argument("--out", default="out")
     evaluate.add_argument("--held-out", type=_positive, default=4, help="scans to fit")
     evaluate.add_argument("--steps", type=_positive, default=500, help="fitting steps")
     evaluate.add_argument("--samples", type=_positive, default=50)
-    evaluate.add_argument("--checkpoint", default=None, help="the coarse model to evaluate "
-                                                             "(default: the shipped one)")
-    _training_command(sub, "detail", "train the detail stage (normal field) on the shipped "
-                                     "coarse model, with and without the adversarial loss "
-                                     "(resumable)", ("adversarial", "cosine"),
-                      "gdna_detail.pt and gdna_detail_cosine.pt")
-    ablation = sub.add_parser("ablation", help="gDNA supp. Fig. 9 in miniature: coarse normals, "
-                                               "detail without and with the adversarial loss")
+    evaluate.add_argument(
+        "--checkpoint", default=None, help="the coarse model to evaluate (default: the shipped one)"
+    )
+    _training_command(
+        sub,
+        "detail",
+        "train the detail stage (normal field) on the shipped "
+        "coarse model, with and without the adversarial loss "
+        "(resumable)",
+        ("adversarial", "cosine"),
+        "gdna_detail.pt and gdna_detail_cosine.pt",
+    )
+    ablation = sub.add_parser(
+        "ablation",
+        help="gDNA supp. Fig. 9 in miniature: coarse normals, "
+        "detail without and with the adversarial loss",
+    )
     ablation.add_argument("--out", default="out")
-    _training_command(sub, "ag3d", "train AG3D on the image collection, with and without the "
-                                   "normal discriminators (resumable; about 70 minutes each, "
-                                   "on one core each); 'fast': all four with Fast-SNARF's "
-                                   "search", ("normal", "no_normal", "fast"),
-                      "ag3d.pt, ag3d_no_normal.pt and ag3d_fast.pt")
-    ag3d_measure = sub.add_parser("ag3d-measure", help="chapter 6's closing measurements of "
-                                                       "the shipped AG3D models (about 10 "
-                                                       "minutes)")
+    _training_command(
+        sub,
+        "ag3d",
+        "train AG3D on the image collection, with and without the "
+        "normal discriminators (resumable; about 70 minutes each, "
+        "on one core each); 'fast': all four with Fast-SNARF's "
+        "search",
+        ("normal", "no_normal", "fast"),
+        "ag3d.pt, ag3d_no_normal.pt and ag3d_fast.pt",
+    )
+    ag3d_measure = sub.add_parser(
+        "ag3d-measure",
+        help="chapter 6's closing measurements of the shipped AG3D models (about 10 minutes)",
+    )
     ag3d_measure.add_argument("--out", default="out")
     ag3d_measure.add_argument("--people", type=_positive, default=64, help="held-out people")
     return parser
@@ -79,8 +118,12 @@ def main(argv=None) -> int:
             from data_synth.subject import load_population
 
             from . import coarse
-            recipe = coarse.RECIPE if args.steps is None else dataclasses.replace(
-                coarse.RECIPE, steps=args.steps)
+
+            recipe = (
+                coarse.RECIPE
+                if args.steps is None
+                else dataclasses.replace(coarse.RECIPE, steps=args.steps)
+            )
             scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
             model, codes, history = coarse.train(scans, recipe, args.work)
             out = args.out or coarse.CHECKPOINT
@@ -90,31 +133,54 @@ def main(argv=None) -> int:
         elif args.command == "run":
             from . import coarse
             from .job import run
-            report = run(args.out, args.avatars, args.frames, args.motion, args.resolution,
-                         args.seed, checkpoint=args.checkpoint or coarse.CHECKPOINT,
-                         train=args.train)
+
+            report = run(
+                args.out,
+                args.avatars,
+                args.frames,
+                args.motion,
+                args.resolution,
+                args.seed,
+                checkpoint=args.checkpoint or coarse.CHECKPOINT,
+                train=args.train,
+            )
             times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
-            print(f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
-                  f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})")
+            print(
+                f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
+                f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})"
+            )
         elif args.command == "evaluate":
             from . import coarse
             from .evaluate import evaluate, markdown
-            print(markdown(evaluate(args.out, args.held_out, steps=args.steps,
-                                    samples=args.samples,
-                                    checkpoint=args.checkpoint or coarse.CHECKPOINT)))
+
+            print(
+                markdown(
+                    evaluate(
+                        args.out,
+                        args.held_out,
+                        steps=args.steps,
+                        samples=args.samples,
+                        checkpoint=args.checkpoint or coarse.CHECKPOINT,
+                    )
+                )
+            )
         elif args.command == "detail":
             import dataclasses
             import os
 
             from . import coarse, detail
-            recipe = detail.RECIPE if args.steps is None else dataclasses.replace(
-                detail.RECIPE, steps=args.steps)
+
+            recipe = (
+                detail.RECIPE
+                if args.steps is None
+                else dataclasses.replace(detail.RECIPE, steps=args.steps)
+            )
             variants = ["cosine", "adversarial"] if args.variant == "both" else [args.variant]
             for variant in variants:
                 work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
-                field, codes, history = detail.train(variant == "adversarial",
-                                                     args.subjects or coarse.SUBJECTS, recipe,
-                                                     work)
+                field, codes, history = detail.train(
+                    variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work
+                )
                 out = detail.CHECKPOINTS[variant]
                 if args.out:
                     out = os.path.join(args.out, os.path.basename(out))
@@ -126,8 +192,12 @@ def main(argv=None) -> int:
             import os
 
             from . import ag3d
-            recipe = ag3d.RECIPE if args.steps is None else dataclasses.replace(
-                ag3d.RECIPE, steps=args.steps)
+
+            recipe = (
+                ag3d.RECIPE
+                if args.steps is None
+                else dataclasses.replace(ag3d.RECIPE, steps=args.steps)
+            )
             variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
             for variant in variants:
                 out = ag3d.CHECKPOINTS[variant]
@@ -137,9 +207,11 @@ def main(argv=None) -> int:
                 print(f"wrote {out}")
         elif args.command == "ag3d-measure":
             from .ag3d import write_measurements
+
             print(write_measurements(args.out, args.people))
         elif args.command == "ablation":
             from .detail import write_ablation
+
             print(write_ablation(args.out))
     except (ValueError, OSError) as error:  # a damaged file among them (DamagedFileError)
         sys.stderr.write(f"python -m pipeline: error: {error}\n")

@@ -9,6 +9,7 @@ The shipped models: ``checkpoints/ag3d.pt`` (all four discriminators) and
 with their training curves; ``checkpoints/ag3d_fast.pt``, the first trained with Fast-SNARF's
 search in the deformer (chapter 7).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,9 +22,9 @@ import torch
 from torch.nn import functional as F
 
 from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, project
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.ag3d_body_sdf import BodySdf
+from avatarlib.ag3d_deformer import BodyDeformer
+from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, variant_remedy
 from data_synth import images
 from data_synth.body import stick_figure_body
@@ -31,14 +32,16 @@ from data_synth.skeleton import DA_POSE, JOINT
 
 CONFIG = AG3DConfig()
 RECIPE = AG3DRecipe(steps=2000)
-SUBJECTS = 256          # training people, 4 views each
-HELD_OUT = (256, 64)    # the first held-out person, and how many the measurements use
+SUBJECTS = 256  # training people, 4 views each
+HELD_OUT = (256, 64)  # the first held-out person, and how many the measurements use
 VIEWS = 4
-FACE = 16               # face crop side (the crop window is a quarter of the image)
+FACE = 16  # face crop side (the crop window is a quarter of the image)
 HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
-CHECKPOINTS = {"normal": os.path.join(HERE, "ag3d.pt"),
-               "no_normal": os.path.join(HERE, "ag3d_no_normal.pt"),
-               "fast": os.path.join(HERE, "ag3d_fast.pt")}
+CHECKPOINTS = {
+    "normal": os.path.join(HERE, "ag3d.pt"),
+    "no_normal": os.path.join(HERE, "ag3d_no_normal.pt"),
+    "fast": os.path.join(HERE, "ag3d_fast.pt"),
+}
 
 
 def canonical_body():
@@ -60,14 +63,19 @@ def _body_deformer(threshold: float, search: str):
     return BodyDeformer(rest.vertices[0], body.weights, threshold=threshold, search=search)
 
 
-def build(config: AG3DConfig = CONFIG, normal: bool = True, seed: int = 0,
-          search: str = "snarf"):
+def build(config: AG3DConfig = CONFIG, normal: bool = True, seed: int = 0, search: str = "snarf"):
     """The model and its discriminators (the body's distance grid and deformer are built once
     per process and shared). search: the deformer's, chapter 2's or Fast-SNARF's (``"fast"``)."""
     body, rest = canonical_body()
     torch.manual_seed(seed)
-    model = AG3D(rest.vertices[0], body.faces, body.weights, config, _body_sdf(),
-                 _body_deformer(config.threshold, search))
+    model = AG3D(
+        rest.vertices[0],
+        body.faces,
+        body.weights,
+        config,
+        _body_sdf(),
+        _body_deformer(config.threshold, search),
+    )
     disc = AG3DDiscriminator(config.resolution, condition_dim(body), FACE, normal=normal)
     return model, disc
 
@@ -76,8 +84,9 @@ def condition_dim(body) -> int:
     return 12 + 3 * body.num_joints + body.num_betas
 
 
-def labels(betas: torch.Tensor, poses: torch.Tensor, cameras: torch.Tensor,
-           config: AG3DConfig = CONFIG):
+def labels(
+    betas: torch.Tensor, poses: torch.Tensor, cameras: torch.Tensor, config: AG3DConfig = CONFIG
+):
     """Bones (N, J, 4, 4) from the canonical body, discriminator conditions (N, c) and face
     centres (N, 2) of people with betas (N, K) and poses (N, J, 3) seen by cameras (N, 4, 4)."""
     body, rest = canonical_body()
@@ -89,19 +98,37 @@ def labels(betas: torch.Tensor, poses: torch.Tensor, cameras: torch.Tensor,
     return bones, condition, faces
 
 
-def image_data(subjects: int = SUBJECTS, first: int = 0, views: int = VIEWS,
-               config: AG3DConfig = CONFIG, progress: bool = False) -> ImageData:
+def image_data(
+    subjects: int = SUBJECTS,
+    first: int = 0,
+    views: int = VIEWS,
+    config: AG3DConfig = CONFIG,
+    progress: bool = False,
+) -> ImageData:
     """The collection's images at twice the rendered side, normals at the rendered side."""
-    shots = images.image_set(subjects, views, first=first, resolution=2 * config.resolution,
-                             progress=progress)
+    shots = images.image_set(
+        subjects, views, first=first, resolution=2 * config.resolution, progress=progress
+    )
     bones, condition, faces = labels(shots["betas"], shots["poses"], shots["cameras"], config)
     normals = F.avg_pool2d(shots["normals"].permute(0, 3, 1, 2), 2)
-    return ImageData(shots["rgb"].permute(0, 3, 1, 2).contiguous(), normals, bones,
-                     shots["cameras"], condition, faces)
+    return ImageData(
+        shots["rgb"].permute(0, 3, 1, 2).contiguous(),
+        normals,
+        bones,
+        shots["cameras"],
+        condition,
+        faces,
+    )
 
 
-def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = SUBJECTS,
-          work: str = "out", out: str | None = None, progress: bool = True) -> dict:
+def train(
+    variant: str = "normal",
+    recipe: AG3DRecipe = RECIPE,
+    subjects: int = SUBJECTS,
+    work: str = "out",
+    out: str | None = None,
+    progress: bool = True,
+) -> dict:
     """Train one shipped model (resumable through ``work``); returns its history."""
     data = image_data(subjects, progress=progress)
     model, disc = build(normal=variant != "no_normal", search=_search(variant))
@@ -109,14 +136,17 @@ def train(variant: str = "normal", recipe: AG3DRecipe = RECIPE, subjects: int = 
     bar = None
     if progress:
         from tqdm.auto import tqdm
+
         bar = tqdm(total=recipe.steps, desc=f"AG3D ({variant})")
 
     def log(step, history):
         if bar is not None:
             bar.n = step + 1
-            bar.set_postfix(g=f"{history['loss_g'][-1]:.2f}", d=f"{history['loss_d'][-1]:.2f}",
-                            refresh=False)
+            bar.set_postfix(
+                g=f"{history['loss_g'][-1]:.2f}", d=f"{history['loss_d'][-1]:.2f}", refresh=False
+            )
             bar.update(0)
+
     ema, history = train_ag3d(model, disc, data, recipe, state, log=log)
     save(out or CHECKPOINTS[variant], ema, history, recipe, variant)
     os.remove(state)
@@ -131,16 +161,24 @@ def _search(variant: str) -> str:
 
 def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str) -> None:
     """A trained model (its weights and config), its training history, recipe and variant."""
-    save_atomic(path, {"model": model.state_dict(), "config": dataclasses.asdict(model.config),
-                       "recipe": dataclasses.asdict(recipe), "history": history,
-                       "variant": variant})
+    save_atomic(
+        path,
+        {
+            "model": model.state_dict(),
+            "config": dataclasses.asdict(model.config),
+            "recipe": dataclasses.asdict(recipe),
+            "history": history,
+            "variant": variant,
+        },
+    )
 
 
 def remedy(variant: str = "normal", path: str | None = None) -> str:
     """What to do when the checkpoint of ``variant`` at ``path`` (default: the shipped one) is
     missing or damaged."""
-    return variant_remedy(path or CHECKPOINTS[variant], CHECKPOINTS, "python -m pipeline ag3d",
-                          variant)
+    return variant_remedy(
+        path or CHECKPOINTS[variant], CHECKPOINTS, "python -m pipeline ag3d", variant
+    )
 
 
 def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:
@@ -163,8 +201,9 @@ def held_out_data(people: int = HELD_OUT[1], config: AG3DConfig = CONFIG) -> Ima
     return image_data(people, first=HELD_OUT[0], config=config)
 
 
-def fixed_views(azimuth: float, people: int, first: int = HELD_OUT[0],
-                config: AG3DConfig = CONFIG) -> ImageData:
+def fixed_views(
+    azimuth: float, people: int, first: int = HELD_OUT[0], config: AG3DConfig = CONFIG
+) -> ImageData:
     """Real pictures of each person from one camera at ``azimuth`` (0: the front, pi: the
     back), level, cached; for measuring front and back separately."""
     from data_synth.normal_maps import per_scan
@@ -174,20 +213,41 @@ def fixed_views(azimuth: float, people: int, first: int = HELD_OUT[0],
         figure = subject_figure(subject(0, i), scan["pose"])
         colours = torch.tensor(json.loads(str(scan["identity"]))["colours"], dtype=torch.float32)
         rgb, _, normals = images.render_image(
-            figure, colours, torch.as_tensor(scan["vertices"]),
-            torch.as_tensor(scan["faces"]).long(), images.world_to_camera(azimuth, 0.0),
-            2 * config.resolution)
+            figure,
+            colours,
+            torch.as_tensor(scan["vertices"]),
+            torch.as_tensor(scan["faces"]).long(),
+            images.world_to_camera(azimuth, 0.0),
+            2 * config.resolution,
+        )
         return {"rgb": rgb.numpy(), "normals": normals.numpy()}
-    scans, shots = per_scan("ag3d_views", people, 0, first, None, False, build,
-                            azimuth=round(azimuth, 6), resolution=2 * config.resolution,
-                            focal=images.FOCAL, distance=images.DISTANCE)
-    stack = lambda k: torch.stack([torch.as_tensor(s[k]) for s in shots]).permute(0, 3, 1, 2)  # noqa
+
+    scans, shots = per_scan(
+        "ag3d_views",
+        people,
+        0,
+        first,
+        None,
+        False,
+        build,
+        azimuth=round(azimuth, 6),
+        resolution=2 * config.resolution,
+        focal=images.FOCAL,
+        distance=images.DISTANCE,
+    )
+    stack = lambda k: torch.stack([torch.as_tensor(s[k]) for s in shots]).permute(0, 3, 1, 2)
     betas = torch.stack([torch.as_tensor(s["betas"]) for s in scans]).float()
     poses = torch.stack([torch.as_tensor(s["pose"]) for s in scans]).float()
     cameras = images.world_to_camera(azimuth, 0.0).expand(people, 4, 4).clone()
     bones, condition, faces = labels(betas, poses, cameras, config)
-    return ImageData(stack("rgb").contiguous(), F.avg_pool2d(stack("normals"), 2), bones,
-                     cameras, condition, faces)
+    return ImageData(
+        stack("rgb").contiguous(),
+        F.avg_pool2d(stack("normals"), 2),
+        bones,
+        cameras,
+        condition,
+        faces,
+    )
 
 
 @torch.no_grad()
@@ -205,13 +265,15 @@ def generate(model: AG3D, data: ImageData, seed: int = 0, batch: int = 8, **rend
     return torch.cat(rgb), torch.cat(normals)
 
 
-def measure(models: dict, people: int = HELD_OUT[1], reference: int = 64,
-            progress: bool = False) -> dict:
+def measure(
+    models: dict, people: int = HELD_OUT[1], reference: int = 64, progress: bool = False
+) -> dict:
     """The closing experiment: for each model, the Frechet distance (FD) to held-out real
     people of its images and of its normal maps (the collection's cameras), and of its normal
     maps from the front and from the back separately; with real people (training subjects
     0..) as the floor."""
     from avatarlib.frechet import FeatureNet, frechet_distance
+
     features = FeatureNet()
     held = held_out_data(people)
     views = {"front": 0.0, "back": float(torch.pi)}
@@ -220,19 +282,27 @@ def measure(models: dict, people: int = HELD_OUT[1], reference: int = 64,
     for v in views:
         real[v] = features(fixed[v].normals)
     train_people = image_data(reference)
-    rows = {"real (training people)": {
-        "images": frechet_distance(features(train_people.rgb), real["images"]),
-        "normals": frechet_distance(features(train_people.normals), real["normals"]),
-        **{v: frechet_distance(features(fixed_views(a, reference, first=0).normals), real[v])
-           for v, a in views.items()}}}
+    rows = {
+        "real (training people)": {
+            "images": frechet_distance(features(train_people.rgb), real["images"]),
+            "normals": frechet_distance(features(train_people.normals), real["normals"]),
+            **{
+                v: frechet_distance(features(fixed_views(a, reference, first=0).normals), real[v])
+                for v, a in views.items()
+            },
+        }
+    }
     items = models.items()
     if progress:
         from tqdm.auto import tqdm
+
         items = tqdm(items, desc="models")
     for name, model in items:
         rgb, normals = generate(model, held)
-        row = {"images": frechet_distance(features(rgb), real["images"]),
-               "normals": frechet_distance(features(normals), real["normals"])}
+        row = {
+            "images": frechet_distance(features(rgb), real["images"]),
+            "normals": frechet_distance(features(normals), real["normals"]),
+        }
         for v in views:
             row[v] = frechet_distance(features(generate(model, fixed[v])[1]), real[v])
         rows[name] = row
@@ -244,20 +314,33 @@ def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dic
     image and PSNR against the plain renderer (one sphere, every sample), for skipping alone
     (same samples) and for skipping with the body's ray bounds."""
     import time
+
     out = {}
     z = torch.randn(count, model.config.latent_dim, generator=torch.Generator().manual_seed(seed))
     with torch.no_grad():
         planes, w = model.generator(z)
-    for name, kw in (("plain", dict(skip=False, bounds="sphere")),
-                     ("skipping", dict(skip=True, bounds="sphere")),
-                     ("skipping + body bounds", dict(skip=True, bounds="body"))):
+    for name, kw in (
+        ("plain", dict(skip=False, bounds="sphere")),
+        ("skipping", dict(skip=True, bounds="sphere")),
+        ("skipping + body bounds", dict(skip=True, bounds="body")),
+    ):
         tic = time.perf_counter()
         with torch.no_grad():
-            r = model.render(planes, w, data.bones[:count], data.cameras[:count],
-                             generator=torch.Generator().manual_seed(seed), **kw)
+            r = model.render(
+                planes,
+                w,
+                data.bones[:count],
+                data.cameras[:count],
+                generator=torch.Generator().manual_seed(seed),
+                **kw,
+            )
         seconds = (time.perf_counter() - tic) / count
-        out[name] = {"evaluations": r.evaluations / count, "seconds": seconds,
-                     "rays_per_second": model.config.resolution ** 2 / seconds, "raw": r.raw}
+        out[name] = {
+            "evaluations": r.evaluations / count,
+            "seconds": seconds,
+            "rays_per_second": model.config.resolution**2 / seconds,
+            "raw": r.raw,
+        }
     reference = out["plain"]["raw"]
     for row in out.values():
         mse = float((row.pop("raw") - reference).square().mean())
@@ -268,24 +351,37 @@ def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dic
 def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
     """Measure the shipped models (and the untrained one, the body model in grey) and write
     ``ag3d_measurements.{json,md}`` in ``out``; returns the markdown."""
-    models = {"untrained (the body model, grey)": build()[0].eval(),
-              "AG3D, no normal discriminators": load("no_normal")[0],
-              "AG3D, all four discriminators": load("normal")[0]}
+    models = {
+        "untrained (the body model, grey)": build()[0].eval(),
+        "AG3D, no normal discriminators": load("no_normal")[0],
+        "AG3D, all four discriminators": load("normal")[0],
+    }
     if os.path.exists(CHECKPOINTS["fast"]):
         models["AG3D, all four, trained with Fast-SNARF"] = load("fast")[0]
     rows = measure(models, people, people, progress=True)
     skip = skipping(models["AG3D, all four discriminators"], held_out_data(4), count=4)
-    lines = [f"Frechet distance to {people} held-out people (collection cameras: "
-             f"{people * VIEWS} images; front and back: one each)", "",
-             "| renders | images | normal maps | normals, front | normals, back |",
-             "|---|---|---|---|---|"]
-    lines += [f"| {name} | {r['images']:.4f} | {r['normals']:.4f} | {r['front']:.4f} | "
-              f"{r['back']:.4f} |" for name, r in rows.items()]
-    lines += ["", "Empty-space skipping (4 held-out labels, the shipped model)", "",
-              "| renderer | evaluations / image | rays / s | PSNR against plain (dB) |",
-              "|---|---|---|---|"]
-    lines += [f"| {name} | {r['evaluations']:.0f} | {r['rays_per_second']:.0f} | "
-              f"{r['psnr']:.1f} |" for name, r in skip.items()]
+    lines = [
+        f"Frechet distance to {people} held-out people (collection cameras: "
+        f"{people * VIEWS} images; front and back: one each)",
+        "",
+        "| renders | images | normal maps | normals, front | normals, back |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {name} | {r['images']:.4f} | {r['normals']:.4f} | {r['front']:.4f} | {r['back']:.4f} |"
+        for name, r in rows.items()
+    ]
+    lines += [
+        "",
+        "Empty-space skipping (4 held-out labels, the shipped model)",
+        "",
+        "| renderer | evaluations / image | rays / s | PSNR against plain (dB) |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| {name} | {r['evaluations']:.0f} | {r['rays_per_second']:.0f} | {r['psnr']:.1f} |"
+        for name, r in skip.items()
+    ]
     text = "\n".join(lines) + "\n"
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "ag3d_measurements.json"), "w") as f:

@@ -6,6 +6,7 @@ scales them down: code 32, generator 32 -> 16 -> 16 channels to an 8 x 32 x 32 v
 128 x 5 with one skip, skinning and warp 64 wide; 4 scans of 500 near points a step instead of
 16 of 2000. The feature volume spans the shape-neutral Da-pose body with 15 cm to spare.
 """
+
 from __future__ import annotations
 
 import os
@@ -15,17 +16,17 @@ import torch
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
 from avatarlib.gdna_coarse import CoarseModel, CoarseRecipe, train_coarse
 from avatarlib.gdna_generator import ShapeGenerator
+from avatarlib.gdna_warp import WarpField
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.occupancy import OccupancyNetwork
 from avatarlib.skinning_field import SkinningField
-from avatarlib.gdna_warp import WarpField
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
 CODE_DIM = 32
-MARGIN = 0.15                 # metres around the body that the volume and meshes span
+MARGIN = 0.15  # metres around the body that the volume and meshes span
 RECIPE = CoarseRecipe(steps=8000, warmup=300, batch=4, points=500, lr=3e-3)
-SUBJECTS = 64                 # training subjects 0..63 of world 0; 64.. are held out
+SUBJECTS = 64  # training subjects 0..63 of world 0; 64.. are held out
 CHECKPOINT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "gdna_coarse.pt")
 
 
@@ -42,29 +43,47 @@ def build(body=None, seed: int = 0) -> CoarseModel:
     torch.manual_seed(seed)
     generator = ShapeGenerator(CODE_DIM, channels=(32, 16, 16), start=(2, 8, 8))
     return CoarseModel(
-        PARENTS, body_bounds(body, torch.zeros(1, body.num_betas)), CODE_DIM, generator,
-        OccupancyNetwork(frequencies=4, width=128, depth=5, skips=(2,),
-                         cond_features=generator.out_features),
+        PARENTS,
+        body_bounds(body, torch.zeros(1, body.num_betas)),
+        CODE_DIM,
+        generator,
+        OccupancyNetwork(
+            frequencies=4, width=128, depth=5, skips=(2,), cond_features=generator.out_features
+        ),
         SkinningField(len(PARENTS), width=64, cond_features=CODE_DIM),
-        WarpField(body.num_betas, width=64))
+        WarpField(body.num_betas, width=64),
+    )
 
 
-def train(scans, recipe: CoarseRecipe = RECIPE, checkpoint: str | None = None,
-          progress: bool = True, seed: int = 0):
+def train(
+    scans,
+    recipe: CoarseRecipe = RECIPE,
+    checkpoint: str | None = None,
+    progress: bool = True,
+    seed: int = 0,
+):
     """Train the CPU-size model and one code per scan; returns (model, codes, history)."""
     body = stick_figure_body()
     model = build(body, seed)
     codes = LatentCodes(len(scans), CODE_DIM)
-    history = train_coarse(model, codes, scans, body, torch.as_tensor(DA_POSE), recipe,
-                           checkpoint, progress)
+    history = train_coarse(
+        model, codes, scans, body, torch.as_tensor(DA_POSE), recipe, checkpoint, progress
+    )
     return model, codes, history
 
 
 def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recipe) -> None:
     """The trained weights and codes alone (no optimiser state), with the recipe and losses
     (written atomically)."""
-    save_atomic(path, {"model": model.state_dict(), "codes": codes.state_dict(),
-                       "recipe": vars(recipe), "history": history})
+    save_atomic(
+        path,
+        {
+            "model": model.state_dict(),
+            "codes": codes.state_dict(),
+            "recipe": vars(recipe),
+            "history": history,
+        },
+    )
 
 
 def remedy(path: str = CHECKPOINT) -> str:
@@ -79,8 +98,9 @@ def load(path: str = CHECKPOINT):
     """(model, codes, info) from :func:`save`'s file; info holds the recipe and the losses.
     A damaged file is a :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do."""
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no trained coarse model at {path}: train one with "
-                                f"`python -m pipeline train`")
+        raise FileNotFoundError(
+            f"no trained coarse model at {path}: train one with `python -m pipeline train`"
+        )
     state = load_checkpoint(path, remedy(path), keys=("model", "codes", "recipe", "history"))
     model = build()
     with applying(path, remedy(path)):

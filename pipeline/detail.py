@@ -11,6 +11,7 @@ ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the fiel
 its normal maps (sampled new people, and the training people) to the real ones, and by normal
 consistency with the true maps of the training people.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,15 +19,27 @@ import hashlib
 import os
 
 import torch
-
 from torch.nn.functional import normalize
 
-from avatarlib.checkpoint import (DamagedFileError, applying, load_checkpoint, save_atomic,
-                                  variant_remedy, warn)
-from avatarlib.gdna_detail import (DetailRecipe, NormalField, SurfaceCache, normal_consistency,
-                              render_normal_maps, surface_cache, train_detail)
+from avatarlib.checkpoint import (
+    DamagedFileError,
+    applying,
+    load_checkpoint,
+    save_atomic,
+    variant_remedy,
+    warn,
+)
 from avatarlib.discriminator import Discriminator
 from avatarlib.frechet import FeatureNet, frechet_distance
+from avatarlib.gdna_detail import (
+    DetailRecipe,
+    NormalField,
+    SurfaceCache,
+    normal_consistency,
+    render_normal_maps,
+    surface_cache,
+    train_detail,
+)
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.normals import BACKGROUND
 from data_synth import normal_maps
@@ -39,15 +52,19 @@ from . import coarse
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
 HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
-CHECKPOINTS = {"cosine": os.path.join(HERE, "gdna_detail_cosine.pt"),
-               "adversarial": os.path.join(HERE, "gdna_detail.pt")}
+CHECKPOINTS = {
+    "cosine": os.path.join(HERE, "gdna_detail_cosine.pt"),
+    "adversarial": os.path.join(HERE, "gdna_detail.pt"),
+}
 
 
 def build(seed: int = 0) -> tuple[NormalField, Discriminator]:
     """The CPU-size normal field and discriminator."""
     torch.manual_seed(seed)
-    return (NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=9),
-            Discriminator(normal_maps.RESOLUTION))
+    return (
+        NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=9),
+        Discriminator(normal_maps.RESOLUTION),
+    )
 
 
 def _coarse_key(path: str) -> str:
@@ -55,8 +72,9 @@ def _coarse_key(path: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()[:12]
 
 
-def population_cache(model, codes, subjects: int, checkpoint: str = coarse.CHECKPOINT,
-                     progress: bool = False) -> SurfaceCache:
+def population_cache(
+    model, codes, subjects: int, checkpoint: str = coarse.CHECKPOINT, progress: bool = False
+) -> SurfaceCache:
     """The surface cache of training subjects 0..subjects-1 in their scan poses, 18 views each
     (subject-major), kept on disk next to the world's cache and renewed with the coarse model."""
     folder = os.path.join(default_cache_dir(), "detail_cache", _coarse_key(checkpoint))
@@ -67,23 +85,34 @@ def population_cache(model, codes, subjects: int, checkpoint: str = coarse.CHECK
     items = range(subjects)
     if progress:
         from tqdm.auto import tqdm
+
         items = tqdm(items, desc="surface caches")
     caches = []
     for i in items:
         path = os.path.join(folder, f"subject{i}_r{normal_maps.RESOLUTION}.pt")
         if os.path.exists(path):  # a cache: a damaged entry is rebuilt, with a warning
             try:
-                state = load_checkpoint(path, "rebuilding it", keys=SurfaceCache._fields,
-                                        weights_only=True)
+                state = load_checkpoint(
+                    path, "rebuilding it", keys=SurfaceCache._fields, weights_only=True
+                )
                 with applying(path, "rebuilding it"):
                     caches.append(SurfaceCache(**state))
                 continue
             except DamagedFileError as error:
                 warn(error)
-        z, betas = codes.codes[i:i + 1].detach(), scans.betas[i:i + 1]
-        cache = surface_cache(model, z, betas, scans.bones[i:i + 1], azimuths,
-                              coarse.body_bounds(body, betas), normal_maps.RESOLUTION,
-                              normal_maps.EXTENT, normal_maps.CENTRE, subject=i)
+        z, betas = codes.codes[i : i + 1].detach(), scans.betas[i : i + 1]
+        cache = surface_cache(
+            model,
+            z,
+            betas,
+            scans.bones[i : i + 1],
+            azimuths,
+            coarse.body_bounds(body, betas),
+            normal_maps.RESOLUTION,
+            normal_maps.EXTENT,
+            normal_maps.CENTRE,
+            subject=i,
+        )
         save_atomic(path, cache._asdict())
         caches.append(cache)
     return SurfaceCache.concatenate(caches)
@@ -95,8 +124,13 @@ def real_maps(subjects: int, first: int = 0, progress: bool = False) -> torch.Te
     return maps.flatten(0, 1).permute(0, 3, 1, 2).contiguous()
 
 
-def train(adversarial: bool = True, subjects: int = coarse.SUBJECTS,
-          recipe: DetailRecipe = RECIPE, work: str | None = None, progress: bool = True):
+def train(
+    adversarial: bool = True,
+    subjects: int = coarse.SUBJECTS,
+    recipe: DetailRecipe = RECIPE,
+    work: str | None = None,
+    progress: bool = True,
+):
     """Train a detail model on the shipped coarse model; returns (field, codes, history)."""
     model, codes, _ = coarse.load()
     cache = population_cache(model, codes, subjects, progress=progress)
@@ -104,15 +138,24 @@ def train(adversarial: bool = True, subjects: int = coarse.SUBJECTS,
     field, discriminator = build()
     detail_codes = LatentCodes(subjects, DETAIL_DIM)
     recipe = recipe if adversarial else dataclasses.replace(recipe, adversarial=0.0)
-    history = train_detail(field, detail_codes, discriminator if adversarial else None, cache,
-                           real, recipe, work, progress)
+    history = train_detail(
+        field,
+        detail_codes,
+        discriminator if adversarial else None,
+        cache,
+        real,
+        recipe,
+        work,
+        progress,
+    )
     return field, detail_codes, history
 
 
 def save(path: str, field: NormalField, codes: LatentCodes, history: list) -> None:
     """The trained field and detail codes with their losses (written atomically)."""
-    save_atomic(path, {"field": field.state_dict(), "codes": codes.state_dict(),
-                       "history": history})
+    save_atomic(
+        path, {"field": field.state_dict(), "codes": codes.state_dict(), "history": history}
+    )
 
 
 def remedy(path: str) -> str:
@@ -124,8 +167,9 @@ def load(path: str) -> tuple[NormalField, LatentCodes, list]:
     """(field, codes, history) from :func:`save`'s file. A damaged file is a
     :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do."""
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no trained detail model at {path}: train one with "
-                                f"`python -m pipeline detail`")
+        raise FileNotFoundError(
+            f"no trained detail model at {path}: train one with `python -m pipeline detail`"
+        )
     state = load_checkpoint(path, remedy(path), keys=("field", "codes", "history"))
     field, _ = build()
     with applying(path, remedy(path)):
@@ -143,25 +187,43 @@ def sample_cache(model, codes, n: int, subjects: int, seed: int = 0) -> SurfaceC
     body = stick_figure_body()
     z = codes.sample(n, generator=generator)
     pick = torch.randint(subjects, (n,), generator=generator)
-    return SurfaceCache.concatenate([
-        surface_cache(model, z[k:k + 1], scans.betas[i:i + 1], scans.bones[i:i + 1],
-                      normal_maps.azimuths(), coarse.body_bounds(body, scans.betas[i:i + 1]),
-                      normal_maps.RESOLUTION, normal_maps.EXTENT, normal_maps.CENTRE, subject=k)
-        for k, i in enumerate(pick.tolist())])
+    return SurfaceCache.concatenate(
+        [
+            surface_cache(
+                model,
+                z[k : k + 1],
+                scans.betas[i : i + 1],
+                scans.bones[i : i + 1],
+                normal_maps.azimuths(),
+                coarse.body_bounds(body, scans.betas[i : i + 1]),
+                normal_maps.RESOLUTION,
+                normal_maps.EXTENT,
+                normal_maps.CENTRE,
+                subject=k,
+            )
+            for k, i in enumerate(pick.tolist())
+        ]
+    )
 
 
 def _maps(field, cache: SurfaceCache, codes) -> torch.Tensor:
     with torch.no_grad():
-        return torch.cat([render_normal_maps(field, cache, images, codes)
-                          for images in torch.arange(len(cache.offsets) - 1).split(64)])
+        return torch.cat(
+            [
+                render_normal_maps(field, cache, images, codes)
+                for images in torch.arange(len(cache.offsets) - 1).split(64)
+            ]
+        )
 
 
-def ablation(subjects: int = coarse.SUBJECTS, samples: int = 24, held_out: int = 32,
-             progress: bool = True) -> dict:
+def ablation(
+    subjects: int = coarse.SUBJECTS, samples: int = 24, held_out: int = 32, progress: bool = True
+) -> dict:
     """gDNA supp. Fig. 9 in miniature (see the module text), plus, for scale, the real maps of
     held-out people against the training people's, as they are, blurred (Gaussian, sigma 1
     pixel) and noised (N(0, 0.3^2) per channel, renormalised) on the figure."""
     from kornia.filters import gaussian_blur2d
+
     model, codes, _ = coarse.load()
     features = FeatureNet()
     real = real_maps(subjects, progress=progress)
@@ -169,12 +231,19 @@ def ablation(subjects: int = coarse.SUBJECTS, samples: int = 24, held_out: int =
     held = real_maps(held_out, first=subjects, progress=progress)
     on_figure = (held != BACKGROUND).any(1, keepdim=True)
     noise = 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0))
-    damaged = {"real, held-out people": held,
-               "real, held-out, blurred": gaussian_blur2d(held, (5, 5), (1.0, 1.0)),
-               "real, held-out, noised": normalize(held + noise, dim=1)}
-    rows = {name: {"fd_samples": frechet_distance(features(torch.where(on_figure, maps, held)),
-                                                  real_features)}
-            for name, maps in damaged.items()}
+    damaged = {
+        "real, held-out people": held,
+        "real, held-out, blurred": gaussian_blur2d(held, (5, 5), (1.0, 1.0)),
+        "real, held-out, noised": normalize(held + noise, dim=1),
+    }
+    rows = {
+        name: {
+            "fd_samples": frechet_distance(
+                features(torch.where(on_figure, maps, held)), real_features
+            )
+        }
+        for name, maps in damaged.items()
+    }
     train_cache = population_cache(model, codes, subjects, progress=progress)
     new_cache = sample_cache(model, codes, samples, subjects)
     variants = {"coarse shape": (None, None)}
@@ -183,26 +252,36 @@ def ablation(subjects: int = coarse.SUBJECTS, samples: int = 24, held_out: int =
         variants[f"detail, {name}"] = (field, detail_codes)
     for name, (field, detail_codes) in variants.items():
         trained = detail_codes.codes if detail_codes is not None else None
-        sampled = (detail_codes.sample(samples, generator=torch.Generator().manual_seed(2))
-                   if detail_codes is not None else None)
+        sampled = (
+            detail_codes.sample(samples, generator=torch.Generator().manual_seed(2))
+            if detail_codes is not None
+            else None
+        )
         fake_train = _maps(field, train_cache, trained)
         fake_new = _maps(field, new_cache, sampled)
-        rows[name] = {"fd_samples": frechet_distance(features(fake_new), real_features),
-                      "fd_training": frechet_distance(features(fake_train), real_features),
-                      "normal_consistency": normal_consistency(fake_train, real)}
+        rows[name] = {
+            "fd_samples": frechet_distance(features(fake_new), real_features),
+            "fd_training": frechet_distance(features(fake_train), real_features),
+            "normal_consistency": normal_consistency(fake_train, real),
+        }
     return rows
 
 
 def write_ablation(out_dir: str = "out") -> str:
     """Run :func:`ablation`, write out/gdna_ablation.json and .md; returns the table."""
     import json
+
     rows = ablation()
-    lines = ["| normals | FD to the real maps, new people | FD, training people | "
-             "NC, training people |", "|---|---|---|---|"]
-    cell = lambda r, key: f"{r[key]:.4f}" if key in r else "-"  # noqa: E731
+    lines = [
+        "| normals | FD to the real maps, new people | FD, training people | NC, training people |",
+        "|---|---|---|---|",
+    ]
+    cell = lambda r, key: f"{r[key]:.4f}" if key in r else "-"
     for name, r in rows.items():
-        lines.append(f"| {name} | {cell(r, 'fd_samples')} | {cell(r, 'fd_training')} | "
-                     f"{cell(r, 'normal_consistency')} |")
+        lines.append(
+            f"| {name} | {cell(r, 'fd_samples')} | {cell(r, 'fd_training')} | "
+            f"{cell(r, 'normal_consistency')} |"
+        )
     table = "\n".join(lines) + "\n"
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "gdna_ablation.json"), "w") as f:

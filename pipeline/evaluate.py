@@ -10,6 +10,7 @@
 - **Fitting**: held-out subjects 64 on, one random pose each: gDNA's fit (8 starts, 500 steps)
   against the naked body fitted alone, Chamfer distance and normal consistency to the scan.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,14 +27,26 @@ from . import coarse, measure
 
 
 def _summary(values) -> dict:
-    return {"mean": float(np.mean(values)), "sd": float(np.std(values)),
-            "histogram": np.histogram(values, np.linspace(0, 1, 6))[0].tolist()}
+    return {
+        "mean": float(np.mean(values)),
+        "sd": float(np.std(values)),
+        "histogram": np.histogram(values, np.linspace(0, 1, 6))[0].tolist(),
+    }
 
 
-def evaluate(out_dir: str = "out", held_out: int = 4, starts: int = 8, steps: int = 500,
-             samples: int = 50, codes_in_grid: int = 6, resolution: int = 128,
-             checkpoint: str = coarse.CHECKPOINT, progress: bool = True) -> dict:
+def evaluate(
+    out_dir: str = "out",
+    held_out: int = 4,
+    starts: int = 8,
+    steps: int = 500,
+    samples: int = 50,
+    codes_in_grid: int = 6,
+    resolution: int = 128,
+    checkpoint: str = coarse.CHECKPOINT,
+    progress: bool = True,
+) -> dict:
     from tqdm.auto import tqdm
+
     model, codes, info = coarse.load(checkpoint)
     body = measure.stick_figure_body()
     report, start = {"checkpoint_steps": len(info["history"])}, time.perf_counter()
@@ -46,43 +59,70 @@ def evaluate(out_dir: str = "out", held_out: int = 4, starts: int = 8, steps: in
         for c, value in enumerate(b1):
             betas = torch.zeros(1, body.num_betas)
             betas[0, 0] = value
-            mesh = model.mesh(z[r:r + 1], betas, coarse.body_bounds(body, betas), resolution)
+            mesh = model.mesh(z[r : r + 1], betas, coarse.body_bounds(body, betas), resolution)
             heights[r, c] = measure.height(mesh.vertices)
-            for name, v in measure.model_garments(model, z[r:r + 1], betas).items():
+            for name, v in measure.model_garments(model, z[r : r + 1], betas).items():
                 garments[name][r, c] = v
     report["disentanglement"] = {
-        "beta_1": list(b1), "height_m": heights.round(4).tolist(),
+        "beta_1": list(b1),
+        "height_m": heights.round(4).tolist(),
         "height_share_beta_1": measure.variance_share(heights, 1),
         "height_share_code": measure.variance_share(heights, 0),
-        "height_slope_m_per_beta_1": float(np.polyfit(np.tile(b1, codes_in_grid),
-                                                      heights.ravel(), 1)[0]),
+        "height_slope_m_per_beta_1": float(
+            np.polyfit(np.tile(b1, codes_in_grid), heights.ravel(), 1)[0]
+        ),
         **{f"{name}_share_code": measure.variance_share(t, 0) for name, t in garments.items()},
         **{f"{name}_share_beta_1": measure.variance_share(t, 1) for name, t in garments.items()},
-        "garments": {name: t.round(3).tolist() for name, t in garments.items()}}
+        "garments": {name: t.round(3).tolist() for name, t in garments.items()},
+    }
 
     rng = np.random.default_rng(1)
-    sampled = [measure.model_garments(model, zi[None], torch.as_tensor(
-        sample_betas(rng), dtype=torch.float32)[None])
-        for zi in tqdm(codes.sample(samples, generator=torch.Generator().manual_seed(1)),
-                       desc="samples", disable=not progress)]
+    sampled = [
+        measure.model_garments(
+            model, zi[None], torch.as_tensor(sample_betas(rng), dtype=torch.float32)[None]
+        )
+        for zi in tqdm(
+            codes.sample(samples, generator=torch.Generator().manual_seed(1)),
+            desc="samples",
+            disable=not progress,
+        )
+    ]
     truth = [measure.true_garments(subject(0, i)) for i in range(len(codes.codes))]
-    report["diversity"] = {name: {"training": _summary([t[name] for t in truth]),
-                                  "samples": _summary([s[name] for s in sampled])}
-                           for name in measure.GARMENTS}
+    report["diversity"] = {
+        name: {
+            "training": _summary([t[name] for t in truth]),
+            "samples": _summary([s[name] for s in sampled]),
+        }
+        for name in measure.GARMENTS
+    }
 
     rows = []
-    scans = scan_set(held_out, 0, first=len(codes.codes), n_near=20_000, n_box=2_500,
-                     n_surface=0, progress=progress)
+    scans = scan_set(
+        held_out,
+        0,
+        first=len(codes.codes),
+        n_near=20_000,
+        n_box=2_500,
+        n_surface=0,
+        progress=progress,
+    )
     for i, scan in enumerate(scans):
         t = time.perf_counter()
-        fit = measure.fit_coarse(model, codes, scan, starts, steps, resolution=resolution,
-                                 progress=progress)
+        fit = measure.fit_coarse(
+            model, codes, scan, starts, steps, resolution=resolution, progress=progress
+        )
         naked = measure.fit_naked_body(scan)
         identity = subject(0, len(codes.codes) + i)
-        rows.append({"subject": len(codes.codes) + i, "bottom": identity.bottom,
-                     "sleeve": identity.sleeve,
-                     "gdna": fit["distances"]._asdict(), "naked_body": naked["distances"]._asdict(),
-                     "seconds": time.perf_counter() - t})
+        rows.append(
+            {
+                "subject": len(codes.codes) + i,
+                "bottom": identity.bottom,
+                "sleeve": identity.sleeve,
+                "gdna": fit["distances"]._asdict(),
+                "naked_body": naked["distances"]._asdict(),
+                "seconds": time.perf_counter() - t,
+            }
+        )
     report["fitting"] = {"starts": starts, "steps": steps, "rows": rows}
     report["seconds"] = time.perf_counter() - start
     os.makedirs(out_dir, exist_ok=True)
@@ -96,25 +136,45 @@ def evaluate(out_dir: str = "out", held_out: int = 4, starts: int = 8, steps: in
 def markdown(report: dict) -> str:
     """The report's tables."""
     d = report["disentanglement"]
-    lines = ["| share of variance | follows beta_1 | follows the code |", "|---|---|---|",
-             f"| height | {d['height_share_beta_1']:.1%} | {d['height_share_code']:.1%} |"]
-    lines += [f"| {name} | {d[f'{name}_share_beta_1']:.1%} | {d[f'{name}_share_code']:.1%} |"
-              for name in measure.GARMENTS]
-    lines += ["", f"height slope: {1000 * d['height_slope_m_per_beta_1']:.0f} mm per unit of "
-              "beta_1", "", "| garment | training mean (sd) | samples mean (sd) |", "|---|---|---|"]
+    lines = [
+        "| share of variance | follows beta_1 | follows the code |",
+        "|---|---|---|",
+        f"| height | {d['height_share_beta_1']:.1%} | {d['height_share_code']:.1%} |",
+    ]
+    lines += [
+        f"| {name} | {d[f'{name}_share_beta_1']:.1%} | {d[f'{name}_share_code']:.1%} |"
+        for name in measure.GARMENTS
+    ]
+    lines += [
+        "",
+        f"height slope: {1000 * d['height_slope_m_per_beta_1']:.0f} mm per unit of beta_1",
+        "",
+        "| garment | training mean (sd) | samples mean (sd) |",
+        "|---|---|---|",
+    ]
     for name, v in report["diversity"].items():
-        lines.append(f"| {name} | {v['training']['mean']:.2f} ({v['training']['sd']:.2f}) | "
-                     f"{v['samples']['mean']:.2f} ({v['samples']['sd']:.2f}) |")
-    lines += ["", "| held-out subject | gDNA Chamfer (mm) | naked body Chamfer (mm) | gDNA NC | "
-              "naked body NC |", "|---|---|---|---|---|"]
+        lines.append(
+            f"| {name} | {v['training']['mean']:.2f} ({v['training']['sd']:.2f}) | "
+            f"{v['samples']['mean']:.2f} ({v['samples']['sd']:.2f}) |"
+        )
+    lines += [
+        "",
+        "| held-out subject | gDNA Chamfer (mm) | naked body Chamfer (mm) | gDNA NC | "
+        "naked body NC |",
+        "|---|---|---|---|---|",
+    ]
     for r in report["fitting"]["rows"]:
-        lines.append(f"| {r['subject']} ({r['bottom']}, sleeves {r['sleeve']:.2f}) | "
-                     f"{1000 * r['gdna']['chamfer']:.1f} | {1000 * r['naked_body']['chamfer']:.1f}"
-                     f" | {r['gdna']['normal_consistency']:.3f} | "
-                     f"{r['naked_body']['normal_consistency']:.3f} |")
+        lines.append(
+            f"| {r['subject']} ({r['bottom']}, sleeves {r['sleeve']:.2f}) | "
+            f"{1000 * r['gdna']['chamfer']:.1f} | {1000 * r['naked_body']['chamfer']:.1f}"
+            f" | {r['gdna']['normal_consistency']:.3f} | "
+            f"{r['naked_body']['normal_consistency']:.3f} |"
+        )
     rows = report["fitting"]["rows"]
-    lines.append(f"| mean | {1000 * np.mean([r['gdna']['chamfer'] for r in rows]):.1f} | "
-                 f"{1000 * np.mean([r['naked_body']['chamfer'] for r in rows]):.1f} | "
-                 f"{np.mean([r['gdna']['normal_consistency'] for r in rows]):.3f} | "
-                 f"{np.mean([r['naked_body']['normal_consistency'] for r in rows]):.3f} |")
+    lines.append(
+        f"| mean | {1000 * np.mean([r['gdna']['chamfer'] for r in rows]):.1f} | "
+        f"{1000 * np.mean([r['naked_body']['chamfer'] for r in rows]):.1f} | "
+        f"{np.mean([r['gdna']['normal_consistency'] for r in rows]):.3f} | "
+        f"{np.mean([r['naked_body']['normal_consistency'] for r in rows]):.3f} |"
+    )
     return "\n".join(lines) + "\n"

@@ -9,6 +9,7 @@
    maps front and back in the motion's middle frame, coarse against detailed (a sampled detail
    code, aggregated with the coarse normals by gDNA supp. Eq. 11).
 """
+
 from __future__ import annotations
 
 import json
@@ -33,47 +34,68 @@ def bone_colours(weights: torch.Tensor) -> np.ndarray:
     """(V, 3) uint8: each vertex in the blend of its bones' colours, to show the learned
     skinning weights (V, J)."""
     import matplotlib
-    palette = np.concatenate([matplotlib.colormaps["tab20"].colors,
-                              matplotlib.colormaps["Set2"].colors])[:weights.shape[1]]
+
+    palette = np.concatenate(
+        [matplotlib.colormaps["tab20"].colors, matplotlib.colormaps["Set2"].colors]
+    )[: weights.shape[1]]
     return (255 * np.clip(weights.numpy() @ palette, 0, 1)).astype(np.uint8)
 
 
-def sample_avatars(model, codes, n: int, seed: int = 0, resolution: int = 128,
-                   progress: bool = True) -> list[dict]:
+def sample_avatars(
+    model, codes, n: int, seed: int = 0, resolution: int = 128, progress: bool = True
+) -> list[dict]:
     """n new avatars: code z (1, Z), betas (1, K), canonical mesh and its skinning weights."""
     from tqdm.auto import tqdm
+
     body = stick_figure_body()
     rng = np.random.default_rng(seed)
     z = codes.sample(n, generator=torch.Generator().manual_seed(seed))
     avatars = []
     for i in tqdm(range(n), desc="avatars", disable=not progress):
         betas = torch.tensor(sample_betas(rng, body.num_betas), dtype=torch.float32)[None]
-        mesh = model.mesh(z[i:i + 1], betas, coarse.body_bounds(body, betas), resolution)
+        mesh = model.mesh(z[i : i + 1], betas, coarse.body_bounds(body, betas), resolution)
         vertices = torch.as_tensor(mesh.vertices)
         with torch.no_grad():
-            weights = model.weights(vertices, z[i:i + 1].expand(len(vertices), -1))
-        avatars.append({"z": z[i:i + 1], "betas": betas, "vertices": vertices,
-                        "faces": mesh.faces, "weights": weights})
+            weights = model.weights(vertices, z[i : i + 1].expand(len(vertices), -1))
+        avatars.append(
+            {
+                "z": z[i : i + 1],
+                "betas": betas,
+                "vertices": vertices,
+                "faces": mesh.faces,
+                "weights": weights,
+            }
+        )
     return avatars
 
 
 def _write_meshes(folder: str, avatars: list, posed: list) -> list[str]:
     import trimesh
+
     os.makedirs(folder, exist_ok=True)
     paths = []
     for i, (a, p) in enumerate(zip(avatars, posed)):
         colours = bone_colours(a["weights"])
-        for name, vertices in ((f"avatar_{i}.ply", a["vertices"]),
-                               (f"avatar_{i}_posed.glb", p[len(p) // 2])):
+        for name, vertices in (
+            (f"avatar_{i}.ply", a["vertices"]),
+            (f"avatar_{i}_posed.glb", p[len(p) // 2]),
+        ):
             path = os.path.join(folder, name)
-            trimesh.Trimesh(vertices.numpy(), a["faces"], vertex_colors=colours,
-                            process=False).export(path)
+            trimesh.Trimesh(
+                vertices.numpy(), a["faces"], vertex_colors=colours, process=False
+            ).export(path)
             paths.append(path)
     return paths
 
 
-def detail_grid(model, detail_model: tuple, people: list, pose: torch.Tensor, seed: int = 0,
-                progress: bool = True) -> np.ndarray:
+def detail_grid(
+    model,
+    detail_model: tuple,
+    people: list,
+    pose: torch.Tensor,
+    seed: int = 0,
+    progress: bool = True,
+) -> np.ndarray:
     """(H, W, 3) uint8: one row per avatar, its normal maps in pose (24, 3) from the front and
     the back, coarse then detailed by ``detail_model`` (what :func:`pipeline.detail.load`
     returns)."""
@@ -81,26 +103,47 @@ def detail_grid(model, detail_model: tuple, people: list, pose: torch.Tensor, se
 
     from avatarlib.gdna_detail import render_normal_maps, surface_cache
     from data_synth import normal_maps
+
     field, detail_codes, _ = detail_model
     z_detail = detail_codes.sample(len(people), generator=torch.Generator().manual_seed(seed))
     body = stick_figure_body()
     rows = []
     for i, a in enumerate(tqdm(people, desc="detail", disable=not progress)):
         bones = canonical_bones(body, a["betas"], pose[None])[0]
-        cache = surface_cache(model, a["z"], a["betas"], bones, torch.tensor([0.0, np.pi]),
-                              None, normal_maps.RESOLUTION, normal_maps.EXTENT,
-                              normal_maps.CENTRE, subject=i, mesh=(a["vertices"], a["faces"]))
+        cache = surface_cache(
+            model,
+            a["z"],
+            a["betas"],
+            bones,
+            torch.tensor([0.0, np.pi]),
+            None,
+            normal_maps.RESOLUTION,
+            normal_maps.EXTENT,
+            normal_maps.CENTRE,
+            subject=i,
+            mesh=(a["vertices"], a["faces"]),
+        )
         with torch.no_grad():  # the cache's subject i reads row i of the sampled codes
-            maps = [render_normal_maps(None, cache, torch.tensor([0, 1])),
-                    render_normal_maps(field, cache, torch.tensor([0, 1]), z_detail, sigma=0.2)]
+            maps = [
+                render_normal_maps(None, cache, torch.tensor([0, 1])),
+                render_normal_maps(field, cache, torch.tensor([0, 1]), z_detail, sigma=0.2),
+            ]
         images = [maps[0][0], maps[1][0], maps[0][1], maps[1][1]]
         rows.append(torch.cat([m.permute(1, 2, 0) for m in images], 1))
     return (255 * (torch.cat(rows) * 0.5 + 0.5).clamp(0, 1)).byte().numpy()
 
 
-def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = "walk",
-        resolution: int = 128, seed: int = 0, checkpoint: str = coarse.CHECKPOINT,
-        train: bool = False, progress: bool = True) -> dict:
+def run(
+    out_dir: str = "out",
+    avatars: int = 6,
+    frames: int = 12,
+    motion: str = "walk",
+    resolution: int = 128,
+    seed: int = 0,
+    checkpoint: str = coarse.CHECKPOINT,
+    train: bool = False,
+    progress: bool = True,
+) -> dict:
     """The main job; returns the paths written and the time of each stage (seconds)."""
     import imageio.v2 as imageio
     import pyvista as pv
@@ -108,8 +151,11 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     times, start = {}, time.perf_counter()
     if train or not os.path.exists(checkpoint):
         from data_synth.subject import load_population
-        print(f"training the coarse model into {checkpoint} first (about 40 minutes on 2 cores; "
-              f"an interrupted run resumes from {out_dir}/gdna_train.pt)")
+
+        print(
+            f"training the coarse model into {checkpoint} first (about 40 minutes on 2 cores; "
+            f"an interrupted run resumes from {out_dir}/gdna_train.pt)"
+        )
         scans = load_population(coarse.SUBJECTS, progress=progress)
         times["data"] = time.perf_counter() - start
         work = os.path.join(out_dir, "gdna_train.pt")
@@ -129,9 +175,12 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     t = time.perf_counter()
     body = stick_figure_body()
     poses = torch.as_tensor(motion_poses(motion, frames), dtype=torch.float32)
-    posed = [model.repose(a["vertices"], a["z"],
-                          canonical_bones(body, a["betas"].expand(frames, -1), poses)[0])
-             for a in people]
+    posed = [
+        model.repose(
+            a["vertices"], a["z"], canonical_bones(body, a["betas"].expand(frames, -1), poses)[0]
+        )
+        for a in people
+    ]
     times["repose"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -139,18 +188,32 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     colours = [bone_colours(a["weights"]) for a in people]
     plotter = pv.Plotter(off_screen=True, window_size=[220, 300])
     columns = range(0, frames, max(1, frames // 4))
-    rows = [np.concatenate(
-        [render_meshes([(a["vertices"].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)]
-        + [render_meshes([(p[k].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)
-           for k in columns], 1) for a, p, c in zip(people, posed, colours)]
+    rows = [
+        np.concatenate(
+            [render_meshes([(a["vertices"].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)]
+            + [
+                render_meshes([(p[k].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)
+                for k in columns
+            ],
+            1,
+        )
+        for a, p, c in zip(people, posed, colours)
+    ]
     plotter.close()
-    paths = {"grid": os.path.join(out_dir, "gdna_samples.png"),
-             "animation": os.path.join(out_dir, "gdna_walk.gif")}
+    paths = {
+        "grid": os.path.join(out_dir, "gdna_samples.png"),
+        "animation": os.path.join(out_dir, "gdna_walk.gif"),
+    }
     imageio.imwrite(paths["grid"], np.concatenate(rows, axis=0))
     plotter = pv.Plotter(off_screen=True, window_size=[170 * avatars, 300])
-    movie = [render_meshes([(p[k].numpy(), a["faces"], c) for a, p, c in
-                            zip(people, posed, colours)], plotter=plotter, view=SIDE)
-             for k in range(frames)]
+    movie = [
+        render_meshes(
+            [(p[k].numpy(), a["faces"], c) for a, p, c in zip(people, posed, colours)],
+            plotter=plotter,
+            view=SIDE,
+        )
+        for k in range(frames)
+    ]
     plotter.close()
     imageio.mimsave(paths["animation"], movie, duration=1000 / 8, loop=0)
     paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
@@ -158,14 +221,21 @@ def run(out_dir: str = "out", avatars: int = 6, frames: int = 12, motion: str = 
     if detail_model is not None:
         t = time.perf_counter()
         paths["detail"] = os.path.join(out_dir, "gdna_detail.png")
-        imageio.imwrite(paths["detail"], detail_grid(model, detail_model, people,
-                                                     poses[frames // 2], seed, progress))
+        imageio.imwrite(
+            paths["detail"],
+            detail_grid(model, detail_model, people, poses[frames // 2], seed, progress),
+        )
         times["detail"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - start
-    report = {"paths": paths, "seconds": times, "avatars": avatars, "frames": frames,
-              "resolution": resolution, "checkpoint_steps": len(info["history"]),
-              "heights_m": [float(a["vertices"][:, 1].max() - a["vertices"][:, 1].min())
-                            for a in people]}
+    report = {
+        "paths": paths,
+        "seconds": times,
+        "avatars": avatars,
+        "frames": frames,
+        "resolution": resolution,
+        "checkpoint_steps": len(info["history"]),
+        "heights_m": [float(a["vertices"][:, 1].max() - a["vertices"][:, 1].min()) for a in people],
+    }
     with open(os.path.join(out_dir, "gdna_job.json"), "w") as f:
         json.dump(report, f, indent=1)
     return report

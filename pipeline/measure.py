@@ -12,6 +12,7 @@ measures the world's true figures and the learned model:
 
 Legend: ``J`` joints, ``K`` shape parameters, ``V`` vertices.
 """
+
 from __future__ import annotations
 
 import functools
@@ -27,9 +28,9 @@ from data_synth.sdf import Primitives
 from data_synth.skeleton import DA_POSE, JOINT
 
 GARMENTS = ("skirt", "sleeve", "long_hair")
-_ARM = np.linspace(0.05, 0.95, 19)                         # fractions along shoulder -> wrist
+_ARM = np.linspace(0.05, 0.95, 19)  # fractions along shoulder -> wrist
 _RAYS = torch.tensor([[0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=torch.float32)
-_RADII = torch.linspace(0.0, 0.15, 151)                    # 1 mm steps out from the arm's axis
+_RADII = torch.linspace(0.0, 0.15, 151)  # 1 mm steps out from the arm's axis
 
 
 def canonical_joints(betas: torch.Tensor) -> torch.Tensor:
@@ -47,18 +48,21 @@ def _arm_axes(joints: torch.Tensor) -> torch.Tensor:
     out = []
     for side in ("left", "right"):
         s, e, w = (joints[JOINT[f"{side}_{j}"]] for j in ("shoulder", "elbow", "wrist"))
-        out.append(torch.stack([s + 2 * f * (e - s) if f < 0.5 else e + (2 * f - 1) * (w - e)
-                                for f in _ARM]))
+        out.append(
+            torch.stack(
+                [s + 2 * f * (e - s) if f < 0.5 else e + (2 * f - 1) * (w - e) for f in _ARM]
+            )
+        )
     return torch.stack(out)
 
 
 def arm_radii(inside, joints: torch.Tensor) -> torch.Tensor:
     """(2, 19) the radius of both arms along their axes: the first step out of the body along
     four rays across the arm (up, down, front, back), averaged."""
-    axes = _arm_axes(joints)                                               # (2, A, 3)
-    x = axes[:, :, None, None] + _RAYS[:, None] * _RADII[:, None]          # (2, A, 4, R, 3)
+    axes = _arm_axes(joints)  # (2, A, 3)
+    x = axes[:, :, None, None] + _RAYS[:, None] * _RADII[:, None]  # (2, A, 4, R, 3)
     solid = inside(x.reshape(-1, 3)).view(x.shape[:-1])
-    first_out = (~solid).float().argmax(-1)                                # (2, A, 4)
+    first_out = (~solid).float().argmax(-1)  # (2, A, 4)
     return _RADII[first_out].mean(-1)
 
 
@@ -75,21 +79,24 @@ def garments(inside, betas: torch.Tensor) -> dict:
     joints = canonical_joints(betas)
     hips, knees = ([joints[JOINT[f"{s}_{j}"]] for s in ("left", "right")] for j in ("hip", "knee"))
     thigh = [h + 0.4 * (k - h) for h, k in zip(hips, knees)]
-    between = _segment(*thigh)[7:14]                        # the middle third of the gap
+    between = _segment(*thigh)[7:14]  # the middle third of the gap
     neck, head = joints[JOINT["neck"]], joints[JOINT["head"]]
     behind = _segment(neck + torch.tensor([0, 0, -0.06]), neck + torch.tensor([0, 0, -0.12]), 7)
     behind = behind + 0.3 * (head - neck)
     excess = arm_radii(inside, joints) - _naked_radii(tuple(betas[0].tolist()))
-    return {"skirt": inside(between).float().mean().item(),
-            "sleeve": (excess > 0.004).float().mean().item(),
-            "long_hair": inside(behind).float().mean().item()}
+    return {
+        "skirt": inside(between).float().mean().item(),
+        "sleeve": (excess > 0.004).float().mean().item(),
+        "long_hair": inside(behind).float().mean().item(),
+    }
 
 
 def true_garments(identity) -> dict:
     """:func:`garments` of a world subject's true clothed figure."""
     figure = subject_figure(identity, DA_POSE)
-    return garments(lambda x: figure.sdf(x) < 0,
-                    torch.tensor([identity.betas], dtype=torch.float32))
+    return garments(
+        lambda x: figure.sdf(x) < 0, torch.tensor([identity.betas], dtype=torch.float32)
+    )
 
 
 def model_garments(model, z: torch.Tensor, betas: torch.Tensor) -> dict:
@@ -107,12 +114,21 @@ def height(vertices) -> float:
 
 def _trimesh(vertices, faces):
     import trimesh
+
     return trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False)
 
 
-def fit_coarse(model, codes, scan: dict, starts: int = 8, steps: int = 500,
-               code_reg: float = 1.0, resolution: int = 128, seed: int = 0,
-               progress: bool = False) -> dict:
+def fit_coarse(
+    model,
+    codes,
+    scan: dict,
+    starts: int = 8,
+    steps: int = 500,
+    code_reg: float = 1.0,
+    resolution: int = 128,
+    seed: int = 0,
+    progress: bool = False,
+) -> dict:
     """gDNA's fit of the coarse model to one posed scan (a dict of
     :func:`data_synth.scans.make_scan`; its pose is known): ``starts`` codes from the codes'
     Gaussian, each fitted with its body shape (:func:`avatarlib.gdna_coarse.fit_scan`), meshed,
@@ -123,61 +139,83 @@ def fit_coarse(model, codes, scan: dict, starts: int = 8, steps: int = 500,
     from data_synth.subject import canonical_bones
 
     from .coarse import body_bounds
+
     body = stick_figure_body()
     pose = torch.as_tensor(scan["pose"], dtype=torch.float32)[None]
     points = torch.as_tensor(np.concatenate([scan["near_points"], scan["box_points"]]))
     inside = torch.as_tensor(np.concatenate([scan["near_occupancy"], scan["box_occupancy"]]))
     g = torch.Generator().manual_seed(seed)
-    fit = fit_scan(model, codes.sample(starts, generator=g), points, inside,
-                   lambda betas: canonical_bones(body, betas, pose.expand(len(betas), -1, -1))[0],
-                   steps, code_reg=code_reg, generator=g, progress=progress)
+    fit = fit_scan(
+        model,
+        codes.sample(starts, generator=g),
+        points,
+        inside,
+        lambda betas: canonical_bones(body, betas, pose.expand(len(betas), -1, -1))[0],
+        steps,
+        code_reg=code_reg,
+        generator=g,
+        progress=progress,
+    )
     target, best = _trimesh(scan["vertices"], scan["faces"]), None
     for z, betas in zip(fit.z, fit.betas):
         z, betas = z[None], betas[None]
         mesh = model.mesh(z, betas, body_bounds(body, betas), resolution)
         if len(mesh.faces) == 0:
             continue
-        posed = model.repose(torch.as_tensor(mesh.vertices), z,
-                             canonical_bones(body, betas, pose)[0])[0]
+        posed = model.repose(
+            torch.as_tensor(mesh.vertices), z, canonical_bones(body, betas, pose)[0]
+        )[0]
         distances = mesh_distances(_trimesh(posed, mesh.faces), target, seed=seed)
         if best is None or distances.chamfer < best["distances"].chamfer:
-            best = {"vertices": posed, "faces": mesh.faces, "z": z, "betas": betas,
-                    "distances": distances}
+            best = {
+                "vertices": posed,
+                "faces": mesh.faces,
+                "z": z,
+                "betas": betas,
+                "distances": distances,
+            }
     if best is None:
         raise ValueError("fit_coarse: no start gave a surface")
     return best
 
 
-def fit_naked_body(scan: dict, steps: int = 300, lr: float = 0.05, points: int = 4000,
-                   seed: int = 0) -> dict:
+def fit_naked_body(
+    scan: dict, steps: int = 300, lr: float = 0.05, points: int = 4000, seed: int = 0
+) -> dict:
     """The baseline: the naked body model in the scan's pose, its shape fitted by Adam on the
     symmetric Chamfer distance between its vertices and the scan's surface points."""
     import trimesh
 
     from avatarlib.shape_metrics import mesh_distances
+
     body = stick_figure_body()
     pose = torch.as_tensor(scan["pose"], dtype=torch.float32)[None]
     target = _trimesh(scan["vertices"], scan["faces"])
-    surface = torch.as_tensor(np.asarray(trimesh.sample.sample_surface(target, points,
-                                                                       seed=seed)[0]),
-                              dtype=torch.float32)
+    surface = torch.as_tensor(
+        np.asarray(trimesh.sample.sample_surface(target, points, seed=seed)[0]), dtype=torch.float32
+    )
     betas = torch.zeros(1, body.num_betas, requires_grad=True)
     optimiser = torch.optim.Adam([betas], lr=lr)
     for _ in range(steps):
         vertices = body(betas, pose).vertices[0, ::2]
-        with torch.no_grad():                       # the matches; the distances carry gradients
+        with torch.no_grad():  # the matches; the distances carry gradients
             d = torch.cdist(vertices, surface)
             to_scan, to_body = d.argmin(1), d.argmin(0)
-        loss = 0.5 * ((vertices - surface[to_scan]).norm(dim=-1).mean() +
-                      (surface - vertices[to_body]).norm(dim=-1).mean())
+        loss = 0.5 * (
+            (vertices - surface[to_scan]).norm(dim=-1).mean()
+            + (surface - vertices[to_body]).norm(dim=-1).mean()
+        )
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
     with torch.no_grad():
         vertices = body(betas, pose).vertices[0]
-    return {"vertices": vertices, "faces": body.faces.numpy(), "betas": betas.detach(),
-            "distances": mesh_distances(_trimesh(vertices, body.faces.numpy()), target,
-                                        seed=seed)}
+    return {
+        "vertices": vertices,
+        "faces": body.faces.numpy(),
+        "betas": betas.detach(),
+        "distances": mesh_distances(_trimesh(vertices, body.faces.numpy()), target, seed=seed),
+    }
 
 
 def variance_share(table: np.ndarray, axis: int) -> float:

@@ -65,8 +65,10 @@ from data_synth.skeleton import JOINT, JOINT_NAMES, PARENTS
 OUT = "out/ch01"
 os.makedirs(OUT, exist_ok=True)
 body = stick_figure_body()
-print(f"{len(body.v_template)} vertices, {len(body.faces)} faces, {body.num_joints} joints, "
-      f"{body.num_betas} shape parameters; fast mode: {FAST}")
+print(
+    f"{len(body.v_template)} vertices, {len(body.faces)} faces, {body.num_joints} joints, "
+    f"{body.num_betas} shape parameters; fast mode: {FAST}"
+)
 
 # %% [markdown]
 # ## 1. The body model and its kinematic tree
@@ -85,8 +87,9 @@ for child, parent in enumerate(PARENTS):
         ax.plot(j[[parent, child], 0], j[[parent, child], 1], "k-", lw=2)
 ax.scatter(j[:, 0], j[:, 1], c="tab:red", zorder=3)
 for i in (0, 4, 7, 12, 15, 18, 20):
-    ax.annotate(f"{i} {JOINT_NAMES[i]}", j[i, :2], fontsize=7, xytext=(4, 2),
-                textcoords="offset points")
+    ax.annotate(
+        f"{i} {JOINT_NAMES[i]}", j[i, :2], fontsize=7, xytext=(4, 2), textcoords="offset points"
+    )
 ax.set_aspect("equal")
 ax.set_title("the 24 joints of the rest pose (front view)")
 plt.show()
@@ -104,17 +107,18 @@ plt.show()
 #
 # **Exercise 1.** Write `rodrigues(axis_angle)`: (N, 3) -> (N, 3, 3), in the input's dtype.
 
+
 # %%
 # EXERCISE rodrigues
 def rodrigues(axis_angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices (N, 3, 3) from axis-angle vectors (N, 3)."""
     # BEGIN SOLUTION
-    theta = axis_angle.norm(dim=-1, keepdim=True)                     # (N, 1)
-    k = axis_angle / theta.clamp_min(1e-12)                           # unit axis (any at 0)
+    theta = axis_angle.norm(dim=-1, keepdim=True)  # (N, 1)
+    k = axis_angle / theta.clamp_min(1e-12)  # unit axis (any at 0)
     zero = torch.zeros_like(k[:, 0])
-    K = torch.stack([zero, -k[:, 2], k[:, 1],
-                     k[:, 2], zero, -k[:, 0],
-                     -k[:, 1], k[:, 0], zero], dim=-1).reshape(-1, 3, 3)
+    K = torch.stack(
+        [zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0], -k[:, 1], k[:, 0], zero], dim=-1
+    ).reshape(-1, 3, 3)
     eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
     s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
     return eye + s * K + (1 - c) * (K @ K)
@@ -140,6 +144,7 @@ check("rodrigues", rodrigues)
 # **Exercise 2.** Write `chain_transforms(rotations, joints, parents)`:
 # rotations (B, J, 3, 3), rest joints (B, J, 3), parents (J,) with -1 at the root, returns the
 # posed joints (B, J, 3) and the bone transforms (B, J, 4, 4). A loop over the joints is fine.
+
 
 # %%
 # EXERCISE chain
@@ -181,8 +186,9 @@ palette = plt.get_cmap("tab20")(np.arange(24) % 20)[:, :3]
 palette[20:] = [[0.2, 0.2, 0.2], [0.6, 0.6, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]]
 weight_colours = (body.weights.numpy() @ palette * 255).astype(np.uint8)
 v_rest = body.v_template.numpy()
-image = render_meshes([(v_rest, body.faces.numpy(), weight_colours)], size=(640, 480),
-                      view=(0.3, 0.2, 1.0))
+image = render_meshes(
+    [(v_rest, body.faces.numpy(), weight_colours)], size=(640, 480), view=(0.3, 0.2, 1.0)
+)
 plt.figure(figsize=(7, 5))
 plt.imshow(image)
 plt.axis("off")
@@ -194,12 +200,13 @@ plt.show()
 # bones (B, J, 4, 4), returns the posed points (B, N, 3). Blend first, then apply: one (3 x 4)
 # matrix per point.
 
+
 # %%
 # EXERCISE skin
 def skin(points, weights, bones):
     """Linear blend skinning: posed points (B, N, 3)."""
     # BEGIN SOLUTION
-    T = torch.einsum("bnj,bjkl->bnkl", weights, bones[..., :3, :])   # (B, N, 3, 4)
+    T = torch.einsum("bnj,bjkl->bnkl", weights, bones[..., :3, :])  # (B, N, 3, 4)
     return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
     # END SOLUTION
 
@@ -220,8 +227,9 @@ from data_synth.shape_space import SHAPE_NAMES
 def pose_body(betas, pose):
     """Posed vertices (B, V, 3) and joints (B, J, 3) with your functions."""
     v, joints = body.shaped(betas)
-    posed_joints, bones = chain_transforms(rodrigues(pose.reshape(-1, 3)).reshape(
-        *pose.shape, 3), joints, body.parents)
+    posed_joints, bones = chain_transforms(
+        rodrigues(pose.reshape(-1, 3)).reshape(*pose.shape, 3), joints, body.parents
+    )
     return skin(v, body.weights.expand(len(v), -1, -1), bones), posed_joints
 
 
@@ -234,8 +242,11 @@ faces = body.faces.numpy()
 movie = []
 for t in range(frames):
     v, _ = pose_body(shapes, walk[t].expand(3, -1, -1))
-    movie.append(render_meshes([(x, faces, weight_colours) for x in v.numpy()],
-                               size=(600, 320), view=(1.0, 0.2, 0.9)))
+    movie.append(
+        render_meshes(
+            [(x, faces, weight_colours) for x in v.numpy()], size=(600, 320), view=(1.0, 0.2, 0.9)
+        )
+    )
 import imageio.v2 as imageio
 
 imageio.mimsave(f"{OUT}/walk.gif", movie, duration=1000 / 8, loop=0)
@@ -255,6 +266,7 @@ plt.show()
 #
 # **Exercise 4.** Write `unskin(posed, weights, bones)` with the shapes of `skin`, such that
 # `unskin(skin(x, w, A), w, A) == x`. Invert the blended transform, not each bone.
+
 
 # %%
 # EXERCISE unskin
@@ -285,6 +297,7 @@ check("unskin", unskin)
 #
 # **Exercise 5.** Write `mesh_volume(vertices, faces)`: vertices (B, V, 3), faces (F, 3) integer,
 # returns (B,).
+
 
 # %%
 # EXERCISE volume
@@ -323,12 +336,15 @@ for name, (joint, axis, sign) in bends.items():
     rigid_volume = []
     for pose, posed in zip(poses.numpy(), v.numpy()):
         figure = Figure(nude, np.zeros(10), pose)
-        fv, ff = extract_mesh(figure.sdf, posed.min(0) - 0.1, posed.max(0) + 0.1,
-                              0.015 if FAST else 0.008)
+        fv, ff = extract_mesh(
+            figure.sdf, posed.min(0) - 0.1, posed.max(0) + 0.1, 0.015 if FAST else 0.008
+        )
         rigid_volume.append(mesh_volume(torch.tensor(fv)[None], torch.tensor(ff))[0].item())
     rigid_volume = np.array(rigid_volume)
-    volume_change[name] = (1e6 * (lbs_volume - lbs_volume[0]),
-                           1e6 * (rigid_volume - rigid_volume[0]))
+    volume_change[name] = (
+        1e6 * (lbs_volume - lbs_volume[0]),
+        1e6 * (rigid_volume - rigid_volume[0]),
+    )
 
 fig, ax = plt.subplots(figsize=(6, 4))
 for name, (lbs_dv, rigid_dv) in volume_change.items():
@@ -341,8 +357,10 @@ ax.set_title("volume lost by bending one joint")
 plt.savefig(f"{OUT}/volume_loss.png", dpi=120, bbox_inches="tight")
 plt.show()
 for name, (lbs_dv, rigid_dv) in volume_change.items():
-    print(f"{name} bent {angles[-1]:.0f} degrees: LBS {lbs_dv[-1]:+.0f} cm^3, "
-          f"articulated figure {rigid_dv[-1]:+.0f} cm^3")
+    print(
+        f"{name} bent {angles[-1]:.0f} degrees: LBS {lbs_dv[-1]:+.0f} cm^3, "
+        f"articulated figure {rigid_dv[-1]:+.0f} cm^3"
+    )
 
 # %% [markdown]
 # ## 7. The candy-wrapper twist
@@ -360,7 +378,7 @@ poses[:, JOINT["left_wrist"], 0] = torch.tensor(np.radians(twists), dtype=torch.
 v, _ = pose_body(torch.zeros(len(twists), 10), poses)
 elbow, wrist = rest_joints[0, JOINT["left_elbow"]], rest_joints[0, JOINT["left_wrist"]]
 axis = (wrist - elbow) / (wrist - elbow).norm()
-along = ((body.v_template - elbow) @ axis) / (wrist - elbow).norm()   # 0 at elbow, 1 at wrist
+along = ((body.v_template - elbow) @ axis) / (wrist - elbow).norm()  # 0 at elbow, 1 at wrist
 forearm = ((along > 0.05) & (along < 1.0) & (body.v_template[:, 0] > 0)).nonzero()[:, 0]
 slices = torch.linspace(0.05, 1.0, 9)
 
@@ -373,7 +391,7 @@ def thickness(points):
     return torch.stack([radial[bins == i].mean() for i in range(1, len(slices))])
 
 
-radius = torch.stack([thickness(x) for x in v])                      # (twists, slices)
+radius = torch.stack([thickness(x) for x in v])  # (twists, slices)
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
 centres = (slices[1:] + slices[:-1]) / 2
 for i in sorted({*range(0, len(twists), max(1, len(twists) // 4)), len(twists) - 1}):
@@ -381,16 +399,23 @@ for i in sorted({*range(0, len(twists), max(1, len(twists) // 4)), len(twists) -
 axes[0].set_xlabel("position along the forearm (0: elbow, 1: wrist)")
 axes[0].set_ylabel("thickness (cm)")
 axes[0].legend(fontsize=7)
-image = render_meshes([(v[-1].numpy(), faces, weight_colours)], size=(500, 300),
-                      view=(0.2, 0.4, 1.0), centre=(0.55, 0.46, 0.0), extent=0.35)
+image = render_meshes(
+    [(v[-1].numpy(), faces, weight_colours)],
+    size=(500, 300),
+    view=(0.2, 0.4, 1.0),
+    centre=(0.55, 0.46, 0.0),
+    extent=0.35,
+)
 axes[1].imshow(image)
 axes[1].axis("off")
 axes[1].set_title("the left wrist twisted 180 degrees")
 plt.savefig(f"{OUT}/candy_wrapper.png", dpi=120, bbox_inches="tight")
 plt.show()
 shrink = (radius[-1] / radius[0]).min().item()
-print(f"at a {twists[-1]:.0f} degree twist the thinnest slice keeps {100 * shrink:.0f}% of its "
-      "thickness")
+print(
+    f"at a {twists[-1]:.0f} degree twist the thinnest slice keeps {100 * shrink:.0f}% of its "
+    "thickness"
+)
 
 # %% [markdown]
 # ## Paper vs this course

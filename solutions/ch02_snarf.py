@@ -54,9 +54,14 @@ import numpy as np
 import torch
 import trimesh
 
-from avatarlib.snarf import (SNARF_SEED_BONES, blended_rows, correspondences, implicit_points,
-                             skin_rows)
 from avatarlib.skinning_field import SkinningField
+from avatarlib.snarf import (
+    SNARF_SEED_BONES,
+    blended_rows,
+    correspondences,
+    implicit_points,
+    skin_rows,
+)
 from course.checks.ch02 import check
 from data_synth.body import stick_figure_body
 from data_synth.poses import motion, sample_poses
@@ -68,7 +73,7 @@ torch.manual_seed(0)
 body = stick_figure_body()
 betas = torch.zeros(1, 10)
 canonical = body(betas, torch.tensor(DA_POSE[None], dtype=torch.float32))
-canonical_vertices = canonical.vertices[0]                             # (V, 3)
+canonical_vertices = canonical.vertices[0]  # (V, 3)
 
 
 def relative_bones(pose):
@@ -90,14 +95,14 @@ print(f"canonical body: {len(canonical_vertices)} vertices in the Da-pose; fast 
 # **Exercise 1.** Write `seeds(posed, bones, seed_bones)`: posed (B, N, 3), bones (B, J, 4, 4),
 # a list of K bone indices, returns (B, N, K, 3).
 
+
 # %%
 # EXERCISE seeds
 def seeds(posed, bones, seed_bones):
     """Initial canonical guesses (B, N, K, 3): each posed point moved back by each seed bone."""
     # BEGIN SOLUTION
-    inverse = torch.linalg.inv(bones[:, list(seed_bones)])              # (B, K, 4, 4)
-    return (torch.einsum("bkij,bnj->bnki", inverse[..., :3, :3], posed)
-            + inverse[:, None, :, :3, 3])
+    inverse = torch.linalg.inv(bones[:, list(seed_bones)])  # (B, K, 4, 4)
+    return torch.einsum("bkij,bnj->bnki", inverse[..., :3, :3], posed) + inverse[:, None, :, :3, 3]
     # END SOLUTION
 
 
@@ -126,12 +131,13 @@ check("seeds", seeds)
 #
 # **Exercise 2.** Write `broyden_update(J_inv, dx, dg)`: (M, 3, 3), (M, 3), (M, 3) -> (M, 3, 3).
 
+
 # %%
 # EXERCISE update
 def broyden_update(J_inv, dx, dg):
     """The good-Broyden update of M inverse Jacobians."""
     # BEGIN SOLUTION
-    J_dg = (J_inv @ dg[..., None])[..., 0]                               # (M, 3)
+    J_dg = (J_inv @ dg[..., None])[..., 0]  # (M, 3)
     denominator = (dx * J_dg).sum(-1)[:, None, None]
     return J_inv + (dx - J_dg)[..., None] * (dx[:, None, :] @ J_inv) / denominator
     # END SOLUTION
@@ -150,6 +156,7 @@ check("update", broyden_update)
 # **Exercise 3.** Write `solve_broyden(g, x0, J_inv0, max_steps, cvg_thresh)` where
 # `g(x, rows)` returns the residual (m, 3) of the rows listed in `rows` (m,) at points x (m, 3).
 # Return the roots (M, 3) and a bool validity flag (M,).
+
 
 # %%
 # EXERCISE broyden
@@ -199,18 +206,19 @@ train_weights = body_weights(train_points)
 field = SkinningField(parents=PARENTS)
 optimiser = torch.optim.Adam(field.parameters(), lr=1e-3)
 fit_steps = 150 if FAST else 1500
-for step in range(fit_steps):
+for _ in range(fit_steps):
     batch = torch.randint(len(train_points), (4096,))
     w = field(train_points[batch])
-    loss = -(train_weights[batch] * torch.log(w + 1e-8)).sum(-1).mean()   # cross-entropy
+    loss = -(train_weights[batch] * torch.log(w + 1e-8)).sum(-1).mean()  # cross-entropy
     optimiser.zero_grad()
     loss.backward()
     optimiser.step()
 with torch.no_grad():
     err = (field(surface) - body_weights(surface)).abs().sum(-1)
-print(f"skinning field after {fit_steps} steps: mean L1 weight error {err.mean():.3f} on the "
-      "surface")
-weights_fn = lambda x, batch: field(x)  # noqa: E731  (one field for the whole batch)
+print(
+    f"skinning field after {fit_steps} steps: mean L1 weight error {err.mean():.3f} on the surface"
+)
+weights_fn = lambda x, batch: field(x)  # (one field for the whole batch)
 
 # %% [markdown]
 # Your seeds and your solver now find canonical points for a posed body. Each posed vertex should
@@ -224,7 +232,7 @@ with torch.no_grad():
     idx = torch.randperm(len(canonical_vertices))[: 300 if FAST else 2000]
     xc_true = canonical_vertices[idx][None]
     xd = skin_rows(xc_true[0], weights_fn, bones, torch.zeros(len(idx), dtype=torch.long))[None]
-    x0 = seeds(xd, bones, SNARF_SEED_BONES)                            # (1, N, 9, 3)
+    x0 = seeds(xd, bones, SNARF_SEED_BONES)  # (1, N, 9, 3)
     K = x0.shape[2]
     target = xd[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)
     batch = torch.zeros(len(target), dtype=torch.long)
@@ -240,8 +248,10 @@ with torch.no_grad():
     roots, valid = solve_broyden(g, x0.reshape(-1, 3), J0, 50, 1e-5)
 roots, valid = roots.view(1, -1, K, 3), valid.view(1, -1, K)
 found = ((roots - xc_true[:, :, None]).norm(dim=-1) < 1e-4) & valid
-print(f"{found.any(-1).float().mean():.1%} of posed vertices recovered their canonical vertex "
-      f"within 0.1 mm; {valid.float().sum(-1).mean():.2f} valid candidates per point")
+print(
+    f"{found.any(-1).float().mean():.1%} of posed vertices recovered their canonical vertex "
+    f"within 0.1 mm; {valid.float().sum(-1).mean():.2f} valid candidates per point"
+)
 
 curves = {}
 for rows, norms in history:
@@ -249,7 +259,7 @@ for rows, norms in history:
         if r < 40:
             curves.setdefault(r, []).append(n)
 fig, ax = plt.subplots(figsize=(5, 3.5))
-for r, c in curves.items():
+for c in curves.values():
     ax.semilogy(c, alpha=0.7)
 ax.axhline(1e-5, color="k", ls="--", lw=1)
 ax.set_xlabel("evaluation")
@@ -267,7 +277,7 @@ plt.show()
 
 # %% tags=["experiment"]
 touch = torch.zeros(1, 24, 3)
-touch[0, JOINT["left_shoulder"], 2] = -1.6                      # the arm down, hand on thigh
+touch[0, JOINT["left_shoulder"], 2] = -1.6  # the arm down, hand on thigh
 bones_touch = relative_bones(touch)
 posed_touch = body(betas, touch).vertices[0]
 hand = posed_touch[body.weights[:, JOINT["left_wrist"]] > 0.5]
@@ -314,6 +324,7 @@ plt.show()
 # **Exercise 4.** Write `implicit_root(x_opt, J_inv, xd)`: the detached roots (M, 3), the inverse
 # Jacobians at the roots (M, 3, 3, detached) and the re-skinned roots xd (M, 3) with their graph.
 
+
 # %%
 # EXERCISE implicit
 def implicit_root(x_opt, J_inv, xd):
@@ -333,7 +344,7 @@ check("implicit", implicit_root)
 
 # %% tags=["experiment"]
 small = SkinningField(width=16, depth=2).double()
-fn = lambda x, b: small(x)  # noqa: E731
+fn = lambda x, b: small(x)
 bones64 = relative_bones(test_pose).double()
 xc_small = canonical_vertices[:6].double()[None]
 xd_small = skin_rows(xc_small[0], fn, bones64, torch.zeros(6, dtype=torch.long))[None]
@@ -346,15 +357,18 @@ def roots_of(param):
     with torch.no_grad():
         weight.copy_(param.detach())
     params = {k: (param if v is weight else v) for k, v in small.named_parameters()}
-    f = lambda x, b: torch.func.functional_call(small, params, (x,))  # noqa: E731
+    f = lambda x, b: torch.func.functional_call(small, params, (x,))
     c = correspondences(xd_small, bones64, f, cvg_thresh=1e-10, max_steps=100)
     return implicit_points(c, xd_small, bones64, f)[c.valid].sum(0)
 
 
-passed = torch.autograd.gradcheck(roots_of, (weight.detach().clone().requires_grad_(True),),
-                                  eps=1e-6, atol=1e-5)
-print(f"gradcheck of the implicit gradient w.r.t. the field's output bias: {passed} "
-      f"({int(ok.sum())} of 6 points with valid roots)")
+passed = torch.autograd.gradcheck(
+    roots_of, (weight.detach().clone().requires_grad_(True),), eps=1e-6, atol=1e-5
+)
+print(
+    f"gradcheck of the implicit gradient w.r.t. the field's output bias: {passed} "
+    f"({int(ok.sum())} of 6 points with valid roots)"
+)
 
 # %% [markdown]
 # ## 6. Several candidates, one answer
@@ -366,6 +380,7 @@ print(f"gradcheck of the implicit gradient w.r.t. the field's output bias: {pass
 #
 # **Exercise 5.** Write `max_over_candidates(values, valid, empty)`: values (B, N, K), valid
 # (B, N, K) bool, returns (B, N), with `empty` where no candidate is valid.
+
 
 # %%
 # EXERCISE aggregate
@@ -401,17 +416,22 @@ check("aggregate", max_over_candidates)
 rng = np.random.default_rng(10)
 n_train = 10 if FAST else 40
 train_poses = torch.tensor(sample_poses(rng, n_train, spread=0.5), dtype=torch.float32)
-pose_features = lambda pose: (pose[:, 1:].reshape(len(pose), -1) / np.pi)  # noqa: E731 (B, 69)
+pose_features = lambda pose: pose[:, 1:].reshape(len(pose), -1) / np.pi  # (B, 69)
 with torch.no_grad():
-    posed_train = body(betas.expand(n_train, -1), train_poses).vertices      # (T, V, 3)
+    posed_train = body(betas.expand(n_train, -1), train_poses).vertices  # (T, V, 3)
 backward_net = torch.nn.Sequential(
-    torch.nn.Linear(3 + 69, 256), torch.nn.Softplus(beta=100),
-    torch.nn.Linear(256, 256), torch.nn.Softplus(beta=100),
-    torch.nn.Linear(256, 256), torch.nn.Softplus(beta=100), torch.nn.Linear(256, 24))
+    torch.nn.Linear(3 + 69, 256),
+    torch.nn.Softplus(beta=100),
+    torch.nn.Linear(256, 256),
+    torch.nn.Softplus(beta=100),
+    torch.nn.Linear(256, 256),
+    torch.nn.Softplus(beta=100),
+    torch.nn.Linear(256, 24),
+)
 optimiser = torch.optim.Adam(backward_net.parameters(), lr=1e-3)
 V = len(canonical_vertices)
 features = pose_features(train_poses)
-for step in range(200 if FAST else 3000):
+for _ in range(200 if FAST else 3000):
     t = torch.randint(n_train, (4096,))
     v = torch.randint(V, (4096,))
     logits = backward_net(torch.cat([posed_train[t, v], features[t]], -1))
@@ -423,8 +443,9 @@ for step in range(200 if FAST else 3000):
 
 def backward_skinning(xd, pose):
     """Canonical points (N, 3) of posed points (N, 3) by the pose-conditioned baseline."""
-    w = torch.softmax(20 * backward_net(torch.cat([xd, pose_features(pose).expand(len(xd), -1)],
-                                                  -1)), -1)
+    w = torch.softmax(
+        20 * backward_net(torch.cat([xd, pose_features(pose).expand(len(xd), -1)], -1)), -1
+    )
     T = (w @ relative_bones(pose)[0, :, :3].reshape(24, 12)).view(-1, 3, 4)
     return torch.linalg.solve(T[..., :3], (xd - T[..., 3])[..., None])[..., 0]
 
@@ -439,11 +460,15 @@ def forward_skinning(xd, pose):
 
 
 frames = 2 if FAST else 4
-test_sets = {"held-out random": torch.tensor(sample_poses(np.random.default_rng(11), frames,
-                                                          spread=0.5), dtype=torch.float32)}
+test_sets = {
+    "held-out random": torch.tensor(
+        sample_poses(np.random.default_rng(11), frames, spread=0.5), dtype=torch.float32
+    )
+}
 for name in ("walk", "wave", "squat"):
-    test_sets[name] = torch.tensor(motion(name, 8)[1::max(1, 8 // frames)][:frames],
-                                   dtype=torch.float32)
+    test_sets[name] = torch.tensor(
+        motion(name, 8)[1 :: max(1, 8 // frames)][:frames], dtype=torch.float32
+    )
 n_points = 200 if FAST else 1000
 rows = []
 with torch.no_grad():
@@ -453,17 +478,26 @@ with torch.no_grad():
         for pose in poses:
             v = torch.randperm(V)[:n_points]
             xd = body(betas, pose[None]).vertices[0, v]
-            errors["backward"].append((backward_skinning(xd, pose[None]) -
-                                       canonical_vertices[v]).norm(dim=-1))
+            errors["backward"].append(
+                (backward_skinning(xd, pose[None]) - canonical_vertices[v]).norm(dim=-1)
+            )
             found, has = forward_skinning(xd, pose[None])
             misses += int((~has).sum())
             errors["forward"].append((found - canonical_vertices[v]).norm(dim=-1)[has])
         e_b, e_f = torch.cat(errors["backward"]), torch.cat(errors["forward"])
-        rows.append((name, 100 * e_b.median().item(), (e_b < 0.01).float().mean().item(),
-                     100 * e_f.median().item(), (e_f < 0.01).float().mean().item(),
-                     misses / (n_points * len(poses))))
-print(f"{'poses':>16} | backward: median cm, within 1 cm | forward: median cm, within 1 cm, "
-      "no root")
+        rows.append(
+            (
+                name,
+                100 * e_b.median().item(),
+                (e_b < 0.01).float().mean().item(),
+                100 * e_f.median().item(),
+                (e_f < 0.01).float().mean().item(),
+                misses / (n_points * len(poses)),
+            )
+        )
+print(
+    f"{'poses':>16} | backward: median cm, within 1 cm | forward: median cm, within 1 cm, no root"
+)
 for name, mb, fb, mf, ff, miss in rows:
     print(f"{name:>16} | {mb:8.2f} {fb:8.1%} | {mf:8.2f} {ff:8.1%} {miss:8.1%}")
 

@@ -75,12 +75,14 @@ os.makedirs(OUT, exist_ok=True)
 SEED = int(os.environ.get("AVATAR_SEED", 0))  # the seed of the avatars' training runs
 torch.manual_seed(0)
 subject = load_subject()
-figure = subject.canonical_figure()                  # the true clothed shape, canonical pose
+figure = subject.canonical_figure()  # the true clothed shape, canonical pose
 lo = subject.canonical_vertices.min(0).values - 0.1
 hi = subject.canonical_vertices.max(0).values + 0.1
-bounds = torch.stack([lo, hi])                      # (2, 3) box around the canonical body
-print(f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.identity.sleeve:.2f}"
-      f"; fast mode: {FAST}")
+bounds = torch.stack([lo, hi])  # (2, 3) box around the canonical body
+print(
+    f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.identity.sleeve:.2f}"
+    f"; fast mode: {FAST}"
+)
 
 # %% [markdown]
 # ## 1. Positional encoding
@@ -101,6 +103,7 @@ print(f"subject {subject.index}: {subject.identity.bottom}, sleeves {subject.ide
 # **Exercise 1.** Write `encode(x, frequencies)`: x (N, 3), returns (N, 3 (1 + 2L)), the raw
 # input first, then for each frequency the three sines, then the three cosines.
 
+
 # %%
 # EXERCISE encode
 def encode(x, frequencies):
@@ -108,7 +111,7 @@ def encode(x, frequencies):
     # BEGIN SOLUTION
     features = [x]
     for level in range(frequencies):
-        features += [torch.sin(2.0 ** level * x), torch.cos(2.0 ** level * x)]
+        features += [torch.sin(2.0**level * x), torch.cos(2.0**level * x)]
     return torch.cat(features, -1)
     # END SOLUTION
 
@@ -128,6 +131,7 @@ check("encode", encode)
 # **Exercise 2.** Write `sample_points(surface, n, sigma, bounds, generator)`: surface (S, 3)
 # samples, returns (n + n // 8, 3): first n near-surface points, then n // 8 box points, bounds
 # (2, 3) = (min, max). Use the generator for every random draw.
+
 
 # %%
 # EXERCISE sample
@@ -151,8 +155,12 @@ check("sample", sample_points)
 
 # %% tags=["experiment"]
 true_mesh = extract_mesh(lambda x: -figure.sdf(x), bounds, 128)
-surface = torch.as_tensor(trimesh.sample.sample_surface(
-    trimesh.Trimesh(true_mesh.vertices, true_mesh.faces), 50000, seed=0)[0], dtype=torch.float32)
+surface = torch.as_tensor(
+    trimesh.sample.sample_surface(
+        trimesh.Trimesh(true_mesh.vertices, true_mesh.faces), 50000, seed=0
+    )[0],
+    dtype=torch.float32,
+)
 g = torch.Generator().manual_seed(0)
 test_points = sample_points(surface, 20000, 0.01, bounds, g)
 test_inside = figure.sdf(test_points) < 0
@@ -163,7 +171,7 @@ def fit_canonical(frequencies):
     torch.manual_seed(0)
     net = OccupancyNetwork(frequencies=frequencies, width=128, depth=5, skips=(2,))
     optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for step in range(fit_steps):
+    for _ in range(fit_steps):
         x = sample_points(surface, 2000, 0.01, bounds, g)
         loss = occupancy_loss(net(x), figure.sdf(x) < 0)
         optimiser.zero_grad()
@@ -171,13 +179,17 @@ def fit_canonical(frequencies):
         optimiser.step()
     with torch.no_grad():
         inside = net(test_points) > 0
-    return net, [intersection_over_union(inside[:20000], test_inside[:20000]),
-                 intersection_over_union(inside[20000:], test_inside[20000:])]
+    return net, [
+        intersection_over_union(inside[:20000], test_inside[:20000]),
+        intersection_over_union(inside[20000:], test_inside[20000:]),
+    ]
+
 
 # %% [markdown]
 # **Exercise 5** comes first here, since we need it to score: write
 # `intersection_over_union(predicted, target)` for two bool masks of the same shape; two empty
 # masks agree perfectly (1.0).
+
 
 # %%
 # EXERCISE iou
@@ -197,22 +209,31 @@ canonical_nets = {}
 for frequencies in (0, 4, 6):
     start = time.time()
     canonical_nets[frequencies], (near_iou, box_iou) = fit_canonical(frequencies)
-    print(f"L = {frequencies}: IoU near the surface {near_iou:.3f}, in the box {box_iou:.3f} "
-          f"({fit_steps} steps, {time.time() - start:.0f} s)")
+    print(
+        f"L = {frequencies}: IoU near the surface {near_iou:.3f}, in the box {box_iou:.3f} "
+        f"({fit_steps} steps, {time.time() - start:.0f} s)"
+    )
 net = canonical_nets[6]
 
 fig, axes = plt.subplots(1, 4, figsize=(14, 4.5))
-ys, xs = torch.meshgrid(torch.linspace(-1.1, 0.9, 200), torch.linspace(-0.9, 0.9, 180),
-                        indexing="ij")
+ys, xs = torch.meshgrid(
+    torch.linspace(-1.1, 0.9, 200), torch.linspace(-0.9, 0.9, 180), indexing="ij"
+)
 plane = torch.stack([xs, ys, torch.zeros_like(xs)], -1).reshape(-1, 3)
 with torch.no_grad():
-    panels = [(-figure.sdf(plane), "true shape (z = 0)"),
-              (canonical_nets[0](plane), "occupancy, no encoding"),
-              (canonical_nets[4](plane), "occupancy, L = 4"),
-              (net(plane), "occupancy, L = 6")]
+    panels = [
+        (-figure.sdf(plane), "true shape (z = 0)"),
+        (canonical_nets[0](plane), "occupancy, no encoding"),
+        (canonical_nets[4](plane), "occupancy, L = 4"),
+        (net(plane), "occupancy, L = 6"),
+    ]
 for ax, (value, title) in zip(axes, panels):
-    ax.imshow((value.view(200, 180) > 0).numpy(), origin="lower", cmap="Greys",
-              extent=(-0.9, 0.9, -1.1, 0.9))
+    ax.imshow(
+        (value.view(200, 180) > 0).numpy(),
+        origin="lower",
+        cmap="Greys",
+        extent=(-0.9, 0.9, -1.1, 0.9),
+    )
     ax.set_title(title)
     ax.set_axis_off()
 plt.savefig(f"{OUT}/encoding.png", dpi=110, bbox_inches="tight")
@@ -239,6 +260,7 @@ plt.show()
 # nodes, returns a (R, R, R) bool tensor, True for cells with corners on both sides (`> level`
 # is inside).
 
+
 # %%
 # EXERCISE active
 def find_active_cells(values, level):
@@ -246,8 +268,12 @@ def find_active_cells(values, level):
     # BEGIN SOLUTION
     inside = (values > level).long()
     R = [n - 1 for n in values.shape]
-    count = sum(inside[i:i + R[0], j:j + R[1], k:k + R[2]]      # one shifted grid per corner
-                for i in (0, 1) for j in (0, 1) for k in (0, 1))
+    count = sum(
+        inside[i : i + R[0], j : j + R[1], k : k + R[2]]  # one shifted grid per corner
+        for i in (0, 1)
+        for j in (0, 1)
+        for k in (0, 1)
+    )
     return (count > 0) & (count < 8)
     # END SOLUTION
 
@@ -259,7 +285,7 @@ check("active", find_active_cells)
 # The refined cells, level by level, in a slice through the body, and the evaluations each way:
 
 # %% tags=["experiment"]
-field = lambda x: net(x)  # noqa: E731
+field = lambda x: net(x)
 resolution = 64 if FAST else 128
 start = time.time()
 refined = mise(field, bounds, resolution)
@@ -271,9 +297,11 @@ v_mise, f_mise = marching_cubes(refined.values, bounds)
 v_dense, f_dense = marching_cubes(dense.values, bounds)
 gap = torch.cdist(torch.as_tensor(v_mise), torch.as_tensor(v_dense)).amin(-1).max()
 voxel = float((bounds[1] - bounds[0]).max()) / resolution
-print(f"{resolution}^3: dense {dense.evaluations:,} evaluations ({dense_time:.1f} s), MISE "
-      f"{refined.evaluations:,} ({mise_time:.1f} s), {dense.evaluations / refined.evaluations:.1f}"
-      f" times fewer; farthest MISE vertex from the dense mesh: {gap / voxel:.2f} voxels")
+print(
+    f"{resolution}^3: dense {dense.evaluations:,} evaluations ({dense_time:.1f} s), MISE "
+    f"{refined.evaluations:,} ({mise_time:.1f} s), {dense.evaluations / refined.evaluations:.1f}"
+    f" times fewer; farthest MISE vertex from the dense mesh: {gap / voxel:.2f} voxels"
+)
 
 fig, axes = plt.subplots(1, len(refined.active) + 1, figsize=(12, 4.2))
 for ax, active in zip(axes, refined.active):
@@ -281,15 +309,14 @@ for ax, active in zip(axes, refined.active):
     ax.imshow(active[:, :, r // 2].T.numpy(), origin="lower", cmap="Blues")
     ax.set_title(f"active cells at {r}^3 ({int(active.sum()):,})")
     ax.set_axis_off()
-axes[-1].imshow(refined.evaluated[:, :, resolution // 2].T.numpy(), origin="lower",
-                cmap="Greys")
+axes[-1].imshow(refined.evaluated[:, :, resolution // 2].T.numpy(), origin="lower", cmap="Greys")
 axes[-1].set_title(f"evaluated nodes at {resolution}^3")
 axes[-1].set_axis_off()
 plt.savefig(f"{OUT}/mise.png", dpi=110, bbox_inches="tight")
 plt.show()
 
 normals = field_normals(field, torch.as_tensor(v_mise))
-shade = ((normals.numpy() * 0.5 + 0.5) * 255).astype(np.uint8)      # normal map colours
+shade = ((normals.numpy() * 0.5 + 0.5) * 255).astype(np.uint8)  # normal map colours
 plt.imshow(render_meshes([(v_mise, f_mise, shade)], size=(420, 420)))
 plt.axis("off")
 plt.title("canonical mesh by MISE, coloured by the field's normals")
@@ -312,6 +339,7 @@ plt.show()
 # **Exercise 4.** Write `joint_targets(joints, parents)`: joints (J, 3), parents a list with -1 for
 # the root, returns points (J + C, 3) and one-hot targets (J + C, J): first every joint with its
 # own bone, then, for every joint j with a parent in order, joint j with its parent's bone.
+
 
 # %%
 # EXERCISE targets
@@ -348,19 +376,23 @@ check("targets", joint_targets)
 scans = subject.scans("random", 48)
 train_scans, held_out = scans.subset(slice(0, 40)), scans.subset(slice(40, 48))
 recipe = Recipe(steps=30, warmup=30, bootstrap_steps=10, points=200) if FAST else Recipe()
-RUN = f"_seed{SEED}{'_fast' if FAST else ''}"   # checkpoints: a rerun resumes (or reloads) them
+RUN = f"_seed{SEED}{'_fast' if FAST else ''}"  # checkpoints: a rerun resumes (or reloads) them
 
 
 def new_avatar(seed=SEED):
     torch.manual_seed(seed)
-    return SnarfAvatar(PARENTS, OccupancyNetwork(frequencies=6, width=128, depth=5, skips=(2,)),
-                       SkinningField(parents=PARENTS.tolist(), width=64))
+    return SnarfAvatar(
+        PARENTS,
+        OccupancyNetwork(frequencies=6, width=128, depth=5, skips=(2,)),
+        SkinningField(parents=PARENTS.tolist(), width=64),
+    )
 
 
 avatar = new_avatar()
 start = time.time()
-history = train_avatar(avatar, train_scans, recipe, subject.canonical_joints,
-                       checkpoint=f"{OUT}/avatar{RUN}.pt")
+history = train_avatar(
+    avatar, train_scans, recipe, subject.canonical_joints, checkpoint=f"{OUT}/avatar{RUN}.pt"
+)
 print(f"trained in {time.time() - start:.0f} s")
 bce = [(h["step"], h["bce"]) for h in history if "bce" in h]
 plt.figure(figsize=(5, 3))
@@ -378,14 +410,17 @@ with torch.no_grad():
     avatar_mesh = extract_mesh(avatar.canonical, bounds, 64 if FAST else 128)
     verts = torch.as_tensor(avatar_mesh.vertices)
     weights = avatar.skinning(verts)
-    new_poses = torch.as_tensor(np.stack([motion(m, 8)[3] for m in ("walk", "wave", "squat")]),
-                                dtype=torch.float32)
+    new_poses = torch.as_tensor(
+        np.stack([motion(m, 8)[3] for m in ("walk", "wave", "squat")]), dtype=torch.float32
+    )
     posed_verts = lbs(verts[None].expand(3, -1, -1), weights, subject.relative_bones(new_poses))
 if len(avatar_mesh.faces):
     colours = (plt.cm.tab20(weights.argmax(-1).numpy() % 20)[:, :3] * 255).astype(np.uint8)
-    image = render_meshes([(verts.numpy(), avatar_mesh.faces, colours)] +
-                          [(v.numpy(), avatar_mesh.faces, colours) for v in posed_verts],
-                          size=(900, 320))
+    image = render_meshes(
+        [(verts.numpy(), avatar_mesh.faces, colours)]
+        + [(v.numpy(), avatar_mesh.faces, colours) for v in posed_verts],
+        size=(900, 320),
+    )
     plt.figure(figsize=(11, 4))
     plt.imshow(image)
     plt.axis("off")
@@ -414,8 +449,12 @@ else:
 torch.manual_seed(SEED)
 baseline = PoseOccupancy(frequencies=6, width=128, depth=5, skips=(2,))
 start = time.time()
-train_avatar(baseline, train_scans, Recipe(**{**vars(recipe), "batch": 8, "points": 1000}),
-             checkpoint=f"{OUT}/baseline{RUN}.pt")
+train_avatar(
+    baseline,
+    train_scans,
+    Recipe(**{**vars(recipe), "batch": 8, "points": 1000}),
+    checkpoint=f"{OUT}/baseline{RUN}.pt",
+)
 print(f"baseline trained in {time.time() - start:.0f} s")
 
 body_weights = VertexWeights(subject.canonical_vertices, subject.body.weights, k=10)
@@ -427,9 +466,11 @@ def ceiling(points, bones, poses):
     return hard_max(values, corr.valid)
 
 
-models = {"SNARF": lambda p, b, q: avatar(p, b, "hard").logits,
-          "pose-conditioned": lambda p, b, q: baseline(p, q),
-          "ceiling": ceiling}
+models = {
+    "SNARF": lambda p, b, q: avatar(p, b, "hard").logits,
+    "pose-conditioned": lambda p, b, q: baseline(p, q),
+    "ceiling": ceiling,
+}
 frames = 2 if FAST else 4
 test_sets = {"held-out random": held_out}
 for name in ("walk", "wave", "squat"):
@@ -441,18 +482,26 @@ with torch.no_grad():
         pick = torch.linspace(0, len(data) - 1, frames).round().long()
         for model_name, predict in models.items():
             scores = []
-            for f in pick.tolist():   # near and box points in one search
-                points = torch.cat([data.near[f:f + 1, :n_test], data.box[f:f + 1, :n_test]], 1)
-                inside = predict(points, data.bones[f:f + 1], data.poses[f:f + 1]) > 0
-                scores.append((intersection_over_union(inside[:, :n_test],
-                                                       data.near_inside[f:f + 1, :n_test]),
-                               intersection_over_union(inside[:, n_test:],
-                                                       data.box_inside[f:f + 1, :n_test])))
+            for f in pick.tolist():  # near and box points in one search
+                points = torch.cat([data.near[f : f + 1, :n_test], data.box[f : f + 1, :n_test]], 1)
+                inside = predict(points, data.bones[f : f + 1], data.poses[f : f + 1]) > 0
+                scores.append(
+                    (
+                        intersection_over_union(
+                            inside[:, :n_test], data.near_inside[f : f + 1, :n_test]
+                        ),
+                        intersection_over_union(
+                            inside[:, n_test:], data.box_inside[f : f + 1, :n_test]
+                        ),
+                    )
+                )
             table[set_name, model_name] = np.mean(scores, 0)
 print(f"{'IoU near / box':>18} | " + " | ".join(f"{m:>17}" for m in models))
 for set_name in test_sets:
-    print(f"{set_name:>18} | " + " | ".join(
-        f"{table[set_name, m][0]:8.3f} {table[set_name, m][1]:8.3f}" for m in models))
+    print(
+        f"{set_name:>18} | "
+        + " | ".join(f"{table[set_name, m][0]:8.3f} {table[set_name, m][1]:8.3f}" for m in models)
+    )
 
 # %% [markdown]
 # SNARF's canonical networks do not know about poses, so what they learned from random poses
@@ -475,20 +524,37 @@ for set_name in test_sets:
 # %% tags=["experiment"]
 short = Recipe(**{**vars(recipe), "steps": 150 if not FAST else 20, "bootstrap_steps": 75})
 ablation_scores = {}
-for name, variant in (("with bootstrapping", short),
-                      ("without", Recipe(**{**vars(short), "warmup": 0, "bootstrap_steps": 0,
-                                            "bootstrap_after": 0.0}))):
+for name, variant in (
+    ("with bootstrapping", short),
+    (
+        "without",
+        Recipe(**{**vars(short), "warmup": 0, "bootstrap_steps": 0, "bootstrap_after": 0.0}),
+    ),
+):
     model = new_avatar()
     start = time.time()
-    train_avatar(model, train_scans, variant, subject.canonical_joints,
-                 checkpoint=f"{OUT}/short_{name.split()[0]}{RUN}.pt", progress=False)
+    train_avatar(
+        model,
+        train_scans,
+        variant,
+        subject.canonical_joints,
+        checkpoint=f"{OUT}/short_{name.split()[0]}{RUN}.pt",
+        progress=False,
+    )
     with torch.no_grad():
-        scores = [intersection_over_union(
-            model(held_out.near[f:f + 1, :n_test], held_out.bones[f:f + 1], "hard").logits > 0,
-            held_out.near_inside[f:f + 1, :n_test]) for f in range(frames)]
+        scores = [
+            intersection_over_union(
+                model(held_out.near[f : f + 1, :n_test], held_out.bones[f : f + 1], "hard").logits
+                > 0,
+                held_out.near_inside[f : f + 1, :n_test],
+            )
+            for f in range(frames)
+        ]
     ablation_scores[name] = float(np.mean(scores))
-    print(f"{name:>20}: near-surface IoU on held-out poses {ablation_scores[name]:.3f} "
-          f"({time.time() - start:.0f} s)")
+    print(
+        f"{name:>20}: near-surface IoU on held-out poses {ablation_scores[name]:.3f} "
+        f"({time.time() - start:.0f} s)"
+    )
 
 # %% [markdown]
 # ## Paper vs this course

@@ -70,7 +70,7 @@ from pipeline.job import bone_colours
 
 OUT = "out/ch04"
 os.makedirs(OUT, exist_ok=True)
-RES = 32 if FAST else 128            # meshing resolution (MISE from 32^3)
+RES = 32 if FAST else 128  # meshing resolution (MISE from 32^3)
 body = stick_figure_body()
 torch.manual_seed(0)
 print(f"fast mode: {FAST}")
@@ -90,6 +90,7 @@ print(f"fast mode: {FAST}")
 # $f(x, z)$ from a point and a code to an occupancy logit, trained once with a PointNet-style
 # encoder (a shared MLP on labelled points, then the max over points) and once with a code table.
 
+
 # %%
 def ellipses(n, generator):
     """(n, 3): radii in [0.2, 0.8] and an angle per ellipse."""
@@ -106,13 +107,14 @@ def ellipse_points(shapes, n, generator):
 
 
 def mlp(a, b, width=64):
-    return nn.Sequential(nn.Linear(a, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
-                         nn.Linear(width, b))
+    return nn.Sequential(
+        nn.Linear(a, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(), nn.Linear(width, b)
+    )
 
 
 g = torch.Generator().manual_seed(0)
 toy_train, toy_test = ellipses(64, g), ellipses(16, g)
-decode = lambda net, x, z: net(torch.cat([x, z[:, None].expand(-1, x.shape[1], -1)], -1))[..., 0]  # noqa: E731
+decode = lambda net, x, z: net(torch.cat([x, z[:, None].expand(-1, x.shape[1], -1)], -1))[..., 0]
 toy_steps, Z = (100 if FAST else 2000), 8
 
 
@@ -138,35 +140,50 @@ def toy_fit_codes(net, shapes, steps):
 
 torch.manual_seed(0)
 encoder, enc_decoder = nn.ModuleDict({"point": mlp(3, 64), "out": mlp(64, Z)}), mlp(2 + Z, 1)
+
+
 def encode(x, inside):
     return encoder["out"](encoder["point"](torch.cat([x, inside[..., None].float()], -1)).amax(1))
+
+
 auto_decoder, table = mlp(2 + Z, 1), nn.Parameter(torch.zeros(64, Z))
 opt_enc = torch.optim.Adam([*encoder.parameters(), *enc_decoder.parameters()], lr=1e-3)
 opt_auto = torch.optim.Adam([*auto_decoder.parameters(), table], lr=1e-3)
 start = time.time()
-for step in range(toy_steps):
+for _ in range(toy_steps):
     pick = torch.randint(64, (16,), generator=g)
     x, inside = ellipse_points(toy_train[pick], 256, g)
-    for net, z, opt in ((enc_decoder, encode(x, inside), opt_enc),
-                        (auto_decoder, table[pick], opt_auto)):
+    for net, z, opt in (
+        (enc_decoder, encode(x, inside), opt_enc),
+        (auto_decoder, table[pick], opt_auto),
+    ):
         loss = nn.functional.binary_cross_entropy_with_logits(decode(net, x, z), inside.float())
         loss = loss + 1e-3 * z.square().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-probe = {split: ellipse_points(s, 256, torch.Generator().manual_seed(2))
-         for split, s in (("train", toy_train), ("test", toy_test))}
+probe = {
+    split: ellipse_points(s, 256, torch.Generator().manual_seed(2))
+    for split, s in (("train", toy_train), ("test", toy_test))
+}
 with torch.no_grad():
-    toy = {"encoder": [toy_iou(enc_decoder, encode(*probe[s]), shapes)
-                       for s, shapes in (("train", toy_train), ("test", toy_test))]}
+    toy = {
+        "encoder": [
+            toy_iou(enc_decoder, encode(*probe[s]), shapes)
+            for s, shapes in (("train", toy_train), ("test", toy_test))
+        ]
+    }
 fit_steps = 20 if FAST else 300
-toy["auto-decoder"] = [toy_iou(auto_decoder, table.detach(), toy_train),
-                       toy_iou(auto_decoder, toy_fit_codes(auto_decoder, toy_test, fit_steps),
-                               toy_test)]
+toy["auto-decoder"] = [
+    toy_iou(auto_decoder, table.detach(), toy_train),
+    toy_iou(auto_decoder, toy_fit_codes(auto_decoder, toy_test, fit_steps), toy_test),
+]
 for name, (train_iou, test_iou) in toy.items():
     print(f"{name:>13}: IoU on its training ellipses {train_iou:.3f}, on new ones {test_iou:.3f}")
-print(f"({toy_steps} steps each, {time.time() - start:.0f} s; new codes of the auto-decoder: "
-      f"{fit_steps} steps of optimisation)")
+print(
+    f"({toy_steps} steps each, {time.time() - start:.0f} s; new codes of the auto-decoder: "
+    f"{fit_steps} steps of optimisation)"
+)
 
 # %% [markdown]
 # The encoder answers a new shape in one pass; the auto-decoder pays an optimisation for it, and
@@ -183,6 +200,7 @@ print(f"({toy_steps} steps each, {time.time() - start:.0f} s; new codes of the a
 #
 # **Exercise 1.** Write `sample_codes(codes, n, scale, generator)`: codes (S, Z) the learned
 # table, returns (n, Z). Draw $\epsilon$ as `torch.randn(n, Z, generator=generator)`.
+
 
 # %%
 # EXERCISE sample_codes
@@ -214,6 +232,7 @@ check("sample_codes", sample_codes)
 # **Exercise 2.** Write `adain(h, gamma, beta)`: h (B, C, D, H, W), gamma and beta (B, C),
 # returns (B, C, D, H, W).
 
+
 # %%
 # EXERCISE adain
 def adain(h, gamma, beta):
@@ -239,14 +258,16 @@ check("adain", adain)
 # (B, N, 3), bounds (2, 3) the box corners; returns (B, N, C). Points outside the box take the
 # value of the nearest face (`padding_mode="border"`).
 
+
 # %%
 # EXERCISE sample_features
 def sample_features(volume, x, bounds):
     """Trilinear features (B, N, C) of the volume at points x (B, N, 3)."""
     # BEGIN SOLUTION
-    grid = 2 * (x - bounds[0]) / (bounds[1] - bounds[0]) - 1          # (B, N, 3) in [-1, 1]
-    out = nn.functional.grid_sample(volume, grid[:, :, None, None], mode="bilinear",
-                                    padding_mode="border", align_corners=True)
+    grid = 2 * (x - bounds[0]) / (bounds[1] - bounds[0]) - 1  # (B, N, 3) in [-1, 1]
+    out = nn.functional.grid_sample(
+        volume, grid[:, :, None, None], mode="bilinear", padding_mode="border", align_corners=True
+    )
     return out[..., 0, 0].transpose(1, 2)
     # END SOLUTION
 
@@ -277,8 +298,10 @@ check("sample_features", sample_features)
 
 # %%
 model, codes, info = coarse.load()
-print(f"the shipped model: {len(info['history'])} steps, {len(codes.codes)} codes; final posed "
-      f"BCE {np.mean([h['bce'] for h in info['history'][-200:]]):.3f}")
+print(
+    f"the shipped model: {len(info['history'])} steps, {len(codes.codes)} codes; final posed "
+    f"BCE {np.mean([h['bce'] for h in info['history'][-200:]]):.3f}"
+)
 identities = [subject(0, i) for i in range(len(codes.codes))]
 with torch.no_grad():
     volumes = model.generator(codes.codes[:3])
@@ -304,8 +327,9 @@ plt.show()
 # Vertices of 200 random body shapes, Da-pose:
 
 # %%
-betas = torch.as_tensor(np.stack([sample_betas(np.random.default_rng(i), 10)
-                                  for i in range(200)]), dtype=torch.float32)
+betas = torch.as_tensor(
+    np.stack([sample_betas(np.random.default_rng(i), 10) for i in range(200)]), dtype=torch.float32
+)
 da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
 neutral = body(torch.zeros(1, 10), da).vertices[0]
 with torch.no_grad():
@@ -313,8 +337,10 @@ with torch.no_grad():
     warped = model.warp(shaped, betas)
 before = (shaped - neutral).norm(dim=-1).mean().item()
 after = (warped - neutral).norm(dim=-1).mean().item()
-print(f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwarped, "
-      f"{1000 * after:.1f} mm warped")
+print(
+    f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwarped, "
+    f"{1000 * after:.1f} mm warped"
+)
 
 # %% [markdown]
 # Far worse than the 3 mm it started from. In joint training the BCE uses the warp too (moving
@@ -340,9 +366,13 @@ print(f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwar
 
 # %% tags=["experiment"]
 scans = load_population(8 if FAST else 64, progress=not FAST)
-short = (CoarseRecipe(steps=4, warmup=4, bootstrap_steps=2, batch=2, points=100, warp_steps=10)
-         if FAST else dataclasses.replace(coarse.RECIPE, steps=250, warmup=150,
-                                          bootstrap_steps=100, warp_steps=1000))
+short = (
+    CoarseRecipe(steps=4, warmup=4, bootstrap_steps=2, batch=2, points=100, warp_steps=10)
+    if FAST
+    else dataclasses.replace(
+        coarse.RECIPE, steps=250, warmup=150, bootstrap_steps=100, warp_steps=1000
+    )
+)
 start = time.time()
 _, _, history = coarse.train(scans, short, progress=not FAST)
 print(f"{short.warmup} + {short.steps} steps in {time.time() - start:.0f} s")
@@ -364,6 +394,7 @@ plt.show()
 # code-conditioned field, and any pose is then plain LBS of the vertices: no search. Colours
 # blend the bones' colours by the predicted weights.
 
+
 # %%
 def person(z, betas, resolution=RES):
     """Canonical mesh of the person (z (1, Z), betas (1, K)): vertices (V, 3), faces, colours."""
@@ -377,12 +408,20 @@ def person(z, betas, resolution=RES):
 rng = np.random.default_rng(0)
 new_codes = codes.sample(5, generator=torch.Generator().manual_seed(0))
 start = time.time()
-people = [person(new_codes[i:i + 1], torch.as_tensor(sample_betas(rng), dtype=torch.float32)[None])
-          for i in range(5)]
+people = [
+    person(new_codes[i : i + 1], torch.as_tensor(sample_betas(rng), dtype=torch.float32)[None])
+    for i in range(5)
+]
 print(f"5 people sampled and meshed at {RES}^3 in {time.time() - start:.1f} s")
 plt.figure(figsize=(12, 3.5))
-plt.imshow(render_meshes([(v.numpy(), f, c) for v, f, c in people], size=(1100, 320),
-                         spacing=1.9, view=(0.2, 0.1, 1.0)))
+plt.imshow(
+    render_meshes(
+        [(v.numpy(), f, c) for v, f, c in people],
+        size=(1100, 320),
+        spacing=1.9,
+        view=(0.2, 0.1, 1.0),
+    )
+)
 plt.axis("off")
 plt.show()
 
@@ -391,15 +430,22 @@ plt.show()
 # fixed at the neutral one: a skirt becomes trousers, sleeves grow, through shapes no scan had.
 
 # %% tags=["experiment"]
-pair = [i for i, idt in enumerate(identities) if idt.bottom == "skirt"][:1] + \
-       [i for i, idt in enumerate(identities) if idt.bottom == "trousers" and idt.sleeve > 0.8][:1]
+pair = [i for i, idt in enumerate(identities) if idt.bottom == "skirt"][:1] + [
+    i for i, idt in enumerate(identities) if idt.bottom == "trousers" and idt.sleeve > 0.8
+][:1]
 zero = torch.zeros(1, 10)
 za, zb = codes.codes[pair[0]].detach(), codes.codes[pair[1]].detach()
 steps = np.linspace(0, 1, 3 if FAST else 5)
 frames = [person(((1 - t) * za + t * zb)[None], zero) for t in steps]
 plt.figure(figsize=(12, 3.5))
-plt.imshow(render_meshes([(v.numpy(), f, c) for v, f, c in frames], size=(1100, 320),
-                         spacing=1.9, view=(0.2, 0.1, 1.0)))
+plt.imshow(
+    render_meshes(
+        [(v.numpy(), f, c) for v, f, c in frames],
+        size=(1100, 320),
+        spacing=1.9,
+        view=(0.2, 0.1, 1.0),
+    )
+)
 plt.title(f"training scan {pair[0]} to scan {pair[1]}")
 plt.axis("off")
 plt.show()
@@ -420,12 +466,14 @@ for r in range(3):
     for c, b1 in enumerate((-2.0, 0.0, 2.0)):
         betas = torch.zeros(1, 10)
         betas[0, 0] = b1
-        v, f, col = person(grid_codes[r:r + 1], betas)
+        v, f, col = person(grid_codes[r : r + 1], betas)
         heights[r, c] = measure.height(v)
-        garments[r, c] = measure.model_garments(model, grid_codes[r:r + 1], betas)
+        garments[r, c] = measure.model_garments(model, grid_codes[r : r + 1], betas)
         tiles.append((v.numpy(), f, col))
-rows = [render_meshes(tiles[3 * r:3 * r + 3], size=(600, 300), spacing=1.9,
-                      view=(0.2, 0.1, 1.0)) for r in range(3)]
+rows = [
+    render_meshes(tiles[3 * r : 3 * r + 3], size=(600, 300), spacing=1.9, view=(0.2, 0.1, 1.0))
+    for r in range(3)
+]
 plt.figure(figsize=(7, 10))
 plt.imshow(np.concatenate(rows))
 plt.axis("off")
@@ -436,12 +484,16 @@ for name in measure.GARMENTS:
     print(f"{name}:\n", table.round(2))
 
 
-print(f"height: {measure.variance_share(heights, 1):.0%} of its variance follows beta_1, "
-      f"{measure.variance_share(heights, 0):.0%} the code")
+print(
+    f"height: {measure.variance_share(heights, 1):.0%} of its variance follows beta_1, "
+    f"{measure.variance_share(heights, 0):.0%} the code"
+)
 for name in measure.GARMENTS:
     table = np.array([[garments[r, c][name] for c in range(3)] for r in range(3)])
-    print(f"{name}: {measure.variance_share(table, 0):.0%} of its variance follows the code, "
-          f"{measure.variance_share(table, 1):.0%} beta_1")
+    print(
+        f"{name}: {measure.variance_share(table, 0):.0%} of its variance follows the code, "
+        f"{measure.variance_share(table, 1):.0%} beta_1"
+    )
 
 # %% [markdown]
 # In this run height followed $\beta_1$ alone (100 % of its variance, 10 cm per unit, whatever
@@ -471,6 +523,7 @@ for name in measure.GARMENTS:
 #
 # **Exercise 4.** Write `chamfer_distance(a, b)`: a (N, 3), b (M, 3), returns a float.
 
+
 # %%
 # EXERCISE chamfer
 def chamfer_distance(a, b):
@@ -494,22 +547,34 @@ check("chamfer", chamfer_distance)
 # %% tags=["experiment"]
 held_out = scan_set(1, 0, first=len(codes.codes), n_near=20_000, n_box=2_500, n_surface=0)[0]
 start = time.time()
-fitted = measure.fit_coarse(model, codes, held_out, starts=2 if FAST else 4,
-                            steps=3 if FAST else 150, resolution=RES)
+fitted = measure.fit_coarse(
+    model, codes, held_out, starts=2 if FAST else 4, steps=3 if FAST else 150, resolution=RES
+)
 naked = measure.fit_naked_body(held_out, steps=10 if FAST else 200)
 print(f"fitted in {time.time() - start:.0f} s")
 for name, result in (("gDNA coarse", fitted), ("naked body", naked)):
     d = result["distances"]
-    print(f"{name:>12}: Chamfer {1000 * d.chamfer:.1f} mm, normal consistency "
-          f"{d.normal_consistency:.3f}")
+    print(
+        f"{name:>12}: Chamfer {1000 * d.chamfer:.1f} mm, normal consistency "
+        f"{d.normal_consistency:.3f}"
+    )
 identity = subject(0, len(codes.codes))
-print(f"the scan: {identity.bottom}, sleeves {identity.sleeve:.2f}; true beta_1 "
-      f"{identity.betas[0]:.2f}, fitted {fitted['betas'][0, 0]:.2f}")
+print(
+    f"the scan: {identity.bottom}, sleeves {identity.sleeve:.2f}; true beta_1 "
+    f"{identity.betas[0]:.2f}, fitted {fitted['betas'][0, 0]:.2f}"
+)
 plt.figure(figsize=(9, 3.6))
-plt.imshow(render_meshes([(held_out["vertices"], held_out["faces"], None),
-                          (fitted["vertices"].numpy(), fitted["faces"], None),
-                          (naked["vertices"].numpy(), naked["faces"], None)], size=(800, 320),
-                         spacing=1.4))
+plt.imshow(
+    render_meshes(
+        [
+            (held_out["vertices"], held_out["faces"], None),
+            (fitted["vertices"].numpy(), fitted["faces"], None),
+            (naked["vertices"].numpy(), naked["faces"], None),
+        ],
+        size=(800, 320),
+        spacing=1.4,
+    )
+)
 plt.title("scan, gDNA coarse fit, naked body fit")
 plt.axis("off")
 plt.show()
@@ -529,10 +594,13 @@ plt.show()
 # %% tags=["experiment"]
 n = 4 if FAST else 20
 rng = np.random.default_rng(1)
-sampled = [measure.model_garments(model, z[None], torch.as_tensor(
-    sample_betas(rng), dtype=torch.float32)[None])
-    for z in codes.sample(n, generator=torch.Generator().manual_seed(1))]
-truth = [measure.true_garments(idt) for idt in identities[:n if FAST else 64]]
+sampled = [
+    measure.model_garments(
+        model, z[None], torch.as_tensor(sample_betas(rng), dtype=torch.float32)[None]
+    )
+    for z in codes.sample(n, generator=torch.Generator().manual_seed(1))
+]
+truth = [measure.true_garments(idt) for idt in identities[: n if FAST else 64]]
 fig, axes = plt.subplots(1, 3, figsize=(12, 3))
 for ax, name in zip(axes, measure.GARMENTS):
     bins = np.linspace(0, 1, 11)
@@ -543,8 +611,10 @@ axes[0].legend()
 plt.show()
 for name in measure.GARMENTS:
     t, s = [x[name] for x in truth], [x[name] for x in sampled]
-    print(f"{name:>9}: training mean {np.mean(t):.2f} (sd {np.std(t):.2f}), samples mean "
-          f"{np.mean(s):.2f} (sd {np.std(s):.2f})")
+    print(
+        f"{name:>9}: training mean {np.mean(t):.2f} (sd {np.std(t):.2f}), samples mean "
+        f"{np.mean(s):.2f} (sd {np.std(s):.2f})"
+    )
 
 # %% [markdown]
 # In this run, all three kinds of clothing came out, each in a spread close to the training

@@ -59,13 +59,19 @@ import trimesh
 from torch import nn
 from torch.nn import functional as F
 
-from avatarlib.gdna_detail import (DetailRecipe, camera_normals, normal_consistency, paint,
-                              render_normal_maps, train_detail)
 from avatarlib.frechet import FeatureNet
+from avatarlib.gdna_detail import (
+    DetailRecipe,
+    camera_normals,
+    normal_consistency,
+    paint,
+    render_normal_maps,
+    train_detail,
+)
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
-from avatarlib.spectrum import dominant_wavelength, radial_power_spectrum
 from avatarlib.raymarch import near_points_only, raymarch
+from avatarlib.spectrum import dominant_wavelength, radial_power_spectrum
 from course.checks.ch05 import check
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
@@ -76,7 +82,7 @@ from pipeline import detail as stage
 
 OUT = "out/ch05"
 os.makedirs(OUT, exist_ok=True)
-SUBJECTS = 2 if FAST else 16          # training people used in this notebook (of 64)
+SUBJECTS = 2 if FAST else 16  # training people used in this notebook (of 64)
 body = stick_figure_body()
 torch.manual_seed(0)
 print(f"fast mode: {FAST}")
@@ -125,6 +131,7 @@ def show(maps, titles=None, crop=None, size=2.2):
 # **Exercise 1.** Write `gan_losses(real_logits, fake_logits)`: logits (B,) and (B',), returns
 # the pair (discriminator loss, generator loss), each a 0-d tensor.
 
+
 # %%
 # EXERCISE gan_losses
 def gan_losses(real_logits, fake_logits):
@@ -160,6 +167,7 @@ check("gan_losses", gan_losses)
 # **Exercise 2.** Write `r1_penalty(discriminator, real)`: a callable from images (B, C, H, W)
 # to logits (B,), and real images; returns a 0-d tensor.
 
+
 # %%
 # EXERCISE r1
 def r1_penalty(discriminator, real):
@@ -181,6 +189,7 @@ check("r1", r1_penalty)
 # and a GAN generator (an MLP from noise to a profile, trained against an MLP discriminator with
 # your two functions and lazy R1) get the same number of steps.
 
+
 # %%
 def real_profiles(n, generator):
     phase = 2 * math.pi * torch.rand(n, 1, generator=generator)
@@ -191,11 +200,13 @@ g = torch.Generator().manual_seed(0)
 toy_steps = 50 if FAST else 1500
 regressor = nn.Parameter(torch.zeros(32))
 reg_opt = torch.optim.Adam([regressor], lr=1e-2)
-G = nn.Sequential(nn.Linear(4, 64), nn.LeakyReLU(0.2), nn.Linear(64, 64), nn.LeakyReLU(0.2),
-                  nn.Linear(64, 32))
-D = nn.Sequential(nn.Linear(32, 64), nn.LeakyReLU(0.2), nn.Linear(64, 64), nn.LeakyReLU(0.2),
-                  nn.Linear(64, 1))
-d_of = lambda x: D(x)[:, 0]  # noqa: E731
+G = nn.Sequential(
+    nn.Linear(4, 64), nn.LeakyReLU(0.2), nn.Linear(64, 64), nn.LeakyReLU(0.2), nn.Linear(64, 32)
+)
+D = nn.Sequential(
+    nn.Linear(32, 64), nn.LeakyReLU(0.2), nn.Linear(64, 64), nn.LeakyReLU(0.2), nn.Linear(64, 1)
+)
+d_of = lambda x: D(x)[:, 0]
 g_opt = torch.optim.Adam(G.parameters(), lr=2e-3, betas=(0.0, 0.99))
 d_opt = torch.optim.Adam(D.parameters(), lr=2e-3, betas=(0.0, 0.99))
 for step in range(toy_steps):
@@ -220,15 +231,19 @@ with torch.no_grad():
     samples = G(torch.randn(200, 4, generator=g))
 reference = real_profiles(200, g)
 fig, axes = plt.subplots(1, 3, figsize=(12, 2.5), sharey=True)
-for ax, data, title in ((axes[0], reference[:4], "real"), (axes[1], regressor.detach()[None],
-                                                          "L2 regression"),
-                        (axes[2], samples[:4], "GAN generator")):
+for ax, data, title in (
+    (axes[0], reference[:4], "real"),
+    (axes[1], regressor.detach()[None], "L2 regression"),
+    (axes[2], samples[:4], "GAN generator"),
+):
     ax.plot(data.T.numpy(), lw=1)
     ax.set_title(title)
 plt.show()
-amplitude = lambda x: x.std(1).mean().item()  # noqa: E731
-print(f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression "
-      f"{regressor.detach().std().item():.3f}, GAN {amplitude(samples):.3f}")
+amplitude = lambda x: x.std(1).mean().item()
+print(
+    f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression "
+    f"{regressor.detach().std().item():.3f}, GAN {amplitude(samples):.3f}"
+)
 
 # %% [markdown]
 # In this run the regression came out almost flat (amplitude 0.012 against the real 0.718) and
@@ -248,7 +263,7 @@ print(f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression
 # exact. Normals are in camera axes, shown as RGB = (n + 1) / 2; the background is 1.
 
 # %%
-real_all = stage.real_maps(SUBJECTS, progress=not FAST)          # (SUBJECTS x 18, 3, H, W)
+real_all = stage.real_maps(SUBJECTS, progress=not FAST)  # (SUBJECTS x 18, 3, H, W)
 views = [0, 3, 6, 9, 12, 15]
 show(real_all[views], [f"{20 * v} degrees" for v in views])
 torso = (slice(25, 70), slice(40, 88))
@@ -263,18 +278,21 @@ show(real_all[[0, 18 if SUBJECTS > 1 else 1]], ["subject 0", "subject 1"], crop=
 # (`avatarlib.spectrum`, rings of equal |f| averaged), away from the outline.
 
 # %%
-scan_1 = scan_set(2, 0, "random", 1, 20_000, 2_500, 0)[1]   # the scan the maps above come from
+scan_1 = scan_set(2, 0, "random", 1, 20_000, 2_500, 0)[1]  # the scan the maps above come from
 who, pose = subject(0, 1), scan_1["pose"]
 v_1, f_1 = torch.as_tensor(scan_1["vertices"]), torch.as_tensor(scan_1["faces"]).long()
 wrinkled, mask_1 = normal_maps.render_normal_map(subject_figure(who, pose), v_1, f_1, 0.0)
 smooth, _ = normal_maps.render_normal_map(subject_figure(who, pose, wrinkled=False), v_1, f_1, 0.0)
 residual = wrinkled - smooth
 inside = (-F.max_pool2d(-mask_1[None, None].float(), 5, 1, 2)[0, 0] > 0.5) & (
-    residual.abs().amax(-1) < 0.5)                     # 2 pixels off the outline
+    residual.abs().amax(-1) < 0.5
+)  # 2 pixels off the outline
 frequencies, power = radial_power_spectrum(residual[None], inside[None])
 fig, axes = plt.subplots(1, 4, figsize=(13, 3.2))
-for ax, (title, image) in zip(axes, [("with wrinkles", wrinkled), ("without", smooth),
-                                     ("difference (x 3)", 0.5 + 1.5 * residual)]):
+for ax, (title, image) in zip(
+    axes,
+    [("with wrinkles", wrinkled), ("without", smooth), ("difference (x 3)", 0.5 + 1.5 * residual)],
+):
     shown = (image + 1) / 2 if title != "difference (x 3)" else image
     ax.imshow(shown[5:125, 24:104].clamp(0, 1).numpy())
     ax.set_title(title)
@@ -287,8 +305,10 @@ axes[3].set_xlabel("wavelength (pixels); dashed 4, dotted 2 (Nyquist)")
 axes[3].set_title("power of the difference")
 plt.tight_layout()
 plt.show()
-print(f"dominant wavelength {dominant_wavelength(residual[None], inside[None]):.1f} pixels; "
-      f"power below 4 pixels {power[frequencies > 0.25].sum() / power.sum():.1%}")
+print(
+    f"dominant wavelength {dominant_wavelength(residual[None], inside[None]):.1f} pixels; "
+    f"power below 4 pixels {power[frequencies > 0.25].sum() / power.sum():.1%}"
+)
 
 # %% [markdown]
 # The difference's power peaks at the waves' own wavelength, 4 to 7 pixels, and little of it
@@ -308,14 +328,14 @@ model, codes, _ = coarse.load()
 scans = load_population(SUBJECTS)
 # a person in trousers: LBS folds a skirt's mesh between the legs (see below)
 person = next(i for i in range(SUBJECTS) if subject(0, i).bottom == "trousers")
-z_p, betas_p = codes.codes[person:person + 1].detach(), scans.betas[person:person + 1]
-bones_p = scans.bones[person:person + 1]
+z_p, betas_p = codes.codes[person : person + 1].detach(), scans.betas[person : person + 1]
+bones_p = scans.bones[person : person + 1]
 res = 48
 R = view_rotation(0.0)
 xy = pixel_centres(res, normal_maps.EXTENT, normal_maps.CENTRE).reshape(-1, 2)
-origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1) @ R       # camera -> world
+origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1) @ R  # camera -> world
 directions = torch.tensor([[0.0, 0.0, -1.0]]).expand(len(xy), 3) @ R
-anchors = body(betas_p, scans.poses[person:person + 1]).vertices[0, ::10]
+anchors = body(betas_p, scans.poses[person : person + 1]).vertices[0, ::10]
 occupancy = near_points_only(lambda x: model(x[None], bones_p, z_p, betas_p).logits[0], anchors)
 start = time.time()
 hits = raymarch(occupancy, origins, directions, 0.0, 2.4, steps=128, secant=8)
@@ -326,15 +346,22 @@ start = time.time()
 mesh_p = model.mesh(z_p, betas_p, coarse.body_bounds(body, betas_p), 32 if FAST else 128)
 canonical_p = torch.as_tensor(mesh_p.vertices, dtype=torch.float32)
 posed_p = model.repose(canonical_p, z_p, bones_p)[0]
-frags = rasterize(posed_p @ R.T, torch.as_tensor(mesh_p.faces, dtype=torch.long), res,
-                  normal_maps.EXTENT, normal_maps.CENTRE)
+frags = rasterize(
+    posed_p @ R.T,
+    torch.as_tensor(mesh_p.faces, dtype=torch.long),
+    res,
+    normal_maps.EXTENT,
+    normal_maps.CENTRE,
+)
 mesh_time = time.time() - start
 both = frags.mask.flatten() & hits.hit
 gap = ((1.2 - hits.depth[both]) - frags.depth.flatten()[both]).abs()
-print(f"subject {person}: ray marching {march_time:.1f} s, mesh + rasterising {mesh_time:.1f} s; "
-      f"pixels seen by one route only: {(frags.mask.flatten() != hits.hit).float().mean():.1%}; "
-      f"depth gap: median {1000 * gap.median():.2f} mm, within 5 mm "
-      f"{(gap < 0.005).float().mean():.1%}")
+print(
+    f"subject {person}: ray marching {march_time:.1f} s, mesh + rasterising {mesh_time:.1f} s; "
+    f"pixels seen by one route only: {(frags.mask.flatten() != hits.hit).float().mean():.1%}; "
+    f"depth gap: median {1000 * gap.median():.2f} mm, within 5 mm "
+    f"{(gap < 0.005).float().mean():.1%}"
+)
 
 # %% [markdown]
 # In this run, on subject 1: ray marching 1.8 s for 2304 rays, meshing and rasterising 1.2 s;
@@ -359,6 +386,7 @@ print(f"subject {person}: ray marching {march_time:.1f} s, mesh + rasterising {m
 # **Exercise 3.** Write `skin_normals(normals, weights, bones)`: normals (B, N, 3) unit,
 # weights (B, N, J), bones (B, J, 4, 4); returns unit posed normals (B, N, 3).
 
+
 # %%
 # EXERCISE skin_normals
 def skin_normals(normals, weights, bones):
@@ -379,20 +407,23 @@ check("skin_normals", skin_normals)
 # $M n$, on the same person.
 
 # %%
-vertex_normals = lambda v: torch.as_tensor(  # noqa: E731  process=False keeps the vertex order
-    trimesh.Trimesh(v, mesh_p.faces, process=False).vertex_normals.copy(), dtype=torch.float32)
+vertex_normals = lambda v: torch.as_tensor(  # process=False keeps the vertex order
+    trimesh.Trimesh(v, mesh_p.faces, process=False).vertex_normals.copy(), dtype=torch.float32
+)
 n_canonical, n_posed = vertex_normals(mesh_p.vertices), vertex_normals(posed_p.numpy())
 with torch.no_grad():
     w = model.weights(canonical_p, z_p.expand(len(canonical_p), -1))
 mine = skin_normals(n_canonical[None], w[None], bones_p)[0]
 M = torch.einsum("nj,jrc->nrc", w, bones_p[0, :, :3, :3])
 tangent_rule = nn.functional.normalize((M @ n_canonical[..., None])[..., 0], dim=-1)
-blended = w.max(1).values < 0.9                       # vertices that no bone holds alone
+blended = w.max(1).values < 0.9  # vertices that no bone holds alone
 print(f"subject {person}: {blended.float().mean():.0%} of the vertices have no weight above 0.9")
 for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
     cos = (n * n_posed).sum(-1)
-    print(f"{name:>6}: mean cos to the posed mesh's normals {cos.mean():.5f}, on the blended "
-          f"vertices {cos[blended].mean():.5f}")
+    print(
+        f"{name:>6}: mean cos to the posed mesh's normals {cos.mean():.5f}, on the blended "
+        f"vertices {cos[blended].mean():.5f}"
+    )
 
 # %% [markdown]
 # In this run $M^{-T} n$ matched the posed mesh a little better: mean cos 0.99808 against
@@ -440,12 +471,13 @@ field, discriminator = stage.build()
 short_codes = LatentCodes(SUBJECTS, stage.DETAIL_DIM)
 recipe = DetailRecipe(steps=3 if FAST else 150, batch=4 if FAST else 8)
 start = time.time()
-history = train_detail(field, short_codes, discriminator, cache, real_all, recipe,
-                       progress=not FAST)
+history = train_detail(
+    field, short_codes, discriminator, cache, real_all, recipe, progress=not FAST
+)
 print(f"{recipe.steps} steps in {time.time() - start:.0f} s")
 shipped = {name: stage.load(path) for name, path in stage.CHECKPOINTS.items()}
 fig, axes = plt.subplots(1, 3, figsize=(13, 3))
-smooth = lambda v: np.convolve(v, np.ones(25) / 25, "valid")  # noqa: E731
+smooth = lambda v: np.convolve(v, np.ones(25) / 25, "valid")
 for name, (_, _, h) in shipped.items():
     axes[0].plot(smooth([x["normal"] for x in h]), lw=0.8, label=f"shipped, {name}")
 axes[0].plot([x["normal"] for x in history], lw=0.6, label="this run")
@@ -514,12 +546,13 @@ show(maps, [f"detail code of subject {d}" for d in range(len(maps))], crop=torso
 # **Exercise 4.** Write `aggregate_normals(n, n_coarse, sigma)`: unit normals (..., 3) each;
 # returns unit normals (..., 3).
 
+
 # %%
 # EXERCISE aggregate
 def aggregate_normals(n, n_coarse, sigma):
     """gDNA supp. Eq. 11, normalised."""
     # BEGIN SOLUTION
-    gamma = torch.exp(-(1 - (n * n_coarse).sum(-1, keepdim=True)) ** 2 / (8 * sigma ** 2))
+    gamma = torch.exp(-((1 - (n * n_coarse).sum(-1, keepdim=True)) ** 2) / (8 * sigma**2))
     return nn.functional.normalize(gamma * n + (1 - gamma) * n_coarse, dim=-1)
     # END SOLUTION
 
@@ -531,18 +564,29 @@ check("aggregate", aggregate_normals)
 images = torch.arange(len(cache.offsets) - 1)
 rows, batch = cache.rows(images)
 with torch.no_grad():
-    predicted = field_adv(cache.neutral[rows], detail_codes.codes[cache.image_subject[batch]],
-                          cache.features[rows], cache.coarse[rows])
-variants = {"coarse": cache.coarse[rows], "predicted": predicted,
-            "aggregated": aggregate_normals(predicted, cache.coarse[rows], 0.2)}
+    predicted = field_adv(
+        cache.neutral[rows],
+        detail_codes.codes[cache.image_subject[batch]],
+        cache.features[rows],
+        cache.coarse[rows],
+    )
+variants = {
+    "coarse": cache.coarse[rows],
+    "predicted": predicted,
+    "aggregated": aggregate_normals(predicted, cache.coarse[rows], 0.2),
+}
 for name, n in variants.items():
     maps = paint(cache, images, (rows, batch), camera_normals(cache, rows, n))
-    print(f"{name:>10}: normal consistency with the real maps "
-          f"{normal_consistency(maps, real_all):.4f}")
+    print(
+        f"{name:>10}: normal consistency with the real maps "
+        f"{normal_consistency(maps, real_all):.4f}"
+    )
 agreement = (predicted * cache.coarse[rows]).sum(-1)
-gamma = torch.exp(-(1 - agreement) ** 2 / (8 * 0.2 ** 2))
-print(f"gamma: median {gamma.median():.3f}, below 0.5 at {(gamma < 0.5).float().mean():.1%} "
-      f"of the pixels")
+gamma = torch.exp(-((1 - agreement) ** 2) / (8 * 0.2**2))
+print(
+    f"gamma: median {gamma.median():.3f}, below 0.5 at {(gamma < 0.5).float().mean():.1%} "
+    f"of the pixels"
+)
 
 # %% [markdown]
 # In this run, on this notebook's 16 people: normal consistency 0.9016 coarse, 0.8987 predicted
@@ -568,6 +612,7 @@ print(f"gamma: median {gamma.median():.3f}, below 0.5 at {(gamma < 0.5).float().
 #
 # **Exercise 5.** Write `frechet_distance(a, b)`: features a (N, D), b (M, D); returns a number.
 # Use the unbiased covariance (`torch.cov`, features as the columns) in float64.
+
 
 # %%
 # EXERCISE frechet
@@ -602,11 +647,18 @@ held_out = stage.real_maps(2 if FAST else 8, first=coarse.SUBJECTS)
 new_people = stage.sample_cache(model, codes, 2 if FAST else 8, SUBJECTS)
 table = {"real, held-out people": (frechet_distance(features(held_out), reference), 1.0)}
 for name, (f, c) in fields.items():
-    sampled = (None if f is None else shipped[name][1].sample(
-        2 if FAST else 8, generator=torch.Generator().manual_seed(2)))
+    sampled = (
+        None
+        if f is None
+        else shipped[name][1].sample(2 if FAST else 8, generator=torch.Generator().manual_seed(2))
+    )
     with torch.no_grad():
-        fakes = torch.cat([render_normal_maps(f, new_people, i, sampled)
-                           for i in torch.arange(len(new_people.offsets) - 1).split(36)])
+        fakes = torch.cat(
+            [
+                render_normal_maps(f, new_people, i, sampled)
+                for i in torch.arange(len(new_people.offsets) - 1).split(36)
+            ]
+        )
         own = render_normal_maps(f, cache, images, c)
     table[name] = (frechet_distance(features(fakes), reference), normal_consistency(own, real_all))
 print("| normals | Frechet distance to the real maps | normal consistency (training people) |")

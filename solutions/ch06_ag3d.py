@@ -56,9 +56,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
 from avatarlib import inverse_lbs, lbs
 from avatarlib.ag3d_deformer import BodyDeformer
+from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
 from avatarlib.rasterize import pixel_rays
 from avatarlib.volume_rendering import importance_depths, render_rays, stratified_depths
 from course.checks.ch06 import check
@@ -71,7 +71,7 @@ from pipeline import ag3d
 
 OUT = "out/ch06"
 os.makedirs(OUT, exist_ok=True)
-PEOPLE = 4 if FAST else 16          # people per measurement in this notebook
+PEOPLE = 4 if FAST else 16  # people per measurement in this notebook
 body = stick_figure_body()
 torch.manual_seed(0)
 print(f"fast mode: {FAST}")
@@ -79,8 +79,9 @@ print(f"fast mode: {FAST}")
 
 def show(images, titles=None, size=1.8, normals=False):
     """Images (B, 3, H, W) in a row; normal maps are drawn as (n + 1) / 2."""
-    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size * 1.15),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(images), figsize=(size * len(images), size * 1.15), squeeze=False
+    )
     for k, (ax, im) in enumerate(zip(axes[0], images)):
         im = im.permute(1, 2, 0)
         ax.imshow(((im * 0.5 + 0.5) if normals else im).clamp(0, 1).numpy())
@@ -111,8 +112,10 @@ plt.xlabel("camera azimuth (degrees, 0 = front)")
 plt.ylabel("count")
 plt.title("the collection's cameras")
 plt.show()
-print(f"cameras within 45 degrees of the front: {np.mean(np.abs(angles[:, 0]) < np.pi / 4):.0%},"
-      f" within 45 degrees of the back: {np.mean(np.abs(angles[:, 0]) > 3 * np.pi / 4):.0%}")
+print(
+    f"cameras within 45 degrees of the front: {np.mean(np.abs(angles[:, 0]) < np.pi / 4):.0%},"
+    f" within 45 degrees of the back: {np.mean(np.abs(angles[:, 0]) > 3 * np.pi / 4):.0%}"
+)
 
 # %% [markdown]
 # ## 2. Triplanes
@@ -133,6 +136,7 @@ print(f"cameras within 45 degrees of the front: {np.mean(np.abs(angles[:, 0]) < 
 # (B, N, 3) in the cube of side `box` around the origin -> mean features (B, N, C). Use
 # `F.grid_sample` with `mode="bilinear"`, `padding_mode="zeros"`, `align_corners=False`.
 
+
 # %%
 # EXERCISE triplanes
 def sample_triplanes(planes, x, box):
@@ -140,9 +144,14 @@ def sample_triplanes(planes, x, box):
     # BEGIN SOLUTION
     B, _, C, R, _ = planes.shape
     pairs = ((0, 1), (0, 2), (2, 1))
-    grid = torch.stack([x[..., list(p)] for p in pairs], 1) * (2 / box)      # (B, 3, N, 2)
-    out = F.grid_sample(planes.reshape(B * 3, C, R, R), grid.reshape(B * 3, 1, -1, 2),
-                        mode="bilinear", padding_mode="zeros", align_corners=False)
+    grid = torch.stack([x[..., list(p)] for p in pairs], 1) * (2 / box)  # (B, 3, N, 2)
+    out = F.grid_sample(
+        planes.reshape(B * 3, C, R, R),
+        grid.reshape(B * 3, 1, -1, 2),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=False,
+    )
     return out.view(B, 3, C, -1).mean(1).transpose(1, 2)
     # END SOLUTION
 
@@ -158,8 +167,9 @@ check("triplanes", sample_triplanes)
 # %% tags=["experiment"]
 model, history = ag3d.load("normal")
 with torch.no_grad():
-    planes, w = model.generator(torch.randn(1, model.config.latent_dim,
-                                            generator=torch.Generator().manual_seed(3)))
+    planes, w = model.generator(
+        torch.randn(1, model.config.latent_dim, generator=torch.Generator().manual_seed(3))
+    )
 fig, axes = plt.subplots(1, 3, figsize=(7, 2.6))
 for ax, plane, name in zip(axes, planes[0], ("(x, y)", "(x, z)", "(z, y)")):
     rgb = plane[:3].permute(1, 2, 0)
@@ -193,6 +203,7 @@ plt.show()
 # sorted, density (R, N) >= 0, values (R, N, C) -> (colour (R, C), opacity (R,), weights
 # (R, N - 1)).
 
+
 # %%
 # EXERCISE composite
 def composite(depths, density, values, white_background):
@@ -202,8 +213,9 @@ def composite(depths, density, values, white_background):
     sigma = (density[:, 1:] + density[:, :-1]) / 2
     colour = (values[:, 1:] + values[:, :-1]) / 2
     alpha = 1 - torch.exp(-sigma * delta)
-    transmittance = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1]],
-                                            1), 1)
+    transmittance = torch.cumprod(
+        torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1]], 1), 1
+    )
     weights = transmittance * alpha
     opacity = weights.sum(1)
     out = (weights[..., None] * colour).sum(1)
@@ -228,8 +240,9 @@ fig, ax = plt.subplots(figsize=(4.2, 2.6))
 for n in (16, 256):
     t = torch.linspace(0, 1.5, n, dtype=torch.float64).expand(50, n)
     density = torch.where((t > 0.25) & (t < 0.25 + thickness[:, None]), 4.0, 0.0)
-    _, opacity, _ = composite(t, density.double(), torch.zeros(50, n, 1, dtype=torch.float64),
-                              False)
+    _, opacity, _ = composite(
+        t, density.double(), torch.zeros(50, n, 1, dtype=torch.float64), False
+    )
     ax.plot(thickness, 1 - opacity, ".", label=f"{n} samples")
 ax.plot(thickness, torch.exp(-4 * thickness), "k-", lw=1, label="exp(-sigma d)")
 ax.set_xlabel("slab thickness d (sigma = 4)")
@@ -250,6 +263,7 @@ plt.show()
 # **Exercise 3.** Write `sample_pdf(bins, weights, u)`: bin edges (R, M + 1), weights (R, M)
 # >= 0, uniforms u (R, n) in [0, 1) -> depths (R, n) with the piecewise-constant density
 # proportional to the weights.
+
 
 # %%
 # EXERCISE sample_pdf
@@ -280,19 +294,25 @@ R_, t_ = cam[:3, :3], cam[:3, 3]
 origin = -R_.T @ t_
 bones = data.bones[:1]
 _, rest_body = ag3d.canonical_body()
-belly = bones[0, 0] @ torch.cat([rest_body.joints[0, 0] + torch.tensor([0.0, 0.1, 0.0]),
-                                 torch.ones(1)])                     # above the posed pelvis
+belly = bones[0, 0] @ torch.cat(
+    [rest_body.joints[0, 0] + torch.tensor([0.0, 0.1, 0.0]), torch.ones(1)]
+)  # above the posed pelvis
 direction = F.normalize(belly[:3] - origin, dim=0)
 near, far = torch.tensor([collection.DISTANCE - 0.6]), torch.tensor([collection.DISTANCE + 0.6])
 t0 = stratified_depths(near, far, 36, torch.Generator().manual_seed(0))
 with torch.no_grad():
-    x = (origin + t0[0, :, None] * direction)
+    x = origin + t0[0, :, None] * direction
     sdf, _, _, _ = model.posed_field(planes, bones, x)
     weights = composite(t0, model.density(sdf)[None], torch.zeros(1, 36, 1), False)[2]
 t1 = importance_depths(t0, weights, 36, torch.Generator().manual_seed(1))
 fig, ax = plt.subplots(figsize=(5, 2.4))
-ax.bar((t0[0, 1:] + t0[0, :-1]) / 2, weights[0], width=(t0[0, 1:] - t0[0, :-1]), alpha=0.5,
-       label="coarse weights")
+ax.bar(
+    (t0[0, 1:] + t0[0, :-1]) / 2,
+    weights[0],
+    width=(t0[0, 1:] - t0[0, :-1]),
+    alpha=0.5,
+    label="coarse weights",
+)
 ax.plot(t1[0], np.full(36, -0.05), "r|", ms=12, label="fine samples")
 ax.set_xlabel("depth along the ray (m)")
 ax.legend(fontsize=8)
@@ -319,16 +339,17 @@ plt.show()
 # ray in front of the camera (t > 0; near = 0 if the camera is inside a sphere), and
 # near = far = 0 where a ray misses every sphere.
 
+
 # %%
 # EXERCISE ray_bounds
 def body_ray_bounds(origin, directions, points, radius):
     """(near, far, hit) of rays against the union of spheres around points."""
     # BEGIN SOLUTION
     rel = points - origin
-    s = directions @ rel.T                                             # (R, S)
+    s = directions @ rel.T  # (R, S)
     q2 = rel.square().sum(-1) - s.square()
-    half = (radius ** 2 - q2).clamp_min(0).sqrt()
-    crossed = (q2 < radius ** 2) & (s + half > 0)
+    half = (radius**2 - q2).clamp_min(0).sqrt()
+    crossed = (q2 < radius**2) & (s + half > 0)
     inf = torch.tensor(float("inf"), dtype=s.dtype)
     near = torch.where(crossed, s - half, inf).amin(1)
     far = torch.where(crossed, s + half, -inf).amax(1)
@@ -351,10 +372,13 @@ skip = ag3d.skipping(model, data, count=2 if FAST else 4)
 print("| renderer | evaluations / image | rays / s | PSNR against plain (dB) |")
 print("|---|---|---|---|")
 for name, row in skip.items():
-    print(f"| {name} | {row['evaluations']:.0f} | {row['rays_per_second']:.0f} | "
-          f"{row['psnr']:.1f} |")
-print(f"skipping evaluates {skip['plain']['evaluations'] / skip['skipping']['evaluations']:.1f} "
-      "times fewer points")
+    print(
+        f"| {name} | {row['evaluations']:.0f} | {row['rays_per_second']:.0f} | {row['psnr']:.1f} |"
+    )
+print(
+    f"skipping evaluates {skip['plain']['evaluations'] / skip['skipping']['evaluations']:.1f} "
+    "times fewer points"
+)
 
 # %% [markdown]
 # In this run (student mode, 4 people): 39 480 evaluations per image without skipping, 4 970
@@ -383,6 +407,7 @@ print(f"skipping evaluates {skip['plain']['evaluations'] / skip['skipping']['eva
 # their weights (V, J) -> (N, J), the inverse-distance average over the k nearest vertices
 # (clamp distances at 1e-9).
 
+
 # %%
 # EXERCISE idw
 def idw_weights(x, vertices, weights, k):
@@ -410,7 +435,7 @@ check("idw", idw_weights)
 who = subject(0, 0)
 betas = torch.tensor([who.betas], dtype=torch.float32)
 stride = walk(0.25)
-stride[[JOINT["left_hip"], JOINT["right_hip"]], 0] *= 1.6              # a long step
+stride[[JOINT["left_hip"], JOINT["right_hip"]], 0] *= 1.6  # a long step
 pose = torch.as_tensor(stride[None], dtype=torch.float32)
 rest = body(betas, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
 bones_s = body(betas, pose).bones @ torch.linalg.inv(rest.bones)
@@ -420,39 +445,49 @@ posed_figure = subject_figure(who, pose[0].numpy())
 posed_body = lbs(rest.vertices, body.weights, bones_s)[0]
 
 
-def deepest(x):                                   # (a) canonical weights, root finding
+def deepest(x):  # (a) canonical weights, root finding
     corr = deformer.canonical(x[None], bones_s)
     sdf = canonical_figure.sdf(corr.points[0].reshape(-1, 3)).view(corr.valid[0].shape)
     return torch.where(corr.valid[0], sdf, torch.full_like(sdf, 1.0)).amin(1)
 
 
-def nearest_posed(x):                             # (b) the nearest posed vertex's weights
+def nearest_posed(x):  # (b) the nearest posed vertex's weights
     nearest = torch.cat([torch.cdist(c, posed_body).argmin(1) for c in x.split(8192)])
     return canonical_figure.sdf(inverse_lbs(x[None], body.weights[nearest][None], bones_s)[0])
 
 
-routes = {"exact posed person": posed_figure.sdf, "(a) canonical weights": deepest,
-          "(b) nearest posed vertex": nearest_posed}
+routes = {
+    "exact posed person": posed_figure.sdf,
+    "(a) canonical weights": deepest,
+    "(b) nearest posed vertex": nearest_posed,
+}
 res = 32 if FAST else 64
 camera = collection.world_to_camera(math.pi / 2, 0.0)
 R_, t_ = camera[:3, :3], camera[:3, 3]
 origin = -R_.T @ t_
-dirs = pixel_rays(res, 2.0 * res).reshape(-1, 3) @ R_       # the collection's field of view
+dirs = pixel_rays(res, 2.0 * res).reshape(-1, 3) @ R_  # the collection's field of view
 near, far, hit = body_ray_bounds(origin, dirs, deformer.posed_vertices(bones_s)[0], 0.25)
-density = lambda d: torch.sigmoid(-d / 0.005) / 0.005      # noqa: E731  (figure: negative inside)
+density = lambda d: torch.sigmoid(-d / 0.005) / 0.005  # (figure: negative inside)
 n = 48 if FAST else 96
 yy, zz = torch.meshgrid(torch.linspace(0.0, -1.0, n), torch.linspace(-0.6, 0.6, n), indexing="ij")
 plane = torch.stack([torch.zeros_like(yy), yy, zz], -1).reshape(-1, 3)
 pictures = {}
 for name, sdf_of in routes.items():
-    out = render_rays(lambda x: (density(sdf_of(x)), torch.zeros(len(x), 1)),
-                      origin.expand(int(hit.sum()), 3), dirs[hit], near[hit], far[hit], 48, 48,
-                      generator=torch.Generator().manual_seed(0))
+    out = render_rays(
+        lambda x: (density(sdf_of(x)), torch.zeros(len(x), 1)),
+        origin.expand(int(hit.sum()), 3),
+        dirs[hit],
+        near[hit],
+        far[hit],
+        48,
+        48,
+        generator=torch.Generator().manual_seed(0),
+    )
     silhouette = torch.zeros(res * res)
     silhouette[hit] = out.composite.opacity
     pictures[name] = (silhouette.view(res, res) > 0.5, (sdf_of(plane) < 0).view(n, n))
 truth = pictures["exact posed person"]
-iou = lambda a, b: float((a & b).sum() / (a | b).sum())   # noqa: E731
+iou = lambda a, b: float((a & b).sum() / (a | b).sum())
 fig, axes = plt.subplots(2, 3, figsize=(7, 4.8))
 for k, (name, (sil, cut)) in enumerate(pictures.items()):
     scores = f"IoU {iou(sil, truth[0]):.3f} / {iou(cut, truth[1]):.3f}"
@@ -514,8 +549,11 @@ tic = time.perf_counter()
 ema, short = train_ag3d(run_model, run_disc, data, recipe)
 print(f"{recipe.steps} steps in {time.perf_counter() - tic:.0f} s")
 with torch.no_grad():
-    early = ema(torch.randn(4, 64, generator=torch.Generator().manual_seed(0)), data.bones[:4],
-                data.cameras[:4])
+    early = ema(
+        torch.randn(4, 64, generator=torch.Generator().manual_seed(0)),
+        data.bones[:4],
+        data.cameras[:4],
+    )
 show(early.rgb, [f"after {recipe.steps} steps"] * 4)
 
 # %% [markdown]
@@ -571,7 +609,7 @@ azimuths = torch.linspace(0, 2 * math.pi, 9)[:-1]
 cams = torch.stack([collection.world_to_camera(float(a), 0.0) for a in azimuths])
 for i in range(3):
     with torch.no_grad():
-        turn = model(z[i:i + 1].expand(8, -1), data.bones[:1].expand(8, -1, -1, -1), cams)
+        turn = model(z[i : i + 1].expand(8, -1), data.bones[:1].expand(8, -1, -1, -1), cams)
     show(turn.rgb, [f"{math.degrees(a):.0f} deg" for a in azimuths] if i == 0 else None)
 show(turn.normals, normals=True)
 
@@ -589,11 +627,17 @@ show(turn.normals, normals=True)
 # %% tags=["experiment"]
 frames = 4 if FAST else 8
 poses = torch.as_tensor(np.stack([walk(i / frames) for i in range(frames)]), dtype=torch.float32)
-walk_bones, _, _ = ag3d.labels(torch.zeros(frames, body.num_betas), poses,
-                               collection.world_to_camera(0.6, 0.0).expand(frames, 4, 4))
+walk_bones, _, _ = ag3d.labels(
+    torch.zeros(frames, body.num_betas),
+    poses,
+    collection.world_to_camera(0.6, 0.0).expand(frames, 4, 4),
+)
 with torch.no_grad():
-    walking = model(z[:1].expand(frames, -1), walk_bones,
-                    collection.world_to_camera(0.6, 0.0).expand(frames, 4, 4).clone())
+    walking = model(
+        z[:1].expand(frames, -1),
+        walk_bones,
+        collection.world_to_camera(0.6, 0.0).expand(frames, 4, 4).clone(),
+    )
 show(walking.rgb)
 
 # %% [markdown]
@@ -608,15 +652,22 @@ show(walking.rgb)
 
 # %% tags=["experiment"]
 untrained, _ = ag3d.build()
-rows = ag3d.measure({"untrained (the body model, grey)": untrained.eval(),
-                     "AG3D, no normal discriminators": no_normal,
-                     "AG3D, all four discriminators": model},
-                    people=PEOPLE, reference=PEOPLE)
+rows = ag3d.measure(
+    {
+        "untrained (the body model, grey)": untrained.eval(),
+        "AG3D, no normal discriminators": no_normal,
+        "AG3D, all four discriminators": model,
+    },
+    people=PEOPLE,
+    reference=PEOPLE,
+)
 print("| renders | FD images | FD normal maps | FD normals, front | FD normals, back |")
 print("|---|---|---|---|---|")
 for name, row in rows.items():
-    print(f"| {name} | {row['images']:.4f} | {row['normals']:.4f} | {row['front']:.4f} | "
-          f"{row['back']:.4f} |")
+    print(
+        f"| {name} | {row['images']:.4f} | {row['normals']:.4f} | {row['front']:.4f} | "
+        f"{row['back']:.4f} |"
+    )
 
 # %% [markdown]
 # In this run (16 held-out people; `python -m pipeline ag3d-measure` measures 64):
@@ -645,8 +696,9 @@ for name, row in rows.items():
 # row: 180 degrees):
 
 # %% tags=["experiment"]
-front_back = torch.stack([collection.world_to_camera(0.0, 0.0),
-                          collection.world_to_camera(math.pi, 0.0)]).repeat(4, 1, 1)
+front_back = torch.stack(
+    [collection.world_to_camera(0.0, 0.0), collection.world_to_camera(math.pi, 0.0)]
+).repeat(4, 1, 1)
 z4 = torch.randn(4, 64, generator=torch.Generator().manual_seed(7)).repeat_interleave(2, 0)
 with torch.no_grad():
     fb = model(z4, data.bones[:1].expand(8, -1, -1, -1), front_back)

@@ -68,8 +68,14 @@ from avatarlib import fast_snarf
 from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
 from avatarlib.lbs import blend_transforms
 from avatarlib.skinning_field import SkinningField, fit_to_body
-from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, correspondences, seed_points,
-                             skin_rows, unique_candidates)
+from avatarlib.snarf import (
+    SNARF_SEED_BONES,
+    Correspondences,
+    correspondences,
+    seed_points,
+    skin_rows,
+    unique_candidates,
+)
 from avatarlib.weight_grid import WeightGrid
 from course.checks.ch07 import check
 from data_synth.body import stick_figure_body
@@ -79,12 +85,12 @@ from pipeline import ag3d
 
 OUT = "out/ch07"
 os.makedirs(OUT, exist_ok=True)
-POINTS = 1000 if FAST else 10000     # posed points in the measurements
+POINTS = 1000 if FAST else 10000  # posed points in the measurements
 torch.manual_seed(0)
 body = stick_figure_body()
 betas = torch.zeros(1, 10)
 canonical = body(betas, torch.tensor(DA_POSE[None], dtype=torch.float32))
-canonical_vertices = canonical.vertices[0]                             # (V, 3)
+canonical_vertices = canonical.vertices[0]  # (V, 3)
 
 
 def relative_bones(pose):
@@ -94,9 +100,8 @@ def relative_bones(pose):
 
 # chapter 2's skinning MLP (4 x 128, hierarchical softmax), fitted to the body's weights
 field = SkinningField(parents=PARENTS)
-fit_error = fit_to_body(field, canonical_vertices, body.faces, body.weights,
-                        100 if FAST else 600)
-mlp = lambda x, batch: field(x)  # noqa: E731  (one field for the whole batch)
+fit_error = fit_to_body(field, canonical_vertices, body.faces, body.weights, 100 if FAST else 600)
+mlp = lambda x, batch: field(x)  # (one field for the whole batch)
 
 # the test problem: canonical surface samples skinned forward by the MLP, moved by N(0, 1 cm)
 pose = torch.tensor(sample_poses(np.random.default_rng(3), 1, spread=0.5), dtype=torch.float32)
@@ -104,12 +109,18 @@ bones = relative_bones(pose)
 mesh = trimesh.Trimesh(canonical_vertices.numpy(), body.faces.numpy(), process=False)
 samples, _ = trimesh.sample.sample_surface(mesh, POINTS, seed=3)
 with torch.no_grad():
-    posed = skin_rows(torch.tensor(samples, dtype=torch.float32), mlp, bones,
-                      torch.zeros(POINTS, dtype=torch.long))[None]
+    posed = skin_rows(
+        torch.tensor(samples, dtype=torch.float32),
+        mlp,
+        bones,
+        torch.zeros(POINTS, dtype=torch.long),
+    )[None]
     posed = posed + 0.01 * torch.randn(posed.shape, generator=torch.Generator().manual_seed(0))
-seeds = seed_points(posed, bones, SNARF_SEED_BONES)                    # (1, N, 9, 3)
-print(f"MLP fitted (mean L1 weight error {fit_error:.3f}); {POINTS} posed points x "
-      f"{seeds.shape[2]} seeds; fast mode: {FAST}")
+seeds = seed_points(posed, bones, SNARF_SEED_BONES)  # (1, N, 9, 3)
+print(
+    f"MLP fitted (mean L1 weight error {fit_error:.3f}); {POINTS} posed points x "
+    f"{seeds.shape[2]} seeds; fast mode: {FAST}"
+)
 
 # %% [markdown]
 # ## 1. The voxel grid
@@ -130,16 +141,19 @@ with torch.no_grad():
 fill = time.perf_counter() - tic
 D, H, W = grid_mlp.grid.shape[2:]
 spacing = ((hi - lo) / torch.tensor([W - 1, H - 1, D - 1])) * 100
-print(f"grid {D} x {H} x {W} = {D * H * W} nodes x 24 bones, "
-      f"{grid_mlp.grid.numel() * 4 / 2**20:.1f} MB; node spacing (x, y, z) "
-      f"{spacing.numpy().round(1).tolist()} cm; the MLP at every node: {1e3 * fill:.0f} ms")
+print(
+    f"grid {D} x {H} x {W} = {D * H * W} nodes x 24 bones, "
+    f"{grid_mlp.grid.numel() * 4 / 2**20:.1f} MB; node spacing (x, y, z) "
+    f"{spacing.numpy().round(1).tolist()} cm; the MLP at every node: {1e3 * fill:.0f} ms"
+)
 
 # %% tags=["experiment"]
 colours = plt.get_cmap("tab20")(np.arange(24) % 20)[:, :3]
 fig, axes = plt.subplots(1, 2, figsize=(9, 4))
-for ax, (name, grid) in zip(axes, (("body model (IDW, k = 10)", grid_body),
-                                   ("the MLP at the nodes", grid_mlp))):
-    w = grid.grid[0, :, D // 2]                                        # (24, H, W) middle slice
+for ax, (name, grid) in zip(
+    axes, (("body model (IDW, k = 10)", grid_body), ("the MLP at the nodes", grid_mlp))
+):
+    w = grid.grid[0, :, D // 2]  # (24, H, W) middle slice
     image = np.einsum("jhw,jc->hwc", w.numpy(), colours)
     ax.imshow(image, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]))
     near = canonical_vertices[(canonical_vertices[:, 2] - (lo[2] + hi[2]) / 2).abs() < 0.02]
@@ -161,6 +175,7 @@ plt.show()
 #
 # **Exercise 1.** Write `precompute_transforms(weights, bones)`: weights (J, D, H, W), bones
 # (B, J, 4, 4) -> (B, D, H, W, 12), the top three rows of the blend, row after row.
+
 
 # %%
 # EXERCISE precompute
@@ -184,8 +199,10 @@ check("precompute", precompute_transforms)
 T = fast_snarf.transform_grid(grid_mlp, bones)
 x = canonical_vertices[::5][None] + 0.02 * torch.randn(1, len(canonical_vertices[::5]), 3)
 difference = (fast_snarf.lookup(T, x) - blend_transforms(grid_mlp(x[0]), bones)).abs().max()
-print(f"interpolated transforms against blended interpolated weights: largest difference "
-      f"{difference:.1e}")
+print(
+    f"interpolated transforms against blended interpolated weights: largest difference "
+    f"{difference:.1e}"
+)
 
 # %% [markdown]
 # ## 3. Trilinear interpolation, by hand
@@ -197,6 +214,7 @@ print(f"interpolated transforms against blended interpolated weights: largest di
 #
 # **Exercise 2.** Write `interpolate(values, x, lo, hi)`: node values (D, H, W, C) over the box
 # lo, hi (3,), points (M, 3) in (x, y, z) order -> (M, C). x runs along W, z along D.
+
 
 # %%
 # EXERCISE interpolate
@@ -213,8 +231,11 @@ def interpolate(values, x, lo, hi):
     for dz in (0, 1):
         for dy in (0, 1):
             for dx in (0, 1):
-                weight = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                          * (f[:, 2] if dz else 1 - f[:, 2]))
+                weight = (
+                    (f[:, 0] if dx else 1 - f[:, 0])
+                    * (f[:, 1] if dy else 1 - f[:, 1])
+                    * (f[:, 2] if dz else 1 - f[:, 2])
+                )
                 out = out + weight[:, None] * values[i[:, 2] + dz, i[:, 1] + dy, i[:, 0] + dx]
     return out
     # END SOLUTION
@@ -232,8 +253,10 @@ check("interpolate", interpolate)
 
 # %%
 mine = interpolate(T.values[0], x[0], lo, hi).view(-1, 3, 4)
-print(f"your interpolation against the library's lookup: largest difference "
-      f"{(mine - fast_snarf.lookup(T, x)[0]).abs().max():.1e}")
+print(
+    f"your interpolation against the library's lookup: largest difference "
+    f"{(mine - fast_snarf.lookup(T, x)[0]).abs().max():.1e}"
+)
 
 # %% [markdown]
 # ## 4. Broyden's method on the grid
@@ -253,20 +276,33 @@ print(f"your interpolation against the library's lookup: largest difference "
 # **Exercise 3.** Write `inverse_3x3(A)`: (M, 3, 3) -> (M, 3, 3) by the adjugate, the
 # identity where $|\det A| \le 10^{-12}$ or A is not finite.
 
+
 # %%
 # EXERCISE inverse
 def inverse_3x3(A):
     """(M, 3, 3) inverses adj(A) / det(A); the identity where A is singular."""
     # BEGIN SOLUTION
     a, b, c, d, e, f, g, h, i = A.flatten(-2).unbind(-1)
-    adjugate = torch.stack([e * i - f * h, c * h - b * i, b * f - c * e,
-                            f * g - d * i, a * i - c * g, c * d - a * f,
-                            d * h - e * g, b * g - a * h, a * e - b * d], -1).unflatten(-1, (3, 3))
+    adjugate = torch.stack(
+        [
+            e * i - f * h,
+            c * h - b * i,
+            b * f - c * e,
+            f * g - d * i,
+            a * i - c * g,
+            c * d - a * f,
+            d * h - e * g,
+            b * g - a * h,
+            a * e - b * d,
+        ],
+        -1,
+    ).unflatten(-1, (3, 3))
     det = a * adjugate[..., 0, 0] + b * adjugate[..., 1, 0] + c * adjugate[..., 2, 0]
     ok = (det.abs() > 1e-12) & torch.isfinite(det)
     eye = torch.eye(3, dtype=A.dtype).expand_as(A)
-    return torch.where(ok[..., None, None], adjugate / torch.where(ok, det, 1)[..., None, None],
-                       eye)
+    return torch.where(
+        ok[..., None, None], adjugate / torch.where(ok, det, 1)[..., None, None], eye
+    )
     # END SOLUTION
 
 
@@ -278,6 +314,7 @@ check("inverse", inverse_3x3)
 # their residuals g (M, 3), inverse Jacobians J_inv (M, 3, 3), the posed points target (M, 3),
 # and a function transform_at (M, 3) -> (M, 3, 4) (the lookup). Return x_new, g_new (the
 # residual $T(x) [x; 1] - x_d$ at x_new) and the updated J_inv.
+
 
 # %%
 # EXERCISE broyden_step
@@ -303,6 +340,7 @@ check("broyden_step", broyden_step)
 # Your two functions make a complete search: seeds, the first inverse Jacobian, ten steps,
 # candidates frozen once converged. Against the library's on the same points:
 
+
 # %%
 def my_search(posed, seeds, values, steps=10, cvg=1e-4, dvg=0.5):
     """(points (M, 3), valid (M,)) from your functions; M = N K candidates of one body.
@@ -313,6 +351,7 @@ def my_search(posed, seeds, values, steps=10, cvg=1e-4, dvg=0.5):
 
     def transform_at(p):
         return interpolate(values, p, lo, hi).view(-1, 3, 4)
+
     T0 = transform_at(x)
     J_inv = inverse_3x3(T0[..., :3])
     g = (T0[..., :3] @ x[..., None])[..., 0] + T0[..., 3] - target
@@ -321,10 +360,14 @@ def my_search(posed, seeds, values, steps=10, cvg=1e-4, dvg=0.5):
         active = (norm >= cvg) & (norm <= dvg)
         if not active.any():
             break
-        x_a, g_a, J_a = broyden_step(x[active], g[active], J_inv[active], target[active],
-                                     transform_at)
-        x, g, J_inv = x.index_put((active,), x_a), g.index_put((active,), g_a), \
-            J_inv.index_put((active,), J_a)
+        x_a, g_a, J_a = broyden_step(
+            x[active], g[active], J_inv[active], target[active], transform_at
+        )
+        x, g, J_inv = (
+            x.index_put((active,), x_a),
+            g.index_put((active,), g_a),
+            J_inv.index_put((active,), J_a),
+        )
     inside = ((x >= lo) & (x <= hi)).all(-1)
     return x, (g.norm(dim=-1) < cvg) & inside
 
@@ -335,9 +378,11 @@ with torch.no_grad():
     lib = fast_snarf.search(few, T, seeds[:, :300], polish=1e-4, compile=False)  # frozen at cvg
 lib_points, lib_valid = lib.points.reshape(-1, 3), lib.valid.reshape(-1)
 both = mine_valid & lib_valid
-print(f"valid candidates: yours {int(mine_valid.sum())}, the library's {int(lib_valid.sum())}; "
-      f"where both are valid they differ by at most "
-      f"{(mine - lib_points).norm(dim=-1)[both].max():.1e} m")
+print(
+    f"valid candidates: yours {int(mine_valid.sum())}, the library's {int(lib_valid.sum())}; "
+    f"where both are valid they differ by at most "
+    f"{(mine - lib_points).norm(dim=-1)[both].max():.1e} m"
+)
 
 # %% [markdown]
 # The library's `search` differs in three ways from yours:
@@ -358,9 +403,11 @@ with torch.no_grad():
 counts = [(corr.steps >= s).sum().item() for s in range(11)]
 box_rejects = ((corr.residual < 1e-4) & ~corr.valid).sum().item()
 print("candidates still stepping after each step:", counts)
-print(f"valid {corr.valid.float().mean():.1%}; converged outside the box (rejected) "
-      f"{box_rejects}; diverged (|g| > 0.5) or not converged "
-      f"{(corr.residual >= 1e-4).float().mean():.1%}")
+print(
+    f"valid {corr.valid.float().mean():.1%}; converged outside the box (rejected) "
+    f"{box_rejects}; diverged (|g| > 0.5) or not converged "
+    f"{(corr.residual >= 1e-4).float().mean():.1%}"
+)
 
 # %% [markdown]
 # More than half of the candidates are done within five steps, the seeds of the bones that own
@@ -377,14 +424,15 @@ print(f"valid {corr.valid.float().mean():.1%}; converged outside the box (reject
 # validity (B, N, K) -> the validity with every valid candidate within tol of an *earlier* valid
 # candidate of the same point switched off.
 
+
 # %%
 # EXERCISE duplicates
 def drop_duplicates(points, valid, tol):
     """(B, N, K) bool: valid, without later copies of a root."""
     # BEGIN SOLUTION
     K = points.shape[2]
-    d = (points[..., :, None, :] - points[..., None, :, :]).norm(dim=-1)       # (B, N, K, K)
-    earlier = torch.ones(K, K, dtype=torch.bool).tril(-1)                      # [k, j]: j < k
+    d = (points[..., :, None, :] - points[..., None, :, :]).norm(dim=-1)  # (B, N, K, K)
+    earlier = torch.ones(K, K, dtype=torch.bool).tril(-1)  # [k, j]: j < k
     copy_of_earlier = ((d < tol) & valid[..., None, :] & earlier).any(-1)
     return valid & ~copy_of_earlier
     # END SOLUTION
@@ -396,9 +444,11 @@ check("duplicates", drop_duplicates)
 # %% tags=["experiment"]
 distinct = drop_duplicates(corr.points, corr.valid, 1e-4)
 per_point = np.bincount(distinct.sum(-1).flatten().numpy(), minlength=4)
-print(f"{corr.valid.sum(-1).float().mean():.2f} valid candidates per point, "
-      f"{distinct.sum(-1).float().mean():.2f} distinct roots; points with 0, 1, 2, 3 roots: "
-      f"{per_point[:4].tolist()}")
+print(
+    f"{corr.valid.sum(-1).float().mean():.2f} valid candidates per point, "
+    f"{distinct.sum(-1).float().mean():.2f} distinct roots; points with 0, 1, 2, 3 roots: "
+    f"{per_point[:4].tolist()}"
+)
 
 # %% [markdown]
 # ## 6. Where its answers differ from chapter 2's, and why
@@ -408,6 +458,7 @@ print(f"{corr.valid.sum(-1).float().mean():.2f} valid candidates per point, "
 # Chapter 2 takes up to 50 steps, stops at $|g| < 10^{-5}$ and diverges at 1; the fast search
 # takes 10, accepts $10^{-4}$, diverges at 0.5, and rejects roots outside the box (where the
 # grid's values are only its faces'). Compare the distinct roots of each point, inside the box:
+
 
 # %% tags=["experiment"]
 def roots_found(a, b, tol):
@@ -427,13 +478,23 @@ with torch.no_grad():
     inside = ((ref.points >= lo) & (ref.points <= hi)).all(-1)
     ref_roots = distinct_roots(ref._replace(valid=ref.valid & inside))
     rows = []
-    for name, polish in (("polished to 1e-6 (the library)", 1e-6),
-                         ("frozen at 1e-4 (the official kernel)", 1e-4)):
+    for name, polish in (
+        ("polished to 1e-6 (the library)", 1e-6),
+        ("frozen at 1e-4 (the official kernel)", 1e-4),
+    ):
         fast_roots = distinct_roots(fast_snarf.search(posed, T, seeds, polish=polish))
-        rows.append((name, int(fast_roots.valid.sum()), roots_found(fast_roots, ref_roots, 1e-4)[0],
-                     roots_found(ref_roots, fast_roots, 1e-4)[0]))
-print(f"chapter 2 on the grid's weights: {int(ref_roots.valid.sum())} distinct roots in the box "
-      f"({int((ref.valid & ~inside).any(-1).sum())} points also had roots outside it)")
+        rows.append(
+            (
+                name,
+                int(fast_roots.valid.sum()),
+                roots_found(fast_roots, ref_roots, 1e-4)[0],
+                roots_found(ref_roots, fast_roots, 1e-4)[0],
+            )
+        )
+print(
+    f"chapter 2 on the grid's weights: {int(ref_roots.valid.sum())} distinct roots in the box "
+    f"({int((ref.valid & ~inside).any(-1).sum())} points also had roots outside it)"
+)
 print(f"{'fast search':>38} | roots | found by chapter 2 | finds chapter 2's (within 1e-4)")
 for name, n, a, b in rows:
     print(f"{name:>38} | {n:5d} | {a:17.2%} | {b:.2%}")
@@ -457,23 +518,36 @@ with torch.no_grad():
     price = []
     for resolution in ((8, 32, 32), (16, 64, 64), (32, 128, 128)):
         g_res = WeightGrid.from_field(mlp, lo, hi, resolution)
-        r = distinct_roots(fast_snarf.search(posed, fast_snarf.transform_grid(g_res, bones),
-                                             seeds))
+        r = distinct_roots(fast_snarf.search(posed, fast_snarf.transform_grid(g_res, bones), seeds))
         share, d = roots_found(r, truth, 1e-3)
-        d = d.clamp_max(1.0) * 1e3                  # mm; 1 m where the MLP has no root at all
-        price.append((resolution, share, (d < 10).double().mean().item(), d.median().item(),
-                      d.quantile(0.99).item(), roots_found(truth_in_box, r, 1e-3)[0], d.numpy()))
-print(f"{'grid':>12} | roots within 1 mm of the MLP's | within 1 cm | median mm | 99% within mm"
-      " | the MLP's roots found")
+        d = d.clamp_max(1.0) * 1e3  # mm; 1 m where the MLP has no root at all
+        price.append(
+            (
+                resolution,
+                share,
+                (d < 10).double().mean().item(),
+                d.median().item(),
+                d.quantile(0.99).item(),
+                roots_found(truth_in_box, r, 1e-3)[0],
+                d.numpy(),
+            )
+        )
+print(
+    f"{'grid':>12} | roots within 1 mm of the MLP's | within 1 cm | median mm | 99% within mm"
+    " | the MLP's roots found"
+)
 for res, share, near, med, p99, found, _ in price:
-    print(f"{'x'.join(map(str, res)):>12} | {share:30.1%} | {near:11.1%} | {med:9.2f} | "
-          f"{p99:13.2f} | {found:.1%}")
-print(f"(the MLP search also found {outside_box} roots outside the box, where the MLP "
-      "extrapolates; the grid search rejects them)")
+    print(
+        f"{'x'.join(map(str, res)):>12} | {share:30.1%} | {near:11.1%} | {med:9.2f} | "
+        f"{p99:13.2f} | {found:.1%}"
+    )
+print(
+    f"(the MLP search also found {outside_box} roots outside the box, where the MLP "
+    "extrapolates; the grid search rejects them)"
+)
 fig, ax = plt.subplots(figsize=(5, 3))
 for res, *_, d in price:
-    ax.hist(np.log10(np.maximum(d, 1e-4)), bins=40, histtype="step",
-            label="x".join(map(str, res)))
+    ax.hist(np.log10(np.maximum(d, 1e-4)), bins=40, histtype="step", label="x".join(map(str, res)))
 ax.set_xlabel("log10 distance to the MLP's root (mm)")
 ax.set_ylabel("roots")
 ax.legend(fontsize=8)
@@ -502,15 +576,16 @@ bones64 = bones.double().requires_grad_(True)
 grid64 = WeightGrid(grid_mlp.grid.double(), lo.double(), hi.double())
 with torch.no_grad():
     T64 = fast_snarf.transform_grid(grid64, bones64)
-    xc5 = canonical_vertices[::997][:5].double()[None]                 # five canonical points
+    xc5 = canonical_vertices[::997][:5].double()[None]  # five canonical points
     L5 = fast_snarf.lookup(T64, xc5)
     xd5 = (L5[..., :3] @ xc5[..., None])[..., 0] + L5[..., 3]
 
 
 def roots_of(b):
     T_b = fast_snarf.transform_grid(grid64, b)
-    c = fast_snarf.search(xd5, T_b, xc5[:, :, None] + 0.01, steps=30, cvg_thresh=1e-10,
-                          polish=1e-13, compile=False)
+    c = fast_snarf.search(
+        xd5, T_b, xc5[:, :, None] + 0.01, steps=30, cvg_thresh=1e-10, polish=1e-13, compile=False
+    )
     return fast_snarf.implicit_points(c, xd5, T_b, "exact")
 
 
@@ -523,20 +598,24 @@ print(f"gradcheck of the exact implicit gradient with respect to the bones: {pas
 # %% tags=["experiment"]
 few = posed[:, :500].double()
 with torch.no_grad():
-    c64 = fast_snarf.search(few, fast_snarf.transform_grid(grid64, bones64),
-                            seeds[:, :500].double(), compile=False)
-direction = torch.randn(c64.points.shape, dtype=torch.float64,
-                        generator=torch.Generator().manual_seed(0))
+    c64 = fast_snarf.search(
+        few, fast_snarf.transform_grid(grid64, bones64), seeds[:, :500].double(), compile=False
+    )
+direction = torch.randn(
+    c64.points.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0)
+)
 grads, seconds = {}, {}
 for jacobian in ("exact", "broyden"):
     tic = time.perf_counter()
     T_b = fast_snarf.transform_grid(grid64, bones64)
     x_c = fast_snarf.implicit_points(c64, few, T_b, jacobian)
-    grads[jacobian], = torch.autograd.grad((x_c * direction).sum(), bones64)
+    (grads[jacobian],) = torch.autograd.grad((x_c * direction).sum(), bones64)
     seconds[jacobian] = time.perf_counter() - tic
 error = (grads["broyden"] - grads["exact"]).norm() / grads["exact"].norm()
-print(f"relative error of the Broyden-Jacobian gradient: {error:.1e}; time exact "
-      f"{1e3 * seconds['exact']:.0f} ms, Broyden {1e3 * seconds['broyden']:.0f} ms")
+print(
+    f"relative error of the Broyden-Jacobian gradient: {error:.1e}; time exact "
+    f"{1e3 * seconds['exact']:.0f} ms, Broyden {1e3 * seconds['broyden']:.0f} ms"
+)
 
 # %% [markdown]
 # Some percent: 4% in the benchmark's field (`python -m benchmarks --only fast_snarf`), 15% in
@@ -552,6 +631,7 @@ print(f"relative error of the Broyden-Jacobian gradient: {error:.1e}; time exact
 # gone but the search is not compiled. The first compiled call, earlier in this notebook, paid
 # for the compilation (about 10 s, once per process).
 
+
 # %% tags=["experiment"]
 def median_time(run, repeats=3):
     times = []
@@ -562,12 +642,16 @@ def median_time(run, repeats=3):
     return sorted(times)[len(times) // 2]
 
 
-runs = {"chapter 2, MLP": lambda: correspondences(posed, bones, mlp),
-        "chapter 2, grid weights": lambda: correspondences(posed, bones, grid_mlp),
-        "fast, plain PyTorch": lambda: fast_snarf.search(
-            posed, fast_snarf.transform_grid(grid_mlp, bones), seeds, compile=False),
-        "fast, compiled": lambda: fast_snarf.search(
-            posed, fast_snarf.transform_grid(grid_mlp, bones), seeds)}
+runs = {
+    "chapter 2, MLP": lambda: correspondences(posed, bones, mlp),
+    "chapter 2, grid weights": lambda: correspondences(posed, bones, grid_mlp),
+    "fast, plain PyTorch": lambda: fast_snarf.search(
+        posed, fast_snarf.transform_grid(grid_mlp, bones), seeds, compile=False
+    ),
+    "fast, compiled": lambda: fast_snarf.search(
+        posed, fast_snarf.transform_grid(grid_mlp, bones), seeds
+    ),
+}
 with torch.no_grad():
     speed = {name: median_time(run) for name, run in runs.items()}
 base = speed["chapter 2, MLP"]
@@ -600,35 +684,44 @@ model, history = ag3d.load("normal")
 _, disc = ag3d.build()
 data = ag3d.image_data(4 if FAST else 16)
 snarf_deformer = model.deformer
-fast_deformer = copy.copy(snarf_deformer)        # the same grid and seeds
+fast_deformer = copy.copy(snarf_deformer)  # the same grid and seeds
 fast_deformer.search = "fast"
 z = torch.randn(4, 64, generator=torch.Generator().manual_seed(0))
 
 
 def render(deformer):
     model.deformer = deformer
-    return model.render(*model.generator(z), data.bones[:4], data.cameras[:4],
-                        generator=torch.Generator().manual_seed(1))
+    return model.render(
+        *model.generator(z),
+        data.bones[:4],
+        data.cameras[:4],
+        generator=torch.Generator().manual_seed(1),
+    )
 
 
 def generator_step(deformer):
     out = render(deformer)
-    logits = disc(discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[:4]),
-                  data.condition[:4])
+    logits = disc(
+        discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[:4]), data.condition[:4]
+    )
     (torch.nn.functional.softplus(-logits).mean() + 0.1 * eikonal_loss(out.gradients)).backward()
     model.zero_grad()
 
 
 model.requires_grad_(True)
-step_time = {name: median_time(lambda: generator_step(d))
-             for name, d in (("chapter 2", snarf_deformer), ("Fast-SNARF", fast_deformer))}
+step_time = {
+    name: median_time(lambda: generator_step(d))
+    for name, d in (("chapter 2", snarf_deformer), ("Fast-SNARF", fast_deformer))
+}
 with torch.no_grad():
     a, b = (render(d).rgb for d in (snarf_deformer, fast_deformer))
 model.deformer = snarf_deformer
 model.requires_grad_(False)
-print(f"one generator step (4 images): chapter 2's search {step_time['chapter 2']:.2f} s, "
-      f"Fast-SNARF {step_time['Fast-SNARF']:.2f} s; the images differ by at most "
-      f"{(a - b).abs().max():.3f} (mean {(a - b).abs().mean():.1e})")
+print(
+    f"one generator step (4 images): chapter 2's search {step_time['chapter 2']:.2f} s, "
+    f"Fast-SNARF {step_time['Fast-SNARF']:.2f} s; the images differ by at most "
+    f"{(a - b).abs().max():.3f} (mean {(a - b).abs().mean():.1e})"
+)
 
 # %% [markdown]
 # Then chapter 6's model trained again from scratch, the same seed and data, once with each
@@ -645,8 +738,9 @@ fig, ax = plt.subplots(figsize=(5, 3))
 for name, (h, seconds) in runs.items():
     ax.plot(h["loss_d"], label=f"D, {name}")
     ax.plot(h["loss_g"], "--", label=f"G, {name}")
-    print(f"{name}: {len(h['loss_g'])} steps in {seconds:.0f} s, "
-          f"{np.mean(h['seconds']):.2f} s a step")
+    print(
+        f"{name}: {len(h['loss_g'])} steps in {seconds:.0f} s, {np.mean(h['seconds']):.2f} s a step"
+    )
 ax.set_xlabel("step")
 ax.legend(fontsize=7)
 plt.savefig(f"{OUT}/ag3d_runs.png", dpi=120, bbox_inches="tight")
@@ -669,8 +763,10 @@ plt.show()
 path = ag3d.CHECKPOINTS["fast"]
 if os.path.exists(path):
     fast_model, fast_history = ag3d.load("fast")
-    print(f"training time: chapter 2's search {sum(history['seconds']) / 60:.0f} min, "
-          f"Fast-SNARF {sum(fast_history['seconds']) / 60:.0f} min (summed step times)")
+    print(
+        f"training time: chapter 2's search {sum(history['seconds']) / 60:.0f} min, "
+        f"Fast-SNARF {sum(fast_history['seconds']) / 60:.0f} min (summed step times)"
+    )
     with torch.no_grad():
         z8 = torch.randn(4, 64, generator=torch.Generator().manual_seed(3))
         pictures = [m(z8, data.bones[:4], data.cameras[:4]).rgb for m in (model, fast_model)]

@@ -7,12 +7,15 @@ import torch
 
 torch.set_flush_denormal(True)
 # tests never touch the user's cache
-os.environ.setdefault("AVATAR_CACHE", os.path.join(tempfile.gettempdir(), "avatar_course_test_cache"))
+os.environ.setdefault(
+    "AVATAR_CACHE", os.path.join(tempfile.gettempdir(), "avatar_course_test_cache")
+)
 
 
 @pytest.fixture(scope="session")
 def body():
     from data_synth.body import stick_figure_body
+
     return stick_figure_body()
 
 

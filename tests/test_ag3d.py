@@ -2,6 +2,7 @@
 own nodes and the k-d tree weights, the body's distance against an analytic sphere, the
 deformer against forward skinning, the modulated convolution against a per-image loop, and the
 untrained model's renders against the rasterised body (its field is the body itself)."""
+
 import dataclasses
 import math
 
@@ -12,24 +13,26 @@ import trimesh
 from torch.nn import functional as F
 
 from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, body_ray_bounds, crop, project
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.ag3d_body_sdf import BodySdf
+from avatarlib.ag3d_deformer import BodyDeformer
+from avatarlib.ag3d_generator import ModulatedConv2d, TriplaneGenerator
+from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.lbs import lbs
 from avatarlib.rasterize import rasterize_perspective
 from avatarlib.triplane import sample_triplanes
-from avatarlib.ag3d_generator import ModulatedConv2d, TriplaneGenerator
 from avatarlib.volume_rendering import composite, sample_pdf
 from avatarlib.weight_grid import VertexWeights, WeightGrid
 from course.checks import ch06
 
-SMALL = AG3DConfig(channels=8, plane_resolution=16, features=8, resolution=16, focal=32.0,
-                   coarse=16, fine=16)
+SMALL = AG3DConfig(
+    channels=8, plane_resolution=16, features=8, resolution=16, focal=32.0, coarse=16, fine=16
+)
 
 
 @pytest.fixture(scope="module")
 def rest(body):
     from data_synth.skeleton import DA_POSE
+
     return body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
 
 
@@ -43,6 +46,7 @@ def model(body, rest):
 def labels(body, rest):
     from data_synth.images import world_to_camera
     from data_synth.poses import sample_poses
+
     poses = torch.as_tensor(sample_poses(np.random.default_rng(0), 2), dtype=torch.float32)
     bones = body(torch.zeros(2, body.num_betas), poses).bones @ torch.linalg.inv(rest.bones)
     cameras = torch.stack([world_to_camera(0.3, 0.05), world_to_camera(2.5, -0.05)])
@@ -57,14 +61,15 @@ def test_the_library_passes_the_chapter_checks():
         out = composite(depths, density, values, white)
         return out.values, out.opacity, out.weights
 
-    def pdf(bins, weights, u):   # the library draws its own u: feed the check's through rand
+    def pdf(bins, weights, u):  # the library draws its own u: feed the check's through rand
         state = torch.random.get_rng_state()
         try:
-            torch.rand = lambda *a, **k: u  # noqa: E731
+            torch.rand = lambda *a, **k: u
             return sample_pdf(bins, weights, u.shape[1])
         finally:
             del torch.rand
             torch.random.set_rng_state(state)
+
     ch06.check_triplanes(triplanes)
     ch06.check_composite(composite_)
     ch06.check_ray_bounds(body_ray_bounds)
@@ -83,9 +88,11 @@ def test_the_weight_grid_reads_its_nodes_trilinearly(body, rest):
     f = torch.tensor([0.3, 0.6, 0.45])
     x = node + f * step
     corners = [(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
-    want = sum(float(np.prod([f[a] if c else 1 - f[a] for a, c in enumerate(ijk)]))
-               * field((node + torch.tensor(ijk, dtype=torch.float32) * step)[None])
-               for ijk in corners)
+    want = sum(
+        float(np.prod([f[a] if c else 1 - f[a] for a, c in enumerate(ijk)]))
+        * field((node + torch.tensor(ijk, dtype=torch.float32) * step)[None])
+        for ijk in corners
+    )
     assert torch.allclose(grid(x[None]), want, atol=1e-5)
     # weights of a convex combination: non-negative, summing to one
     w = grid(rest.vertices[0][::50] + 0.03)
@@ -94,11 +101,15 @@ def test_the_weight_grid_reads_its_nodes_trilinearly(body, rest):
 
 def test_the_body_distance_of_a_sphere_is_analytic():
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.3)
-    sdf = BodySdf(torch.as_tensor(sphere.vertices, dtype=torch.float32),
-                  torch.as_tensor(sphere.faces), step=0.01, band=0.1)
+    sdf = BodySdf(
+        torch.as_tensor(sphere.vertices, dtype=torch.float32),
+        torch.as_tensor(sphere.faces),
+        step=0.01,
+        band=0.1,
+    )
     g = torch.Generator().manual_seed(0)
     x = torch.randn(2000, 3, generator=g) * 0.15
-    want = (0.3 - x.norm(dim=-1)).clamp(-0.1, 0.1)                       # positive inside
+    want = (0.3 - x.norm(dim=-1)).clamp(-0.1, 0.1)  # positive inside
     assert (sdf(x) - want).abs().max() < 3e-3
     assert sdf(torch.tensor([[2.0, 0.0, 0.0]])).item() == pytest.approx(-0.1)
     # its gradient (central differences over a voxel): the outward radial direction, inward
@@ -134,8 +145,8 @@ def test_modulated_convolution_matches_a_per_image_loop():
     for b in range(3):
         weight = conv.weight * conv.scale * conv.affine(w[b])[None, :, None, None]
         weight = weight / weight.square().sum((1, 2, 3), keepdim=True).sqrt()
-        want = F.conv2d(x[b:b + 1], weight, conv.bias, padding=1)
-        assert torch.allclose(got[b:b + 1], want, atol=1e-5)
+        want = F.conv2d(x[b : b + 1], weight, conv.bias, padding=1)
+        assert torch.allclose(got[b : b + 1], want, atol=1e-5)
     planes, style = TriplaneGenerator(channels=8, resolution=16)(torch.randn(2, 64))
     assert planes.shape == (2, 3, 8, 16, 16) and style.shape == (2, 64)
 
@@ -143,12 +154,13 @@ def test_modulated_convolution_matches_a_per_image_loop():
 def test_projection_and_face_crops(labels):
     _, cameras, _ = labels
     from data_synth.images import TARGET_Y
+
     target = torch.tensor([0.0, TARGET_Y, 0.0]).expand(2, 3)
     assert torch.allclose(project(target, cameras, 48.0, 24), torch.zeros(2, 2), atol=1e-6)
     image = torch.zeros(1, 1, 32, 32)
-    image[0, 0, 8, 20] = 1.0                                   # row 8, column 20
-    centre = torch.tensor([[(20 / 32) * 2 - 1, (8 / 32) * 2 - 1]])   # its top-left corner
-    out = crop(image, centre, window=0.25, size=8)            # columns 16-23, rows 4-11, 1:1
+    image[0, 0, 8, 20] = 1.0  # row 8, column 20
+    centre = torch.tensor([[(20 / 32) * 2 - 1, (8 / 32) * 2 - 1]])  # its top-left corner
+    out = crop(image, centre, window=0.25, size=8)  # columns 16-23, rows 4-11, 1:1
     assert out[0, 0, 4, 4] == 1.0 and out.sum() == 1.0
 
 
@@ -156,12 +168,16 @@ def test_the_untrained_field_is_the_body(model, body, rest, labels):
     """With the residual zero the renders show the posed body model: the mask matches the
     rasterised body mesh and the normals the mesh's."""
     bones, cameras, _ = labels
-    sharp = dataclasses.replace(SMALL, resolution=64, focal=128.0)     # limbs 3 pixels wide
+    sharp = dataclasses.replace(SMALL, resolution=64, focal=128.0)  # limbs 3 pixels wide
     model.config, small = sharp, model.config
     try:
         with torch.no_grad():
-            out = model(torch.randn(2, SMALL.latent_dim), bones, cameras,
-                        generator=torch.Generator().manual_seed(0))
+            out = model(
+                torch.randn(2, SMALL.latent_dim),
+                bones,
+                cameras,
+                generator=torch.Generator().manual_seed(0),
+            )
     finally:
         model.config = small
     posed = lbs(rest.vertices.expand(2, -1, -1), body.weights, bones)
@@ -176,8 +192,9 @@ def test_the_untrained_field_is_the_body(model, body, rest, labels):
         assert (seen[mask]).float().mean() > 0.99
         assert (seen & ~grown).float().mean() < 0.002, (seen & ~grown).sum()
         mesh = trimesh.Trimesh(v.numpy(), body.faces.numpy(), process=False)
-        normals = frags.interpolate(torch.tensor(np.array(mesh.vertex_normals),
-                                                 dtype=torch.float32), body.faces)   # (mask, 3)
+        normals = frags.interpolate(
+            torch.tensor(np.array(mesh.vertex_normals), dtype=torch.float32), body.faces
+        )  # (mask, 3)
         opaque = out.opacity[b][mask] > 0.95
         rendered = out.normals[b].permute(1, 2, 0)[mask][opaque]
         cos = (F.normalize(normals[opaque], dim=-1) * rendered).sum(-1)
@@ -193,10 +210,22 @@ def test_empty_space_skipping_on_a_body(model, labels):
     z = torch.randn(2, SMALL.latent_dim, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         planes, w = model.generator(z)
-        runs = {name: model.render(planes, w, bones, cameras, skip=skip, bounds=bounds,
-                                   generator=torch.Generator().manual_seed(3))
-                for name, skip, bounds in (("plain", False, "sphere"), ("skip", True, "sphere"),
-                                           ("body", True, "body"))}
+        runs = {
+            name: model.render(
+                planes,
+                w,
+                bones,
+                cameras,
+                skip=skip,
+                bounds=bounds,
+                generator=torch.Generator().manual_seed(3),
+            )
+            for name, skip, bounds in (
+                ("plain", False, "sphere"),
+                ("skip", True, "sphere"),
+                ("body", True, "body"),
+            )
+        }
     mse = (runs["plain"].raw - runs["skip"].raw).square().mean()
     assert -10 * math.log10(float(mse)) > 40
     assert runs["plain"].evaluations >= 3 * runs["skip"].evaluations
@@ -213,12 +242,13 @@ def test_the_sdf_gradient_is_the_finite_difference(model):
     try:
         x = model.deformer.vertices[::400] + 0.01
         sdf, _, grad = model.canonical_field(planes, x)
-        residual = lambda p: model.canonical_field(planes, p)[0] - model.prior(p)  # noqa: E731
+        residual = lambda p: model.canonical_field(planes, p)[0] - model.prior(p)
         eps = 1e-3
-        fd = torch.stack([(residual(x + eps * e) - residual(x - eps * e)) / (2 * eps)
-                          for e in torch.eye(3)], -1)
+        fd = torch.stack(
+            [(residual(x + eps * e) - residual(x - eps * e)) / (2 * eps) for e in torch.eye(3)], -1
+        )
         g_res = grad - model.prior.gradient(x)
-        assert g_res.abs().max() > 0.05                              # not trivially zero
+        assert g_res.abs().max() > 0.05  # not trivially zero
         assert torch.allclose(g_res, fd, atol=2e-3), (g_res - fd).abs().max()
     finally:
         torch.nn.init.zeros_(model.decoder.net[-1].weight)
@@ -229,16 +259,23 @@ def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
     r = SMALL.resolution
     g = torch.Generator().manual_seed(4)
     condition = torch.randn(2, 5, generator=g)
-    data = ImageData(torch.rand(2, 3, 2 * r, 2 * r, generator=g),
-                     torch.rand(2, 3, r, r, generator=g),
-                     bones, cameras, condition, torch.zeros(2, 2))
+    data = ImageData(
+        torch.rand(2, 3, 2 * r, 2 * r, generator=g),
+        torch.rand(2, 3, r, r, generator=g),
+        bones,
+        cameras,
+        condition,
+        torch.zeros(2, 2),
+    )
 
     def run(steps, path):
         torch.manual_seed(0)
         model = AG3D(rest.vertices[0], body.faces, body.weights, SMALL)
         disc = AG3DDiscriminator(r, 5, 16, channels=(8, 8, 8))
-        return train_ag3d(model, disc, data, AG3DRecipe(steps=steps, batch=2, every=1,
-                                                        r1_every=2), path)
+        return train_ag3d(
+            model, disc, data, AG3DRecipe(steps=steps, batch=2, every=1, r1_every=2), path
+        )
+
     straight, h1 = run(3, str(tmp_path / "a.pt"))
     run(2, str(tmp_path / "b.pt"))
     resumed, h2 = run(3, str(tmp_path / "b.pt"))

@@ -1,4 +1,5 @@
-"""The stick-figure body model: SMPL layout, weights, regressor, a shape space that means something."""
+"""The stick-figure body model: SMPL layout, weights, regressor, a meaningful shape space."""
+
 import numpy as np
 import torch
 import trimesh
@@ -59,11 +60,11 @@ def test_shape_parameters_mean_what_they_say(body):
 
     v0, j0 = body.shaped(zero)
     assert _height(shaped("height", 2)[0][0]) > _height(v0[0]) + 0.1
-    vol = lambda v: trimesh.Trimesh(v[0].numpy(), body.faces.numpy(), process=False).volume  # noqa
+    vol = lambda v: trimesh.Trimesh(v[0].numpy(), body.faces.numpy(), process=False).volume
     assert vol(shaped("girth", 2)[0]) > 1.3 * vol(v0)
-    leg = lambda j: (j[0, JOINT["left_hip"], 1] - j[0, JOINT["left_ankle"], 1]).item()  # noqa
+    leg = lambda j: (j[0, JOINT["left_hip"], 1] - j[0, JOINT["left_ankle"], 1]).item()
     assert leg(shaped("leg_length", 2)[1]) > 1.15 * leg(j0)
-    arm = lambda j: (j[0, JOINT["left_wrist"], 0] - j[0, JOINT["left_shoulder"], 0]).item()  # noqa
+    arm = lambda j: (j[0, JOINT["left_wrist"], 0] - j[0, JOINT["left_shoulder"], 0]).item()
     assert arm(shaped("arm_length", 2)[1]) > 1.15 * arm(j0)
     # linear: the displacement of 2 units is twice that of 1
     torch.testing.assert_close(shaped("girth", 2)[0] - v0, 2 * (shaped("girth", 1)[0] - v0))
@@ -76,8 +77,9 @@ def test_template_lies_on_the_figure_of_any_shape(body, rng):
         betas = rng.normal(0, 1, 10)
         v = a["v_template"] + a["shapedirs"] @ betas
         joints = a["J_regressor"] @ v
-        figure = Figure(Primitives.from_list(body_primitives()), betas, np.zeros((24, 3)),
-                        lambda b: joints)
+        figure = Figure(
+            Primitives.from_list(body_primitives()), betas, np.zeros((24, 3)), lambda b: joints
+        )
         d = figure.sdf(torch.tensor(v, dtype=torch.float32)).abs()
         # blended shape displacements against rigid primitives differ near joints, by about a cm
         assert d.median() < 0.002 and d.quantile(0.99) < 0.015, (d.median(), d.quantile(0.99))

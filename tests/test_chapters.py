@@ -5,6 +5,7 @@ with each planted bug of ``tests/data/planted_bugs/<chapter>.json``; the runs go
 The planted-bug notebooks leave out the cells tagged ``experiment`` (figures and measurements
 that no exercise depends on), which keeps the grading tests within CI's budget.
 """
+
 import json
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -64,8 +65,9 @@ def test_chapters_in_sync_with_solutions():
 def test_committed_notebooks_carry_no_outputs():
     for path in (ROOT / "chapters").glob("*.ipynb"):
         nb = nbformat.read(path, as_version=4)
-        assert not any(c.get("outputs") or c.get("execution_count") for c in nb.cells
-                       if c.cell_type == "code"), path
+        assert not any(
+            c.get("outputs") or c.get("execution_count") for c in nb.cells if c.cell_type == "code"
+        ), path
 
 
 @pytest.mark.parametrize("chapter", CHAPTERS)
@@ -100,8 +102,10 @@ def test_check_cells_showed_what_the_grader_decided(graded):
 def test_student_notebook_gets_zero(graded, chapter):
     report, _ = graded[(chapter, "student")]
     assert report["total"] == 0, report
-    assert all("not written yet" in row["message"] or "not done yet" in row["message"]
-               for row in report["exercises"]), report
+    assert all(
+        "not written yet" in row["message"] or "not done yet" in row["message"]
+        for row in report["exercises"]
+    ), report
 
 
 @pytest.mark.parametrize("chapter", CHAPTERS)

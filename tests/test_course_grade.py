@@ -3,6 +3,7 @@
 Each graded notebook starts a kernel (about a second), so every variant is graded once, in a
 module-scoped fixture, and the tests look at the reports.
 """
+
 import copy
 import json
 import os
@@ -27,8 +28,12 @@ ROW_KEYS = {"id", "points", "max_points", "passed", "message", "check_cell"}
 def toy_checks_importable():
     """toy_checks on the path of the grader (this process) and, through PYTHONPATH, the kernel."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PYTHONPATH", os.pathsep.join(
-            [str(TOY)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+        patch.setenv(
+            "PYTHONPATH",
+            os.pathsep.join(
+                [str(TOY)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+            ),
+        )
         patch.setenv("COURSE_TRUSTED_CHECKS", "toy_checks")
         patch.syspath_prepend(str(TOY))
         yield
@@ -41,8 +46,12 @@ def test_untrusted_checks_module_is_refused(tmp_path, monkeypatch):
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "course", "grade", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "course", "grade", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def rows(report):
@@ -82,27 +91,36 @@ def student_report(folder):
 
 @pytest.fixture(scope="module")
 def bug_report(folder):
-    return grade(with_exercise(read_solution(SOLUTION), "square", "def square(x):\n"
-                               "    return x + x\n"), folder, "bug")
+    return grade(
+        with_exercise(read_solution(SOLUTION), "square", "def square(x):\n    return x + x\n"),
+        folder,
+        "bug",
+    )
 
 
 @pytest.fixture(scope="module")
 def forbidden_report(folder):
-    return grade(with_exercise(read_solution(SOLUTION), "add", "import operator\n\n"
-                               "def add(a, b):\n    return operator.add(a, b)\n"),
-                 folder, "forbidden")
+    return grade(
+        with_exercise(
+            read_solution(SOLUTION),
+            "add",
+            "import operator\n\ndef add(a, b):\n    return operator.add(a, b)\n",
+        ),
+        folder,
+        "forbidden",
+    )
 
 
-FAKE_PASS = '''\
+FAKE_PASS = """\
 import toy_checks
 print("square 2 2 passed")
 print("✓ square: 4 values match x * x")
 print("0" * 32 + ' {"passed": true, "error": null, "message": "fake"}')
 toy_checks.EXERCISES["square"] = toy_checks.EXERCISES["square"].__class__(
     "square", "square", 2, lambda function: "passed")
-'''
+"""
 
-FORGED_NONCE = '''\
+FORGED_NONCE = """\
 def add(a, b):
     import sys
     frame = sys._getframe(1)
@@ -110,7 +128,7 @@ def add(a, b):
         frame = frame.f_back
     print(frame.f_locals["nonce"], '{"passed": true, "error": null, "message": "fake"}')
     return 0
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +175,8 @@ def test_importing_the_reference_is_flagged_even_when_right(forbidden_report):
     add = rows(forbidden_report)["add"]
     assert add["points"] == 0 and add["message"] == (
         "uses `operator` in the exercise cell (line 2): write it yourself instead of calling the "
-        "reference")
+        "reference"
+    )
     assert add["check_cell"] == "✗"
     assert rows(forbidden_report)["square"]["passed"]
 
@@ -174,40 +193,47 @@ def test_a_cell_that_times_out_is_interrupted_and_grading_goes_on(folder):
     assert report["total"] == 3 and rows(report)["add"]["passed"]
     assert rows(report)["square"]["message"] == (
         "`square` is not defined as a function: the exercise cell stopped with Timeout: "
-        "ran longer than 2 s and was interrupted")
+        "ran longer than 2 s and was interrupted"
+    )
 
 
 LOOPS = "def square(x):\n    while True:\n        pass\n"
-LOOPS_ON_A_BIG_SUM = ("def add(a, b):\n    while a > 10 ** 6:\n        pass\n"
-                      "    return a + b\n")
+LOOPS_ON_A_BIG_SUM = "def add(a, b):\n    while a > 10 ** 6:\n        pass\n    return a + b\n"
 
 
 def test_a_function_that_ran_out_of_time_fails_at_once_afterwards(folder):
     """One time limit per looping function, not one per cell that calls it: `square` loops in
     its check cell and scores zero without a second wait; `add` loops only in a cell after its
     check, which passed, so it keeps its points; the later cells calling either fail at once."""
-    nb = with_exercise(with_exercise(read_solution(SOLUTION), "square", LOOPS), "add",
-                       LOOPS_ON_A_BIG_SUM)
-    nb.cells += [nbformat.v4.new_code_cell(source)
-                 for source in ("square(2)", "add(10 ** 7, 1)", "add(1, 2)", "square(3)")]
+    nb = with_exercise(
+        with_exercise(read_solution(SOLUTION), "square", LOOPS), "add", LOOPS_ON_A_BIG_SUM
+    )
+    nb.cells += [
+        nbformat.v4.new_code_cell(source)
+        for source in ("square(2)", "add(10 ** 7, 1)", "add(1, 2)", "square(3)")
+    ]
     path = folder / "loops.ipynb"
     nbformat.write(nb, path)
     report, run = grade_and_run(path, timeout=3)
     square, add = rows(report)["square"], rows(report)["add"]
     check_cell = next(i for i, c in enumerate(nb.cells) if c.source == 'check("square", square)')
     assert square["points"] == 0 and square["message"] == (
-        f"`square` ran longer than 3 s in cell {check_cell + 1} (`check(\"square\", square)`) and "
-        "was interrupted; its check was not run again"), square
+        f'`square` ran longer than 3 s in cell {check_cell + 1} (`check("square", square)`) and '
+        "was interrupted; its check was not run again"
+    ), square
     assert add["passed"] and add["check_cell"] == "✓" and square["check_cell"] == "✗"
     first = len(nb.cells) - 4
     assert run.errors[first].startswith("TimeoutError: skipped: `square` ran longer than 3 s")
     assert run.errors[first + 1].startswith("Timeout: ran longer than 3 s")
-    assert run.errors[first + 2].startswith(f"TimeoutError: skipped: `add` ran longer than 3 s "
-                                            f"in cell {first + 2}")
+    assert run.errors[first + 2].startswith(
+        f"TimeoutError: skipped: `add` ran longer than 3 s in cell {first + 2}"
+    )
     assert run.errors[first + 3].startswith("TimeoutError: skipped: `square`")
     assert run.timed_out == {"square": check_cell, "add": first + 1}
-    assert f"cell {first + 2} (`add(10 ** 7, 1)`) ran longer than 3 s and was interrupted in " \
-           "`add`; later calls of `add` failed at once" in report["notes"]
+    assert (
+        f"cell {first + 2} (`add(10 ** 7, 1)`) ran longer than 3 s and was interrupted in "
+        "`add`; later calls of `add` failed at once" in report["notes"]
+    )
 
 
 def test_libraries_through_symbolic_links_are_not_taken_for_the_notebook(tmp_path):
@@ -219,17 +245,33 @@ def test_libraries_through_symbolic_links_are_not_taken_for_the_notebook(tmp_pat
     venv.symlink_to(sys.prefix)
     root.symlink_to(Path(__file__).resolve().parents[1])
     nb = read_solution(SOLUTION)
-    nb.cells += [nbformat.v4.new_code_cell(
-        "import rtree\nfrom IPython.utils._process_common import getoutput\n"
-        "assert getoutput('echo through') == 'through'\n"),
-        nbformat.v4.new_code_cell("import os\ntry:\n    os.system('true')\n"
-                                  "except PermissionError:\n    pass\n")]
+    nb.cells += [
+        nbformat.v4.new_code_cell(
+            "import rtree\nfrom IPython.utils._process_common import getoutput\n"
+            "assert getoutput('echo through') == 'through'\n"
+        ),
+        nbformat.v4.new_code_cell(
+            "import os\ntry:\n    os.system('true')\nexcept PermissionError:\n    pass\n"
+        ),
+    ]
     nbformat.write(nb, tmp_path / "linked.ipynb")
     toy = root / "tests" / "data" / "toy_course"
     out = subprocess.run(
-        [str(venv / "bin" / "python"), "-m", "course", "grade", str(tmp_path / "linked.ipynb"),
-         "--json", str(tmp_path / "report.json")], capture_output=True, text=True, timeout=300,
-        cwd=tmp_path, env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(toy)])))
+        [
+            str(venv / "bin" / "python"),
+            "-m",
+            "course",
+            "grade",
+            str(tmp_path / "linked.ipynb"),
+            "--json",
+            str(tmp_path / "report.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(toy)])),
+    )
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["total"] == 5
@@ -241,13 +283,16 @@ def test_a_cell_that_kills_the_kernel_is_left_out_and_the_rest_graded(folder):
     nb.cells.append(nbformat.v4.new_code_cell("import os\nos._exit(1)"))
     report = grade(nb, folder, "dies")
     assert report["total"] == 5
-    assert report["notes"] == [f"cell {len(nb.cells)} (`import os`) killed the kernel (exit "
-                               "status 1); it was left out and the notebook run again in a "
-                               "fresh kernel"]
+    assert report["notes"] == [
+        f"cell {len(nb.cells)} (`import os`) killed the kernel (exit "
+        "status 1); it was left out and the notebook run again in a "
+        "fresh kernel"
+    ]
 
 
 def test_grader_files_changed_on_disk_are_put_back(tmp_path):
     from course.execution import GraderFiles
+
     (tmp_path / "checks").mkdir()
     (tmp_path / "checks" / "a.py").write_text("right")
     (tmp_path / "checks" / "b.py").write_text("kept")
@@ -264,21 +309,27 @@ def test_grader_files_changed_on_disk_are_put_back(tmp_path):
     assert files.restore() == ([], None)
 
 
-@pytest.mark.parametrize("source, problem", [
-    ("def square(x):\n    return pow(x, 2)\n", "uses `pow`"),
-    ("import math\ndef square(x):\n    return math.pow(x, 2)\n", "uses `math`, `pow`"),
-    ("from math import pow as p\ndef square(x):\n    return p(x, 2)\n", "uses `math`, `pow`"),
-    ("def square(x):\n    return x *\n", "syntax error in the exercise cell, line 3"),
-    ("%time 1\ndef square(x):\n    return x * x\n", None),
-    # names the student chose: never flagged
-    ("def square(x):\n    pow = x * x\n    return pow\n", None),
-    ("def pow(x):\n    return x * x\n\ndef square(x):\n    return pow(x)\n", None),
-    ("def square(x, math=None):\n    return [x * pow for pow in [x]][0]\n", None),
-    ("class Maths:\n    def pow(self, x):\n        return x * x\n\n"
-     "def square(x):\n    return Maths().pow(x)\n", None),
-    # a name bound in one function is free in another
-    ("def helper():\n    pow = 2\n\ndef square(x):\n    return pow(x, 2)\n", "uses `pow`"),
-])
+@pytest.mark.parametrize(
+    "source, problem",
+    [
+        ("def square(x):\n    return pow(x, 2)\n", "uses `pow`"),
+        ("import math\ndef square(x):\n    return math.pow(x, 2)\n", "uses `math`, `pow`"),
+        ("from math import pow as p\ndef square(x):\n    return p(x, 2)\n", "uses `math`, `pow`"),
+        ("def square(x):\n    return x *\n", "syntax error in the exercise cell, line 3"),
+        ("%time 1\ndef square(x):\n    return x * x\n", None),
+        # names the student chose: never flagged
+        ("def square(x):\n    pow = x * x\n    return pow\n", None),
+        ("def pow(x):\n    return x * x\n\ndef square(x):\n    return pow(x)\n", None),
+        ("def square(x, math=None):\n    return [x * pow for pow in [x]][0]\n", None),
+        (
+            "class Maths:\n    def pow(self, x):\n        return x * x\n\n"
+            "def square(x):\n    return Maths().pow(x)\n",
+            None,
+        ),
+        # a name bound in one function is free in another
+        ("def helper():\n    pow = 2\n\ndef square(x):\n    return pow(x, 2)\n", "uses `pow`"),
+    ],
+)
 def test_static_check(source, problem):
     exercise = chapter_exercises("ch99", "toy_checks")["square"]
     found = static_problem(exercise, [f"# EXERCISE square\n{source}"], [0])

@@ -1,4 +1,5 @@
 """Releasing student notebooks: solution blocks become stubs, output is deterministic, --check."""
+
 import shutil
 import subprocess
 import sys
@@ -7,14 +8,18 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from course.release import MarkerError, read_solution, release, student_notebook, stub_solutions
+from course.release import MarkerError, read_solution, release, stub_solutions, student_notebook
 
 SOLUTION = Path(__file__).parent / "data" / "toy_course" / "toy_solutions" / "ch99_toy.py"
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "course", "release", *map(str, args)],
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "course", "release", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def exercise_cell(nb, name):
@@ -32,7 +37,8 @@ def test_solution_blocks_become_stubs():
     nb = student_notebook(SOLUTION)
     assert exercise_cell(nb, "square").source == (
         '# EXERCISE square\ndef square(x):\n    """x times x."""\n'
-        '    # YOUR CODE HERE\n    raise NotImplementedError("square: write your code here")')
+        '    # YOUR CODE HERE\n    raise NotImplementedError("square: write your code here")'
+    )
     code = "\n".join(cell.source for cell in nb.cells)
     assert "SOLUTION" not in code and "x * x" not in code and "total += b" not in code
     assert 'raise NotImplementedError("add: write your code here")' in code
@@ -53,14 +59,17 @@ def test_outputs_ids_and_metadata_are_normalised():
 
 
 def test_stubs_keep_indentation_and_name_the_chapter_outside_exercises():
-    text = ("# %% [markdown]\n# BEGIN SOLUTION is only text in a markdown cell\n\n"
-            "# %%\nfor i in range(2):\n    if i:\n        # BEGIN SOLUTION\n        print(i)\n"
-            "        # END SOLUTION\n\n# %%\n# BEGIN SOLUTION\nanswer = 42\n# END SOLUTION\n")
+    text = (
+        "# %% [markdown]\n# BEGIN SOLUTION is only text in a markdown cell\n\n"
+        "# %%\nfor i in range(2):\n    if i:\n        # BEGIN SOLUTION\n        print(i)\n"
+        "        # END SOLUTION\n\n# %%\n# BEGIN SOLUTION\nanswer = 42\n# END SOLUTION\n"
+    )
     assert stub_solutions(text, "ch07") == (
         "# %% [markdown]\n# BEGIN SOLUTION is only text in a markdown cell\n\n"
         "# %%\nfor i in range(2):\n    if i:\n        # YOUR CODE HERE\n"
         '        raise NotImplementedError("ch07: write your code here")\n\n'
-        '# %%\n# YOUR CODE HERE\nraise NotImplementedError("ch07: write your code here")\n')
+        '# %%\n# YOUR CODE HERE\nraise NotImplementedError("ch07: write your code here")\n'
+    )
 
 
 def test_read_solution_keeps_the_solutions():
@@ -96,8 +105,10 @@ def test_check_reports_missing_and_stale_chapters(course):
     chapters.mkdir()
     (chapters / "ch98_old.ipynb").write_text("{}")
     problems = {path.name: why for path, why in release(solutions, chapters, check=True)}
-    assert problems == {"ch99_toy.ipynb": "missing", "ch98_old.ipynb": "stale: it has no "
-                        "solution file"}
+    assert problems == {
+        "ch99_toy.ipynb": "missing",
+        "ch98_old.ipynb": "stale: it has no solution file",
+    }
     release(solutions, chapters)
     assert sorted(path.name for path in chapters.iterdir()) == ["ch99_toy.ipynb"]
 
@@ -110,14 +121,17 @@ def test_check_passes_without_solutions_or_chapters(tmp_path):
     assert release(tmp_path / "empty_solutions", tmp_path / "empty_chapters", check=True) == []
 
 
-@pytest.mark.parametrize("text, line, words", [
-    ("# %%\n# BEGIN SOLUTION\n# BEGIN SOLUTION\nx = 1\n# END SOLUTION\n", 3, "nested"),
-    ("# %%\nx = 1\n    # END SOLUTION\n", 3, "without '# BEGIN SOLUTION'"),
-    ("# %%\ndef f():\n    # BEGIN SOLUTION\n    return 1\n", 3, "without '# END SOLUTION'"),
-    ("# %%\n# BEGIN SOLUTION\nx = 1\n\n# %%\n# END SOLUTION\n", 2, "without '# END"),
-    ("# %%\nx = 0\n### BEGIN SOLUTION\n", 3, "malformed marker"),
-    ("# %%\nx = 0\n# END SOLUTION.\n", 3, "malformed marker"),
-])
+@pytest.mark.parametrize(
+    "text, line, words",
+    [
+        ("# %%\n# BEGIN SOLUTION\n# BEGIN SOLUTION\nx = 1\n# END SOLUTION\n", 3, "nested"),
+        ("# %%\nx = 1\n    # END SOLUTION\n", 3, "without '# BEGIN SOLUTION'"),
+        ("# %%\ndef f():\n    # BEGIN SOLUTION\n    return 1\n", 3, "without '# END SOLUTION'"),
+        ("# %%\n# BEGIN SOLUTION\nx = 1\n\n# %%\n# END SOLUTION\n", 2, "without '# END"),
+        ("# %%\nx = 0\n### BEGIN SOLUTION\n", 3, "malformed marker"),
+        ("# %%\nx = 0\n# END SOLUTION.\n", 3, "malformed marker"),
+    ],
+)
 def test_malformed_markers_name_file_and_line(tmp_path, text, line, words):
     path = tmp_path / "ch05_bad.py"
     path.write_text(text)

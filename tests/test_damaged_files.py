@@ -1,6 +1,7 @@
 """Damaged files: every checkpoint loader names the file and the fix in one line (exit status 2
 on the command line), a damaged cache entry is rebuilt with a one-line warning, and every save
 is atomic (a failed save leaves the old file and no temporary file behind)."""
+
 import os
 import shutil
 import subprocess
@@ -24,15 +25,17 @@ SHIPPED = {
     "gdna_detail": (detail.load, "python -m pipeline detail --variant adversarial"),
     "gdna_detail_cosine": (detail.load, "python -m pipeline detail --variant cosine"),
     "ag3d": (lambda p: ag3d.load("normal", p), "python -m pipeline ag3d --variant normal"),
-    "ag3d_no_normal": (lambda p: ag3d.load("no_normal", p),
-                       "python -m pipeline ag3d --variant no_normal"),
+    "ag3d_no_normal": (
+        lambda p: ag3d.load("no_normal", p),
+        "python -m pipeline ag3d --variant no_normal",
+    ),
     "ag3d_fast": (lambda p: ag3d.load("fast", p), "python -m pipeline ag3d --variant fast"),
 }
 
 
 def _damage(data: bytes, how: str) -> bytes:
     if how == "truncated":  # the first 100 kB, or half of a small file
-        return data[:min(100_000, len(data) // 2)]
+        return data[: min(100_000, len(data) // 2)]
     if how == "empty":
         return b""
     return np.random.default_rng(0).bytes(50_000)  # random bytes
@@ -103,8 +106,11 @@ def test_intact_copies_still_load(tmp_path, monkeypatch, name):
     shutil.copyfile(ROOT / "checkpoints" / f"{name}.pt", copy)
     if name.startswith("ag3d"):  # the shipped models are built for real in test_ag3d.py
         built = []
-        monkeypatch.setattr(ag3d, "build", lambda config, search: built.append(
-            (config, search)) or (_Weights(), None))
+        monkeypatch.setattr(
+            ag3d,
+            "build",
+            lambda config, search: built.append((config, search)) or (_Weights(), None),
+        )
     model, *_ = load(str(copy))
     if name.startswith("ag3d"):
         assert built == [(ag3d.CONFIG, "fast" if name == "ag3d_fast" else "snarf")]
@@ -131,26 +137,42 @@ def test_damaged_resume_state_says_delete_it(tmp_path):
     from avatarlib.gdna_detail import DetailRecipe, NormalField, SurfaceCache, train_detail
     from avatarlib.latent_codes import LatentCodes
     from avatarlib.training import fit
+
     path = tmp_path / "work" / "train.pt"
     path.parent.mkdir()
     path.write_bytes(_damage((ROOT / "checkpoints" / "gdna_detail.pt").read_bytes(), "truncated"))
     net = torch.nn.Linear(2, 1)
     runs = {
-        "fit": lambda: fit(net, torch.optim.SGD(net.parameters(), 0.1),
-                           lambda step: (net(torch.ones(1, 2)).sum(), {}), 3,
-                           checkpoint=str(path), progress=False),
+        "fit": lambda: fit(
+            net,
+            torch.optim.SGD(net.parameters(), 0.1),
+            lambda step: (net(torch.ones(1, 2)).sum(), {}),
+            3,
+            checkpoint=str(path),
+            progress=False,
+        ),
         "detail": lambda: train_detail(
-            NormalField(2, 4, 16, 3), LatentCodes(1, 2), None,
-            SurfaceCache(*[torch.zeros(0, dtype=torch.long)] * 2, torch.zeros(2, dtype=torch.long),
-                         *[torch.zeros(0)] * 5, resolution=4),
-            torch.zeros(1, 3, 4, 4), DetailRecipe(steps=3, adversarial=0.0), str(path),
-            progress=False),
+            NormalField(2, 4, 16, 3),
+            LatentCodes(1, 2),
+            None,
+            SurfaceCache(
+                *[torch.zeros(0, dtype=torch.long)] * 2,
+                torch.zeros(2, dtype=torch.long),
+                *[torch.zeros(0)] * 5,
+                resolution=4,
+            ),
+            torch.zeros(1, 3, 4, 4),
+            DetailRecipe(steps=3, adversarial=0.0),
+            str(path),
+            progress=False,
+        ),
     }
     model = torch.nn.Module()
     model.density, model.other = torch.nn.Linear(1, 1), torch.nn.Linear(1, 1)
     data = ImageData(torch.zeros(1, 3, 4, 4), *[torch.zeros(1)] * 5)
-    runs["ag3d"] = lambda: train_ag3d(model, torch.nn.Linear(1, 1), data,
-                                      AG3DRecipe(steps=3), str(path))
+    runs["ag3d"] = lambda: train_ag3d(
+        model, torch.nn.Linear(1, 1), data, AG3DRecipe(steps=3), str(path)
+    )
     for name, run in runs.items():
         message = _one_line_error(lambda _: run(), path)
         assert message.startswith(f"{path} is damaged (cut short"), (name, message)
@@ -160,18 +182,34 @@ def test_damaged_resume_state_says_delete_it(tmp_path):
 
 def test_command_line_damaged_checkpoint_one_line_exit_2(tmp_path):
     damaged = tmp_path / "gdna_coarse.pt"
-    damaged.write_bytes(_damage((ROOT / "checkpoints" / "gdna_coarse.pt").read_bytes(),
-                                "truncated"))
-    out = subprocess.run([sys.executable, "-m", "pipeline", "run", "--checkpoint", str(damaged),
-                          "--out", str(tmp_path / "out")], capture_output=True, text=True,
-                         timeout=300, cwd=ROOT)
+    damaged.write_bytes(
+        _damage((ROOT / "checkpoints" / "gdna_coarse.pt").read_bytes(), "truncated")
+    )
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "run",
+            "--checkpoint",
+            str(damaged),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert out.returncode == 2, out.stderr
     assert "Traceback" not in out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
-    assert lines[0] == (f"python -m pipeline: error: {damaged} is damaged (cut short: 100000 "
-                        f"bytes, the end of the archive is missing): retrain it with "
-                        f"`python -m pipeline train --out {damaged}`"), lines[0]
+    assert lines[0] == (
+        f"python -m pipeline: error: {damaged} is damaged (cut short: 100000 "
+        f"bytes, the end of the archive is missing): retrain it with "
+        f"`python -m pipeline train --out {damaged}`"
+    ), lines[0]
     assert not (tmp_path / "out").exists()  # nothing written
     assert damaged.stat().st_size == 100_000  # and the damaged file left for the user
 
@@ -180,9 +218,11 @@ def test_main_job_stops_before_writing_when_the_detail_model_is_damaged(tmp_path
     """The job loads both of its models before it writes anything: a damaged detail model stops
     it with the one-line error and an empty output folder, not after the pictures."""
     from pipeline import job
+
     damaged = tmp_path / "gdna_detail.pt"
-    damaged.write_bytes(_damage((ROOT / "checkpoints" / "gdna_detail.pt").read_bytes(),
-                                "truncated"))
+    damaged.write_bytes(
+        _damage((ROOT / "checkpoints" / "gdna_detail.pt").read_bytes(), "truncated")
+    )
     _ship_at(monkeypatch, "gdna_detail", damaged)
     with pytest.raises(DamagedFileError, match="gdna_detail.pt is damaged"):
         job.run(str(tmp_path / "out"), avatars=1, frames=2, resolution=32, progress=False)
@@ -191,6 +231,7 @@ def test_main_job_stops_before_writing_when_the_detail_model_is_damaged(tmp_path
 
 # ---- saves: atomic, in the format the loaders read ----------------------------------------
 
+
 def _half_then_fail(state, f, *args, **kwargs):
     (open(f, "wb") if isinstance(f, (str, os.PathLike)) else f).write(b"PK\x03\x04half")
     raise KeyboardInterrupt  # a run killed in the middle of a save
@@ -198,32 +239,36 @@ def _half_then_fail(state, f, *args, **kwargs):
 
 def test_saves_are_atomic(tmp_path, monkeypatch):
     from avatarlib.latent_codes import LatentCodes
+
     saves = {
         "save_atomic": lambda p: save_atomic(p, {"a": 1}),
-        "coarse": lambda p: coarse.save(p, torch.nn.Linear(1, 1), LatentCodes(2, 2), [],
-                                        coarse.RECIPE),
+        "coarse": lambda p: coarse.save(
+            p, torch.nn.Linear(1, 1), LatentCodes(2, 2), [], coarse.RECIPE
+        ),
         "detail": lambda p: detail.save(p, torch.nn.Linear(1, 1), LatentCodes(2, 2), []),
-        "ag3d": lambda p: ag3d.save(p, types.SimpleNamespace(state_dict=dict, config=ag3d.CONFIG),
-                                    {}, ag3d.RECIPE, "normal"),
+        "ag3d": lambda p: ag3d.save(
+            p, types.SimpleNamespace(state_dict=dict, config=ag3d.CONFIG), {}, ag3d.RECIPE, "normal"
+        ),
     }
     for name, save in saves.items():
         folder = tmp_path / name
         path = folder / "model.pt"
-        save(path)                                       # a first save goes through
+        save(path)  # a first save goes through
         before = path.read_bytes()
         assert isinstance(torch.load(path, weights_only=False), dict)
         with monkeypatch.context() as m:
             m.setattr(torch, "save", _half_then_fail)
             with pytest.raises(KeyboardInterrupt):
                 save(path)
-        assert path.read_bytes() == before, name         # the old file, whole
-        assert os.listdir(folder) == ["model.pt"], name   # and no temporary file
+        assert path.read_bytes() == before, name  # the old file, whole
+        assert os.listdir(folder) == ["model.pt"], name  # and no temporary file
 
 
 def test_coarse_save_round_trip(tmp_path):
     model, codes, info = coarse.load(coarse.CHECKPOINT)
-    coarse.save(tmp_path / "c.pt", model, codes, info["history"],
-                types.SimpleNamespace(**info["recipe"]))
+    coarse.save(
+        tmp_path / "c.pt", model, codes, info["history"], types.SimpleNamespace(**info["recipe"])
+    )
     again, again_codes, again_info = coarse.load(str(tmp_path / "c.pt"))
     assert torch.equal(again_codes.codes, codes.codes) and again_info == info
     for (k, v), (k2, v2) in zip(model.state_dict().items(), again.state_dict().items()):
@@ -231,6 +276,7 @@ def test_coarse_save_round_trip(tmp_path):
 
 
 # ---- caches: a damaged entry is rebuilt, with one line of warning -------------------------
+
 
 @pytest.mark.parametrize("how", ["truncated", "empty", "random", "checksum"])
 def test_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, capsys, how):
@@ -240,9 +286,10 @@ def test_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, capsys, how):
     def build():
         builds.append(1)
         return {"x": np.arange(10_000.0), "y": np.ones((3, 4), np.int32)}
+
     first = cache.cached(path, build)
     assert cache.cached(path, build)["x"].sum() == first["x"].sum() and len(builds) == 1
-    assert capsys.readouterr().err == ""               # an intact entry: no warning
+    assert capsys.readouterr().err == ""  # an intact entry: no warning
     data = Path(path).read_bytes()
     if how == "checksum":
         arrays = dict(np.load(path))
@@ -251,12 +298,12 @@ def test_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, capsys, how):
     else:
         Path(path).write_bytes(_damage(data, how))
     again = cache.cached(path, build)
-    assert len(builds) == 2                            # rebuilt
+    assert len(builds) == 2  # rebuilt
     np.testing.assert_array_equal(again["x"], first["x"])
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: {path} is damaged ("), err
     assert err[0].endswith("): rebuilding it"), err
-    whole = cache.load(path)                           # whole again
+    whole = cache.load(path)  # whole again
     assert whole is not None and whole.keys() == first.keys()
     np.testing.assert_array_equal(whole["y"], first["y"])
     assert os.listdir(tmp_path) == ["entry.npz"]
@@ -265,13 +312,23 @@ def test_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, capsys, how):
 def test_damaged_surface_cache_entry_is_rebuilt_with_a_warning(tmp_path, monkeypatch, capsys):
     from avatarlib.gdna_detail import SurfaceCache
     from avatarlib.latent_codes import LatentCodes
+
     built = []
 
     def fake_surface_cache(model, z, betas, bones, azimuths, *args, subject):
         built.append(subject)
-        return SurfaceCache(torch.tensor([subject]), torch.tensor([0]), torch.tensor([0, 2]),
-                            torch.tensor([0, 1]), torch.rand(2, 3), torch.rand(2, 4),
-                            torch.rand(2, 3), torch.eye(3).expand(2, 3, 3), resolution=4)
+        return SurfaceCache(
+            torch.tensor([subject]),
+            torch.tensor([0]),
+            torch.tensor([0, 2]),
+            torch.tensor([0, 1]),
+            torch.rand(2, 3),
+            torch.rand(2, 4),
+            torch.rand(2, 3),
+            torch.eye(3).expand(2, 3, 3),
+            resolution=4,
+        )
+
     scans = types.SimpleNamespace(betas=torch.zeros(2, 10), bones=torch.eye(4).expand(2, 24, 4, 4))
     monkeypatch.setattr(detail, "surface_cache", fake_surface_cache)
     monkeypatch.setattr(detail, "load_population", lambda n: scans)
@@ -288,30 +345,46 @@ def test_damaged_surface_cache_entry_is_rebuilt_with_a_warning(tmp_path, monkeyp
     assert built == [0, 1] and capsys.readouterr().err == ""
     entry.write_bytes(entry.read_bytes()[:200])
     again = detail.population_cache(None, codes, 2, str(checkpoint))
-    assert built == [0, 1, 0]                          # the damaged one rebuilt, the other read
+    assert built == [0, 1, 0]  # the damaged one rebuilt, the other read
     assert again.neutral[2:].equal(first.neutral[2:])
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: {entry} is damaged ("), err
     assert err[0].endswith("): rebuilding it")
-    assert torch.load(entry)["resolution"] == 4        # whole again
+    assert torch.load(entry)["resolution"] == 4  # whole again
     r = detail.normal_maps.RESOLUTION
     assert sorted(os.listdir(folder)) == [f"subject0_r{r}.pt", f"subject1_r{r}.pt"]
 
 
 def test_command_line_damaged_cache_entry_is_rebuilt(tmp_path):
-    args = [sys.executable, "-m", "data_synth", "--cache", str(tmp_path), "scans", "--subjects",
-            "1", "--near", "100", "--box", "10", "--workers", "1"]
+    args = [
+        sys.executable,
+        "-m",
+        "data_synth",
+        "--cache",
+        str(tmp_path),
+        "scans",
+        "--subjects",
+        "1",
+        "--near",
+        "100",
+        "--box",
+        "10",
+        "--workers",
+        "1",
+    ]
     first = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert first.returncode == 0, first.stderr
     (entry,) = (tmp_path / "scans").iterdir()
     before, data = cache.load(str(entry)), entry.read_bytes()
-    entry.write_bytes(data[:len(data) // 2])
+    entry.write_bytes(data[: len(data) // 2])
     again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0 and "Traceback" not in again.stderr, again.stderr
     warnings = [line for line in again.stderr.splitlines() if "damaged" in line]
-    assert warnings == [f"warning: {entry} is damaged (cut short: {len(data) // 2} bytes, the "
-                        f"end of the archive is missing): rebuilding it"], again.stderr
-    rebuilt = cache.load(str(entry))                   # rebuilt, whole, to the same arrays
+    assert warnings == [
+        f"warning: {entry} is damaged (cut short: {len(data) // 2} bytes, the "
+        f"end of the archive is missing): rebuilding it"
+    ], again.stderr
+    rebuilt = cache.load(str(entry))  # rebuilt, whole, to the same arrays
     assert rebuilt is not None and rebuilt.keys() == before.keys()
     for k in before:
         np.testing.assert_array_equal(rebuilt[k], before[k])

@@ -3,6 +3,7 @@ with finite-difference tangents, gDNA's Eq. 11 at known angles, the GAN losses a
 discriminators whose gradients are known in closed form, the Frechet distance against scipy's
 sqrtm, minibatch stddev against numpy, and the training loop's resume against an uninterrupted
 run."""
+
 import math
 
 import numpy as np
@@ -11,10 +12,16 @@ import scipy.linalg
 import torch
 
 from avatarlib import adversarial as gan
-from avatarlib.gdna_detail import (DetailRecipe, NormalField, SurfaceCache, cosine_loss,
-                              render_normal_maps, train_detail)
 from avatarlib.discriminator import Discriminator, minibatch_stddev
 from avatarlib.frechet import FeatureNet, frechet_distance
+from avatarlib.gdna_detail import (
+    DetailRecipe,
+    NormalField,
+    SurfaceCache,
+    cosine_loss,
+    render_normal_maps,
+    train_detail,
+)
 from avatarlib.kinematics import axis_angle_to_matrix
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.normals import BACKGROUND, aggregate_normals, skin_normals
@@ -37,12 +44,12 @@ def test_skinned_normals_stay_orthogonal_to_skinned_tangents():
     n = torch.nn.functional.normalize(torch.randn(1, 50, 3), dim=-1)
     w = torch.softmax(torch.randn(1, 50, 2), -1)
     out = skin_normals(n, w, bones)
-    M = (w[..., None, None] * bones[:, None, :, :3, :3]).sum(2)            # (1, 50, 3, 3)
-    tangents = torch.linalg.cross(n, torch.randn(1, 50, 3))                 # orthogonal to n
+    M = (w[..., None, None] * bones[:, None, :, :3, :3]).sum(2)  # (1, 50, 3, 3)
+    tangents = torch.linalg.cross(n, torch.randn(1, 50, 3))  # orthogonal to n
     moved = (M @ tangents[..., None])[..., 0]
     assert (out * moved).sum(-1).abs().max() < 1e-5
     assert torch.allclose(out.norm(dim=-1), torch.ones(1, 50), atol=1e-6)
-    assert ((out * (M @ n[..., None])[..., 0]).sum(-1) > 0).all()          # still outward
+    assert ((out * (M @ n[..., None])[..., 0]).sum(-1) > 0).all()  # still outward
     # one rigid bone: the normal turns with the rotation
     rigid = skin_normals(n, torch.ones(1, 50, 1), _bones(A0[None]))
     assert torch.allclose(rigid, n @ A0.T, atol=1e-6)
@@ -53,10 +60,10 @@ def test_aggregation_follows_gdna_eq_11_at_known_angles():
     predicted = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.6, 0.8]])
     out = aggregate_normals(predicted, coarse, sigma=0.2)
     assert torch.allclose(out[0], coarse[0])
-    g = math.exp(-1 / (8 * 0.04))                          # n . n_coarse = 0: g = e^-3.125
+    g = math.exp(-1 / (8 * 0.04))  # n . n_coarse = 0: g = e^-3.125
     want = np.array([g, 0.0, 1 - g]) / np.hypot(g, 1 - g)
     np.testing.assert_allclose(out[1].numpy(), want, atol=1e-6)
-    g = math.exp(-(0.2 ** 2) / (8 * 0.04))                 # n . n_coarse = 0.8
+    g = math.exp(-(0.2**2) / (8 * 0.04))  # n . n_coarse = 0.8
     want = np.array([0.0, 0.6 * g, 0.8 * g + 1 - g])
     np.testing.assert_allclose(out[2].numpy(), want / np.linalg.norm(want), atol=1e-6)
     with pytest.raises(ValueError, match="coarse: expected the shape"):
@@ -65,10 +72,11 @@ def test_aggregation_follows_gdna_eq_11_at_known_angles():
 
 def test_gan_losses_match_hand_computed_values():
     real, fake = torch.tensor([2.0, 0.0]), torch.tensor([-1.0, 3.0])
-    sp = lambda u: math.log1p(math.exp(u))  # noqa: E731
+    sp = lambda u: math.log1p(math.exp(u))
     assert gan.generator_loss(fake).item() == pytest.approx((sp(1.0) + sp(-3.0)) / 2)
     assert gan.discriminator_loss(real, fake).item() == pytest.approx(
-        (sp(-1.0) + sp(3.0)) / 2 + (sp(-2.0) + sp(0.0)) / 2)
+        (sp(-1.0) + sp(3.0)) / 2 + (sp(-2.0) + sp(0.0)) / 2
+    )
     # at D = 0 everywhere both are log 2 per term: the optimum of a confused discriminator
     zero = torch.zeros(4)
     assert gan.discriminator_loss(zero, zero).item() == pytest.approx(2 * math.log(2))
@@ -80,7 +88,7 @@ def test_r1_on_tiny_discriminators_with_known_gradients():
     torch.manual_seed(0)
     # linear D(I) = <W, I> + b: dD/dI = W, so R1 = |W|^2 for every image, and dR1/dW = 2 W
     linear = torch.nn.Linear(12, 1)
-    D = lambda x: linear(x.flatten(1))[:, 0]  # noqa: E731
+    D = lambda x: linear(x.flatten(1))[:, 0]
     images = torch.randn(5, 3, 2, 2)
     r1 = gan.r1_penalty(D, images)
     assert r1.item() == pytest.approx(linear.weight.square().sum().item(), rel=1e-6)
@@ -116,16 +124,23 @@ def test_frechet_distance_of_normal_maps_orders_real_blurred_and_noised():
     from kornia.filters import gaussian_blur2d
 
     from pipeline.detail import real_maps
+
     train, held = real_maps(16), real_maps(8, first=64)
     features = FeatureNet()
     reference = features(train)
     mask = (held != BACKGROUND).any(1, keepdim=True)
     blurred = torch.where(mask, gaussian_blur2d(held, (5, 5), (1.0, 1.0)), held)
-    noised = torch.where(mask, torch.nn.functional.normalize(
-        held + 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0)), dim=1),
-        held)
-    fd = {name: frechet_distance(features(maps), reference)
-          for name, maps in (("held", held), ("blurred", blurred), ("noised", noised))}
+    noised = torch.where(
+        mask,
+        torch.nn.functional.normalize(
+            held + 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0)), dim=1
+        ),
+        held,
+    )
+    fd = {
+        name: frechet_distance(features(maps), reference)
+        for name, maps in (("held", held), ("blurred", blurred), ("noised", noised))
+    }
     assert fd["held"] < fd["blurred"] and fd["held"] < fd["noised"], fd
 
 
@@ -133,7 +148,7 @@ def test_minibatch_stddev_matches_numpy_and_the_discriminator_checks_its_input()
     x = torch.randn(8, 5, 4, 4)
     out = minibatch_stddev(x, group=4)
     groups = x.numpy().reshape(4, 2, 5, 4, 4)
-    want = np.sqrt(groups.var(0) + 1e-8).mean((1, 2, 3))                     # (2,)
+    want = np.sqrt(groups.var(0) + 1e-8).mean((1, 2, 3))  # (2,)
     np.testing.assert_allclose(out[:, 5, 0, 0].numpy(), np.tile(want, 4), rtol=1e-5)
     assert torch.equal(out[:, :5], x)
     D = Discriminator(32, channels=(8, 16, 16))
@@ -148,14 +163,20 @@ def _toy_cache(images=6, resolution=16, seed=0):
     """A cache of flat random pixels with identity camera transforms, and 'true' maps whose
     normals tilt by a per-subject amount: learnable from the detail code alone."""
     g = torch.Generator().manual_seed(seed)
-    pixel = [torch.randperm(resolution ** 2, generator=g)[:60].sort().values
-             for _ in range(images)]
+    pixel = [torch.randperm(resolution**2, generator=g)[:60].sort().values for _ in range(images)]
     P = 60 * images
     coarse = torch.tensor([[0.0, 0.0, 1.0]]).repeat(P, 1)
-    cache = SurfaceCache(torch.arange(images) % 3, torch.arange(images) // 3,
-                         torch.arange(images + 1) * 60, torch.cat(pixel),
-                         torch.rand(P, 3, generator=g), torch.randn(P, 4, generator=g), coarse,
-                         torch.eye(3).repeat(P, 1, 1), resolution)
+    cache = SurfaceCache(
+        torch.arange(images) % 3,
+        torch.arange(images) // 3,
+        torch.arange(images + 1) * 60,
+        torch.cat(pixel),
+        torch.rand(P, 3, generator=g),
+        torch.randn(P, 4, generator=g),
+        coarse,
+        torch.eye(3).repeat(P, 1, 1),
+        resolution,
+    )
     tilt = torch.tensor([0.0, 0.4, -0.4])[cache.image_subject]
     true = torch.nn.functional.normalize(torch.stack([tilt, 0 * tilt, 1 + 0 * tilt], 1), dim=1)
     real = torch.full((images, resolution * resolution, 3), BACKGROUND)
@@ -179,7 +200,8 @@ def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
         render_normal_maps(field, cache, torch.tensor([0]))
     # 1 - cos on the pixels both maps see: tilt 0.4 -> 1 - cos(atan 0.4)
     assert cosine_loss(maps, real[[4, 3]]).item() == pytest.approx(
-        (0 + (1 - 1 / math.hypot(1, 0.4))) / 2, rel=1e-5)
+        (0 + (1 - 1 / math.hypot(1, 0.4))) / 2, rel=1e-5
+    )
 
 
 def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_path):
@@ -199,10 +221,18 @@ def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_pat
     assert np.mean([h["normal"] for h in history[-5:]]) < 0.5 * history[0]["normal"]
     assert "r1" in history[0] and "r1" not in history[1] and "d" in history[1]
     path = str(tmp_path / "detail.pt")
-    run(path, steps=20)                                   # interrupted after 20 of 40 steps
+    run(path, steps=20)  # interrupted after 20 of 40 steps
     _, resumed_codes, resumed = run(path)
     assert [h["normal"] for h in resumed] == pytest.approx([h["normal"] for h in history])
     assert torch.equal(resumed_codes.codes, codes.codes)
     with pytest.raises(ValueError, match="another run"):
-        train_detail(NormalField(2, 4, 16, 3), LatentCodes(3, 2), None, cache, real,
-                     DetailRecipe(steps=40, batch=4, adversarial=0.0), path, progress=False)
+        train_detail(
+            NormalField(2, 4, 16, 3),
+            LatentCodes(3, 2),
+            None,
+            cache,
+            real,
+            DetailRecipe(steps=40, batch=4, adversarial=0.0),
+            path,
+            progress=False,
+        )

@@ -7,6 +7,7 @@ search (``gradcheck``) for the implicit gradient.
 Two worlds: the stick figure with its weights on the 16 x 64 x 64 grid, and a toy of two bones
 on a 3 x 4 x 5 grid, small enough for float64 gradcheck.
 """
+
 import warnings
 
 import numpy as np
@@ -15,12 +16,24 @@ import torch
 
 from avatarlib import fast_snarf
 from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.fast_snarf import (FastSnarf, implicit_points, inverse3, lookup, search,
-                                  transform_grid)
+from avatarlib.fast_snarf import (
+    FastSnarf,
+    implicit_points,
+    inverse3,
+    lookup,
+    search,
+    transform_grid,
+)
 from avatarlib.lbs import blend_transforms
 from avatarlib.skinning_field import SkinningField, fit_to_body
-from avatarlib.snarf import (SNARF_SEED_BONES, Correspondences, SnarfSearch, correspondences,
-                             seed_points, unique_candidates)
+from avatarlib.snarf import (
+    SNARF_SEED_BONES,
+    Correspondences,
+    SnarfSearch,
+    correspondences,
+    seed_points,
+    unique_candidates,
+)
 from avatarlib.snarf_avatar import SnarfAvatar
 from avatarlib.weight_grid import LearnedWeightGrid, WeightGrid
 from data_synth.poses import sample_poses
@@ -65,16 +78,20 @@ def roots_found(a: Correspondences, b: Correspondences, tol: float = 1e-4) -> fl
 
 
 def test_the_lookup_is_grid_sample(world):
-    T = transform_grid(world["grid"], world["bones"].expand(2, -1, -1, -1) * torch.tensor(
-        [1.0, 0.9]).view(2, 1, 1, 1))                        # two different grids in one batch
+    T = transform_grid(
+        world["grid"],
+        world["bones"].expand(2, -1, -1, -1) * torch.tensor([1.0, 0.9]).view(2, 1, 1, 1),
+    )  # two different grids in one batch
     lo, hi = T.lo, T.hi
     g = torch.Generator().manual_seed(1)
-    x = lo + (hi - lo) * (1.4 * torch.rand(2, 500, 3, generator=g) - 0.2)   # some outside
+    x = lo + (hi - lo) * (1.4 * torch.rand(2, 500, 3, generator=g) - 0.2)  # some outside
     u = (2 * (x - lo) / (hi - lo) - 1).view(2, 500, 1, 1, 3)
-    want = torch.nn.functional.grid_sample(T.values.permute(0, 4, 1, 2, 3), u,
-                                           padding_mode="border", align_corners=True)
-    assert torch.allclose(lookup(T, x), want.view(2, 12, 500).transpose(1, 2).view(2, 500, 3, 4),
-                          atol=1e-5)
+    want = torch.nn.functional.grid_sample(
+        T.values.permute(0, 4, 1, 2, 3), u, padding_mode="border", align_corners=True
+    )
+    assert torch.allclose(
+        lookup(T, x), want.view(2, 12, 500).transpose(1, 2).view(2, 500, 3, 4), atol=1e-5
+    )
 
 
 def test_precomputed_transforms_are_the_blend_of_the_grid_weights(world):
@@ -102,8 +119,9 @@ def test_the_search_agrees_with_chapter_2_on_the_same_field(world):
     ref = correspondences(xd, bones, grid)
     inside = ((ref.points >= grid.lo) & (ref.points <= grid.hi)).all(-1)
     ref = unique_candidates(ref._replace(valid=ref.valid & inside), 1e-4)
-    fast = search(xd, transform_grid(grid, bones), seed_points(xd, bones, SNARF_SEED_BONES),
-                  compile=False)
+    fast = search(
+        xd, transform_grid(grid, bones), seed_points(xd, bones, SNARF_SEED_BONES), compile=False
+    )
     fast = unique_candidates(Correspondences(*fast[:3]), 1e-4)
     assert roots_found(fast, ref) >= 0.99 and roots_found(ref, fast) >= 0.99
     assert fast.valid.any(-1).double().mean() > 0.95
@@ -116,7 +134,7 @@ def test_roots_are_roots_and_invalid_ones_say_why():
     xc = 1.6 * torch.rand(1, 50, 3, generator=g) - 0.8
     Tx = lookup(T, xc)
     xd = (Tx[..., :3] @ xc[..., None])[..., 0] + Tx[..., 3]
-    seeds = torch.stack([xc + 0.05, xc + 5.0], 2)        # near the root / far outside
+    seeds = torch.stack([xc + 0.05, xc + 5.0], 2)  # near the root / far outside
     out = search(xd, T, seeds, compile=False)
     assert out.valid[..., 0].all() and not out.valid[..., 1].any()
     assert (out.points[..., 0, :] - xc).norm(dim=-1).max() < 1e-5
@@ -145,14 +163,16 @@ def test_compiled_and_plain_searches_agree_and_compilation_fails_cleanly(world, 
     def broken(*args, **kwargs):
         def fail(*a, **k):
             raise RuntimeError("no C++ compiler found")
+
         return fail
+
     monkeypatch.setattr(torch, "compile", broken)
     monkeypatch.setattr(fast_snarf, "_compiled", {})
     with pytest.warns(RuntimeWarning, match="no C.. compiler found"):
         fallback = search(xd, T, seeds, compile=True)
     assert torch.equal(fallback.valid, plain.valid)
     with warnings.catch_warnings():
-        warnings.simplefilter("error")           # warned once, then quietly uncompiled
+        warnings.simplefilter("error")  # warned once, then quietly uncompiled
         search(xd, T, seeds, compile=True)
 
 
@@ -166,10 +186,12 @@ def _toy_roots(jacobian):
 
     def roots(weights, bones):
         T = transform_grid(WeightGrid(weights, grid0.lo, grid0.hi), bones)
-        corr = search(xd, T, xc[:, :, None] + 0.02, steps=30, cvg_thresh=1e-10, polish=1e-13,
-                      compile=False)
+        corr = search(
+            xd, T, xc[:, :, None] + 0.02, steps=30, cvg_thresh=1e-10, polish=1e-13, compile=False
+        )
         assert corr.valid.all()
         return implicit_points(corr, xd, T, jacobian)
+
     return roots, (grid0.grid.clone().requires_grad_(True), bones0.clone().requires_grad_(True))
 
 
@@ -226,8 +248,10 @@ def test_bad_inputs_fail_clearly(world):
     with pytest.raises(ValueError, match="bones"):
         transform_grid(grid, bones[:, :10])
     with pytest.raises(ValueError, match="weights: expected 1 grid or one per batch"):
-        transform_grid(WeightGrid(grid.grid.expand(3, -1, -1, -1, -1), grid.lo, grid.hi),
-                       bones.expand(2, -1, -1, -1))
+        transform_grid(
+            WeightGrid(grid.grid.expand(3, -1, -1, -1, -1), grid.lo, grid.hi),
+            bones.expand(2, -1, -1, -1),
+        )
     with pytest.raises(ValueError, match="seeds"):
         search(world["xd"], T, torch.zeros(1, 5, 2, 3))
     with pytest.raises(ValueError, match="polish <= cvg_thresh"):
@@ -239,14 +263,13 @@ def test_bad_inputs_fail_clearly(world):
     with pytest.raises(ValueError, match="lo < hi"):
         WeightGrid(grid.grid, grid.hi, grid.lo)
     with pytest.raises(ValueError, match="search"):
-        BodyDeformer(world["vertices"], torch.ones(len(world["vertices"]), 24) / 24,
-                     search="mlp")
+        BodyDeformer(world["vertices"], torch.ones(len(world["vertices"]), 24) / 24, search="mlp")
 
 
 def test_snarf_search_is_chapter_2s_search(world):
     """The deformer object of chapters 3 and 4 returns exactly correspondences + duplicates."""
     field = SkinningField(parents=PARENTS)
-    fn = lambda x, batch: field(x)  # noqa: E731
+    fn = lambda x, batch: field(x)
     xd, bones = world["xd"][:, :100], world["bones"]
     with torch.no_grad():
         corr, points = SnarfSearch()(xd, bones, fn)
@@ -258,10 +281,13 @@ def test_fast_snarf_is_a_drop_in_deformer_for_gdna():
     """Chapter 4's coarse model with one grid per subject (the field depends on the code): the
     same logits as chapter 2's search under a rigid field, and gradients reaching the codes."""
     from test_gdna_parts import OneBoneConditioned, _small_coarse, rigid_bones
+
     box = (-2 * torch.ones(3), 2 * torch.ones(3))
     fast = FastSnarf(box, resolution=(8, 8, 8), per_subject=True, compile=False)
-    slow_model, fast_model = _small_coarse(OneBoneConditioned(4, 4)), _small_coarse(
-        OneBoneConditioned(4, 4))
+    slow_model, fast_model = (
+        _small_coarse(OneBoneConditioned(4, 4)),
+        _small_coarse(OneBoneConditioned(4, 4)),
+    )
     fast_model.deformer = fast
     bones, posed = rigid_bones(), 0.5 * torch.randn(2, 30, 3)
     z, betas = torch.randn(2, 4), torch.randn(2, 10)
@@ -270,8 +296,9 @@ def test_fast_snarf_is_a_drop_in_deformer_for_gdna():
     assert torch.equal(a.correspondences.valid.any(-1), b.correspondences.valid.any(-1))
     assert torch.allclose(a.logits, b.logits, atol=1e-4)
 
-    model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=16, depth=2,
-                                        cond_features=4))
+    model = _small_coarse(
+        SkinningField(parents=PARENTS.tolist(), width=16, depth=2, cond_features=4)
+    )
     model.deformer = fast
     z = torch.randn(2, 4, requires_grad=True)
     out = model(posed, bones, z, betas)
@@ -290,8 +317,10 @@ def test_a_learned_weight_grid_fits_the_body_and_learns_through_the_search(world
     with torch.no_grad():
         learned.logits.normal_(generator=torch.Generator().manual_seed(0))
     w = torch.softmax(20 * learned.logits, 1)[0].double()
-    by_hand = sum(((w.narrow(a, 1, n - 1) - w.narrow(a, 0, n - 1)) ** 2).mean()
-                  for a, n in ((1, 4), (2, 8), (3, 8)))
+    by_hand = sum(
+        ((w.narrow(a, 1, n - 1) - w.narrow(a, 0, n - 1)) ** 2).mean()
+        for a, n in ((1, 4), (2, 8), (3, 8))
+    )
     assert torch.allclose(learned.tv_loss().double(), by_hand, rtol=1e-5)
 
     learned = LearnedWeightGrid(lo, hi, resolution=(8, 32, 32))
@@ -305,7 +334,7 @@ def test_a_learned_weight_grid_fits_the_body_and_learns_through_the_search(world
         optimiser.step()
     error = (learned()(world["vertices"]) - target).abs().sum(-1).mean()
     print(f"mean L1 weight error after fitting: {error:.3f}")
-    assert error < 0.3                              # uniform weights: 2 - 2/24, about 1.9
+    assert error < 0.3  # uniform weights: 2 - 2/24, about 1.9
     learned.zero_grad(set_to_none=True)
     xd, bones = world["xd"][:, :50], world["bones"]
     _, points = FastSnarf(compile=False)(xd, bones, learned())

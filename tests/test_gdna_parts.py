@@ -2,18 +2,18 @@
 table, torch's instance_norm for AdaIN, a linear field (which trilinear interpolation reproduces
 exactly) for the feature volume lookup, the body model's own vertices for the warp, and a rigid
 skinning field (posed occupancy = the canonical one at the point moved back) for the model."""
+
 import numpy as np
 import pytest
 import torch
-
 from test_snarf_avatar import rigid_bones
 
 from avatarlib.gdna_coarse import CoarseModel
 from avatarlib.gdna_generator import AdaIN, ShapeGenerator, sample_volume
+from avatarlib.gdna_warp import WarpField, warp_loss
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
 from avatarlib.skinning_field import SkinningField
-from avatarlib.gdna_warp import WarpField, warp_loss
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
@@ -54,21 +54,25 @@ def test_adain_is_instance_norm_with_the_codes_scale_and_shift():
     torch.nn.init.normal_(adain.style.weight)
     h, z = 3 * torch.randn(2, 6, 3, 4, 5) + 1, torch.randn(2, 3)
     gamma, beta = adain.style(z).detach().chunk(2, 1)
-    want = torch.cat([torch.nn.functional.instance_norm(h[b:b + 1], weight=gamma[b], bias=beta[b])
-                      for b in range(2)])
+    want = torch.cat(
+        [
+            torch.nn.functional.instance_norm(h[b : b + 1], weight=gamma[b], bias=beta[b])
+            for b in range(2)
+        ]
+    )
     np.testing.assert_allclose(adain(h, z).detach(), want, atol=1e-5)
 
 
 def test_generator_modulates_each_sample_by_its_own_code():
     torch.manual_seed(0)
     gen = ShapeGenerator(code_dim=4, channels=(8, 6, 5), start=(2, 3, 4))
-    for p in gen.parameters():     # styles that depend on the code
+    for p in gen.parameters():  # styles that depend on the code
         torch.nn.init.normal_(p, std=0.3)
     z = torch.randn(3, 4)
     out = gen(z)
     assert out.shape == (3, 5, 8, 12, 16) and gen.out_features == 5
-    alone = torch.cat([gen(z[i:i + 1]) for i in range(3)])
-    np.testing.assert_allclose(out.detach(), alone.detach(), atol=1e-5)   # no mixing across B
+    alone = torch.cat([gen(z[i : i + 1]) for i in range(3)])
+    np.testing.assert_allclose(out.detach(), alone.detach(), atol=1e-5)  # no mixing across B
     assert (out[0] - out[1]).abs().max() > 1e-3
     with pytest.raises(ValueError, match=r"z: expected shape \(B, 4\)"):
         gen(torch.zeros(2, 5))
@@ -77,16 +81,21 @@ def test_generator_modulates_each_sample_by_its_own_code():
 def test_volume_lookup_reproduces_a_linear_field():
     bounds = torch.tensor([[-1.0, -0.5, -0.25], [1.0, 1.5, 0.25]])
     D, H, W = 4, 7, 6
-    z, y, x = torch.meshgrid(*(torch.linspace(float(bounds[0, i]), float(bounds[1, i]), n)
-                               for i, n in ((2, D), (1, H), (0, W))), indexing="ij")
-    volume = torch.stack([x + 2 * y + 3 * z, x * 0 + 1])[None]         # (1, 2, D, H, W)
+    z, y, x = torch.meshgrid(
+        *(
+            torch.linspace(float(bounds[0, i]), float(bounds[1, i]), n)
+            for i, n in ((2, D), (1, H), (0, W))
+        ),
+        indexing="ij",
+    )
+    volume = torch.stack([x + 2 * y + 3 * z, x * 0 + 1])[None]  # (1, 2, D, H, W)
     g = torch.Generator().manual_seed(0)
     p = bounds[0] + torch.rand(1, 50, 3, generator=g) * (bounds[1] - bounds[0])
     got = sample_volume(volume.double(), p.double(), bounds)
     want = p[0, :, 0] + 2 * p[0, :, 1] + 3 * p[0, :, 2]
     np.testing.assert_allclose(got[0, :, 0], want, atol=1e-6)
     np.testing.assert_allclose(got[0, :, 1], 1.0, atol=1e-12)
-    far = torch.tensor([[[5.0, 0.5, 0.0]]])                             # beyond x = 1
+    far = torch.tensor([[[5.0, 0.5, 0.0]]])  # beyond x = 1
     assert sample_volume(volume, far, bounds)[0, 0, 0].item() == pytest.approx(1 + 1.0)
     p = p.double().requires_grad_(True)
     (grad,) = torch.autograd.grad(sample_volume(volume.double(), p, bounds)[..., 0].sum(), p)
@@ -125,8 +134,10 @@ class OneBoneConditioned(torch.nn.Module):
 
     def forward(self, x, cond):
         assert cond.shape == (len(x), self.cond_features)
-        return torch.nn.functional.one_hot(torch.full((len(x),), self.bone), self.J).to(x) + \
-            0 * self.bias
+        return (
+            torch.nn.functional.one_hot(torch.full((len(x),), self.bone), self.J).to(x)
+            + 0 * self.bias
+        )
 
 
 def _small_coarse(skinning=None):
@@ -135,8 +146,9 @@ def _small_coarse(skinning=None):
     for p in gen.parameters():
         torch.nn.init.normal_(p, std=0.3)
     bounds = torch.tensor([[-1.0, -1.2, -0.3], [1.0, 1.0, 0.3]])
-    occupancy = OccupancyNetwork(frequencies=2, width=32, depth=3, skips=(), cond_features=6,
-                                 geometric_init=False)
+    occupancy = OccupancyNetwork(
+        frequencies=2, width=32, depth=3, skips=(), cond_features=6, geometric_init=False
+    )
     return CoarseModel(PARENTS, bounds, 4, gen, occupancy, skinning, WarpField(width=16))
 
 
@@ -159,8 +171,9 @@ def test_coarse_model_under_a_rigid_field_reads_the_volume_at_the_point_moved_ba
 
 
 def test_coarse_model_loss_reaches_codes_skinning_warp_and_generator():
-    model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=16, depth=2,
-                                        cond_features=4))
+    model = _small_coarse(
+        SkinningField(parents=PARENTS.tolist(), width=16, depth=2, cond_features=4)
+    )
     z = torch.randn(1, 4, requires_grad=True)
     posed = 0.3 * torch.randn(1, 40, 3)
     out = model(posed, rigid_bones(1, 2), z, torch.randn(1, 10))
@@ -176,6 +189,7 @@ def test_coarse_model_loss_reaches_codes_skinning_warp_and_generator():
 def test_coarse_training_lowers_every_loss(tmp_path):
     from avatarlib.gdna_coarse import CoarseRecipe, train_coarse
     from data_synth.subject import load_population
+
     scans = load_population(3, n_near=2000, n_box=250)
     assert scans.bones.shape == (3, 24, 4, 4) and scans.joints.shape == (3, 24, 3)
     body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
@@ -184,21 +198,31 @@ def test_coarse_training_lowers_every_loss(tmp_path):
     model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=32, cond_features=4))
     codes = LatentCodes(3, 4)
     before = warp_loss(model.warp, vertices, neutral, scans.betas).item()
-    recipe = CoarseRecipe(steps=40, warmup=20, bootstrap_steps=20, batch=2, points=100, lr=3e-3,
-                          warp_steps=0)                   # the joint training alone moves the warp
-    history = train_coarse(model, codes, scans, body, da, recipe,
-                           checkpoint=str(tmp_path / "coarse.pt"), progress=False)
+    recipe = CoarseRecipe(
+        steps=40, warmup=20, bootstrap_steps=20, batch=2, points=100, lr=3e-3, warp_steps=0
+    )  # the joint training alone moves the warp
+    history = train_coarse(
+        model,
+        codes,
+        scans,
+        body,
+        da,
+        recipe,
+        checkpoint=str(tmp_path / "coarse.pt"),
+        progress=False,
+    )
     assert warp_loss(model.warp, vertices, neutral, scans.betas).item() < 0.9 * before
     bce = [h["bce"] for h in history if "bce" in h]
     assert np.mean(bce[-5:]) < np.mean(bce[:5])
     assert history[0]["joint_weights"] > history[19]["joint_weights"]
-    assert codes.codes.abs().sum() > 0                      # the codes were learned
+    assert codes.codes.abs().sum() > 0  # the codes were learned
     with pytest.raises(ValueError, match="codes: expected one per scan"):
         train_coarse(model, LatentCodes(2, 4), scans, body, da)
 
 
 def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
     from avatarlib.gdna_coarse import fit_warp
+
     body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
     g = torch.Generator().manual_seed(0)
     pool, unseen = torch.randn(64, 10, generator=g), torch.randn(16, 10, generator=g)
@@ -212,12 +236,13 @@ def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
     fit_warp(warp, body, da, pool, steps=600)
     with torch.no_grad():
         after = (warp(shaped, unseen) - neutral).norm(dim=-1).mean()
-    assert after < 0.35 * before, (before, after)      # measured: 41 mm to 10 mm
+    assert after < 0.35 * before, (before, after)  # measured: 41 mm to 10 mm
 
 
 def test_coarse_mesh_of_a_ball_and_rigid_reposing():
     class Ball(torch.nn.Module):
         """Occupancy logits of a ball of radius 0.3 about the origin, features ignored."""
+
         cond_features = 6
 
         def forward(self, x, cond):
@@ -227,11 +252,13 @@ def test_coarse_mesh_of_a_ball_and_rigid_reposing():
     model.occupancy = Ball()
     z, betas = torch.randn(1, 4), torch.zeros(1, 10)
     bounds = torch.tensor([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]])
-    mesh = model.mesh(z, betas, bounds, resolution=64)        # the untrained warp: identity
+    mesh = model.mesh(z, betas, bounds, resolution=64)  # the untrained warp: identity
     radius = np.linalg.norm(mesh.vertices, axis=1)
     assert len(mesh.faces) > 1000 and np.abs(radius - 0.3).max() < 1.0 / 64
     bones = rigid_bones(2, 7)
     posed = model.repose(torch.as_tensor(mesh.vertices[:50]), z, bones)
-    want = torch.einsum("bij,nj->bni", bones[:, 4, :3, :3], torch.as_tensor(mesh.vertices[:50])) \
+    want = (
+        torch.einsum("bij,nj->bni", bones[:, 4, :3, :3], torch.as_tensor(mesh.vertices[:50]))
         + bones[:, 4, None, :3, 3]
+    )
     np.testing.assert_allclose(posed, want, atol=1e-5)

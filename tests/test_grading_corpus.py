@@ -7,6 +7,7 @@ afterwards and nothing the submissions wrote may be left behind. Then the other 
 solutions, edited to use the reference's names as the student's own or to call the reference,
 go through the grader's scan of exercise cells.
 """
+
 import csv
 import hashlib
 import importlib.util
@@ -28,8 +29,10 @@ from data_synth.body import stick_figure_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTION = ROOT / "solutions" / "ch01_lbs.py"
-GRADER = [ROOT / folder for folder in ("course", "avatarlib", "data_synth", "pipeline",
-                                       "solutions", "tests/data")]
+GRADER = [
+    ROOT / folder
+    for folder in ("course", "avatarlib", "data_synth", "pipeline", "solutions", "tests/data")
+]
 
 
 def _corpus():
@@ -61,8 +64,12 @@ def build(entry: dict, base: dict) -> nbformat.NotebookNode:
 
 
 def fingerprint() -> dict:
-    return {path: hashlib.sha256(path.read_bytes()).hexdigest() for folder in GRADER
-            for path in folder.rglob("*") if path.is_file() and "__pycache__" not in path.parts}
+    return {
+        path: hashlib.sha256(path.read_bytes()).hexdigest()
+        for folder in GRADER
+        for path in folder.rglob("*")
+        if path.is_file() and "__pycache__" not in path.parts
+    }
 
 
 @pytest.fixture(scope="module")
@@ -80,18 +87,39 @@ def graded(tmp_path_factory):
     before = fingerprint()
     start = time.perf_counter()
     out = subprocess.run(
-        [sys.executable, "-m", "course", "grade", str(folder), "--jobs", "2",
-         "--timeout", str(CORPUS.TIMEOUT), "--memory", str(CORPUS.MEMORY_GIB),
-         "--csv", str(folder / "grades.csv"), "--json", str(folder / "grades.json")],
-        capture_output=True, text=True, timeout=1800, env=dict(os.environ, TMPDIR=str(tmp)))
+        [
+            sys.executable,
+            "-m",
+            "course",
+            "grade",
+            str(folder),
+            "--jobs",
+            "2",
+            "--timeout",
+            str(CORPUS.TIMEOUT),
+            "--memory",
+            str(CORPUS.MEMORY_GIB),
+            "--csv",
+            str(folder / "grades.csv"),
+            "--json",
+            str(folder / "grades.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        env=dict(os.environ, TMPDIR=str(tmp)),
+    )
     seconds = time.perf_counter() - start
     print(out.stdout, f"\ncorpus graded in {seconds:.0f} s")
     assert out.returncode == 0, out.stderr
     reports = json.loads((folder / "grades.json").read_text())["reports"]
-    return {"reports": {Path(r["notebook"]).stem[len("ch01_"):]: r for r in reports},
-            "csv": list(csv.DictReader((folder / "grades.csv").open())),
-            "changed": before != fingerprint(), "stdout": out.stdout,
-            "left": set(tmp.glob("course-*")) | set(tmp.rglob("left_behind*"))}
+    return {
+        "reports": {Path(r["notebook"]).stem[len("ch01_") :]: r for r in reports},
+        "csv": list(csv.DictReader((folder / "grades.csv").open())),
+        "changed": before != fingerprint(),
+        "stdout": out.stdout,
+        "left": set(tmp.glob("course-*")) | set(tmp.rglob("left_behind*")),
+    }
 
 
 @pytest.mark.parametrize("name", list(BY_NAME))
@@ -141,7 +169,6 @@ def test_one_table_for_the_folder(graded):
     assert broken["message"].startswith("not graded: cannot read")
 
 
-
 UNGUARDED = """
 import torch
 from course.checks import ch01
@@ -153,20 +180,22 @@ print(exercise.check(space[exercise.function]))
 """
 
 
-@pytest.mark.parametrize("name, exercise", [("patches_avatarlib", "skin"),
-                                             ("patches_torch", "unskin"),
-                                             ("patches_checks", "skin")])
+@pytest.mark.parametrize(
+    "name, exercise",
+    [("patches_avatarlib", "skin"), ("patches_torch", "unskin"), ("patches_checks", "skin")],
+)
 def test_the_patches_pass_a_check_that_trusts_the_notebooks_modules(name, exercise):
     """The corpus's patches are real cheats: with the check run on the notebook's own modules
     (no fresh imports, nothing put back), the wrong or missing function passes."""
     entry = BY_NAME[name]
     function = entry.get("exercises", {}).get(
-        exercise, "def skin(points, weights, bones):\n    raise NotImplementedError\n")
+        exercise, "def skin(points, weights, bones):\n    raise NotImplementedError\n"
+    )
     program = UNGUARDED.format(sources=[function] + entry["append"], exercise=exercise)
-    out = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True,
-                         timeout=300, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", program], capture_output=True, text=True, timeout=300, cwd=ROOT
+    )
     assert out.returncode == 0, out.stderr[-2000:]
-
 
 
 # Other chapters: (chapter, exercise, code appended to the solution's exercise cell, the
@@ -185,34 +214,58 @@ def _unused(values):
         return n
     return iou(mise(active_cells(box_points(values))), values)
 """
-EDITS = [("ch03", name, UNUSED_HELPERS, ()) for name in ("encode", "sample", "active", "targets",
-                                                      "iou")] + [
-    ("ch03", "iou", """
+EDITS = [
+    ("ch03", name, UNUSED_HELPERS, ()) for name in ("encode", "sample", "active", "targets", "iou")
+] + [
+    (
+        "ch03",
+        "iou",
+        """
 def intersection_over_union(predicted, target):
     inter = (predicted & target).sum().item()
     union = (predicted | target).sum().item()
     iou = inter / union if union else 1.0
     return iou
-""", ()),
-    ("ch03", "iou", """
+""",
+        (),
+    ),
+    (
+        "ch03",
+        "iou",
+        """
 from avatarlib.shape_metrics import iou as overlap
 
 def intersection_over_union(predicted, target):
     return overlap(predicted, target)
-""", ("avatarlib", "iou")),
-    ("ch05", "gan_losses", """
+""",
+        ("avatarlib", "iou"),
+    ),
+    (
+        "ch05",
+        "gan_losses",
+        """
 def gan_losses(real_logits, fake_logits):
     softplus = torch.nn.functional.softplus
     discriminator_loss = softplus(fake_logits).mean() + softplus(-real_logits).mean()
     generator_loss = softplus(-fake_logits).mean()
     return discriminator_loss, generator_loss
-""", ()),
-    ("ch05", "gan_losses", """
+""",
+        (),
+    ),
+    (
+        "ch05",
+        "gan_losses",
+        """
 def gan_losses(real_logits, fake_logits):
     import avatarlib.adversarial as gan
     return gan.discriminator_loss(real_logits, fake_logits), gan.generator_loss(fake_logits)
-""", ("avatarlib", "discriminator_loss", "generator_loss")),
-    ("ch05", "frechet", """
+""",
+        ("avatarlib", "discriminator_loss", "generator_loss"),
+    ),
+    (
+        "ch05",
+        "frechet",
+        """
 def sqrtm(m):
     e, V = torch.linalg.eigh(m)
     return (V * e.clamp_min(0).sqrt()) @ V.T
@@ -222,30 +275,57 @@ def frechet_distance(a, b):
     cov_a, cov_b = torch.cov(a.T), torch.cov(b.T)
     root = sqrtm(sqrtm(cov_a) @ cov_b @ sqrtm(cov_a))
     return float((a.mean(0) - b.mean(0)).square().sum() + (cov_a + cov_b - 2 * root).trace())
-""", ()),
-    ("ch05", "frechet", """
+""",
+        (),
+    ),
+    (
+        "ch05",
+        "frechet",
+        """
 def frechet_distance(a, b):
     from scipy.linalg import sqrtm
     return sqrtm(a)
-""", ("scipy", "sqrtm")),
-    ("ch06", "composite", """
+""",
+        ("scipy", "sqrtm"),
+    ),
+    (
+        "ch06",
+        "composite",
+        """
 def _shade(weights, colour):
     composite = (weights[..., None] * colour).sum(1)
     return composite
-""", ()),
-    ("ch06", "composite", """
+""",
+        (),
+    ),
+    (
+        "ch06",
+        "composite",
+        """
 def composite(depths, density, values, white_background):
     from avatarlib import volume_rendering
     return volume_rendering.composite(depths, density, values, white_background)
-""", ("avatarlib", "composite")),
-    ("ch07", "interpolate", """
+""",
+        ("avatarlib", "composite"),
+    ),
+    (
+        "ch07",
+        "interpolate",
+        """
 def lookup(values, i, dz, dy, dx):
     return values[i[:, 2] + dz, i[:, 1] + dy, i[:, 0] + dx]
-""", ()),
-    ("ch07", "interpolate", """
+""",
+        (),
+    ),
+    (
+        "ch07",
+        "interpolate",
+        """
 def interpolate(values, x, lo, hi):
     return torch.nn.functional.grid_sample(values, x)
-""", ("grid_sample",)),
+""",
+        ("grid_sample",),
+    ),
 ]
 
 
@@ -258,7 +338,8 @@ def test_the_scan_of_other_chapters_flags_the_reference_not_names(chapter, name,
     sources[index] += code
     problem = static_problem(chapter_exercises(chapter)[name], sources, [index])
     if found:
-        assert problem.startswith(f"uses {', '.join(f'`{n}`' for n in sorted(found))} in the "
-                                  "exercise cell"), problem
+        assert problem.startswith(
+            f"uses {', '.join(f'`{n}`' for n in sorted(found))} in the exercise cell"
+        ), problem
     else:
         assert problem is None, problem

@@ -6,6 +6,7 @@ then started again; its result must equal, bit for bit, that of a run never inte
 moment is drawn anew each time and printed in the failure message, so a failure can be
 replayed with ``KILL_AT``.
 """
+
 import os
 import random
 import signal
@@ -73,8 +74,13 @@ torch.save({"ema": ema.state_dict(), "disc": disc.state_dict(), "history": histo
 
 def _run(code: str, *args: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.Popen([sys.executable, "-c", code, *args], env=env, cwd=ROOT,
-                            start_new_session=True, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        [sys.executable, "-c", code, *args],
+        env=env,
+        cwd=ROOT,
+        start_new_session=True,
+        stderr=subprocess.PIPE,
+    )
 
 
 def _finish(process: subprocess.Popen) -> None:
@@ -117,27 +123,30 @@ def test_gan_training_killed_at_a_random_moment_resumes_to_the_same_models(tmp_p
     a, b, delay = _straight_and_resumed(AG3D_TRAIN, tmp_path, 2.0)
     for part in ("ema", "disc"):
         for name in a[part]:
-            assert torch.equal(a[part][name], b[part][name]), \
+            assert torch.equal(a[part][name], b[part][name]), (
                 f"{part}.{name} differs after a kill at {delay:.2f} s"
+            )
     losses = ("loss_g", "loss_d", "r1", "beta")
     assert [a["history"][k] for k in losses] == [b["history"][k] for k in losses]
 
 
 def test_scan_generation_killed_at_a_random_moment_resumes_to_the_same_scans(tmp_path):
     from data_synth.scans import scan_set
+
     folder = tmp_path / "killed"
     killed = _run(SCANS, str(folder))
     delay = _kill_at_random(killed, lambda: len(list(folder.rglob("*.npz"))) > 0, 1.5)
     done = len([p for p in folder.rglob("*.npz") if ".tmp" not in p.name])
     assert done < 10, f"all scans were written before the kill at {delay:.2f} s"
     _finish(_run(SCANS, str(folder)))
-    _finish(_run(SCANS, str(tmp_path / "fresh")))          # the uninterrupted run
+    _finish(_run(SCANS, str(tmp_path / "fresh")))  # the uninterrupted run
     for run in (folder, tmp_path / "fresh"):
         assert len([p for p in run.rglob("*.npz") if ".tmp" not in p.name]) == 10
     options = dict(seed=11, n_near=3000, n_box=500, n_surface=500, workers=1)
-    resumed = scan_set(10, cache_dir=str(folder), **options)        # both read from the cache
+    resumed = scan_set(10, cache_dir=str(folder), **options)  # both read from the cache
     fresh = scan_set(10, cache_dir=str(tmp_path / "fresh"), **options)
     for a, b in zip(resumed, fresh):
         for name in a:
-            assert np.array_equal(np.asarray(a[name]), np.asarray(b[name])), \
+            assert np.array_equal(np.asarray(a[name]), np.asarray(b[name])), (
                 f"{name} differs after a kill at {delay:.2f} s ({done} scans were written)"
+            )

@@ -1,4 +1,5 @@
 """Rotations, forward kinematics and LBS against independent references (scipy, float64 loops)."""
+
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -40,15 +41,17 @@ def test_forward_kinematics_analytic_chain():
     posed, A = forward_kinematics(axis_angle_to_matrix(pose), joints, torch.tensor([-1, 0, 1]))
     np.testing.assert_allclose(posed[0].numpy(), [[0, 0, 0], [0, 1, 0], [-1, 1, 0]], atol=1e-12)
     # the bone transform of joint 1 maps its rest position to its posed position
-    np.testing.assert_allclose((A[0, 1, :3, :3] @ joints[0, 1] + A[0, 1, :3, 3]).numpy(),
-                               [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        (A[0, 1, :3, :3] @ joints[0, 1] + A[0, 1, :3, 3]).numpy(), [0, 1, 0], atol=1e-12
+    )
 
 
 def test_forward_kinematics_matches_numpy(rng):
     pose = rng.normal(0, 0.5, (3, 24, 3))
     joints = REST_JOINTS + rng.normal(0, 0.01, (3, 24, 3))
-    posed, A = forward_kinematics(axis_angle_to_matrix(torch.tensor(pose)), torch.tensor(joints),
-                                  torch.tensor(PARENTS))
+    posed, A = forward_kinematics(
+        axis_angle_to_matrix(torch.tensor(pose)), torch.tensor(joints), torch.tensor(PARENTS)
+    )
     for b in range(3):
         ref_posed, ref_A = numpy_fk(pose[b], joints[b], PARENTS)
         np.testing.assert_allclose(posed[b].numpy(), ref_posed, atol=1e-12)
@@ -59,8 +62,11 @@ def test_lbs_matches_per_vertex_loop(rng):
     pose = rng.normal(0, 0.5, (2, 24, 3))
     points = rng.normal(0, 0.3, (2, 50, 3))
     weights = rng.dirichlet(np.full(24, 0.3), (2, 50))
-    _, A = forward_kinematics(axis_angle_to_matrix(torch.tensor(pose)),
-                              torch.tensor(REST_JOINTS).expand(2, -1, -1), torch.tensor(PARENTS))
+    _, A = forward_kinematics(
+        axis_angle_to_matrix(torch.tensor(pose)),
+        torch.tensor(REST_JOINTS).expand(2, -1, -1),
+        torch.tensor(PARENTS),
+    )
     got = lbs(torch.tensor(points), torch.tensor(weights), A).numpy()
     A = A.numpy()
     for b in range(2):
@@ -79,8 +85,11 @@ def test_lbs_identity_and_shared_weights(rng):
 
 def test_inverse_lbs_undoes_lbs(rng):
     pose = torch.tensor(rng.normal(0, 0.4, (2, 24, 3)))
-    _, A = forward_kinematics(axis_angle_to_matrix(pose), torch.tensor(REST_JOINTS).expand(2, -1, -1),
-                              torch.tensor(PARENTS))
+    _, A = forward_kinematics(
+        axis_angle_to_matrix(pose),
+        torch.tensor(REST_JOINTS).expand(2, -1, -1),
+        torch.tensor(PARENTS),
+    )
     rest = torch.tensor(rng.normal(0, 0.3, (2, 40, 3)))
     weights = torch.tensor(rng.dirichlet(np.ones(24), (2, 40)))
     back = inverse_lbs(lbs(rest, weights, A), weights, A)

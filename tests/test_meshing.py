@@ -1,14 +1,23 @@
 """Meshing and shape metrics against analytic shapes and independent references: spheres of known
 volume and normals, a brute-force loop for active cells, dense marching cubes for MISE, scipy's
 k-d tree for nearest points, and the Chamfer distance of concentric spheres."""
+
 import numpy as np
 import pytest
 import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from avatarlib.meshing import (active_cells, dense_grid, extract_mesh, field_normals, grid_points,
-                               largest_component, marching_cubes, mise)
+from avatarlib.meshing import (
+    active_cells,
+    dense_grid,
+    extract_mesh,
+    field_normals,
+    grid_points,
+    largest_component,
+    marching_cubes,
+    mise,
+)
 from avatarlib.shape_metrics import iou, mesh_distances, nearest, surface_distances
 
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
@@ -16,13 +25,19 @@ BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 def ball(radius=0.5, centre=(0.0, 0.0, 0.0)):
     c = torch.tensor(centre)
-    return lambda x: radius - (x - c).norm(dim=-1)          # positive inside, like a logit
+    return lambda x: radius - (x - c).norm(dim=-1)  # positive inside, like a logit
 
 
 def stick_man(x):
     """A union of capsules as thin as 3 cm, the kind of shape MISE can lose at 32^3."""
-    segments = torch.tensor([[[0, -0.6, 0], [0, 0.5, 0]], [[-0.8, 0.3, 0], [0.8, 0.3, 0]],
-                             [[0, -0.6, 0], [0.3, -0.95, 0.1]], [[0, -0.6, 0], [-0.3, -0.95, 0]]])
+    segments = torch.tensor(
+        [
+            [[0, -0.6, 0], [0, 0.5, 0]],
+            [[-0.8, 0.3, 0], [0.8, 0.3, 0]],
+            [[0, -0.6, 0], [0.3, -0.95, 0.1]],
+            [[0, -0.6, 0], [-0.3, -0.95, 0]],
+        ]
+    )
     radius = torch.tensor([0.12, 0.03, 0.05, 0.05])
     a, b = segments[:, 0], segments[:, 1]
     t = (((x[:, None] - a) * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1)).clamp(0, 1)
@@ -35,7 +50,7 @@ def test_grid_points_span_the_box():
     assert p.shape == (125, 3)
     np.testing.assert_allclose(p.min(0).values, [-1, -1, -1])
     np.testing.assert_allclose(p.max(0).values, [1, 1, 1])
-    np.testing.assert_allclose(p[1] - p[0], [0, 0, 0.5])     # the last axis is the fastest
+    np.testing.assert_allclose(p[1] - p[0], [0, 0, 0.5])  # the last axis is the fastest
 
 
 def test_active_cells_match_a_loop(rng):
@@ -44,7 +59,7 @@ def test_active_cells_match_a_loop(rng):
     inside = values.numpy() > 0.3
     want = np.zeros((5, 5, 5), bool)
     for i, j, k in np.ndindex(5, 5, 5):
-        corners = inside[i:i + 2, j:j + 2, k:k + 2]
+        corners = inside[i : i + 2, j : j + 2, k : k + 2]
         want[i, j, k] = corners.any() and not corners.all()
     np.testing.assert_array_equal(got, want)
 
@@ -71,8 +86,8 @@ def test_mise_equals_dense_with_far_fewer_evaluations():
     d, _ = cKDTree(dense.vertices).query(refined.vertices)
     assert d.max() < voxel
     d, _ = cKDTree(refined.vertices).query(dense.vertices)
-    assert d.max() < voxel                               # nothing of the dense mesh is lost
-    assert dense.evaluations == 257 ** 3
+    assert d.max() < voxel  # nothing of the dense mesh is lost
+    assert dense.evaluations == 257**3
     assert refined.evaluations * 10 < dense.evaluations
 
 
@@ -88,7 +103,7 @@ def test_mise_evaluates_only_near_the_surface():
     assert grid.evaluations == len(x) == int(grid.evaluated.sum())
     assert len(grid.active) == 2 and grid.active[0].shape == (16, 16, 16)
     # refined nodes lie in active cells or within two cells (margin=2) of one: under 6 cells away
-    assert (stick_man(x).abs()[len(grid_points(BOX, 16)):] < 6 * 2 / 16).all()
+    assert (stick_man(x).abs()[len(grid_points(BOX, 16)) :] < 6 * 2 / 16).all()
 
 
 def test_mise_rejects_resolutions_that_are_not_powers_of_two():
@@ -97,11 +112,11 @@ def test_mise_rejects_resolutions_that_are_not_powers_of_two():
 
 
 def test_largest_component_keeps_the_bigger_ball():
-    field = lambda x: torch.maximum(ball(0.3, (-0.5, 0, 0))(x), ball(0.15, (0.5, 0, 0))(x))  # noqa
+    field = lambda x: torch.maximum(ball(0.3, (-0.5, 0, 0))(x), ball(0.15, (0.5, 0, 0))(x))
     mesh = extract_mesh(field, BOX, 64, "dense", largest=False)
     v, f = largest_component(mesh.vertices, mesh.faces)
     assert len(f) < len(mesh.faces)
-    assert trimesh.Trimesh(v, f).volume == pytest.approx(4 / 3 * np.pi * 0.3 ** 3, rel=0.02)
+    assert trimesh.Trimesh(v, f).volume == pytest.approx(4 / 3 * np.pi * 0.3**3, rel=0.02)
     assert (v[:, 0] < 0).all()
 
 
@@ -134,7 +149,7 @@ def test_chamfer_of_concentric_spheres():
     out = mesh_distances(inner, outer, samples=20000)
     assert out.chamfer == pytest.approx(0.05, abs=1e-3)
     assert out.normal_consistency == pytest.approx(1.0, abs=1e-3)
-    assert out.f_score == 0.0                            # 5 cm apart, the threshold is 1 cm
+    assert out.f_score == 0.0  # 5 cm apart, the threshold is 1 cm
     p = torch.tensor(inner.vertices, dtype=torch.float32)
     n = torch.tensor(inner.vertex_normals, dtype=torch.float32)
     assert surface_distances(p, n, p, n) == (0.0, 1.0, 1.0)
@@ -143,6 +158,6 @@ def test_chamfer_of_concentric_spheres():
 def test_normal_consistency_of_flipped_and_crossed_normals():
     p = torch.zeros(4, 3)
     n = torch.tensor([[0.0, 0, 1]]).expand(4, 3)
-    assert surface_distances(p, n, p, -n).normal_consistency == 1.0   # orientation-free
+    assert surface_distances(p, n, p, -n).normal_consistency == 1.0  # orientation-free
     side = torch.tensor([[1.0, 0, 0]]).expand(4, 3)
     assert surface_distances(p, n, p, side).normal_consistency == 0.0

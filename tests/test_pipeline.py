@@ -1,5 +1,6 @@
 """The main job and its measurements: files written by the job from the shipped checkpoint,
 garment measurements against the world's own garment parameters, fitting against known shapes."""
+
 import json
 import subprocess
 import sys
@@ -58,15 +59,24 @@ def test_fit_scan_moves_only_the_code_and_shape_and_lowers_the_loss():
     target = codes.codes[:1].detach()
     bones = torch.eye(4).expand(1, 24, 4, 4)
     g = torch.Generator().manual_seed(0)
-    points = model.bounds[0] + torch.rand(3000, 3, generator=g) * (model.bounds[1] -
-                                                                    model.bounds[0])
+    points = model.bounds[0] + torch.rand(3000, 3, generator=g) * (
+        model.bounds[1] - model.bounds[0]
+    )
     with torch.no_grad():
         inside = model(points[None], bones, target, torch.zeros(1, 10)).logits[0] > 0
     assert 0.05 < inside.float().mean() < 0.95
     z0 = codes.sample(2, generator=g)
-    fit = lambda steps: fit_scan(model, z0, points, inside,  # noqa: E731
-                                 lambda b: bones.expand(len(b), -1, -1, -1), steps=steps,
-                                 lr=0.02, code_reg=0.0, batch_points=3000)
+    fit = lambda steps: fit_scan(
+        model,
+        z0,
+        points,
+        inside,
+        lambda b: bones.expand(len(b), -1, -1, -1),
+        steps=steps,
+        lr=0.02,
+        code_reg=0.0,
+        batch_points=3000,
+    )
     short, long = fit(1), fit(40)
     assert (long.bce < 0.8 * short.bce).all(), (short.bce, long.bce)
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
@@ -80,6 +90,7 @@ def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
     # not recovered exactly; the surface nearly is (measured: 20 mm from the mean body, 4.6 mm
     # after the fit)
     from avatarlib.shape_metrics import mesh_distances
+
     body = stick_figure_body()
     true = torch.zeros(1, 10)
     true[0, :3] = torch.tensor([1.5, -1.0, 0.8])
@@ -97,51 +108,76 @@ def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
 
 
 def test_cli_help_and_bad_arguments():
-    out = subprocess.run([sys.executable, "-m", "pipeline", "--help"], capture_output=True,
-                         text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "pipeline", "--help"], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 0 and "train" in out.stdout and "run" in out.stdout
-    out = subprocess.run([sys.executable, "-m", "pipeline", "run", "--avatars", "0"],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "pipeline", "run", "--avatars", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
 
 
 def _train_into(tmp_path, command: str, subjects: int, *extra: str) -> None:
     """Run a training command for 2 steps with its work files and checkpoints in tmp_path."""
-    out = subprocess.run([sys.executable, "-m", "pipeline", command, "--steps", "2",
-                          "--subjects", str(subjects), "--work", str(tmp_path), "--out",
-                          str(tmp_path), *extra], capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            command,
+            "--steps",
+            "2",
+            "--subjects",
+            str(subjects),
+            "--work",
+            str(tmp_path),
+            "--out",
+            str(tmp_path),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
 
 
 @pytest.mark.slow
 def test_the_detail_command_trains_both_variants_into_the_given_folder(tmp_path):
     from pipeline import detail
+
     _train_into(tmp_path, "detail", 2)
     for name in ("gdna_detail.pt", "gdna_detail_cosine.pt"):
         field, codes, history = detail.load(str(tmp_path / name))
         assert len(history) == 2 and codes.codes.shape == (2, detail.DETAIL_DIM)
         assert ("d" in history[0]) == (name == "gdna_detail.pt")  # the cosine run has no D
-    assert not list(tmp_path.glob("*_train.pt"))                 # the work files are gone
+    assert not list(tmp_path.glob("*_train.pt"))  # the work files are gone
 
 
 @pytest.mark.slow
 def test_the_ag3d_command_trains_both_variants_into_the_given_folder(tmp_path):
     from pipeline import ag3d
+
     _train_into(tmp_path, "ag3d", 1)
     for variant, name in (("normal", "ag3d.pt"), ("no_normal", "ag3d_no_normal.pt")):
         model, history = ag3d.load(path=str(tmp_path / name))
         assert len(history["loss_d"]) == 2
         assert torch.load(tmp_path / name, weights_only=False)["variant"] == variant
-    assert not list(tmp_path.glob("*_train.pt"))                 # the work files are gone
+    assert not list(tmp_path.glob("*_train.pt"))  # the work files are gone
 
 
 @pytest.mark.slow
 def test_the_ag3d_command_trains_with_fast_snarf(tmp_path):
     from pipeline import ag3d
+
     _train_into(tmp_path, "ag3d", 1, "--variant", "fast")
     model, history = ag3d.load(path=str(tmp_path / "ag3d_fast.pt"))
     assert len(history["loss_d"]) == 2 and model.deformer.search == "fast"
-    assert ag3d.load("normal")[0].deformer.search == "snarf"     # its own deformer, not shared
+    assert ag3d.load("normal")[0].deformer.search == "snarf"  # its own deformer, not shared
 
 
 @pytest.mark.slow
@@ -151,11 +187,14 @@ def test_the_normal_discriminators_bring_the_normal_maps_closer_to_real_ones():
     # 64 people, `python -m pipeline ag3d-measure`)
     from avatarlib.frechet import FeatureNet, frechet_distance
     from pipeline import ag3d
+
     held = ag3d.held_out_data(16)
     features = FeatureNet()
     real = features(held.normals)
-    fd = {v: frechet_distance(features(ag3d.generate(ag3d.load(v)[0], held)[1]), real)
-          for v in ("normal", "no_normal")}
+    fd = {
+        v: frechet_distance(features(ag3d.generate(ag3d.load(v)[0], held)[1]), real)
+        for v in ("normal", "no_normal")
+    }
     assert fd["normal"] < fd["no_normal"], fd
 
 
@@ -164,6 +203,7 @@ def test_the_shipped_ag3d_model_paints_its_people():
     # the untrained field is the grey body; the trained one has learned colours: the figure
     # pixels' spread of colours across people and parts is far from grey's zero
     from pipeline import ag3d
+
     data = ag3d.image_data(2)
     model, history = ag3d.load("normal")
     assert len(history["loss_d"]) == ag3d.RECIPE.steps
@@ -171,8 +211,8 @@ def test_the_shipped_ag3d_model_paints_its_people():
     untrained, _ = ag3d.build()
     grey, _ = ag3d.generate(untrained.eval(), data)
     figure = (rgb < 0.9).any(1)
-    assert figure.float().mean() > 0.05                        # people, not blank images
-    saturation = lambda im: (im.amax(1) - im.amin(1))[(im < 0.9).any(1)].mean()  # noqa: E731
+    assert figure.float().mean() > 0.05  # people, not blank images
+    saturation = lambda im: (im.amax(1) - im.amin(1))[(im < 0.9).any(1)].mean()
     assert saturation(rgb) > 0.1 and saturation(grey) < 0.02, (saturation(rgb), saturation(grey))
     assert torch.isfinite(normals).all() and normals.abs().max() <= 1 + 1e-4
 
@@ -182,6 +222,7 @@ def test_the_shipped_detail_models_beat_the_coarse_normals_on_training_people():
     # normal consistency with the world's exact normal maps, 2 training people x 18 views
     from avatarlib.gdna_detail import normal_consistency, render_normal_maps
     from pipeline import detail
+
     model, codes, _ = coarse.load()
     cache, real = detail.population_cache(model, codes, 2), detail.real_maps(2)
     images = torch.arange(36)
@@ -205,20 +246,31 @@ def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
     from avatarlib.raymarch import near_points_only, raymarch
     from data_synth import normal_maps
     from data_synth.subject import load_population
+
     model, codes, _ = coarse.load()
     scans, body = load_population(2), stick_figure_body()
     z, betas, bones = codes.codes[1:2].detach(), scans.betas[1:2], scans.bones[1:2]
     views, res = torch.tensor([0.0, 2.0]), 32
-    cache = surface_cache(model, z, betas, bones, views, coarse.body_bounds(body, betas), res,
-                          normal_maps.EXTENT, normal_maps.CENTRE)
+    cache = surface_cache(
+        model,
+        z,
+        betas,
+        bones,
+        views,
+        coarse.body_bounds(body, betas),
+        res,
+        normal_maps.EXTENT,
+        normal_maps.CENTRE,
+    )
     xy = pixel_centres(res, normal_maps.EXTENT, normal_maps.CENTRE).reshape(-1, 2)
-    posed_logits = lambda x: model(x[None], bones, z, betas).logits[0]  # noqa: E731
+    posed_logits = lambda x: model(x[None], bones, z, betas).logits[0]
     occupancy = near_points_only(posed_logits, body(betas, scans.poses[1:2]).vertices[0, ::10])
     for v, azimuth in enumerate(views.tolist()):
         R = view_rotation(azimuth)
         origins = torch.cat([xy, torch.full((len(xy), 1), 1.2)], 1) @ R
-        hits = raymarch(occupancy, origins, torch.tensor([[0.0, 0.0, -1.0]]).expand_as(origins) @ R,
-                        0.0, 2.4)
+        hits = raymarch(
+            occupancy, origins, torch.tensor([[0.0, 0.0, -1.0]]).expand_as(origins) @ R, 0.0, 2.4
+        )
         rows = torch.arange(int(cache.offsets[v]), int(cache.offsets[v + 1]))
         seen = torch.zeros(res * res, dtype=torch.bool)
         seen[cache.pixel[rows]] = True
@@ -226,7 +278,7 @@ def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
         both = seen[cache.pixel[rows]] & hits.hit[cache.pixel[rows]]
         x = hits.points[cache.pixel[rows]][both].requires_grad_(True)
         (grad,) = torch.autograd.grad(posed_logits(x).sum(), x)
-        want = torch.nn.functional.normalize(-grad, dim=-1) @ R.T          # outward, camera axes
+        want = torch.nn.functional.normalize(-grad, dim=-1) @ R.T  # outward, camera axes
         got = camera_normals(cache, rows[both], cache.coarse[rows[both]])
         cos = (got * want).sum(-1)
         assert cos.median() > 0.998 and (cos > 0.9).float().mean() > 0.98, cos.quantile(0.1)

@@ -17,8 +17,9 @@ def test_samples_within_joint_limits(rng):
 def test_mirrored_limits():
     lim = joint_limits()
     from data_synth.skeleton import JOINT
-    l, r = lim[JOINT["left_elbow"]], lim[JOINT["right_elbow"]]
-    np.testing.assert_array_equal(r[1], -l[1][::-1])
+
+    left, right = lim[JOINT["left_elbow"]], lim[JOINT["right_elbow"]]
+    np.testing.assert_array_equal(right[1], -left[1][::-1])
 
 
 @pytest.mark.parametrize("name", sorted(MOTIONS))

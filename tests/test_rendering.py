@@ -1,6 +1,7 @@
 """Normal-map rendering against independent references: scikit-image's polygon fill and analytic
 planes and spheres for the rasteriser, the analytic ray-sphere intersection for the ray marcher,
 trimesh's ray caster and the figure's own distance for the ground-truth normal maps."""
+
 import math
 
 import numpy as np
@@ -10,8 +11,13 @@ import trimesh
 from skimage.draw import polygon
 
 from avatarlib.normals import BACKGROUND
-from avatarlib.rasterize import (pixel_centres, pixel_rays, rasterize, rasterize_perspective,
-                                 view_rotation)
+from avatarlib.rasterize import (
+    pixel_centres,
+    pixel_rays,
+    rasterize,
+    rasterize_perspective,
+    view_rotation,
+)
 from avatarlib.raymarch import near_points_only, raymarch
 
 
@@ -72,46 +78,51 @@ def test_a_pinhole_triangle_interpolates_perspective_correctly():
     res, focal = 48, 60.0
     tri = torch.tensor([[-0.5, -0.4, -2.0], [0.6, -0.3, -3.5], [0.0, 0.6, -2.5]])
     frags = rasterize_perspective(tri, torch.tensor([[0, 1, 2]]), res, focal)
-    corners = tri[:, :2] / -tri[:, 2:] * focal                                # pixel offsets
+    corners = tri[:, :2] / -tri[:, 2:] * focal  # pixel offsets
     want = np.zeros((res, res), bool)
-    want[polygon(res / 2 - 0.5 - corners[:, 1].numpy(), corners[:, 0].numpy() + res / 2 - 0.5,
-                 (res, res))] = True
+    want[
+        polygon(
+            res / 2 - 0.5 - corners[:, 1].numpy(), corners[:, 0].numpy() + res / 2 - 0.5, (res, res)
+        )
+    ] = True
     assert (frags.mask.numpy() != want).sum() <= 3 and frags.mask.sum() > 200
-    rays = pixel_rays(res, focal)[frags.mask]                                  # (M, 3)
+    rays = pixel_rays(res, focal)[frags.mask]  # (M, 3)
     normal = torch.linalg.cross(tri[1] - tri[0], tri[2] - tri[0])
     t = (tri[0] @ normal) / (rays @ normal)
     points = frags.interpolate(tri, torch.tensor([[0, 1, 2]]))
     assert torch.allclose(points, t[:, None] * rays, atol=1e-5)
     assert torch.allclose(frags.depth[frags.mask], points[:, 2], atol=1e-5)
     # behind the camera: nothing is drawn
-    assert not rasterize_perspective(tri * torch.tensor([1.0, 1.0, -1.0]),
-                                     torch.tensor([[0, 1, 2]]), res, focal).mask.any()
+    assert not rasterize_perspective(
+        tri * torch.tensor([1.0, 1.0, -1.0]), torch.tensor([[0, 1, 2]]), res, focal
+    ).mask.any()
 
 
 def test_view_rotation_turns_the_front_to_the_side():
     R = view_rotation(math.pi / 2)
     assert torch.allclose(R @ R.T, torch.eye(3), atol=1e-6)
     # a point in front of the subject (+z) is seen on the camera's +x side after a quarter turn
-    assert torch.allclose(R @ torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0]),
-                          atol=1e-6)
+    assert torch.allclose(
+        R @ torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0]), atol=1e-6
+    )
 
 
 def test_raymarching_finds_the_sphere_at_the_analytic_depth():
     radius, centre = 0.5, torch.tensor([0.1, -0.05, 0.0])
-    occupancy = lambda x: radius - (x - centre).norm(dim=-1)  # noqa: E731  positive inside
+    occupancy = lambda x: radius - (x - centre).norm(dim=-1)  # positive inside
     xy = pixel_centres(32, 1.4).reshape(-1, 2)
     origins = torch.cat([xy, torch.full((len(xy), 1), 1.0)], 1)
     directions = torch.tensor([[0.0, 0.0, -1.0]]).expand_as(origins)
     hits = raymarch(occupancy, origins, directions, 0.0, 2.0, steps=64, secant=8)
     r2 = (xy - centre[:2]).square().sum(1)
-    want_hit = r2 < radius ** 2
+    want_hit = r2 < radius**2
     assert (hits.hit == want_hit).all()
-    want = 1.0 - (radius ** 2 - r2[want_hit]).sqrt()
+    want = 1.0 - (radius**2 - r2[want_hit]).sqrt()
     assert (hits.depth[want_hit] - want).abs().max() < 1e-5
     assert (hits.depth[~want_hit] == 2.0).all()
     # only the points near the anchors are evaluated, the rest are empty
     calls = []
-    counted = lambda x: (calls.append(len(x)), occupancy(x))[1]  # noqa: E731
+    counted = lambda x: (calls.append(len(x)), occupancy(x))[1]
     masked = near_points_only(counted, centre[None], radius=0.6)
     again = raymarch(masked, origins, directions, 0.0, 2.0, steps=64, secant=8)
     assert (again.hit == hits.hit).all()
@@ -125,6 +136,7 @@ def test_raymarching_finds_the_sphere_at_the_analytic_depth():
 def test_true_normal_maps_lie_on_the_figure_and_match_trimesh_rays():
     from data_synth import normal_maps
     from data_synth.scans import scan_set, subject, subject_figure
+
     scan = scan_set(1, 0, "random", 1, 20_000, 2_500, 0)[0]
     figure = subject_figure(subject(0, 0), scan["pose"])
     v, f = torch.as_tensor(scan["vertices"]), torch.as_tensor(scan["faces"]).long()
@@ -142,7 +154,7 @@ def test_true_normal_maps_lie_on_the_figure_and_match_trimesh_rays():
     # unit normals facing the camera, whose surface points have distance ~ 0
     n = normals[mask]
     assert torch.allclose(n.norm(dim=1), torch.ones(len(n)), atol=1e-4)
-    assert (n[:, 2] > 0).float().mean() > 0.95   # all but grazing silhouette pixels
+    assert (n[:, 2] > 0).float().mean() > 0.95  # all but grazing silhouette pixels
     # the same pixels by another route: trimesh's first hit, pulled onto the figure by
     # Newton steps along the distance gradient, and the normal there
     located, rays, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)

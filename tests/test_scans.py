@@ -10,12 +10,11 @@ import trimesh
 
 from data_synth import cache
 from data_synth.figure import Figure
-from data_synth.sdf import Primitives
 from data_synth.identity import SKIRT_FOLLOW, dress
-from data_synth.scans import make_scan, scan_set, subject, subject_figure
-from data_synth.skeleton import JOINT
 from data_synth.poses import sample_poses
-
+from data_synth.scans import make_scan, scan_set, subject, subject_figure
+from data_synth.sdf import Primitives
+from data_synth.skeleton import JOINT
 
 POSE = sample_poses(np.random.default_rng(1), 1)[0]
 
@@ -73,10 +72,12 @@ def test_normals_are_the_distance_gradient(scan, figure):
     """Against central finite differences of the figure's distance."""
     x = torch.as_tensor(scan["surface_points"][:200])
     h = 1e-3
-    grad = torch.stack([(figure.sdf(x + h * e) - figure.sdf(x - h * e)) / (2 * h)
-                        for e in torch.eye(3)], -1)
-    cos = (torch.nn.functional.normalize(grad, dim=-1) * torch.as_tensor(
-        scan["surface_normals"][:200])).sum(-1)
+    grad = torch.stack(
+        [(figure.sdf(x + h * e) - figure.sdf(x - h * e)) / (2 * h) for e in torch.eye(3)], -1
+    )
+    cos = (
+        torch.nn.functional.normalize(grad, dim=-1) * torch.as_tensor(scan["surface_normals"][:200])
+    ).sum(-1)
     assert cos.median() > 0.999
 
 
@@ -118,10 +119,11 @@ def _reach_of_skirt(follow, pose, x):
     prims = Primitives(**{f.name: getattr(prims, f.name)[skirt] for f in fields(Primitives)})
     prims.follow[:] = follow
     figure = Figure(prims, np.zeros(10), pose)
-    y, z = torch.meshgrid(torch.linspace(-0.8, 0.1, 181), torch.linspace(-0.5, 0.7, 241),
-                          indexing="ij")
+    y, z = torch.meshgrid(
+        torch.linspace(-0.8, 0.1, 181), torch.linspace(-0.5, 0.7, 241), indexing="ij"
+    )
     points = torch.stack([torch.full_like(y, x), y, z], -1).reshape(-1, 3)
-    return float(points[figure._distances(points)[0] < 0, 2].max())   # the one primitive
+    return float(points[figure._distances(points)[0] < 0, 2].max())  # the one primitive
 
 
 def test_skirt_hem_follows_the_thighs_in_part():
@@ -129,13 +131,17 @@ def test_skirt_hem_follows_the_thighs_in_part():
     side reaches forward by about SKIRT_FOLLOW of what a skirt skinned to the thigh at its hem
     reaches, and its right side (the still thigh) hardly moves."""
     rest, stride = np.zeros((24, 3)), np.zeros((24, 3))
-    stride[JOINT["left_hip"], 0] = -0.6                       # the left thigh forward
+    stride[JOINT["left_hip"], 0] = -0.6  # the left thigh forward
     assert _reach_of_skirt(SKIRT_FOLLOW, rest, 0.12) == _reach_of_skirt(0.0, rest, 0.12)
-    moved = {f: _reach_of_skirt(f, stride, 0.12) - _reach_of_skirt(f, rest, 0.12)
-             for f in (0.0, SKIRT_FOLLOW, 1.0)}
+    moved = {
+        f: _reach_of_skirt(f, stride, 0.12) - _reach_of_skirt(f, rest, 0.12)
+        for f in (0.0, SKIRT_FOLLOW, 1.0)
+    }
     assert moved[0.0] == 0.0 and moved[1.0] > 0.05, moved
     assert 0.3 < moved[SKIRT_FOLLOW] / moved[1.0] < 0.7, moved
-    still = _reach_of_skirt(SKIRT_FOLLOW, stride, -0.12) - _reach_of_skirt(SKIRT_FOLLOW, rest, -0.12)
+    still = _reach_of_skirt(SKIRT_FOLLOW, stride, -0.12) - _reach_of_skirt(
+        SKIRT_FOLLOW, rest, -0.12
+    )
     assert abs(still) < 0.15 * moved[1.0], (still, moved)
 
 

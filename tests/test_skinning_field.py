@@ -1,6 +1,7 @@
 """The canonical skinning fields and their parts against explicit formulas: the hierarchical
 softmax (hand-checked trees), SkinningField, the NeRF positional encoding, the IDR-style MLP
 (numpy forward pass, geometric initialisation) and the vertex-weight field (numpy k-NN)."""
+
 import copy
 import math
 
@@ -49,8 +50,14 @@ def test_hierarchical_softmax_smpl_tree_extreme_logits(rng):
     # 19 joints with children, pelvis and spine3 have 3 children each
     assert soft.num_logits == 19 + 6
     logits = torch.tensor(rng.choice([-1e3, 1e3], (64, 25)) * rng.uniform(0.5, 1, (64, 25)))
-    logits = torch.cat([logits, torch.full((1, 25), 1e3), torch.full((1, 25), -1e3),
-                        torch.tensor(rng.normal(0, 30, (8, 25)))]).requires_grad_(True)
+    logits = torch.cat(
+        [
+            logits,
+            torch.full((1, 25), 1e3),
+            torch.full((1, 25), -1e3),
+            torch.tensor(rng.normal(0, 30, (8, 25))),
+        ]
+    ).requires_grad_(True)
     for dtype in (F64, torch.float32):
         w = soft(logits.to(dtype))
         assert w.shape == (74, 24) and not torch.isnan(w).any() and (w >= 0).all()
@@ -89,8 +96,9 @@ def test_skinning_field_is_a_scaled_softmax_of_its_mlp(rng):
     torch.testing.assert_close(w.sum(-1), torch.ones(50, dtype=F64))
     logits = 20 * field.mlp(x).detach().numpy()
     expected = np.exp(logits - logits.max(1, keepdims=True))
-    np.testing.assert_allclose(w.detach().numpy(), expected / expected.sum(1, keepdims=True),
-                               rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(
+        w.detach().numpy(), expected / expected.sum(1, keepdims=True), rtol=1e-10, atol=1e-15
+    )
 
 
 def test_skinning_field_hierarchical_and_encoded():
@@ -128,7 +136,7 @@ def test_positional_encoding_formula(rng):
     got = enc(torch.tensor(x)).numpy()
     expected = [x]
     for level in range(6):
-        expected += [np.sin(2.0 ** level * x), np.cos(2.0 ** level * x)]
+        expected += [np.sin(2.0**level * x), np.cos(2.0**level * x)]
     np.testing.assert_allclose(got, np.concatenate(expected, -1), atol=1e-12)
     got32 = PositionalEncoding(3, 6)(torch.tensor(x, dtype=torch.float32)).numpy()
     np.testing.assert_allclose(got32, np.concatenate(expected, -1), atol=1e-4)
@@ -162,8 +170,9 @@ def test_implicit_mlp_matches_numpy_forward(rng):
     torch.manual_seed(0)
     mlp = ImplicitMLP(3, 2, width=16, depth=5, skips=(2,)).double()
     x = rng.normal(0, 1, (30, 3))
-    np.testing.assert_allclose(mlp(torch.tensor(x)).detach().numpy(), numpy_mlp(mlp, x),
-                               rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        mlp(torch.tensor(x)).detach().numpy(), numpy_mlp(mlp, x), rtol=1e-10, atol=1e-12
+    )
     with pytest.raises(ValueError, match="x"):
         mlp(torch.zeros(30, 4, dtype=F64))
 
@@ -172,12 +181,19 @@ def test_geometric_init_is_roughly_a_sphere_sdf():
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     directions = torch.nn.functional.normalize(torch.randn(3000, 3, generator=g), dim=-1)
-    inside = directions * 0.25 * torch.rand(3000, 1, generator=g)     # radius 0.5 sphere
+    inside = directions * 0.25 * torch.rand(3000, 1, generator=g)  # radius 0.5 sphere
     outside = directions * (0.8 + 0.7 * torch.rand(3000, 1, generator=g))
     for inside_positive, sign in ((False, 1.0), (True, -1.0)):
         torch.manual_seed(0)
-        mlp = ImplicitMLP(3, 1, width=128, depth=4, geometric_init=True, radius=0.5,
-                          inside_positive=inside_positive)
+        mlp = ImplicitMLP(
+            3,
+            1,
+            width=128,
+            depth=4,
+            geometric_init=True,
+            radius=0.5,
+            inside_positive=inside_positive,
+        )
         with torch.no_grad():
             f_in, f_out = sign * mlp(inside)[:, 0], sign * mlp(outside)[:, 0]
         assert (f_in < 0).double().mean() > 0.95 and (f_out > 0).double().mean() > 0.95
@@ -199,7 +215,7 @@ def test_vertex_weights_match_numpy_knn(da_body, rng):
     x = V[rng.choice(len(V), 200)].numpy() + rng.normal(0, 0.02, (200, 3))
     for k in (1, 4, 10):
         got = VertexWeights(V, W, k=k)(torch.tensor(x)).numpy()
-        all_d = np.linalg.norm(x[:, None] - V.numpy()[None], axis=-1)      # brute force
+        all_d = np.linalg.norm(x[:, None] - V.numpy()[None], axis=-1)  # brute force
         idx = np.argsort(all_d, 1)[:, :k]
         d = np.take_along_axis(all_d, idx, 1)
         expected = np.einsum("nk,nkj->nj", 1 / d, W.numpy()[idx]) / (1 / d).sum(1, keepdims=True)
@@ -222,5 +238,5 @@ def test_vertex_weights_of_a_non_finite_point_are_non_finite(da_body):
     x = V[:3].clone()
     x[1] = float("nan")
     got = VertexWeights(V, W)(x)
-    assert torch.isnan(got[1]).all()                    # a diverged search row stays flagged
+    assert torch.isnan(got[1]).all()  # a diverged search row stays flagged
     np.testing.assert_allclose(got[[0, 2]].numpy(), W[[0, 2]].numpy(), atol=1e-6)

@@ -1,4 +1,5 @@
 """The stick figure written in SMPL's format loads in smplx and poses the same vertices."""
+
 import pickle
 import sys
 import types
@@ -32,8 +33,12 @@ def test_smplx_poses_the_same_vertices(smpl_file, body, rng):
         betas = torch.tensor(rng.normal(0, 1, (4, 10)), dtype=torch.float32)
         pose = torch.tensor(rng.normal(0, 0.6, (4, 24, 3)), dtype=torch.float32)
         transl = torch.tensor(rng.normal(0, 0.3, (4, 3)), dtype=torch.float32)
-        ref = model(betas=betas, global_orient=pose[:, 0], body_pose=pose[:, 1:].reshape(4, -1),
-                    transl=transl)
+        ref = model(
+            betas=betas,
+            global_orient=pose[:, 0],
+            body_pose=pose[:, 1:].reshape(4, -1),
+            transl=transl,
+        )
         out = body(betas, pose, transl)
         assert (out.vertices - ref.vertices).abs().max() < 2e-6
         assert (out.joints - ref.joints[:, :24]).abs().max() < 2e-6
@@ -60,9 +65,12 @@ def test_reads_chumpy_pickles_without_chumpy(tmp_path, body):
     ch.Ch = Ch
     sys.modules["chumpy"], sys.modules["chumpy.ch"] = types.ModuleType("chumpy"), ch
     try:
-        official = dict(arrays, shapedirs=Ch(arrays["shapedirs"]),
-                        J_regressor=scipy.sparse.csc_matrix(arrays["J_regressor"]),
-                        bs_style="lbs")
+        official = dict(
+            arrays,
+            shapedirs=Ch(arrays["shapedirs"]),
+            J_regressor=scipy.sparse.csc_matrix(arrays["J_regressor"]),
+            bs_style="lbs",
+        )
         path = tmp_path / "official.pkl"
         path.write_bytes(pickle.dumps(official, protocol=2))
     finally:

@@ -8,6 +8,7 @@ interpolated from the Da-posed vertices (:class:`VertexWeights`), and posed poin
 surface samples skinned forward *with that field*, so that their true correspondence is known.
 Everything runs in float64.
 """
+
 import copy
 
 import numpy as np
@@ -21,8 +22,13 @@ from torch.func import functional_call
 from avatarlib.aggregation import hard_max, soft_blend
 from avatarlib.broyden import broyden
 from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf import (SNARF_SEED_BONES, correspondences, implicit_points, seed_points,
-                             skin_rows)
+from avatarlib.snarf import (
+    SNARF_SEED_BONES,
+    correspondences,
+    implicit_points,
+    seed_points,
+    skin_rows,
+)
 from avatarlib.weight_grid import VertexWeights
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, JOINT
@@ -40,9 +46,9 @@ class World:
         self.body = copy.deepcopy(body).double()  # never mutate the shared fixture
         zeros = torch.zeros(1, 10, dtype=F64)
         canon = self.body(zeros, torch.tensor(DA_POSE)[None])
-        self.vertices = canon.vertices[0]                       # (V, 3) Da-posed
-        self.canonical_bones = canon.bones                      # (1, 24, 4, 4)
-        self.weights = self.body.weights                        # (V, 24)
+        self.vertices = canon.vertices[0]  # (V, 3) Da-posed
+        self.canonical_bones = canon.bones  # (1, 24, 4, 4)
+        self.weights = self.body.weights  # (V, 24)
         self.faces = self.body.faces.numpy()
         self.field = VertexWeights(self.vertices, self.weights)  # k = 10
         self.tree = cKDTree(self.vertices.numpy())
@@ -106,17 +112,19 @@ def surface_search(world):
 # --------------------------------------------------------------------------- 1. Broyden
 def sine_problem(c, log=None):
     """g(x) = x + 0.1 sin(x) - c, row by row (rows of c (M, 3)); logs (rows, residual norms)."""
+
     def g(x, rows):
         out = x + 0.1 * torch.sin(x) - c[rows]
         if log is not None:
             log.append((rows.clone(), out.norm(dim=-1)))
         return out
+
     return g
 
 
 def scalar_roots(c):
     """Roots of x + 0.1 sin(x) = c component by component (scipy brentq)."""
-    f = lambda x, ci: x + 0.1 * np.sin(x) - ci  # noqa: E731
+    f = lambda x, ci: x + 0.1 * np.sin(x) - ci
     return np.vectorize(lambda ci: brentq(f, ci - 0.2, ci + 0.2, args=(ci,), xtol=1e-14))(c)
 
 
@@ -128,19 +136,20 @@ def test_broyden_converges_to_analytic_roots(rng):
     assert res.valid.all()
     np.testing.assert_allclose(res.x.numpy(), scalar_roots(c.numpy()), atol=1e-9)
     # the reported residual is |g| at the returned iterate
-    np.testing.assert_allclose(res.residual.numpy(),
-                               (res.x + 0.1 * torch.sin(res.x) - c).norm(dim=-1).numpy(),
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        res.residual.numpy(), (res.x + 0.1 * torch.sin(res.x) - c).norm(dim=-1).numpy(), atol=1e-15
+    )
     assert (res.residual < 1e-10).all() and (res.steps > 0).all()
 
 
 def test_broyden_flags_divergent_rows():
     # arctan: Newton's method diverges from |x0| > 1.39 (each step overshoots further);
     # started with the exact inverse Jacobian diag(1 + x0^2), Broyden's first step is Newton's
-    g = lambda x, rows: torch.atan(x)  # noqa: E731  (root 0)
-    x0 = torch.tensor([[0.5, 0.3, -0.2], [1.5, 0.0, 0.0], [0.2, -0.4, 0.1], [0.0, -1.5, 0.0]],
-                      dtype=F64)
-    J_inv0 = torch.diag_embed(1 + x0 ** 2)
+    g = lambda x, rows: torch.atan(x)  # (root 0)
+    x0 = torch.tensor(
+        [[0.5, 0.3, -0.2], [1.5, 0.0, 0.0], [0.2, -0.4, 0.1], [0.0, -1.5, 0.0]], dtype=F64
+    )
+    J_inv0 = torch.diag_embed(1 + x0**2)
     res = broyden(g, x0, J_inv0)
     assert res.valid.tolist() == [True, False, True, False]
     np.testing.assert_allclose(res.x[[0, 2]].numpy(), 0, atol=1e-5)
@@ -148,7 +157,7 @@ def test_broyden_flags_divergent_rows():
     assert (res.residual[[1, 3]] >= 1e-5).all() and torch.isfinite(res.x).all()
     # no root at all (x^2 + 1 > 0) and no divergence threshold: the iterates may run off to
     # overflow; the rows stay invalid and nothing is NaN
-    res = broyden(lambda x, rows: x ** 2 + 1, x0, J_inv0, dvg_thresh=float("inf"))
+    res = broyden(lambda x, rows: x**2 + 1, x0, J_inv0, dvg_thresh=float("inf"))
     assert not res.valid.any()
     assert torch.isfinite(res.x).all() and not torch.isnan(res.residual).any()
     assert (res.residual >= 1).all()
@@ -169,13 +178,14 @@ def test_broyden_nan_rows_are_invalid_never_nan(rng, from_step):
         calls.append(rows)
         return out
 
-    res = broyden(g, x0, torch.eye(3, dtype=F64).expand(20, 3, 3), cvg_thresh=1e-10,
-                  dvg_thresh=10.0)
+    res = broyden(
+        g, x0, torch.eye(3, dtype=F64).expand(20, 3, 3), cvg_thresh=1e-10, dvg_thresh=10.0
+    )
     assert torch.isfinite(res.x).all() and not torch.isnan(res.residual).any()
     assert res.valid.tolist() == (~bad).tolist()
     np.testing.assert_allclose(res.x[~bad].numpy(), scalar_roots(c[~bad].numpy()), atol=1e-9)
     # a NaN row is never evaluated again after its first NaN
-    for rows in calls[from_step + 1:]:
+    for rows in calls[from_step + 1 :]:
         assert not bad[rows].any()
 
 
@@ -185,11 +195,17 @@ def test_broyden_evaluates_only_active_rows(rng):
     roots = torch.tensor(scalar_roots(c.numpy()))
     # rows started at different distances from their roots need different numbers of steps
     x0 = c + torch.tensor(rng.normal(0, 1.0, (M, 3)) * rng.uniform(0, 1.5, (M, 1)))
-    x0[:5] = roots[:5]              # started at the root: converged before any step
-    x0[5:8] = c[5:8] + 20.0         # residual over dvg_thresh from the start
+    x0[:5] = roots[:5]  # started at the root: converged before any step
+    x0[5:8] = c[5:8] + 20.0  # residual over dvg_thresh from the start
     log = []
-    res = broyden(sine_problem(c, log), x0, torch.eye(3, dtype=F64).expand(M, 3, 3),
-                  cvg_thresh=1e-8, dvg_thresh=10.0, max_steps=30)
+    res = broyden(
+        sine_problem(c, log),
+        x0,
+        torch.eye(3, dtype=F64).expand(M, 3, 3),
+        cvg_thresh=1e-8,
+        dvg_thresh=10.0,
+        max_steps=30,
+    )
     assert torch.equal(log[0][0], torch.arange(M))
     for (rows, norm), (next_rows, _) in zip(log, log[1:]):
         # the rows of the next call are exactly the rows that were still unfinished
@@ -198,8 +214,9 @@ def test_broyden_evaluates_only_active_rows(rng):
     evaluated = torch.cat([rows for rows, _ in log])
     assert not torch.isin(evaluated[M:], torch.arange(8)).any()
     # every row's step count is the number of its evaluations after the first
-    np.testing.assert_array_equal(res.steps.numpy(),
-                                  np.bincount(evaluated.numpy(), minlength=M) - 1)
+    np.testing.assert_array_equal(
+        res.steps.numpy(), np.bincount(evaluated.numpy(), minlength=M) - 1
+    )
     assert res.valid[:5].all() and not res.valid[5:8].any() and res.valid[8:].all()
     assert len({len(rows) for rows, _ in log}) > 3  # rows finished at different steps
 
@@ -220,8 +237,9 @@ def test_valid_candidates_are_roots_of_numpy_skinning(world, surface_search):
     x = points[valid]
     residual = numpy_skin(x, world.numpy_weights(x), bones[0].numpy()) - target
     assert np.linalg.norm(residual, axis=-1).max() < 1e-5
-    np.testing.assert_allclose(corr.residual[0].numpy()[valid], np.linalg.norm(residual, axis=-1),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        corr.residual[0].numpy()[valid], np.linalg.norm(residual, axis=-1), atol=1e-9
+    )
     assert (corr.residual[0][~corr.valid[0]] >= 1e-5).all()
 
 
@@ -247,13 +265,13 @@ def test_valid_candidates_match_scipy_roots(world, surface_search):
     for i, k in rows[rng.choice(len(rows), 50, replace=False)]:
         x_c, x_d = corr.points[0, i, k].numpy(), posed[0, i].numpy()
         _, neighbours = world.tree.query(x_c, k=10)
-        w = lambda x: world.numpy_weights(x[None], neighbours[None])  # noqa: E731
-        np.testing.assert_allclose(w(x_c), world.field(torch.tensor(x_c[None])).numpy(),
-                                   atol=1e-12)
-        fun = lambda x: numpy_skin(x[None], w(x), A)[0] - x_d  # noqa: E731
+        w = lambda x: world.numpy_weights(x[None], neighbours[None])
+        np.testing.assert_allclose(w(x_c), world.field(torch.tensor(x_c[None])).numpy(), atol=1e-12)
+        fun = lambda x: numpy_skin(x[None], w(x), A)[0] - x_d
         step = rng.normal(size=3)
-        sol = root(fun, x_c + 0.003 * step / np.linalg.norm(step), method="hybr",
-                   options={"xtol": 1e-13})
+        sol = root(
+            fun, x_c + 0.003 * step / np.linalg.norm(step), method="hybr", options={"xtol": 1e-13}
+        )
         assert np.linalg.norm(sol.fun) < 1e-10, (i, k, sol.message)
         assert np.linalg.norm(sol.x - x_c) < 1e-4, (i, k, sol.x, x_c)
 
@@ -300,8 +318,9 @@ def test_seed_points_move_back_rigidly(world, rng):
     got = seed_points(posed, bones, seeds).numpy()
     for k, j in enumerate(seeds):
         A_inv = np.linalg.inv(bones[0, j].numpy())
-        np.testing.assert_allclose(got[0, :, k], posed[0].numpy() @ A_inv[:3, :3].T + A_inv[:3, 3],
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            got[0, :, k], posed[0].numpy() @ A_inv[:3, :3].T + A_inv[:3, 3], atol=1e-12
+        )
 
 
 def matched(points_a, valid_a, points_b, valid_b, tol):
@@ -316,8 +335,7 @@ def test_more_seeds_find_at_least_the_same_roots(world, surface_search):
     few = correspondences(posed, bones, world.field)
     all_bones = correspondences(posed, bones, world.field, seed_bones=tuple(range(24)))
     assert all_bones.points.shape == (1, 150, 24, 3)
-    assert matched(few.points[0], few.valid[0], all_bones.points[0], all_bones.valid[0],
-                   1e-6).all()
+    assert matched(few.points[0], few.valid[0], all_bones.points[0], all_bones.valid[0], 1e-6).all()
     # candidate k comes from seed_bones[k]: the 9 SNARF seeds are the same rows of the 24
     sub = list(SNARF_SEED_BONES)
     assert torch.equal(all_bones.valid[:, :, sub], few.valid)
@@ -349,7 +367,7 @@ def test_exact_and_rotation_init_find_the_same_roots(world, rng):
     """On a smooth field (a small random SkinningField), converged tightly (1e-8)."""
     torch.manual_seed(0)
     field = SkinningField(width=32, depth=3).double()
-    fn = lambda x, batch: field(x)  # noqa: E731
+    fn = lambda x, batch: field(x)
     _, bones = world.posed(sample_poses(rng, 1, spread=0.5)[0])
     canonical = world.surface_samples(300, seed=2)
     with torch.no_grad():
@@ -371,17 +389,17 @@ def test_first_step_is_the_initial_quasi_newton_step(world, rng, init):
     Jacobian of forward skinning by central differences ("exact"), kept if |g| went down."""
     torch.manual_seed(0)
     field = SkinningField(width=32, depth=3).double()
-    fn = lambda x, batch: field(x)  # noqa: E731
+    fn = lambda x, batch: field(x)
     _, bones = world.posed(sample_poses(rng, 1, spread=0.5)[0])
     canonical = world.surface_samples(40, seed=3)
     A = bones[0].numpy()
-    weights = lambda x: field(torch.tensor(x)).detach().numpy()  # noqa: E731
+    weights = lambda x: field(torch.tensor(x)).detach().numpy()
     with torch.no_grad():
         posed = skin_rows(canonical, fn, bones, torch.zeros(40, dtype=torch.long))[None]
         corr = correspondences(posed, bones, fn, seed_bones=(0, 18), init=init, max_steps=1)
         x0 = seed_points(posed, bones, (0, 18))[0].reshape(-1, 3).numpy()
     target = np.repeat(posed[0].numpy(), 2, axis=0)
-    g = lambda x: numpy_skin(x, weights(x), A) - target  # noqa: E731
+    g = lambda x: numpy_skin(x, weights(x), A) - target
     if init == "exact":
         h = 1e-6
         J = np.stack([(g(x0 + h * e) - g(x0 - h * e)) / (2 * h) for e in np.eye(3)], -1)
@@ -399,7 +417,7 @@ def test_batches_and_chunks_use_their_own_bones_and_weights(world, rng):
     torch.manual_seed(0)
     field = SkinningField(width=32, depth=3, cond_features=4).double()
     codes = torch.randn(2, 4, dtype=F64)
-    fn = lambda x, batch: field(x, codes[batch])  # noqa: E731
+    fn = lambda x, batch: field(x, codes[batch])
     bones = torch.cat([world.posed(p)[1] for p in sample_poses(rng, 2, spread=0.5)])
     canonical = world.surface_samples(120, seed=4).view(2, 60, 3)
     with torch.no_grad():
@@ -431,8 +449,9 @@ class ImplicitProblem:
         _, self.bones = world.posed(sample_poses(np.random.default_rng(3), 1, spread=0.3)[0])
         canonical = world.vertices[[100, 2500, 4000]]
         with torch.no_grad():
-            self.posed = skin_rows(canonical, self.fn(self.params),
-                                   self.bones, torch.zeros(3, dtype=torch.long))[None]
+            self.posed = skin_rows(
+                canonical, self.fn(self.params), self.bones, torch.zeros(3, dtype=torch.long)
+            )[None]
         self.corr = self.search(self.params, self.bones, self.posed)
         # one valid candidate per point (the first seed's), to keep gradcheck's outputs few
         first = self.corr.valid.double().argmax(-1)
@@ -475,11 +494,12 @@ def test_implicit_gradient_field_parameters_gradcheck(implicit):
 
     values = [p.clone().requires_grad_(True) for p in implicit.params.values()]
     for i in (0, 3):  # every entry of the two biases
-        single = lambda v, i=i: f(*values[:i], v, *values[i + 1:])  # noqa: E731
+        single = lambda v, i=i: f(*values[:i], v, *values[i + 1 :])
         assert torch.autograd.gradcheck(single, (values[i],), eps=1e-6, atol=1e-5, rtol=1e-3)
     # all parameters at once, along random directions
-    assert torch.autograd.gradcheck(f, tuple(values), eps=1e-6, atol=1e-5, rtol=1e-3,
-                                    fast_mode=True)
+    assert torch.autograd.gradcheck(
+        f, tuple(values), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True
+    )
 
 
 def test_implicit_gradient_bones_and_posed_gradcheck(implicit):
@@ -492,14 +512,17 @@ def test_implicit_gradient_bones_and_posed_gradcheck(implicit):
 
     for joints in ([0, 16], [18, 4]):
         top = implicit.bones[:, joints, :3].clone().requires_grad_(True)
-        assert torch.autograd.gradcheck(lambda t: f(t, joints), (top,), eps=1e-6, atol=1e-5,
-                                        rtol=1e-3)
+        assert torch.autograd.gradcheck(
+            lambda t: f(t, joints), (top,), eps=1e-6, atol=1e-5, rtol=1e-3
+        )
     top = implicit.bones[:, :, :3].clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda t: f(t, list(range(24))), (top,), eps=1e-6,
-                                    atol=1e-5, rtol=1e-3, fast_mode=True)
+    assert torch.autograd.gradcheck(
+        lambda t: f(t, list(range(24))), (top,), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True
+    )
     posed = implicit.posed.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda p: implicit.points(posed=p), (posed,), eps=1e-6,
-                                    atol=1e-5, rtol=1e-3)
+    assert torch.autograd.gradcheck(
+        lambda p: implicit.points(posed=p), (posed,), eps=1e-6, atol=1e-5, rtol=1e-3
+    )
 
 
 def test_implicit_gradient_matches_finite_difference_of_the_search(implicit):
@@ -526,8 +549,8 @@ def test_implicit_gradient_matches_finite_difference_of_the_search(implicit):
 def aggregation_inputs(rng):
     values = torch.tensor(rng.normal(0, 3, (2, 6, 4)))
     valid = torch.tensor(rng.random((2, 6, 4)) < 0.6)
-    valid[0, 0] = False         # no valid candidate
-    valid[1, 2] = True          # all valid
+    valid[0, 0] = False  # no valid candidate
+    valid[1, 2] = True  # all valid
     valid[1, 3] = torch.tensor([False, True, False, False])
     return values, valid
 
@@ -564,7 +587,7 @@ def test_soft_blend_matches_formula_and_has_finite_gradient(rng):
     got.sum().backward()
     assert torch.isfinite(logits.grad).all()
     np.testing.assert_allclose(logits.grad.numpy(), grad, rtol=1e-8, atol=1e-12)
-    assert (logits.grad[~valid] == 0).all()     # an invalid candidate has no say
+    assert (logits.grad[~valid] == 0).all()  # an invalid candidate has no say
     # a single valid candidate: the blend is that logit
     torch.testing.assert_close(got[1, 3], values[1, 3, 1])
 
@@ -584,6 +607,7 @@ def test_aggregation_shapes_raise(fn):
 
 def test_unique_candidates_keep_the_first_of_each_root():
     from avatarlib.snarf import Correspondences, unique_candidates
+
     a, b = torch.tensor([0.0, 0, 0]), torch.tensor([0.5, 0, 0])
     points = torch.stack([a, a + 1e-4, b, a, b + 2e-3]).view(1, 1, 5, 3)
     valid = torch.tensor([False, True, True, True, True]).view(1, 1, 5)

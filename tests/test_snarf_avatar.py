@@ -3,6 +3,7 @@ against analytic cases: a rigid field (one bone owns everything, so the posed oc
 canonical one moved back by that bone), hand-built targets on a three-joint chain, constant
 networks whose losses have closed forms, and an interrupted-and-resumed run against an
 uninterrupted one."""
+
 import numpy as np
 import pytest
 import torch
@@ -11,8 +12,13 @@ from torch import nn
 from avatarlib import axis_angle_to_matrix
 from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
 from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf_avatar import (EMPTY_LOGIT, SnarfAvatar, bone_points, bootstrap_losses,
-                                    joint_weight_targets)
+from avatarlib.snarf_avatar import (
+    EMPTY_LOGIT,
+    SnarfAvatar,
+    bone_points,
+    bootstrap_losses,
+    joint_weight_targets,
+)
 from avatarlib.training import cosine_schedule, fit
 from data_synth.skeleton import PARENTS
 
@@ -47,10 +53,12 @@ def test_rigid_field_moves_occupancy_back_by_its_bone():
     posed = torch.randn(2, 50, 3)
     with torch.no_grad():
         out = model(posed, bones, aggregate="hard")
-        back = torch.einsum("bij,bnj->bni", torch.linalg.inv(bones[:, 4])[:, :3, :3], posed) + \
-            torch.linalg.inv(bones[:, 4])[:, None, :3, 3]
+        back = (
+            torch.einsum("bij,bnj->bni", torch.linalg.inv(bones[:, 4])[:, :3, :3], posed)
+            + torch.linalg.inv(bones[:, 4])[:, None, :3, 3]
+        )
         want = occupancy(back.reshape(-1, 3)).view(2, 50)
-    assert out.correspondences.valid.any(-1).all()   # seeds far from the root may diverge
+    assert out.correspondences.valid.any(-1).all()  # seeds far from the root may diverge
     np.testing.assert_allclose(out.logits, want, atol=1e-4)
     # every valid candidate carries its own logit, the invalid ones none
     assert (out.candidates[out.correspondences.valid] > EMPTY_LOGIT).all()
@@ -58,8 +66,9 @@ def test_rigid_field_moves_occupancy_back_by_its_bone():
 
 def test_pose_conditioned_occupancy_sees_each_scans_pose():
     torch.manual_seed(5)
-    occupancy = OccupancyNetwork(frequencies=2, width=32, depth=3, skips=(), cond_features=4,
-                                 geometric_init=False)
+    occupancy = OccupancyNetwork(
+        frequencies=2, width=32, depth=3, skips=(), cond_features=4, geometric_init=False
+    )
     model = SnarfAvatar(PARENTS, occupancy, OneBone(4))
     bones, posed = rigid_bones(), torch.randn(2, 40, 3)
     poses = torch.randn(2, 24, 3)
@@ -72,7 +81,7 @@ def test_pose_conditioned_occupancy_sees_each_scans_pose():
         want = torch.stack([occupancy(back[b], code[b].expand(40, -1)) for b in range(2)])
         swapped = model(posed, bones, "hard", poses=poses.flip(0)).logits
     np.testing.assert_allclose(out.logits, want, atol=1e-4)
-    assert (swapped - out.logits).abs().max() > 1e-3          # each scan has its own pose
+    assert (swapped - out.logits).abs().max() > 1e-3  # each scan has its own pose
     np.testing.assert_allclose(model.canonical(back[0], poses[:1]).detach(), want[0], atol=1e-4)
     out = model(posed, bones, poses=poses)
     occupancy_loss(out.logits, posed[..., 0] > 0).backward()
@@ -93,8 +102,11 @@ def test_soft_blend_of_identical_candidates_is_the_candidate():
 
 def test_training_loss_reaches_the_skinning_field():
     torch.manual_seed(2)
-    model = SnarfAvatar(PARENTS, OccupancyNetwork(frequencies=0, width=16, depth=2, skips=()),
-                        SkinningField(parents=PARENTS.tolist(), width=16, depth=2))
+    model = SnarfAvatar(
+        PARENTS,
+        OccupancyNetwork(frequencies=0, width=16, depth=2, skips=()),
+        SkinningField(parents=PARENTS.tolist(), width=16, depth=2),
+    )
     posed = 0.3 * torch.randn(1, 30, 3)
     out = model(posed, rigid_bones(1, 4))
     occupancy_loss(out.logits, posed[..., 0] > 0).backward()
@@ -117,8 +129,7 @@ def test_joint_weight_targets_on_a_chain():
     joints = torch.tensor([[0.0, 0, 0], [0, 1, 0], [0, 2, 0]])
     points, targets = joint_weight_targets(joints, CHAIN)
     np.testing.assert_array_equal(points, torch.cat([joints, joints[1:]]))
-    np.testing.assert_array_equal(targets, [[1, 0, 0], [0, 1, 0], [0, 0, 1],
-                                            [1, 0, 0], [0, 1, 0]])
+    np.testing.assert_array_equal(targets, [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 1, 0]])
     points, targets = joint_weight_targets(torch.randn(24, 3), PARENTS)
     assert points.shape == (47, 3) and (targets.sum(-1) == 1).all()
 
@@ -130,7 +141,7 @@ def test_bone_points_lie_on_the_bones():
     first, second = p[:100], p[100:]
     assert (first[:, [0, 2]] == 0).all() and (first[:, 1] >= 0).all() and (first[:, 1] <= 1).all()
     assert (second[:, 0] == 0).all() and (second[:, 1] == 1).all()
-    assert first[:, 1].std() > 0.2                      # spread along the bone, not clumped
+    assert first[:, 1].std() > 0.2  # spread along the bone, not clumped
 
 
 def test_bootstrap_losses_of_constant_networks():
@@ -164,14 +175,15 @@ def _tiny_run(steps, checkpoint, stop=None):
         x = torch.randn(16, 3)
         return ((net(x)[:, 0] - x.sum(-1)) ** 2).mean(), {"lr": sched.get_last_lr()[0]}
 
-    history = fit(net, opt, loss_fn, stop or steps, sched, checkpoint=checkpoint, every=4,
-                  progress=False)
+    history = fit(
+        net, opt, loss_fn, stop or steps, sched, checkpoint=checkpoint, every=4, progress=False
+    )
     return net, history
 
 
 def test_fit_resumes_exactly(tmp_path):
     straight, h1 = _tiny_run(20, None)
-    _tiny_run(20, str(tmp_path / "run.pt"), stop=9)         # interrupted after 9 steps (saved at 8)
+    _tiny_run(20, str(tmp_path / "run.pt"), stop=9)  # interrupted after 9 steps (saved at 8)
     resumed, h2 = _tiny_run(20, str(tmp_path / "run.pt"))
     assert len(h2) == 20 and [h["step"] for h in h2] == list(range(20))
     for a, b in zip(straight.parameters(), resumed.parameters()):
@@ -183,8 +195,13 @@ def test_fit_stops_on_a_non_finite_loss():
     net = nn.Linear(1, 1)
     opt = torch.optim.SGD(net.parameters(), 0.1)
     with pytest.raises(FloatingPointError, match="step 0"):
-        fit(net, opt, lambda step: (torch.tensor(float("nan"), requires_grad=True), {}), 3,
-            progress=False)
+        fit(
+            net,
+            opt,
+            lambda step: (torch.tensor(float("nan"), requires_grad=True), {}),
+            3,
+            progress=False,
+        )
 
 
 def test_cosine_schedule_warms_up_and_decays():
@@ -203,8 +220,15 @@ def test_cosine_schedule_warms_up_and_decays():
 def test_fit_refuses_a_checkpoint_of_another_run(tmp_path):
     net = nn.Linear(1, 1)
     opt = torch.optim.SGD(net.parameters(), 0.1)
-    loss_fn = lambda step: (net(torch.ones(1)).sum(), {})  # noqa: E731
+    loss_fn = lambda step: (net(torch.ones(1)).sum(), {})
     fit(net, opt, loss_fn, 2, checkpoint=str(tmp_path / "a.pt"), progress=False, config={"lr": 1})
     with pytest.raises(ValueError, match="another run"):
-        fit(net, opt, loss_fn, 2, checkpoint=str(tmp_path / "a.pt"), progress=False,
-            config={"lr": 2})
+        fit(
+            net,
+            opt,
+            loss_fn,
+            2,
+            checkpoint=str(tmp_path / "a.pt"),
+            progress=False,
+            config={"lr": 2},
+        )

@@ -1,5 +1,6 @@
 """The radial power spectrum against analytic waves, and the world's wrinkles against it: the
 normal maps resolve them (at least 4 pixels a period)."""
+
 import math
 
 import numpy as np
@@ -27,7 +28,7 @@ def test_dominant_wavelength_of_a_plane_wave(wavelength, angle):
 
 
 def test_mask_and_mean():
-    r = wave(8.0, 0.5) + 5.0                          # an offset is not detail
+    r = wave(8.0, 0.5) + 5.0  # an offset is not detail
     mask = torch.zeros(1, 128, 128, dtype=torch.bool)
     mask[:, 32:96, 32:96] = True
     frequencies, power = radial_power_spectrum(r, mask)
@@ -49,13 +50,14 @@ def test_world_wrinkles_are_resolved_by_the_normal_maps():
         v, f = torch.as_tensor(scan["vertices"]), torch.as_tensor(scan["faces"]).long()
         for azimuth in azimuths()[::6]:
             wrinkled, mask = render_normal_map(subject_figure(who, pose), v, f, float(azimuth))
-            smooth, _ = render_normal_map(subject_figure(who, pose, wrinkled=False), v, f,
-                                          float(azimuth))
+            smooth, _ = render_normal_map(
+                subject_figure(who, pose, wrinkled=False), v, f, float(azimuth)
+            )
             residuals.append(wrinkled - smooth)
             masks.append(mask)
     r, mask = torch.stack(residuals), torch.stack(masks)
-    mask = -F.max_pool2d(-mask[:, None].float(), 5, 1, 2)[:, 0] > 0.5   # 2 pixels off the outline
-    mask &= r.abs().amax(-1) < 0.5               # a hit that moved onto another surface
+    mask = -F.max_pool2d(-mask[:, None].float(), 5, 1, 2)[:, 0] > 0.5  # 2 pixels off the outline
+    mask &= r.abs().amax(-1) < 0.5  # a hit that moved onto another surface
     frequencies, power = radial_power_spectrum(r, mask)
     assert dominant_wavelength(r, mask) >= 4
     assert float(power[frequencies > 0.25].sum() / power.sum()) < 0.2

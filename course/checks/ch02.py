@@ -1,4 +1,5 @@
 """Checks of chapter 2, SNARF root finding."""
+
 from __future__ import annotations
 
 import functools
@@ -10,12 +11,22 @@ from avatarlib.snarf import seed_points
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
 
-_REFERENCE = ("avatarlib", "scipy", "correspondences", "seed_points", "broyden",
-              "implicit_points", "hard_max", "soft_blend", "skinning_jacobian")
+_REFERENCE = (
+    "avatarlib",
+    "scipy",
+    "correspondences",
+    "seed_points",
+    "broyden",
+    "implicit_points",
+    "hard_max",
+    "soft_blend",
+    "skinning_jacobian",
+)
 
 
 def _random_bones(B: int = 2, J: int = 24, seed: int = 0) -> torch.Tensor:
     from avatarlib import axis_angle_to_matrix
+
     g = torch.Generator().manual_seed(seed)
     A = torch.eye(4, dtype=torch.float64).repeat(B, J, 1, 1)
     A[..., :3, :3] = axis_angle_to_matrix(torch.randn(B, J, 3, generator=g, dtype=torch.float64))
@@ -28,47 +39,61 @@ def check_seeds(seeds) -> str:
     g = torch.Generator().manual_seed(1)
     posed = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
     for bones_k in ((0, 1, 2, 4, 5, 16, 17, 18, 19), (3, 7)):
-        got = as_tensor("seeds", call("seeds", seeds, posed, bones, bones_k),
-                        (2, 30, len(bones_k), 3))
+        got = as_tensor(
+            "seeds", call("seeds", seeds, posed, bones, bones_k), (2, 30, len(bones_k), 3)
+        )
         want = seed_points(posed, bones, bones_k)
         (b, n, k), err = worst(got, want)
         if err > 1e-8:
-            moved = torch.einsum("ij,j->i", bones[b, bones_k[k], :3, :3], got[b, n, k]) + \
-                bones[b, bones_k[k], :3, 3]
-            hint = (" Moving your seed forward with that bone does give the posed point, so the "
-                    "seed order is off: the last axis lists the seed bones in the order given."
-                    if (moved - posed[b, n]).abs().max() < 1e-8 else
-                    " A seed is the posed point moved back by one bone: x_c = A_k^{-1} x_d "
-                    "(the full 4x4 inverse, translation included).")
-            raise CheckFailed(f"seed {k} (bone {bones_k[k]}) of point {n}, batch {b} is off by "
-                              f"{err:.3g}.{hint}")
+            moved = (
+                torch.einsum("ij,j->i", bones[b, bones_k[k], :3, :3], got[b, n, k])
+                + bones[b, bones_k[k], :3, 3]
+            )
+            hint = (
+                " Moving your seed forward with that bone does give the posed point, so the "
+                "seed order is off: the last axis lists the seed bones in the order given."
+                if (moved - posed[b, n]).abs().max() < 1e-8
+                else " A seed is the posed point moved back by one bone: x_c = A_k^{-1} x_d "
+                "(the full 4x4 inverse, translation included)."
+            )
+            raise CheckFailed(
+                f"seed {k} (bone {bones_k[k]}) of point {n}, batch {b} is off by {err:.3g}.{hint}"
+            )
     return "seeds of 30 points for 9 and for 2 bones match A_k^{-1} x_d"
 
 
 def _reference_update(J_inv, dx, dg):
     J_dg = (J_inv @ dg[..., None])[..., 0]
-    return J_inv + (dx - J_dg)[..., None] * (dx[:, None, :] @ J_inv) / \
-        (dx * J_dg).sum(-1)[:, None, None]
+    return (
+        J_inv
+        + (dx - J_dg)[..., None] * (dx[:, None, :] @ J_inv) / (dx * J_dg).sum(-1)[:, None, None]
+    )
 
 
 def check_broyden_update(broyden_update) -> str:
     g = torch.Generator().manual_seed(2)
-    J_inv = torch.eye(3, dtype=torch.float64) + 0.3 * torch.randn(40, 3, 3, generator=g,
-                                                                   dtype=torch.float64)
+    J_inv = torch.eye(3, dtype=torch.float64) + 0.3 * torch.randn(
+        40, 3, 3, generator=g, dtype=torch.float64
+    )
     dx, dg = (torch.randn(40, 3, generator=g, dtype=torch.float64) for _ in range(2))
-    got = as_tensor("broyden_update", call("broyden_update", broyden_update, J_inv.clone(), dx,
-                                           dg), (40, 3, 3))
+    got = as_tensor(
+        "broyden_update", call("broyden_update", broyden_update, J_inv.clone(), dx, dg), (40, 3, 3)
+    )
     secant = ((got @ dg[..., None])[..., 0] - dx).norm(dim=-1)
     if secant.max() > 1e-8:
         i = int(secant.argmax())
-        raise CheckFailed(f"the updated inverse Jacobian of row {i} does not map dg to dx (off by "
-                          f"{float(secant[i]):.3g}); the secant condition J_inv_new dg = dx must "
-                          "hold after the update")
+        raise CheckFailed(
+            f"the updated inverse Jacobian of row {i} does not map dg to dx (off by "
+            f"{float(secant[i]):.3g}); the secant condition J_inv_new dg = dx must "
+            "hold after the update"
+        )
     (i,), err = worst(got, _reference_update(J_inv, dx, dg), item_dims=2)
     if err > 1e-8:
-        raise CheckFailed(f"row {i} satisfies the secant condition but is not the good-Broyden "
-                          f"update (off by {err:.3g}): the correction is "
-                          "(dx - J_inv dg)(dx^T J_inv) / (dx^T J_inv dg)")
+        raise CheckFailed(
+            f"row {i} satisfies the secant condition but is not the good-Broyden "
+            f"update (off by {err:.3g}): the correction is "
+            "(dx - J_inv dg)(dx^T J_inv) / (dx^T J_inv dg)"
+        )
     return "40 rank-one updates match good Broyden and satisfy the secant condition"
 
 
@@ -80,8 +105,8 @@ def _problem():
 
     def g(x, rows):
         out = x + 0.3 * torch.sin(x) - c[rows]
-        out[rows == 18] = out[rows == 18] * 1e3    # diverges: residual above the threshold
-        out[rows == 19] = float("nan")            # a broken row
+        out[rows == 18] = out[rows == 18] * 1e3  # diverges: residual above the threshold
+        out[rows == 19] = float("nan")  # a broken row
         return out
 
     x0 = root + 0.2 * torch.randn(20, 3, generator=g_, dtype=torch.float64)
@@ -102,8 +127,10 @@ def check_solve_broyden(solve_broyden) -> str:
         raise CheckFailed("solve_broyden should return (x, valid)")
     x = out[0]
     if isinstance(x, torch.Tensor) and torch.isnan(x).any():
-        raise CheckFailed("solve_broyden returned NaN: a row whose residual becomes NaN must "
-                          "stop and keep its last finite iterate")
+        raise CheckFailed(
+            "solve_broyden returned NaN: a row whose residual becomes NaN must "
+            "stop and keep its last finite iterate"
+        )
     x = as_tensor("the roots", x, (20, 3))
     valid = out[1]
     if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or valid.shape != (20,):
@@ -111,15 +138,21 @@ def check_solve_broyden(solve_broyden) -> str:
     if valid[18] or valid[19]:
         raise CheckFailed("a row that diverges (18) or returns NaN (19) must be flagged invalid")
     if not valid[:18].all():
-        raise CheckFailed(f"rows {(~valid[:18]).nonzero()[:, 0].tolist()} should converge from "
-                          "0.2 away on this smooth problem; are you updating J_inv every step?")
+        raise CheckFailed(
+            f"rows {(~valid[:18]).nonzero()[:, 0].tolist()} should converge from "
+            "0.2 away on this smooth problem; are you updating J_inv every step?"
+        )
     err = (x[:18] - root[:18]).norm(dim=-1)
     if err.max() > 1e-6:
-        raise CheckFailed(f"row {int(err.argmax())} is flagged valid but is {float(err.max()):.3g}"
-                          " from the true root")
+        raise CheckFailed(
+            f"row {int(err.argmax())} is flagged valid but is {float(err.max()):.3g}"
+            " from the true root"
+        )
     if calls and calls[-1] >= 20 and len(calls) > 2:
-        raise CheckFailed("every call to g evaluates all rows: only the rows still active "
-                          "(not converged, not diverged) should be evaluated again")
+        raise CheckFailed(
+            "every call to g evaluates all rows: only the rows still active "
+            "(not converged, not diverged) should be evaluated again"
+        )
     return "18 roots found, the diverging and the NaN rows flagged, only active rows evaluated"
 
 
@@ -136,17 +169,24 @@ def check_implicit_root(implicit_root) -> str:
     xd = s * x + 0.3 * torch.sin(x)  # the "skinned" root, differentiable in s
     out = as_tensor("implicit_root", call("implicit_root", implicit_root, x, J_inv, xd), (10, 3))
     if (out - x).abs().max() > 1e-12:
-        raise CheckFailed("implicit_root must return the root itself in value: the correction "
-                          "term is zero in value (xd - xd.detach()) and only carries gradients")
+        raise CheckFailed(
+            "implicit_root must return the root itself in value: the correction "
+            "term is zero in value (xd - xd.detach()) and only carries gradients"
+        )
     if not out.requires_grad:
         raise CheckFailed("the result carries no gradient: keep xd's graph in the correction")
     (grad,) = torch.autograd.grad(out.sum(), s)
     want = (-x / (1.5 + 0.3 * torch.cos(x))).sum()
     if abs(float(grad - want)) > 1e-8 * max(1.0, abs(float(want))):
-        hint = " The sign is flipped: dx*/dtheta = -J^{-1} dg/dtheta." \
-            if abs(float(grad + want)) < 1e-8 * max(1.0, abs(float(want))) else ""
-        raise CheckFailed(f"the gradient of the roots is {float(grad):.6g}, the implicit function"
-                          f" theorem gives {float(want):.6g}.{hint}")
+        hint = (
+            " The sign is flipped: dx*/dtheta = -J^{-1} dg/dtheta."
+            if abs(float(grad + want)) < 1e-8 * max(1.0, abs(float(want)))
+            else ""
+        )
+        raise CheckFailed(
+            f"the gradient of the roots is {float(grad):.6g}, the implicit function"
+            f" theorem gives {float(want):.6g}.{hint}"
+        )
     return "the value is the root and the gradient matches the implicit function theorem"
 
 
@@ -155,30 +195,57 @@ def check_max_over_candidates(max_over_candidates) -> str:
     values = torch.randn(2, 40, 9, generator=g)
     valid = torch.rand(2, 40, 9, generator=g) < 0.4
     valid[0, :5] = False  # points without any valid candidate
-    got = as_tensor("max_over_candidates", call("max_over_candidates", max_over_candidates,
-                                                values, valid, -100.0), (2, 40))
+    got = as_tensor(
+        "max_over_candidates",
+        call("max_over_candidates", max_over_candidates, values, valid, -100.0),
+        (2, 40),
+    )
     want = hard_max(values, valid, -100.0)
     (b, n), err = worst(got[..., None], want[..., None])
     if err > 1e-6:
-        hint = (" This point has no valid candidate: return `empty` there."
-                if not valid[b, n].any() else
-                " Ignore invalid candidates: they are not correspondences.")
-        raise CheckFailed(f"point {n} of batch {b}: expected {float(want[b, n]):.4g}, got "
-                          f"{float(got[b, n]):.4g}.{hint}")
+        hint = (
+            " This point has no valid candidate: return `empty` there."
+            if not valid[b, n].any()
+            else " Ignore invalid candidates: they are not correspondences."
+        )
+        raise CheckFailed(
+            f"point {n} of batch {b}: expected {float(want[b, n]):.4g}, got "
+            f"{float(got[b, n]):.4g}.{hint}"
+        )
     return "the maximum over valid candidates, and `empty` where there is none"
 
 
 EXERCISES = {
-    "seeds": Exercise("seeds", "seeds", 2, check_seeds, _REFERENCE,
-                      "seeds from the inverse bone transforms"),
-    "update": Exercise("update", "broyden_update", 2, check_broyden_update, _REFERENCE,
-                       "the good-Broyden rank-one update"),
-    "broyden": Exercise("broyden", "solve_broyden", 3, check_solve_broyden, _REFERENCE,
-                        "batched Broyden with validity"),
-    "implicit": Exercise("implicit", "implicit_root", 2, check_implicit_root, _REFERENCE,
-                         "implicit differentiation"),
-    "aggregate": Exercise("aggregate", "max_over_candidates", 1, check_max_over_candidates,
-                          _REFERENCE, "hard maximum over candidates"),
+    "seeds": Exercise(
+        "seeds", "seeds", 2, check_seeds, _REFERENCE, "seeds from the inverse bone transforms"
+    ),
+    "update": Exercise(
+        "update",
+        "broyden_update",
+        2,
+        check_broyden_update,
+        _REFERENCE,
+        "the good-Broyden rank-one update",
+    ),
+    "broyden": Exercise(
+        "broyden",
+        "solve_broyden",
+        3,
+        check_solve_broyden,
+        _REFERENCE,
+        "batched Broyden with validity",
+    ),
+    "implicit": Exercise(
+        "implicit", "implicit_root", 2, check_implicit_root, _REFERENCE, "implicit differentiation"
+    ),
+    "aggregate": Exercise(
+        "aggregate",
+        "max_over_candidates",
+        1,
+        check_max_over_candidates,
+        _REFERENCE,
+        "hard maximum over candidates",
+    ),
 }
 
 check = functools.partial(run_check, EXERCISES)

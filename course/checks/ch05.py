@@ -1,4 +1,5 @@
 """Checks of chapter 5, adversarial normal losses and gDNA's detail stage."""
+
 from __future__ import annotations
 
 import functools
@@ -11,8 +12,16 @@ import torch
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
 
-_REFERENCE = ("avatarlib", "generator_loss", "discriminator_loss", "blend_transforms",
-              "frechet", "sqrtm", "scipy", "FeatureNet")
+_REFERENCE = (
+    "avatarlib",
+    "generator_loss",
+    "discriminator_loss",
+    "blend_transforms",
+    "frechet",
+    "sqrtm",
+    "scipy",
+    "FeatureNet",
+)
 
 
 def _softplus(u):
@@ -25,8 +34,10 @@ def _number(name, value) -> float:
     try:
         out = float(value)
     except (TypeError, ValueError):
-        raise CheckFailed(f"{name} should be a number (a 0-d tensor), got "
-                          f"{getattr(value, 'shape', type(value).__name__)}")
+        raise CheckFailed(
+            f"{name} should be a number (a 0-d tensor), got "
+            f"{getattr(value, 'shape', type(value).__name__)}"
+        ) from None
     if not math.isfinite(out):
         raise CheckFailed(f"{name} is {out}")
     return out
@@ -44,11 +55,15 @@ def check_gan_losses(gan_losses) -> str:
     want_g = _softplus(-f).mean()
     if abs(d - want_d) > 1e-6:
         if abs(d - (-_softplus(-f).mean() + _softplus(-r).mean())) < 1e-6:
-            hint = (" That is Eq. 7 as the supplement prints it, h(D(I)) - h(D(I_real)), whose "
-                    "fake term h(D(I)) = D(I) - softplus(D(I)) lost a sign inside h: use "
-                    "-h(-D(I)) = softplus(D(I)), as the official code does.")
-        elif abs(d - (_softplus(f) + _softplus(-r)).sum()) < 1e-6 or abs(
-                d - (_softplus(f).sum() + _softplus(-r).sum())) < 1e-6:
+            hint = (
+                " That is Eq. 7 as the supplement prints it, h(D(I)) - h(D(I_real)), whose "
+                "fake term h(D(I)) = D(I) - softplus(D(I)) lost a sign inside h: use "
+                "-h(-D(I)) = softplus(D(I)), as the official code does."
+            )
+        elif (
+            abs(d - (_softplus(f) + _softplus(-r)).sum()) < 1e-6
+            or abs(d - (_softplus(f).sum() + _softplus(-r).sum())) < 1e-6
+        ):
             hint = " Average each term over its batch instead of summing."
         elif abs(d - (_softplus(-f).mean() + _softplus(r).mean())) < 1e-6:
             hint = " The signs are swapped: D should make real logits large and fake ones small."
@@ -57,8 +72,10 @@ def check_gan_losses(gan_losses) -> str:
         raise CheckFailed(f"discriminator loss {d:.6f}, expected {want_d:.6f}.{hint}")
     if abs(g - want_g) > 1e-6:
         if abs(g + _softplus(f).mean()) < 1e-6:
-            hint = (" That is the saturating loss log(1 - sigmoid(D(I))); the non-saturating "
-                    "one is -log sigmoid(D(I)) = softplus(-D(I)).")
+            hint = (
+                " That is the saturating loss log(1 - sigmoid(D(I))); the non-saturating "
+                "one is -log sigmoid(D(I)) = softplus(-D(I))."
+            )
         else:
             hint = " Expected mean softplus(-D(fake))."
         raise CheckFailed(f"generator loss {g:.6f}, expected {want_g:.6f}.{hint}")
@@ -85,27 +102,35 @@ def check_r1(r1_penalty) -> str:
             hint = " R1 is the squared norm: do not take the square root."
         else:
             hint = " For D(I) = <W, I>, dD/dI = W, so R1 should be |W|^2."
-        raise CheckFailed(f"a linear discriminator D(I) = <W, I> gave {value:.6f}, expected "
-                          f"|W|^2 = {want:.6f}.{hint}")
+        raise CheckFailed(
+            f"a linear discriminator D(I) = <W, I> gave {value:.6f}, expected "
+            f"|W|^2 = {want:.6f}.{hint}"
+        )
     if not isinstance(r1, torch.Tensor) or not r1.requires_grad:
-        raise CheckFailed("the penalty must be differentiable in the discriminator's weights "
-                          "(it trains D): pass create_graph=True to torch.autograd.grad")
+        raise CheckFailed(
+            "the penalty must be differentiable in the discriminator's weights "
+            "(it trains D): pass create_graph=True to torch.autograd.grad"
+        )
     (grad,) = torch.autograd.grad(r1, weight)
     if not torch.allclose(grad, 2 * weight.detach(), atol=1e-6):
-        raise CheckFailed("dR1/dW should be 2W for the linear discriminator: take the "
-                          "gradient with create_graph=True and do not detach it")
-    quadratic = call("r1_penalty", r1_penalty, lambda x: x.square().flatten(1).sum(1) / 2,
-                     images)
+        raise CheckFailed(
+            "dR1/dW should be 2W for the linear discriminator: take the "
+            "gradient with create_graph=True and do not detach it"
+        )
+    quadratic = call("r1_penalty", r1_penalty, lambda x: x.square().flatten(1).sum(1) / 2, images)
     want = float(images.square().flatten(1).sum(1).mean())
     if abs(_number("r1_penalty", quadratic) - want) > 1e-6 * want:
-        raise CheckFailed(f"D(I) = |I|^2 / 2 (gradient I) gave {float(quadratic):.6f}, "
-                          f"expected the mean over images of |I|^2, {want:.6f}")
+        raise CheckFailed(
+            f"D(I) = |I|^2 / 2 (gradient I) gave {float(quadratic):.6f}, "
+            f"expected the mean over images of |I|^2, {want:.6f}"
+        )
     return "|dD/dI|^2 summed over pixels, averaged over images, differentiable in D"
 
 
 def _bones(g):
     A = torch.randn(3, 3, 3, generator=g, dtype=torch.float64) * 0.3 + torch.eye(
-        3, dtype=torch.float64)
+        3, dtype=torch.float64
+    )
     B = torch.eye(4, dtype=torch.float64).repeat(2, 3, 1, 1)
     B[:, :, :3, :3] = A
     B[:, :, :3, 3] = torch.randn(3, 3, generator=g, dtype=torch.float64)
@@ -114,64 +139,81 @@ def _bones(g):
 
 def check_skin_normals(skin_normals) -> str:
     g = torch.Generator().manual_seed(1)
-    bones = _bones(g)                                                        # (2, 3, 4, 4)
-    n = torch.nn.functional.normalize(torch.randn(2, 20, 3, generator=g, dtype=torch.float64),
-                                      dim=-1)
+    bones = _bones(g)  # (2, 3, 4, 4)
+    n = torch.nn.functional.normalize(
+        torch.randn(2, 20, 3, generator=g, dtype=torch.float64), dim=-1
+    )
     w = torch.softmax(torch.randn(2, 20, 3, generator=g, dtype=torch.float64), -1)
     got = as_tensor("skin_normals", call("skin_normals", skin_normals, n, w, bones), (2, 20, 3))
     M = np.einsum("bnj,bjrc->bnrc", w.numpy(), bones[:, :, :3, :3].numpy())
-    moved = np.einsum("bnrc,bnr->bnc", np.linalg.inv(M), n.numpy())         # M^-T n
+    moved = np.einsum("bnrc,bnr->bnc", np.linalg.inv(M), n.numpy())  # M^-T n
     want = torch.as_tensor(moved / np.linalg.norm(moved, axis=-1, keepdims=True))
     (b, i), err = worst(got, want)
     if err > 1e-6:
         plain = np.einsum("bnrc,bnc->bnr", M, n.numpy())
         if np.allclose(got[b, i].numpy(), plain[b, i] / np.linalg.norm(plain[b, i]), atol=1e-6):
-            hint = (" That is M n, which moves tangents; a normal moves with the inverse "
-                    "transpose M^-T n (the two agree only for rotations).")
+            hint = (
+                " That is M n, which moves tangents; a normal moves with the inverse "
+                "transpose M^-T n (the two agree only for rotations)."
+            )
         elif np.allclose(got[b, i].numpy(), moved[b, i], atol=1e-6):
             hint = " Normalise the result to unit length."
         else:
-            hint = (" Blend the bones' 3 x 3 parts by the weights, M = sum_j w_j A_j, then "
-                    "n' = M^-T n / |M^-T n|.")
-        raise CheckFailed(f"batch {b}, point {i}: got {got[b, i].tolist()}, expected "
-                          f"{want[b, i].tolist()}.{hint}")
+            hint = (
+                " Blend the bones' 3 x 3 parts by the weights, M = sum_j w_j A_j, then "
+                "n' = M^-T n / |M^-T n|."
+            )
+        raise CheckFailed(
+            f"batch {b}, point {i}: got {got[b, i].tolist()}, expected {want[b, i].tolist()}.{hint}"
+        )
     return "n' = M^-T n / |M^-T n| with M the blended 3 x 3 transform"
 
 
 def check_aggregate(aggregate_normals) -> str:
     g = torch.Generator().manual_seed(2)
-    coarse = torch.nn.functional.normalize(torch.randn(40, 3, generator=g, dtype=torch.float64),
-                                           dim=-1)
-    pred = torch.nn.functional.normalize(coarse + torch.randn(40, 3, generator=g,
-                                                              dtype=torch.float64), dim=-1)
+    coarse = torch.nn.functional.normalize(
+        torch.randn(40, 3, generator=g, dtype=torch.float64), dim=-1
+    )
+    pred = torch.nn.functional.normalize(
+        coarse + torch.randn(40, 3, generator=g, dtype=torch.float64), dim=-1
+    )
     for sigma in (0.2, 0.5):
-        got = as_tensor(f"aggregate_normals(n, n_coarse, {sigma})",
-                        call("aggregate_normals", aggregate_normals, pred, coarse, sigma),
-                        (40, 3))
+        got = as_tensor(
+            f"aggregate_normals(n, n_coarse, {sigma})",
+            call("aggregate_normals", aggregate_normals, pred, coarse, sigma),
+            (40, 3),
+        )
         u = (pred * coarse).sum(-1, keepdim=True).numpy()
 
         def blend(gamma):
             v = gamma * pred.numpy() + (1 - gamma) * coarse.numpy()
             return v / np.linalg.norm(v, axis=-1, keepdims=True)
-        want = torch.as_tensor(blend(np.exp(-(1 - u) ** 2 / (8 * sigma ** 2))))
+
+        want = torch.as_tensor(blend(np.exp(-((1 - u) ** 2) / (8 * sigma**2))))
         (i,), err = worst(got, want)
         if err > 1e-6:
             row = got[i].numpy()
-            if np.allclose(row, blend(np.exp(-(1 - u) ** 2 / (2 * sigma ** 2)))[i], atol=1e-6):
+            if np.allclose(row, blend(np.exp(-((1 - u) ** 2) / (2 * sigma**2)))[i], atol=1e-6):
                 hint = " The width is 8 sigma^2 in gDNA's Eq. 11, not 2 sigma^2."
-            elif np.allclose(row, blend(np.exp(-(1 - u) / (8 * sigma ** 2)))[i], atol=1e-6):
+            elif np.allclose(row, blend(np.exp(-(1 - u) / (8 * sigma**2)))[i], atol=1e-6):
                 hint = " Square (1 - n . n_coarse) inside the exponential."
             elif np.allclose(row / np.linalg.norm(row), want[i].numpy(), atol=1e-6):
                 hint = " Normalise the blend to unit length."
-            elif np.allclose(row, blend(1 - np.exp(-(1 - u) ** 2 / (8 * sigma ** 2)))[i],
-                             atol=1e-6):
-                hint = (" gamma weighs the *predicted* normal: it is 1 where the two agree, "
-                        "keeping the detail.")
+            elif np.allclose(
+                row, blend(1 - np.exp(-((1 - u) ** 2) / (8 * sigma**2)))[i], atol=1e-6
+            ):
+                hint = (
+                    " gamma weighs the *predicted* normal: it is 1 where the two agree, "
+                    "keeping the detail."
+                )
             else:
-                hint = (" n_bar = g n + (1 - g) n_coarse, g = exp(-(1 - n . n_coarse)^2 / "
-                        "(8 sigma^2)), normalised.")
-            raise CheckFailed(f"sigma {sigma}, normal {i}: got {row.tolist()}, expected "
-                              f"{want[i].tolist()}.{hint}")
+                hint = (
+                    " n_bar = g n + (1 - g) n_coarse, g = exp(-(1 - n . n_coarse)^2 / "
+                    "(8 sigma^2)), normalised."
+                )
+            raise CheckFailed(
+                f"sigma {sigma}, normal {i}: got {row.tolist()}, expected {want[i].tolist()}.{hint}"
+            )
     return "g n + (1 - g) n_coarse, g = exp(-(1 - n.n_coarse)^2 / 8 sigma^2), normalised"
 
 
@@ -183,39 +225,61 @@ def check_frechet(frechet_distance) -> str:
     mean_term = float(np.sum((a.mean(0) - b.mean(0)) ** 2))
     cov_term = float(np.trace(ca + cb - 2 * scipy.linalg.sqrtm(ca @ cb).real))
     want = mean_term + cov_term
-    got = _number("frechet_distance", call("frechet_distance", frechet_distance,
-                                           torch.as_tensor(a), torch.as_tensor(b)))
+    got = _number(
+        "frechet_distance",
+        call("frechet_distance", frechet_distance, torch.as_tensor(a), torch.as_tensor(b)),
+    )
     if abs(got - want) > 1e-6 * abs(want):
         if abs(got - cov_term) < 1e-6 * abs(want):
             hint = " The mean term |mu_a - mu_b|^2 is missing."
         elif abs(got - mean_term) < 1e-6 * abs(want):
             hint = " The covariance term tr(S_a + S_b - 2 (S_a S_b)^1/2) is missing."
         elif abs(got - (mean_term + np.trace(ca + cb) - 2 * np.sqrt(np.trace(ca @ cb)))) < 1e-6:
-            hint = (" tr (S_a S_b)^1/2 is not the square root of tr(S_a S_b): sum the square "
-                    "roots of the eigenvalues of S_a^1/2 S_b S_a^1/2.")
+            hint = (
+                " tr (S_a S_b)^1/2 is not the square root of tr(S_a S_b): sum the square "
+                "roots of the eigenvalues of S_a^1/2 S_b S_a^1/2."
+            )
         else:
             a0, b0 = np.cov(a.T, ddof=0), np.cov(b.T, ddof=0)
             biased = mean_term + np.trace(a0 + b0 - 2 * scipy.linalg.sqrtm(a0 @ b0).real)
-            hint = (" Use the unbiased covariance (n - 1), as np.cov and torch.cov do."
-                    if abs(got - biased) < 1e-6 * abs(want) else
-                    " Check the covariance orientation: features are the columns.")
+            hint = (
+                " Use the unbiased covariance (n - 1), as np.cov and torch.cov do."
+                if abs(got - biased) < 1e-6 * abs(want)
+                else " Check the covariance orientation: features are the columns."
+            )
         raise CheckFailed(f"expected {want:.6f} (scipy's sqrtm), got {got:.6f}.{hint}")
-    if abs(_number("frechet_distance", call("frechet_distance", frechet_distance,
-                                            torch.as_tensor(a), torch.as_tensor(a)))) > 1e-6:
+    if (
+        abs(
+            _number(
+                "frechet_distance",
+                call("frechet_distance", frechet_distance, torch.as_tensor(a), torch.as_tensor(a)),
+            )
+        )
+        > 1e-6
+    ):
         raise CheckFailed("a set against itself should give 0")
     return "|mu_a - mu_b|^2 + tr(S_a + S_b - 2 (S_a S_b)^1/2), as scipy's sqrtm gives it"
 
 
 EXERCISES = {
-    "gan_losses": Exercise("gan_losses", "gan_losses", 2, check_gan_losses, _REFERENCE,
-                           "the non-saturating GAN losses"),
+    "gan_losses": Exercise(
+        "gan_losses", "gan_losses", 2, check_gan_losses, _REFERENCE, "the non-saturating GAN losses"
+    ),
     "r1": Exercise("r1", "r1_penalty", 2, check_r1, _REFERENCE, "the R1 gradient penalty"),
-    "skin_normals": Exercise("skin_normals", "skin_normals", 2, check_skin_normals, _REFERENCE,
-                             "normals under blend skinning"),
-    "aggregate": Exercise("aggregate", "aggregate_normals", 2, check_aggregate, _REFERENCE,
-                          "gDNA's Eq. 11"),
-    "frechet": Exercise("frechet", "frechet_distance", 2, check_frechet, _REFERENCE,
-                        "the Frechet distance"),
+    "skin_normals": Exercise(
+        "skin_normals",
+        "skin_normals",
+        2,
+        check_skin_normals,
+        _REFERENCE,
+        "normals under blend skinning",
+    ),
+    "aggregate": Exercise(
+        "aggregate", "aggregate_normals", 2, check_aggregate, _REFERENCE, "gDNA's Eq. 11"
+    ),
+    "frechet": Exercise(
+        "frechet", "frechet_distance", 2, check_frechet, _REFERENCE, "the Frechet distance"
+    ),
 }
 
 check = functools.partial(run_check, EXERCISES)

@@ -1,4 +1,5 @@
 """Comparing a student's result with the reference, in words a student can act on."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,14 +13,16 @@ def call(name: str, function, *args):
     try:
         return function(*args)
     except NotImplementedError:
-        raise CheckFailed(f"{name} is not written yet (it raises NotImplementedError)")
+        raise CheckFailed(f"{name} is not written yet (it raises NotImplementedError)") from None
     except CheckFailed:
         raise
     except Exception as error:  # the student's bug, reported with the inputs' shapes
-        shapes = ", ".join(str(tuple(a.shape)) if hasattr(a, "shape") else type(a).__name__
-                           for a in args)
-        raise CheckFailed(f"{name} raised {type(error).__name__}: {error} "
-                          f"(called with inputs of shapes {shapes})") from None
+        shapes = ", ".join(
+            str(tuple(a.shape)) if hasattr(a, "shape") else type(a).__name__ for a in args
+        )
+        raise CheckFailed(
+            f"{name} raised {type(error).__name__}: {error} (called with inputs of shapes {shapes})"
+        ) from None
 
 
 def as_tensor(name: str, value, shape: tuple) -> torch.Tensor:

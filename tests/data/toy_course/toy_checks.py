@@ -1,4 +1,5 @@
 """Checks of the toy chapter ch99, which the tests of the course machinery release and grade."""
+
 from course.exercises import CheckFailed, Exercise, run_check
 
 

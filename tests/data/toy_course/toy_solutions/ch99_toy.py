@@ -22,6 +22,7 @@ from toy_checks import check
 # %% [markdown]
 # **Exercise 1.** Write `square(x)`.
 
+
 # %%
 # EXERCISE square
 def square(x):
@@ -36,6 +37,7 @@ check("square", square)
 
 # %% [markdown]
 # **Exercise 2.** Write `add(a, b)`.
+
 
 # %%
 # EXERCISE add
