@@ -208,7 +208,7 @@ class AG3D(nn.Module):
         check_tensor("cameras", cameras, ("B", 4, 4), dims)
         c, r = self.config, self.config.resolution
         directions = pixel_rays(r, c.focal).reshape(-1, 3)
-        F_, images, gradients, evaluations = c.features, [], [], 0
+        n_features, images, gradients, evaluations = c.features, [], [], 0
         for b in range(len(planes)):
             R, t = cameras[b, :3, :3], cameras[b, :3, 3]
             origin, dirs = -R.T @ t, directions @ R
@@ -246,13 +246,17 @@ class AG3D(nn.Module):
                 generator,
             )
             evaluations += out.evaluations
-            image = torch.ones(r * r, F_ + 4).index_put(
+            image = torch.ones(r * r, n_features + 4).index_put(
                 (rays,), torch.cat([out.composite.values, out.composite.opacity[:, None]], 1)
             )
-            empty = torch.cat([torch.ones(F_ + 3), torch.zeros(1)])  # white, opacity 0
+            empty = torch.cat([torch.ones(n_features + 3), torch.zeros(1)])  # white, opacity 0
             images.append(image.where(hit[:, None], empty))
         image = torch.stack(images).view(len(planes), r, r, -1).permute(0, 3, 1, 2)
-        features, normals, opacity = image[:, :F_], image[:, F_ : F_ + 3], image[:, -1]
+        features, normals, opacity = (
+            image[:, :n_features],
+            image[:, n_features : n_features + 3],
+            image[:, -1],
+        )
         normals = normals + (BACKGROUND - 1) * (1 - opacity[:, None])
         return Rendered(
             self.superres(features, w),

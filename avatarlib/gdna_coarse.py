@@ -190,10 +190,9 @@ def fit_warp(
     every: int = 10,
 ) -> float:
     """Fit the warp alone to the body model first: it depends on nothing else, and in joint
-    training (gradients clipped together) its small loss is learned slowly (17 mm of mean
-    vertex error left after 8000 joint steps, against 3 mm after 3000 steps alone). Joint
-    training afterwards pulls it away again (19 mm after the course's 8000 steps: the BCE uses
-    the warp as well), so the head start does not last on its own.
+    training (gradients clipped together) its small loss is learned slowly. Joint training
+    afterwards pulls it away again (the BCE uses the warp as well), so the head start does not
+    last on its own: chapter 4, section 3 measures both.
 
     Body shapes are drawn from the per-dimension Gaussian of the training scans' betas (T, K);
     the loss is :func:`avatarlib.gdna_warp.warp_loss` on every ``every``-th vertex of the bodies in
@@ -328,21 +327,21 @@ def fit_scan(
     lr: float = 1e-2,
     code_reg: float = 1.0,
     batch_points: int = 250,
-    generator: torch.Generator | None = None,
+    rng: torch.Generator | None = None,
     progress: bool = False,
 ) -> ScanFit:
     """Fit a shape code and a body shape to one posed scan, from I starts at once (gDNA supp.
     Sec. 1.5): Adam on (z, beta) against BCE(occupancy, labels) + code_reg |z|^2; the networks
     stay fixed. gDNA's code_reg is 50, on a BCE whose scale its text does not give; with this
-    BCE (the mean over points) 50 pulls the code to the mean person: on a held-out scan of the
-    course's model, 4 starts of 150 steps reached 15.5 mm of Chamfer distance with 50, 7.7 mm
-    with 1 and 7.4 mm with 0.01. The default is 1.
+    BCE (the mean over points) 50 pulls the code to the mean person, so the default is 1
+    (chapter 4, section 6 gives the Chamfer distances of both on a held-out scan).
 
     z0: (I, Z) starting codes (gDNA: 8 random); points (N, 3), inside (N,) bool: the scan's
     labelled posed points; bones_fn: betas (I, K) -> (I, J, 4, 4) the scan pose's bones for
     those body shapes (differentiable: beta moves the joints). Each step draws batch_points of
     the scan's points, shared by the starts. Pick the best start by comparing meshes (gDNA:
-    the lowest Chamfer distance to the scan). steps, batch_points >= 1; at least one point.
+    the lowest Chamfer distance to the scan). steps, batch_points >= 1; at least one point;
+    rng: the random stream of the point batches.
     """
     dims = {}
     check_tensor("z0", z0, ("I", model.code_dim), dims)
@@ -361,7 +360,7 @@ def fit_scan(
 
     try:
         for _ in tqdm(range(steps), desc="fitting", disable=not progress, mininterval=1.0):
-            pick = torch.randint(len(points), (batch_points,), generator=generator)
+            pick = torch.randint(len(points), (batch_points,), generator=rng)
             posed = points[pick][None].expand(len(z), -1, -1)
             logits = model(posed, bones_fn(betas), z, betas).logits.clamp_min(-50)
             labels = inside[pick].float()[None].expand_as(logits)

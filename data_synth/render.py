@@ -69,3 +69,40 @@ def render_meshes(
     if own:
         p.close()
     return image
+
+
+SIDE = (1.0, 0.2, 0.9)  # a three-quarter view that shows the legs moving
+
+
+def write_grid(rows, path: str, cell=(220, 300), view=SIDE) -> str:
+    """A picture grid at ``path``: one row per list in ``rows``, one meshes' picture per cell.
+
+    rows: list of rows, each a list of meshes (vertices (V, 3), faces (F, 3), colours or None).
+    cell: (width, height) of one picture in pixels.
+    """
+    import imageio.v2 as imageio
+    import pyvista as pv
+
+    plotter = pv.Plotter(off_screen=True, window_size=list(cell))
+    pictures = [
+        np.concatenate([render_meshes([m], plotter=plotter, view=view) for m in row], 1)
+        for row in rows
+    ]
+    plotter.close()
+    imageio.imwrite(path, np.concatenate(pictures, axis=0))
+    return path
+
+
+def write_animation(frames, path: str, size, view=SIDE, fps: int = 8) -> str:
+    """A looping GIF at ``path``: each frame the meshes of ``frames[t]`` side by side.
+
+    frames: list over time of lists of meshes; size: (width, height) of the GIF in pixels.
+    """
+    import imageio.v2 as imageio
+    import pyvista as pv
+
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    movie = [render_meshes(meshes, plotter=plotter, view=view) for meshes in frames]
+    plotter.close()
+    imageio.mimsave(path, movie, duration=1000 / fps, loop=0)
+    return path

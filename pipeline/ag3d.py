@@ -30,17 +30,18 @@ from data_synth import images
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, JOINT
 
+from . import CHECKPOINTS_DIR
+
 CONFIG = AG3DConfig()
 RECIPE = AG3DRecipe(steps=2000)
 SUBJECTS = 256  # training people, 4 views each
 HELD_OUT = (256, 64)  # the first held-out person, and how many the measurements use
 VIEWS = 4
 FACE = 16  # face crop side (the crop window is a quarter of the image)
-HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
 CHECKPOINTS = {
-    "normal": os.path.join(HERE, "ag3d.pt"),
-    "no_normal": os.path.join(HERE, "ag3d_no_normal.pt"),
-    "fast": os.path.join(HERE, "ag3d_fast.pt"),
+    "normal": os.path.join(CHECKPOINTS_DIR, "ag3d.pt"),
+    "no_normal": os.path.join(CHECKPOINTS_DIR, "ag3d_no_normal.pt"),
+    "fast": os.path.join(CHECKPOINTS_DIR, "ag3d_fast.pt"),
 }
 
 
@@ -209,7 +210,7 @@ def fixed_views(
     from data_synth.normal_maps import per_scan
     from data_synth.scans import subject, subject_figure
 
-    def build(i, scan):
+    def picture(i, scan):
         figure = subject_figure(subject(0, i), scan["pose"])
         colours = torch.tensor(json.loads(str(scan["identity"]))["colours"], dtype=torch.float32)
         rgb, _, normals = images.render_image(
@@ -229,7 +230,7 @@ def fixed_views(
         first,
         None,
         False,
-        build,
+        picture,
         azimuth=round(azimuth, 6),
         resolution=2 * config.resolution,
         focal=images.FOCAL,

@@ -23,11 +23,13 @@ from avatarlib.skinning_field import SkinningField
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
+from . import CHECKPOINTS_DIR
+
 CODE_DIM = 32
 MARGIN = 0.15  # metres around the body that the volume and meshes span
 RECIPE = CoarseRecipe(steps=8000, warmup=300, batch=4, points=500, lr=3e-3)
 SUBJECTS = 64  # training subjects 0..63 of world 0; 64.. are held out
-CHECKPOINT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "gdna_coarse.pt")
+CHECKPOINT = os.path.join(CHECKPOINTS_DIR, "gdna_coarse.pt")
 
 
 def body_bounds(body, betas: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:

@@ -47,14 +47,13 @@ from data_synth.body import stick_figure_body
 from data_synth.cache import default_cache_dir
 from data_synth.subject import load_population
 
-from . import coarse
+from . import CHECKPOINTS_DIR, coarse
 
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
-HERE = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
 CHECKPOINTS = {
-    "cosine": os.path.join(HERE, "gdna_detail_cosine.pt"),
-    "adversarial": os.path.join(HERE, "gdna_detail.pt"),
+    "cosine": os.path.join(CHECKPOINTS_DIR, "gdna_detail_cosine.pt"),
+    "adversarial": os.path.join(CHECKPOINTS_DIR, "gdna_detail.pt"),
 }
 
 

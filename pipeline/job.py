@@ -22,12 +22,10 @@ import torch
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
 from data_synth.poses import motion as motion_poses
-from data_synth.render import render_meshes
+from data_synth.render import write_animation, write_grid
 from data_synth.subject import canonical_bones
 
 from . import coarse, detail
-
-SIDE = (1.0, 0.2, 0.9)
 
 
 def bone_colours(weights: torch.Tensor) -> np.ndarray:
@@ -146,7 +144,6 @@ def run(
 ) -> dict:
     """The main job; returns the paths written and the time of each stage (seconds)."""
     import imageio.v2 as imageio
-    import pyvista as pv
 
     times, start = {}, time.perf_counter()
     if train or not os.path.exists(checkpoint):
@@ -185,37 +182,22 @@ def run(
 
     t = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
-    colours = [bone_colours(a["weights"]) for a in people]
-    plotter = pv.Plotter(off_screen=True, window_size=[220, 300])
-    columns = range(0, frames, max(1, frames // 4))
-    rows = [
-        np.concatenate(
-            [render_meshes([(a["vertices"].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)]
-            + [
-                render_meshes([(p[k].numpy(), a["faces"], c)], plotter=plotter, view=SIDE)
-                for k in columns
-            ],
-            1,
-        )
-        for a, p, c in zip(people, posed, colours)
+    meshes = [
+        [(v.numpy(), a["faces"], bone_colours(a["weights"])) for v in [a["vertices"], *p]]
+        for a, p in zip(people, posed)
     ]
-    plotter.close()
+    columns = [0] + [1 + k for k in range(0, frames, max(1, frames // 4))]
     paths = {
-        "grid": os.path.join(out_dir, "gdna_samples.png"),
-        "animation": os.path.join(out_dir, "gdna_walk.gif"),
+        "grid": write_grid(
+            [[row[k] for k in columns] for row in meshes],
+            os.path.join(out_dir, "gdna_samples.png"),
+        ),
+        "animation": write_animation(
+            [[row[1 + k] for row in meshes] for k in range(frames)],
+            os.path.join(out_dir, "gdna_walk.gif"),
+            size=(170 * avatars, 300),
+        ),
     }
-    imageio.imwrite(paths["grid"], np.concatenate(rows, axis=0))
-    plotter = pv.Plotter(off_screen=True, window_size=[170 * avatars, 300])
-    movie = [
-        render_meshes(
-            [(p[k].numpy(), a["faces"], c) for a, p, c in zip(people, posed, colours)],
-            plotter=plotter,
-            view=SIDE,
-        )
-        for k in range(frames)
-    ]
-    plotter.close()
-    imageio.mimsave(paths["animation"], movie, duration=1000 / 8, loop=0)
     paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
     times["render_and_write"] = time.perf_counter() - t
     if detail_model is not None:

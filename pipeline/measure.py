@@ -153,7 +153,7 @@ def fit_coarse(
         lambda betas: canonical_bones(body, betas, pose.expand(len(betas), -1, -1))[0],
         steps,
         code_reg=code_reg,
-        generator=g,
+        rng=g,
         progress=progress,
     )
     target, best = _trimesh(scan["vertices"], scan["faces"]), None
