@@ -67,6 +67,7 @@ from data_synth.body import stick_figure_body
 from data_synth.poses import walk
 from data_synth.scans import subject, subject_figure
 from data_synth.skeleton import DA_POSE, JOINT
+from data_synth.subject import canonical_bones
 from pipeline import ag3d
 
 OUT = "out/ch06"
@@ -438,7 +439,7 @@ stride = walk(0.25)
 stride[[JOINT["left_hip"], JOINT["right_hip"]], 0] *= 1.6  # a long step
 pose = torch.as_tensor(stride[None], dtype=torch.float32)
 rest = body(betas, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
-bones_s = body(betas, pose).bones @ torch.linalg.inv(rest.bones)
+bones_s, _ = canonical_bones(body, betas, pose)  # from the Da-pose body to the posed one
 deformer = BodyDeformer(rest.vertices[0], body.weights)
 canonical_figure = subject_figure(who, DA_POSE)
 posed_figure = subject_figure(who, pose[0].numpy())

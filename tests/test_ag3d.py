@@ -43,12 +43,13 @@ def model(body, rest):
 
 
 @pytest.fixture(scope="module")
-def labels(body, rest):
+def labels(body):
     from data_synth.images import world_to_camera
     from data_synth.poses import sample_poses
+    from data_synth.subject import canonical_bones
 
     poses = torch.as_tensor(sample_poses(np.random.default_rng(0), 2), dtype=torch.float32)
-    bones = body(torch.zeros(2, body.num_betas), poses).bones @ torch.linalg.inv(rest.bones)
+    bones, _ = canonical_bones(body, torch.zeros(2, body.num_betas), poses)
     cameras = torch.stack([world_to_camera(0.3, 0.05), world_to_camera(2.5, -0.05)])
     return bones, cameras, poses
 
