@@ -1,4 +1,5 @@
 # make run   - the main job: new people from the trained gDNA model, walking, in out/
+# make lint  - ruff check and ruff format --check (CI runs it before the tests)
 # make test  - the test suite (what CI runs)
 # make bench - the benchmark (ratios measured in one process)
 # make release - regenerate the student notebooks in chapters/ from solutions/
@@ -7,7 +8,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test bench release grade clean
+.PHONY: install run lint test bench release grade clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -19,6 +20,10 @@ install: $(STAMP)
 
 run: $(STAMP)
 	$(PY) -m pipeline run --out out
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test: $(STAMP)
 	$(PY) -m pytest
