@@ -147,29 +147,6 @@ def importance_depths(
         return sample_pdf(depths, w, n, generator)
 
 
-def ray_sphere(
-    origins: torch.Tensor, directions: torch.Tensor, centre: torch.Tensor, radius: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Where rays (origins (R, 3), unit directions (R, 3)) cross the sphere around centre (3,):
-    near (R,), far (R,) and hit (R,) bool; near = far = 0 on rays that miss (EG3D's 'auto'
-    bounds use a box the same way). radius > 0; the directions are not checked to be unit
-    (their length scales the depths)."""
-    dims = {}
-    check_tensor("origins", origins, ("R", 3), dims)
-    check_tensor("directions", directions, ("R", 3), dims)
-    check_tensor("centre", centre, (3,))
-    check_device("directions", directions, origins, "origins")
-    check_device("centre", centre, origins, "origins")
-    check_number("radius", radius, 0, strict=True)
-    oc = origins - centre
-    b = (oc * directions).sum(-1)
-    disc = b.square() - (oc.square().sum(-1) - radius**2)
-    hit = disc > 0
-    root = disc.clamp_min(0).sqrt()
-    near = torch.where(hit, (-b - root).clamp_min(0), torch.zeros_like(b))
-    return near, torch.where(hit, -b + root, torch.zeros_like(b)), hit
-
-
 class Rendering(NamedTuple):
     composite: Composite
     evaluations: int  # points the field was evaluated at

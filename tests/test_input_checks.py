@@ -1832,26 +1832,6 @@ CASES = [
         lambda: vr.importance_depths(DEPTHS, torch.ones(2, 4), 5),
         Raises("weights", "(R=2, 3)"),
     ),
-    case(
-        "ray_sphere-radius-zero",
-        lambda: vr.ray_sphere(ORIGINS, DOWN, torch.zeros(3), 0.0),
-        Raises("radius", "expected > 0"),
-    ),
-    case(
-        "ray_sphere-centre-wrong-shape",
-        lambda: vr.ray_sphere(ORIGINS, DOWN, torch.zeros(2), 1.0),
-        Raises("centre", "expected shape (3), got (2)"),
-    ),
-    case(
-        "ray_sphere-directions-wrong-device",
-        lambda: vr.ray_sphere(ORIGINS, meta(DOWN), torch.zeros(3), 1.0),
-        Raises("directions", "expected device cpu (that of origins), got meta"),
-    ),
-    case(
-        "ray_sphere-no-rays",
-        lambda: vr.ray_sphere(ORIGINS[:0], DOWN[:0], torch.zeros(3), 1.0),
-        shapes((0,), (0,), (0,)),
-    ),
     case("render-coarse-one", render(coarse=1), Raises("coarse", "expected >= 2")),
     case("render-fine-negative", render(fine=-1), Raises("fine", "expected >= 0")),
     case(

@@ -2,8 +2,6 @@
 constant-density slab (transmittance exp(-sigma d)), weights that sum to the opacity, inverse-CDF
 sampling against scipy's Kolmogorov-Smirnov test, and the eikonal loss of a true distance."""
 
-import math
-
 import numpy as np
 import pytest
 import scipy.stats
@@ -13,7 +11,6 @@ from avatarlib.triplane import PLANES, SdfDensity, TriplaneDecoder, eikonal_loss
 from avatarlib.volume_rendering import (
     composite,
     importance_depths,
-    ray_sphere,
     render_rays,
     sample_pdf,
     stratified_depths,
@@ -133,14 +130,13 @@ def test_the_eikonal_double_backward_runs_through_the_triplanes():
     assert torch.autograd.gradcheck(loss, (planes,))
 
 
-def test_ray_sphere_bounds_are_the_analytic_crossings():
-    origins = torch.tensor([[0.0, 0.0, 3.0], [0.0, 2.0, 3.0], [0.3, 0.0, 0.0]])
-    directions = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
-    near, far, hit = ray_sphere(origins, directions, torch.zeros(3), 1.0)
-    assert hit.tolist() == [True, False, True]
-    assert torch.allclose(near[0], torch.tensor(2.0)) and torch.allclose(far[0], torch.tensor(4.0))
-    # from inside the sphere the ray starts at once
-    assert near[2] == 0 and far[2] == pytest.approx(math.sqrt(1 - 0.09))
+def _sphere_bounds(origins, directions, radius):
+    """near, far, hit of rays (R, 3) against the sphere of ``radius`` around the origin."""
+    b = (origins * directions).sum(-1)
+    disc = b.square() - (origins.square().sum(-1) - radius**2)
+    hit, root = disc > 0, disc.clamp_min(0).sqrt()
+    zero = torch.zeros_like(b)
+    return torch.where(hit, (-b - root).clamp_min(0), zero), torch.where(hit, -b + root, zero), hit
 
 
 def test_empty_space_skipping_cuts_evaluations_and_keeps_the_image():
@@ -159,7 +155,7 @@ def test_empty_space_skipping_cuts_evaluations_and_keeps_the_image():
     y, x = torch.meshgrid(u, u, indexing="ij")
     origins = torch.stack([x.flatten(), y.flatten(), torch.full((1024,), 2.0)], -1)
     directions = torch.tensor([[0.0, 0.0, -1.0]]).expand(1024, 3)
-    near, far, hit = ray_sphere(origins, directions, torch.zeros(3), 0.7)
+    near, far, hit = _sphere_bounds(origins, directions, 0.7)
     full = render_rays(
         field, origins, directions, near, far, 48, 48, generator=torch.Generator().manual_seed(6)
     )
