@@ -108,111 +108,127 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _with_steps(recipe, steps):
+    """``recipe`` with ``--steps`` in place of its own, if given."""
+    import dataclasses
+
+    return recipe if steps is None else dataclasses.replace(recipe, steps=steps)
+
+
+def _in_folder(path: str, folder: str | None) -> str:
+    """``path``, or its file name in ``folder`` if given (``--out``)."""
+    import os
+
+    return os.path.join(folder, os.path.basename(path)) if folder else path
+
+
+def _train(args) -> None:
+    import os
+
+    from data_synth.subject import load_population
+
+    from . import coarse
+
+    recipe = _with_steps(coarse.RECIPE, args.steps)
+    scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
+    model, codes, history = coarse.train(scans, recipe, args.work)
+    out = args.out or coarse.CHECKPOINT
+    coarse.save(out, model, codes, history, recipe)
+    os.remove(args.work)
+    print(f"wrote {out}")
+
+
+def _run(args) -> None:
+    from . import coarse
+    from .job import run
+
+    report = run(
+        args.out,
+        args.avatars,
+        args.frames,
+        args.motion,
+        args.resolution,
+        args.seed,
+        checkpoint=args.checkpoint or coarse.CHECKPOINT,
+        train=args.train,
+    )
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
+    print(
+        f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
+        f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})"
+    )
+
+
+def _evaluate(args) -> None:
+    from . import coarse
+    from .evaluate import evaluate, markdown
+
+    report = evaluate(
+        args.out,
+        args.held_out,
+        steps=args.steps,
+        samples=args.samples,
+        checkpoint=args.checkpoint or coarse.CHECKPOINT,
+    )
+    print(markdown(report))
+
+
+def _detail(args) -> None:
+    import os
+
+    from . import coarse, detail
+
+    recipe = _with_steps(detail.RECIPE, args.steps)
+    variants = ["cosine", "adversarial"] if args.variant == "both" else [args.variant]
+    for variant in variants:
+        work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
+        field, codes, history = detail.train(
+            variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work
+        )
+        out = _in_folder(detail.CHECKPOINTS[variant], args.out)
+        detail.save(out, field, codes, history)
+        os.remove(work)
+        print(f"wrote {out}")
+
+
+def _ag3d(args) -> None:
+    from . import ag3d
+
+    recipe = _with_steps(ag3d.RECIPE, args.steps)
+    variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
+    for variant in variants:
+        out = _in_folder(ag3d.CHECKPOINTS[variant], args.out)
+        ag3d.train(variant, recipe, args.subjects or ag3d.SUBJECTS, args.work, out)
+        print(f"wrote {out}")
+
+
+def _ag3d_measure(args) -> None:
+    from .ag3d import write_measurements
+
+    print(write_measurements(args.out, args.people))
+
+
+def _ablation(args) -> None:
+    from .detail import write_ablation
+
+    print(write_ablation(args.out))
+
+
+COMMANDS = {
+    "train": _train,
+    "run": _run,
+    "evaluate": _evaluate,
+    "detail": _detail,
+    "ag3d": _ag3d,
+    "ag3d-measure": _ag3d_measure,
+    "ablation": _ablation,
+}
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.command == "train":
-            import dataclasses
-            import os
-
-            from data_synth.subject import load_population
-
-            from . import coarse
-
-            recipe = (
-                coarse.RECIPE
-                if args.steps is None
-                else dataclasses.replace(coarse.RECIPE, steps=args.steps)
-            )
-            scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
-            model, codes, history = coarse.train(scans, recipe, args.work)
-            out = args.out or coarse.CHECKPOINT
-            coarse.save(out, model, codes, history, recipe)
-            os.remove(args.work)
-            print(f"wrote {out}")
-        elif args.command == "run":
-            from . import coarse
-            from .job import run
-
-            report = run(
-                args.out,
-                args.avatars,
-                args.frames,
-                args.motion,
-                args.resolution,
-                args.seed,
-                checkpoint=args.checkpoint or coarse.CHECKPOINT,
-                train=args.train,
-            )
-            times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
-            print(
-                f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
-                f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})"
-            )
-        elif args.command == "evaluate":
-            from . import coarse
-            from .evaluate import evaluate, markdown
-
-            print(
-                markdown(
-                    evaluate(
-                        args.out,
-                        args.held_out,
-                        steps=args.steps,
-                        samples=args.samples,
-                        checkpoint=args.checkpoint or coarse.CHECKPOINT,
-                    )
-                )
-            )
-        elif args.command == "detail":
-            import dataclasses
-            import os
-
-            from . import coarse, detail
-
-            recipe = (
-                detail.RECIPE
-                if args.steps is None
-                else dataclasses.replace(detail.RECIPE, steps=args.steps)
-            )
-            variants = ["cosine", "adversarial"] if args.variant == "both" else [args.variant]
-            for variant in variants:
-                work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
-                field, codes, history = detail.train(
-                    variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work
-                )
-                out = detail.CHECKPOINTS[variant]
-                if args.out:
-                    out = os.path.join(args.out, os.path.basename(out))
-                detail.save(out, field, codes, history)
-                os.remove(work)
-                print(f"wrote {out}")
-        elif args.command == "ag3d":
-            import dataclasses
-            import os
-
-            from . import ag3d
-
-            recipe = (
-                ag3d.RECIPE
-                if args.steps is None
-                else dataclasses.replace(ag3d.RECIPE, steps=args.steps)
-            )
-            variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
-            for variant in variants:
-                out = ag3d.CHECKPOINTS[variant]
-                if args.out:
-                    out = os.path.join(args.out, os.path.basename(out))
-                ag3d.train(variant, recipe, args.subjects or ag3d.SUBJECTS, args.work, out)
-                print(f"wrote {out}")
-        elif args.command == "ag3d-measure":
-            from .ag3d import write_measurements
-
-            print(write_measurements(args.out, args.people))
-        elif args.command == "ablation":
-            from .detail import write_ablation
-
-            print(write_ablation(args.out))
+        COMMANDS[args.command](args)
     except (ValueError, OSError) as error:  # a damaged file among them (DamagedFileError)
         sys.stderr.write(f"python -m pipeline: error: {error}\n")
         return 2

@@ -45,12 +45,46 @@ def evaluate(
     checkpoint: str = coarse.CHECKPOINT,
     progress: bool = True,
 ) -> dict:
+    """Measure the shipped coarse model; write ``gdna_evaluation.{json,md}`` to ``out_dir``.
+
+    Args:
+        out_dir: the folder the report goes to.
+        held_out: held-out scans fitted (subjects after the training ones).
+        starts, steps: codes fitted at once per scan, and Adam steps (gDNA: 8 starts).
+        samples: sampled people whose garments are measured against the training people's.
+        codes_in_grid: codes of the code x beta_1 grid (5 values of beta_1 each).
+        resolution: MISE resolution of the meshes.
+        checkpoint: the coarse model.
+        progress: show progress bars.
+
+    Returns:
+        the report: ``disentanglement`` (variance shares of height and garments between the
+        code and beta_1), ``diversity`` (garment statistics of samples against training
+        people), ``fitting`` (Chamfer distances of gDNA's fits and of the naked body model).
+    """
+    model, codes, info = coarse.load(checkpoint)
+    start = time.perf_counter()
+    report = {
+        "checkpoint_steps": len(info["history"]),
+        "disentanglement": _disentanglement(model, codes, codes_in_grid, resolution, progress),
+        "diversity": _diversity(model, codes, samples, progress),
+        "fitting": _fitting(model, codes, held_out, starts, steps, resolution, progress),
+        "seconds": time.perf_counter() - start,
+    }
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "gdna_evaluation.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    with open(os.path.join(out_dir, "gdna_evaluation.md"), "w") as f:
+        f.write(markdown(report))
+    return report
+
+
+def _disentanglement(model, codes, codes_in_grid: int, resolution: int, progress: bool) -> dict:
+    """Height and garments of a grid of codes x beta_1, and the share of their variance that
+    each axis explains."""
     from tqdm.auto import tqdm
 
-    model, codes, info = coarse.load(checkpoint)
     body = measure.stick_figure_body()
-    report, start = {"checkpoint_steps": len(info["history"])}, time.perf_counter()
-
     z = codes.sample(codes_in_grid, generator=torch.Generator().manual_seed(5))
     b1 = (-2.0, -1.0, 0.0, 1.0, 2.0)
     heights = np.zeros((codes_in_grid, len(b1)))
@@ -63,7 +97,7 @@ def evaluate(
             heights[r, c] = measure.height(mesh.vertices)
             for name, v in measure.model_garments(model, z[r : r + 1], betas).items():
                 garments[name][r, c] = v
-    report["disentanglement"] = {
+    return {
         "beta_1": list(b1),
         "height_m": heights.round(4).tolist(),
         "height_share_beta_1": measure.variance_share(heights, 1),
@@ -75,6 +109,11 @@ def evaluate(
         **{f"{name}_share_beta_1": measure.variance_share(t, 1) for name, t in garments.items()},
         "garments": {name: t.round(3).tolist() for name, t in garments.items()},
     }
+
+
+def _diversity(model, codes, samples: int, progress: bool) -> dict:
+    """Garment statistics of sampled people against the training people's true garments."""
+    from tqdm.auto import tqdm
 
     rng = np.random.default_rng(1)
     sampled = [
@@ -88,7 +127,7 @@ def evaluate(
         )
     ]
     truth = [measure.true_garments(subject(0, i)) for i in range(len(codes.codes))]
-    report["diversity"] = {
+    return {
         name: {
             "training": _summary([t[name] for t in truth]),
             "samples": _summary([s[name] for s in sampled]),
@@ -96,15 +135,14 @@ def evaluate(
         for name in measure.GARMENTS
     }
 
+
+def _fitting(model, codes, held_out, starts, steps, resolution, progress) -> dict:
+    """gDNA's fits of held-out scans (supp. Sec. 1.5) and the naked body model's, by Chamfer
+    distance."""
     rows = []
+    first = len(codes.codes)
     scans = scan_set(
-        held_out,
-        0,
-        first=len(codes.codes),
-        n_near=20_000,
-        n_box=2_500,
-        n_surface=0,
-        progress=progress,
+        held_out, 0, first=first, n_near=20_000, n_box=2_500, n_surface=0, progress=progress
     )
     for i, scan in enumerate(scans):
         t = time.perf_counter()
@@ -112,10 +150,10 @@ def evaluate(
             model, codes, scan, starts, steps, resolution=resolution, progress=progress
         )
         naked = measure.fit_naked_body(scan)
-        identity = subject(0, len(codes.codes) + i)
+        identity = subject(0, first + i)
         rows.append(
             {
-                "subject": len(codes.codes) + i,
+                "subject": first + i,
                 "bottom": identity.bottom,
                 "sleeve": identity.sleeve,
                 "gdna": fit["distances"]._asdict(),
@@ -123,14 +161,7 @@ def evaluate(
                 "seconds": time.perf_counter() - t,
             }
         )
-    report["fitting"] = {"starts": starts, "steps": steps, "rows": rows}
-    report["seconds"] = time.perf_counter() - start
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "gdna_evaluation.json"), "w") as f:
-        json.dump(report, f, indent=1)
-    with open(os.path.join(out_dir, "gdna_evaluation.md"), "w") as f:
-        f.write(markdown(report))
-    return report
+    return {"starts": starts, "steps": steps, "rows": rows}
 
 
 def markdown(report: dict) -> str:

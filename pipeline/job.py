@@ -147,18 +147,7 @@ def run(
 
     times, start = {}, time.perf_counter()
     if train or not os.path.exists(checkpoint):
-        from data_synth.subject import load_population
-
-        print(
-            f"training the coarse model into {checkpoint} first (about 40 minutes on 2 cores; "
-            f"an interrupted run resumes from {out_dir}/gdna_train.pt)"
-        )
-        scans = load_population(coarse.SUBJECTS, progress=progress)
-        times["data"] = time.perf_counter() - start
-        work = os.path.join(out_dir, "gdna_train.pt")
-        model, codes, history = coarse.train(scans, coarse.RECIPE, work, progress)
-        coarse.save(checkpoint, model, codes, history, coarse.RECIPE)
-        os.remove(work)
+        times["data"] = _train_first(checkpoint, out_dir, progress)
     model, codes, info = coarse.load(checkpoint)
     # the detail model too, before anything is written: a damaged one stops the job here
     detail_path = detail.CHECKPOINTS["adversarial"]
@@ -181,23 +170,7 @@ def run(
     times["repose"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    os.makedirs(out_dir, exist_ok=True)
-    meshes = [
-        [(v.numpy(), a["faces"], bone_colours(a["weights"])) for v in [a["vertices"], *p]]
-        for a, p in zip(people, posed)
-    ]
-    columns = [0] + [1 + k for k in range(0, frames, max(1, frames // 4))]
-    paths = {
-        "grid": write_grid(
-            [[row[k] for k in columns] for row in meshes],
-            os.path.join(out_dir, "gdna_samples.png"),
-        ),
-        "animation": write_animation(
-            [[row[1 + k] for row in meshes] for k in range(frames)],
-            os.path.join(out_dir, "gdna_walk.gif"),
-            size=(170 * avatars, 300),
-        ),
-    }
+    paths = _write_pictures(out_dir, people, posed)
     paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
     times["render_and_write"] = time.perf_counter() - t
     if detail_model is not None:
@@ -221,3 +194,45 @@ def run(
     with open(os.path.join(out_dir, "gdna_job.json"), "w") as f:
         json.dump(report, f, indent=1)
     return report
+
+
+def _train_first(checkpoint: str, out_dir: str, progress: bool) -> float:
+    """Train the coarse model on the world's scans into ``checkpoint`` (resumable from
+    ``out_dir/gdna_train.pt``); returns the seconds the scans took to load."""
+    from data_synth.subject import load_population
+
+    print(
+        f"training the coarse model into {checkpoint} first (about 40 minutes on 2 cores; "
+        f"an interrupted run resumes from {out_dir}/gdna_train.pt)"
+    )
+    start = time.perf_counter()
+    scans = load_population(coarse.SUBJECTS, progress=progress)
+    seconds = time.perf_counter() - start
+    work = os.path.join(out_dir, "gdna_train.pt")
+    model, codes, history = coarse.train(scans, coarse.RECIPE, work, progress)
+    coarse.save(checkpoint, model, codes, history, coarse.RECIPE)
+    os.remove(work)
+    return seconds
+
+
+def _write_pictures(out_dir: str, people: list, posed: list) -> dict:
+    """The picture grid (canonical, then 4 frames of the motion) and the GIF of everyone
+    walking, coloured by their bones; returns their paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    frames = len(posed[0])
+    meshes = [
+        [(v.numpy(), a["faces"], bone_colours(a["weights"])) for v in [a["vertices"], *p]]
+        for a, p in zip(people, posed)
+    ]
+    columns = [0] + [1 + k for k in range(0, frames, max(1, frames // 4))]
+    return {
+        "grid": write_grid(
+            [[row[k] for k in columns] for row in meshes],
+            os.path.join(out_dir, "gdna_samples.png"),
+        ),
+        "animation": write_animation(
+            [[row[1 + k] for row in meshes] for k in range(frames)],
+            os.path.join(out_dir, "gdna_walk.gif"),
+            size=(170 * len(people), 300),
+        ),
+    }
