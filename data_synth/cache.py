@@ -11,6 +11,7 @@ not derivable in minutes, are an error instead: :mod:`avatarlib.checkpoint`.)
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import functools
 import hashlib
@@ -33,14 +34,35 @@ def default_cache_dir() -> str:
 
 @functools.lru_cache(maxsize=1)
 def world_fingerprint() -> str:
-    """A hash of the world's source code: any change to how the world is built renews the cache."""
+    """A hash of the world's code: any change to how the world is built renews the cache.
+
+    It hashes each module's syntax tree without its docstrings, so that reformatting the code
+    or editing its documentation keeps the cache (comments are not in the tree either).
+    """
     folder = os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
     for name in sorted(os.listdir(folder)):
         if name.endswith(".py"):
-            with open(os.path.join(folder, name), "rb") as f:
-                h.update(name.encode() + f.read())
+            with open(os.path.join(folder, name), encoding="utf-8") as f:
+                h.update(name.encode() + _code_only(f.read()).encode())
     return h.hexdigest()[:16]
+
+
+def _code_only(source: str) -> str:
+    """The syntax tree of ``source`` as text, without the docstrings of module, classes and
+    functions."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
 
 
 def key(**config) -> str:

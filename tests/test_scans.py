@@ -167,6 +167,21 @@ def test_checksum_catches_changed_values(tmp_path):
     assert cache.load(path) is None
 
 
+def test_world_fingerprint_sees_code_not_its_documentation():
+    import inspect
+
+    source = inspect.getsource(cache)  # a real module of the world
+    documented = source.replace('"""A hash of the world', '"""Another hash of the world', 1)
+    reformatted = source.replace(
+        "    h = hashlib.sha256()\n", "    h = (hashlib.sha256())  # x\n", 1
+    )
+    changed = source.replace("return h.hexdigest()[:16]", "return h.hexdigest()[:12]", 1)
+    assert len({documented, reformatted, changed, source}) == 4  # each edit applied
+    assert cache._code_only(documented) == cache._code_only(source)
+    assert cache._code_only(reformatted) == cache._code_only(source)
+    assert cache._code_only(changed) != cache._code_only(source)
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="num_subjects"):
         scan_set(0)
