@@ -16,15 +16,16 @@ def setup_notebook() -> bool:
       (``OMP_WAIT_POLICY=PASSIVE``), measured on 2 cores. Kernels side by side are the opposite
       case (two spinning kernels ran 5 times slower than two passive ones), so the grader,
       which runs two, sets ``PASSIVE`` for its kernels (:func:`course.execution.kernel_env`).
-    - Denormal floats flushed to zero (softplus with beta 100 produces them).
+    - Denormal floats flushed to zero (:mod:`avatarlib.runtime`).
     - matplotlib's Agg backend when there is no display.
 
     returns: fast_mode()
     """
     import matplotlib
-    import torch
 
-    torch.set_flush_denormal(True)
+    from avatarlib.runtime import flush_denormals
+
+    flush_denormals()
     if not os.environ.get("DISPLAY"):
         matplotlib.use("Agg")
     return fast_mode()

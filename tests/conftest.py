@@ -3,9 +3,10 @@ import tempfile
 
 import numpy as np
 import pytest
-import torch
 
-torch.set_flush_denormal(True)
+from avatarlib.runtime import flush_denormals
+
+flush_denormals()
 # tests never touch the user's cache
 os.environ.setdefault(
     "AVATAR_CACHE", os.path.join(tempfile.gettempdir(), "avatar_course_test_cache")
