@@ -3,13 +3,15 @@
 The README's module map says which file holds which idea. The main objects, re-exported here:
 
     body:       BodyModel, lbs, inverse_lbs, blend_transforms, forward_kinematics
-    SNARF:      correspondences, SnarfSearch, SkinningField, OccupancyNetwork, SnarfAvatar, broyden
+    SNARF:      correspondences, SnarfSearch, SkinningField, OccupancyNetwork, SnarfAvatar
     Fast-SNARF: FastSnarf, WeightGrid, LearnedWeightGrid, VertexWeights
     gDNA:       CoarseModel, ShapeGenerator, WarpField, LatentCodes, NormalField
     AG3D:       AG3D, TriplaneGenerator, BodyDeformer, BodySdf, render_rays
-    shared:     ImplicitMLP, Discriminator, fit, extract_mesh, rasterize, raymarch, metrics
+    shared:     ImplicitMLP, Discriminator, fit, extract_mesh, iou, frechet_distance
 
-Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`).
+Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`). A function is
+re-exported only where its name is not its module's (``lbs`` excepted, as it always was), so
+``from avatarlib import broyden`` is the module :mod:`avatarlib.broyden`.
 """
 
 from .runtime import flush_denormals
@@ -25,7 +27,6 @@ from .ag3d_training import AG3DRecipe, train_ag3d  # noqa: E402
 from .body_model import BodyModel, BodyOutput  # noqa: E402
 
 # SNARF: the correspondence search and an avatar of one subject
-from .broyden import broyden  # noqa: E402
 from .discriminator import Discriminator  # noqa: E402
 from .encoding import PositionalEncoding  # noqa: E402
 
@@ -46,8 +47,6 @@ from .meshing import extract_mesh, marching_cubes  # noqa: E402
 # shared: networks, training, meshing, rendering, metrics
 from .mlp import ImplicitMLP  # noqa: E402
 from .occupancy import OccupancyNetwork  # noqa: E402
-from .rasterize import rasterize  # noqa: E402
-from .raymarch import raymarch  # noqa: E402
 from .shape_metrics import iou, surface_distances  # noqa: E402
 from .skinning_field import SkinningField  # noqa: E402
 from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
@@ -69,7 +68,6 @@ __all__ = [
     "inverse_lbs",
     "lbs",
     # SNARF
-    "broyden",
     "Correspondences",
     "SnarfSearch",
     "correspondences",
@@ -109,8 +107,6 @@ __all__ = [
     "fit",
     "extract_mesh",
     "marching_cubes",
-    "rasterize",
-    "raymarch",
     "iou",
     "surface_distances",
     "frechet_distance",
