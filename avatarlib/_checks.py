@@ -30,12 +30,23 @@ def check_tensor(
 ) -> torch.Tensor:
     """Check that ``x`` is a tensor of ``shape`` and return it.
 
-    ``floating`` asks for a floating-point tensor, ``floating=False`` for an integer or bool one.
-    ``shape`` holds ints (fixed sizes) and strings (named sizes such as ``"B"``). A named size is
-    bound the first time it is seen in ``dims`` and must agree afterwards, so one ``dims`` dict
-    shared by the checks of several arguments enforces that their batch sizes match. A leading
-    ``...`` accepts any number of leading dimensions. ``finite`` rejects NaN and infinite values
-    (one scan of the tensor).
+    A named size is bound the first time it is seen in ``dims`` and must agree afterwards, so one
+    ``dims`` dict shared by the checks of several arguments enforces that their batch sizes match.
+
+    Args:
+        name: the argument's name, for the error message.
+        x: the value to check.
+        shape: ints (fixed sizes) and strings (named sizes such as ``"B"``); a leading ``...``
+            accepts any number of leading dimensions.
+        dims: named sizes bound so far, updated in place (None: a fresh dict).
+        floating: True asks for a floating-point tensor, False for an integer or bool one.
+        finite: reject NaN and infinite values (one scan of the tensor).
+
+    Returns:
+        ``x`` itself, unchanged.
+
+    Raises:
+        ValueError: naming ``name``, if any check fails.
     """
     if not isinstance(x, torch.Tensor):
         raise ValueError(
@@ -147,8 +158,22 @@ def check_index(name: str, index: torch.Tensor, size: int, what: str = "indices"
 def check_number(
     name: str, value, low, strict: bool = False, integer: bool = False, high=None
 ) -> None:
-    """Check a scalar parameter: ``value >= low`` (``> low`` if ``strict``), ``<= high`` if
-    given, an int if ``integer``. NaN fails every check."""
+    """Check a scalar parameter against its range. NaN fails every check.
+
+    Args:
+        name: the parameter's name, for the error message.
+        value: the number to check.
+        low: the least value: ``value >= low`` is required.
+        strict: require ``value > low`` instead.
+        integer: require an int (numpy ints and 0-d int tensors pass, bools do not).
+        high: if given, also require ``value <= high``.
+
+    Returns:
+        None.
+
+    Raises:
+        ValueError: naming ``name``, if any check fails.
+    """
     if integer:
         try:
             operator.index(value)  # ints, numpy ints, 0-d int tensors

@@ -115,12 +115,7 @@ def crop(images: torch.Tensor, centres: torch.Tensor, window: float, size: int) 
 
 
 class AG3D(nn.Module):
-    """Generator, field, renderer and super-resolution of AG3D, for one canonical body.
-
-    vertices (V, 3), faces (F, 3), weights (V, J): the body model in its canonical pose and shape;
-    prior, deformer: the body's distance and deformer if already built for them (they are
-    fixed, and building the distance grid takes seconds).
-    """
+    """Generator, field, renderer and super-resolution of AG3D, for one canonical body."""
 
     def __init__(
         self,
@@ -131,6 +126,17 @@ class AG3D(nn.Module):
         prior: BodySdf | None = None,
         deformer: BodyDeformer | None = None,
     ):
+        """The prior and deformer are fixed functions of the body, and building the distance grid
+        is not cheap: pass them when several models share one body.
+
+        Args:
+            vertices: (V, 3) the body model's vertices in its canonical pose and shape.
+            faces: (F, 3) its triangles.
+            weights: (V, J) its skinning weights.
+            config: sizes and constants (:class:`AG3DConfig`; its fields give AG3D's values).
+            prior: the body's :class:`BodySdf` if already built for it (None: built here).
+            deformer: the body's :class:`BodyDeformer` if already built (None: built here).
+        """
         super().__init__()
         c = self.config = config
         self.generator = TriplaneGenerator(
@@ -195,13 +201,26 @@ class AG3D(nn.Module):
         bounds: str = "body",
         generator: torch.Generator | None = None,
     ) -> Rendered:
-        """Render people (planes (B, 3, C, R, R), styles w (B, W)) posed by bones (B, J, 4, 4)
-        from cameras (B, 4, 4) (world to camera).
+        """Render posed people from cameras.
 
-        bounds: ``"body"`` samples each ray where it passes within ``threshold`` of the posed
-        body's vertices (:func:`body_ray_bounds`), ``"sphere"`` inside one sphere around the
-        whole body; skip: evaluate only samples within ``threshold`` of the body (AG3D's
-        empty-space skipping). ``bounds="sphere", skip=False`` is the plain renderer."""
+        ``bounds="sphere", skip=False`` is the plain renderer.
+
+        Args:
+            planes: (B, 3, C, R, R) the people's triplanes.
+            w: (B, W) their styles (for the super-resolution).
+            bones: (B, J, 4, 4) the poses' bone transforms.
+            cameras: (B, 4, 4) world to camera.
+            skip: evaluate only samples within ``config.threshold`` of the body (AG3D's
+                empty-space skipping).
+            bounds: ``"body"`` samples each ray where it passes within ``config.threshold`` of
+                the posed body's vertices (:func:`body_ray_bounds`), ``"sphere"`` inside one
+                sphere around the whole body.
+            generator: random generator of the ray samples (None: torch's global one).
+
+        Returns:
+            :class:`Rendered`: rgb (B, 3, 2r, 2r), raw (B, 3, r, r), normals (B, 3, r, r),
+            opacity (B, r, r), gradients (M, 3) and the number of field evaluations.
+        """
         dims = {}
         check_tensor("planes", planes, ("B", 3, self.config.channels, "R", "R"), dims)
         check_tensor("bones", bones, ("B", self.deformer.weights.shape[1], 4, 4), dims)
@@ -292,6 +311,17 @@ class AG3DDiscriminator(nn.Module):
         normal_weight: float = 1.0,
         channels: tuple = (16, 32, 64, 64, 64),
     ):
+        """Build the heads in use.
+
+        Args:
+            resolution: r, the raw rendered side (the image head sees 2r).
+            condition_dim: size of the condition vector (camera and pose).
+            face: side of the image's face crop (the normal map's is ``face // 2``).
+            normal: use the normal-map heads.
+            faces: use the face-crop heads.
+            normal_weight: weight of the normal heads' logits in the sum.
+            channels: each head's widths (:class:`~avatarlib.discriminator.Discriminator`).
+        """
         super().__init__()
         self.use = {"image": True, "normal": normal, "face": faces, "face_normal": normal and faces}
         sizes = {
@@ -326,8 +356,20 @@ def discriminator_inputs(
     face: int = 16,
     window: float = 0.25,
 ) -> dict:
-    """The four heads' inputs in [-1, 1] from rgb (B, 3, 2r, 2r), raw (B, 3, r, r) and normals
-    (B, 3, r, r) in their natural ranges, and face centres (B, 2) in [-1, 1]."""
+    """The four heads' inputs in [-1, 1] from images in their natural ranges.
+
+    Args:
+        rgb: (B, 3, 2r, 2r) super-resolved images in [0, 1].
+        raw: (B, 3, r, r) raw rendered images in [0, 1].
+        normals: (B, 3, r, r) normal maps in [-1, 1].
+        face_centres: (B, 2) the faces' centres in [-1, 1] (grid_sample coordinates).
+        face: side of the image's face crop (the normal map's is ``face // 2``).
+        window: the crops' side as a fraction of the image's.
+
+    Returns:
+        dict of the heads' inputs: ``"image"`` (B, 6, 2r, 2r), ``"normal"`` (B, 3, r, r),
+        ``"face"`` (B, 3, face, face), ``"face_normal"`` (B, 3, face // 2, face // 2).
+    """
     up = F.interpolate(raw, size=rgb.shape[-1], mode="bilinear", align_corners=False)
     return {
         "image": torch.cat([rgb, up], 1) * 2 - 1,

@@ -54,10 +54,9 @@ def sample_surface(
 class BodySdf:
     """Signed distance (positive inside) of a closed body mesh, on a voxel grid.
 
-    vertices (V, 3), faces (F, 3): the canonical body; step: voxel size in metres; band:
-    distances are clamped to [-band, band]. The grid reaches two voxels beyond the band around
-    the mesh's box, so that its boundary is outside the band everywhere.
-    Called as ``sdf(x (N, 3)) -> (N,)``; outside the grid the value is -band.
+    The grid reaches two voxels beyond the band around the mesh's box, so that its boundary is
+    outside the band everywhere. Called as ``sdf(x (N, 3)) -> (N,)``; outside the grid the value
+    is -band.
     """
 
     def __init__(
@@ -68,6 +67,16 @@ class BodySdf:
         band: float = 0.2,
         samples: int = 400_000,
     ):
+        """Build the grid.
+
+        Args:
+            vertices: (V, 3) the canonical body's vertices.
+            faces: (F, 3) its triangles (a closed mesh).
+            step: voxel size in metres, > 0.
+            band: distances are clamped to [-band, band], > 0.
+            samples: surface points sampled for the nearest-point search (seeded, so the grid
+                is deterministic).
+        """
         dims = {}
         check_tensor("vertices", vertices, ("V", 3), dims, finite=True)
         check_tensor("faces", faces, ("F", 3), dims, floating=False)

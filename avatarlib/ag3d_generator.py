@@ -31,6 +31,16 @@ class ModulatedConv2d(nn.Module):
     """A k x k convolution whose weights are scaled by styles of w (B, W), per image."""
 
     def __init__(self, c_in: int, c_out: int, w_dim: int, kernel: int = 3, demodulate: bool = True):
+        """Build the convolution; its styles start at 1.
+
+        Args:
+            c_in: input channels.
+            c_out: output channels.
+            w_dim: W, the style vector's size.
+            kernel: k, the kernel's side (odd: the padding keeps the image's size).
+            demodulate: normalise each output channel's weights (StyleGAN2); off for to-RGB
+                and to-planes layers.
+        """
         super().__init__()
         self.weight = nn.Parameter(torch.randn(c_out, c_in, kernel, kernel))
         self.affine = nn.Linear(w_dim, c_in)
@@ -71,11 +81,7 @@ class StyledBlock(nn.Module):
 
 
 class TriplaneGenerator(nn.Module):
-    """z (B, Z) [and pose (B, P)] -> planes (B, 3, C, R, R) and the style w (B, W).
-
-    widths: channels of the 4 x 4 constant and of each block after it, one block per doubling
-    up to ``resolution``.
-    """
+    """z (B, Z) [and pose (B, P)] -> planes (B, 3, C, R, R) and the style w (B, W)."""
 
     def __init__(
         self,
@@ -86,6 +92,17 @@ class TriplaneGenerator(nn.Module):
         widths: tuple = (128, 128, 64, 64, 32),
         pose_dim: int = 0,
     ):
+        """Build the mapping network and the synthesis blocks.
+
+        Args:
+            latent_dim: Z, the latent code's size.
+            w_dim: W, the style's size.
+            channels: C, features per plane (EG3D: 32).
+            resolution: R, the planes' side, a power of two >= 8 (EG3D: 256).
+            widths: channels of the 4 x 4 constant and of each block after it, one block per
+                doubling up to ``resolution`` (the last repeated if too short).
+            pose_dim: P, the size of the pose the generator is conditioned on (0: none).
+        """
         super().__init__()
         blocks = int(math.log2(resolution)) - 2
         if resolution < 8 or 2 ** (blocks + 2) != resolution:

@@ -33,14 +33,23 @@ class BodyOutput(NamedTuple):
 class BodyModel(nn.Module):
     """SMPL-format body model: template, shape directions, regressor, weights, tree, faces.
 
-    v_template:  (V, 3)       shapedirs: (V, 3, K)     posedirs: (9 (J-1), 3 V) or None
-    J_regressor: (J, V)       weights:   (V, J)        parents:  (J,)     faces: (F, 3)
-
     The arrays are checked when the model is built: their sizes agree, the weights are skinning
     weights (non-negative, rows summing to one) and the faces index the vertices.
     """
 
     def __init__(self, v_template, shapedirs, J_regressor, weights, parents, faces, posedirs=None):
+        """Store the arrays (array-likes, converted to float32 or int64 buffers) and check them.
+
+        Args:
+            v_template: (V, 3) the template mesh's vertices.
+            shapedirs: (V, 3, K) the shape blend shapes S.
+            J_regressor: (J, V) rest joints from vertices.
+            weights: (V, J) skinning weights.
+            parents: (J,) each joint's parent (the root's is set to -1).
+            faces: (F, 3) the triangles.
+            posedirs: (9 (J-1), 3 V) the pose blend shapes P, or None (all zeros are dropped
+                too: the pose correctives are then skipped).
+        """
         super().__init__()
         f32 = dict(dtype=torch.float32)
         self.register_buffer("v_template", torch.as_tensor(np.asarray(v_template), **f32))

@@ -36,6 +36,16 @@ class EqualConv2d(nn.Module):
         padding: int = 0,
         bias: bool = True,
     ):
+        """Build the layer; its weights are drawn from N(0, 1) and scaled at every call.
+
+        Args:
+            c_in: input channels.
+            c_out: output channels.
+            kernel: the kernel's side.
+            stride: as in ``nn.Conv2d``.
+            padding: as in ``nn.Conv2d``.
+            bias: add a learned bias per output channel (initially zero).
+        """
         super().__init__()
         self.weight = nn.Parameter(torch.randn(c_out, c_in, kernel, kernel))
         self.bias = nn.Parameter(torch.zeros(c_out)) if bias else None
@@ -108,11 +118,9 @@ def minibatch_stddev(x: torch.Tensor, group: int = 4) -> torch.Tensor:
 class Discriminator(nn.Module):
     """Images (B, in_channels, H, W) [and conditions (B, condition_dim)] -> realness logits (B,).
 
-    resolution: the image side (a power of two, >= 8); channels: the width after from_rgb at
-    each halving, until 4 x 4 (repeated if shorter); condition_dim > 0 makes it EG3D's
-    conditional discriminator: the last layer gives a vector, and the logit is its dot product
-    with an embedding of the condition (camera and pose), divided by sqrt of its size
-    (projection conditioning, Miyato and Koyama 2018).
+    With ``condition_dim > 0`` it is EG3D's conditional discriminator: the last layer gives a
+    vector, and the logit is its dot product with an embedding of the condition (camera and
+    pose), divided by sqrt of its size (projection conditioning, Miyato and Koyama 2018).
     """
 
     def __init__(
@@ -123,6 +131,16 @@ class Discriminator(nn.Module):
         condition_dim: int = 0,
         embedding_dim: int = 64,
     ):
+        """Build the blocks.
+
+        Args:
+            resolution: the image side, a power of two >= 8.
+            channels: the width after from_rgb and at each halving, until 4 x 4 (the last
+                repeated if too short).
+            in_channels: the images' channels.
+            condition_dim: size of the condition (0: unconditional).
+            embedding_dim: size of the condition's embedding (used if ``condition_dim > 0``).
+        """
         super().__init__()
         blocks = int(math.log2(resolution)) - 2
         if resolution < 8 or 2 ** (blocks + 2) != resolution:
