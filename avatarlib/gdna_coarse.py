@@ -42,11 +42,7 @@ from .training import cosine_schedule, fit
 class CoarseModel(nn.Module):
     """Generator, occupancy, code-conditioned skinning and warp, posed by the SNARF search.
 
-    parents: (J,) kinematic tree; bounds: (2, 3) the box of the shape-neutral canonical body that
-    the feature volume spans. The default networks are gDNA's sizes; pass smaller ones to train
-    on a CPU (chapter 4). deformer: chapter 2's search (``seed_bones``, ``max_steps``) unless
-    given, e.g. :class:`~avatarlib.fast_snarf.FastSnarf` with ``per_subject=True`` (the skinning
-    field depends on each scan's code).
+    The default networks are gDNA's sizes; pass smaller ones to train on a CPU (chapter 4).
     """
 
     def __init__(
@@ -62,6 +58,26 @@ class CoarseModel(nn.Module):
         max_steps: int = 50,
         deformer=None,
     ):
+        """Build the model; the networks not given get gDNA's sizes.
+
+        Args:
+            parents: (J,) kinematic tree.
+            bounds: (2, 3) the box of the shape-neutral canonical body that the feature volume
+                spans.
+            code_dim: Z, the shape code's size (gDNA: 64).
+            generator: G, the feature volume from a code (default: ``ShapeGenerator(code_dim)``).
+            occupancy: the occupancy network (default: width 256, depth 4, conditioned on the
+                generator's channels); its ``cond_features`` must be the generator's channels.
+            skinning: the skinning field (default: conditioned on the code); its
+                ``cond_features`` must be ``code_dim``.
+            warp: the shape-neutral warp (default: ``WarpField()``).
+            seed_bones: the search's starting bones (chapter 2's search, if no ``deformer``).
+            max_steps: the search's Broyden steps (if no ``deformer``).
+            deformer: the correspondence search (default: chapter 2's
+                :class:`~avatarlib.snarf.SnarfSearch`), e.g.
+                :class:`~avatarlib.fast_snarf.FastSnarf` with ``per_subject=True`` (the skinning
+                field depends on each scan's code).
+        """
         super().__init__()
         check_tensor("bounds", bounds, (2, 3))
         self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
@@ -118,10 +134,22 @@ class CoarseModel(nn.Module):
         betas: torch.Tensor,
         volume: torch.Tensor | None = None,
     ) -> PosedOccupancy:
-        """Occupancy of posed points (B, N, 3) of scans with bones (B, J, 4, 4) (relative to
-        the canonical pose), codes z (B, Z) and shapes betas (B, K); hard max over candidates.
-        volume: G(z) if already computed. With gradients enabled the candidates carry the
-        implicit gradient into the skinning field and the codes."""
+        """Occupancy of posed points of scans, the hard max over candidates.
+
+        With gradients enabled the candidates carry the implicit gradient into the skinning
+        field and the codes.
+
+        Args:
+            posed: (B, N, 3) posed points.
+            bones: (B, J, 4, 4) the scans' bones, relative to the canonical pose.
+            z: (B, Z) the scans' codes.
+            betas: (B, K) their body shapes.
+            volume: G(z) if already computed (None: computed here).
+
+        Returns:
+            :class:`~avatarlib.snarf_avatar.PosedOccupancy`: logits (B, N), candidates
+            (B, N, K) (``EMPTY_LOGIT`` where invalid) and the search's correspondences.
+        """
         dims = {}
         check_tensor("posed", posed, ("B", "N", 3), dims)
         check_tensor("bones", bones, ("B", len(self.parents), 4, 4), dims)
@@ -194,9 +222,21 @@ def fit_warp(
     afterwards pulls it away again (the BCE uses the warp as well), so the head start does not
     last on its own: chapter 4, section 3 measures both.
 
-    Body shapes are drawn from the per-dimension Gaussian of the training scans' betas (T, K);
-    the loss is :func:`avatarlib.gdna_warp.warp_loss` on every ``every``-th vertex of the bodies in
-    canonical_pose (J, 3); Adam with a cosine decay. Returns the last loss.
+    The loss is :func:`avatarlib.gdna_warp.warp_loss`; Adam with a cosine decay.
+
+    Args:
+        warp: the warp field, trained in place.
+        body: the body model, called as ``body(betas, pose)``.
+        canonical_pose: (J, 3) the canonical pose (axis-angle).
+        betas: (T, K) the training scans' shapes; batches are drawn from their per-dimension
+            Gaussian.
+        steps: Adam steps.
+        batch: body shapes per step.
+        lr: Adam's initial learning rate.
+        every: the loss uses every ``every``-th vertex of the bodies.
+
+    Returns:
+        float: the last step's loss.
     """
     check_tensor("betas", betas, ("T", warp.num_betas))
     pose = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
@@ -223,8 +263,18 @@ def coarse_bootstrap(
     volume: torch.Tensor | None = None,
 ) -> dict:
     """SNARF's bootstrapping losses (:func:`avatarlib.snarf_avatar.bootstrap_terms`) for each
-    scan of a batch, in its own canonical space (codes z (B, Z), shapes betas (B, K), canonical
-    joints (B, J, 3); volume: G(z) if already computed), averaged over the batch."""
+    scan of a batch, in its own canonical space, averaged over the batch.
+
+    Args:
+        model: the coarse model.
+        joints: (B, J, 3) the scans' canonical joints.
+        z: (B, Z) their codes.
+        betas: (B, K) their body shapes.
+        volume: G(z) if already computed (None: computed here).
+
+    Returns:
+        dict of scalar tensors, keyed as :func:`~avatarlib.snarf_avatar.bootstrap_terms`'s.
+    """
     volume = model.generator(z) if volume is None else volume
     terms = [
         bootstrap_terms(
@@ -252,15 +302,27 @@ def train_coarse(
 ) -> list[dict]:
     """Train gDNA's coarse stage: the networks and one shape code per scan, jointly.
 
-    scans: an object with ``near``, ``near_inside``, ``box``, ``box_inside``, ``bones`` (T, J,
-    4, 4), ``betas`` (T, K) and ``joints`` (T, J, 3), such as
-    :class:`data_synth.subject.PopulationScans`; body: the body model and canonical_pose (J, 3)
-    its canonical pose (the Da-pose), for the warp loss.
     Each step: posed BCE (hard max) + code_reg x the codes' mean square + warp_weight x the warp
     loss on the batch's bodies, plus the bootstrapping losses (bone occupancy x 1, joint weights
     x 10) as in :func:`avatarlib.snarf_avatar.train_avatar`; the warm-up trains the
     bootstrapping and the warp alone, after the warp was fitted alone (:func:`fit_warp`) for
-    ``recipe.warp_steps``. Returns the history (see :func:`avatarlib.training.fit`).
+    ``recipe.warp_steps``.
+
+    Args:
+        model: the coarse model, trained in place.
+        codes: the latent codes, one per scan, trained in place.
+        scans: an object with ``near``, ``near_inside``, ``box``, ``box_inside``, ``bones``
+            (T, J, 4, 4), ``betas`` (T, K) and ``joints`` (T, J, 3), such as
+            :class:`data_synth.subject.PopulationScans`.
+        body: the body model, for the warp loss.
+        canonical_pose: (J, 3) its canonical pose (the Da-pose).
+        recipe: steps, batch and weights (:class:`CoarseRecipe`, gDNA's values in brackets).
+        checkpoint: a file to resume from and save to (with it present, :func:`fit_warp` is
+            skipped).
+        progress: show a progress bar.
+
+    Returns:
+        list[dict]: the history (see :func:`avatarlib.training.fit`).
     """
     if len(codes.codes) != len(scans.near):
         raise ValueError(
@@ -336,12 +398,24 @@ def fit_scan(
     BCE (the mean over points) 50 pulls the code to the mean person, so the default is 1
     (chapter 4, section 6 gives the Chamfer distances of both on a held-out scan).
 
-    z0: (I, Z) starting codes (gDNA: 8 random); points (N, 3), inside (N,) bool: the scan's
-    labelled posed points; bones_fn: betas (I, K) -> (I, J, 4, 4) the scan pose's bones for
-    those body shapes (differentiable: beta moves the joints). Each step draws batch_points of
-    the scan's points, shared by the starts. Pick the best start by comparing meshes (gDNA:
-    the lowest Chamfer distance to the scan). steps, batch_points >= 1; at least one point;
-    rng: the random stream of the point batches.
+    Pick the best start by comparing meshes (gDNA: the lowest Chamfer distance to the scan).
+
+    Args:
+        model: the trained coarse model (kept fixed).
+        z0: (I, Z) starting codes (gDNA: 8 random).
+        points: (N, 3) the scan's labelled posed points, N >= 1.
+        inside: (N,) bool, their labels.
+        bones_fn: betas (I, K) -> (I, J, 4, 4) the scan pose's bones for those body shapes
+            (differentiable: beta moves the joints).
+        steps: Adam steps, >= 1.
+        lr: Adam's learning rate.
+        code_reg: weight of |z|^2 (gDNA: 50; see above).
+        batch_points: points drawn per step, shared by the starts, >= 1.
+        rng: the random stream of the point batches (None: torch's global one).
+        progress: show a progress bar.
+
+    Returns:
+        :class:`ScanFit`: z (I, Z), betas (I, K) and the last step's bce (I,) of each start.
     """
     dims = {}
     check_tensor("z0", z0, ("I", model.code_dim), dims)

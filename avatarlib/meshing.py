@@ -4,7 +4,7 @@ Dense extraction evaluates the field at every node of a (R+1)^3 grid. MISE, mult
 isosurface extraction, evaluates a coarse grid (32^3 cells in SNARF and gDNA), marks the
 *active* cells, those whose eight corners do not all lie on the same side of the level, and
 subdivides only those and the cells within two of them (a thin part can hide between coarse
-samples; with one, a toe went missing at 256^3), three times up to 256^3. Nodes it never evaluates
+samples, and a margin of one cell can lose one), three times up to 256^3. Nodes it never evaluates
 take the value interpolated from the coarser grid, whose sign is right away from the surface, so
 marching cubes on the final grid finds the same surface as the dense grid at a fraction of the
 evaluations.
@@ -109,8 +109,19 @@ def mise(
 ) -> Grid:
     """The grid of ``resolution`` cells per axis, refined from ``initial`` only where needed.
 
-    resolution / initial must be a power of two (SNARF and gDNA: 32 -> 256, three refinements);
-    margin >= 0: the cells within this many cells of an active cell are refined too.
+    Args:
+        field: (N, 3) -> (N,) the field to mesh.
+        bounds: (2, 3) the grid's box (min, max corners).
+        resolution: cells per axis of the final grid; resolution / initial must be a power of
+            two (SNARF and gDNA: 32 -> 256, three refinements).
+        initial: cells per axis of the first, dense grid.
+        level: the surface's level.
+        chunk: points per field call, >= 1.
+        margin: the cells within this many cells of an active cell are refined too, >= 0.
+
+    Returns:
+        :class:`Grid`: values and evaluated (R+1, R+1, R+1), the (r, r, r) active cells of
+        each coarser level, and the number of field evaluations.
     """
     check_number("margin", margin, 0, integer=True)
     steps = int(round(np.log2(resolution / initial))) if resolution >= initial > 0 else -1
@@ -213,7 +224,20 @@ def extract_mesh(
     largest: bool = True,
     chunk: int = 65536,
 ) -> Mesh:
-    """The mesh of the level set of ``field`` in bounds (2, 3), by MISE or a dense grid."""
+    """The mesh of the level set of ``field``, by MISE or a dense grid.
+
+    Args:
+        field: (N, 3) -> (N,) the field to mesh.
+        bounds: (2, 3) the grid's box (min, max corners).
+        resolution: cells per axis (with MISE, which starts at 32, a power of two >= 32).
+        method: ``"mise"`` or ``"dense"``.
+        level: the surface's level.
+        largest: keep only the connected component with the most faces.
+        chunk: points per field call, >= 1.
+
+    Returns:
+        :class:`Mesh`: vertices (V, 3) float32, faces (F, 3) int64 and the field evaluations.
+    """
     if method not in ("mise", "dense"):
         raise ValueError(f"method: expected 'mise' or 'dense', got {method!r}")
     grid = (

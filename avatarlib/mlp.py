@@ -18,16 +18,7 @@ from ._checks import check_number, check_same, check_tensor
 
 
 class ImplicitMLP(nn.Module):
-    """(N, D) -> (N, O).
-
-    depth: number of linear layers; width: hidden size; skips: layer indices that see the input
-    again; geometric_init: start as the SDF of a sphere of radius ``radius`` (output negative
-    inside) -- pass ``inside_positive=True`` for occupancy logits (positive inside);
-    raw_features: with geometric init, only the first ``raw_features`` inputs (the raw
-    coordinates ahead of a positional encoding) start with non-zero first-layer weights, so the
-    initial function is still the sphere (IDR's rule). depth >= 1; inputs have the weights'
-    dtype and device.
-    """
+    """(N, D) -> (N, O). Inputs have the weights' dtype and device."""
 
     def __init__(
         self,
@@ -43,6 +34,24 @@ class ImplicitMLP(nn.Module):
         beta: float = 100.0,
         raw_features: int | None = None,
     ):
+        """Build the layers.
+
+        Args:
+            in_features: D, the input's size.
+            out_features: O, the output's size.
+            width: hidden size.
+            depth: number of linear layers, >= 1.
+            skips: layer indices that see the input again (concatenated, scaled by 1 / sqrt 2).
+            weight_norm: weight-normalise every layer.
+            geometric_init: start as the SDF of a sphere of radius ``radius`` (output negative
+                inside).
+            radius: the initial sphere's radius (with ``geometric_init``).
+            inside_positive: flip the initial sign, for occupancy logits (positive inside).
+            beta: the softplus activations' sharpness.
+            raw_features: with geometric init, only the first ``raw_features`` inputs (the raw
+                coordinates ahead of a positional encoding) start with non-zero first-layer
+                weights, so the initial function is still the sphere (IDR's rule); None: all.
+        """
         super().__init__()
         check_number("depth", depth, 1, integer=True)
         self.in_features, self.skips = in_features, tuple(skips)

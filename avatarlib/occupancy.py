@@ -35,6 +35,17 @@ class OccupancyNetwork(nn.Module):
         geometric_init: bool = True,
         radius: float = 0.5,
     ):
+        """Build the encoding and the MLP; the defaults are SNARF's shape network.
+
+        Args:
+            frequencies: positional-encoding frequencies (SNARF: 4).
+            width: hidden size (SNARF: 256).
+            depth: linear layers (SNARF: 8).
+            skips: layers that see the input again (SNARF: layer 4).
+            cond_features: C, the size of the condition (0: none).
+            geometric_init: start as a ball of ``radius``, inside positive.
+            radius: the initial ball's radius.
+        """
         super().__init__()
         self.encoding = PositionalEncoding(3, frequencies)
         self.cond_features = cond_features

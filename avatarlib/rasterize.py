@@ -70,9 +70,18 @@ def rasterize(
     vertices: torch.Tensor, faces: torch.Tensor, resolution: int, extent: float, centre=(0.0, 0.0)
 ) -> Fragments:
     """Orthographic: the visible face, barycentric coordinates and depth (camera z) at every
-    pixel centre of the ``extent``-metre square around ``centre``.
+    pixel centre of the ``extent``-metre square around ``centre``. Either winding is accepted.
 
-    vertices: (V, 3) in camera axes; faces: (F, 3) long. Either winding is accepted.
+    Args:
+        vertices: (V, 3) in camera axes.
+        faces: (F, 3) long vertex indices.
+        resolution: pixels per side, >= 1.
+        extent: the square's side in metres, > 0.
+        centre: (x, y) of the square's centre in camera axes.
+
+    Returns:
+        :class:`Fragments`: face (H, W) long (-1 on the background), barycentric (H, W, 3) and
+        depth (H, W) (-inf on the background), H = W = resolution.
     """
     _check(vertices, faces, resolution)
     if extent <= 0:
@@ -89,12 +98,20 @@ def rasterize(
 def rasterize_perspective(
     vertices: torch.Tensor, faces: torch.Tensor, resolution: int, focal: float, near: float = 1e-3
 ) -> Fragments:
-    """Pinhole camera at the origin looking down -z, principal point at the image centre,
-    ``focal`` in pixels: the visible face, perspective-correct barycentric coordinates and
-    depth (camera z, negative in front of the camera) at every pixel centre. Faces with a
-    corner closer than ``near`` to the camera plane are skipped.
+    """Pinhole camera at the origin looking down -z, principal point at the image centre: the
+    visible face, perspective-correct barycentric coordinates and depth (camera z, negative in
+    front of the camera) at every pixel centre.
 
-    vertices: (V, 3) in camera axes; faces: (F, 3) long; focal > 0, near > 0.
+    Args:
+        vertices: (V, 3) in camera axes.
+        faces: (F, 3) long vertex indices.
+        resolution: pixels per side, >= 1.
+        focal: the focal length in pixels, > 0.
+        near: faces with a corner closer than this to the camera plane are skipped, > 0.
+
+    Returns:
+        :class:`Fragments`: face (H, W) long (-1 on the background), barycentric (H, W, 3) and
+        depth (H, W) (-inf on the background), H = W = resolution.
     """
     _check(vertices, faces, resolution)
     check_number("focal", focal, 0, strict=True)

@@ -38,10 +38,24 @@ def raymarch(
     level: float = 0.0,
     chunk: int = 65536,
 ) -> RayHits:
-    """The first surface crossing of every ray (origins (R, 3), unit directions (R, 3)).
+    """The first surface crossing of every ray.
 
-    The occupancy gives one logit per point; a ray along which it is NaN (a NaN origin, say)
-    finds no crossing there. No rays (R = 0) give empty results.
+    A ray along which the occupancy is NaN (a NaN origin, say) finds no crossing there. No rays
+    (R = 0) give empty results.
+
+    Args:
+        occupancy: points (N, 3) -> logits (N,), one per point (evaluated without gradients).
+        origins: (R, 3) the rays' origins.
+        directions: (R, 3) their unit directions.
+        near: the first sample's depth, < far.
+        far: the last sample's depth (gDNA: far - near = 2).
+        steps: T, uniform samples per ray, >= 2 (gDNA: 128).
+        secant: secant steps refining the depth in the bracket, >= 0 (gDNA: 8).
+        level: the surface's logit (gDNA: 0).
+        chunk: points per occupancy call, >= 1.
+
+    Returns:
+        :class:`RayHits`: depth (R,) (far where no hit), hit (R,) bool and points (R, 3).
     """
     dims = {}
     check_tensor("origins", origins, ("R", 3), dims)

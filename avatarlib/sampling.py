@@ -52,7 +52,18 @@ def training_points(
     sigma: float = 0.01,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """(n + n // 8, 3): n near-surface points, then n // 8 box points (SNARF's 2000 + 250)."""
+    """n near-surface points, then n // 8 box points (SNARF's 2000 + 250).
+
+    Args:
+        surface: (S, 3) surface samples, S >= 1.
+        bounds: (2, 3) the box, (min, max), min <= max.
+        n: near-surface points, an int >= 0 (SNARF: 2000).
+        sigma: the near-surface points' N(0, sigma^2) offset per axis, >= 0.
+        generator: the random stream (None: torch's global one).
+
+    Returns:
+        (n + n // 8, 3) points.
+    """
     return torch.cat(
         [near_surface_points(surface, n, sigma, generator), box_points(bounds, n // 8, generator)]
     )
@@ -68,11 +79,20 @@ def sample_scans(
     generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A training batch from stored labelled points of T scans: for each of the B ``frames``,
-    n near-surface and n // 8 box points with their labels.
+    n near-surface and n // 8 box points with their labels. The stored tensors are on one
+    device.
 
-    near (T, P, 3), near_inside (T, P) bool, box (T, Q, 3), box_inside (T, Q) bool, frames (B,)
-    scan indices in [0, T); P, Q >= 1; the stored tensors on one device;
-    returns: points (B, n + n // 8, 3), inside (B, n + n // 8)
+    Args:
+        near: (T, P, 3) near-surface points, P >= 1.
+        near_inside: (T, P) bool, their labels.
+        box: (T, Q, 3) box points, Q >= 1.
+        box_inside: (T, Q) bool, their labels.
+        frames: (B,) scan indices in [0, T).
+        n: near-surface points per scan.
+        generator: the random stream (None: torch's global one).
+
+    Returns:
+        tuple: points (B, n + n // 8, 3) and inside (B, n + n // 8) bool.
     """
     dims = {}
     check_tensor("near", near, ("T", "P", 3), dims)

@@ -77,10 +77,20 @@ def surface_distances(
     normals_b: torch.Tensor,
     threshold: float = 0.01,
 ) -> SurfaceDistances:
-    """Chamfer, normal consistency and F-score between two sampled surfaces (N, 3), (M, 3).
+    """Chamfer, normal consistency and F-score between two sampled surfaces.
 
-    Each surface has at least one point; points are finite, normals unit vectors (within 1e-3),
-    all on one device and dtype; threshold > 0.
+    All four tensors are on one device and of one dtype.
+
+    Args:
+        points_a: (N, 3) finite points of the first surface, N >= 1.
+        normals_a: (N, 3) their unit normals (within 1e-3).
+        points_b: (M, 3) finite points of the second surface, M >= 1.
+        normals_b: (M, 3) their unit normals (within 1e-3).
+        threshold: the F-score's distance in metres, > 0.
+
+    Returns:
+        :class:`SurfaceDistances`: chamfer (metres), normal_consistency in [0, 1] and f_score,
+        floats.
     """
     dims = {}
     check_tensor("points_a", points_a, ("N", 3), dims, finite=True)
@@ -118,7 +128,17 @@ def mesh_distances(
     """:func:`surface_distances` between two trimesh meshes, area-uniform samples on each.
 
     Each mesh needs faces and a positive, finite area (zero-area faces alone cannot be
-    sampled; NaN vertices make the area NaN); samples >= 1.
+    sampled; NaN vertices make the area NaN).
+
+    Args:
+        mesh_a: the first ``trimesh.Trimesh``.
+        mesh_b: the second.
+        samples: points sampled on each mesh, >= 1.
+        seed: the first mesh's sampling seed (the second's is ``seed + 1``).
+        threshold: the F-score's distance in metres, > 0.
+
+    Returns:
+        :class:`SurfaceDistances`, as :func:`surface_distances`.
     """
     import trimesh
 

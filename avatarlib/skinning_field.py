@@ -71,7 +71,7 @@ class SkinningField(nn.Module):
     """x_c (N, 3) [, cond (N, C)] -> weights (N, J).
 
     SNARF's defaults: an MLP of depth 4 and width 128 without positional encoding, logits scaled
-    by 20. ``parents`` switches on the hierarchical softmax.
+    by 20.
     """
 
     def __init__(
@@ -84,6 +84,18 @@ class SkinningField(nn.Module):
         cond_features: int = 0,
         scale: float = 20.0,
     ):
+        """Build the encoding, the MLP and the softmax.
+
+        Args:
+            num_bones: J, the bones.
+            parents: (J,) kinematic tree; given, it switches on the hierarchical softmax
+                (:class:`HierarchicalSoftmax`); None: a plain softmax over J logits.
+            width: the MLP's hidden size (SNARF: 128).
+            depth: its linear layers (SNARF: 4).
+            frequencies: positional-encoding frequencies (SNARF: 0, none).
+            cond_features: C, the size of the condition (0: none).
+            scale: the logits' factor before the softmax (SNARF: 20).
+        """
         super().__init__()
         self.encoding = PositionalEncoding(3, frequencies)
         self.cond_features, self.scale, self.num_bones = cond_features, scale, num_bones
@@ -110,10 +122,21 @@ def fit_to_body(
 ) -> float:
     """Fit an unconditioned field to a body's weights around its canonical surface.
 
-    vertices (V, 3), faces (F, 3), weights (V, J): the canonical body. Targets: the vertex-weight
-    field (k = 10, float64) at the vertices and at 20 000 surface samples moved by up to 1 cm;
-    cross-entropy, Adam, batches of 1024. Returns the mean L1 weight error on those points (the
-    field is left frozen: ``requires_grad_(False)``).
+    Targets: the vertex-weight field (k = 10, float64) at the vertices and at 20 000 surface
+    samples moved by N(0, (1 cm)^2) per axis; cross-entropy, Adam, batches of 1024.
+
+    Args:
+        field: the skinning field, unconditioned, with J bones; left frozen
+            (``requires_grad_(False)``).
+        vertices: (V, 3) the canonical body's vertices.
+        faces: (F, 3) its triangles.
+        weights: (V, J) its skinning weights.
+        steps: Adam steps, >= 0.
+        lr: Adam's learning rate.
+        seed: seeds the surface samples and the batches.
+
+    Returns:
+        float: the mean L1 weight error on those points.
     """
     import trimesh
 

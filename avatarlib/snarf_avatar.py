@@ -47,13 +47,9 @@ class PosedOccupancy(NamedTuple):
 class SnarfAvatar(nn.Module):
     """Canonical occupancy + canonical skinning, posed by the SNARF search.
 
-    parents: (J,) kinematic tree (switches on the hierarchical softmax); occupancy, skinning:
-    the two networks (defaults: :class:`OccupancyNetwork` and SNARF's 4 x 128 field);
-    seed_bones, max_steps: the search (SNARF: 9 seeds, 50 Broyden steps); deformer: instead, any
-    deformer with :class:`~avatarlib.snarf.SnarfSearch`'s call, such as
-    :class:`~avatarlib.fast_snarf.FastSnarf` (chapter 7). An occupancy network
-    with ``cond_features`` C > 0 is conditioned on the pose through a learned embedding of
-    theta[1:] / pi to C numbers; the avatar then needs the poses wherever it is evaluated.
+    An occupancy network with ``cond_features`` C > 0 is conditioned on the pose through a
+    learned embedding of theta[1:] / pi to C numbers; the avatar then needs the poses wherever it
+    is evaluated.
     """
 
     def __init__(
@@ -65,6 +61,19 @@ class SnarfAvatar(nn.Module):
         max_steps: int = 50,
         deformer=None,
     ):
+        """Build the avatar; the networks not given get SNARF's sizes.
+
+        Args:
+            parents: (J,) kinematic tree (switches on the default skinning field's hierarchical
+                softmax).
+            occupancy: the occupancy network (default: :class:`OccupancyNetwork`).
+            skinning: the skinning field (default: SNARF's 4 x 128 field).
+            seed_bones: the search's starting bones (SNARF: 9 seeds), if no ``deformer``.
+            max_steps: the search's Broyden steps (SNARF: 50), if no ``deformer``.
+            deformer: instead of that search, any deformer with
+                :class:`~avatarlib.snarf.SnarfSearch`'s call, such as
+                :class:`~avatarlib.fast_snarf.FastSnarf` (chapter 7).
+        """
         super().__init__()
         self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long))
         self.occupancy = occupancy if occupancy is not None else OccupancyNetwork()
@@ -141,10 +150,18 @@ def bone_points(
     jitter: float = 0.0,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """(P, 3) points on the segments from each joint to each of its children, P = per_bone (J-1).
+    """Random points on the segments from each joint to each of its children.
 
-    joints: (J, 3) canonical joints. Points are uniform along each segment, moved by
-    N(0, jitter^2) if ``jitter`` > 0 (SNARF jitters them and takes them as inside).
+    Args:
+        joints: (J, 3) canonical joints.
+        parents: (J,) kinematic tree (-1 for the root).
+        per_bone: points per segment, uniform along it.
+        jitter: the points are moved by N(0, jitter^2) if > 0 (SNARF jitters them and takes
+            them as inside).
+        generator: the random stream (None: torch's global one).
+
+    Returns:
+        (P, 3) points, P = per_bone (J-1).
     """
     check_tensor("joints", joints, ("J", 3))
     parents = torch.as_tensor(parents, dtype=torch.long)
@@ -179,10 +196,18 @@ def bootstrap_terms(
 ) -> dict:
     """The two first-epoch losses of SNARF for canonical fields given as functions, unweighted.
 
-    occupancy_fn: points (P, 3) -> logits (P,); weights_fn: points (P, 3) -> weights (P, J);
-    joints: (J, 3) canonical joints. ``bone_occupancy``: BCE pulling points on the bones inside;
-    ``joint_weights``: squared error of the weights against :func:`joint_weight_targets`
-    (SNARF weights the two 1 and 10).
+    Args:
+        occupancy_fn: points (P, 3) -> logits (P,).
+        weights_fn: points (P, 3) -> weights (P, J).
+        joints: (J, 3) canonical joints.
+        parents: (J,) kinematic tree.
+        per_bone: bone points per segment (:func:`bone_points`).
+        jitter: their N(0, jitter^2) offset.
+
+    Returns:
+        dict of scalar tensors: ``bone_occupancy``, the BCE pulling points on the bones inside,
+        and ``joint_weights``, the squared error of the weights against
+        :func:`joint_weight_targets` (SNARF weights the two 1 and 10).
     """
     inside = bone_points(joints, parents, per_bone, jitter)
     points, targets = joint_weight_targets(joints, parents)
@@ -257,12 +282,22 @@ def train_avatar(
 ) -> list[dict]:
     """Train a :class:`SnarfAvatar` (or the :class:`PoseOccupancy` baseline) on posed scans.
 
-    scans: an object with ``near (T, P, 3)``, ``near_inside (T, P)``, ``box (T, Q, 3)``,
-    ``box_inside (T, Q)``, ``bones (T, J, 4, 4)`` and ``poses (T, J, 3)``, such as
-    :class:`data_synth.subject.SubjectScans`; joints: (J, 3) canonical joints, needed by the
-    avatar's bootstrapping. Each step: posed BCE on a batch of scans, plus (for the avatar)
-    bone occupancy x 1 and joint weights x 10, at full weight for ``bootstrap_steps`` and at
-    ``bootstrap_after`` of it afterwards. Returns the history (see :func:`avatarlib.training.fit`).
+    Each step: posed BCE on a batch of scans, plus (for the avatar) bone occupancy x 1 and joint
+    weights x 10, at full weight for ``bootstrap_steps`` and at ``bootstrap_after`` of it
+    afterwards.
+
+    Args:
+        model: the avatar or the baseline, trained in place.
+        scans: an object with ``near (T, P, 3)``, ``near_inside (T, P)``, ``box (T, Q, 3)``,
+            ``box_inside (T, Q)``, ``bones (T, J, 4, 4)`` and ``poses (T, J, 3)``, such as
+            :class:`data_synth.subject.SubjectScans`.
+        recipe: steps, batch and weights (:class:`Recipe`, SNARF's values in brackets).
+        joints: (J, 3) canonical joints, needed by the avatar's bootstrapping.
+        checkpoint: a file to resume from and save to.
+        progress: show a progress bar.
+
+    Returns:
+        list[dict]: the history (see :func:`avatarlib.training.fit`).
     """
     snarf = isinstance(model, SnarfAvatar)
     if snarf and joints is None:

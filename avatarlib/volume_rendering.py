@@ -190,10 +190,23 @@ def render_rays(
     """EG3D's two-pass renderer: ``coarse`` stratified samples, ``fine`` more by importance from
     the coarse weights, the field evaluated once per sample, all samples composited sorted.
 
-    field: points (M, 3) -> (density (M,), values (M, C)); keep: None, or points (M, 3) -> (M,)
-    bool, the points worth evaluating (empty-space skipping: AG3D keeps points near the body);
-    the others get density 0 and values 0 without a call to the field.
-    origins, directions (R, 3), near, far (R,); coarse >= 2, fine >= 0.
+    Args:
+        field: points (M, 3) -> (density (M,), values (M, C)).
+        origins: (R, 3) the rays' origins.
+        directions: (R, 3) their directions.
+        near: (R,) each ray's first depth.
+        far: (R,) its last depth.
+        coarse: stratified samples per ray, >= 2 (AG3D: 36).
+        fine: importance samples per ray, >= 0 (AG3D: 36).
+        keep: None, or points (M, 3) -> (M,) bool, the points worth evaluating (empty-space
+            skipping: AG3D keeps points near the body); the others get density 0 and values 0
+            without a call to the field.
+        white_background: composite onto white (adds 1 - opacity) instead of black.
+        generator: the samples' random stream (None: torch's global one).
+
+    Returns:
+        :class:`Rendering`: the :class:`Composite` (values (R, C), opacity (R,), depth (R,),
+        weights (R, coarse + fine - 1)) and the number of points the field was evaluated at.
     """
     dims = {}
     check_tensor("origins", origins, ("R", 3), dims)

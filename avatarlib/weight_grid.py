@@ -120,8 +120,18 @@ class WeightGrid:
         resolution: tuple = (16, 64, 64),
         scale: float = 1.2,
     ) -> WeightGrid:
-        """AG3D's weights: :class:`VertexWeights` at the nodes of a grid over the body's box
-        (AG3D and Fast-SNARF: 16 x 64 x 64 for SMPL)."""
+        """AG3D's weights: :class:`VertexWeights` at the nodes of a grid over the body's box.
+
+        Args:
+            vertices: (V, 3) the canonical body's vertices.
+            weights: (V, J) their skinning weights.
+            k: the nearest vertices blended at each node (:class:`VertexWeights`).
+            resolution: (D, H, W) nodes, each >= 2 (AG3D and Fast-SNARF: 16 x 64 x 64 for SMPL).
+            scale: the grid spans the vertices' box enlarged by this factor about its centre.
+
+        Returns:
+            :class:`WeightGrid` with one grid (1, J, D, H, W).
+        """
         lo, hi = cls.box(vertices, scale)
         values = VertexWeights(vertices, weights, k)(cls.nodes(lo, hi, resolution))
         return cls(values.T.reshape(1, -1, *resolution).contiguous(), lo, hi)
@@ -135,9 +145,20 @@ class WeightGrid:
         resolution: tuple = (16, 64, 64),
         count: int = 1,
     ) -> WeightGrid:
-        """A weights function (M, 3), (M,) -> (M, J), such as a skinning MLP, evaluated at the
-        nodes for batch rows 0 .. count - 1 (Fast-SNARF's ``mlp`` mode, recomputed every
-        training step). Differentiable in the function's parameters."""
+        """A weights function, such as a skinning MLP, evaluated at the nodes (Fast-SNARF's
+        ``mlp`` mode, recomputed every training step). Differentiable in the function's
+        parameters.
+
+        Args:
+            weights_fn: points (M, 3), batch rows (M,) -> weights (M, J).
+            lo: (3,) one corner of the box.
+            hi: (3,) the opposite corner.
+            resolution: (D, H, W) nodes, each >= 2 (Fast-SNARF: 16 x 64 x 64 for SMPL).
+            count: G, the batch rows 0 .. count - 1 evaluated, one grid each.
+
+        Returns:
+            :class:`WeightGrid` with grids (G, J, D, H, W).
+        """
         nodes = cls.nodes(lo, hi, resolution)
         batch = torch.arange(count, device=nodes.device).repeat_interleave(len(nodes))
         values = weights_fn(nodes.repeat(count, 1), batch)  # (count D H W, J)
@@ -186,11 +207,9 @@ class WeightGrid:
 
 class LearnedWeightGrid(torch.nn.Module):
     """Fast-SNARF's ``voxel`` mode: the weights themselves are learned, one logit per bone and
-    node, ``w = softmax(scale * v)`` at each node (Fast-SNARF: logits initialised to 0.001, so
-    the weights start uniform, scale 20), kept smooth by :meth:`tv_loss`.
+    node, ``w = softmax(scale * v)`` at each node, kept smooth by :meth:`tv_loss`.
 
-    lo, hi: (3,) the box; resolution: (D, H, W). Calling it gives the current
-    :class:`WeightGrid`, differentiable in the logits (pass it to
+    Calling it gives the current :class:`WeightGrid`, differentiable in the logits (pass it to
     :class:`avatarlib.fast_snarf.FastSnarf`).
     """
 
@@ -203,6 +222,16 @@ class LearnedWeightGrid(torch.nn.Module):
         scale: float = 20.0,
         init: float = 0.001,
     ):
+        """Build the logits.
+
+        Args:
+            lo: (3,) one corner of the box.
+            hi: (3,) the opposite corner.
+            num_bones: J, >= 1.
+            resolution: (D, H, W) nodes, each >= 2.
+            scale: the logits' factor before the softmax (Fast-SNARF: 20).
+            init: every logit's initial value, so the weights start uniform (Fast-SNARF: 0.001).
+        """
         super().__init__()
         _check_box(lo, hi)
         _check_resolution(resolution)
