@@ -106,7 +106,20 @@ def image_data(
     config: AG3DConfig = CONFIG,
     progress: bool = False,
 ) -> ImageData:
-    """The collection's images at twice the rendered side, normals at the rendered side."""
+    """The collection's images at twice the rendered side, normals at the rendered side.
+
+    Args:
+        subjects: people in the collection, from ``first`` on.
+        first: the first person's index (held-out people come after the training ones).
+        views: pictures of each person.
+        config: gives the rendered side r (``config.resolution``) and the camera's focal length.
+        progress: show a progress bar while images are rendered (they are cached).
+
+    Returns:
+        :class:`~avatarlib.ag3d_training.ImageData`: rgb (N, 3, 2r, 2r), normals (N, 3, r, r),
+        bones (N, J, 4, 4), cameras (N, 4, 4), condition (N, c) and faces (N, 2), N =
+        subjects x views, subject-major.
+    """
     shots = images.image_set(
         subjects, views, first=first, resolution=2 * config.resolution, progress=progress
     )
@@ -130,7 +143,22 @@ def train(
     out: str | None = None,
     progress: bool = True,
 ) -> dict:
-    """Train one shipped model (resumable through ``work``); returns its history."""
+    """Train one shipped model, resumable, and save its EMA generator.
+
+    Args:
+        variant: ``"normal"`` (all four discriminators), ``"no_normal"`` (the image and face
+            discriminators only) or ``"fast"`` (as ``"normal"``, with Fast-SNARF's search).
+        recipe: the training recipe (:class:`~avatarlib.ag3d_training.AG3DRecipe`).
+        subjects: training people, ``VIEWS`` images each.
+        work: the folder of the resumable training state (``ag3d_<variant>_train.pt``, removed
+            once the model is saved).
+        out: where to save the model (None: the shipped checkpoint of ``variant``).
+        progress: show a progress bar.
+
+    Returns:
+        dict: the training history (lists per logged quantity, such as ``loss_g`` and
+        ``loss_d``).
+    """
     data = image_data(subjects, progress=progress)
     model, disc = build(normal=variant != "no_normal", search=_search(variant))
     state = os.path.join(work, f"ag3d_{variant}_train.pt")
@@ -161,7 +189,18 @@ def _search(variant: str) -> str:
 
 
 def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str) -> None:
-    """A trained model (its weights and config), its training history, recipe and variant."""
+    """Write a trained model (its weights and config), its training history, recipe and variant.
+
+    Args:
+        path: the file, written atomically.
+        model: the trained (EMA) generator.
+        history: its training history.
+        recipe: the recipe it was trained with.
+        variant: one of :data:`CHECKPOINTS`'s keys.
+
+    Returns:
+        None.
+    """
     save_atomic(
         path,
         {

@@ -1,10 +1,11 @@
 """gDNA's coarse stage at CPU size: the networks, their training on the world, the checkpoint.
 
 gDNA's sizes (code 64; generator 256 -> 128 -> 64 -> 64 channels to a 16 x 64 x 64 volume;
-occupancy 256 x 4; skinning and warp 128 x 4) take about a second a step on 2 cores. The course
-scales them down: code 32, generator 32 -> 16 -> 16 channels to an 8 x 32 x 32 volume, occupancy
-128 x 5 with one skip, skinning and warp 64 wide; 4 scans of 500 near points a step instead of
-16 of 2000. The feature volume spans the shape-neutral Da-pose body with 15 cm to spare.
+occupancy 256 x 4; skinning and warp 128 x 4) are slow on a CPU (the benchmark's ``gdna``
+section times a step of both). The course scales them down: code 32, generator 32 -> 16 -> 16
+channels to an 8 x 32 x 32 volume, occupancy 128 x 5 with one skip, skinning and warp 64 wide;
+4 scans of 500 near points a step instead of 16 of 2000. The feature volume spans the
+shape-neutral Da-pose body with 15 cm to spare.
 """
 
 from __future__ import annotations
@@ -64,7 +65,21 @@ def train(
     progress: bool = True,
     seed: int = 0,
 ):
-    """Train the CPU-size model and one code per scan; returns (model, codes, history)."""
+    """Train the CPU-size model and one code per scan.
+
+    Args:
+        scans: the training scans (see :func:`avatarlib.gdna_coarse.train_coarse`), such as
+            :class:`data_synth.subject.PopulationScans`.
+        recipe: the training recipe (:data:`RECIPE`: the course's values).
+        checkpoint: a file to resume from and save to.
+        progress: show a progress bar.
+        seed: seeds the networks' initial weights.
+
+    Returns:
+        tuple: the :class:`~avatarlib.gdna_coarse.CoarseModel`, the
+        :class:`~avatarlib.latent_codes.LatentCodes` (one per scan) and the history (list of
+        dicts).
+    """
     body = stick_figure_body()
     model = build(body, seed)
     codes = LatentCodes(len(scans), CODE_DIM)
@@ -75,8 +90,19 @@ def train(
 
 
 def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recipe) -> None:
-    """The trained weights and codes alone (no optimiser state), with the recipe and losses
-    (written atomically)."""
+    """Write the trained weights and codes alone (no optimiser state), with the recipe and
+    losses.
+
+    Args:
+        path: the file, written atomically.
+        model: the trained coarse model.
+        codes: its training codes.
+        history: the training history.
+        recipe: the recipe it was trained with (a dataclass).
+
+    Returns:
+        None.
+    """
     save_atomic(
         path,
         {

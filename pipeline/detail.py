@@ -75,7 +75,19 @@ def population_cache(
     model, codes, subjects: int, checkpoint: str = coarse.CHECKPOINT, progress: bool = False
 ) -> SurfaceCache:
     """The surface cache of training subjects 0..subjects-1 in their scan poses, 18 views each
-    (subject-major), kept on disk next to the world's cache and renewed with the coarse model."""
+    (subject-major), kept on disk next to the world's cache and renewed with the coarse model.
+
+    Args:
+        model: the coarse model.
+        codes: its training codes (subject i's is row i).
+        subjects: the training subjects cached, from 0.
+        checkpoint: the coarse model's file; its hash names the cache folder, so a new model
+            gets new caches.
+        progress: show a progress bar.
+
+    Returns:
+        :class:`~avatarlib.gdna_detail.SurfaceCache` of subjects x 18 images.
+    """
     folder = os.path.join(default_cache_dir(), "detail_cache", _coarse_key(checkpoint))
     os.makedirs(folder, exist_ok=True)
     scans = load_population(subjects)
@@ -130,7 +142,20 @@ def train(
     work: str | None = None,
     progress: bool = True,
 ):
-    """Train a detail model on the shipped coarse model; returns (field, codes, history)."""
+    """Train a detail model on the shipped coarse model.
+
+    Args:
+        adversarial: train with the adversarial loss (False: ``1 - cos`` alone).
+        subjects: the training subjects, from 0.
+        recipe: the training recipe (:class:`~avatarlib.gdna_detail.DetailRecipe`).
+        work: a file to save to and resume from (None: no checkpoints).
+        progress: show progress bars.
+
+    Returns:
+        tuple: the :class:`~avatarlib.gdna_detail.NormalField`, its
+        :class:`~avatarlib.latent_codes.LatentCodes` (one per subject) and the history (see
+        :func:`avatarlib.gdna_detail.train_detail`).
+    """
     model, codes, _ = coarse.load()
     cache = population_cache(model, codes, subjects, progress=progress)
     real = real_maps(subjects, progress=progress)
@@ -179,8 +204,19 @@ def load(path: str) -> tuple[NormalField, LatentCodes, list]:
 
 
 def sample_cache(model, codes, n: int, subjects: int, seed: int = 0) -> SurfaceCache:
-    """Surface caches of n new coarse people (codes from the fitted Gaussian), each in the body
-    shape and pose of a random training scan, 18 views each."""
+    """Surface caches of n new coarse people, each in the body shape and pose of a random
+    training scan, 18 views each.
+
+    Args:
+        model: the coarse model.
+        codes: its training codes; new codes are drawn from their fitted Gaussian.
+        n: new people.
+        subjects: the training scans to draw body shapes and poses from.
+        seed: seeds the codes and the scans drawn.
+
+    Returns:
+        :class:`~avatarlib.gdna_detail.SurfaceCache` of n x 18 images, person-major.
+    """
     generator = torch.Generator().manual_seed(seed)
     scans = load_population(subjects)
     body = stick_figure_body()

@@ -45,6 +45,24 @@ def evaluate(
     checkpoint: str = coarse.CHECKPOINT,
     progress: bool = True,
 ) -> dict:
+    """Measure the coarse model (see the module's docstring), write the report as JSON and
+    markdown in ``out_dir``.
+
+    Args:
+        out_dir: where ``gdna_evaluation.json`` and ``gdna_evaluation.md`` are written.
+        held_out: held-out subjects fitted, from the first after the training ones.
+        starts: codes fitted per held-out scan (gDNA: 8).
+        steps: Adam steps of each fit.
+        samples: sampled people for the diversity measurements.
+        codes_in_grid: sampled codes of the code x beta_1 grid.
+        resolution: the meshes' cells per axis.
+        checkpoint: the coarse model's file.
+        progress: show progress bars.
+
+    Returns:
+        dict: the report (``disentanglement``, ``diversity``, ``fitting``, ``seconds``...), as
+        written to the JSON file.
+    """
     from tqdm.auto import tqdm
 
     model, codes, info = coarse.load(checkpoint)

@@ -42,7 +42,20 @@ def bone_colours(weights: torch.Tensor) -> np.ndarray:
 def sample_avatars(
     model, codes, n: int, seed: int = 0, resolution: int = 128, progress: bool = True
 ) -> list[dict]:
-    """n new avatars: code z (1, Z), betas (1, K), canonical mesh and its skinning weights."""
+    """n new avatars, each a code from the codes' fitted Gaussian and a sampled body shape.
+
+    Args:
+        model: the coarse model.
+        codes: its training codes.
+        n: avatars to sample.
+        seed: seeds the codes and the body shapes.
+        resolution: the canonical meshes' cells per axis.
+        progress: show a progress bar.
+
+    Returns:
+        list of n dicts: ``z`` (1, Z), ``betas`` (1, K), the canonical mesh's ``vertices``
+        (V, 3) and ``faces`` (F, 3), and its skinning ``weights`` (V, J).
+    """
     from tqdm.auto import tqdm
 
     body = stick_figure_body()
@@ -94,9 +107,19 @@ def detail_grid(
     seed: int = 0,
     progress: bool = True,
 ) -> np.ndarray:
-    """(H, W, 3) uint8: one row per avatar, its normal maps in pose (24, 3) from the front and
-    the back, coarse then detailed by ``detail_model`` (what :func:`pipeline.detail.load`
-    returns)."""
+    """One row per avatar: its normal maps from the front and the back, coarse then detailed.
+
+    Args:
+        model: the coarse model.
+        detail_model: what :func:`pipeline.detail.load` returns, (field, codes, history).
+        people: the avatars of :func:`sample_avatars`.
+        pose: (24, 3) the pose they are shown in, axis-angle.
+        seed: seeds the detail codes, drawn from their fitted Gaussian.
+        progress: show a progress bar.
+
+    Returns:
+        (H, W, 3) uint8 picture.
+    """
     from tqdm.auto import tqdm
 
     from avatarlib.gdna_detail import render_normal_maps, surface_cache
@@ -142,7 +165,24 @@ def run(
     train: bool = False,
     progress: bool = True,
 ) -> dict:
-    """The main job; returns the paths written and the time of each stage (seconds)."""
+    """The main job: sample avatars, walk them, write pictures, meshes and ``gdna_job.json``.
+
+    Args:
+        out_dir: where everything is written.
+        avatars: new avatars to sample.
+        frames: frames of the motion.
+        motion: one of :data:`data_synth.poses.MOTIONS` (``"walk"``, ``"wave"``, ``"squat"``).
+        resolution: the canonical meshes' cells per axis.
+        seed: seeds the avatars and the detail codes.
+        checkpoint: the coarse model's file (trained first if missing).
+        train: train the coarse model first even if ``checkpoint`` exists (resumable through
+            ``out_dir/gdna_train.pt``).
+        progress: show progress bars.
+
+    Returns:
+        dict: the paths written, the time of each stage (seconds) and a summary, as written to
+        ``gdna_job.json``.
+    """
     import imageio.v2 as imageio
 
     times, start = {}, time.perf_counter()

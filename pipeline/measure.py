@@ -129,11 +129,29 @@ def fit_coarse(
     seed: int = 0,
     progress: bool = False,
 ) -> dict:
-    """gDNA's fit of the coarse model to one posed scan (a dict of
-    :func:`data_synth.scans.make_scan`; its pose is known): ``starts`` codes from the codes'
-    Gaussian, each fitted with its body shape (:func:`avatarlib.gdna_coarse.fit_scan`), meshed,
-    reposed and compared with the scan; the start of lowest Chamfer distance wins.
-    returns: its mesh (posed), code, betas and :class:`avatarlib.shape_metrics.SurfaceDistances`."""
+    """gDNA's fit of the coarse model to one posed scan whose pose is known: ``starts`` codes
+    from the codes' Gaussian, each fitted with its body shape
+    (:func:`avatarlib.gdna_coarse.fit_scan`), meshed, reposed and compared with the scan; the
+    start of lowest Chamfer distance wins.
+
+    Args:
+        model: the coarse model.
+        codes: its training codes.
+        scan: a dict of :func:`data_synth.scans.make_scan`.
+        starts: codes fitted at once (gDNA: 8).
+        steps: Adam steps of the fit.
+        code_reg: weight of |z|^2 (see :func:`avatarlib.gdna_coarse.fit_scan`).
+        resolution: the meshes' cells per axis.
+        seed: seeds the starting codes, the point batches and the meshes' samples.
+        progress: show a progress bar.
+
+    Returns:
+        dict of the winner: ``vertices`` (V, 3) posed, ``faces`` (F, 3), ``z`` (1, Z),
+        ``betas`` (1, K) and ``distances``, a :class:`avatarlib.shape_metrics.SurfaceDistances`.
+
+    Raises:
+        ValueError: if no start gave a surface.
+    """
     from avatarlib.gdna_coarse import fit_scan
     from avatarlib.shape_metrics import mesh_distances
     from data_synth.subject import canonical_bones
@@ -183,7 +201,19 @@ def fit_naked_body(
     scan: dict, steps: int = 300, lr: float = 0.05, points: int = 4000, seed: int = 0
 ) -> dict:
     """The baseline: the naked body model in the scan's pose, its shape fitted by Adam on the
-    symmetric Chamfer distance between its vertices and the scan's surface points."""
+    symmetric Chamfer distance between its vertices and the scan's surface points.
+
+    Args:
+        scan: a dict of :func:`data_synth.scans.make_scan`.
+        steps: Adam steps.
+        lr: Adam's learning rate.
+        points: surface points sampled on the scan.
+        seed: seeds those samples and the meshes' samples.
+
+    Returns:
+        dict: ``vertices`` (V, 3) posed, ``faces`` (F, 3), ``betas`` (1, K) and ``distances``,
+        a :class:`avatarlib.shape_metrics.SurfaceDistances`.
+    """
     import trimesh
 
     from avatarlib.shape_metrics import mesh_distances
