@@ -22,17 +22,23 @@ from .skeleton import JOINT, PARENTS, REST_JOINTS
 
 
 class Figure:
-    """Signed distance and colour parts of one clothed subject in one pose.
-
-    prims: the subject's primitives; betas: (K,) shape; pose: (24, 3) axis-angle;
-    joints_of_shape: callable betas (K,) -> (24, 3) rest joints of that shape (the body model's
-    regressor, so that the figure and the body model share a skeleton); wrinkles: see
-    :func:`data_synth.sdf.primitive_distances`.
-    """
+    """Signed distance and colour parts of one clothed subject in one pose."""
 
     def __init__(
         self, prims: Primitives, betas, pose, joints_of_shape=None, wrinkles=None, transl=None
     ):
+        """Pose the subject's primitives.
+
+        Args:
+            prims: the subject's primitives.
+            betas: (K,) body shape.
+            pose: (24, 3) axis-angle.
+            joints_of_shape: callable betas (K,) -> (24, 3) rest joints of that shape (the body
+                model's regressor, so that the figure and the body model share a skeleton);
+                None: the template's rest joints.
+            wrinkles: see :func:`data_synth.sdf.primitive_distances` (None: no wrinkles).
+            transl: (3,) a translation of the whole figure, or None.
+        """
         betas = np.asarray(betas, dtype=np.float64)
         pose = np.asarray(pose, dtype=np.float64)
         joints = REST_JOINTS if joints_of_shape is None else joints_of_shape(betas)

@@ -73,9 +73,17 @@ def render_image(
 ):
     """One picture of a posed figure.
 
-    figure: a :class:`data_synth.figure.Figure`; colours: (P, 3) the subject's palette by part;
-    vertices (V, 3), faces (F, 3): its scan mesh; camera: (4, 4) world to camera.
-    returns: rgb (H, W, 3) in [0, 1], mask (H, W) bool, normals (H, W, 3) in camera axes.
+    Args:
+        figure: a :class:`data_synth.figure.Figure`.
+        colours: (P, 3) the subject's palette by part.
+        vertices: (V, 3) its scan mesh's vertices.
+        faces: (F, 3) the mesh's triangles.
+        camera: (4, 4) world to camera.
+        resolution: H = W, the image side.
+        focal: the focal length in pixels at ``RESOLUTION`` (scaled with ``resolution``).
+
+    Returns:
+        tuple: rgb (H, W, 3) in [0, 1], mask (H, W) bool, normals (H, W, 3) in camera axes.
     """
     focal = focal * resolution / RESOLUTION
     R, t = camera[:3, :3], camera[:3, 3]
@@ -96,8 +104,19 @@ def render_image(
 def subject_images(
     seed: int, index: int, scan: dict, views: int, resolution: int = RESOLUTION
 ) -> dict:
-    """``views`` pictures of one scan from cameras drawn for it: rgb (V, H, W, 3) uint8, masks
-    (V, H, W), normals (V, H, W, 3) float16, cameras (V, 4, 4), angles (V, 2)."""
+    """``views`` pictures of one scan from cameras drawn for it.
+
+    Args:
+        seed: the world.
+        index: the subject's index (with ``seed``, it seeds the cameras).
+        scan: the subject's scan (:func:`data_synth.scans.make_scan`).
+        views: V, the pictures.
+        resolution: H = W, the image side.
+
+    Returns:
+        dict of numpy arrays: rgb (V, H, W, 3) uint8, masks (V, H, W), normals (V, H, W, 3)
+        float16, cameras (V, 4, 4), angles (V, 2).
+    """
     identity = subject(seed, index)
     figure = subject_figure(identity, scan["pose"])
     colours = torch.tensor(json.loads(str(scan["identity"]))["colours"], dtype=torch.float32)
@@ -127,9 +146,19 @@ def image_set(
     """The image collection: ``views`` pictures of each of subjects first.. in their scan pose
     (the scans of :func:`data_synth.subject.load_population`), cached.
 
-    returns: rgb (N, H, W, 3) float in [0, 1], masks (N, H, W) bool, normals (N, H, W, 3),
-    cameras (N, 4, 4) world to camera, angles (N, 2) azimuth and elevation, poses (N, 24, 3),
-    betas (N, K), subject (N,) long; subject-major.
+    Args:
+        num_subjects: subjects, >= 1.
+        views: pictures of each, >= 1.
+        seed: the world.
+        first: the first subject's index.
+        resolution: H = W, the image side, >= 8.
+        cache_dir: the cache's folder (None: the default cache).
+        progress: show a progress bar.
+
+    Returns:
+        dict: rgb (N, H, W, 3) float in [0, 1], masks (N, H, W) bool, normals (N, H, W, 3),
+        cameras (N, 4, 4) world to camera, angles (N, 2) azimuth and elevation, poses
+        (N, 24, 3), betas (N, K), subject (N,) long; subject-major.
     """
     if views < 1 or resolution < 8:
         raise ValueError(f"views, resolution: expected >= 1 and >= 8, got {views}, {resolution}")

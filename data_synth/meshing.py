@@ -22,10 +22,16 @@ def _grid(lo, shape, step):
 def extract_mesh(sdf, lo, hi, step: float, levels: int = 3, band: float = 1.5):
     """Mesh of ``{sdf < 0}`` inside the box ``[lo, hi]``.
 
-    sdf: callable (N, 3) -> (N,); lo, hi: (3,) box corners; step: finest grid spacing;
-    levels: number of grids (the coarsest has spacing ``step * 2 ** (levels - 1)``);
-    band: nodes within ``band`` coarser cells of the surface are evaluated exactly.
-    returns: vertices (V, 3) float64, faces (F, 3) int64
+    Args:
+        sdf: callable (N, 3) -> (N,).
+        lo: (3,) the box's low corner.
+        hi: (3,) its high corner.
+        step: the finest grid's spacing.
+        levels: number of grids (the coarsest has spacing ``step * 2 ** (levels - 1)``).
+        band: nodes within ``band`` coarser cells of the surface are evaluated exactly.
+
+    Returns:
+        tuple: vertices (V, 3) float64, faces (F, 3) int64.
     """
     factor = 2 ** (levels - 1)
     lo = torch.as_tensor(lo, dtype=torch.float32) - 2 * step * factor

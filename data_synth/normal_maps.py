@@ -50,8 +50,19 @@ def render_normal_map(
 ):
     """The normal map of one posed figure from one view.
 
-    figure: a :class:`data_synth.figure.Figure`; vertices (V, 3), faces (F, 3): its scan mesh.
-    returns: normals (H, W, 3) in camera axes (``BACKGROUND`` off the figure), mask (H, W) bool.
+    Args:
+        figure: a :class:`data_synth.figure.Figure`.
+        vertices: (V, 3) its scan mesh's vertices.
+        faces: (F, 3) the mesh's triangles.
+        azimuth: the view's turn about the vertical axis, radians.
+        resolution: H = W, pixels a side (gDNA: 256).
+        extent: metres the image spans.
+        centre: (x, y) the image is centred on.
+        steps: regula falsi steps of :func:`exact_hits`.
+
+    Returns:
+        tuple: normals (H, W, 3) in camera axes (``BACKGROUND`` off the figure), mask (H, W)
+        bool.
     """
     R = view_rotation(float(azimuth))
     fragments = rasterize(vertices @ R.T, faces, resolution, extent, centre)
@@ -67,10 +78,20 @@ def render_normal_map(
 def exact_hits(
     figure, hits: torch.Tensor, towards: torch.Tensor, shell: float = SHELL, steps: int = 8
 ) -> torch.Tensor:
-    """Mesh hits (M, 3) moved onto the figure's exact surface along their rays: regula falsi on
-    the distance between hit + shell * towards (outside) and hit - shell * towards (inside),
-    towards (M, 3) the unit direction back to the camera. A hit whose shell does not bracket
-    the surface stays where it is. returns: (M, 3)."""
+    """Mesh hits moved onto the figure's exact surface along their rays: regula falsi on the
+    distance between hit + shell * towards (outside) and hit - shell * towards (inside). A hit
+    whose shell does not bracket the surface stays where it is.
+
+    Args:
+        figure: a :class:`data_synth.figure.Figure`.
+        hits: (M, 3) the mesh hits.
+        towards: (M, 3) the unit directions back to the camera.
+        shell: metres searched on either side of each hit.
+        steps: regula falsi steps.
+
+    Returns:
+        (M, 3) the points.
+    """
     t_out, t_in = torch.full((len(hits),), shell), torch.full((len(hits),), -shell)
     at = lambda t: hits + t[:, None] * towards
     d_out, d_in = figure.sdf(at(t_out)), figure.sdf(at(t_in))
@@ -91,7 +112,18 @@ def exact_hits(
 def subject_normal_maps(
     seed: int, index: int, scan: dict, views: int = VIEWS, resolution: int = RESOLUTION
 ) -> dict:
-    """All views of one scan of subject ``index``: normals (V, H, W, 3) float16, masks (V, H, W)."""
+    """All views of one scan of subject ``index``.
+
+    Args:
+        seed: the world.
+        index: the subject's index.
+        scan: its scan (:func:`data_synth.scans.make_scan`).
+        views: V, views evenly spaced in azimuth (gDNA: 18).
+        resolution: H = W, pixels a side.
+
+    Returns:
+        dict of numpy arrays: normals (V, H, W, 3) float16, masks (V, H, W).
+    """
     figure = subject_figure(subject(seed, index), scan["pose"])
     vertices = torch.as_tensor(scan["vertices"])
     faces = torch.as_tensor(scan["faces"]).long()
@@ -105,9 +137,22 @@ def subject_normal_maps(
 def per_scan(
     kind: str, num_subjects: int, seed: int, first: int, cache_dir, progress: bool, build, **config
 ) -> tuple[list, list]:
-    """(scans, results): for each scan of :func:`data_synth.subject.load_population`'s set
-    (subjects first..), ``build(index, scan)`` -> dict of arrays, cached under ``kind`` with
-    ``config`` in its key."""
+    """For each scan of :func:`data_synth.subject.load_population`'s set, ``build``'s arrays,
+    cached.
+
+    Args:
+        kind: the cache's subfolder, and the progress bar's label.
+        num_subjects: subjects, >= 1.
+        seed: the world.
+        first: the first subject's index.
+        cache_dir: the cache's folder (None: the default cache).
+        progress: show a progress bar.
+        build: ``build(index, scan)`` -> dict of arrays.
+        **config: what else ``build``'s result depends on, put in the cache key.
+
+    Returns:
+        tuple: the scans (dicts) and the results (dicts of arrays), subject-major.
+    """
     if num_subjects < 1:
         raise ValueError(f"num_subjects: expected >= 1, got {num_subjects}")
     scans = scan_set(
@@ -138,8 +183,18 @@ def normal_map_set(
 ) -> dict:
     """The normal maps of the scans of :func:`data_synth.subject.load_population`, cached.
 
-    returns: normals (S, V, H, W, 3) float32 tensor, masks (S, V, H, W) bool tensor,
-    azimuths (V,).
+    Args:
+        num_subjects: S, the subjects, >= 1.
+        seed: the world.
+        first: the first subject's index.
+        views: V, views evenly spaced in azimuth, >= 1 (gDNA: 18).
+        resolution: H = W, pixels a side, >= 8 (gDNA: 256).
+        cache_dir: the cache's folder (None: the default cache).
+        progress: show a progress bar.
+
+    Returns:
+        dict: normals (S, V, H, W, 3) float32 tensor, masks (S, V, H, W) bool tensor,
+        azimuths (V,).
     """
     if views < 1 or resolution < 8:
         raise ValueError(f"views, resolution: expected >= 1 and >= 8, got {views}, {resolution}")

@@ -40,10 +40,18 @@ def render_meshes(
 ) -> np.ndarray:
     """Render meshes side by side along x.
 
-    meshes: list of (vertices (V, 3), faces (F, 3), colours (V, 3) uint8 or None).
-    view: direction from the centre to the camera (SMPL axes: y up, z forward).
-    centre, extent: the point looked at and the height (metres) that fills the view.
-    returns: (H, W, 3) uint8 image
+    Args:
+        meshes: list of (vertices (V, 3), faces (F, 3), colours (V, 3) uint8 or None); None
+            colours are a light grey.
+        size: (width, height) of the picture in pixels (ignored with a ``plotter``).
+        spacing: metres between neighbouring meshes.
+        view: direction from the centre to the camera (SMPL axes: y up, z forward).
+        plotter: an off-screen ``pyvista.Plotter`` to reuse (None: one made and closed here).
+        centre: the point looked at.
+        extent: the height (metres) that fills the view.
+
+    Returns:
+        (H, W, 3) uint8 image.
     """
     import pyvista as pv
 
@@ -96,7 +104,15 @@ def write_grid(rows, path: str, cell=(220, 300), view=SIDE) -> str:
 def write_animation(frames, path: str, size, view=SIDE, fps: int = 8) -> str:
     """A looping GIF at ``path``: each frame the meshes of ``frames[t]`` side by side.
 
-    frames: list over time of lists of meshes; size: (width, height) of the GIF in pixels.
+    Args:
+        frames: list over time of lists of meshes (as :func:`render_meshes` takes them).
+        path: the GIF's file.
+        size: (width, height) of the GIF in pixels.
+        view: direction from the centre to the camera (default: a three-quarter view).
+        fps: frames per second.
+
+    Returns:
+        str: ``path``.
     """
     import imageio.v2 as imageio
     import pyvista as pv

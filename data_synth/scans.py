@@ -56,9 +56,9 @@ def posed_body_bounds(betas, pose, margin: float = 0.15):
 
     The box places the meshing grid of a scan, so it must not depend on the process that builds
     it: in float32 the body's matrix products round differently with one thread and with two,
-    the box moved by 1e-7 m, the mesh by 1e-5 m, and the area-weighted surface samples (which
-    pick faces by cumulative area) by up to 2 cm. Float64 and rounding outwards to millimetres
-    make it the same box in every process.
+    which moves the box by a rounding error, the mesh by more, and the area-weighted surface
+    samples (which pick faces by cumulative area) by centimetres. Float64 and rounding outwards
+    to millimetres make it the same box in every process.
     """
     out = _body()(
         torch.tensor([betas], dtype=torch.float64), torch.tensor(pose[None], dtype=torch.float64)
@@ -76,7 +76,24 @@ def make_scan(
     seed: int = 0,
     sigma: float = 0.01,
 ) -> dict:
-    """One scan as a dict of arrays (see the module docstring)."""
+    """One scan as a dict of arrays (see the module docstring).
+
+    Args:
+        identity: the subject (:func:`subject`).
+        pose: (24, 3) axis-angle, a numpy array.
+        n_near: near-surface points, >= 0.
+        n_box: points uniform in the padded bounding box, >= 0.
+        n_surface: surface samples, >= 0.
+        seed: seeds the samples.
+        sigma: the near points' N(0, sigma^2) offset per axis (SNARF and gDNA: 0.01).
+
+    Returns:
+        dict of numpy arrays: ``vertices`` (V, 3), ``faces`` (F, 3), ``vertex_parts`` (V,),
+        ``surface_points`` and ``surface_normals`` (S, 3), ``near_points`` (n_near, 3) and
+        ``near_occupancy`` (n_near,) bool, ``box_points`` (n_box, 3) and ``box_occupancy``
+        (n_box,) bool, ``box_bounds`` (2, 3), ``betas`` (K,), ``pose`` (24, 3), ``transl``
+        (3,) and ``identity`` (its JSON).
+    """
     rng = np.random.default_rng(seed)
     figure = subject_figure(identity, pose)
     lo, hi = posed_body_bounds(identity.betas, pose)
@@ -150,9 +167,23 @@ def scan_set(
 ) -> list[dict]:
     """Scans of ``num_subjects`` subjects from index ``first`` on, ``frames`` poses each, cached.
 
-    The same subject (seed, index) is the same person whatever ``num_subjects`` is. Missing
-    scans are built by ``workers`` processes (default: one per core).
-    returns: a list of scans (dicts, see :func:`make_scan`), subject-major.
+    The same subject (seed, index) is the same person whatever ``num_subjects`` is.
+
+    Args:
+        num_subjects: subjects, >= 1.
+        seed: the world.
+        poses: ``"random"`` or the name of a scripted motion (:data:`data_synth.poses.MOTIONS`).
+        frames: poses per subject, >= 1.
+        n_near: near-surface points per scan, >= 0.
+        n_box: box points per scan, >= 0.
+        n_surface: surface samples per scan, >= 0.
+        cache_dir: the cache's folder (None: the default cache).
+        workers: processes building the missing scans (None: one per core).
+        progress: show a progress bar.
+        first: the first subject's index, >= 0.
+
+    Returns:
+        list[dict]: the scans (see :func:`make_scan`), subject-major.
     """
     if num_subjects < 1 or frames < 1 or first < 0:
         raise ValueError(

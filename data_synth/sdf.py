@@ -71,7 +71,22 @@ class Primitives:
 
 
 def capsule(x, y, z, a, b, ra, rb, scale) -> torch.Tensor:
-    """Tapered capsule from ``a`` (radius ``ra``) to ``b`` (radius ``rb``).  x, y, z: (P, N)."""
+    """Distance to a tapered capsule from ``a`` (radius ``ra``) to ``b`` (radius ``rb``), one per
+    primitive, in coordinates divided by ``scale`` per axis.
+
+    Args:
+        x: (P, N) the points' x in each primitive's frame.
+        y: (P, N) their y.
+        z: (P, N) their z.
+        a: (P, 3) the capsules' starts.
+        b: (P, 3) their ends.
+        ra: (P,) their radii at ``a``.
+        rb: (P,) their radii at ``b``.
+        scale: (P, 3) each capsule's coordinate scale.
+
+    Returns:
+        (P, N) distances.
+    """
     a, b = a / scale, b / scale
     px, py, pz = (
         x / scale[:, :1] - a[:, :1],
@@ -92,7 +107,18 @@ def capsule(x, y, z, a, b, ra, rb, scale) -> torch.Tensor:
 
 
 def ellipsoid(x, y, z, centre, radii) -> torch.Tensor:
-    """Ellipsoid distance bound k0 (k0 - 1) / k1 (Quilez).  x, y, z: (P, N)."""
+    """Ellipsoid distance bound k0 (k0 - 1) / k1 (Quilez).
+
+    Args:
+        x: (P, N) the points' x in each primitive's frame.
+        y: (P, N) their y.
+        z: (P, N) their z.
+        centre: (P, 3) the ellipsoids' centres.
+        radii: (P, 3) their radii.
+
+    Returns:
+        (P, N) distance bounds.
+    """
     q = [c - centre[:, i : i + 1] for i, c in enumerate((x, y, z))]
     k0 = sum((qi / radii[:, i : i + 1]).square() for i, qi in enumerate(q)).sqrt()
     k1 = sum((qi / radii[:, i : i + 1].square()).square() for i, qi in enumerate(q)).sqrt()
@@ -103,7 +129,7 @@ def smooth_min(d: torch.Tensor, k: float, dim: int = 0) -> torch.Tensor:
     """Log-sum-exp smooth minimum; blends surfaces within about ``k`` of each other.
 
     The exponent is clamped at -30: the terms it cuts are below 1e-13 of the sum, and exp of
-    arguments under -87 returns float32 denormals, which are ten times slower on a CPU.
+    arguments under -87 returns float32 denormals, which are much slower on a CPU.
     """
     m = d.min(dim, keepdim=True).values
     return (m - k * torch.exp(((m - d) / k).clamp_min(-30)).sum(dim, keepdim=True).log()).squeeze(
@@ -114,9 +140,16 @@ def smooth_min(d: torch.Tensor, k: float, dim: int = 0) -> torch.Tensor:
 def primitive_distances(prims: Primitives, x, y, z, wrinkles=None) -> torch.Tensor:
     """Distance to every primitive.
 
-    x, y, z: (P, N) coordinates of the points in each primitive's neutral bone frame.
-    wrinkles: None or (amplitude, k (W, 3), phase (W,)): plane waves on wrinkled primitives.
-    returns: (P, N)
+    Args:
+        prims: the primitives (capsules first).
+        x: (P, N) the points' x in each primitive's neutral bone frame.
+        y: (P, N) their y.
+        z: (P, N) their z.
+        wrinkles: None or (amplitude, k (W, 3), phase (W,)): plane waves on wrinkled
+            primitives.
+
+    Returns:
+        (P, N) distances.
     """
     c = int((prims.kind == CAPSULE).sum())  # capsules come first (see Primitives.from_list)
     d = torch.cat(
@@ -152,11 +185,18 @@ def combine(
     seam: float = 0.003,
     with_owner: bool = False,
 ):
-    """Figure distance, and optionally the primitive that owns each point.
+    """Figure distance, and optionally the primitive that owns each point. Carved primitives are
+    subtracted.
 
-    d: (P, N) primitive distances. Body primitives are blended smoothly (``blend``), garments are
-    joined to the body with a narrow blend (``seam``), and carved primitives are subtracted.
-    returns: distance (N,), or (distance (N,), owner primitive index (N,))
+    Args:
+        prims: the primitives.
+        d: (P, N) primitive distances.
+        blend: body primitives are blended smoothly within about this distance (metres).
+        seam: garments are joined to the body with this narrow blend (metres).
+        with_owner: also return the owning primitive of each point.
+
+    Returns:
+        distance (N,), or (distance (N,), owner primitive index (N,)).
     """
     body, cloth, carve = (prims.group == g for g in (BODY, CLOTH, CARVE))
     total = smooth_min(d[body], blend)

@@ -66,7 +66,19 @@ class Subject:
         n_box: int = 2_500,
         n_surface: int = 5_000,
     ) -> SubjectScans:
-        """This subject's scans in ``frames`` poses (random, or a scripted motion), cached."""
+        """This subject's scans in ``frames`` poses (random, or a scripted motion), cached.
+
+        Args:
+            poses: ``"random"`` or the name of a scripted motion (:data:`data_synth.poses.MOTIONS`).
+            frames: T, the poses, >= 1.
+            n_near: near-surface points per scan.
+            n_box: box points per scan.
+            n_surface: surface samples per scan.
+
+        Returns:
+            :class:`SubjectScans`: near (T, n_near, 3), near_inside (T, n_near), box
+            (T, n_box, 3), box_inside (T, n_box), bones (T, J, 4, 4) and poses (T, J, 3).
+        """
         scans = scan_set(1, self.seed, poses, frames, n_near, n_box, n_surface, first=self.index)
 
         def stack(key, dtype=torch.float32):
@@ -106,7 +118,20 @@ def load_population(
     progress: bool = False,
 ) -> PopulationScans:
     """One scan each of subjects ``first`` to ``first + num_subjects - 1`` of the world
-    ``seed``, each in its own random pose (gDNA's setting), cached."""
+    ``seed``, each in its own random pose (gDNA's setting), cached.
+
+    Args:
+        num_subjects: T, the subjects, >= 1.
+        seed: the world.
+        first: the first subject's index, >= 0.
+        n_near: near-surface points per scan.
+        n_box: box points per scan.
+        progress: show a progress bar.
+
+    Returns:
+        :class:`PopulationScans`: the fields of :class:`SubjectScans` (bones from each body's
+        canonical Da-pose), betas (T, K) and canonical joints (T, J, 3).
+    """
     scans = scan_set(
         num_subjects, seed, "random", 1, n_near, n_box, 0, first=first, progress=progress
     )

@@ -18,7 +18,16 @@ def render_world(
 ) -> dict:
     """Write ``world.png`` (subjects x poses along ``motion``) and ``world.gif`` to ``out_dir``.
 
-    returns: the paths written.
+    Args:
+        out_dir: the folder written to (created if missing).
+        subjects: subjects, one row each.
+        frames: poses along the motion.
+        motion: the name of a scripted motion (:data:`data_synth.poses.MOTIONS`).
+        seed: the world.
+        cache_dir: the scans' cache folder (None: the default cache).
+
+    Returns:
+        dict: the paths written, ``grid`` and ``animation``.
     """
     os.makedirs(out_dir, exist_ok=True)
     scans = scan_set(
