@@ -35,19 +35,28 @@ Legend: ``B`` batch, ``N`` posed points, ``K`` seeds, ``M`` candidates, ``J`` bo
 
 from __future__ import annotations
 
+import time
 import warnings
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
 
 from ._checks import check_number, check_same, check_tensor
-from .snarf import SNARF_SEED_BONES, Correspondences, seed_points, unique_candidates
+from .snarf import (
+    SNARF_SEED_BONES,
+    Correspondences,
+    implicit_step,
+    inverse3,
+    jacobian,
+    seed_points,
+    unique_candidates,
+)
 from .weight_grid import WeightGrid
 
 #: Below this many active candidates a step runs eagerly (compiling for tiny sizes costs more).
 _COMPILE_MIN_ROWS = 256
-#: The active set is compacted when more than this share of it has finished (any share from 0
-#: to 1/2 measured the same; never compacting is 1.4x slower).
+#: The active set is compacted when more than this share of it has finished.
 _COMPACT = 0.25
 
 
@@ -65,6 +74,11 @@ class FastCorrespondences(NamedTuple):
     residual: torch.Tensor  # (B, N, K) |g| at each candidate
     J_inv: torch.Tensor  # (B, N, K, 3, 3) Broyden's inverse Jacobian at each candidate
     steps: torch.Tensor  # (B, N, K) long: steps taken
+
+    @property
+    def correspondences(self) -> Correspondences:
+        """The candidates as chapter 2's :class:`~avatarlib.snarf.Correspondences`."""
+        return Correspondences(self.points, self.valid, self.residual)
 
 
 def transform_grid(weights: WeightGrid, bones: torch.Tensor) -> TransformGrid:
@@ -140,27 +154,10 @@ def lookup(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
     return trilinear(transforms.values, x.reshape(-1, 3), offset, lo, spacing).view(B, M, 3, 4)
 
 
-def inverse3(A: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) inverses by the adjugate; the identity where A is singular or not finite."""
-    a, b, c, d, e, f, g, h, i = A.flatten(-2).unbind(-1)
-    cof = torch.stack(
-        [
-            e * i - f * h,
-            c * h - b * i,
-            b * f - c * e,
-            f * g - d * i,
-            a * i - c * g,
-            c * d - a * f,
-            d * h - e * g,
-            b * g - a * h,
-            a * e - b * d,
-        ],
-        -1,
-    ).unflatten(-1, (3, 3))
-    det = a * cof[..., 0, 0] + b * cof[..., 1, 0] + c * cof[..., 2, 0]
-    ok = (det.abs() > 1e-12) & torch.isfinite(det)
-    eye = torch.eye(3, dtype=A.dtype, device=A.device)
-    return torch.where(ok[..., None, None], cof / torch.where(ok, det, 1)[..., None, None], eye)
+def skin(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
+    """(B, M, 3) T(x) [x; 1]: points x (B, M, 3) skinned by their interpolated transforms."""
+    T = lookup(transforms, x)
+    return (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
 
 
 def _matvec(A: tuple, v: tuple) -> tuple:
@@ -340,12 +337,7 @@ def search(
 def exact_jacobian(transforms: TransformGrid, x: torch.Tensor) -> torch.Tensor:
     """(B, M, 3, 3) the exact Jacobian dg/dx_c at canonical points x (B, M, 3): the blended
     rotation plus the variation of the interpolated transform (3 backward passes)."""
-    with torch.enable_grad():
-        x = x.detach().requires_grad_(True)
-        T = lookup(transforms._replace(values=transforms.values.detach()), x)
-        y = (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
-        rows = [torch.autograd.grad(y[..., i].sum(), x, retain_graph=i < 2)[0] for i in range(3)]
-    return torch.stack(rows, -2)
+    return jacobian(lambda p: skin(transforms._replace(values=transforms.values.detach()), p), x)
 
 
 def implicit_points(
@@ -374,12 +366,9 @@ def implicit_points(
         corr.J_inv.reshape(B, N * K, 3, 3)
         if jacobian == "broyden"
         else inverse3(exact_jacobian(transforms, x))
-    ).detach()
-    T = lookup(transforms, x)
-    xd = (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
+    )
     target = posed[:, :, None].expand(-1, -1, K, -1).reshape(B, N * K, 3)
-    dg = (xd - xd.detach()) - (target - target.detach())  # zero in value, g's variation
-    moved = x - (J_inv @ dg[..., None])[..., 0]
+    moved = implicit_step(x, skin(transforms, x), target, J_inv)
     return torch.where(corr.valid.reshape(B, N * K, 1), moved, x).view(B, N, K, 3)
 
 
@@ -453,11 +442,20 @@ class FastSnarf:
             self.polish,
             self.compile,
         )
-        corr = unique_candidates(Correspondences(fast.points, fast.valid, fast.residual), 1e-4)
-        fast = fast._replace(valid=corr.valid)
+        fast = unique_candidates(fast, 1e-4)
         points = (
             implicit_points(fast, posed, transforms, self.jacobian)
             if torch.is_grad_enabled()
             else fast.points
         )
-        return corr, points
+        return fast.correspondences, points
+
+
+def median_time(fn: Callable[[], object], repeats: int = 3) -> float:
+    """The median wall-clock seconds of ``repeats`` calls of fn()."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return sorted(times)[len(times) // 2]

@@ -66,21 +66,59 @@ def skin_rows(
     return (T[..., :3] @ x[..., None])[..., 0] + T[..., 3]
 
 
+def jacobian(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) the exact Jacobian of a pointwise map fn: (..., 3) -> (..., 3) at x, by 3
+    backward passes (one per output coordinate). fn's parameters should be detached."""
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        y = fn(x)
+        rows = [torch.autograd.grad(y[..., i].sum(), x, retain_graph=i < 2)[0] for i in range(3)]
+    return torch.stack(rows, -2)
+
+
 def skinning_jacobian(
     x: torch.Tensor, weights_fn: WeightsFn, bones: torch.Tensor, batch: torch.Tensor
 ) -> torch.Tensor:
     """(M, 3, 3) exact Jacobian d(skinned x)/dx, weights' variation included (3 backward passes)."""
-    with torch.enable_grad():
-        x = x.detach().requires_grad_(True)
-        y = skin_rows(x, weights_fn, bones.detach(), batch)
-        rows = [torch.autograd.grad(y[:, i].sum(), x, retain_graph=i < 2)[0] for i in range(3)]
-    return torch.stack(rows, 1)
+    return jacobian(lambda p: skin_rows(p, weights_fn, bones.detach(), batch), x)
 
 
-def _safe_inverse(J: torch.Tensor) -> torch.Tensor:
-    inv, info = torch.linalg.inv_ex(J)
-    bad = (info != 0) | ~torch.isfinite(inv).flatten(1).all(1)
-    return torch.where(bad[:, None, None], torch.eye(3, dtype=J.dtype, device=J.device), inv)
+def inverse3(A: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) inverses by the adjugate; the identity where A is singular or not finite.
+
+    Element-wise, so that ``torch.compile`` can fuse it (:mod:`avatarlib.fast_snarf`)."""
+    a, b, c, d, e, f, g, h, i = A.flatten(-2).unbind(-1)
+    cof = torch.stack(
+        [
+            e * i - f * h,
+            c * h - b * i,
+            b * f - c * e,
+            f * g - d * i,
+            a * i - c * g,
+            c * d - a * f,
+            d * h - e * g,
+            b * g - a * h,
+            a * e - b * d,
+        ],
+        -1,
+    ).unflatten(-1, (3, 3))
+    det = a * cof[..., 0, 0] + b * cof[..., 1, 0] + c * cof[..., 2, 0]
+    ok = (det.abs() > 1e-12) & torch.isfinite(det)
+    eye = torch.eye(3, dtype=A.dtype, device=A.device)
+    return torch.where(ok[..., None, None], cof / torch.where(ok, det, 1)[..., None, None], eye)
+
+
+def implicit_step(
+    x: torch.Tensor, skinned: torch.Tensor, target: torch.Tensor, J_inv: torch.Tensor
+) -> torch.Tensor:
+    """(..., 3) roots x (detached) re-attached by the implicit function theorem (SNARF Eq. 12-13).
+
+    skinned: (..., 3) the skinning of x, differentiable in the parameters theta; target: (..., 3)
+    the posed points; J_inv: (..., 3, 3) the inverse Jacobian of g = skinned - target at x.
+    The value is x; the gradient is dx_c/dtheta = -J^{-1} dg/dtheta.
+    """
+    dg = (skinned - skinned.detach()) - (target - target.detach())  # zero in value, g's variation
+    return x - (J_inv.detach() @ dg[..., None])[..., 0]
 
 
 def seed_points(posed: torch.Tensor, bones: torch.Tensor, seed_bones) -> torch.Tensor:
@@ -159,7 +197,7 @@ def correspondences(
             else:
                 J = blended_rows(_weights(weights_fn, x0, batch, bones), bones, batch)[..., :3]
             g = lambda x, rows: skin_rows(x, weights_fn, bones, batch[rows]) - target[rows]
-            result = broyden(g, x0, _safe_inverse(J), max_steps, cvg_thresh, dvg_thresh)
+            result = broyden(g, x0, inverse3(J), max_steps, cvg_thresh, dvg_thresh)
             for acc, value in zip(
                 out,
                 (
@@ -189,9 +227,10 @@ def unique_candidates(corr: Correspondences, tol: float = 1e-3) -> Correspondenc
     """The same candidates, with each valid one that lies within ``tol`` of an earlier valid
     candidate of the same point flagged invalid (Fast-SNARF's de-duplication).
 
-    Seeds often converge to the same root (about 8 of 9 near the middle of a limb); keeping one
-    copy saves the networks and the implicit gradient that work, and stops a root found by many
-    seeds from outweighing the others in a soft blend. tol > 0.
+    Seeds often converge to the same root; keeping one copy saves the networks and the implicit
+    gradient that work, and stops a root found by many seeds from outweighing the others in a
+    soft blend. tol > 0. corr may also be a :class:`~avatarlib.fast_snarf.FastCorrespondences`:
+    the result has corr's type.
     """
     _check_corr(corr, {})
     check_number("tol", tol, 0, strict=True)
@@ -200,6 +239,49 @@ def unique_candidates(corr: Correspondences, tol: float = 1e-3) -> Correspondenc
     earlier = torch.ones(K, K, dtype=torch.bool, device=d.device).tril(-1)  # [k, j]: j < k
     duplicate = ((d < tol) & corr.valid[..., None, :] & earlier).any(-1)
     return corr._replace(valid=corr.valid & ~duplicate)
+
+
+def roots_found(a: Correspondences, b: Correspondences, tol: float) -> tuple[float, torch.Tensor]:
+    """The share of a's valid candidates with a valid candidate of b (same point) within tol,
+    and the distances (V,) from each of a's V valid candidates to b's nearest (inf if none)."""
+    d = (a.points[..., :, None, :] - b.points[..., None, :, :]).norm(dim=-1)  # (B, N, K, K')
+    d = d.masked_fill(~b.valid[..., None, :], float("inf")).amin(-1)[a.valid]
+    return (d < tol).double().mean().item(), d
+
+
+def surface_points(
+    weights_fn: WeightsFn,
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    bones: torch.Tensor,
+    count: int,
+    seed: int = 0,
+    noise: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posed points with known canonical origins: the searches' test problem.
+
+    Args:
+        weights_fn: the canonical skinning field that skins the samples forward.
+        vertices, faces: (V, 3), (F, 3) the canonical body mesh.
+        bones: (1, J, 4, 4) bone transforms relative to the canonical pose.
+        count: N, samples of the mesh's surface (trimesh, drawn with ``seed``).
+        noise: the standard deviation of a Gaussian move of the posed points, drawn with
+            ``generator``; with noise some points leave the surface.
+
+    Returns:
+        canonical (N, 3) the samples, and posed (1, N, 3) them skinned forward and moved.
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices.numpy(), faces.numpy(), process=False)
+    samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    canonical = torch.tensor(samples, dtype=torch.float32)
+    with torch.no_grad():
+        posed = skin_rows(canonical, weights_fn, bones, torch.zeros(count, dtype=torch.long))[None]
+        if noise:
+            posed = posed + noise * torch.randn(posed.shape, generator=generator)
+    return canonical, posed
 
 
 def implicit_points(
@@ -222,11 +304,10 @@ def implicit_points(
     rows = corr.valid.reshape(-1).nonzero()[:, 0]
     x = flat[rows]
     batch = rows.div(N * K, rounding_mode="floor")
-    J_inv = _safe_inverse(skinning_jacobian(x, weights_fn, bones, batch)).detach()
+    J_inv = inverse3(skinning_jacobian(x, weights_fn, bones, batch))
     xd = skin_rows(x, weights_fn, bones, batch)
     target = posed[:, :, None].expand(-1, -1, K, -1).reshape(-1, 3)[rows]
-    dg = (xd - xd.detach()) - (target - target.detach())  # zero in value, g's variation
-    moved = x - (J_inv @ dg[..., None])[..., 0]
+    moved = implicit_step(x, xd, target, J_inv)
     return flat.index_put((rows,), moved).view(B, N, K, 3)
 
 

@@ -28,9 +28,9 @@ from avatarlib.lbs import blend_transforms
 from avatarlib.skinning_field import SkinningField, fit_to_body
 from avatarlib.snarf import (
     SNARF_SEED_BONES,
-    Correspondences,
     SnarfSearch,
     correspondences,
+    roots_found,
     seed_points,
     unique_candidates,
 )
@@ -68,13 +68,6 @@ def toy(dtype=F64):
     bones[0, 1, :3, :3] = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=dtype)
     bones[0, 1, :3, 3] = torch.tensor([0.1, -0.05, 0.02], dtype=dtype)
     return WeightGrid(grid, lo, hi), bones
-
-
-def roots_found(a: Correspondences, b: Correspondences, tol: float = 1e-4) -> float:
-    """The share of a's valid candidates with a valid candidate of b within tol."""
-    d = (a.points[..., :, None, :] - b.points[..., None, :, :]).norm(dim=-1)
-    d = d.masked_fill(~b.valid[..., None, :], float("inf")).amin(-1)
-    return (d < tol)[a.valid].double().mean().item()
 
 
 def test_the_lookup_is_grid_sample(world):
@@ -122,8 +115,8 @@ def test_the_search_agrees_with_chapter_2_on_the_same_field(world):
     fast = search(
         xd, transform_grid(grid, bones), seed_points(xd, bones, SNARF_SEED_BONES), compile=False
     )
-    fast = unique_candidates(Correspondences(*fast[:3]), 1e-4)
-    assert roots_found(fast, ref) >= 0.99 and roots_found(ref, fast) >= 0.99
+    fast = unique_candidates(fast.correspondences, 1e-4)
+    assert roots_found(fast, ref, 1e-4)[0] >= 0.99 and roots_found(ref, fast, 1e-4)[0] >= 0.99
     assert fast.valid.any(-1).double().mean() > 0.95
 
 
@@ -239,7 +232,7 @@ def test_the_body_deformer_with_the_fast_search_finds_the_same_points(world, bod
     fast = BodyDeformer(world["vertices"], body.weights, threshold=0.15, search="fast")
     xd, bones = world["xd"], world["bones"]
     a, b = slow.canonical(xd, bones), fast.canonical(xd, bones)
-    assert roots_found(a, b, 1e-3) > 0.99 and roots_found(b, a, 1e-3) > 0.99
+    assert roots_found(a, b, 1e-3)[0] > 0.99 and roots_found(b, a, 1e-3)[0] > 0.99
 
 
 def test_bad_inputs_fail_clearly(world):
