@@ -26,20 +26,22 @@ Legend: ``B`` batch, ``N`` posed points, ``K`` seeds (3), ``V`` body vertices, `
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from . import fast_snarf
 from ._checks import check_same, check_tensor
-from .lbs import blend_transforms, lbs
+from .lbs import lbs
 from .snarf import Correspondences, correspondences, unique_candidates
 from .weight_grid import WeightGrid
 
 
 def _nearest(x: torch.Tensor, points: torch.Tensor, k: int, bound: float = float("inf")):
     """Distances and indices (B, N, k) of the k nearest of points (B, P, 3) to x (B, N, 3), by
-    a k-d tree (scipy; 3x faster than ``cdist`` + ``topk`` here); beyond ``bound``: inf."""
+    a k-d tree (scipy); beyond ``bound``: inf."""
     d, idx = zip(
         *(
             cKDTree(p.detach().cpu().numpy()).query(
@@ -53,6 +55,11 @@ def _nearest(x: torch.Tensor, points: torch.Tensor, k: int, bound: float = float
     )
     d = torch.as_tensor(np.stack(d), dtype=x.dtype, device=x.device)
     return d, torch.as_tensor(np.stack(idx), device=x.device).clamp_max(points.shape[1] - 1)
+
+
+def _check_search(search: str) -> None:
+    if search not in ("snarf", "fast"):
+        raise ValueError(f"search: expected 'snarf' or 'fast', got {search!r}")
 
 
 class BodyDeformer:
@@ -77,14 +84,20 @@ class BodyDeformer:
         dims = {}
         check_tensor("vertices", vertices, ("V", 3), dims)
         check_tensor("weights", weights, ("V", "J"), dims)
-        if search not in ("snarf", "fast"):
-            raise ValueError(f"search: expected 'snarf' or 'fast', got {search!r}")
+        _check_search(search)
         if threshold <= 0 or every < 1:
             raise ValueError(f"threshold, every: expected > 0 and >= 1, got {threshold}, {every}")
         self.vertices, self.weights = vertices.detach(), weights.detach()
         self.field = WeightGrid.from_body(self.vertices, self.weights, k, resolution)
         self.k, self.threshold, self.every = k, threshold, every
         self.max_steps, self.cvg_thresh, self.search = max_steps, cvg_thresh, search
+
+    def with_search(self, search: str) -> BodyDeformer:
+        """A deformer on the same grid, seeds and thresholds with another search."""
+        _check_search(search)
+        other = copy.copy(self)
+        other.search = search
+        return other
 
     def posed_vertices(self, bones: torch.Tensor) -> torch.Tensor:
         """(B, V / every, 3) the skipping subset of the body's vertices, posed by bones
@@ -125,14 +138,8 @@ class BodyDeformer:
             fast = fast_snarf.search(
                 x, fast_snarf.transform_grid(self.field, bones), seeds, cvg_thresh=self.cvg_thresh
             )
-            return unique_candidates(Correspondences(*fast[:3]))
+            return unique_candidates(fast.correspondences)
         corr = correspondences(
             x, bones, self.field, max_steps=self.max_steps, cvg_thresh=self.cvg_thresh, seeds=seeds
         )
         return unique_candidates(corr)
-
-    def blended(self, x_c: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
-        """(B, N, 4, 4) the blended transforms at canonical points x_c (B, N, 3)."""
-        B, N, _ = x_c.shape
-        w = self.field(x_c.reshape(-1, 3)).view(B, N, -1)
-        return blend_transforms(w, bones)
