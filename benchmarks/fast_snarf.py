@@ -1,0 +1,253 @@
+"""fast_snarf: Fast-SNARF's voxel search against chapter 2's MLP search, same 10k posed points
+and 9 seeds (goal: 50 x faster); agreement with chapter 2 on the same (grid) field; the grid's
+price against the MLP at three resolutions; Broyden's implicit gradient against the exact one;
+a training step of chapter 3's avatar and AG3D's generator step with each search."""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import torch
+
+from avatarlib import fast_snarf
+from avatarlib.fast_snarf import median_time
+from avatarlib.snarf import (
+    SNARF_SEED_BONES,
+    correspondences,
+    roots_found,
+    seed_points,
+    surface_points,
+    unique_candidates,
+)
+from avatarlib.weight_grid import WeightGrid
+
+from .ag3d import step_parts
+from .problems import fit_skinning_field, median, posed_stick_figure, warm_avatar
+
+
+class Problem(NamedTuple):
+    vertices: torch.Tensor  # (V, 3) the canonical body
+    mlp: object  # the fitted skinning field as a weights function
+    bones: torch.Tensor  # (1, 24, 4, 4)
+    posed: torch.Tensor  # (1, N, 3)
+    seeds: torch.Tensor  # (1, N, 9, 3)
+    lo: torch.Tensor  # (3,) the grid's box
+    hi: torch.Tensor  # (3,)
+
+
+def _fast(p: Problem, grid: WeightGrid, compile: bool = True):
+    return fast_snarf.search(
+        p.posed, fast_snarf.transform_grid(grid, p.bones), p.seeds, compile=compile
+    )
+
+
+def _search_times(p: Problem, grid: WeightGrid, repeats: int) -> dict:
+    """The four searches, interleaved so that machine noise hits all."""
+    runs = {
+        "chapter 2, MLP": lambda: correspondences(p.posed, p.bones, p.mlp),
+        "chapter 2, grid weights": lambda: correspondences(p.posed, p.bones, grid),
+        "fast, plain PyTorch": lambda: _fast(p, grid, False),
+        "fast, compiled": lambda: _fast(p, grid, True),
+    }
+    times = {k: [] for k in runs}
+    for _ in range(repeats):
+        for name, run_search in runs.items():
+            times[name].append(median_time(run_search, 1))
+    return {k: median(v) for k, v in times.items()}
+
+
+def _agreement(p: Problem, grid: WeightGrid) -> dict:
+    """Chapter 2 on the grid's weights (roots inside the box) against the fast search."""
+    ref = correspondences(p.posed, p.bones, grid)
+    inside = ((ref.points >= p.lo) & (ref.points <= p.hi)).all(-1)
+    ref = unique_candidates(ref._replace(valid=ref.valid & inside), 1e-4)
+    result = unique_candidates(_fast(p, grid).correspondences, 1e-4)
+    return {
+        "fast_in_chapter2": roots_found(result, ref, 1e-4)[0],
+        "chapter2_in_fast": roots_found(ref, result, 1e-4)[0],
+        "fast_roots": int(result.valid.sum()),
+        "chapter2_roots": int(ref.valid.sum()),
+    }
+
+
+def _grid_price(p: Problem) -> dict:
+    """The fast search on grids of three resolutions against chapter 2 on the MLP."""
+    truth = unique_candidates(correspondences(p.posed, p.bones, p.mlp), 1e-4)
+    in_box = ((truth.points >= p.lo) & (truth.points <= p.hi)).all(-1)
+    truth_in_box = truth._replace(valid=truth.valid & in_box)
+    out = {"mlp_roots_outside_box": int((truth.valid & ~in_box).sum()), "grid_price": []}
+    for resolution in ((8, 32, 32), (16, 64, 64), (32, 128, 128)):
+        on_grid = WeightGrid.from_field(p.mlp, p.lo, p.hi, resolution)
+        r = unique_candidates(_fast(p, on_grid).correspondences, 1e-4)
+        share, d = roots_found(r, truth, 1e-3)
+        d = d.clamp_max(1.0) * 1e3  # mm; 1 m where the MLP has no root at all
+        out["grid_price"].append(
+            {
+                "resolution": resolution,
+                "within_1mm": share,
+                "within_1cm": (d < 10).double().mean().item(),
+                "median_mm": d.median().item(),
+                "p99_mm": d.quantile(0.99).item(),
+                "mlp_roots_found": roots_found(truth_in_box, r, 1e-3)[0],
+            }
+        )
+    return out
+
+
+def _gradient_error(p: Problem, grid: WeightGrid, g: torch.Generator) -> float:
+    """The implicit gradient on the bones: Broyden's J_inv against the exact one (float64)."""
+    grid64 = WeightGrid(grid.grid.double(), p.lo.double(), p.hi.double())
+    bones64 = p.bones.double().requires_grad_(True)
+    few = p.posed[:, :500].double()
+    corr = fast_snarf.search(
+        few, fast_snarf.transform_grid(grid64, bones64), p.seeds[:, :500].double(), compile=False
+    )
+    direction = torch.randn(corr.points.shape, generator=g, dtype=torch.float64)
+    grads = {}
+    for jacobian in ("exact", "broyden"):
+        T = fast_snarf.transform_grid(grid64, bones64)
+        x = fast_snarf.implicit_points(corr, few, T, jacobian)
+        (grads[jacobian],) = torch.autograd.grad((x * direction).sum(), bones64)
+    return ((grads["broyden"] - grads["exact"]).norm() / grads["exact"].norm()).item()
+
+
+def _avatar_steps(vertices, g: torch.Generator, repeats: int) -> dict:
+    """Chapter 3's avatar, one training step (4 scans x 562 points) with each deformer."""
+    from avatarlib.occupancy import occupancy_loss
+    from avatarlib.sampling import sample_scans
+    from avatarlib.snarf import SnarfSearch
+
+    avatar, scans = warm_avatar()
+    deformers = {
+        "snarf": SnarfSearch(),
+        "fast": fast_snarf.FastSnarf(WeightGrid.box(vertices, 1.3)),
+    }
+    steps = {name: [] for name in deformers}
+    for _ in range(repeats):
+        frames = torch.randint(len(scans), (4,), generator=g)
+        x, inside = sample_scans(
+            scans.near, scans.near_inside, scans.box, scans.box_inside, frames, 500
+        )
+        for name, deformer in deformers.items():
+            avatar.deformer = deformer
+            start = time.perf_counter()
+            occupancy_loss(avatar(x, scans.bones[frames]).logits.clamp_min(-50), inside).backward()
+            steps[name].append(time.perf_counter() - start)
+    return {k: median(v) for k, v in steps.items()}
+
+
+def _ag3d_steps(repeats: int) -> dict:
+    """AG3D's generator step with each search, interleaved."""
+    from pipeline import ag3d
+
+    model, _ = ag3d.load("normal")
+    model.requires_grad_(True)
+    _, disc = ag3d.build()
+    data = ag3d.image_data(4)
+    deformers = {"snarf": model.deformer, "fast": model.deformer.with_search("fast")}
+    steps = {name: [] for name in deformers}
+    for _ in range(repeats):
+        for name, deformer in deformers.items():
+            model.deformer = deformer
+            steps[name].append(step_parts(model, disc, data, 1))
+    return {
+        name: {k: median([p[k] for p in parts]) for k in parts[0]} for name, parts in steps.items()
+    }
+
+
+def _problem(points: int, fit_steps: int, g: torch.Generator) -> tuple[Problem, float]:
+    """The MLP fitted to the body, and canonical surface samples skinned forward with it under a
+    random pose, then moved by N(0, 1 cm); and the MLP's mean L1 weight error."""
+    body, vertices, bones = posed_stick_figure()
+    field, fit_error = fit_skinning_field(vertices, body.faces, body.weights, fit_steps)
+    mlp = lambda x, batch: field(x)
+    _, posed = surface_points(mlp, vertices, body.faces, bones, points, 3, 0.01, g)
+    seeds = seed_points(posed, bones, SNARF_SEED_BONES)
+    return Problem(vertices, mlp, bones, posed, seeds, *WeightGrid.box(vertices)), fit_error
+
+
+def run(points: int = 10_000, fit_steps: int = 300, repeats: int = 5) -> dict:
+    """Fast-SNARF's search against chapter 2's, on the same posed points and the same 9 seeds.
+
+    The MLP: a SkinningField of SNARF's size fitted to the body's weights; the grid: that MLP
+    at the nodes of a 16 x 64 x 64 grid over the body's box (x 1.2).
+    Timed, interleaved: chapter 2 with the MLP (the baseline), chapter 2 with the grid's weights,
+    the fast search uncompiled and compiled (precomputing the transforms included, seeds not).
+    Agreement: chapter 2 on the grid's weights (roots inside the box) against the fast search,
+    distinct roots within 1e-4 of each other. The grid's price: the fast search on grids of three
+    resolutions against chapter 2 on the MLP, roots within 1 mm. The implicit gradient with
+    Broyden's inverse Jacobian against the exact one (on the bones, float64). Then a training
+    step of chapter 3's avatar (the MLP at the grid's nodes every step) and AG3D's generator
+    step with each search.
+    """
+    g = torch.Generator().manual_seed(0)
+    p, fit_error = _problem(points, fit_steps, g)
+    out = {"points": points, "seeds": len(SNARF_SEED_BONES), "fit_l1": fit_error}
+    with torch.no_grad():
+        start = time.perf_counter()
+        grid = WeightGrid.from_field(p.mlp, p.lo, p.hi)
+        out["grid_fill_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        _fast(p, grid)
+        out["first_compiled_call_s"] = time.perf_counter() - start
+        out["times"] = _search_times(p, grid, repeats)
+        out["agreement"] = _agreement(p, grid)
+        out.update(_grid_price(p))
+    out["gradient_relative_error"] = _gradient_error(p, grid, g)
+    out["avatar_step_s"] = _avatar_steps(p.vertices, g, repeats)
+    out["ag3d"] = _ag3d_steps(repeats)
+    return out
+
+
+def _report_search(r: dict) -> None:
+    base = r["times"]["chapter 2, MLP"]
+    print(
+        f"fast   {r['points']} posed points x {r['seeds']} seeds; the MLP fitted to the "
+        f"body (mean L1 weight error {r['fit_l1']:.3f}); its 16x64x64 grid filled in "
+        f"{1e3 * r['grid_fill_s']:.0f} ms; first compiled call "
+        f"{r['first_compiled_call_s']:.1f} s"
+    )
+    for name, t in r["times"].items():
+        print(
+            f"fast   search, {name}: {1e3 * t:.1f} ms ({base / t:.1f} x faster than chapter "
+            f"2 with the MLP; goal for the compiled search: >= 50 x)"
+        )
+    a = r["agreement"]
+    print(
+        f"fast   agreement with chapter 2 on the grid's weights: "
+        f"{100 * a['fast_in_chapter2']:.2f}% of the fast search's {a['fast_roots']} roots "
+        f"within 1e-4 of chapter 2's, "
+        f"{100 * a['chapter2_in_fast']:.2f}% of chapter 2's {a['chapter2_roots']} within "
+        f"1e-4 of the fast search's (goal: >= 99% both ways)"
+    )
+    for p in r["grid_price"]:
+        print(
+            f"fast   grid {'x'.join(map(str, p['resolution']))} against the MLP: "
+            f"{100 * p['within_1mm']:.1f}% of roots within 1 mm of the MLP's, "
+            f"{100 * p['within_1cm']:.1f}% within 1 cm, median {p['median_mm']:.2f} mm, 99% "
+            f"within {p['p99_mm']:.1f} mm; {100 * p['mlp_roots_found']:.1f}% of the "
+            f"MLP's roots in the box found within 1 mm"
+        )
+    print(
+        f"fast   (the MLP search also found {r['mlp_roots_outside_box']} roots outside the "
+        f"grid's box, where the MLP extrapolates; the grid search rejects them)"
+    )
+
+
+def report(r: dict) -> None:
+    _report_search(r)
+    print(
+        f"fast   implicit gradient (bones, 500 points): Broyden's inverse Jacobian against "
+        f"the exact one, relative error {r['gradient_relative_error']:.2e}"
+    )
+    for name, t in r["avatar_step_s"].items():
+        print(
+            f"fast   chapter 3's avatar, one training step (4 scans x 562 points) with the "
+            f"{name} search: {t:.2f} s"
+        )
+    for name, parts in r["ag3d"].items():
+        print(
+            f"fast   AG3D generator step with the {name} search: step {parts['step']:.2f} s, "
+            f"of which the search {parts['deformation']:.2f} s"
+        )
