@@ -65,8 +65,15 @@ def _check_search(search: str) -> None:
 class BodyDeformer:
     """Canonical correspondences of posed points under bones, for one canonical body.
 
-    vertices (V, 3), weights (V, J): the canonical body mesh and its skinning weights;
-    search: ``"snarf"`` (chapter 2's Broyden, ``max_steps``) or ``"fast"`` (Fast-SNARF's).
+    Args:
+        vertices, weights: (V, 3), (V, J) the canonical body mesh and its skinning weights.
+        k: the nearest vertices averaged for a grid node's weights and a point's posed-space
+            weights.
+        threshold, every: empty-space skipping, the distance to every ``every``-th posed
+            vertex.
+        resolution: (D, H, W) the weight grid.
+        max_steps: chapter 2's budget of steps; cvg_thresh: |g| at a root.
+        search: ``"snarf"`` (chapter 2's Broyden) or ``"fast"`` (Fast-SNARF's).
     """
 
     def __init__(

@@ -275,16 +275,26 @@ def search(
     polish: float = 1e-6,
     compile: bool = True,
 ) -> FastCorrespondences:
-    """Fast-SNARF's Broyden search from seeds (B, N, K, 3) for posed points (B, N, 3).
+    """Fast-SNARF's Broyden search from seeds for posed points.
 
     Each candidate takes at most ``steps`` steps; it stops once its best residual is under
     ``polish`` or its residual is over ``dvg_thresh``. It is valid if its best residual is under
     ``cvg_thresh``, it did not diverge and it lies in the grid's box. The first inverse Jacobian
-    is the inverse of the interpolated blended rotation at the seed. compile: fuse each step
-    with ``torch.compile`` (the first call compiles for a few seconds; without a working
-    compiler it warns and runs uncompiled). No gradients (see :func:`implicit_points`).
-    A NaN or infinite posed point or seed gives an invalid candidate; empty batches (B = 0 or
-    N = 0) give empty results.
+    is the inverse of the interpolated blended rotation at the seed. No gradients (see
+    :func:`implicit_points`). A NaN or infinite posed point or seed gives an invalid candidate;
+    empty batches (B = 0 or N = 0) give empty results.
+
+    Args:
+        posed: (B, N, 3) posed points.
+        transforms: the pose's :class:`TransformGrid` (:func:`transform_grid`).
+        seeds: (B, N, K, 3) canonical starting points.
+        steps: the budget of steps of each candidate.
+        cvg_thresh, dvg_thresh, polish: thresholds on |g|, 0 < polish <= cvg_thresh < dvg_thresh.
+        compile: fuse each step with ``torch.compile`` (the first call compiles; without a
+            working compiler it warns and runs uncompiled).
+
+    Returns:
+        the :class:`FastCorrespondences` of the B N K candidates.
     """
     dims = {}
     check_tensor("posed", posed, ("B", "N", 3), dims)
@@ -378,12 +388,17 @@ class FastSnarf:
 
     weights: a :class:`WeightGrid` (the body model's weights, or a learned grid's current
     ones: :class:`~avatarlib.weight_grid.LearnedWeightGrid`), or a weights function
-    (M, 3), (M,) -> (M, J) such as a skinning MLP, evaluated at the nodes of a ``resolution`` grid
-    over ``box`` at every call (Fast-SNARF's ``mlp`` mode), once for the whole batch, or once per
-    batch element if ``per_subject`` (a field conditioned on each subject's code, as in gDNA).
-    seed_bones: the bones whose rigid inverses seed the search (SNARF's nine); steps, cvg_thresh,
-    dvg_thresh, polish, compile: :func:`search`; jacobian: the implicit gradient's inverse
-    Jacobian (``"broyden"`` or ``"exact"``).
+    (M, 3), (M,) -> (M, J) such as a skinning MLP, evaluated at the nodes of a grid at every call
+    (Fast-SNARF's ``mlp`` mode).
+
+    Args:
+        box: (lo, hi) the grid's box, needed for a weights function.
+        resolution: (D, H, W) the grid of a weights function.
+        per_subject: evaluate a weights function once per batch element (a field conditioned
+            on each subject's code, as in gDNA) rather than once for the whole batch.
+        seed_bones: the bones whose rigid inverses seed the search (SNARF's nine).
+        steps, cvg_thresh, dvg_thresh, polish, compile: :func:`search`.
+        jacobian: the implicit gradient's inverse Jacobian, ``"broyden"`` or ``"exact"``.
     """
 
     def __init__(

@@ -148,16 +148,24 @@ def correspondences(
 ) -> Correspondences:
     """All canonical candidates of each posed point (no gradients; see :func:`implicit_points`).
 
-    posed: (B, N, 3); bones: (B, J, 4, 4) bone transforms relative to the canonical pose;
-    weights_fn: the canonical skinning field; seed_bones: the K bones that seed the search;
-    init: ``"rotation"`` starts from the inverse of the blended rotation (SNARF at test time),
-    ``"exact"`` from the inverse of the exact Jacobian (SNARF in training);
-    chunk: posed points searched at once (bounds memory);
-    seeds: None, or (B, N, K, 3) canonical starting points given instead of ``seed_bones``.
-
     A posed point (or seed) that is NaN or infinite gets only invalid candidates; the other
     points are searched as if it were not there. Empty batches (B = 0 or N = 0) give empty
-    results. max_steps >= 0, 0 < cvg_thresh < dvg_thresh and chunk >= 1 are checked.
+    results.
+
+    Args:
+        posed: (B, N, 3) posed points.
+        bones: (B, J, 4, 4) bone transforms relative to the canonical pose.
+        weights_fn: the canonical skinning field.
+        seed_bones: the K bones that seed the search.
+        init: ``"rotation"`` starts from the inverse of the blended rotation (SNARF at test
+            time), ``"exact"`` from the inverse of the exact Jacobian (SNARF in training).
+        max_steps, cvg_thresh, dvg_thresh: Broyden's budget and thresholds on |g|
+            (max_steps >= 0, 0 < cvg_thresh < dvg_thresh).
+        chunk: posed points searched at once (bounds memory; >= 1).
+        seeds: None, or (B, N, K, 3) canonical starting points given instead of ``seed_bones``.
+
+    Returns:
+        the :class:`Correspondences`, (B, N, K, 3) points, (B, N, K) valid and residual.
     """
     dims = {}
     check_tensor("posed", posed, ("B", "N", 3), dims)
