@@ -55,14 +55,12 @@ from course import setup_notebook
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch.loads; AVATAR_FAST
 
-import copy
 import os
 import time
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-import trimesh
 
 from avatarlib import fast_snarf
 from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
@@ -70,10 +68,10 @@ from avatarlib.lbs import blend_transforms
 from avatarlib.skinning_field import SkinningField, fit_to_body
 from avatarlib.snarf import (
     SNARF_SEED_BONES,
-    Correspondences,
     correspondences,
+    roots_found,
     seed_points,
-    skin_rows,
+    surface_points,
     unique_candidates,
 )
 from avatarlib.weight_grid import WeightGrid
@@ -106,16 +104,9 @@ mlp = lambda x, batch: field(x)  # (one field for the whole batch)
 # the test problem: canonical surface samples skinned forward by the MLP, moved by N(0, 1 cm)
 pose = torch.tensor(sample_poses(np.random.default_rng(3), 1, spread=0.5), dtype=torch.float32)
 bones = relative_bones(pose)
-mesh = trimesh.Trimesh(canonical_vertices.numpy(), body.faces.numpy(), process=False)
-samples, _ = trimesh.sample.sample_surface(mesh, POINTS, seed=3)
-with torch.no_grad():
-    posed = skin_rows(
-        torch.tensor(samples, dtype=torch.float32),
-        mlp,
-        bones,
-        torch.zeros(POINTS, dtype=torch.long),
-    )[None]
-    posed = posed + 0.01 * torch.randn(posed.shape, generator=torch.Generator().manual_seed(0))
+_, posed = surface_points(
+    mlp, canonical_vertices, body.faces, bones, POINTS, 3, 0.01, torch.Generator().manual_seed(0)
+)
 seeds = seed_points(posed, bones, SNARF_SEED_BONES)  # (1, N, 9, 3)
 print(
     f"MLP fitted (mean L1 weight error {fit_error:.3f}); {POINTS} posed points x "
@@ -391,7 +382,8 @@ print(
 #   point, best iterate, best and current residual, steps), and one step is one compiled
 #   function of those rows (`fast_snarf.advance`);
 # - finished candidates stay in place until a quarter of the active set has finished; then the
-#   set is compacted in one gather;
+#   set is compacted in one gather (any share up to a half measured the same; never compacting
+#   was 1.4 times slower);
 # - a converged candidate keeps stepping until its residual is under 1e-6 (`polish`),
 #   section 7 shows why.
 #
@@ -461,28 +453,17 @@ print(
 
 
 # %% tags=["experiment"]
-def roots_found(a, b, tol):
-    """The share of a's valid candidates that have a valid candidate of b within tol, and the
-    distances (inf where b has none)."""
-    d = (a.points[..., :, None, :] - b.points[..., None, :, :]).norm(dim=-1)
-    d = d.masked_fill(~b.valid[..., None, :], float("inf")).amin(-1)[a.valid]
-    return (d < tol).double().mean().item(), d
-
-
-def distinct_roots(c):
-    return unique_candidates(Correspondences(*c[:3]), 1e-4)
-
-
 with torch.no_grad():
     ref = correspondences(posed, bones, grid_mlp)
     inside = ((ref.points >= lo) & (ref.points <= hi)).all(-1)
-    ref_roots = distinct_roots(ref._replace(valid=ref.valid & inside))
+    ref_roots = unique_candidates(ref._replace(valid=ref.valid & inside), 1e-4)
     rows = []
     for name, polish in (
         ("polished to 1e-6 (the library)", 1e-6),
         ("frozen at 1e-4 (the official kernel)", 1e-4),
     ):
-        fast_roots = distinct_roots(fast_snarf.search(posed, T, seeds, polish=polish))
+        fast = fast_snarf.search(posed, T, seeds, polish=polish)
+        fast_roots = unique_candidates(fast.correspondences, 1e-4)
         rows.append(
             (
                 name,
@@ -511,14 +492,15 @@ for name, n, a, b in rows:
 
 # %% tags=["experiment"]
 with torch.no_grad():
-    truth = distinct_roots(correspondences(posed, bones, mlp))
+    truth = unique_candidates(correspondences(posed, bones, mlp), 1e-4)
     in_box = ((truth.points >= lo) & (truth.points <= hi)).all(-1)
     outside_box = int((truth.valid & ~in_box).sum())
     truth_in_box = truth._replace(valid=truth.valid & in_box)
     price = []
     for resolution in ((8, 32, 32), (16, 64, 64), (32, 128, 128)):
         g_res = WeightGrid.from_field(mlp, lo, hi, resolution)
-        r = distinct_roots(fast_snarf.search(posed, fast_snarf.transform_grid(g_res, bones), seeds))
+        fast = fast_snarf.search(posed, fast_snarf.transform_grid(g_res, bones), seeds)
+        r = unique_candidates(fast.correspondences, 1e-4)
         share, d = roots_found(r, truth, 1e-3)
         d = d.clamp_max(1.0) * 1e3  # mm; 1 m where the MLP has no root at all
         price.append(
@@ -633,15 +615,6 @@ print(
 
 
 # %% tags=["experiment"]
-def median_time(run, repeats=3):
-    times = []
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - tic)
-    return sorted(times)[len(times) // 2]
-
-
 runs = {
     "chapter 2, MLP": lambda: correspondences(posed, bones, mlp),
     "chapter 2, grid weights": lambda: correspondences(posed, bones, grid_mlp),
@@ -653,7 +626,7 @@ runs = {
     ),
 }
 with torch.no_grad():
-    speed = {name: median_time(run) for name, run in runs.items()}
+    speed = {name: fast_snarf.median_time(run) for name, run in runs.items()}
 base = speed["chapter 2, MLP"]
 for name, t in speed.items():
     print(f"{name:>24}: {1e3 * t:7.1f} ms  ({base / t:5.1f} x)")
@@ -684,8 +657,7 @@ model, history = ag3d.load("normal")
 _, disc = ag3d.build()
 data = ag3d.image_data(4 if FAST else 16)
 snarf_deformer = model.deformer
-fast_deformer = copy.copy(snarf_deformer)  # the same grid and seeds
-fast_deformer.search = "fast"
+fast_deformer = snarf_deformer.with_search("fast")  # the same grid and seeds
 z = torch.randn(4, 64, generator=torch.Generator().manual_seed(0))
 
 
@@ -710,7 +682,7 @@ def generator_step(deformer):
 
 model.requires_grad_(True)
 step_time = {
-    name: median_time(lambda: generator_step(d))
+    name: fast_snarf.median_time(lambda: generator_step(d))
     for name, d in (("chapter 2", snarf_deformer), ("Fast-SNARF", fast_deformer))
 }
 with torch.no_grad():
