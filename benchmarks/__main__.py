@@ -15,7 +15,9 @@ import os
 
 import torch
 
-torch.set_flush_denormal(True)
+from avatarlib.runtime import flush_denormals
+
+flush_denormals()
 
 BENCHMARKS = ("lbs", "scans", "snarf", "meshing", "avatar", "gdna", "detail", "fast_snarf", "ag3d")
 
