@@ -1,17 +1,26 @@
-"""The training loop shared by the chapters: clipped steps, progress, resumable checkpoints.
+"""The training loop shared by the chapters, and the resumable state of every training loop.
 
-A chapter supplies ``loss_fn(step) -> (loss, logs)``; :func:`fit` does the rest. With a
-``checkpoint`` path, the model, the optimiser, the learning-rate schedule, the random state and
-the history are saved every ``every`` steps (atomically) and at the end, and a later call with the
-same path continues from the last save: an interrupted run resumed gives the same result as an
-uninterrupted one.
+:class:`Checkpointed` is what makes a loop resumable. It holds the loop's named parts (anything
+with ``state_dict``: models, optimisers, schedules, EMA copies), the generator the loop draws
+its random numbers from (torch's global one by default), the step and the history, and saves
+them atomically every ``every`` steps and after the last; made again with the same path it
+loads them, and the loop continues from the last save. An interrupted run resumed therefore
+gives the same result as one never interrupted. A ``config`` (any picklable description of the
+run) is saved too, and resuming a file made with another config is an error, not a silent mix
+of two runs. The file, a dict::
+
+    {<part name>: part.state_dict() (None for an absent part), "rng": generator state,
+     "step": steps done, "history": the loop's history, "config": config}
+
+:func:`fit` is the plain loop on it: a chapter supplies ``loss_fn(step) -> (loss, logs)``, and
+each step is  theta <- optimiser(theta, clip(grad_theta loss, clip))  with an optional schedule.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -39,6 +48,97 @@ def cosine_schedule(
     return torch.optim.lr_scheduler.LambdaLR(optimiser, factor)
 
 
+class Checkpointed:
+    """The resumable state of a training loop, saved to ``path`` (None: nothing is saved).
+
+    parts: name -> an object with ``state_dict`` / ``load_state_dict``, or None for a part this
+    run does not have (saved as None, not loaded). generator: the one the loop draws from.
+    history: the loop's empty history (a list by default); the loop appends to
+    ``self.history``. every: steps between saves, >= 1.
+    When ``path`` exists, the parts, the generator, the step and the history are loaded from it
+    (a damaged file or one that does not fit the parts is a one-line DamagedFileError, one of
+    another ``config`` a ValueError); iterate :meth:`steps` to run the steps left.
+    """
+
+    FIX = "delete it to train from the start, or pass another path"
+
+    def __init__(
+        self,
+        path: str | None,
+        parts: dict,
+        config=None,
+        generator: torch.Generator = torch.default_generator,
+        every: int = 50,
+        history=None,
+    ):
+        if path:
+            check_number("every", every, 1, integer=True)
+        self.path, self.parts, self.config = path, parts, config
+        self.generator, self.every = generator, every
+        self.step, self.history = 0, [] if history is None else history
+        if path and os.path.exists(path):
+            self._resume()
+
+    def _resume(self) -> None:
+        keys = (*self.parts, "rng", "step", "history")
+        state = load_checkpoint(self.path, self.FIX, keys=keys)
+        if state.get("config") != self.config:
+            raise ValueError(
+                f"checkpoint {self.path} was made by another run "
+                f"({state.get('config')}, not {self.config}): delete it, or pass another path"
+            )
+        with applying(self.path, self.FIX):
+            for name, part in self.parts.items():
+                if part is not None:
+                    part.load_state_dict(state[name])
+            self.generator.set_state(state["rng"])
+        self.step, self.history = state["step"], state["history"]
+
+    def save(self) -> None:
+        """Write the state to ``path`` atomically (:func:`~avatarlib.checkpoint.save_atomic`)."""
+        parts = {k: None if p is None else p.state_dict() for k, p in self.parts.items()}
+        state = {"rng": self.generator.get_state(), "step": self.step, "history": self.history}
+        save_atomic(self.path, {**parts, **state, "config": self.config})
+
+    def steps(self, total: int, desc: str = "training", progress: bool = False):
+        """The steps left, ``self.step`` .. total - 1, in a tqdm bar (shown with ``progress``);
+        after each one's body has run, a save every ``every`` steps and after the last."""
+        from tqdm.auto import tqdm
+
+        return tqdm(
+            self._steps(total),
+            initial=self.step,
+            total=total,
+            desc=desc,
+            disable=not progress,
+            mininterval=1.0,
+        )
+
+    def _steps(self, total: int) -> Iterator[int]:
+        for step in range(self.step, total):
+            yield step
+            self.step = step + 1
+            if self.path and (self.step % self.every == 0 or self.step == total):
+                self.save()
+
+
+def descend(optimiser: torch.optim.Optimizer, loss: torch.Tensor, clip=None) -> None:
+    """One step of ``optimiser`` down ``loss``: the gradients zeroed, backpropagated, with
+    ``clip = (parameters, max_norm)`` their norm clipped to max_norm (None: not clipped)."""
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    if clip is not None:
+        torch.nn.utils.clip_grad_norm_(*clip)
+    optimiser.step()
+
+
+def check_finite(loss: torch.Tensor, step: int, logs: dict, what: str = "loss") -> None:
+    """A FloatingPointError naming the step when ``loss`` is not finite: training stops
+    instead of writing NaN into the weights."""
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"step {step}: the {what} is {loss.item()} ({logs})")
+
+
 def fit(
     model: torch.nn.Module,
     optimiser: torch.optim.Optimizer,
@@ -52,77 +152,41 @@ def fit(
     desc: str = "training",
     config: dict | None = None,
 ) -> list[dict]:
-    """Run ``steps`` optimisation steps and return the history (one dict of logs per step).
+    """Run ``steps`` optimisation steps of ``model`` on ``loss_fn`` and return the history.
 
-    clip: the largest gradient norm (SNARF and gDNA clip at 0.1), > 0; ``None`` switches it off.
-    every: steps between checkpoints, >= 1.
-    A loss that is not finite stops training with an error naming the step, instead of
-    writing NaN into the weights. ``config`` (any picklable description of the run) is saved
-    with the checkpoint, and resuming a checkpoint made with another config is an error rather
-    than a silent mix of two runs.
+    Args:
+        model: the module trained (put in train mode for the run, eval mode after it).
+        optimiser: over the model's parameters.
+        loss_fn: step -> (a scalar loss, a dict of numbers logged with it).
+        steps: the total number of steps, >= 0 (a resumed run does the ones left).
+        scheduler: stepped after every optimiser step, or None.
+        clip: the largest gradient norm (SNARF and gDNA clip at 0.1), > 0; None switches it off.
+        checkpoint: the resume file (:class:`Checkpointed`, torch's global random state), or
+            None.
+        every: steps between checkpoints, >= 1.
+        progress: show a progress bar titled ``desc``.
+        config: any picklable description of the run, saved with the checkpoint; resuming a
+            checkpoint made with another config is an error rather than a silent mix of two runs.
+
+    Returns:
+        One dict per step: ``{"step", "loss", **logs}``. A loss that is not finite stops
+        training with an error naming the step.
     """
     check_number("steps", steps, 0, integer=True)
     check_number("every", every, 1, integer=True)
     if clip is not None:
         check_number("clip", clip, 0, strict=True)
-    start, history = 0, []
-    if checkpoint and os.path.exists(checkpoint):
-        fix = "delete it to train from the start, or pass another path"
-        state = load_checkpoint(
-            checkpoint, fix, keys=("model", "optimiser", "scheduler", "rng", "step", "history")
-        )
-        if state.get("config") != config:
-            raise ValueError(
-                f"checkpoint {checkpoint} was made by another run "
-                f"({state.get('config')}"
-                f", not {config}): delete it, or pass another path"
-            )
-        with applying(checkpoint, fix):
-            model.load_state_dict(state["model"])
-            optimiser.load_state_dict(state["optimiser"])
-            if scheduler is not None:
-                scheduler.load_state_dict(state["scheduler"])
-            torch.set_rng_state(state["rng"])
-        start, history = state["step"], state["history"]
-
-    def save(step: int) -> None:
-        if checkpoint:
-            save_atomic(
-                checkpoint,
-                {
-                    "model": model.state_dict(),
-                    "optimiser": optimiser.state_dict(),
-                    "scheduler": scheduler.state_dict() if scheduler else None,
-                    "rng": torch.get_rng_state(),
-                    "step": step,
-                    "history": history,
-                    "config": config,
-                },
-            )
-
-    bar = range(start, steps)
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(bar, initial=start, total=steps, desc=desc, mininterval=1.0)
+    parts = {"model": model, "optimiser": optimiser, "scheduler": scheduler}
+    run = Checkpointed(checkpoint, parts, config, every=every)
+    bar = run.steps(steps, desc, progress)
     model.train()
     for step in bar:
         loss, logs = loss_fn(step)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"step {step}: the loss is {loss.item()} ({logs})")
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        if clip is not None:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
-        optimiser.step()
+        check_finite(loss, step, logs)
+        descend(optimiser, loss, None if clip is None else (model.parameters(), clip))
         if scheduler is not None:
             scheduler.step()
-        history.append({"step": step, "loss": loss.item(), **logs})
-        if progress:
-            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
-        if checkpoint and (step + 1) % every == 0:
-            save(step + 1)
-    if checkpoint and start < steps:
-        save(steps)
+        run.history.append({"step": step, "loss": loss.item(), **logs})
+        bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
     model.eval()
-    return history
+    return run.history
