@@ -29,7 +29,6 @@ Legend: ``S`` subjects, ``I`` images (subject, view), ``P`` cached pixels of all
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -39,7 +38,6 @@ from torch.nn.functional import normalize
 
 from . import adversarial as gan
 from ._checks import check_tensor
-from .checkpoint import applying, load_checkpoint, save_atomic
 from .discriminator import Discriminator
 from .encoding import PositionalEncoding
 from .gdna_generator import sample_volume
@@ -49,6 +47,7 @@ from .meshing import field_normals
 from .mlp import ImplicitMLP
 from .normals import BACKGROUND, aggregate_normals
 from .rasterize import rasterize, view_rotation
+from .training import Checkpointed, check_finite, descend
 
 
 class NormalField(nn.Module):
@@ -284,12 +283,25 @@ def train_detail(
     """Train the normal field and the detail codes (the only trainable parts, gDNA's
     ``configure_optimizers`` of the fine stage) on cached images.
 
-    real: (I, 3, H, W) the true normal map of every cached image, in the cache's order.
     Each step draws ``batch`` images; the discriminator (skipped when ``recipe.adversarial`` is
     0) takes one step on them and their fakes (Eq. 10, lazy R1), then the field and codes take
     one on Eq. 9: 1 - cos + adversarial x Eq. 6 + code_reg x |z|^2. Adam (0, 0.99) for both.
-    With ``checkpoint`` the run saves every ``recipe.every`` steps and resumes where it stopped.
-    Returns the history, a dict of losses per step.
+
+    Args:
+        field, codes: trained in place.
+        discriminator: on (B, 3, H, W) normal maps, trained in place; None when
+            ``recipe.adversarial`` is 0.
+        cache: the surface seen by every pixel of I training images.
+        real: (I, 3, H, W) the true normal map of every cached image, in the cache's order.
+        recipe: the steps, batch, learning rate and loss weights.
+        checkpoint: the resume file, saved every ``recipe.every`` steps (None: none); a later
+            call with it continues where the run stopped.
+        progress: show a progress bar.
+        seed: of the generator the batches are drawn from.
+
+    Returns:
+        The history: per step, a dict of its losses (``step``, ``normal``, and with the
+        adversarial loss ``d``, ``g``, and ``r1`` on the steps that compute it).
     """
     images = len(cache.offsets) - 1
     check_tensor("real", real, (images, 3, cache.resolution, cache.resolution))
@@ -299,93 +311,55 @@ def train_detail(
     g_opt = torch.optim.Adam(
         [*field.parameters(), *codes.parameters()], lr=recipe.lr, betas=gan.ADAM_BETAS
     )
-    d_opt = (
-        torch.optim.Adam(discriminator.parameters(), lr=recipe.lr, betas=gan.ADAM_BETAS)
-        if use_gan
-        else None
-    )
     parts = {"field": field, "codes": codes, "g_opt": g_opt}
     if use_gan:
+        d_opt = torch.optim.Adam(discriminator.parameters(), lr=recipe.lr, betas=gan.ADAM_BETAS)
         parts.update(discriminator=discriminator, d_opt=d_opt)
     config = {"model": "NormalField", **vars(recipe), "steps": None, "seed": seed}
     generator = torch.Generator().manual_seed(seed)
-    start, history = 0, []
-    if checkpoint and os.path.exists(checkpoint):
-        fix = "delete it to train from the start, or pass another path"
-        state = load_checkpoint(checkpoint, fix, keys=("config", "rng", "step", "history"))
-        if state["config"] != config:
-            raise ValueError(
-                f"checkpoint {checkpoint} was made by another run "
-                f"({state['config']}, not {config}): delete it, or pass another "
-                f"path"
-            )
-        with applying(checkpoint, fix):
-            for name, part in parts.items():
-                part.load_state_dict(state[name])
-            generator.set_state(state["rng"])
-        start, history = state["step"], state["history"]
-
-    def save(step):
-        save_atomic(
-            checkpoint,
-            {
-                **{k: p.state_dict() for k, p in parts.items()},
-                "rng": generator.get_state(),
-                "step": step,
-                "history": history,
-                "config": config,
-            },
-        )
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(
-        range(start, recipe.steps),
-        initial=start,
-        total=recipe.steps,
-        desc="gDNA detail",
-        disable=not progress,
-        mininterval=1.0,
-    )
+    run = Checkpointed(checkpoint, parts, config, generator, recipe.every)
+    bar = run.steps(recipe.steps, "gDNA detail", progress)
     for step in bar:
         batch = torch.randint(images, (recipe.batch,), generator=generator)
-        subjects = cache.image_subject[batch]
         fake = render_normal_maps(field, cache, batch, codes.codes)
         logs = {}
         if use_gan:
-            d_loss = gan.discriminator_loss(
-                discriminator(real[batch]), discriminator(fake.detach())
-            )
-            weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
-            loss_d = d_loss
-            if weight:
-                r1 = gan.r1_penalty(discriminator, real[batch])
-                loss_d = loss_d + weight * r1
-                logs["r1"] = r1.item()
-            d_opt.zero_grad(set_to_none=True)
-            loss_d.backward()
-            d_opt.step()
-            logs["d"] = d_loss.item()
+            logs = _discriminator_step(discriminator, d_opt, real[batch], fake, step, recipe)
         normal = cosine_loss(fake, real[batch])
-        loss = normal + recipe.code_reg * codes.regulariser(subjects)
+        loss = normal + recipe.code_reg * codes.regulariser(cache.image_subject[batch])
         if use_gan:
             discriminator.requires_grad_(False)
             g_adv = gan.generator_loss(discriminator(fake))
             discriminator.requires_grad_(True)
             loss = loss + recipe.adversarial * g_adv
             logs["g"] = g_adv.item()
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"step {step}: the detail loss is {loss.item()} ({logs})")
-        g_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        g_opt.step()
-        history.append({"step": step, "normal": normal.item(), **logs})
+        check_finite(loss, step, logs, "detail loss")
+        descend(g_opt, loss)
+        run.history.append({"step": step, "normal": normal.item(), **logs})
         bar.set_postfix(normal=f"{normal.item():.4f}", refresh=False)
-        if checkpoint and (step + 1) % recipe.every == 0:
-            save(step + 1)
-    if checkpoint and start < recipe.steps:
-        save(recipe.steps)
-    return history
+    return run.history
+
+
+def _discriminator_step(
+    discriminator: Discriminator,
+    optimiser: torch.optim.Optimizer,
+    real: torch.Tensor,
+    fake: torch.Tensor,
+    step: int,
+    recipe: DetailRecipe,
+) -> dict:
+    """One step of the discriminator on Eq. 10 with the lazy R1 on the real maps (B, 3, H, W)
+    and the fakes (B, 3, H, W), detached; returns its logs (``r1`` on the steps it is on)."""
+    d_loss = gan.discriminator_loss(discriminator(real), discriminator(fake.detach()))
+    weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
+    loss, logs = d_loss, {}
+    if weight:
+        r1 = gan.r1_penalty(discriminator, real)
+        loss = loss + weight * r1
+        logs["r1"] = r1.item()
+    descend(optimiser, loss)
+    logs["d"] = d_loss.item()
+    return logs
 
 
 def normal_consistency(fake: torch.Tensor, real: torch.Tensor) -> float:
