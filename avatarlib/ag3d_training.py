@@ -11,7 +11,9 @@ the generator renders new people with those labels. Then:
 * an exponential moving average of the generator's weights (EG3D's G_ema) is what is sampled.
 
 The fakes of the D step are the G step's, detached, which saves a second rendering.
-The run saves a checkpoint every ``every`` steps and resumes from it to the same result.
+The run saves a checkpoint every ``every`` steps (:class:`~avatarlib.training.Checkpointed`)
+and resumes from it to the same result; its recipe (but the number of steps), seed and face
+size are its config, and resuming it with others is an error.
 
 Legend: ``N`` images, ``B`` batch, ``r`` rendered side.
 """
@@ -20,17 +22,15 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
 import time
 from typing import NamedTuple
 
 import torch
-from torch.nn.functional import softplus
 
+from . import adversarial as gan
 from ._checks import check_tensor
-from .adversarial import ADAM_BETAS
 from .ag3d import AG3D, AG3DDiscriminator, discriminator_inputs
-from .checkpoint import applying, load_checkpoint, save_atomic
+from .training import Checkpointed, descend
 from .triplane import eikonal_loss
 
 
@@ -67,13 +67,7 @@ class AG3DRecipe:
     every: int = 50  # checkpoint interval
 
 
-def r1_penalty_dict(disc: AG3DDiscriminator, real: dict, condition: torch.Tensor) -> torch.Tensor:
-    """The mean over the batch of the squared gradient of the summed logits with respect to all
-    the heads' real inputs (EG3D / AG3D's R1)."""
-    real = {k: v.detach().requires_grad_(True) for k, v in real.items() if k in disc.heads}
-    logits = disc(real, condition)
-    grads = torch.autograd.grad(logits.sum(), list(real.values()), create_graph=True)
-    return sum(g.square().flatten(1).sum(1) for g in grads).mean()
+HISTORY = ("loss_g", "loss_d", "eikonal", "r1", "beta", "opacity", "seconds")
 
 
 def train_ag3d(
@@ -86,94 +80,92 @@ def train_ag3d(
     face: int = 16,
     log=None,
 ) -> tuple[AG3D, dict]:
-    """Train ``model`` and ``disc`` in place; returns the EMA model and the history (per step:
-    loss_g, loss_d, eikonal, r1 (0 when not computed), beta, opacity, seconds)."""
+    """``recipe.steps`` steps of G then D.
+
+    Args:
+        model, disc: the generator and its discriminator (on ``data.condition``), trained in place.
+        data: the N training images and their labels.
+        recipe: the steps, batch, learning rates and regularisers.
+        checkpoint: the resume file, saved every ``recipe.every`` steps (None: none); a later
+            call with it continues where the run stopped. The recipe (but its steps), seed and
+            face are its config: resuming with others is an error.
+        seed: of the generator the batches, codes and ray samples are drawn from.
+        face: the side of the face crops.
+        log: called as ``log(step, history)`` after every step, or None.
+
+    Returns:
+        The EMA model and the history, a dict of lists (per step: loss_g, loss_d, eikonal, r1
+        (0 when not computed), beta, opacity, seconds).
+    """
     N = check_tensor("rgb", data.rgb, ("N", 3, "H", "H")).shape[0]
     if recipe.steps < 0 or recipe.batch < 1:
         raise ValueError(
             f"steps, batch: expected >= 0 and >= 1, got {recipe.steps}, {recipe.batch}"
         )
-    # beta is one number that Adam would move by about g_lr a step: a tenth of the pace
+    opt_g, opt_d = _optimisers(model, disc, recipe)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    gen = torch.Generator().manual_seed(seed)
+    parts = {"model": model, "ema": ema, "disc": disc, "opt_g": opt_g, "opt_d": opt_d}
+    config = {"model": "AG3D", **dataclasses.asdict(recipe), "steps": None}
+    config.update(seed=seed, face=face)
+    run = Checkpointed(checkpoint, parts, config, gen, recipe.every, {k: [] for k in HISTORY})
+    for step in run.steps(recipe.steps):
+        tic = time.perf_counter()
+        real_idx = torch.randint(N, (recipe.batch,), generator=gen)
+        fake_idx = torch.randint(N, (recipe.batch,), generator=gen)
+        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen)
+        out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=gen)
+        fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
+        fake = (fake, data.condition[fake_idx])
+        loss_g, eik = _generator_step(disc, opt_g, out, fake, recipe.eikonal)
+        real = (data.inputs(real_idx, face), data.condition[real_idx])
+        loss_d, r1 = _discriminator_step(disc, opt_d, real, fake, step, recipe)
+        with torch.no_grad():
+            for p_ema, p in zip(ema.parameters(), model.parameters()):
+                p_ema.lerp_(p, 1 - recipe.ema)
+        values = [loss_g, loss_d, eik, r1, model.density.sharpness, out.opacity.mean()]
+        values = [float(v.detach()) for v in values] + [time.perf_counter() - tic]
+        for k, v in zip(HISTORY, values):
+            run.history[k].append(v)
+        if log is not None:
+            log(step, run.history)
+    return ema, run.history
+
+
+def _optimisers(model: AG3D, disc: AG3DDiscriminator, recipe: AG3DRecipe):
+    """Adam (0, 0.99) for G at ``g_lr`` and D at ``d_lr``. The density's beta is one number
+    that Adam would move by about g_lr a step: it goes at a tenth of the pace."""
     density = list(model.density.parameters())
     others = [p for p in model.parameters() if all(p is not q for q in density)]
     opt_g = torch.optim.Adam(
         [{"params": others}, {"params": density, "lr": recipe.g_lr / 10}],
         recipe.g_lr,
-        betas=ADAM_BETAS,
+        betas=gan.ADAM_BETAS,
     )
-    opt_d = torch.optim.Adam(disc.parameters(), recipe.d_lr, betas=ADAM_BETAS)
-    ema = copy.deepcopy(model).requires_grad_(False)
-    gen = torch.Generator().manual_seed(seed)
-    history = {k: [] for k in ("loss_g", "loss_d", "eikonal", "r1", "beta", "opacity", "seconds")}
-    start = 0
-    if checkpoint and os.path.exists(checkpoint):
-        fix = "delete it to train from the start, or pass another path"
-        state = load_checkpoint(
-            checkpoint,
-            fix,
-            keys=("model", "ema", "disc", "opt_g", "opt_d", "rng", "step", "history"),
-        )
-        with applying(checkpoint, fix):
-            model.load_state_dict(state["model"])
-            ema.load_state_dict(state["ema"])
-            disc.load_state_dict(state["disc"])
-            opt_g.load_state_dict(state["opt_g"])
-            opt_d.load_state_dict(state["opt_d"])
-            gen.set_state(state["rng"])
-        start, history = state["step"], state["history"]
-    for step in range(start, recipe.steps):
-        tic = time.perf_counter()
-        real_idx = torch.randint(N, (recipe.batch,), generator=gen)
-        fake_idx = torch.randint(N, (recipe.batch,), generator=gen)
-        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen)
-        c_fake, c_real = data.condition[fake_idx], data.condition[real_idx]
+    return opt_g, torch.optim.Adam(disc.parameters(), recipe.d_lr, betas=gan.ADAM_BETAS)
 
-        out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=gen)
-        fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
-        eik = eikonal_loss(out.gradients) if len(out.gradients) else out.rgb.new_zeros(())
-        loss_g = softplus(-disc(fake, c_fake)).mean() + recipe.eikonal * eik
-        opt_g.zero_grad(set_to_none=True)
-        loss_g.backward()
-        opt_g.step()
 
-        real = data.inputs(real_idx, face)
-        fake = {k: v.detach() for k, v in fake.items()}
-        loss_d = softplus(disc(fake, c_fake)).mean() + softplus(-disc(real, c_real)).mean()
-        r1 = torch.zeros(())
-        if step % recipe.r1_every == 0 and recipe.gamma > 0:
-            r1 = r1_penalty_dict(disc, real, c_real)
-            loss_d = loss_d + recipe.gamma / 2 * recipe.r1_every * r1
-        opt_d.zero_grad(set_to_none=True)
-        loss_d.backward()
-        opt_d.step()
+def _generator_step(disc, optimiser, out, fake: tuple, eikonal: float):
+    """One step of G on softplus(-D(fake)) + eikonal x mean (|grad d| - 1)^2; fake: (``out``'s
+    discriminator inputs, (B, c) their condition). Returns (the loss, the eikonal term)."""
+    eik = eikonal_loss(out.gradients) if len(out.gradients) else out.rgb.new_zeros(())
+    loss = gan.generator_loss(disc(*fake)) + eikonal * eik
+    descend(optimiser, loss)
+    return loss, eik
 
-        with torch.no_grad():
-            for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1 - recipe.ema)
-        for k, v in (
-            ("loss_g", loss_g.detach()),
-            ("loss_d", loss_d.detach()),
-            ("eikonal", eik.detach()),
-            ("r1", r1.detach()),
-            ("beta", model.density.sharpness.detach()),
-            ("opacity", out.opacity.detach().mean()),
-            ("seconds", time.perf_counter() - tic),
-        ):
-            history[k].append(float(v))
-        if log is not None:
-            log(step, history)
-        if checkpoint and ((step + 1) % recipe.every == 0 or step + 1 == recipe.steps):
-            save_atomic(
-                checkpoint,
-                {
-                    "model": model.state_dict(),
-                    "ema": ema.state_dict(),
-                    "disc": disc.state_dict(),
-                    "opt_g": opt_g.state_dict(),
-                    "opt_d": opt_d.state_dict(),
-                    "rng": gen.get_state(),
-                    "step": step + 1,
-                    "history": history,
-                },
-            )
-    return ema, history
+
+def _discriminator_step(disc, optimiser, real: tuple, fake: tuple, step: int, recipe):
+    """One step of D on softplus(D(fake)) + softplus(-D(real)) with the lazy R1 on the heads'
+    real inputs; real, fake: (the inputs, (B, c) their condition), the fakes then detached.
+    Returns (the loss, R1: 0 on the steps it is off)."""
+    (real, c_real), (fake, c_fake) = real, fake
+    fake = {k: v.detach() for k, v in fake.items()}
+    fake_logits = disc(fake, c_fake)
+    loss = gan.discriminator_loss(disc(real, c_real), fake_logits)
+    r1 = torch.zeros(())
+    weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
+    if weight:
+        r1 = gan.r1_penalty(disc, {k: v for k, v in real.items() if k in disc.heads}, c_real)
+        loss = loss + weight * r1
+    descend(optimiser, loss)
+    return loss, r1

@@ -254,7 +254,9 @@ def test_the_sdf_gradient_is_the_finite_difference(model):
         torch.nn.init.zeros_(model.decoder.net[-1].weight)
 
 
-def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
+def _train_tiny(body, rest, labels, path, **recipe):
+    """train_ag3d of a small model on two random images (batch 2, a save every step, R1 every
+    other step; ``recipe``: other fields), resumable through ``path``."""
     bones, cameras, poses = labels
     r = SMALL.resolution
     g = torch.Generator().manual_seed(4)
@@ -267,14 +269,16 @@ def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
         condition,
         torch.zeros(2, 2),
     )
+    torch.manual_seed(0)
+    model = AG3D(rest.vertices[0], body.faces, body.weights, SMALL)
+    disc = AG3DDiscriminator(r, 5, 16, channels=(8, 8, 8))
+    recipe = AG3DRecipe(**{"batch": 2, "every": 1, "r1_every": 2, **recipe})
+    return train_ag3d(model, disc, data, recipe, path)
 
+
+def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
     def run(steps, path):
-        torch.manual_seed(0)
-        model = AG3D(rest.vertices[0], body.faces, body.weights, SMALL)
-        disc = AG3DDiscriminator(r, 5, 16, channels=(8, 8, 8))
-        return train_ag3d(
-            model, disc, data, AG3DRecipe(steps=steps, batch=2, every=1, r1_every=2), path
-        )
+        return _train_tiny(body, rest, labels, path, steps=steps)
 
     straight, h1 = run(3, str(tmp_path / "a.pt"))
     run(2, str(tmp_path / "b.pt"))
@@ -282,3 +286,16 @@ def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
     assert h1["loss_d"] == pytest.approx(h2["loss_d"], rel=1e-5)
     for p, q in zip(straight.parameters(), resumed.parameters()):
         assert torch.allclose(p, q, atol=1e-6)
+
+
+def test_resuming_with_another_recipe_is_an_error(body, rest, labels, tmp_path):
+    """A resume state holds its recipe: another one (here R1 weighted 0.5, not 1) would mix two
+    runs, so it is refused, before any step; more steps of the same recipe are not another run."""
+    path = str(tmp_path / "run.pt")
+    _train_tiny(body, rest, labels, path, steps=1)
+    before = open(path, "rb").read()
+    with pytest.raises(ValueError, match=f"checkpoint {path} was made by another run"):
+        _train_tiny(body, rest, labels, path, steps=2, gamma=0.5)
+    assert open(path, "rb").read() == before  # nothing trained, nothing saved
+    _, history = _train_tiny(body, rest, labels, path, steps=2)
+    assert len(history["loss_d"]) == 2
