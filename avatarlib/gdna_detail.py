@@ -281,11 +281,10 @@ def train_detail(
     seed: int = 0,
 ) -> list[dict]:
     """Train the normal field and the detail codes (the only trainable parts, gDNA's
-    ``configure_optimizers`` of the fine stage) on cached images.
-
-    Each step draws ``batch`` images; the discriminator (skipped when ``recipe.adversarial`` is
-    0) takes one step on them and their fakes (Eq. 10, lazy R1), then the field and codes take
-    one on Eq. 9: 1 - cos + adversarial x Eq. 6 + code_reg x |z|^2. Adam (0, 0.99) for both.
+    ``configure_optimizers`` of the fine stage) on cached images: each step draws ``batch``
+    images, the discriminator (none when ``recipe.adversarial`` is 0) takes one step on them and
+    their fakes (Eq. 10, lazy R1), then the field and codes take one on Eq. 9: 1 - cos +
+    adversarial x Eq. 6 + code_reg x |z|^2. Adam (0, 0.99) for both.
 
     Args:
         field, codes: trained in place.
@@ -305,16 +304,11 @@ def train_detail(
     """
     images = len(cache.offsets) - 1
     check_tensor("real", real, (images, 3, cache.resolution, cache.resolution))
-    use_gan = recipe.adversarial > 0
-    if use_gan and discriminator is None:
+    if recipe.adversarial > 0 and discriminator is None:
         raise ValueError("discriminator: needed when recipe.adversarial > 0")
-    g_opt = torch.optim.Adam(
-        [*field.parameters(), *codes.parameters()], lr=recipe.lr, betas=gan.ADAM_BETAS
-    )
-    parts = {"field": field, "codes": codes, "g_opt": g_opt}
-    if use_gan:
-        d_opt = torch.optim.Adam(discriminator.parameters(), lr=recipe.lr, betas=gan.ADAM_BETAS)
-        parts.update(discriminator=discriminator, d_opt=d_opt)
+    discriminator = discriminator if recipe.adversarial > 0 else None  # no D steps without Eq. 6
+    parts = _trained_parts(field, codes, discriminator, recipe.lr)
+    g_opt, d_opt = parts["g_opt"], parts.get("d_opt")
     config = {"model": "NormalField", **vars(recipe), "steps": None, "seed": seed}
     generator = torch.Generator().manual_seed(seed)
     run = Checkpointed(checkpoint, parts, config, generator, recipe.every)
@@ -322,15 +316,11 @@ def train_detail(
     for step in bar:
         batch = torch.randint(images, (recipe.batch,), generator=generator)
         fake = render_normal_maps(field, cache, batch, codes.codes)
-        logs = {}
-        if use_gan:
-            logs = _discriminator_step(discriminator, d_opt, real[batch], fake, step, recipe)
+        logs = _discriminator_step(discriminator, d_opt, real[batch], fake, step, recipe)
         normal = cosine_loss(fake, real[batch])
         loss = normal + recipe.code_reg * codes.regulariser(cache.image_subject[batch])
-        if use_gan:
-            discriminator.requires_grad_(False)
-            g_adv = gan.generator_loss(discriminator(fake))
-            discriminator.requires_grad_(True)
+        if discriminator is not None:
+            g_adv = _adversarial_loss(discriminator, fake)
             loss = loss + recipe.adversarial * g_adv
             logs["g"] = g_adv.item()
         check_finite(loss, step, logs, "detail loss")
@@ -340,8 +330,32 @@ def train_detail(
     return run.history
 
 
+def _trained_parts(
+    field: NormalField, codes: LatentCodes, discriminator: Discriminator | None, lr: float
+) -> dict:
+    """The parts a run trains and saves: the field and codes with their Adam (0, 0.99) at
+    ``lr``, and the discriminator with its own unless it is None."""
+    adam = lambda parameters: torch.optim.Adam(parameters, lr=lr, betas=gan.ADAM_BETAS)
+    parts = {
+        "field": field,
+        "codes": codes,
+        "g_opt": adam([*field.parameters(), *codes.parameters()]),
+    }
+    if discriminator is not None:
+        parts.update(discriminator=discriminator, d_opt=adam(discriminator.parameters()))
+    return parts
+
+
+def _adversarial_loss(discriminator: Discriminator, fake: torch.Tensor) -> torch.Tensor:
+    """Eq. 6 on the fake maps (B, 3, H, W), its gradient reaching them but not D's weights."""
+    discriminator.requires_grad_(False)
+    loss = gan.generator_loss(discriminator(fake))
+    discriminator.requires_grad_(True)
+    return loss
+
+
 def _discriminator_step(
-    discriminator: Discriminator,
+    discriminator: Discriminator | None,
     optimiser: torch.optim.Optimizer,
     real: torch.Tensor,
     fake: torch.Tensor,
@@ -349,7 +363,10 @@ def _discriminator_step(
     recipe: DetailRecipe,
 ) -> dict:
     """One step of the discriminator on Eq. 10 with the lazy R1 on the real maps (B, 3, H, W)
-    and the fakes (B, 3, H, W), detached; returns its logs (``r1`` on the steps it is on)."""
+    and the fakes (B, 3, H, W), detached; returns its logs (``r1`` on the steps it is on).
+    Without a discriminator, nothing: no logs."""
+    if discriminator is None:
+        return {}
     d_loss = gan.discriminator_loss(discriminator(real), discriminator(fake.detach()))
     weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
     loss, logs = d_loss, {}

@@ -49,15 +49,21 @@ def cosine_schedule(
 
 
 class Checkpointed:
-    """The resumable state of a training loop, saved to ``path`` (None: nothing is saved).
+    """The resumable state of a training loop; iterate :meth:`steps` to run the steps left.
 
-    parts: name -> an object with ``state_dict`` / ``load_state_dict``, or None for a part this
-    run does not have (saved as None, not loaded). generator: the one the loop draws from.
-    history: the loop's empty history (a list by default); the loop appends to
-    ``self.history``. every: steps between saves, >= 1.
-    When ``path`` exists, the parts, the generator, the step and the history are loaded from it
-    (a damaged file or one that does not fit the parts is a one-line DamagedFileError, one of
-    another ``config`` a ValueError); iterate :meth:`steps` to run the steps left.
+    Args:
+        path: the resume file (None: nothing is saved or loaded). When it exists, the parts, the
+            generator, the step and the history are loaded from it: a damaged file, or one
+            that does not fit the parts, is a one-line DamagedFileError; one made with another
+            ``config`` a ValueError.
+        parts: name -> an object with ``state_dict`` / ``load_state_dict`` (a model, an
+            optimiser, a schedule, an EMA copy), or None for a part this run does not have
+            (saved as None, not loaded).
+        config: any picklable description of the run, compared on resuming.
+        generator: the one the loop draws its random numbers from.
+        every: steps between saves, >= 1.
+        history: the loop's history when it starts from scratch (default an empty list); the
+            loop appends to ``self.history``.
     """
 
     FIX = "delete it to train from the start, or pass another path"
@@ -69,7 +75,7 @@ class Checkpointed:
         config=None,
         generator: torch.Generator = torch.default_generator,
         every: int = 50,
-        history=None,
+        history: list | dict | None = None,
     ):
         if path:
             check_number("every", every, 1, integer=True)
