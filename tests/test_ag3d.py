@@ -5,6 +5,7 @@ untrained model's renders against the rasterised body (its field is the body its
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -294,7 +295,7 @@ def test_resuming_with_another_recipe_is_an_error(body, rest, labels, tmp_path):
     path = str(tmp_path / "run.pt")
     _train_tiny(body, rest, labels, path, steps=1)
     before = open(path, "rb").read()
-    with pytest.raises(ValueError, match=f"checkpoint {path} was made by another run"):
+    with pytest.raises(ValueError, match=re.escape(f"checkpoint {path} was made by another run")):
         _train_tiny(body, rest, labels, path, steps=2, gamma=0.5)
     assert open(path, "rb").read() == before  # nothing trained, nothing saved
     _, history = _train_tiny(body, rest, labels, path, steps=2)
