@@ -89,8 +89,7 @@ def train_ag3d(
         checkpoint: the resume file, saved every ``recipe.every`` steps (None: none); a later
             call with it continues where the run stopped. The recipe (but its steps), seed and
             face are its config: resuming with others is an error.
-        seed: of the generator the batches, codes and ray samples are drawn from.
-        face: the side of the face crops.
+        seed, face: of the generator of the batches, codes and ray samples; face crops' side.
         log: called as ``log(step, history)`` after every step, or None.
 
     Returns:
