@@ -7,7 +7,7 @@ The README's module map says which file holds which idea. The main objects, re-e
     Fast-SNARF: FastSnarf, WeightGrid, LearnedWeightGrid, VertexWeights
     gDNA:       CoarseModel, ShapeGenerator, WarpField, LatentCodes, NormalField
     AG3D:       AG3D, TriplaneGenerator, BodyDeformer, BodySdf, render_rays
-    shared:     ImplicitMLP, Discriminator, fit, extract_mesh, iou, frechet_distance
+    shared:     ImplicitMLP, Discriminator, fit, Checkpointed, extract_mesh, iou, frechet_distance
 
 Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`). A function is
 re-exported only where its name is not its module's (``lbs`` excepted, as it always was), so
@@ -51,7 +51,7 @@ from .shape_metrics import iou, surface_distances  # noqa: E402
 from .skinning_field import SkinningField  # noqa: E402
 from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
 from .snarf_avatar import SnarfAvatar  # noqa: E402
-from .training import fit  # noqa: E402
+from .training import Checkpointed, fit  # noqa: E402
 
 # AG3D: a 3D-aware GAN of people from images
 from .triplane import TriplaneDecoder, sample_triplanes  # noqa: E402
@@ -104,6 +104,7 @@ __all__ = [
     "ImplicitMLP",
     "PositionalEncoding",
     "Discriminator",
+    "Checkpointed",
     "fit",
     "extract_mesh",
     "marching_cubes",
