@@ -36,7 +36,7 @@ from .sampling import sample_scans
 from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, SnarfSearch
 from .snarf_avatar import EMPTY_LOGIT, PosedOccupancy, Recipe, bootstrap_terms, bootstrap_weight
-from .training import cosine_schedule, fit
+from .training import cosine_schedule, fit_recipe
 
 
 class CoarseModel(nn.Module):
@@ -357,17 +357,12 @@ def train_coarse(
             logs.update({k: v.item() for k, v in b.items()})
         return loss, logs
 
-    total = recipe.steps + recipe.warmup
-    optimiser = torch.optim.Adam(both.parameters(), lr=recipe.lr)
-    return fit(
+    return fit_recipe(
         both,
-        optimiser,
         loss_fn,
-        total,
-        cosine_schedule(optimiser, total),
-        recipe.clip,
+        recipe,
         checkpoint,
-        progress=progress,
+        progress,
         desc="gDNA coarse",
         config={"model": "CoarseModel", **vars(recipe)},
     )

@@ -33,7 +33,7 @@ from .occupancy import OccupancyNetwork, occupancy_loss
 from .sampling import sample_scans
 from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, Correspondences, SnarfSearch
-from .training import cosine_schedule, fit
+from .training import fit_recipe
 
 EMPTY_LOGIT = -1e4  # the logit of a posed point without any canonical correspondence
 
@@ -325,17 +325,12 @@ def train_avatar(
             loss, logs = loss + weight * extra, {**logs, **more}
         return loss, logs
 
-    total = recipe.steps + recipe.warmup
-    optimiser = torch.optim.Adam(model.parameters(), lr=recipe.lr)
-    return fit(
+    return fit_recipe(
         model,
-        optimiser,
         loss_fn,
-        total,
-        cosine_schedule(optimiser, total),
-        recipe.clip,
+        recipe,
         checkpoint,
-        progress=progress,
+        progress,
         desc="SNARF avatar" if snarf else "pose-conditioned baseline",
         config={"model": type(model).__name__, **vars(recipe)},
     )

@@ -196,3 +196,17 @@ def fit(
         bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
     model.eval()
     return run.history
+
+
+def fit_recipe(
+    model: torch.nn.Module, loss_fn: LossFn, recipe, checkpoint=None, progress=True, **kw
+) -> list[dict]:
+    """:func:`fit` as SNARF and gDNA train: Adam at ``recipe.lr``, a cosine decay over
+    ``recipe.warmup + recipe.steps`` steps, gradients clipped at ``recipe.clip``; ``kw``
+    (``desc``, ``config``) goes to :func:`fit`."""
+    total = recipe.steps + recipe.warmup
+    optimiser = torch.optim.Adam(model.parameters(), lr=recipe.lr)
+    schedule = cosine_schedule(optimiser, total)
+    return fit(
+        model, optimiser, loss_fn, total, schedule, recipe.clip, checkpoint, progress=progress, **kw
+    )

@@ -725,8 +725,8 @@ plt.show()
 # seeds (nearest posed vertices, a 4 x 4 inverse per seed) and the renderer are the rest.
 #
 # The full run with Fast-SNARF, against the shipped chapter 6 model (both 2000 steps of 4
-# images, on one core with another job beside it): 50 minutes of steps against chapter 2's 72
-# (the next cell sums them from the two checkpoints). Their curves
+# images, on one core with another job beside it): the next cell sums the two runs' step times
+# from their checkpoints. Their curves
 # have the same shape (D's loss from 1.0 to 0.6, G's from 1.3 to about 2.2), beta ends at 0.014
 # in both. `python -m pipeline ag3d-measure` (64 held-out people, chapter 6's Frechet distances)
 # puts them close: normal maps 0.159 (chapter 2's search) and 0.164 (Fast-SNARF's), images
