@@ -7,7 +7,8 @@ The README's module map says which file holds which idea. The main objects, re-e
     Fast-SNARF: FastSnarf, WeightGrid, LearnedWeightGrid, VertexWeights
     gDNA:       CoarseModel, ShapeGenerator, WarpField, LatentCodes, NormalField
     AG3D:       AG3D, TriplaneGenerator, BodyDeformer, BodySdf, render_rays
-    shared:     ImplicitMLP, Discriminator, fit, Checkpointed, extract_mesh, iou, frechet_distance
+    shared:     ImplicitMLP, Discriminator, fit, Checkpointed, extract_mesh, iou, frechet_distance,
+                SupervisedFeatureNet
 
 Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`). A function is
 re-exported only where its name is not its module's (``lbs`` excepted, as it always was), so
@@ -51,6 +52,7 @@ from .shape_metrics import iou, surface_distances  # noqa: E402
 from .skinning_field import SkinningField  # noqa: E402
 from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
 from .snarf_avatar import SnarfAvatar  # noqa: E402
+from .supervised_features import SupervisedFeatureNet  # noqa: E402
 from .training import Checkpointed, fit  # noqa: E402
 
 # AG3D: a 3D-aware GAN of people from images
@@ -111,5 +113,6 @@ __all__ = [
     "iou",
     "surface_distances",
     "frechet_distance",
+    "SupervisedFeatureNet",
     "flush_denormals",
 ]

@@ -53,6 +53,7 @@ class AG3DConfig:
     inward: float = 0.02  # and inward: the body cannot be carved away
     threshold: float = 0.15  # empty-space skipping radius (AG3D supp. 1.1: 0.15; code: 0.12)
     box: float = 2.0  # triplane cube side, metres (AG3D: 1.9)
+    superres_padding: str = "replicate"  # "zeros" drew a frame at the white border
 
 
 class Rendered(NamedTuple):
@@ -146,7 +147,7 @@ class AG3D(nn.Module):
         nn.init.zeros_(self.decoder.net[-1].weight)  # the first field is the body itself
         nn.init.zeros_(self.decoder.net[-1].bias)
         self.density = SdfDensity(c.beta, c.beta_floor)
-        self.superres = SuperResolution(c.features)
+        self.superres = SuperResolution(c.features, padding_mode=c.superres_padding)
         self.prior = prior or BodySdf(vertices, faces)
         self.deformer = deformer or BodyDeformer(vertices, weights, threshold=c.threshold)
         self.register_buffer("centre", (vertices.min(0).values + vertices.max(0).values) / 2)
@@ -296,8 +297,8 @@ class AG3D(nn.Module):
 class AG3DDiscriminator(nn.Module):
     """AG3D's four discriminators, conditioned on (B, condition_dim): the image (the
     super-resolved one beside the raw one upsampled, 6 channels at 2r), the normal map (r), and
-    crops around the face of the image and of the normal map. Their logits are summed, the
-    normal heads' weighted by ``normal_weight`` (AG3D sums before the softplus)."""
+    crops around the face of the image and of the normal map. Each head has its own logit and
+    its own loss (AG3D supp. Eq. 1); :meth:`forward` sums them, for a quick look."""
 
     HEADS = ("image", "normal", "face", "face_normal")
 
@@ -308,7 +309,6 @@ class AG3DDiscriminator(nn.Module):
         face: int = 16,
         normal: bool = True,
         faces: bool = True,
-        normal_weight: float = 1.0,
         channels: tuple = (16, 32, 64, 64, 64),
     ):
         """Build the heads in use.
@@ -319,11 +319,10 @@ class AG3DDiscriminator(nn.Module):
             face: side of the image's face crop (the normal map's is ``face // 2``).
             normal: use the normal-map heads.
             faces: use the face-crop heads.
-            normal_weight: weight of the normal heads' logits in the sum.
             channels: each head's widths (:class:`~avatarlib.discriminator.Discriminator`).
         """
         super().__init__()
-        self.use = {"image": True, "normal": normal, "face": faces, "face_normal": normal and faces}
+        use = {"image": True, "normal": normal, "face": faces, "face_normal": normal and faces}
         sizes = {
             "image": (2 * resolution, 6),
             "normal": (resolution, 3),
@@ -334,18 +333,19 @@ class AG3DDiscriminator(nn.Module):
             {
                 k: Discriminator(sizes[k][0], channels, sizes[k][1], condition_dim)
                 for k in self.HEADS
-                if self.use[k]
+                if use[k]
             }
         )
-        self.normal_weight = normal_weight
+
+    def logits(self, inputs: dict, condition: torch.Tensor, names=None) -> dict:
+        """The heads' logits ``{name: (B,)}`` on their inputs (see :func:`discriminator_inputs`),
+        for the heads ``names`` (None: all)."""
+        names = self.heads.keys() if names is None else names
+        return {k: self.heads[k](inputs[k], condition) for k in names}
 
     def forward(self, inputs: dict, condition: torch.Tensor) -> torch.Tensor:
-        """inputs: a dict of the heads' images (see :func:`discriminator_inputs`) -> logits (B,)."""
-        logit = 0
-        for name, head in self.heads.items():
-            weight = self.normal_weight if "normal" in name else 1.0
-            logit = logit + weight * head(inputs[name], condition)
-        return logit
+        """inputs: a dict of the heads' images -> the sum of their logits (B,)."""
+        return sum(self.logits(inputs, condition).values())
 
 
 def discriminator_inputs(

@@ -30,7 +30,15 @@ from ._checks import check_same, check_tensor
 class ModulatedConv2d(nn.Module):
     """A k x k convolution whose weights are scaled by styles of w (B, W), per image."""
 
-    def __init__(self, c_in: int, c_out: int, w_dim: int, kernel: int = 3, demodulate: bool = True):
+    def __init__(
+        self,
+        c_in: int,
+        c_out: int,
+        w_dim: int,
+        kernel: int = 3,
+        demodulate: bool = True,
+        padding_mode: str = "zeros",
+    ):
         """Build the convolution; its styles start at 1.
 
         Args:
@@ -40,38 +48,40 @@ class ModulatedConv2d(nn.Module):
             kernel: k, the kernel's side (odd: the padding keeps the image's size).
             demodulate: normalise each output channel's weights (StyleGAN2); off for to-RGB
                 and to-planes layers.
+            padding_mode: ``"zeros"``, or ``"replicate"`` (the border pixels repeated: an
+                image whose border is background stays background there).
         """
         super().__init__()
+        if padding_mode not in ("zeros", "replicate"):
+            raise ValueError(f"padding_mode: expected 'zeros' or 'replicate', got {padding_mode!r}")
         self.weight = nn.Parameter(torch.randn(c_out, c_in, kernel, kernel))
         self.affine = nn.Linear(w_dim, c_in)
         nn.init.zeros_(self.affine.weight)
         nn.init.ones_(self.affine.bias)  # styles start at 1
         self.bias = nn.Parameter(torch.zeros(c_out))
         self.scale = 1 / math.sqrt(c_in * kernel**2)
-        self.padding, self.demodulate = kernel // 2, demodulate
+        self.padding, self.demodulate, self.padding_mode = kernel // 2, demodulate, padding_mode
 
     def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         B, C, H, W = x.shape
         weight = self.weight[None] * self.scale * self.affine(w)[:, None, :, None, None]
         if self.demodulate:
             weight = weight * (weight.square().sum((2, 3, 4), keepdim=True) + 1e-8).rsqrt()
-        out = F.conv2d(
-            x.reshape(1, B * C, H, W),
-            weight.reshape(-1, C, *weight.shape[3:]),
-            padding=self.padding,
-            groups=B,
-        )
+        x, padding = x.reshape(1, B * C, H, W), self.padding
+        if self.padding_mode == "replicate" and padding:
+            x, padding = F.pad(x, (padding,) * 4, mode="replicate"), 0
+        out = F.conv2d(x, weight.reshape(-1, C, *weight.shape[3:]), padding=padding, groups=B)
         return out.view(B, -1, H, W) + self.bias[:, None, None]
 
 
 class StyledBlock(nn.Module):
     """[upsample x 2 ->] modulated conv -> lrelu -> modulated conv -> lrelu."""
 
-    def __init__(self, c_in: int, c_out: int, w_dim: int, up: bool):
+    def __init__(self, c_in: int, c_out: int, w_dim: int, up: bool, padding_mode: str = "zeros"):
         super().__init__()
         self.up = up
-        self.conv1 = ModulatedConv2d(c_in, c_out, w_dim)
-        self.conv2 = ModulatedConv2d(c_out, c_out, w_dim)
+        self.conv1 = ModulatedConv2d(c_in, c_out, w_dim, padding_mode=padding_mode)
+        self.conv2 = ModulatedConv2d(c_out, c_out, w_dim, padding_mode=padding_mode)
 
     def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         if self.up:
@@ -140,11 +150,14 @@ class TriplaneGenerator(nn.Module):
 class SuperResolution(nn.Module):
     """Rendered features (B, F, r, r) (RGB first, in [0, 1]) and w (B, W) -> RGB (B, 3, 2r, 2r)."""
 
-    def __init__(self, features: int, w_dim: int = 64, width: int = 32):
+    def __init__(
+        self, features: int, w_dim: int = 64, width: int = 32, padding_mode: str = "replicate"
+    ):
         super().__init__()
         self.features = features
-        self.block0 = StyledBlock(features, width, w_dim, up=False)
-        self.block1 = StyledBlock(width, width, w_dim, up=True)
+        # replicate padding: zero padding at the white border drew a frame round every image
+        self.block0 = StyledBlock(features, width, w_dim, up=False, padding_mode=padding_mode)
+        self.block1 = StyledBlock(width, width, w_dim, up=True, padding_mode=padding_mode)
         self.to_rgb = ModulatedConv2d(width, 3, w_dim, 1, demodulate=False)
         nn.init.zeros_(self.to_rgb.weight)
 

@@ -4,11 +4,15 @@ Each step draws a batch of real images and, independently, a batch of labels (po
 and camera) from the same collection (EG3D draws the generator's conditioning from the data);
 the generator renders new people with those labels. Then:
 
-* G step: softplus(-D(fake)) + lambda_eik mean (|grad d| - 1)^2, the discriminator's logit
-  being the sum of its heads (AG3D);
-* D step: softplus(D(fake)) + softplus(-D(real)), with the lazy R1 penalty on the real inputs
-  (gamma / 2 sum of squared gradients, every ``r1_every`` steps, weighted by the interval);
+* G step: sum_i lambda_i softplus(-D_i(fake)) + lambda_eik mean (|grad d| - 1)^2;
+* D step: sum_i lambda_i [softplus(D_i(fake)) + softplus(-D_i(real)) + gamma / 2 R1_i], R1_i
+  the squared gradient of head i on its real input, lazily (every ``r1_every`` steps, weighted
+  by the interval);
 * an exponential moving average of the generator's weights (EG3D's G_ema) is what is sampled.
+
+That is AG3D supp. Eq. 1: one loss per discriminator i (image, face, normal, face normal), each
+with its weight lambda_i (1, 1, 0.05, 0.05) and R1 weight 5 (gamma = 10); and in two stages, the
+normal discriminators joining at step ``normal_from`` (heads whose weight is 0 are not run).
 
 The fakes of the D step are the G step's, detached, which saves a second rendering.
 The run saves a checkpoint every ``every`` steps (:class:`~avatarlib.training.Checkpointed`)
@@ -54,13 +58,19 @@ class ImageData(NamedTuple):
         )
 
 
+def _weights() -> dict:
+    return {"image": 1.0, "face": 1.0, "normal": 0.05, "face_normal": 0.05}
+
+
 @dataclasses.dataclass
 class AG3DRecipe:
     steps: int = 2000
     batch: int = 4
     g_lr: float = 1e-3  # below D's: the issue's and our runs' experience (EG3D: 2.5e-3)
     d_lr: float = 2e-3
-    gamma: float = 1.0  # R1 weight
+    weights: dict = dataclasses.field(default_factory=_weights)  # lambda_i per head (supp. Eq. 1)
+    normal_from: int = 0  # the step the normal heads join at (the second stage)
+    gamma: float = 10.0  # R1 weight: gamma / 2 = 5 on each head's squared gradient (AG3D)
     r1_every: int = 16
     eikonal: float = 0.1  # AG3D's default lambda_eikonal
     ema: float = 0.998  # per step (EG3D's 10 kimg at batch 32, scaled to batch 4)
@@ -116,9 +126,10 @@ def train_ag3d(
         out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=gen)
         fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
         fake = (fake, data.condition[fake_idx])
-        loss_g, eik = _generator_step(disc, opt_g, out, fake, recipe.eikonal)
+        weights = head_weights(disc, recipe, step)
+        loss_g, eik = _generator_step(disc, opt_g, out, fake, weights, recipe.eikonal)
         real = (data.inputs(real_idx, face), data.condition[real_idx])
-        loss_d, r1 = _discriminator_step(disc, opt_d, real, fake, step, recipe)
+        loss_d, r1 = _discriminator_step(disc, opt_d, real, fake, weights, step, recipe)
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - recipe.ema)
@@ -144,27 +155,45 @@ def _optimisers(model: AG3D, disc: AG3DDiscriminator, recipe: AG3DRecipe):
     return opt_g, torch.optim.Adam(disc.parameters(), recipe.d_lr, betas=gan.ADAM_BETAS)
 
 
-def _generator_step(disc, optimiser, out, fake: tuple, eikonal: float):
-    """One step of G on softplus(-D(fake)) + eikonal x mean (|grad d| - 1)^2; fake: (``out``'s
-    discriminator inputs, (B, c) their condition). Returns (the loss, the eikonal term)."""
+def head_weights(disc: AG3DDiscriminator, recipe: AG3DRecipe, step: int) -> dict:
+    """lambda_i of each of ``disc``'s heads at ``step``: the recipe's, the normal heads' 0
+    before ``recipe.normal_from``; heads of weight 0 are left out."""
+    weights = {}
+    for k in disc.heads:
+        if k not in recipe.weights:
+            raise ValueError(f"recipe.weights: no weight for the head {k!r}")
+        if recipe.weights[k] and ("normal" not in k or step >= recipe.normal_from):
+            weights[k] = recipe.weights[k]
+    return weights
+
+
+def _generator_step(disc, optimiser, out, fake: tuple, weights: dict, eikonal: float):
+    """One step of G on sum_i lambda_i softplus(-D_i(fake)) + eikonal x mean (|grad d| - 1)^2;
+    fake: (``out``'s discriminator inputs, (B, c) their condition). Returns (the loss, the
+    eikonal term)."""
     eik = eikonal_loss(out.gradients) if len(out.gradients) else out.rgb.new_zeros(())
-    loss = gan.generator_loss(disc(*fake)) + eikonal * eik
+    logits = disc.logits(*fake, weights)
+    loss = sum(w * gan.generator_loss(logits[k]) for k, w in weights.items()) + eikonal * eik
     descend(optimiser, loss)
     return loss, eik
 
 
-def _discriminator_step(disc, optimiser, real: tuple, fake: tuple, step: int, recipe):
-    """One step of D on softplus(D(fake)) + softplus(-D(real)) with the lazy R1 on the heads'
-    real inputs; real, fake: (the inputs, (B, c) their condition), the fakes then detached.
-    Returns (the loss, R1: 0 on the steps it is off)."""
+def _discriminator_step(disc, optimiser, real: tuple, fake: tuple, weights: dict, step, recipe):
+    """One step of D on sum_i lambda_i [softplus(D_i(fake)) + softplus(-D_i(real))] with the
+    lazy R1 of each head on its real input, inside its lambda_i; real, fake: (the inputs, (B, c)
+    their condition), the fakes then detached. Returns (the loss, sum_i lambda_i R1_i: 0 on the
+    steps it is off)."""
     (real, c_real), (fake, c_fake) = real, fake
     fake = {k: v.detach() for k, v in fake.items()}
-    fake_logits = disc(fake, c_fake)
-    loss = gan.discriminator_loss(disc(real, c_real), fake_logits)
+    fake_logits = disc.logits(fake, c_fake, weights)
+    real_logits = disc.logits(real, c_real, weights)
+    loss = sum(
+        w * gan.discriminator_loss(real_logits[k], fake_logits[k]) for k, w in weights.items()
+    )
     r1 = torch.zeros(())
-    weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
-    if weight:
-        r1 = gan.r1_penalty(disc, {k: v for k, v in real.items() if k in disc.heads}, c_real)
-        loss = loss + weight * r1
+    r1_weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
+    if r1_weight:
+        r1 = sum(w * gan.r1_penalty(disc.heads[k], real[k], c_real) for k, w in weights.items())
+        loss = loss + r1_weight * r1
     descend(optimiser, loss)
     return loss, r1

@@ -105,6 +105,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ag3d_measure.add_argument("--out", default="out")
     ag3d_measure.add_argument("--people", type=_positive, default=64, help="held-out people")
+    features = sub.add_parser(
+        "feature-net",
+        help="train the world's feature network (the Frechet distance's features, resumable)",
+    )
+    features.add_argument("--steps", type=_positive, default=None)
+    features.add_argument("--work", default="out", help="folder of the resumable training states")
+    features.add_argument("--out", default=None, help="checkpoint to write (default: shipped)")
+    sanity = sub.add_parser(
+        "feature-net-sanity",
+        help="the Frechet distance on cases whose order is known (out/feature_net_sanity.*)",
+    )
+    sanity.add_argument("--out", default="out")
+    sanity.add_argument("--people", type=_positive, default=64, help="held-out people")
     return parser
 
 
@@ -208,6 +221,23 @@ def _ag3d_measure(args) -> None:
     print(write_measurements(args.out, args.people))
 
 
+def _feature_net(args) -> None:
+    import json
+
+    from . import feature_net
+
+    out = args.out or feature_net.CHECKPOINT
+    table = feature_net.train(out, args.work, args.steps or feature_net.STEPS)
+    print(json.dumps(table, indent=1))
+    print(f"wrote {out}")
+
+
+def _feature_net_sanity(args) -> None:
+    from .metric_sanity import write_sanity
+
+    print(write_sanity(args.out, args.people))
+
+
 def _ablation(args) -> None:
     from .detail import write_ablation
 
@@ -222,6 +252,8 @@ COMMANDS = {
     "ag3d": _ag3d,
     "ag3d-measure": _ag3d_measure,
     "ablation": _ablation,
+    "feature-net": _feature_net,
+    "feature-net-sanity": _feature_net_sanity,
 }
 
 

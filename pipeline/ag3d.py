@@ -26,14 +26,16 @@ from avatarlib.ag3d_body_sdf import BodySdf
 from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, variant_remedy
+from avatarlib.frechet import frechet_distance
 from data_synth import images
 from data_synth.body import stick_figure_body
+from data_synth.identity import BOTTOMS
 from data_synth.skeleton import DA_POSE, JOINT
 
 from . import CHECKPOINTS_DIR
 
 CONFIG = AG3DConfig()
-RECIPE = AG3DRecipe(steps=2000)
+RECIPE = AG3DRecipe(steps=5000, normal_from=1000)  # AG3D: the normal heads in a second stage
 SUBJECTS = 256  # training people, 4 views each
 HELD_OUT = (256, 64)  # the first held-out person, and how many the measurements use
 VIEWS = 4
@@ -231,7 +233,9 @@ def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:
         raise FileNotFoundError(f"no trained AG3D model at {path}: {fix}")
     state = load_checkpoint(path, fix, keys=("model", "config", "history", "variant"))
     with applying(path, fix):
-        model, _ = build(AG3DConfig(**state["config"]), search=_search(state["variant"]))
+        # models saved before the padding was a setting were trained with zero padding
+        config = AG3DConfig(**{"superres_padding": "zeros", **state["config"]})
+        model, _ = build(config, search=_search(state["variant"]))
         model.load_state_dict(state["model"])
     return model.eval().requires_grad_(False), state["history"]
 
@@ -305,48 +309,107 @@ def generate(model: AG3D, data: ImageData, seed: int = 0, batch: int = 8, **rend
     return torch.cat(rgb), torch.cat(normals)
 
 
-def measure(
-    models: dict, people: int = HELD_OUT[1], reference: int = 64, progress: bool = False
-) -> dict:
-    """The closing experiment: for each model, the Frechet distance (FD) to held-out real
-    people of its images and of its normal maps (the collection's cameras), and of its normal
-    maps from the front and from the back separately; with real people (training subjects
-    0..) as the floor."""
-    from avatarlib.frechet import FeatureNet, frechet_distance
+def border(rgb: torch.Tensor, width: int = 2) -> float:
+    """The mean of the outermost ``width`` pixels of images (N, 3, H, W): 1 when the border is
+    the white background, lower where a frame is drawn round it."""
+    inner = rgb[..., width:-width, width:-width]
+    return float(
+        (rgb.sum((1, 2, 3)) - inner.sum((1, 2, 3))).sum()
+        / (rgb[0].numel() - inner[0].numel())
+        / len(rgb)
+    )
 
-    features = FeatureNet()
+
+def _paired_bootstrap(front: tuple, back: tuple, draws: int = 200, seed: int = 0) -> dict:
+    """FD(front) - FD(back) over people drawn again with replacement (the same people for both,
+    ``draws`` times): its mean and 5th and 95th percentiles. front, back: (generated, real)
+    features (P, D), one row per person."""
+    g = torch.Generator().manual_seed(seed)
+    P = len(front[0])
+    diffs = []
+    for _ in range(draws):
+        i = torch.randint(P, (P,), generator=g)
+        diffs.append(
+            frechet_distance(front[0][i], front[1][i]) - frechet_distance(back[0][i], back[1][i])
+        )
+    d = torch.tensor(diffs)
+    return {
+        "mean": float(d.mean()),
+        "p05": float(d.quantile(0.05)),
+        "p95": float(d.quantile(0.95)),
+    }
+
+
+def measure(
+    models: dict, people: int = HELD_OUT[1], training: int = SUBJECTS, progress: bool = False
+) -> dict:
+    """The closing experiment, on the world's feature network (:mod:`pipeline.feature_net`).
+
+    For each model: new people rendered with the labels of ``people`` held-out people; the
+    Frechet distance (FD) of their images and of their normal maps to those people's real
+    ones (the collection's cameras), and of their normal maps from exactly the front and
+    exactly the back; the attributes its samples wear (read by the network's heads) against
+    AG3D's training people's, as a total-variation distance, with the shares of skirts and of
+    long hair; and the brightness of their outermost 2 pixels (1: the white background). The
+    row ``real`` is the floor: the first ``people`` training people's real pictures.
+
+    Args:
+        models: name -> an AG3D model; ``"real"`` is taken.
+        people: held-out people (4 pictures each from the collection's cameras).
+        training: the training people whose attributes are the reference.
+        progress: show a progress bar over the models.
+
+    Returns:
+        dict: ``{"fd": {"images" | "normals" | "normals_front" | "normals_back": {row: FD}},
+        "attributes": {row: tv, "skirt_share": {row: share}, "long_hair_share": {...}},
+        "border": {row: mean}, "front_minus_back": {row: {"mean", "p05", "p95"}}}``, rows
+        ``"real"`` and the models' names.
+    """
+    from . import feature_net as fn
+
+    if "real" in models:
+        raise ValueError("models: 'real' names the floor; call the model something else")
     held = held_out_data(people)
     views = {"front": 0.0, "back": float(torch.pi)}
-    real = {"images": features(held.rgb), "normals": features(held.normals)}
     fixed = {v: fixed_views(a, people) for v, a in views.items()}
-    for v in views:
-        real[v] = features(fixed[v].normals)
-    train_people = image_data(reference)
-    rows = {
-        "real (training people)": {
-            "images": frechet_distance(features(train_people.rgb), real["images"]),
-            "normals": frechet_distance(features(train_people.normals), real["normals"]),
-            **{
-                v: frechet_distance(features(fixed_views(a, reference, first=0).normals), real[v])
-                for v, a in views.items()
-            },
-        }
-    }
-    items = models.items()
+    real = {"images": held.rgb, "normals": held.normals}
+    real.update({f"normals_{v}": fixed[v].normals for v in views})
+    reference = image_data(people)
+    others = {"images": reference.rgb, "normals": reference.normals}
+    others.update(
+        {f"normals_{v}": fixed_views(a, people, first=0).normals for v, a in views.items()}
+    )
+    kind = lambda key: "images" if key == "images" else "normals"
+    feats = {k: fn.features(kind(k), v) for k, v in real.items()}
+    training = fn.attribute_shares(image_data(training).rgb)
+    out = {"fd": {k: {} for k in real}, "attributes": {}, "border": {}, "front_minus_back": {}}
+    out["attributes"]["skirt_share"] = {"training": training["bottom"][BOTTOMS.index("skirt")]}
+    out["attributes"]["long_hair_share"] = {"training": training["long_hair"][1]}
+    rows = {"real": None, **models}.items()
     if progress:
         from tqdm.auto import tqdm
 
-        items = tqdm(items, desc="models")
-    for name, model in items:
-        rgb, normals = generate(model, held)
-        row = {
-            "images": frechet_distance(features(rgb), real["images"]),
-            "normals": frechet_distance(features(normals), real["normals"]),
-        }
-        for v in views:
-            row[v] = frechet_distance(features(generate(model, fixed[v])[1]), real[v])
-        rows[name] = row
-    return rows
+        rows = tqdm(rows, desc="models")
+    for name, model in rows:
+        if model is None:
+            pictures = others
+        else:
+            rgb, normals = generate(model, held)
+            pictures = {"images": rgb, "normals": normals}
+            pictures.update({f"normals_{v}": generate(model, fixed[v])[1] for v in views})
+        mine = {k: fn.features(kind(k), v) for k, v in pictures.items()}
+        for k in real:
+            out["fd"][k][name] = frechet_distance(mine[k], feats[k])
+        shares = fn.attribute_shares(pictures["images"])
+        out["attributes"][name] = fn.attribute_tv(shares, training)
+        out["attributes"]["skirt_share"][name] = shares["bottom"][BOTTOMS.index("skirt")]
+        out["attributes"]["long_hair_share"][name] = shares["long_hair"][1]
+        out["border"][name] = border(pictures["images"])
+        out["front_minus_back"][name] = _paired_bootstrap(
+            (mine["normals_front"], feats["normals_front"]),
+            (mine["normals_back"], feats["normals_back"]),
+        )
+    return out
 
 
 def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dict:
@@ -389,27 +452,51 @@ def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dic
 
 
 def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
-    """Measure the shipped models (and the untrained one, the body model in grey) and write
-    ``ag3d_measurements.{json,md}`` in ``out``; returns the markdown."""
+    """Measure the shipped models and the untrained one (the body model in grey) and write
+    ``ag3d_measurements.{json,md}`` in ``out``; returns the markdown. The JSON's rows are
+    ``real``, ``untrained``, ``ag3d`` (all four discriminators), ``ag3d_no_normal`` and, when
+    its checkpoint is there, ``ag3d_fast``."""
+    from . import feature_net as fn
+
     models = {
-        "untrained (the body model, grey)": build()[0].eval(),
-        "AG3D, no normal discriminators": load("no_normal")[0],
-        "AG3D, all four discriminators": load("normal")[0],
+        "untrained": build()[0].eval(),
+        "ag3d": load("normal")[0],
+        "ag3d_no_normal": load("no_normal")[0],
     }
     if os.path.exists(CHECKPOINTS["fast"]):
-        models["AG3D, all four, trained with Fast-SNARF"] = load("fast")[0]
-    rows = measure(models, people, people, progress=True)
-    skip = skipping(models["AG3D, all four discriminators"], held_out_data(4), count=4)
+        models["ag3d_fast"] = load("fast")[0]
+    report = measure(models, people, progress=True)
+    report["feature_net"] = {"checkpoint": fn.CHECKPOINT, "held_out_accuracy": fn.load()[1]}
+    skip = skipping(models["ag3d"], held_out_data(4), count=4)
+    report["skipping"] = skip
+    fd, attributes = report["fd"], report["attributes"]
     lines = [
-        f"Frechet distance to {people} held-out people (collection cameras: "
-        f"{people * VIEWS} images; front and back: one each)",
+        f"Frechet distance (the world's feature network) to {people} held-out people "
+        f"(collection cameras: {people * VIEWS} pictures; front and back: one each); attribute "
+        "distance (TV) to the training people; skirts and long hair among the samples; the "
+        "border's mean brightness (1: white)",
         "",
-        "| renders | images | normal maps | normals, front | normals, back |",
-        "|---|---|---|---|---|",
+        "| renders | images | normal maps | normals, front | normals, back | attribute TV "
+        "| skirts | long hair | border |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    for name in fd["images"]:
+        lines.append(
+            f"| {name} | "
+            + " | ".join(f"{fd[k][name]:.3f}" for k in fd)
+            + f" | {attributes[name]:.3f} | {attributes['skirt_share'][name]:.2f} "
+            f"| {attributes['long_hair_share'][name]:.2f} | {report['border'][name]:.3f} |"
+        )
+    lines.append(
+        f"| training people (the heads' reading) | | | | | | "
+        f"{attributes['skirt_share']['training']:.2f} | "
+        f"{attributes['long_hair_share']['training']:.2f} | |"
+    )
+    lines += ["", "Front minus back, FD of normal maps (200 bootstrap draws of the people)", ""]
+    lines += ["| renders | mean | 5% | 95% |", "|---|---|---|---|"]
     lines += [
-        f"| {name} | {r['images']:.4f} | {r['normals']:.4f} | {r['front']:.4f} | {r['back']:.4f} |"
-        for name, r in rows.items()
+        f"| {name} | {d['mean']:.3f} | {d['p05']:.3f} | {d['p95']:.3f} |"
+        for name, d in report["front_minus_back"].items()
     ]
     lines += [
         "",
@@ -425,7 +512,7 @@ def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
     text = "\n".join(lines) + "\n"
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "ag3d_measurements.json"), "w") as f:
-        json.dump({"frechet": rows, "skipping": skip}, f, indent=1)
+        json.dump(report, f, indent=1)
     with open(os.path.join(out, "ag3d_measurements.md"), "w") as f:
         f.write(text)
     return text

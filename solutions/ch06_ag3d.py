@@ -530,14 +530,18 @@ plt.show()
 # - **discriminators**, conditioned on camera, pose and body shape (EG3D's projection: the
 #   logit is a dot product with an embedding of the label): the 64 x 64 image beside the
 #   upsampled raw image (6 channels), the 32 x 32 normal map, and 16 x 16 and 8 x 8 crops around
-#   the head in both; their logits are summed, each with weight 1, into one logit that one
-#   non-saturating loss judges (AG3D's released code also sums them);
-# - **losses**: non-saturating; R1 on the real inputs of every head, weighted as StyleGAN2
-#   does, $\gamma / 2$ with $\gamma = 1$ (`AG3DRecipe.gamma`), lazily every 16 steps (weight
-#   $\gamma / 2 \cdot 16 = 8$ on those steps), so $0.5 \lVert \nabla D \rVert^2$ per step on
-#   average; eikonal (0.1); Adam (0, 0.99), G 1e-3 (beta at a tenth of that), D 2e-3; an EMA of
-#   G (0.998 a step). The generator takes z alone, not the pose. The table at the end lists
-#   where AG3D differs.
+#   the head in both;
+# - **losses** (AG3D supp. Eq. 1): one non-saturating loss per discriminator, each with its
+#   weight $\lambda_i$: image 1, face 1, normal 0.05, face normal 0.05; the normal
+#   discriminators join in a second stage (`AG3DRecipe.normal_from`); R1 on each head's real
+#   input inside its $\lambda_i$, $\gamma / 2 = 5$ (`AG3DRecipe.gamma` = 10), lazily every 16
+#   steps (weighted by the interval); eikonal (0.1); Adam (0, 0.99), G 1e-3 (beta at a tenth
+#   of that), D 2e-3; an EMA of G (0.998 a step). The generator takes z alone, not the pose.
+#   The table at the end lists where AG3D differs.
+#
+# The shipped models (`checkpoints/ag3d.pt`, `ag3d_no_normal.pt`) were trained by the earlier
+# recipe: one loss on the sum of the four logits, each of weight 1, all four from step 0, R1
+# $\gamma = 1$, 2000 steps. `python -m pipeline ag3d` trains this one (5000 steps).
 #
 # A short run from scratch shows the beginning. The body is there from step 0 (the residual
 # starts at zero, so the first field *is* the body); what the GAN has to learn is colour,
@@ -647,51 +651,60 @@ show(walking.rgb)
 # AG3D's ablation (supp. Fig. 9) trains without the normal discriminators and finds worse
 # geometry. With real photographs the paper could only judge geometry by eye; here the world
 # has the ground truth. For each model, new people are rendered with the labels of held-out
-# people and compared by the Frechet distance (chapter 5's feature network) with those people's
-# real pictures: the collection's images and normal maps, and the normal maps from exactly the
-# front and exactly the back, separately. The first row is the floor: other real people.
+# people and compared with those people's real pictures by the Frechet distance on the
+# features of **the world's feature network** (`pipeline.feature_net`): two small CNNs, one on
+# pictures and one on normal maps, trained on 1024 other people to read what the world knows
+# of them (the garments, sleeves, hair, colours, body shape, joints and camera), the course's
+# Inception network. `python -m pipeline feature-net-sanity` shows it on cases whose order is
+# known (blurred, noised, recoloured, re-dressed people, silhouettes, the grey body): each is
+# far above the distance between two sets of real people, which chapter 5's fixed random
+# network was not. Its heads also read what the samples wear: the attribute distance is the
+# total variation between the shares of garments, sleeves, hair and colours in the samples
+# and in the training pictures. The first row is the floor: other real people.
 
 # %% tags=["experiment"]
 untrained, _ = ag3d.build()
-rows = ag3d.measure(
-    {
-        "untrained (the body model, grey)": untrained.eval(),
-        "AG3D, no normal discriminators": no_normal,
-        "AG3D, all four discriminators": model,
-    },
+report = ag3d.measure(
+    {"untrained": untrained.eval(), "ag3d_no_normal": no_normal, "ag3d": model},
     people=PEOPLE,
-    reference=PEOPLE,
+    training=PEOPLE,
 )
-print("| renders | FD images | FD normal maps | FD normals, front | FD normals, back |")
-print("|---|---|---|---|---|")
-for name, row in rows.items():
-    print(
-        f"| {name} | {row['images']:.4f} | {row['normals']:.4f} | {row['front']:.4f} | "
-        f"{row['back']:.4f} |"
-    )
+fd, attributes = report["fd"], report["attributes"]
+print("| renders | FD images | FD normal maps | normals, front | normals, back | attribute TV |")
+print("|---|---|---|---|---|---|")
+for name in fd["images"]:
+    cells = " | ".join(f"{fd[k][name]:.3f}" for k in fd)
+    print(f"| {name} | {cells} | {attributes[name]:.3f} |")
+print("front minus back (normal maps; 5% to 95% over people drawn again):")
+for name, d in report["front_minus_back"].items():
+    print(f"  {name}: {d['mean']:+.3f} ({d['p05']:+.3f} to {d['p95']:+.3f})")
 
 # %% [markdown]
-# In this run (16 held-out people; `python -m pipeline ag3d-measure` measures 64):
-#
-# | renders | FD images | FD normal maps | normals, front | normals, back |
-# |---|---|---|---|---|
-# | real (training people) | 0.0009 | 0.0027 | 0.0068 | 0.0037 |
-# | untrained (the body model, grey) | 0.0023 | 0.1151 | 0.1462 | 0.1289 |
-# | AG3D, no normal discriminators | 0.0170 | 0.2313 | 0.2232 | 0.2623 |
-# | AG3D, all four discriminators | 0.0209 | 0.1761 | 0.1638 | 0.2001 |
-#
-# - **The normal discriminators help the geometry**, AG3D's finding: the normal maps are
-#   closer to real ones with them (0.176 against 0.231; on 64 people 0.159 against 0.213), from
-#   the front and from the back.
-# - **Neither trained model beats the untrained body** on this metric, in images or normals.
-#   The feature network looks at the high-pass residual inside the figure, and there the body
-#   model is smooth like the real people, while the trained fields add blotchy texture and the
-#   border lines above. A GAN judged after 2000 steps on CPU is early in its training; the
-#   metric says so plainly.
-# - **The back**: on these 16 people both trained models are worse from the back than from
-#   the front (0.200 against 0.164 with all four discriminators), the gap that frontal cameras
-#   predict; on 64 people the order flips (0.146 back, 0.158 front), so at this size the gap is
-#   within the noise of the measurement.
+# Real held-out people (top) and new people from the shipped model with their labels (the
+# same poses, bodies and cameras; middle), and what the feature network's heads read in each:
+
+# %% tags=["experiment"]
+from pipeline import feature_net  # noqa: E402
+
+held = ag3d.held_out_data(PEOPLE)
+count = min(8, len(held.rgb))
+fakes, fake_normals = ag3d.generate(model, held)
+nets, _ = feature_net.load()
+for name, pictures in (("real", held.rgb[:count]), ("AG3D", fakes[:count])):
+    read = nets["images"].attributes(feature_net.network_input("images", pictures))
+    titles = [
+        f"{feature_net.BOTTOMS[b]}, {feature_net.SLEEVES[s]}" + (", long hair" if h else "")
+        for b, s, h in zip(read["bottom"], read["sleeve"], read["long_hair"], strict=True)
+    ]
+    show(pictures, titles)
+show(fake_normals[:count], normals=True)
+
+# %% [markdown]
+# Read the table against its floor (the first row), and the front against the back only
+# where the interval excludes zero: with 16 people, and four pictures of each, the spread is
+# wide. `python -m pipeline ag3d-measure` measures 64 held-out people and writes the same
+# table, with the shares of skirts and long hair and the border's brightness, to
+# `out/ag3d_measurements.md`.
 #
 # The shipped model's front and back, for the same new people (front row: 0 degrees, back
 # row: 180 degrees):
@@ -722,9 +735,9 @@ show(fb.normals[1::2], normals=True)
 # | skipping | 0.15 m to every 10th SMPL vertex (supp. Sec. 1.1, Volume Renderer; 0.12 m in the released code) | the same 0.15 m, and per-ray bounds |
 # | discriminators | image at 512^2 (with the raw image), face 64^2, normal 256^2, face normal 32^2 (supp. Sec. 1.1) | 64^2, 16^2, 32^2, 8^2 |
 # | their conditioning | the pose, by modulating their convolutions (supp. Sec. 1.1, Discriminators) | camera, pose and body shape by projection (EG3D's) |
-# | adversarial loss | one loss per discriminator, each with its weight: image 1, face 1, normal 0.05, face normal 0.05 (supp. Eq. 1) | one loss on the sum of the four logits, each weight 1 |
-# | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | one stage: all four from step 0, or never the normal ones (`ag3d_no_normal.pt`) |
-# | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | $\gamma / 2 = 0.5$ ($\gamma = 1$) on the squared gradient of the summed logit, every 16 steps |
+# | adversarial loss | one loss per discriminator, each with its weight: image 1, face 1, normal 0.05, face normal 0.05 (supp. Eq. 1) | the same (the shipped models: one loss on the sum of the four logits) |
+# | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | the same, the normal ones from step 1000 of 5000 (the shipped models: all four from step 0) |
+# | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | the same, lazily every 16 steps (the shipped models: $\gamma / 2 = 0.5$ on the summed logit) |
 # | eikonal | 0.1 (supp. Sec. 1.1, after Eq. 1) | 0.1 |
 # | training | not given in the supplement (the released code: 1 to 8 GPUs) | 2000 steps of 4 images, 72 minutes on one core |
 #

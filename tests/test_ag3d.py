@@ -17,7 +17,7 @@ from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, body_ray_bounds,
 from avatarlib.ag3d_body_sdf import BodySdf
 from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.ag3d_generator import ModulatedConv2d, TriplaneGenerator
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.ag3d_training import AG3DRecipe, ImageData, head_weights, train_ag3d
 from avatarlib.lbs import lbs
 from avatarlib.rasterize import rasterize_perspective
 from avatarlib.triplane import sample_triplanes
@@ -256,9 +256,10 @@ def test_the_sdf_gradient_is_the_finite_difference(model):
         torch.nn.init.zeros_(model.decoder.net[-1].weight)
 
 
-def _train_tiny(body, rest, labels, path, **recipe):
+def _train_tiny(body, rest, labels, path, disc=None, **recipe):
     """train_ag3d of a small model on two random images (batch 2, a save every step, R1 every
-    other step; ``recipe``: other fields), resumable through ``path``."""
+    other step; ``recipe``: other fields), resumable through ``path``; ``disc``: the
+    discriminator to train (None: a new small one)."""
     bones, cameras, poses = labels
     r = SMALL.resolution
     g = torch.Generator().manual_seed(4)
@@ -273,7 +274,7 @@ def _train_tiny(body, rest, labels, path, **recipe):
     )
     torch.manual_seed(0)
     model = AG3D(rest.vertices[0], body.faces, body.weights, SMALL)
-    disc = AG3DDiscriminator(r, 5, 16, channels=(8, 8, 8))
+    disc = disc or AG3DDiscriminator(r, 5, 16, channels=(8, 8, 8))
     recipe = AG3DRecipe(**{"batch": 2, "every": 1, "r1_every": 2, **recipe})
     return train_ag3d(model, disc, data, recipe, path)
 
@@ -288,6 +289,54 @@ def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
     assert h1["loss_d"] == pytest.approx(h2["loss_d"], rel=1e-5)
     for p, q in zip(straight.parameters(), resumed.parameters()):
         assert torch.allclose(p, q, atol=1e-6)
+
+
+def test_the_normal_discriminators_join_in_the_second_stage(body, rest, labels):
+    """AG3D supp. Eq. 1's two stages: before ``normal_from`` the normal heads take no part (their
+    weights do not move), the image and face heads do; from it on, all four train."""
+
+    def trained(steps):
+        torch.manual_seed(1)
+        disc = AG3DDiscriminator(SMALL.resolution, 5, 16, channels=(8, 8, 8))
+        before = {k: [p.clone() for p in h.parameters()] for k, h in disc.heads.items()}
+        _train_tiny(body, rest, labels, None, disc=disc, steps=steps, normal_from=2)
+        return {
+            k: any(not torch.equal(p, q) for p, q in zip(h.parameters(), before[k]))
+            for k, h in disc.heads.items()
+        }
+
+    assert trained(2) == {"image": True, "face": True, "normal": False, "face_normal": False}
+    assert all(trained(3).values())
+
+
+def test_head_weights_follow_the_recipe_and_its_stages():
+    disc = AG3DDiscriminator(16, 5, 16, channels=(8, 8, 8))
+    recipe = AG3DRecipe(normal_from=10)
+    assert head_weights(disc, recipe, 9) == {"image": 1.0, "face": 1.0}
+    assert head_weights(disc, recipe, 10) == {
+        "image": 1.0,
+        "face": 1.0,
+        "normal": 0.05,
+        "face_normal": 0.05,
+    }
+    no_normal = AG3DDiscriminator(16, 5, 16, normal=False, channels=(8, 8, 8))
+    assert head_weights(no_normal, recipe, 10) == {"image": 1.0, "face": 1.0}
+    with pytest.raises(ValueError, match="no weight for the head 'face'"):
+        head_weights(disc, AG3DRecipe(weights={"image": 1.0, "normal": 1.0}), 0)
+
+
+@pytest.mark.parametrize("padding, framed", [("replicate", False), ("zeros", True)])
+def test_super_resolution_of_a_white_image_draws_no_frame(padding, framed):
+    """The super-resolution's convolutions see past the border: repeating the border pixels, a
+    white image stays uniform; zero padding (the control) darkens or lightens its border."""
+    from avatarlib.ag3d_generator import SuperResolution
+
+    torch.manual_seed(0)
+    sr = SuperResolution(4, w_dim=8, width=8, padding_mode=padding)
+    torch.nn.init.normal_(sr.to_rgb.weight)
+    out = sr(torch.ones(1, 4, 8, 8), torch.randn(1, 8))[0]  # (3, 16, 16)
+    spread = float((out - out[:, 8:9, 8:9]).detach().abs().amax())
+    assert (spread > 1e-3) == framed, spread
 
 
 def test_resuming_with_another_recipe_is_an_error(body, rest, labels, tmp_path):

@@ -1,0 +1,242 @@
+"""The world's feature network: labels the world knows, learned from its pictures.
+
+    python -m pipeline feature-net         # trains both, writes checkpoints/feature_net.pt
+    python -m pipeline feature-net-sanity  # the metric on cases whose order is known
+
+Two :class:`~avatarlib.supervised_features.SupervisedFeatureNet`, one on the image collection's
+64 x 64 pictures and one on its 32 x 32 normal maps, learn from the pictures of 1024 people
+(subjects 320 to 1343, 4 views each) what the world knows of them: the kind of the bottom
+garment (trousers, shorts, skirt; everyone wears a top), the sleeves (none, short, long), long
+hair or not, the colours of skin, top, bottom and hair (pictures only: a normal map has no
+colour), the body shape beta, where the 24 joints fall in the picture (the pose as the camera
+sees it), and the camera's azimuth. They never see AG3D's training people (0 to 255) or the
+held-out people the measurements use (256 to 319), which give the accuracy table.
+
+Their penultimate features are the Frechet distance of chapter 6 and of ``ag3d-measure``
+(:func:`frechet`); their heads read the attributes of generated people (:func:`attribute_tv`).
+
+Legend: ``N`` pictures, ``J`` joints.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import torch
+from torch.nn import functional as F
+
+from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
+from avatarlib.frechet import frechet_distance
+from avatarlib.supervised_features import SupervisedFeatureNet
+from avatarlib.training import cosine_schedule, fit
+from data_synth import images
+from data_synth.identity import BOTTOMS, PARTS
+from data_synth.scans import subject
+
+from . import CHECKPOINTS_DIR, ag3d
+
+CHECKPOINT = os.path.join(CHECKPOINTS_DIR, "feature_net.pt")
+COMMAND = "python -m pipeline feature-net"
+TRAIN = (1024, 320)  # how many people the networks learn from, and the first of them
+VIEWS = 4
+SLEEVES = ("sleeveless", "short", "long")
+COLOURED = ("skin", "top", "bottom", "hair")  # the parts whose colour varies between people
+KINDS = ("images", "normals")
+J = 24
+HEADS = {
+    "images": {
+        "bottom": ("class", len(BOTTOMS)),
+        "sleeve": ("class", len(SLEEVES)),
+        "long_hair": ("class", 2),
+        "colours": ("value", 3 * len(COLOURED)),
+        "betas": ("value", 10),
+        "joints": ("value", 2 * J),
+        "azimuth": ("value", 2),
+    },
+}
+HEADS["normals"] = {k: v for k, v in HEADS["images"].items() if k != "colours"}
+STEPS, BATCH, LR = 2000, 32, 2e-3
+
+
+def sleeve_class(sleeve: float) -> int:
+    """0 sleeveless, 1 short (the world draws 0.15 to 0.45 of the arm), 2 long (0.8 to 1)."""
+    return 0 if sleeve == 0 else 1 if sleeve < 0.6 else 2
+
+
+def labels(shots: dict) -> dict:
+    """What the world knows of each picture of :func:`data_synth.images.image_set`'s ``shots``:
+    bottom, sleeve, long_hair (N,) long; colours (N, 12) (skin, top, bottom, hair RGB); betas
+    (N, K); joints (N, 2 J) in grid_sample coordinates; azimuth (N, 2) its cosine and sine."""
+    people = {int(i): subject(0, int(i)) for i in shots["subject"].unique()}
+    who = [people[int(i)] for i in shots["subject"]]
+    body, _ = ag3d.canonical_body()
+    joints = body(shots["betas"], shots["poses"]).joints  # (N, J, 3)
+    cameras = shots["cameras"].repeat_interleave(J, 0)
+    pixels = ag3d.project(joints.reshape(-1, 3), cameras, ag3d.CONFIG.focal, ag3d.CONFIG.resolution)
+    colours = torch.tensor([[p.colours[PARTS.index(k)] for k in COLOURED] for p in who])
+    azimuth = shots["angles"][:, 0]
+    return {
+        "bottom": torch.tensor([BOTTOMS.index(p.bottom) for p in who]),
+        "sleeve": torch.tensor([sleeve_class(p.sleeve) for p in who]),
+        "long_hair": torch.tensor([int(p.long_hair) for p in who]),
+        "colours": colours.flatten(1).float(),
+        "betas": shots["betas"],
+        "joints": pixels.reshape(len(who), 2 * J),
+        "azimuth": torch.stack([azimuth.cos(), azimuth.sin()], 1),
+    }
+
+
+def network_input(kind: str, pictures: torch.Tensor) -> torch.Tensor:
+    """Pictures as the network of ``kind`` takes them: images (N, 3, 64, 64) in [0, 1] scaled to
+    [-1, 1]; normal maps (N, 3, 32, 32) as they are (unit normals, background 1)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
+    return pictures * 2 - 1 if kind == "images" else pictures
+
+
+def collection(subjects: int, first: int, progress: bool = False) -> dict:
+    """Pictures of subjects first.. (``VIEWS`` each, the collection's cameras) and their labels:
+    ``{"images": (N, 3, 64, 64), "normals": (N, 3, 32, 32), "labels": {...}}``."""
+    r = ag3d.CONFIG.resolution
+    shots = images.image_set(subjects, VIEWS, first=first, resolution=2 * r, progress=progress)
+    return {
+        "images": shots["rgb"].permute(0, 3, 1, 2).contiguous(),
+        "normals": F.avg_pool2d(shots["normals"].permute(0, 3, 1, 2), 2),
+        "labels": labels(shots),
+    }
+
+
+def train_network(
+    kind: str, data: dict, steps: int = STEPS, work: str | None = None, progress: bool = True
+) -> SupervisedFeatureNet:
+    """One network on ``data`` (:func:`collection`): Adam, cosine decay, batches of ``BATCH``;
+    resumable from ``work``."""
+    torch.manual_seed(0)
+    net = SupervisedFeatureNet(HEADS[kind])
+    net.standardise(data["labels"])
+    x = network_input(kind, data[kind])
+    N = len(x)
+
+    def loss_fn(step):
+        i = torch.randint(N, (BATCH,))
+        loss, terms = net.loss(x[i], {k: v[i] for k, v in data["labels"].items()})
+        return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+    optimiser = torch.optim.Adam(net.parameters(), LR)
+    fit(
+        net,
+        optimiser,
+        loss_fn,
+        steps,
+        cosine_schedule(optimiser, steps, warmup=100),
+        clip=None,
+        checkpoint=work,
+        progress=progress,
+        desc=f"feature net ({kind})",
+        config={"kind": kind, "train": TRAIN, "steps": steps, "batch": BATCH, "lr": LR},
+    )
+    return net.eval()
+
+
+def accuracy(net: SupervisedFeatureNet, kind: str, data: dict) -> dict:
+    """The held-out table: class heads' accuracy (with the most common class's share, the
+    score of always guessing it), colours' and betas' mean absolute error, the joints' mean
+    error in pixels of the 64 x 64 picture, the azimuth's median error in degrees."""
+    got = net.attributes(network_input(kind, data[kind]))
+    want = data["labels"]
+    table = {}
+    for k, (head, _) in net.spec.items():
+        if head == "class":
+            table[k] = {
+                "accuracy": float((got[k] == want[k]).float().mean()),
+                "chance": float(want[k].bincount().max() / len(want[k])),
+            }
+    if "colours" in got:
+        table["colours_mae"] = float((got["colours"] - want["colours"]).abs().mean())
+    table["betas_mae"] = float((got["betas"] - want["betas"]).abs().mean())
+    table["betas_sd"] = float(want["betas"].std(0).mean())
+    error = (got["joints"] - want["joints"]).view(-1, J, 2).norm(dim=-1)
+    table["joints_px"] = (
+        float(error.mean()) * ag3d.CONFIG.resolution
+    )  # a unit: half the 64-pixel side
+    a, b = got["azimuth"], want["azimuth"]
+    angle = torch.atan2(a[:, 1] * b[:, 0] - a[:, 0] * b[:, 1], (a * b).sum(1)).abs()
+    table["azimuth_median_deg"] = float(angle.median().rad2deg())
+    return table
+
+
+def train(out: str = CHECKPOINT, work: str = "out", steps: int = STEPS) -> dict:
+    """Train both networks (resumable, states in ``work``), measure them on the held-out
+    people, save them in ``out``; returns the accuracy table."""
+    data = collection(*TRAIN, progress=True)
+    held = collection(ag3d.HELD_OUT[1], ag3d.HELD_OUT[0])
+    state, table = {"heads": HEADS, "train": TRAIN, "steps": steps}, {}
+    os.makedirs(work, exist_ok=True)
+    for kind in KINDS:
+        resume = os.path.join(work, f"feature_net_{kind}_train.pt")
+        net = train_network(kind, data, steps, resume)
+        state[kind] = net.state_dict()
+        table[kind] = accuracy(net, kind, held)
+    state["held_out_accuracy"] = table
+    save_atomic(out, state)
+    for kind in KINDS:
+        os.remove(os.path.join(work, f"feature_net_{kind}_train.pt"))
+    load.cache_clear()
+    return table
+
+
+@functools.lru_cache(maxsize=2)
+def load(path: str = CHECKPOINT) -> tuple[dict, dict]:
+    """The two trained networks ``{"images": net, "normals": net}`` and their held-out
+    accuracy table, read once per process."""
+    fix = shipped_remedy(path, CHECKPOINT, COMMAND)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no feature network at {path}: {fix}")
+    state = load_checkpoint(path, fix, keys=(*KINDS, "heads", "held_out_accuracy"))
+    nets = {}
+    with applying(path, fix):
+        for kind in KINDS:
+            nets[kind] = SupervisedFeatureNet(state["heads"][kind])
+            nets[kind].load_state_dict(state[kind])
+            nets[kind].eval().requires_grad_(False)
+    return nets, state["held_out_accuracy"]
+
+
+def features(kind: str, pictures: torch.Tensor) -> torch.Tensor:
+    """The penultimate features (N, 64) of images (N, 3, 64, 64) in [0, 1] or normal maps
+    (N, 3, 32, 32)."""
+    return load()[0][kind].embed_all(network_input(kind, pictures))
+
+
+def frechet(kind: str, a: torch.Tensor, b: torch.Tensor) -> float:
+    """The Frechet distance between two sets of pictures of ``kind`` on the network's
+    features."""
+    return frechet_distance(features(kind, a), features(kind, b))
+
+
+def attribute_shares(pictures: torch.Tensor) -> dict:
+    """What the image network reads in images (N, 3, 64, 64): the share of each bottom, sleeve
+    and hair class, and of each colour cell (each part's RGB cut at 0.5 per channel: 8 cells)."""
+    got = load()[0]["images"].attributes(network_input("images", pictures))
+    share = lambda v, n: (torch.bincount(v, minlength=n).float() / len(v)).tolist()
+    out = {
+        "bottom": share(got["bottom"], len(BOTTOMS)),
+        "sleeve": share(got["sleeve"], len(SLEEVES)),
+        "long_hair": share(got["long_hair"], 2),
+    }
+    cells = (got["colours"].view(-1, len(COLOURED), 3) > 0.5).long()
+    cells = (cells * torch.tensor([4, 2, 1])).sum(-1)  # (N, parts) in 0..7
+    for p, part in enumerate(COLOURED):
+        out[f"{part}_colour"] = share(cells[:, p], 8)
+    return out
+
+
+def attribute_tv(shares: dict, reference: dict) -> float:
+    """The mean over attributes of the total-variation distance (half the L1 distance of two
+    distributions, in [0, 1]) between :func:`attribute_shares` of two sets."""
+    tv = [
+        0.5 * sum(abs(a - b) for a, b in zip(shares[k], reference[k], strict=True))
+        for k in reference
+    ]
+    return sum(tv) / len(tv)
