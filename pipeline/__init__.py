@@ -2,5 +2,6 @@
 
 import os
 
-# the shipped models: gdna_coarse.pt, gdna_detail*.pt, ag3d*.pt
+# the shipped models: gdna_coarse.pt, gdna_detail*.pt, ag3d*.pt, feature_net.pt; and training/,
+# the resume states of runs that span sittings
 CHECKPOINTS_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "checkpoints"))

@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from data_synth.__main__ import _Parser, _positive
 
+from . import CHECKPOINTS_DIR
 
-def _training_command(sub, name: str, help: str, variants: tuple, files: str) -> None:
-    """A command that trains shipped checkpoints in variants, resumably."""
+
+def _training_command(
+    sub, name: str, help: str, variants: tuple, files: str, work: str = "out"
+) -> None:
+    """A command that trains shipped checkpoints in variants, resumably (the states in
+    ``work`` unless told otherwise)."""
     command = sub.add_parser(name, help=help)
     command.add_argument("--variant", choices=[*variants, "both"], default="both")
     command.add_argument("--steps", type=_positive, default=None)
     command.add_argument("--subjects", type=_positive, default=None)
-    command.add_argument("--work", default="out", help="folder of the resumable training states")
+    command.add_argument("--work", default=work, help="folder of the resumable training states")
     command.add_argument(
         "--out",
         default=None,
@@ -93,11 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
         sub,
         "ag3d",
         "train AG3D on the image collection, with and without the "
-        "normal discriminators (resumable; about 70 minutes each, "
-        "on one core each); 'fast': all four with Fast-SNARF's "
+        "normal discriminators (5000 steps, resumable across sittings: the states "
+        "are kept in checkpoints/training/); 'fast': all four with Fast-SNARF's "
         "search",
         ("normal", "no_normal", "fast"),
         "ag3d.pt, ag3d_no_normal.pt and ag3d_fast.pt",
+        work=os.path.join(CHECKPOINTS_DIR, "training"),
     )
     ag3d_measure = sub.add_parser(
         "ag3d-measure",

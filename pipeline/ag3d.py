@@ -39,6 +39,11 @@ RECIPE = AG3DRecipe(steps=5000, normal_from=1000)  # AG3D: the normal heads in a
 SUBJECTS = 256  # training people, 4 views each
 HELD_OUT = (256, 64)  # the first held-out person, and how many the measurements use
 VIEWS = 4
+# pictures of each held-out person the measurements render: 1024 a set with 64 people. The
+# Frechet distance of two sets of N pictures from one distribution is not 0 but about c / N
+# (measured on the feature network's pictures: 121, 26 and 7.4 at N = 64, 256 and 1024), so
+# the floor that every other distance is read against falls with N; FID takes 50 000.
+MEASURE_VIEWS = 16
 FACE = 16  # face crop side (the crop window is a quarter of the image)
 CHECKPOINTS = {
     "normal": os.path.join(CHECKPOINTS_DIR, "ag3d.pt"),
@@ -240,9 +245,12 @@ def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:
     return model.eval().requires_grad_(False), state["history"]
 
 
-def held_out_data(people: int = HELD_OUT[1], config: AG3DConfig = CONFIG) -> ImageData:
-    """Real images of people the models never saw (subjects 256..), from the same cameras."""
-    return image_data(people, first=HELD_OUT[0], config=config)
+def held_out_data(
+    people: int = HELD_OUT[1], views: int = MEASURE_VIEWS, config: AG3DConfig = CONFIG
+) -> ImageData:
+    """Real images of people the models never saw (subjects 256..), ``views`` each from
+    cameras drawn as the collection's."""
+    return image_data(people, first=HELD_OUT[0], views=views, config=config)
 
 
 def fixed_views(
@@ -341,7 +349,11 @@ def _paired_bootstrap(front: tuple, back: tuple, draws: int = 200, seed: int = 0
 
 
 def measure(
-    models: dict, people: int = HELD_OUT[1], training: int = SUBJECTS, progress: bool = False
+    models: dict,
+    people: int = HELD_OUT[1],
+    views: int = MEASURE_VIEWS,
+    training: int = SUBJECTS,
+    progress: bool = False,
 ) -> dict:
     """The closing experiment, on the world's feature network (:mod:`pipeline.feature_net`).
 
@@ -355,7 +367,8 @@ def measure(
 
     Args:
         models: name -> an AG3D model; ``"real"`` is taken.
-        people: held-out people (4 pictures each from the collection's cameras).
+        people: held-out people.
+        views: pictures of each (cameras drawn as the collection's; see ``MEASURE_VIEWS``).
         training: the training people whose attributes are the reference.
         progress: show a progress bar over the models.
 
@@ -369,12 +382,12 @@ def measure(
 
     if "real" in models:
         raise ValueError("models: 'real' names the floor; call the model something else")
-    held = held_out_data(people)
+    held = held_out_data(people, views)
+    reference = image_data(people, views=views)
     views = {"front": 0.0, "back": float(torch.pi)}
     fixed = {v: fixed_views(a, people) for v, a in views.items()}
     real = {"images": held.rgb, "normals": held.normals}
     real.update({f"normals_{v}": fixed[v].normals for v in views})
-    reference = image_data(people)
     others = {"images": reference.rgb, "normals": reference.normals}
     others.update(
         {f"normals_{v}": fixed_views(a, people, first=0).normals for v, a in views.items()}
@@ -467,12 +480,13 @@ def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
         models["ag3d_fast"] = load("fast")[0]
     report = measure(models, people, progress=True)
     report["feature_net"] = {"checkpoint": fn.CHECKPOINT, "held_out_accuracy": fn.load()[1]}
-    skip = skipping(models["ag3d"], held_out_data(4), count=4)
+    skip = skipping(models["ag3d"], held_out_data(4, 1), count=4)
     report["skipping"] = skip
     fd, attributes = report["fd"], report["attributes"]
     lines = [
         f"Frechet distance (the world's feature network) to {people} held-out people "
-        f"(collection cameras: {people * VIEWS} pictures; front and back: one each); attribute "
+        f"({people * MEASURE_VIEWS} pictures from cameras drawn as the collection's; front and "
+        "back: one each); attribute "
         "distance (TV) to the training people; skirts and long hair among the samples; the "
         "border's mean brightness (1: white)",
         "",

@@ -95,11 +95,11 @@ def network_input(kind: str, pictures: torch.Tensor) -> torch.Tensor:
     return pictures * 2 - 1 if kind == "images" else pictures
 
 
-def collection(subjects: int, first: int, progress: bool = False) -> dict:
-    """Pictures of subjects first.. (``VIEWS`` each, the collection's cameras) and their labels:
+def collection(subjects: int, first: int, views: int = VIEWS, progress: bool = False) -> dict:
+    """Pictures of subjects first.. (``views`` each, the collection's cameras) and their labels:
     ``{"images": (N, 3, 64, 64), "normals": (N, 3, 32, 32), "labels": {...}}``."""
     r = ag3d.CONFIG.resolution
-    shots = images.image_set(subjects, VIEWS, first=first, resolution=2 * r, progress=progress)
+    shots = images.image_set(subjects, views, first=first, resolution=2 * r, progress=progress)
     return {
         "images": shots["rgb"].permute(0, 3, 1, 2).contiguous(),
         "normals": F.avg_pool2d(shots["normals"].permute(0, 3, 1, 2), 2),

@@ -62,7 +62,7 @@ def _restyle(identity, change: str):
     return dataclasses.replace(identity, colours=tuple(map(tuple, colours)))
 
 
-def restyled(change: str, people: int, first: int) -> dict:
+def restyled(change: str, people: int, first: int, views: int = ag3d.MEASURE_VIEWS) -> dict:
     """The collection's pictures of subjects first.. (same poses and cameras) after ``change``
     (one of ``RESTYLES``): images (N, 3, 64, 64) and normal maps (N, 3, 32, 32), cached."""
     if change not in RESTYLES:
@@ -75,7 +75,7 @@ def restyled(change: str, people: int, first: int) -> dict:
             scan = make_scan(identity, scan["pose"], 0, 0, 0)
         figure = subject_figure(identity, scan["pose"])
         colours = torch.tensor(identity.colours, dtype=torch.float32)
-        angles = images.sample_cameras(np.random.default_rng([0, i, 2]), feature_net.VIEWS)
+        angles = images.sample_cameras(np.random.default_rng([0, i, 2]), views)
         shots = [
             images.render_image(
                 figure,
@@ -92,7 +92,9 @@ def restyled(change: str, people: int, first: int) -> dict:
             "normals": torch.stack([s[2] for s in shots]).numpy(),
         }
 
-    _, shots = per_scan(f"restyled_{change}", people, 0, first, None, False, pictures, resolution=r)
+    _, shots = per_scan(
+        f"restyled_{change}", people, 0, first, None, False, pictures, resolution=r, views=views
+    )
     stack = lambda k: torch.as_tensor(np.concatenate([s[k] for s in shots])).permute(0, 3, 1, 2)
     return {"images": stack("rgb").contiguous(), "normals": F.avg_pool2d(stack("normals"), 2)}
 
@@ -107,15 +109,18 @@ def _silhouettes(pictures: torch.Tensor, kind: str) -> torch.Tensor:
     return torch.where(inside, facing, pictures)
 
 
-def cases(people: int = ag3d.HELD_OUT[1], seed: int = 0) -> tuple[dict, dict]:
-    """The reference pictures and each row's: ``({kind: (N, 3, h, h)}, {row: {kind: ...}})``."""
-    held = feature_net.collection(people, ag3d.HELD_OUT[0])
-    reference = feature_net.collection(people, 0)
-    untrained = ag3d.generate(ag3d.build()[0].eval(), ag3d.held_out_data(people), seed=seed)
+def cases(
+    people: int = ag3d.HELD_OUT[1], views: int = ag3d.MEASURE_VIEWS, seed: int = 0
+) -> tuple[dict, dict]:
+    """The reference pictures and each row's: ``({kind: (N, 3, h, h)}, {row: {kind: ...}})``,
+    ``views`` pictures of each of ``people``."""
+    held = feature_net.collection(people, ag3d.HELD_OUT[0], views)
+    reference = feature_net.collection(people, 0, views)
+    untrained = ag3d.generate(ag3d.build()[0].eval(), ag3d.held_out_data(people, views), seed=seed)
     g = torch.Generator().manual_seed(seed)
     rows = {"real": held, "untrained": dict(zip(feature_net.KINDS, untrained, strict=True))}
     for change in RESTYLES:
-        rows[change] = restyled(change, people, ag3d.HELD_OUT[0])
+        rows[change] = restyled(change, people, ag3d.HELD_OUT[0], views)
     rows["blurred"], rows["noised"], rows["silhouettes"] = {}, {}, {}
     for kind in feature_net.KINDS:
         x = held[kind]
@@ -126,11 +131,11 @@ def cases(people: int = ag3d.HELD_OUT[1], seed: int = 0) -> tuple[dict, dict]:
     return {k: reference[k] for k in feature_net.KINDS}, rows
 
 
-def sanity(people: int = ag3d.HELD_OUT[1]) -> dict:
+def sanity(people: int = ag3d.HELD_OUT[1], views: int = ag3d.MEASURE_VIEWS) -> dict:
     """``{kind: {metric: {row: FD}}}`` for kind images and normals, metric ``"world"`` (the
     trained networks) and ``"random"`` (``FeatureNet``), and the rows' attribute distance to
     the reference (``{"attributes": {row: tv}}``, images)."""
-    reference, rows = cases(people)
+    reference, rows = cases(people, views)
     random = FeatureNet()
     table = {"attributes": {}}
     for kind in feature_net.KINDS:
@@ -157,8 +162,8 @@ def write_sanity(out: str = "out", people: int = ag3d.HELD_OUT[1]) -> str:
     ``feature_net_sanity.md`` in ``out``; returns the markdown."""
     table = sanity(people)
     lines = [
-        f"Frechet distance to the pictures of {people} other people ({people * 4} pictures a "
-        "set); x floor: the row over the real row",
+        f"Frechet distance to the pictures of {people} other people "
+        f"({people * ag3d.MEASURE_VIEWS} pictures a set); x floor: the row over the real row",
         "",
         "| row | images, world net | x floor | normals, world net | x floor | images, random net "
         "| x floor | normals, random net | x floor | attribute TV |",

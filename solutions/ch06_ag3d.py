@@ -567,7 +567,7 @@ show(early.rgb, [f"after {recipe.steps} steps"] * 4)
 # only begun to colour the limbs.
 
 # %% [markdown]
-# The shipped models were trained by `python -m pipeline ag3d` (2000 steps of batch 4, on one
+# The shipped models were trained by the earlier recipe (2000 steps of batch 4, on one
 # core each). Their curves:
 
 # %% tags=["experiment"]
@@ -667,6 +667,7 @@ untrained, _ = ag3d.build()
 report = ag3d.measure(
     {"untrained": untrained.eval(), "ag3d_no_normal": no_normal, "ag3d": model},
     people=PEOPLE,
+    views=4,
     training=PEOPLE,
 )
 fd, attributes = report["fd"], report["attributes"]
@@ -686,11 +687,11 @@ for name, d in report["front_minus_back"].items():
 # %% tags=["experiment"]
 from pipeline import feature_net  # noqa: E402
 
-held = ag3d.held_out_data(PEOPLE)
-count = min(8, len(held.rgb))
+held = ag3d.held_out_data(min(8, PEOPLE), views=1)
+count = len(held.rgb)
 fakes, fake_normals = ag3d.generate(model, held)
 nets, _ = feature_net.load()
-for name, pictures in (("real", held.rgb[:count]), ("AG3D", fakes[:count])):
+for pictures in (held.rgb[:count], fakes[:count]):
     read = nets["images"].attributes(feature_net.network_input("images", pictures))
     titles = [
         f"{feature_net.BOTTOMS[b]}, {feature_net.SLEEVES[s]}" + (", long hair" if h else "")
@@ -739,7 +740,7 @@ show(fb.normals[1::2], normals=True)
 # | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | the same, the normal ones from step 1000 of 5000 (the shipped models: all four from step 0) |
 # | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | the same, lazily every 16 steps (the shipped models: $\gamma / 2 = 0.5$ on the summed logit) |
 # | eikonal | 0.1 (supp. Sec. 1.1, after Eq. 1) | 0.1 |
-# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 2000 steps of 4 images, 72 minutes on one core |
+# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 5000 steps of 4 images on one core (the shipped models: 2000, 72 minutes) |
 #
 # Chapter 7 makes the deformer fast (Fast-SNARF): the search that costs about half of every
 # training step here.
