@@ -41,8 +41,10 @@ HELD_OUT = (256, 64)  # the first held-out person, and how many the measurements
 VIEWS = 4
 # pictures of each held-out person the measurements render: 1024 a set with 64 people. The
 # Frechet distance of two sets of N pictures from one distribution is not 0 but about c / N
-# (measured on the feature network's pictures: 121, 26 and 7.4 at N = 64, 256 and 1024), so
-# the floor that every other distance is read against falls with N; FID takes 50 000.
+# (measured on the feature network's pictures, 4 of each person: 121, 26 and 7.4 at N = 64,
+# 256 and 1024), so the floor every other distance is read against falls with N (FID takes
+# 50 000). More pictures of the same people lower it less: 64 held-out people against 64
+# others scored 18.0 at 4 pictures each and 16.9 at 16; their 64 poses and outfits stay 64.
 MEASURE_VIEWS = 16
 FACE = 16  # face crop side (the crop window is a quarter of the image)
 CHECKPOINTS = {
@@ -329,23 +331,19 @@ def border(rgb: torch.Tensor, width: int = 2) -> float:
 
 
 def _paired_bootstrap(front: tuple, back: tuple, draws: int = 200, seed: int = 0) -> dict:
-    """FD(front) - FD(back) over people drawn again with replacement (the same people for both,
-    ``draws`` times): its mean and 5th and 95th percentiles. front, back: (generated, real)
-    features (P, D), one row per person."""
+    """FD(front) - FD(back) over people drawn again with replacement, ``draws`` times, the same
+    people from the front and from the back: its mean and 5th and 95th percentiles. front,
+    back: (the measured set's features (P, D), the reference's (Q, D)), one row per person,
+    in the same order from both sides."""
     g = torch.Generator().manual_seed(seed)
-    P = len(front[0])
-    diffs = []
+    (P, Q), diffs = (len(front[0]), len(front[1])), []
     for _ in range(draws):
-        i = torch.randint(P, (P,), generator=g)
+        i, j = torch.randint(P, (P,), generator=g), torch.randint(Q, (Q,), generator=g)
         diffs.append(
-            frechet_distance(front[0][i], front[1][i]) - frechet_distance(back[0][i], back[1][i])
+            frechet_distance(front[0][i], front[1][j]) - frechet_distance(back[0][i], back[1][j])
         )
     d = torch.tensor(diffs)
-    return {
-        "mean": float(d.mean()),
-        "p05": float(d.quantile(0.05)),
-        "p95": float(d.quantile(0.95)),
-    }
+    return {"mean": float(d.mean()), "p05": float(d.quantile(0.05)), "p95": float(d.quantile(0.95))}
 
 
 def measure(
@@ -358,12 +356,16 @@ def measure(
     """The closing experiment, on the world's feature network (:mod:`pipeline.feature_net`).
 
     For each model: new people rendered with the labels of ``people`` held-out people; the
-    Frechet distance (FD) of their images and of their normal maps to those people's real
-    ones (the collection's cameras), and of their normal maps from exactly the front and
-    exactly the back; the attributes its samples wear (read by the network's heads) against
-    AG3D's training people's, as a total-variation distance, with the shares of skirts and of
-    long hair; and the brightness of their outermost 2 pixels (1: the white background). The
-    row ``real`` is the floor: the first ``people`` training people's real pictures.
+    Frechet distance (FD) of their images and of their normal maps to the real pictures of
+    the ``training`` people the models learned from (the collection's, 4 each), and of their
+    normal maps from exactly the front and exactly the back to those people's from there; the
+    attributes its samples wear (read by the network's heads) against the training people's,
+    as a total-variation distance, with the shares of skirts and of long hair; and the
+    brightness of their outermost 2 pixels (1: the white background). The row ``real`` is the
+    floor: the held-out people's own pictures, measured the same way. FID's convention is the
+    same (against the training set), and the training set's 256 people make a lower floor than
+    64 others: with 64 people a set, 64 poses and 64 outfits set the floor, however many
+    pictures are taken of each.
 
     Args:
         models: name -> an AG3D model; ``"real"`` is taken.
@@ -383,21 +385,21 @@ def measure(
     if "real" in models:
         raise ValueError("models: 'real' names the floor; call the model something else")
     held = held_out_data(people, views)
-    reference = image_data(people, views=views)
+    reference = image_data(training)
     views = {"front": 0.0, "back": float(torch.pi)}
     fixed = {v: fixed_views(a, people) for v, a in views.items()}
     real = {"images": held.rgb, "normals": held.normals}
     real.update({f"normals_{v}": fixed[v].normals for v in views})
     others = {"images": reference.rgb, "normals": reference.normals}
     others.update(
-        {f"normals_{v}": fixed_views(a, people, first=0).normals for v, a in views.items()}
+        {f"normals_{v}": fixed_views(a, training, first=0).normals for v, a in views.items()}
     )
     kind = lambda key: "images" if key == "images" else "normals"
-    feats = {k: fn.features(kind(k), v) for k, v in real.items()}
-    training = fn.attribute_shares(image_data(training).rgb)
+    feats = {k: fn.features(kind(k), v) for k, v in others.items()}
+    shared = fn.attribute_shares(reference.rgb)
     out = {"fd": {k: {} for k in real}, "attributes": {}, "border": {}, "front_minus_back": {}}
-    out["attributes"]["skirt_share"] = {"training": training["bottom"][BOTTOMS.index("skirt")]}
-    out["attributes"]["long_hair_share"] = {"training": training["long_hair"][1]}
+    out["attributes"]["skirt_share"] = {"training": shared["bottom"][BOTTOMS.index("skirt")]}
+    out["attributes"]["long_hair_share"] = {"training": shared["long_hair"][1]}
     rows = {"real": None, **models}.items()
     if progress:
         from tqdm.auto import tqdm
@@ -405,7 +407,7 @@ def measure(
         rows = tqdm(rows, desc="models")
     for name, model in rows:
         if model is None:
-            pictures = others
+            pictures = real
         else:
             rgb, normals = generate(model, held)
             pictures = {"images": rgb, "normals": normals}
@@ -414,7 +416,7 @@ def measure(
         for k in real:
             out["fd"][k][name] = frechet_distance(mine[k], feats[k])
         shares = fn.attribute_shares(pictures["images"])
-        out["attributes"][name] = fn.attribute_tv(shares, training)
+        out["attributes"][name] = fn.attribute_tv(shares, shared)
         out["attributes"]["skirt_share"][name] = shares["bottom"][BOTTOMS.index("skirt")]
         out["attributes"]["long_hair_share"][name] = shares["long_hair"][1]
         out["border"][name] = border(pictures["images"])

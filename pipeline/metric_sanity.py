@@ -2,10 +2,11 @@
 
     python -m pipeline feature-net-sanity   # out/feature_net_sanity.{json,md}
 
-The floor is the distance between two sets of real people: the held-out people's pictures
-against those of other people (the first 64 of AG3D's training people), from the collection's
-cameras. Every other row changes the held-out people's pictures in one way that matters, and a
-metric that sees it puts the row far above the floor:
+The floor is the distance between two sets of real people, measured as ``ag3d-measure``
+measures a model: the held-out people's pictures (64 people, 16 each) against those AG3D
+learned from (the collection: 256 people, 4 each). Every other row changes the held-out
+people's pictures in one way that matters, and a metric that sees it puts the row far above
+the floor:
 
 * ``untrained``: the untrained AG3D, the body model in grey, with the held-out labels;
 * ``colours_permuted``: the same people, their skin, top, bottom and hair colours passed round
@@ -115,7 +116,7 @@ def cases(
     """The reference pictures and each row's: ``({kind: (N, 3, h, h)}, {row: {kind: ...}})``,
     ``views`` pictures of each of ``people``."""
     held = feature_net.collection(people, ag3d.HELD_OUT[0], views)
-    reference = feature_net.collection(people, 0, views)
+    reference = feature_net.collection(ag3d.SUBJECTS, 0)
     untrained = ag3d.generate(ag3d.build()[0].eval(), ag3d.held_out_data(people, views), seed=seed)
     g = torch.Generator().manual_seed(seed)
     rows = {"real": held, "untrained": dict(zip(feature_net.KINDS, untrained, strict=True))}
@@ -162,8 +163,9 @@ def write_sanity(out: str = "out", people: int = ag3d.HELD_OUT[1]) -> str:
     ``feature_net_sanity.md`` in ``out``; returns the markdown."""
     table = sanity(people)
     lines = [
-        f"Frechet distance to the pictures of {people} other people "
-        f"({people * ag3d.MEASURE_VIEWS} pictures a set); x floor: the row over the real row",
+        f"Frechet distance of {people} held-out people's pictures ({ag3d.MEASURE_VIEWS} each), "
+        f"as they are (real) and changed, to AG3D's training pictures ({ag3d.SUBJECTS} people, "
+        f"{feature_net.VIEWS} each); x floor: the row over the real row",
         "",
         "| row | images, world net | x floor | normals, world net | x floor | images, random net "
         "| x floor | normals, random net | x floor | attribute TV |",

@@ -651,8 +651,9 @@ show(walking.rgb)
 # AG3D's ablation (supp. Fig. 9) trains without the normal discriminators and finds worse
 # geometry. With real photographs the paper could only judge geometry by eye; here the world
 # has the ground truth. For each model, new people are rendered with the labels of held-out
-# people and compared with those people's real pictures by the Frechet distance on the
-# features of **the world's feature network** (`pipeline.feature_net`): two small CNNs, one on
+# people and compared with the real pictures the model learned from by the Frechet distance
+# (FID's convention: against the training set) on the features of **the world's feature
+# network** (`pipeline.feature_net`): two small CNNs, one on
 # pictures and one on normal maps, trained on 1024 other people to read what the world knows
 # of them (the garments, sleeves, hair, colours, body shape, joints and camera), the course's
 # Inception network. `python -m pipeline feature-net-sanity` shows it on cases whose order is
@@ -660,7 +661,8 @@ show(walking.rgb)
 # far above the distance between two sets of real people, which chapter 5's fixed random
 # network was not. Its heads also read what the samples wear: the attribute distance is the
 # total variation between the shares of garments, sleeves, hair and colours in the samples
-# and in the training pictures. The first row is the floor: other real people.
+# and in the training pictures. The first row is the floor: the held-out people's own
+# pictures, measured the same way.
 
 # %% tags=["experiment"]
 untrained, _ = ag3d.build()

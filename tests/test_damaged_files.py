@@ -2,6 +2,7 @@
 on the command line), a damaged cache entry is rebuilt with a one-line warning, and every save
 is atomic (a failed save leaves the old file and no temporary file behind)."""
 
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -113,7 +114,10 @@ def test_intact_copies_still_load(tmp_path, monkeypatch, name):
         )
     model, *_ = load(str(copy))
     if name.startswith("ag3d"):
-        assert built == [(ag3d.CONFIG, "fast" if name == "ag3d_fast" else "snarf")]
+        # a model saved before the padding was a setting was trained with zero padding
+        padding = torch.load(copy, weights_only=False)["config"].get("superres_padding", "zeros")
+        config = dataclasses.replace(ag3d.CONFIG, superres_padding=padding)
+        assert built == [(config, "fast" if name == "ag3d_fast" else "snarf")]
         assert model.state.keys() == torch.load(copy, weights_only=False)["model"].keys()
 
 

@@ -1,0 +1,27 @@
+"""The measurement helpers of ``python -m pipeline ag3d-measure``, on cases worked by hand."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pipeline.ag3d import _paired_bootstrap, border
+
+
+def test_border_is_one_for_white_and_counts_a_drawn_frame():
+    white = torch.ones(2, 3, 8, 8)
+    assert border(white) == pytest.approx(1.0)
+    framed = white.clone()
+    framed[..., 0, :] = framed[..., -1, :] = framed[..., :, 0] = framed[..., :, -1] = 0
+    # the outermost 2 pixels: 64 - 16 = 48 of them, 28 on the black frame
+    assert border(framed) == pytest.approx(20 / 48)
+
+
+def test_front_minus_back_is_zero_for_the_same_sets_and_signed_otherwise():
+    g = torch.Generator().manual_seed(0)
+    a, ref = torch.randn(40, 3, generator=g), torch.randn(60, 3, generator=g)
+    same = _paired_bootstrap((a, ref), (a, ref), draws=20)
+    assert same == {"mean": 0.0, "p05": 0.0, "p95": 0.0}
+    worse_back = _paired_bootstrap((a, ref), (a + 2, ref), draws=50)
+    assert worse_back["p95"] < 0  # the back 2 away in every feature: about -12 every draw
+    assert worse_back["mean"] == pytest.approx(-12, abs=2)
