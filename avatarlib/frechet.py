@@ -9,23 +9,23 @@ a symmetric matrix, so two symmetric eigendecompositions in float64 replace the 
 square root (and its complex round-off) of scipy's ``sqrtm``.
 
 FID reads its features from an Inception network trained on ImageNet; those weights cannot be
-downloaded here, and a network trained on photographs says little about normal maps anyway.
-Two stand-ins serve the course. For AG3D's pictures (chapter 6, ``python -m pipeline
+downloaded here, and a network trained on photographs says little about normal maps anyway. Two
+stand-ins serve the course. For AG3D's pictures (chapter 6, ``python -m pipeline
 ag3d-measure``), networks trained on the world's labels
 (:class:`~avatarlib.supervised_features.SupervisedFeatureNet`, ``pipeline.feature_net``): they
-see colours, garments, hair and silhouettes, which a random network is blind to. For the
-detail stage's normal maps (chapter 5), :class:`FeatureNet` here, **fixed and random**: the map's high-pass residual (the map minus
-its 3 x 3 local mean) on the figure's interior (the pixels that are not background, eroded by 2
-pixels; zero elsewhere), through four stride-2 3 x 3 convolutions with ReLU (16, 32, 64, 64
-channels, He-initialised from seed 0); the mean and the standard deviation over the image of
-every channel at every depth (352 numbers) are the features. The high-pass and the interior make
-the distance look at the surface detail, which the detail stage changes, rather than at poses
-and silhouettes, which belong to the frozen coarse shape. With the 64 training people's maps as
-the reference (18 views each), 32 held-out people's maps scored 0.0015, the same maps blurred
-(Gaussian, sigma 1 pixel) 0.092 and noised (0.3 per channel) 0.095. The first version, which
-kept the silhouette edges, scored 0.0024, 0.24 and 0.068, and put the coarse shape's maps
-(0.0030) next to the real ones: the edges outweighed the detail. The numbers are comparable with
-each other, never with published FIDs.
+see colours, garments, hair and silhouettes, which a random network is blind to. For the detail
+stage's normal maps (chapter 5), :class:`FeatureNet` here, **fixed and random**: the map's
+high-pass residual (the map minus its 3 x 3 local mean) on the figure's interior (the pixels
+that are not background, eroded by 2 pixels; zero elsewhere), through four stride-2 3 x 3
+convolutions with ReLU (16, 32, 64, 64 channels, He-initialised from seed 0); the mean and the
+standard deviation over the image of every channel at every depth (352 numbers) are the
+features. The high-pass and the interior make the distance look at the surface detail, which the
+detail stage changes, rather than at poses and silhouettes, which belong to the frozen coarse
+shape. With the 64 training people's maps as the reference (18 views each), 32 held-out people's
+maps scored 0.0015, the same maps blurred (Gaussian, sigma 1 pixel) 0.092 and noised (0.3 per
+channel) 0.095. The first version, which kept the silhouette edges, scored 0.0024, 0.24 and
+0.068, and put the coarse shape's maps (0.0030) next to the real ones: the edges outweighed the
+detail. The numbers are comparable with each other, never with published FIDs.
 
 Legend: ``N``, ``M`` samples, ``D`` features, ``B`` images.
 """
