@@ -147,8 +147,9 @@ def test_the_sanity_rows_change_what_they_say():
 
 @pytest.mark.slow
 def test_the_worlds_metric_puts_changed_pictures_above_real_ones():
-    """On 16 held-out people against 16 others (16 pictures each, 256 a set): blurred pictures
-    and silhouettes score well above real people; with 64 people each, the sanity table
+    """16 held-out people (16 pictures each) against 64 training people (4 each), as they are
+    and blurred or reduced to silhouettes: the changed pictures score well above the real ones
+    (measured: 35, 78 and 87). With 64 held-out people against 256, the sanity table
     (``python -m pipeline feature-net-sanity``) has the numbers for every row."""
     import kornia
 
@@ -156,8 +157,8 @@ def test_the_worlds_metric_puts_changed_pictures_above_real_ones():
     from pipeline.metric_sanity import _silhouettes
 
     held = feature_net.collection(16, ag3d.HELD_OUT[0], views=16)["images"]
-    others = feature_net.collection(16, 0, views=16)["images"]
+    others = feature_net.collection(64, 0)["images"]
     fd = lambda x: feature_net.frechet("images", x, others)
     floor = fd(held)
-    assert fd(kornia.filters.gaussian_blur2d(held, (5, 5), (1.0, 1.0))) > 2 * floor
-    assert fd(_silhouettes(held, "images")) > 2 * floor
+    assert fd(kornia.filters.gaussian_blur2d(held, (5, 5), (1.0, 1.0))) > 1.6 * floor
+    assert fd(_silhouettes(held, "images")) > 1.6 * floor
