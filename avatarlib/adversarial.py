@@ -6,9 +6,8 @@ With h(u) = -log(1 + exp(-u)) = -softplus(-u), the log-probability that D calls 
     discriminator  L_D = softplus(D(I)) + softplus(-D(I_real))
     R1             L_R1 = |grad_I D(I_real)|^2, summed over pixels, mean over images  (Eq. 8)
 
-For a discriminator of several heads on several images of one person (AG3D's: the image, the
-normal map and their face crops), D is the sum of the heads' logits and |grad_I D|^2 the sum
-over the images.
+AG3D has several discriminators (the image, the normal map and their face crops), each with
+its own loss and its own R1 (``ag3d_training``).
 
 The supplement prints Eq. 7 as h(D(I)) - h(D(I_real)). Since h(u) = u - softplus(u), its fake
 term h(D(I)) is D(I) minus the standard softplus(D(I)) (gradient sigmoid(-D) for sigmoid(D)): a
@@ -56,26 +55,17 @@ def discriminator_loss(real_logits: torch.Tensor, fake_logits: torch.Tensor) -> 
     return softplus(fake_logits).mean() + softplus(-real_logits).mean()
 
 
-def r1_penalty(discriminator, real, *args) -> torch.Tensor:
+def r1_penalty(discriminator, real: torch.Tensor, *args) -> torch.Tensor:
     """Eq. 8: the mean over real images (B, C, H, W) of the squared norm of dD/dI,
     differentiable in the discriminator's weights (the double backward trains it).
 
-    real: images (B, C, H, W), or a dict of them for a discriminator of several heads whose
-    logit is their sum (AG3D's): the norm is then over all of them, sum_k |dD/dI_k|^2.
-    args: the discriminator's further inputs (a condition), not differentiated.
+    args: the discriminator's further inputs (a condition), not differentiated. A model of
+    several discriminators (AG3D's) takes one penalty per head, each on its own images.
     """
-    if isinstance(real, dict):
-        for name, images in real.items():
-            check_tensor(f"real[{name!r}]", images, ("B", "C", "H", "W"))
-        real = {k: v.detach().requires_grad_(True) for k, v in real.items()}
-        inputs = list(real.values())
-    else:
-        check_tensor("real", real, ("B", "C", "H", "W"))
-        real = real.detach().requires_grad_(True)
-        inputs = [real]
-    grads = torch.autograd.grad(discriminator(real, *args).sum(), inputs, create_graph=True)
-    norms = [g.square().flatten(1).sum(1) for g in grads]  # (B,) per input
-    return sum(norms[1:], norms[0]).mean()
+    check_tensor("real", real, ("B", "C", "H", "W"))
+    real = real.detach().requires_grad_(True)
+    (grad,) = torch.autograd.grad(discriminator(real, *args).sum(), [real], create_graph=True)
+    return grad.square().flatten(1).sum(1).mean()
 
 
 def r1_weight(step: int, gamma: float = GAMMA, every: int = R1_EVERY) -> float:
