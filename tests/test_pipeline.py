@@ -188,7 +188,7 @@ def test_the_normal_discriminators_bring_the_normal_maps_closer_to_real_ones():
     from avatarlib.frechet import FeatureNet, frechet_distance
     from pipeline import ag3d
 
-    held = ag3d.held_out_data(16)
+    held = ag3d.held_out_data(16, ag3d.VIEWS)
     features = FeatureNet()
     real = features(held.normals)
     fd = {
