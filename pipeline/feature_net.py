@@ -186,11 +186,19 @@ def train(out: str = CHECKPOINT, work: str = "out", steps: int = STEPS) -> dict:
     return table
 
 
+def remedy(path: str = CHECKPOINT) -> str:
+    """What to do when the feature network's checkpoint at ``path`` is missing or damaged."""
+    command = COMMAND
+    if os.path.abspath(path) != os.path.abspath(CHECKPOINT):
+        command += f" --out {path}"
+    return shipped_remedy(path, CHECKPOINT, command)
+
+
 @functools.lru_cache(maxsize=2)
 def load(path: str = CHECKPOINT) -> tuple[dict, dict]:
     """The two trained networks ``{"images": net, "normals": net}`` and their held-out
     accuracy table, read once per process."""
-    fix = shipped_remedy(path, CHECKPOINT, COMMAND)
+    fix = remedy(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no feature network at {path}: {fix}")
     state = load_checkpoint(path, fix, keys=(*KINDS, "heads", "held_out_accuracy"))

@@ -16,7 +16,7 @@ import torch
 
 from avatarlib.checkpoint import DamagedFileError, save_atomic
 from data_synth import cache
-from pipeline import ag3d, coarse, detail
+from pipeline import ag3d, coarse, detail, feature_net
 
 ROOT = Path(__file__).resolve().parent.parent
 # name: (its loader, given a path; the command that retrains it; the module constant to point
@@ -31,6 +31,7 @@ SHIPPED = {
         "python -m pipeline ag3d --variant no_normal",
     ),
     "ag3d_fast": (lambda p: ag3d.load("fast", p), "python -m pipeline ag3d --variant fast"),
+    "feature_net": (lambda p: feature_net.load(p), "python -m pipeline feature-net"),
 }
 
 
@@ -47,6 +48,8 @@ def _ship_at(monkeypatch, name: str, path: Path) -> None:
     checkpoints/ is touched)."""
     if name == "gdna_coarse":
         monkeypatch.setattr(coarse, "CHECKPOINT", str(path))
+    elif name == "feature_net":
+        monkeypatch.setattr(feature_net, "CHECKPOINT", str(path))
     elif name.startswith("gdna_detail"):
         variant = "cosine" if name.endswith("cosine") else "adversarial"
         monkeypatch.setitem(detail.CHECKPOINTS, variant, str(path))
@@ -89,7 +92,8 @@ def test_damaged_copy_elsewhere_is_retrained_into_its_folder(tmp_path, name):
     copy = tmp_path / f"{name}.pt"
     copy.write_bytes(_damage((ROOT / "checkpoints" / f"{name}.pt").read_bytes(), "truncated"))
     message = _one_line_error(load, copy)
-    out = copy if name == "gdna_coarse" else tmp_path  # train --out: a file; the others: a folder
+    # train and feature-net --out: a file; the others: a folder
+    out = copy if name in ("gdna_coarse", "feature_net") else tmp_path
     assert f"`{command} --out {out}`" in message and "git checkout" not in message, message
 
 
