@@ -653,13 +653,13 @@ show(walking.rgb)
 # has the ground truth. For each model, new people are rendered with the labels of held-out
 # people and compared with the real pictures the model learned from by the Frechet distance
 # (FID's convention: against the training set) on the features of **the world's feature
-# network** (`pipeline.feature_net`): two small CNNs, one on
-# pictures and one on normal maps, trained on 1024 other people to read what the world knows
-# of them (the garments, sleeves, hair, colours, body shape, joints and camera), the course's
-# Inception network. `python -m pipeline feature-net-sanity` shows it on cases whose order is
-# known (blurred, noised, recoloured, re-dressed people, silhouettes, the grey body): each is
-# far above the distance between two sets of real people, which chapter 5's fixed random
-# network was not. Its heads also read what the samples wear: the attribute distance is the
+# network** (`pipeline.feature_net`): two small CNNs, one on pictures and one on normal maps,
+# trained on 1024 other people to read what the world knows of them (the garments, sleeves,
+# hair, colours, body shape, joints and camera), the course's Inception network.
+# `python -m pipeline feature-net-sanity` shows it on cases whose order is known (blurred,
+# noised, recoloured, re-dressed people, silhouettes, the grey body): on 64 held-out people,
+# each scores 4 to 24 times the distance of the real pictures, where chapter 5's fixed random
+# network cannot tell recoloured or re-dressed people from real ones (1.3 times). Its heads also read what the samples wear: the attribute distance is the
 # total variation between the shares of garments, sleeves, hair and colours in the samples
 # and in the training pictures. The first row is the floor: the held-out people's own
 # pictures, measured the same way.
