@@ -31,6 +31,7 @@ from nbclient.exceptions import DeadKernelError
 
 from course import guard
 from course.exercises import code_folders
+from course.syntax import parse
 from data_synth.cache import default_cache_dir
 
 TIMEOUT_ERROR = "Timeout"  # the error name nbclient reports for a cell it interrupted
@@ -127,7 +128,7 @@ def stub_source(nonce: str, config: dict, seconds: int, cell: str, checks: list[
 def checked_exercises(source: str) -> list[str]:
     """The ids of the exercises a cell checks: its top-level calls ``check("<id>", ...)``."""
     try:
-        tree = ast.parse(TransformerManager().transform_cell(source))
+        tree = parse(TransformerManager().transform_cell(source))
     except SyntaxError:
         return []
     calls = [node.value for node in tree.body if isinstance(node, ast.Expr)]

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 from IPython.core.inputtransformer2 import TransformerManager
 
+from course.syntax import parse
+
 _SCOPES = {
     ast.FunctionDef: None,
     ast.AsyncFunctionDef: None,
@@ -80,7 +82,7 @@ def _earlier_bindings(sources) -> dict[str, str | None]:
             table = symtable.symtable(code, "<cell>", "exec")
         except SyntaxError:
             continue
-        imports = _imports(ast.parse(code).body)
+        imports = _imports(parse(code).body)
         bound.update({name: imports.get(name) for name in _cell_bound(table)})
     return bound
 
@@ -182,7 +184,7 @@ class _Scan:
 
     def __init__(self, forbidden: set[str], code: str, outer: dict[str, str | None]):
         self.forbidden, self.outer, self.uses = forbidden, outer, set()
-        tree, table = ast.parse(code), symtable.symtable(code, "<cell>", "exec")
+        tree, table = parse(code), symtable.symtable(code, "<cell>", "exec")
         self.bound = _cell_bound(table)
         self._visit(tree.body, _Scope(table, _imports(tree.body), None))
 

@@ -403,3 +403,40 @@ def test_cli_unreadable_notebook_is_one_line_exit_2(tmp_path):
 def test_cli_bad_arguments_exit_2(args):
     out = cli(*args)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+def test_cells_parse_safely_from_several_threads():
+    """The gradebook grades in threads: CPython 3.11's ``ast.parse`` is not safe there
+    (gh-106905). A garbage collection that runs a sleeping ``__del__`` mid-parse hands the
+    parser's shared depth count to another thread; unguarded, one of these threads fails."""
+    import gc
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from course.syntax import parse
+
+    class Sleeper:
+        def __del__(self):
+            time.sleep(0.0005)  # lets another thread run
+
+    cell = "\n".join(
+        f"def f{i}(a):\n    return [[(x, (y, (z,))) for x in a] for y in a]" for i in range(50)
+    )
+
+    def grade(_):
+        for _ in range(20):
+            litter = Sleeper()
+            litter.me = litter  # a cycle: freed by the collector, in the middle of a parse
+            del litter
+            assert len(parse(cell).body) == 50
+
+    thresholds = gc.get_threshold()
+    gc.set_threshold(50, 1, 1)
+    try:
+        with ThreadPoolExecutor(4) as pool:
+            list(pool.map(grade, range(8)))
+    finally:
+        gc.set_threshold(*thresholds)
+    sources = Path(__file__).parents[1] / "course"
+    unguarded = [p.name for p in sources.glob("*.py") if "ast.parse(" in p.read_text()]
+    assert unguarded == ["syntax.py"], "parse cells with course.syntax.parse"

@@ -206,7 +206,8 @@ def test_the_shipped_ag3d_model_paints_its_people():
 
     data = ag3d.image_data(2)
     model, history = ag3d.load("normal")
-    assert len(history["loss_d"]) == ag3d.RECIPE.steps
+    recipe = torch.load(ag3d.CHECKPOINTS["normal"], weights_only=False)["recipe"]
+    assert len(history["loss_d"]) == recipe["steps"]  # trained to the end of its recipe
     rgb, normals = ag3d.generate(model, data)
     untrained, _ = ag3d.build()
     grey, _ = ag3d.generate(untrained.eval(), data)
