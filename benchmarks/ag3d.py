@@ -73,13 +73,13 @@ def step_parts(model, disc, data, repeats: int) -> dict:
 
 
 def run(repeats: int = 3) -> dict:
-    from pipeline import ag3d
+    from pipeline import ag3d, ag3d_measure
 
     model, _ = ag3d.load("normal")
     _, disc = ag3d.build()
     data = ag3d.image_data(4)
     out = step_parts(model.requires_grad_(True), disc, data, repeats)
-    out["skipping"] = ag3d.skipping(model.requires_grad_(False), data, count=4)
+    out["skipping"] = ag3d_measure.skipping(model.requires_grad_(False), data, count=4)
     return out
 
 

@@ -223,7 +223,7 @@ def _ag3d(args) -> None:
 
 
 def _ag3d_measure(args) -> None:
-    from .ag3d import write_measurements
+    from .ag3d_measure import write_measurements
 
     print(write_measurements(args.out, args.people))
 

@@ -38,7 +38,7 @@ from data_synth.identity import PARTS
 from data_synth.normal_maps import per_scan
 from data_synth.scans import make_scan, subject, subject_figure
 
-from . import ag3d, feature_net
+from . import ag3d, ag3d_measure, feature_net
 
 ROWS = (
     "real",
@@ -63,7 +63,7 @@ def _restyle(identity, change: str):
     return dataclasses.replace(identity, colours=tuple(map(tuple, colours)))
 
 
-def restyled(change: str, people: int, first: int, views: int = ag3d.MEASURE_VIEWS) -> dict:
+def restyled(change: str, people: int, first: int, views: int = ag3d_measure.MEASURE_VIEWS) -> dict:
     """The collection's pictures of subjects first.. (same poses and cameras) after ``change``
     (one of ``RESTYLES``): images (N, 3, 64, 64) and normal maps (N, 3, 32, 32), cached."""
     if change not in RESTYLES:
@@ -111,7 +111,7 @@ def _silhouettes(pictures: torch.Tensor, kind: str) -> torch.Tensor:
 
 
 def cases(
-    people: int = ag3d.HELD_OUT[1], views: int = ag3d.MEASURE_VIEWS, seed: int = 0
+    people: int = ag3d.HELD_OUT[1], views: int = ag3d_measure.MEASURE_VIEWS, seed: int = 0
 ) -> tuple[dict, dict]:
     """The reference pictures and each row's: ``({kind: (N, 3, h, h)}, {row: {kind: ...}})``,
     ``views`` pictures of each of ``people``."""
@@ -132,7 +132,7 @@ def cases(
     return {k: reference[k] for k in feature_net.KINDS}, rows
 
 
-def sanity(people: int = ag3d.HELD_OUT[1], views: int = ag3d.MEASURE_VIEWS) -> dict:
+def sanity(people: int = ag3d.HELD_OUT[1], views: int = ag3d_measure.MEASURE_VIEWS) -> dict:
     """``{kind: {metric: {row: FD}}}`` for kind images and normals, metric ``"world"`` (the
     trained networks) and ``"random"`` (``FeatureNet``), and the rows' attribute distance to
     the reference (``{"attributes": {row: tv}}``, images)."""
@@ -163,7 +163,8 @@ def write_sanity(out: str = "out", people: int = ag3d.HELD_OUT[1]) -> str:
     ``feature_net_sanity.md`` in ``out``; returns the markdown."""
     table = sanity(people)
     lines = [
-        f"Frechet distance of {people} held-out people's pictures ({ag3d.MEASURE_VIEWS} each), "
+        f"Frechet distance of {people} held-out people's pictures "
+        f"({ag3d_measure.MEASURE_VIEWS} each), "
         f"as they are (real) and changed, to AG3D's training pictures ({ag3d.SUBJECTS} people, "
         f"{feature_net.VIEWS} each); x floor: the row over the real row",
         "",

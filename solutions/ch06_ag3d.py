@@ -68,7 +68,7 @@ from data_synth.poses import walk
 from data_synth.scans import subject, subject_figure
 from data_synth.skeleton import DA_POSE, JOINT
 from data_synth.subject import canonical_bones
-from pipeline import ag3d
+from pipeline import ag3d, ag3d_measure
 
 OUT = "out/ch06"
 os.makedirs(OUT, exist_ok=True)
@@ -369,7 +369,7 @@ check("ray_bounds", body_ray_bounds)
 # (the same samples, so the image should not change) and skipping with the body's ray bounds.
 
 # %% tags=["experiment"]
-skip = ag3d.skipping(model, data, count=2 if FAST else 4)
+skip = ag3d_measure.skipping(model, data, count=2 if FAST else 4)
 print("| renderer | evaluations / image | rays / s | PSNR against plain (dB) |")
 print("|---|---|---|---|")
 for name, row in skip.items():
@@ -666,7 +666,7 @@ show(walking.rgb)
 
 # %% tags=["experiment"]
 untrained, _ = ag3d.build()
-report = ag3d.measure(
+report = ag3d_measure.measure(
     {"untrained": untrained.eval(), "ag3d_no_normal": no_normal, "ag3d": model},
     people=PEOPLE,
     views=4,

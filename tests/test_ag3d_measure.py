@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.ag3d import _paired_bootstrap, border
+from pipeline.ag3d_measure import _paired_bootstrap, border
 
 
 def test_border_is_one_for_white_and_counts_a_drawn_frame():
