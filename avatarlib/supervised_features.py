@@ -7,8 +7,9 @@ every label of every picture it draws. This network learns those labels (a garme
 sleeve's length, the parts' colours, the body's shape, where the joints are, where the camera
 is) from the pictures, and its penultimate layer is what the Frechet distance compares:
 
-    image (B, C, H, W) -> 4 blocks [3 x 3 conv stride 2, BatchNorm, ReLU, 3 x 3 conv, BatchNorm,
-    ReLU] -> 4 x 4 average pool -> flatten -> linear -> features (B, D) -> one linear map per head
+    image (B, C, H, W) -> 4 (or more) blocks [3 x 3 conv stride 2, BatchNorm, ReLU, 3 x 3 conv,
+    BatchNorm, ReLU] -> 4 x 4 average pool -> flatten -> linear -> features (B, D)
+    -> one linear map per head
 
 Every head is a *linear* read-out of the D features, so the features hold each label in a form
 the Frechet distance's means and covariances can see. The 4 x 4 pooling keeps where things are
@@ -48,7 +49,8 @@ def _block(c_in: int, c_out: int) -> nn.Sequential:
 
 
 class SupervisedFeatureNet(nn.Module):
-    """Images (B, C, H, W), H and W >= 16, values about [-1, 1] -> features (B, D) and heads."""
+    """Images (B, C, H, W), H and W >= 2 ** blocks (16 for the default four), values about
+    [-1, 1] -> features (B, D) and heads."""
 
     def __init__(
         self,
@@ -63,7 +65,8 @@ class SupervisedFeatureNet(nn.Module):
             heads: ``{name: (kind, size)}``, kind ``"class"`` (size classes) or ``"value"``
                 (size numbers).
             in_channels: C.
-            channels: the four blocks' widths.
+            channels: the blocks' widths, one stride-2 block each (four for 64 x 64 pictures,
+                five for 128 x 128).
             features: D, the penultimate layer's size.
         """
         super().__init__()
@@ -95,9 +98,11 @@ class SupervisedFeatureNet(nn.Module):
         """(B, C, H, W) -> (B, D), the penultimate layer (what the Frechet distance reads)."""
         check_tensor("images", images, ("B", self.in_channels, "H", "W"))
         check_same("images", images, self.embed.weight, "the network's weights")
-        if min(images.shape[2:]) < 16:
+        side = 2 ** len(self.trunk)
+        if min(images.shape[2:]) < side:
             raise ValueError(
-                f"images: expected H, W >= 16 (four stride-2 blocks), got {tuple(images.shape)}"
+                f"images: expected H, W >= {side} ({len(self.trunk)} stride-2 blocks), got "
+                f"{tuple(images.shape)}"
             )
         x = F.adaptive_avg_pool2d(self.trunk(images), 4)
         return self.embed(x.flatten(1))

@@ -112,6 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ag3d_measure.add_argument("--out", default="out")
     ag3d_measure.add_argument("--people", type=_positive, default=64, help="held-out people")
+    reconstruct = sub.add_parser(
+        "ag3d-reconstruct",
+        help="fit one training person's pictures directly (no GAN): can the model hold them?",
+    )
+    reconstruct.add_argument("--person", type=int, default=0, help="a training person's index")
+    reconstruct.add_argument("--steps", type=_positive, default=400)
+    reconstruct.add_argument("--out", default="out")
     features = sub.add_parser(
         "feature-net",
         help="train the world's feature network (the Frechet distance's features, resumable)",
@@ -119,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
     features.add_argument("--steps", type=_positive, default=None)
     features.add_argument("--work", default="out", help="folder of the resumable training states")
     features.add_argument("--out", default=None, help="checkpoint to write (default: shipped)")
+    features.add_argument(
+        "--kinds",
+        nargs="+",
+        choices=("images", "normals", "scan_normals"),
+        default=("images", "normals", "scan_normals"),
+        help="the networks to train; the others are kept as the checkpoint holds them",
+    )
     sanity = sub.add_parser(
         "feature-net-sanity",
         help="the Frechet distance on cases whose order is known (out/feature_net_sanity.*)",
@@ -228,13 +242,38 @@ def _ag3d_measure(args) -> None:
     print(write_measurements(args.out, args.people))
 
 
+def _ag3d_reconstruct(args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from . import write_report
+    from .ag3d_measure import reconstruct
+
+    fit = reconstruct(args.person, args.steps)
+    name = f"ag3d_reconstruct_{args.person}"
+    report = {k: fit[k] for k in ("loss", "bottom")}
+    text = f"person {args.person}: L1 {fit['loss'][-1]:.4f} after {args.steps} steps; the "
+    text += f"feature network reads {fit['bottom']['fit']} (real: {fit['bottom']['real']})\n"
+    write_report(args.out, name, report, text)
+    fig, axes = plt.subplots(2, len(fit["rgb"]), figsize=(2 * len(fit["rgb"]), 4.2))
+    for row, key in enumerate(("real", "rgb")):
+        for ax, picture in zip(axes[row], fit[key]):
+            ax.imshow(picture.permute(1, 2, 0).numpy())
+            ax.axis("off")
+        axes[row, 0].set_title("real" if key == "real" else "fitted", fontsize=9, loc="left")
+    fig.savefig(f"{args.out}/{name}.png", dpi=100, bbox_inches="tight")
+    print(text + f"wrote {args.out}/{name}.{{json,md,png}}")
+
+
 def _feature_net(args) -> None:
     import json
 
     from . import feature_net
 
     out = args.out or feature_net.CHECKPOINT
-    table = feature_net.train(out, args.work, args.steps or feature_net.STEPS)
+    table = feature_net.train(out, args.work, args.steps or feature_net.STEPS, tuple(args.kinds))
     print(json.dumps(table, indent=1))
     print(f"wrote {out}")
 
@@ -258,6 +297,7 @@ COMMANDS = {
     "detail": _detail,
     "ag3d": _ag3d,
     "ag3d-measure": _ag3d_measure,
+    "ag3d-reconstruct": _ag3d_reconstruct,
     "ablation": _ablation,
     "feature-net": _feature_net,
     "feature-net-sanity": _feature_net_sanity,

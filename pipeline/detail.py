@@ -8,8 +8,10 @@ maps; the course's is 4 x 128 with 9 frequencies (the world's wrinkles have wave
 (:mod:`avatarlib.gdna_detail` lists the other differences). The
 ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the field trained with
 ``1 - cos`` alone, and with the adversarial loss as well; each scored by the Frechet distance of
-its normal maps (sampled new people, and the training people) to the real ones, and by normal
-consistency with the true maps of the training people.
+its normal maps (sampled new people, and the training people) to the real ones, on the world's
+feature network (:mod:`pipeline.feature_net`, whose scans' network learned the clothes' wrinkles
+among its labels; chapter 5's fixed random ``FeatureNet`` beside it), and by normal consistency
+with the true maps of the training people.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import dataclasses
 import hashlib
 import os
 
+import numpy as np
 import torch
 from torch.nn.functional import normalize
 
@@ -47,7 +50,7 @@ from data_synth.body import stick_figure_body
 from data_synth.cache import default_cache_dir
 from data_synth.subject import load_population
 
-from . import CHECKPOINTS_DIR, coarse
+from . import CHECKPOINTS_DIR, coarse, write_report
 
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
@@ -132,6 +135,36 @@ def population_cache(
 def real_maps(subjects: int, first: int = 0, progress: bool = False) -> torch.Tensor:
     """(subjects x 18, 3, H, W) the true normal maps, subject-major like the caches."""
     maps = normal_maps.normal_map_set(subjects, first=first, progress=progress)["normals"]
+    return maps.flatten(0, 1).permute(0, 3, 1, 2).contiguous()
+
+
+def unwrinkled_maps(subjects: int, first: int = 0, progress: bool = False) -> torch.Tensor:
+    """:func:`real_maps` of the same scans with the clothes' wrinkles smoothed away: each map
+    found on the scan's mesh, its hits moved onto the figure drawn without its wrinkles (the
+    wrinkles are 4 to 8 mm deep, inside the 15 mm the exact hits search), cached. What the
+    detail stage adds, taken away from the real maps: a metric of detail must see it."""
+    from data_synth.scans import subject, subject_figure
+
+    def build(i, scan):
+        figure = subject_figure(subject(0, i), scan["pose"], wrinkled=False)
+        mesh = torch.as_tensor(scan["vertices"]), torch.as_tensor(scan["faces"]).long()
+        maps = [normal_maps.render_normal_map(figure, *mesh, a)[0] for a in normal_maps.azimuths()]
+        return {"normals": torch.stack(maps).numpy().astype(np.float16)}
+
+    _, maps = normal_maps.per_scan(
+        "normal_maps_unwrinkled",
+        subjects,
+        0,
+        first,
+        None,
+        progress,
+        build,
+        views=normal_maps.VIEWS,
+        resolution=normal_maps.RESOLUTION,
+        extent=normal_maps.EXTENT,
+        centre=normal_maps.CENTRE,
+    )
+    maps = torch.as_tensor(np.stack([m["normals"] for m in maps])).float()
     return maps.flatten(0, 1).permute(0, 3, 1, 2).contiguous()
 
 
@@ -255,28 +288,39 @@ def ablation(
     subjects: int = coarse.SUBJECTS, samples: int = 24, held_out: int = 32, progress: bool = True
 ) -> dict:
     """gDNA supp. Fig. 9 in miniature (see the module text), plus, for scale, the real maps of
-    held-out people against the training people's, as they are, blurred (Gaussian, sigma 1
-    pixel) and noised (N(0, 0.3^2) per channel, renormalised) on the figure."""
+    held-out people against the training people's: as they are, without their wrinkles,
+    blurred (Gaussian, sigma 1 pixel), noised (N(0, 0.3^2) per channel, renormalised) on the
+    figure, and as silhouettes (every figure pixel facing the camera). Each Frechet distance
+    twice: on the world's feature network (``fd_*``, :mod:`pipeline.feature_net`) and on
+    chapter 5's fixed random ``FeatureNet`` (``fd_*_random``), the metric it replaced."""
     from kornia.filters import gaussian_blur2d
 
+    from . import feature_net
+    from .metric_sanity import _silhouettes
+
+    nets = {
+        "": lambda maps: feature_net.features("scan_normals", maps),
+        "_random": FeatureNet(),
+    }
     model, codes, _ = coarse.load()
-    features = FeatureNet()
     real = real_maps(subjects, progress=progress)
-    real_features = features(real)
+    reference = {k: net(real) for k, net in nets.items()}
+
+    def distances(key, maps):
+        return {f"{key}{k}": frechet_distance(net(maps), reference[k]) for k, net in nets.items()}
+
     held = real_maps(held_out, first=subjects, progress=progress)
     on_figure = (held != BACKGROUND).any(1, keepdim=True)
     noise = 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0))
     damaged = {
         "real, held-out people": held,
+        "real, held-out, without wrinkles": unwrinkled_maps(held_out, subjects, progress),
         "real, held-out, blurred": gaussian_blur2d(held, (5, 5), (1.0, 1.0)),
         "real, held-out, noised": normalize(held + noise, dim=1),
+        "real, held-out, silhouettes": _silhouettes(held, "normals"),
     }
     rows = {
-        name: {
-            "fd_samples": frechet_distance(
-                features(torch.where(on_figure, maps, held)), real_features
-            )
-        }
+        name: distances("fd_samples", torch.where(on_figure, maps, held))
         for name, maps in damaged.items()
     }
     train_cache = population_cache(model, codes, subjects, progress=progress)
@@ -293,10 +337,9 @@ def ablation(
             else None
         )
         fake_train = _maps(field, train_cache, trained)
-        fake_new = _maps(field, new_cache, sampled)
         rows[name] = {
-            "fd_samples": frechet_distance(features(fake_new), real_features),
-            "fd_training": frechet_distance(features(fake_train), real_features),
+            **distances("fd_samples", _maps(field, new_cache, sampled)),
+            **distances("fd_training", fake_train),
             "normal_consistency": normal_consistency(fake_train, real),
         }
     return rows
@@ -304,23 +347,21 @@ def ablation(
 
 def write_ablation(out_dir: str = "out") -> str:
     """Run :func:`ablation`, write out/gdna_ablation.json and .md; returns the table."""
-    import json
-
     rows = ablation()
     lines = [
-        "| normals | FD to the real maps, new people | FD, training people | NC, training people |",
-        "|---|---|---|---|",
+        "Frechet distance (FD) to the training people's real maps on the world's feature network "
+        "(random: on chapter 5's fixed random FeatureNet); normal consistency (NC)",
+        "",
+        "| normals | FD, new people | FD, training people | random FD, new people "
+        "| random FD, training people | NC, training people |",
+        "|---|---|---|---|---|---|",
     ]
-    cell = lambda r, key: f"{r[key]:.4f}" if key in r else "-"
+    keys = ("fd_samples", "fd_training", "fd_samples_random", "fd_training_random")
+    cell = lambda r, key: f"{r[key]:.4g}" if key in r else "-"
     for name, r in rows.items():
         lines.append(
-            f"| {name} | {cell(r, 'fd_samples')} | {cell(r, 'fd_training')} | "
-            f"{cell(r, 'normal_consistency')} |"
+            f"| {name} | " + " | ".join(cell(r, k) for k in (*keys, "normal_consistency")) + " |"
         )
     table = "\n".join(lines) + "\n"
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "gdna_ablation.json"), "w") as f:
-        json.dump(rows, f, indent=1)
-    with open(os.path.join(out_dir, "gdna_ablation.md"), "w") as f:
-        f.write(table)
+    write_report(out_dir, "gdna_ablation", rows, table)
     return table

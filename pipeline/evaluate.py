@@ -13,8 +13,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import time
 
 import numpy as np
@@ -23,7 +21,7 @@ import torch
 from data_synth.identity import sample_betas
 from data_synth.scans import scan_set, subject
 
-from . import coarse, measure
+from . import coarse, measure, write_report
 
 
 def _summary(values) -> dict:
@@ -71,11 +69,7 @@ def evaluate(
         "fitting": _fitting(model, codes, held_out, starts, steps, resolution, progress),
         "seconds": time.perf_counter() - start,
     }
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "gdna_evaluation.json"), "w") as f:
-        json.dump(report, f, indent=1)
-    with open(os.path.join(out_dir, "gdna_evaluation.md"), "w") as f:
-        f.write(markdown(report))
+    write_report(out_dir, "gdna_evaluation", report, markdown(report))
     return report
 
 

@@ -38,7 +38,9 @@ from data_synth.identity import PARTS
 from data_synth.normal_maps import per_scan
 from data_synth.scans import make_scan, subject, subject_figure
 
-from . import ag3d, ag3d_measure, feature_net
+from . import ag3d, ag3d_measure, feature_net, write_report
+
+KINDS = ("images", "normals")  # AG3D's pictures and normal maps (the scans' maps: ``ablation``)
 
 ROWS = (
     "real",
@@ -119,17 +121,17 @@ def cases(
     reference = feature_net.collection(ag3d.SUBJECTS, 0)
     untrained = ag3d.generate(ag3d.build()[0].eval(), ag3d.held_out_data(people, views), seed=seed)
     g = torch.Generator().manual_seed(seed)
-    rows = {"real": held, "untrained": dict(zip(feature_net.KINDS, untrained, strict=True))}
+    rows = {"real": held, "untrained": dict(zip(KINDS, untrained, strict=True))}
     for change in RESTYLES:
         rows[change] = restyled(change, people, ag3d.HELD_OUT[0], views)
     rows["blurred"], rows["noised"], rows["silhouettes"] = {}, {}, {}
-    for kind in feature_net.KINDS:
+    for kind in KINDS:
         x = held[kind]
         rows["blurred"][kind] = kornia.filters.gaussian_blur2d(x, (5, 5), (1.0, 1.0))
         noised = x + 0.1 * torch.randn(x.shape, generator=g)
         rows["noised"][kind] = noised.clamp(0, 1) if kind == "images" else noised
         rows["silhouettes"][kind] = _silhouettes(x, kind)
-    return {k: reference[k] for k in feature_net.KINDS}, rows
+    return {k: reference[k] for k in KINDS}, rows
 
 
 def sanity(people: int = ag3d.HELD_OUT[1], views: int = ag3d_measure.MEASURE_VIEWS) -> dict:
@@ -139,7 +141,7 @@ def sanity(people: int = ag3d.HELD_OUT[1], views: int = ag3d_measure.MEASURE_VIE
     reference, rows = cases(people, views)
     random = FeatureNet()
     table = {"attributes": {}}
-    for kind in feature_net.KINDS:
+    for kind in KINDS:
         ref_world = feature_net.features(kind, reference[kind])
         ref_random = random(reference[kind])
         table[kind] = {
@@ -175,16 +177,12 @@ def write_sanity(out: str = "out", people: int = ag3d.HELD_OUT[1]) -> str:
     for r in ROWS:
         cells = []
         for metric in ("world", "random"):
-            for kind in feature_net.KINDS:
+            for kind in KINDS:
                 v = table[kind][metric]
                 cells += [f"{v[r]:.4g}", f"{v[r] / v['real']:.1f}"]
         lines.append(f"| {r} | " + " | ".join(cells) + f" | {table['attributes'][r]:.3f} |")
     text = "\n".join(lines) + "\n"
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "feature_net_sanity.json"), "w") as f:
-        json.dump(table["images"]["world"], f, indent=1)
+    write_report(out, "feature_net_sanity", table["images"]["world"], text)
     with open(os.path.join(out, "feature_net_sanity_all.json"), "w") as f:
         json.dump(table, f, indent=1)
-    with open(os.path.join(out, "feature_net_sanity.md"), "w") as f:
-        f.write(text)
     return text

@@ -77,7 +77,7 @@ from data_synth import normal_maps
 from data_synth.body import stick_figure_body
 from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
-from pipeline import coarse
+from pipeline import coarse, feature_net
 from pipeline import detail as stage
 
 OUT = "out/ch05"
@@ -634,23 +634,46 @@ check("frechet", frechet_distance)
 
 # %% [markdown]
 # The features: FID uses an Inception network trained on ImageNet, which cannot be downloaded
-# here and knows photographs, not normal maps. `avatarlib.frechet.FeatureNet` is a fixed random
-# network on the maps' high-pass residual (its docstring says why, and what it measured on
-# blurred and noised maps). The sets: new people (codes sampled for both stages, in the body
-# shapes and poses of training scans) against the training people's real maps, and, for scale,
-# held-out real people against the same.
+# here and knows photographs, not normal maps. Two stand-ins, and the table shows what each
+# sees:
+#
+# - `avatarlib.frechet.FeatureNet`, a fixed random network on the maps' high-pass residual
+#   inside the figure (its docstring says why): built to look at surface detail;
+# - the world's feature network (`pipeline.feature_net`, whose siblings chapter 6 uses on
+#   pictures): trained on 512 other people's maps to read their bottom garment, sleeves, hair,
+#   body shape, pose and view. It sees what its labels need; the clothes' wrinkles are not
+#   among them (the world's wrinkles vary too little between people to learn, the module's
+#   docstring says how that was tried).
+#
+# The sets: new people (codes sampled for both stages, in the body shapes and poses of training
+# scans) against the training people's real maps; and, for scale, held-out real people against
+# the same, as they are and with their clothes' wrinkles smoothed away (the same scans, their
+# surface found without the wrinkles): what a metric of detail must tell apart.
 
 # %% tags=["experiment"]
-features = FeatureNet()
-reference = features(real_all)
-held_out = stage.real_maps(2 if FAST else 8, first=coarse.SUBJECTS)
-new_people = stage.sample_cache(model, codes, 2 if FAST else 8, SUBJECTS)
-table = {"real, held-out people": (frechet_distance(features(held_out), reference), 1.0)}
+reading = feature_net.load()[1]["scan_normals"]
+print(
+    f"the world's network on {feature_net.SCAN_HELD_OUT[0]} held-out people (18 maps each): "
+    f"bottom garment {reading['bottom']['accuracy']:.2f} (always guessing the commonest: "
+    f"{reading['bottom']['chance']:.2f}), joints within {reading['joints_px']:.1f} pixels"
+)
+metrics = {
+    "random high-pass": FeatureNet(),
+    "world": lambda maps: feature_net.features("scan_normals", maps),
+}
+references = {k: net(real_all) for k, net in metrics.items()}
+people = 2 if FAST else 8
+held_out = stage.real_maps(people, first=coarse.SUBJECTS)
+new_people = stage.sample_cache(model, codes, people, SUBJECTS)
+sets = {
+    "real, held-out people": (held_out, None),
+    "real, held-out, without wrinkles": (stage.unwrinkled_maps(people, coarse.SUBJECTS), None),
+}
 for name, (f, c) in fields.items():
     sampled = (
         None
         if f is None
-        else shipped[name][1].sample(2 if FAST else 8, generator=torch.Generator().manual_seed(2))
+        else shipped[name][1].sample(people, generator=torch.Generator().manual_seed(2))
     )
     with torch.no_grad():
         fakes = torch.cat(
@@ -660,32 +683,46 @@ for name, (f, c) in fields.items():
             ]
         )
         own = render_normal_maps(f, cache, images, c)
-    table[name] = (frechet_distance(features(fakes), reference), normal_consistency(own, real_all))
-print("| normals | Frechet distance to the real maps | normal consistency (training people) |")
-print("|---|---|---|")
-for name, (fd, nc) in table.items():
-    print(f"| {name} | {fd:.4f} | {nc:.4f} |")
+    sets[name] = (fakes, normal_consistency(own, real_all))
+table = {
+    name: {k: frechet_distance(net(maps), references[k]) for k, net in metrics.items()}
+    for name, (maps, _) in sets.items()
+}
+floor = table["real, held-out people"]
+print("| normals | FD, random high-pass (x floor) | FD, world (x floor) | NC, training people |")
+print("|---|---|---|---|")
+for name, fd in table.items():
+    nc = sets[name][1]
+    print(
+        f"| {name} | "
+        + " | ".join(f"{fd[k]:.3g} ({fd[k] / floor[k]:.1f})" for k in metrics)
+        + f" | {'-' if nc is None else f'{nc:.4f}'} |"
+    )
+order = sorted(fields, key=lambda name: table[name]["random high-pass"])
+print("closest to the real maps on the high-pass features, first to last:", ", ".join(order))
 
 # %% [markdown]
-# In this run (16 training people as the reference, 8 new and 8 held-out people, 18 views
-# each):
+# Read the table row by row against the floor (held-out real people, 1.0 in each column):
 #
-# | normals | Frechet distance | normal consistency |
-# |---|---|---|
-# | real, held-out people | 0.0024 | 1 |
-# | coarse | 0.0071 | 0.9016 |
-# | detail, cosine loss alone | 0.0123 | 0.9264 |
-# | detail, with the adversarial loss | 0.0035 | 0.8987 |
+# - **Without wrinkles.** With 32 held-out people (`python -m pipeline ablation`), the
+#   high-pass features put the smoothed real maps at 1.8 times the floor, and the world's
+#   network at 1.0: a metric can only see what its features were made to see, and the world's
+#   network was made to read garments and poses. With this notebook's few people the floor is
+#   itself noisy (fast mode's 2 can put the smoothed maps below it).
+# - **The three normals.** gDNA's ablation (supp. Fig. 9) finds the adversarial detail closest
+#   to real scans, before the coarse shape and the cosine-only detail; the last line printed is
+#   this run's order on the high-pass features. The shipped detail models do not reproduce
+#   gDNA's: `python -m pipeline ablation` (24 new people) puts the cosine-only detail closest,
+#   then the coarse shape, then the adversarial detail, whose texture is not the scans'
+#   wrinkles. Normal consistency there says the cosine loss fixes the coarse shape's errors
+#   where they are predictable (skirts) and raises it, and the adversarial loss trades some of
+#   it away.
+# - **On the world's features** the three normals sit close together: the same bodies, poses
+#   and garments, which is all it reads.
 #
-# Section 1's toy, at full size. The cosine loss alone raised normal consistency most (the
-# field fixes the coarse shape's errors where they are predictable, such as skirts) and made
-# the maps *less* like real ones than the coarse shape: it smooths the coarse shape's own
-# faceting away and puts no texture in its place. The adversarial loss halved the coarse
-# shape's distance and came closest to the real maps, at a small cost in consistency: its
-# texture looks like wrinkles without being the scan's wrinkles. gDNA's ablation shows the same
-# order between its two detailed variants; that the adversarial model trails the coarse shape
-# in consistency is this miniature's finding (gDNA reports no normal consistency there).
-# `python -m pipeline ablation` measures the table with all 64 people and 24 new ones.
+# `python -m pipeline ablation` measures the same table with all 64 training people, 24 new
+# ones and 32 held-out ones, and adds blurred, noised and silhouette-only real maps
+# (`out/gdna_ablation.json`).
 #
 # ## Paper vs this course
 #

@@ -119,11 +119,26 @@ def test_frechet_distance_agrees_with_scipy_sqrtm():
         frechet_distance(torch.tensor(a[:1]), torch.tensor(b))
 
 
+def test_unwrinkled_maps_smooth_the_clothes_and_keep_the_rest():
+    """The same silhouette; the clothes' normals turn (measured on subject 0: 6.9 degrees on
+    average, 77% of the figure by more than 2); the skin and hair stay (10% within 0.1)."""
+    from pipeline.detail import real_maps, unwrinkled_maps
+
+    real, smooth = real_maps(1), unwrinkled_maps(1)
+    figure = (real != BACKGROUND).any(1)
+    assert torch.equal(figure, (smooth != BACKGROUND).any(1))
+    turn = torch.acos((real * smooth).sum(1).clamp(-1, 1)).rad2deg()[figure]
+    assert 0.5 < (turn > 2).float().mean() < 0.95
+    assert (turn < 0.1).float().mean() > 0.05
+
+
 @pytest.mark.slow
-def test_frechet_distance_of_normal_maps_orders_real_blurred_and_noised():
+def test_frechet_distance_of_normal_maps_orders_real_blurred_noised_and_smoothed():
+    # the high-pass features see the wrinkles: 32 held-out people without them scored 1.8 x the
+    # real ones (`python -m pipeline ablation`)
     from kornia.filters import gaussian_blur2d
 
-    from pipeline.detail import real_maps
+    from pipeline.detail import real_maps, unwrinkled_maps
 
     train, held = real_maps(16), real_maps(8, first=64)
     features = FeatureNet()
@@ -137,11 +152,17 @@ def test_frechet_distance_of_normal_maps_orders_real_blurred_and_noised():
         ),
         held,
     )
+    smooth = unwrinkled_maps(8, first=64)
     fd = {
         name: frechet_distance(features(maps), reference)
-        for name, maps in (("held", held), ("blurred", blurred), ("noised", noised))
+        for name, maps in (
+            ("held", held),
+            ("blurred", blurred),
+            ("noised", noised),
+            ("smooth", smooth),
+        )
     }
-    assert fd["held"] < fd["blurred"] and fd["held"] < fd["noised"], fd
+    assert fd["held"] < min(fd["blurred"], fd["noised"], fd["smooth"]), fd
 
 
 def test_minibatch_stddev_matches_numpy_and_the_discriminator_checks_its_input():

@@ -66,6 +66,12 @@ def test_attributes_are_in_the_labels_units_and_features_feed_the_frechet_distan
         (lambda: SupervisedFeatureNet({"a": ("class", 0)}), "heads\\['a'\\]"),
         (lambda: SupervisedFeatureNet(HEADS).features(torch.zeros(1, 1, 32, 32)), "images"),
         (lambda: SupervisedFeatureNet(HEADS).features(torch.zeros(1, 3, 8, 8)), "H, W >= 16"),
+        (
+            lambda: SupervisedFeatureNet(HEADS, channels=(4,) * 5).features(
+                torch.zeros(1, 3, 16, 16)
+            ),
+            "H, W >= 32",
+        ),
         (lambda: SupervisedFeatureNet(HEADS).features(torch.zeros(1, 3, 32, 32).double()), "dtype"),
     ],
 )
@@ -104,6 +110,25 @@ def test_the_worlds_labels_describe_its_pictures():
         assert labels["long_hair"][i] == subject(0, n).long_hair
 
 
+def test_the_worlds_labels_describe_its_scans_normal_maps():
+    """gDNA's maps: the projected joints fall on the figure (with rows running up instead,
+    fewer than half did), the azimuths go round the 18 views, the garments are the identity's."""
+    from data_synth.identity import BOTTOMS
+    from data_synth.scans import subject
+    from pipeline.feature_net import scan_collection
+
+    data = scan_collection(2, 0)
+    labels, maps = data["labels"], data["scan_normals"]
+    masks = (maps != 1).any(1)  # (36, 128, 128)
+    joints = labels["joints"].view(-1, 24, 2)
+    pixel = ((joints + 1) / 2 * 128).long().clamp(0, 127)
+    on = masks[torch.arange(len(masks))[:, None], pixel[..., 1], pixel[..., 0]]
+    assert on.float().mean() > 0.95
+    turn = torch.atan2(labels["azimuth"][:18, 1], labels["azimuth"][:18, 0])
+    assert torch.allclose(turn.diff().remainder(2 * torch.pi), torch.full((17,), torch.pi / 9))
+    assert [BOTTOMS[k] for k in labels["bottom"][::18]] == [subject(0, i).bottom for i in (0, 1)]
+
+
 def test_the_shipped_network_reads_held_out_people():
     """The shipped checkpoint on 8 people it never saw: the bottom garment and the camera
     (the table the training wrote says the same for 64 people)."""
@@ -117,6 +142,20 @@ def test_the_shipped_network_reads_held_out_people():
     cos = (got["azimuth"] * truth["azimuth"]).sum(1) / got["azimuth"].norm(dim=1)
     assert cos.median() > 0.9  # within about 25 degrees
     assert table["images"]["bottom"]["accuracy"] > table["images"]["bottom"]["chance"]
+
+
+def test_the_shipped_scans_network_reads_held_out_people():
+    """gDNA's maps of 2 people it never saw (36 maps): their bottom garment and the view."""
+    from pipeline import feature_net
+
+    nets, table = feature_net.load()
+    held = feature_net.scan_collection(2, feature_net.SCAN_HELD_OUT[1])
+    got = nets["scan_normals"].attributes(held["scan_normals"])
+    truth = held["labels"]
+    assert (got["bottom"] == truth["bottom"]).float().mean() >= 0.75
+    cos = (got["azimuth"] * truth["azimuth"]).sum(1) / got["azimuth"].norm(dim=1)
+    assert cos.median() > 0.9
+    assert table["scan_normals"]["bottom"]["accuracy"] > table["scan_normals"]["bottom"]["chance"]
 
 
 def test_the_sanity_rows_change_what_they_say():
