@@ -8,10 +8,10 @@ maps; the course's is 4 x 128 with 9 frequencies (the world's wrinkles have wave
 (:mod:`avatarlib.gdna_detail` lists the other differences). The
 ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the field trained with
 ``1 - cos`` alone, and with the adversarial loss as well; each scored by the Frechet distance of
-its normal maps (sampled new people, and the training people) to the real ones, on the world's
-feature network (:mod:`pipeline.feature_net`, whose scans' network learned the clothes' wrinkles
-among its labels; chapter 5's fixed random ``FeatureNet`` beside it), and by normal consistency
-with the true maps of the training people.
+its normal maps (sampled new people, and the training people) to the real ones, on chapter 5's
+fixed random high-pass ``FeatureNet`` (which sees the surface detail) and on the world's feature
+network (:mod:`pipeline.feature_net`, which reads garments and poses but not the wrinkles), and
+by normal consistency with the true maps of the training people.
 """
 
 from __future__ import annotations
@@ -292,7 +292,7 @@ def ablation(
     blurred (Gaussian, sigma 1 pixel), noised (N(0, 0.3^2) per channel, renormalised) on the
     figure, and as silhouettes (every figure pixel facing the camera). Each Frechet distance
     twice: on the world's feature network (``fd_*``, :mod:`pipeline.feature_net`) and on
-    chapter 5's fixed random ``FeatureNet`` (``fd_*_random``), the metric it replaced."""
+    chapter 5's fixed random ``FeatureNet`` (``fd_*_random``), the one that sees the detail."""
     from kornia.filters import gaussian_blur2d
 
     from . import feature_net

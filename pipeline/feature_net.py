@@ -1,6 +1,6 @@
 """The world's feature network: labels the world knows, learned from its pictures.
 
-    python -m pipeline feature-net         # trains both, writes checkpoints/feature_net.pt
+    python -m pipeline feature-net         # trains all three, writes checkpoints/feature_net.pt
     python -m pipeline feature-net-sanity  # the metric on cases whose order is known
 
 Three :class:`~avatarlib.supervised_features.SupervisedFeatureNet` learn what the world knows
