@@ -22,10 +22,13 @@ standard deviation over the image of every channel at every depth (352 numbers) 
 features. The high-pass and the interior make the distance look at the surface detail, which the
 detail stage changes, rather than at poses and silhouettes, which belong to the frozen coarse
 shape. With the 64 training people's maps as the reference (18 views each), 32 held-out people's
-maps scored 0.0015, the same maps blurred (Gaussian, sigma 1 pixel) 0.092 and noised (0.3 per
-channel) 0.095. The first version, which kept the silhouette edges, scored 0.0024, 0.24 and
-0.068, and put the coarse shape's maps (0.0030) next to the real ones: the edges outweighed the
-detail. The numbers are comparable with each other, never with published FIDs.
+maps scored 0.00056, the same maps without their wrinkles 0.0010, blurred (Gaussian, sigma 1
+pixel) 0.050, noised (0.3 per channel) 0.13 and reduced to silhouettes 0.088 (``python -m
+pipeline ablation``, on the world as it is now; the world's label-trained network scored the
+maps without wrinkles as the real ones). On an earlier world, a first version that kept the
+silhouette edges scored 0.0024, 0.24 and 0.068 (real, blurred, noised) and put the coarse
+shape's maps (0.0030) next to the real ones: the edges outweighed the detail. The numbers are
+comparable with each other, never with published FIDs.
 
 Legend: ``N``, ``M`` samples, ``D`` features, ``B`` images.
 """
