@@ -32,6 +32,7 @@ from .ag3d import (
     CONFIG,
     HELD_OUT,
     SUBJECTS,
+    VIEWS,
     build,
     generate,
     held_out_data,
@@ -329,7 +330,6 @@ def reconstruct(person: int, steps: int = 400, seed: int = 0, log=print) -> dict
         render and each real picture (``{"fit": [...], "real": [...]}``).
     """
     from . import feature_net
-    from .ag3d import VIEWS
 
     if not 0 <= person < SUBJECTS:
         raise ValueError(f"person: expected a training person 0..{SUBJECTS - 1}, got {person}")
