@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
         "are kept in checkpoints/training/); 'fast': all four with Fast-SNARF's "
         "search",
         ("normal", "no_normal", "fast"),
-        "ag3d.pt, ag3d_no_normal.pt and ag3d_fast.pt",
+        "ag3d.pt, ag3d_no_normal.pt and (not shipped) ag3d_fast.pt",
         work=os.path.join(CHECKPOINTS_DIR, "training"),
     )
     ag3d_measure = sub.add_parser(

@@ -7,8 +7,8 @@ are :mod:`pipeline.ag3d_measure`).
 
 The shipped models: ``checkpoints/ag3d.pt`` (all four discriminators) and
 ``checkpoints/ag3d_no_normal.pt`` (the image and face discriminators only), the EMA generators
-with their training curves; ``checkpoints/ag3d_fast.pt``, the first trained with Fast-SNARF's
-search in the deformer (chapter 7).
+with their training curves. ``--variant fast`` trains the first with Fast-SNARF's search in the
+deformer (chapter 7) into ``checkpoints/ag3d_fast.pt``, which is not shipped.
 """
 
 from __future__ import annotations

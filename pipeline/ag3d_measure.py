@@ -8,7 +8,8 @@ feature network (:mod:`pipeline.feature_net`), and what empty-space skipping sav
   brightness of the images' border, for any set of models beside the real held-out people;
 - :func:`skipping`: field evaluations, speed and PSNR of the renderer with and without
   empty-space skipping;
-- :func:`write_measurements`: both, on the shipped models and the untrained body.
+- :func:`goals`: chapter 6's goals, judged on a measurement;
+- :func:`write_measurements`: all three, on the shipped models and the untrained body.
 """
 
 from __future__ import annotations
@@ -246,6 +247,54 @@ def skipping(model: AG3D, data: ImageData, count: int = 4, seed: int = 0) -> dic
     return out
 
 
+def goals(report: dict, model: str = "ag3d", without: str = "ag3d_no_normal") -> dict:
+    """The goals of chapter 6's closing experiment, judged on a :func:`measure` report that
+    has the rows ``untrained``, ``model`` (all four discriminators) and ``without`` (no normal
+    discriminators).
+
+    Returns:
+        dict: goal -> ``{"met": bool, "measured": str}``, the measured values in words.
+    """
+    fd, attributes = report["fd"], report["attributes"]
+    img, nrm = fd["images"], fd["normals"]
+    skirts, hair = attributes["skirt_share"], attributes["long_hair_share"]
+    judged = {
+        "images: FD at most half the untrained body's": (
+            img[model] <= img["untrained"] / 2,
+            f"{img[model]:.1f} against {img['untrained']:.1f}",
+        ),
+        "normal maps: FD below the untrained body's": (
+            nrm[model] < nrm["untrained"],
+            f"{nrm[model]:.1f} against {nrm['untrained']:.1f}",
+        ),
+        "attributes: TV at most half the untrained body's": (
+            attributes[model] <= attributes["untrained"] / 2,
+            f"{attributes[model]:.3f} against {attributes['untrained']:.3f}",
+        ),
+        "skirts: within 10 points of the training people's share": (
+            abs(skirts[model] - skirts["training"]) <= 0.1,
+            f"{skirts[model]:.2f} against {skirts['training']:.2f}",
+        ),
+        "long hair: within 10 points of the training people's share": (
+            abs(hair[model] - hair["training"]) <= 0.1,
+            f"{hair[model]:.2f} against {hair['training']:.2f}",
+        ),
+        "the normal discriminators lower the normal maps' FD": (
+            nrm[model] < nrm[without],
+            f"{nrm[model]:.1f} with them, {nrm[without]:.1f} without",
+        ),
+        "... and cost at most 10% on images": (
+            img[model] <= 1.1 * img[without],
+            f"{img[model]:.1f} with them, {img[without]:.1f} without",
+        ),
+        "no border frame: the outer 2 pixels within 0.02 of white": (
+            report["border"][model] >= 0.98,
+            f"{report['border'][model]:.3f}",
+        ),
+    }
+    return {goal: {"met": bool(met), "measured": text} for goal, (met, text) in judged.items()}
+
+
 def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
     """Measure the shipped models and the untrained one (the body model in grey) and write
     ``ag3d_measurements.{json,md}`` in ``out``; returns the markdown. The JSON's rows are
@@ -264,6 +313,7 @@ def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
     report["feature_net"] = {"checkpoint": fn.CHECKPOINT, "held_out_accuracy": fn.load()[1]}
     skip = skipping(models["ag3d"], held_out_data(4, 1), count=4)
     report["skipping"] = skip
+    report["goals"] = goals(report)
     fd, attributes = report["fd"], report["attributes"]
     lines = [
         f"Frechet distance (the world's feature network) to {people} held-out people "
@@ -288,6 +338,11 @@ def write_measurements(out: str = "out", people: int = HELD_OUT[1]) -> str:
         f"{attributes['skirt_share']['training']:.2f} | "
         f"{attributes['long_hair_share']['training']:.2f} | |"
     )
+    lines += ["", "The goals (`goals`)", "", "| goal | met | measured |", "|---|---|---|"]
+    lines += [
+        f"| {goal} | {'yes' if g['met'] else 'no'} | {g['measured']} |"
+        for goal, g in report["goals"].items()
+    ]
     lines += ["", "Front minus back, FD of normal maps (200 bootstrap draws of the people)", ""]
     lines += ["| renders | mean | 5% | 95% |", "|---|---|---|---|"]
     lines += [

@@ -539,9 +539,9 @@ plt.show()
 #   of that), D 2e-3; an EMA of G (0.998 a step). The generator takes z alone, not the pose.
 #   The table at the end lists where AG3D differs.
 #
-# The shipped models (`checkpoints/ag3d.pt`, `ag3d_no_normal.pt`) were trained by the earlier
-# recipe: one loss on the sum of the four logits, each of weight 1, all four from step 0, R1
-# $\gamma = 1$, 2000 steps. `python -m pipeline ag3d` trains this one (5000 steps).
+# The shipped models (`checkpoints/ag3d.pt` with all four discriminators, `ag3d_no_normal.pt`
+# with the image and face ones only) were trained by this recipe, 5000 steps each:
+# `python -m pipeline ag3d` (resumable, over several sittings).
 #
 # A short run from scratch shows the beginning. The body is there from step 0 (the residual
 # starts at zero, so the first field *is* the body); what the GAN has to learn is colour,
@@ -562,13 +562,12 @@ with torch.no_grad():
 show(early.rgb, [f"after {recipe.steps} steps"] * 4)
 
 # %% [markdown]
-# After 80 steps (146 s in this run) the EMA generator still draws the grey body: EMA weights
-# move slowly (0.998 a step keeps 85% of the start after 80 steps), and the raw generator has
+# After 80 steps the EMA generator still draws the grey body: EMA weights move slowly
+# ($0.998^{80} = 0.85$: 85% of the start is left after 80 steps), and the raw generator has
 # only begun to colour the limbs.
 
 # %% [markdown]
-# The shipped models were trained by the earlier recipe (2000 steps of batch 4, on one
-# core each). Their curves:
+# The shipped models' curves (5000 steps of batch 4, on one core each):
 
 # %% tags=["experiment"]
 no_normal, history_no_normal = ag3d.load("no_normal")
@@ -593,6 +592,17 @@ for ax in axes:
     ax.set_xlabel("step")
 axes[0].legend(fontsize=6)
 plt.show()
+figure = (data.normals != 1).any(1)  # off the figure, a normal map is 1 in every channel
+print(f"the real images' opacity (figure share at 32 x 32): {figure.float().mean():.3f}")
+for name, h in (("all four D", history), ("no normal D", history_no_normal)):
+    last = slice(-500, None)
+    print(
+        f"{name}: {len(h['loss_d'])} steps, {sum(h['seconds']) / 3600:.1f} h of summed step "
+        f"time; the last 500 steps' means: D {np.mean(h['loss_d'][last]):.2f}, "
+        f"G {np.mean(h['loss_g'][last]):.2f}, opacity {np.mean(h['opacity'][last]):.3f}; "
+        f"beta {h['beta'][0]:.3f} at the start, at most {max(h['beta']):.3f}, "
+        f"{h['beta'][-1]:.3f} at the end"
+    )
 
 # %% [markdown]
 # Both runs went the same way: the discriminators pulled ahead within 300 steps (D's loss fell
@@ -673,14 +683,27 @@ report = ag3d_measure.measure(
     training=PEOPLE,
 )
 fd, attributes = report["fd"], report["attributes"]
-print("| renders | FD images | FD normal maps | normals, front | normals, back | attribute TV |")
-print("|---|---|---|---|---|---|")
+print(
+    "| renders | FD images | FD normal maps | normals, front | normals, back | attribute TV "
+    "| skirts | long hair | border |"
+)
+print("|---|---|---|---|---|---|---|---|---|")
 for name in fd["images"]:
-    cells = " | ".join(f"{fd[k][name]:.3f}" for k in fd)
-    print(f"| {name} | {cells} | {attributes[name]:.3f} |")
-print("front minus back (normal maps; 5% to 95% over people drawn again):")
+    cells = " | ".join(f"{fd[k][name]:.1f}" for k in fd)
+    shares = " | ".join(f"{attributes[a][name]:.2f}" for a in ("skirt_share", "long_hair_share"))
+    print(
+        f"| {name} | {cells} | {attributes[name]:.3f} | {shares} | {report['border'][name]:.3f} |"
+    )
+print(
+    f"| training people | | | | | | {attributes['skirt_share']['training']:.2f} "
+    f"| {attributes['long_hair_share']['training']:.2f} | |"
+)
+print("\nfront minus back (FD of normal maps; 5% to 95% over people drawn again):")
 for name, d in report["front_minus_back"].items():
-    print(f"  {name}: {d['mean']:+.3f} ({d['p05']:+.3f} to {d['p95']:+.3f})")
+    print(f"  {name}: {d['mean']:+.1f} ({d['p05']:+.1f} to {d['p95']:+.1f})")
+print("\nthe goals:")
+for goal, g in ag3d_measure.goals(report).items():
+    print(f"  [{'met' if g['met'] else 'NOT met'}] {goal}: {g['measured']}")
 
 # %% [markdown]
 # Real held-out people (top) and new people from the shipped model with their labels (the
@@ -738,11 +761,11 @@ show(fb.normals[1::2], normals=True)
 # | skipping | 0.15 m to every 10th SMPL vertex (supp. Sec. 1.1, Volume Renderer; 0.12 m in the released code) | the same 0.15 m, and per-ray bounds |
 # | discriminators | image at 512^2 (with the raw image), face 64^2, normal 256^2, face normal 32^2 (supp. Sec. 1.1) | 64^2, 16^2, 32^2, 8^2 |
 # | their conditioning | the pose, by modulating their convolutions (supp. Sec. 1.1, Discriminators) | camera, pose and body shape by projection (EG3D's) |
-# | adversarial loss | one loss per discriminator, each with its weight: image 1, face 1, normal 0.05, face normal 0.05 (supp. Eq. 1) | the same (the shipped models: one loss on the sum of the four logits) |
-# | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | the same, the normal ones from step 1000 of 5000 (the shipped models: all four from step 0) |
-# | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | the same, lazily every 16 steps (the shipped models: $\gamma / 2 = 0.5$ on the summed logit) |
+# | adversarial loss | one loss per discriminator, each with its weight: image 1, face 1, normal 0.05, face normal 0.05 (supp. Eq. 1) | the same |
+# | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | the same, the normal ones from step 1000 of 5000 |
+# | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | the same, lazily every 16 steps |
 # | eikonal | 0.1 (supp. Sec. 1.1, after Eq. 1) | 0.1 |
-# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 5000 steps of 4 images on one core (the shipped models: 2000, 72 minutes) |
+# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 5000 steps of 4 images on one core (the hours: section 7's curves) |
 #
 # Chapter 7 makes the deformer fast (Fast-SNARF): the search that costs about half of every
 # training step here.

@@ -653,7 +653,7 @@ print(f"{'filling the grid (MLP)':>24}: {1e3 * fill:7.1f} ms, once per training 
 from avatarlib.ag3d import discriminator_inputs  # noqa: E402
 from avatarlib.triplane import eikonal_loss  # noqa: E402
 
-model, history = ag3d.load("normal")
+model, _ = ag3d.load("normal")
 _, disc = ag3d.build()
 data = ag3d.image_data(4 if FAST else 16)
 snarf_deformer = model.deformer
@@ -697,7 +697,7 @@ print(
 
 # %% [markdown]
 # Then chapter 6's model trained again from scratch, the same seed and data, once with each
-# search (a short run here; `python -m pipeline ag3d --variant fast` trains the full 2000 steps):
+# search (a short run here; `python -m pipeline ag3d --variant fast` trains the full recipe):
 
 # %% tags=["experiment"]
 runs = {}
@@ -720,39 +720,13 @@ plt.show()
 
 # %% [markdown]
 # The curves lie on each other for the first steps and then part: the roots agree to $10^{-4}$,
-# and a GAN amplifies small differences. What the search changes is the time: in student mode
-# 1.24 s a step against 0.87 s. The search is now a fifth of the generator step; the posed-space
-# seeds (nearest posed vertices, a 4 x 4 inverse per seed) and the renderer are the rest.
+# and a GAN amplifies small differences. What the search changes is the time a step, printed
+# above for each run. Besides the search, the generator step spends its time on the posed-space
+# seeds (nearest posed vertices, a 4 x 4 inverse per seed) and the renderer.
 #
-# The full run with Fast-SNARF, against the shipped chapter 6 model (both 2000 steps of 4
-# images, on one core with another job beside it): the next cell sums the two runs' step times
-# from their checkpoints. Their curves
-# have the same shape (D's loss from 1.0 to 0.6, G's from 1.3 to about 2.2), beta ends at 0.014
-# in both. `python -m pipeline ag3d-measure` (64 held-out people, chapter 6's Frechet distances)
-# puts them close: normal maps 0.159 (chapter 2's search) and 0.164 (Fast-SNARF's), images
-# 0.019 and 0.022, both far from the model without normal discriminators (0.212).
-
-# %% tags=["experiment"]
-path = ag3d.CHECKPOINTS["fast"]
-if os.path.exists(path):
-    fast_model, fast_history = ag3d.load("fast")
-    print(
-        f"training time: chapter 2's search {sum(history['seconds']) / 60:.0f} min, "
-        f"Fast-SNARF {sum(fast_history['seconds']) / 60:.0f} min (summed step times)"
-    )
-    with torch.no_grad():
-        z8 = torch.randn(4, 64, generator=torch.Generator().manual_seed(3))
-        pictures = [m(z8, data.bones[:4], data.cameras[:4]).rgb for m in (model, fast_model)]
-    fig, axes = plt.subplots(2, 4, figsize=(7, 3.8))
-    for row, (name, rgb) in enumerate(zip(("chapter 2", "Fast-SNARF"), pictures)):
-        for k in range(4):
-            axes[row, k].imshow(rgb[k].permute(1, 2, 0).clamp(0, 1).numpy())
-            axes[row, k].axis("off")
-        axes[row, 0].set_title(f"trained with {name}'s search", fontsize=8, loc="left")
-    plt.savefig(f"{OUT}/ag3d_fast.png", dpi=120, bbox_inches="tight")
-    plt.show()
-else:
-    print(f"{path} is not there: run `python -m pipeline ag3d --variant fast` to train it")
+# The full recipe with Fast-SNARF's search is `python -m pipeline ag3d --variant fast` (it writes
+# `checkpoints/ag3d_fast.pt`, which the course does not ship: chapter 6's recipe takes hours of
+# CPU a model); `python -m pipeline ag3d-measure` then measures it beside the shipped models.
 
 # %% [markdown]
 # ## Paper vs this course

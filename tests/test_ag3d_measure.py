@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.ag3d_measure import _paired_bootstrap, border
+from pipeline.ag3d_measure import _paired_bootstrap, border, goals
 
 
 def test_border_is_one_for_white_and_counts_a_drawn_frame():
@@ -25,6 +25,52 @@ def test_front_minus_back_is_zero_for_the_same_sets_and_signed_otherwise():
     worse_back = _paired_bootstrap((a, ref), (a + 2, ref), draws=50)
     assert worse_back["p95"] < 0  # the back 2 away in every feature: about -12 every draw
     assert worse_back["mean"] == pytest.approx(-12, abs=2)
+
+
+def _report(**changes) -> dict:
+    """A measurement that meets every goal by a margin, with ``changes`` (row -> value) to
+    the entries named ``key__row``."""
+    report = {
+        "fd": {
+            "images": {"untrained": 200.0, "ag3d": 80.0, "ag3d_no_normal": 100.0},
+            "normals": {"untrained": 50.0, "ag3d": 30.0, "ag3d_no_normal": 60.0},
+        },
+        "attributes": {
+            "untrained": 0.5,
+            "ag3d": 0.2,
+            "ag3d_no_normal": 0.25,
+            "skirt_share": {"training": 0.3, "ag3d": 0.25},
+            "long_hair_share": {"training": 0.4, "ag3d": 0.45},
+        },
+        "border": {"ag3d": 0.99},
+    }
+    for key, value in changes.items():
+        *path, row = key.split("__")
+        table = report
+        for part in path:
+            table = table[part]
+        table[row] = value
+    return report
+
+
+@pytest.mark.parametrize(
+    "change, goal",
+    [
+        ({"fd__images__ag3d": 101.0}, "images: FD at most half"),
+        ({"fd__normals__ag3d": 50.0}, "normal maps: FD below"),
+        ({"attributes__ag3d": 0.26}, "attributes: TV"),
+        ({"attributes__skirt_share__ag3d": 0.0}, "skirts"),
+        ({"attributes__long_hair_share__ag3d": 0.55}, "long hair"),
+        ({"fd__normals__ag3d_no_normal": 29.0}, "the normal discriminators lower"),
+        ({"fd__images__ag3d_no_normal": 72.0}, "... and cost at most 10%"),
+        ({"border__ag3d": 0.97}, "no border frame"),
+    ],
+)
+def test_goals_fail_one_at_a_time(change, goal):
+    assert all(g["met"] for g in goals(_report()).values())
+    judged = goals(_report(**change))
+    failed = [name for name, g in judged.items() if not g["met"]]
+    assert len(failed) == 1 and failed[0].startswith(goal), failed
 
 
 @pytest.mark.slow

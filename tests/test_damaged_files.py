@@ -30,7 +30,6 @@ SHIPPED = {
         lambda p: ag3d.load("no_normal", p),
         "python -m pipeline ag3d --variant no_normal",
     ),
-    "ag3d_fast": (lambda p: ag3d.load("fast", p), "python -m pipeline ag3d --variant fast"),
     "feature_net": (lambda p: feature_net.load(p), "python -m pipeline feature-net"),
 }
 
@@ -54,7 +53,7 @@ def _ship_at(monkeypatch, name: str, path: Path) -> None:
         variant = "cosine" if name.endswith("cosine") else "adversarial"
         monkeypatch.setitem(detail.CHECKPOINTS, variant, str(path))
     else:
-        variant = {"ag3d": "normal", "ag3d_no_normal": "no_normal", "ag3d_fast": "fast"}[name]
+        variant = {"ag3d": "normal", "ag3d_no_normal": "no_normal"}[name]
         monkeypatch.setitem(ag3d.CHECKPOINTS, variant, str(path))
 
 
@@ -121,7 +120,7 @@ def test_intact_copies_still_load(tmp_path, monkeypatch, name):
         # a model saved before the padding was a setting was trained with zero padding
         padding = torch.load(copy, weights_only=False)["config"].get("superres_padding", "zeros")
         config = dataclasses.replace(ag3d.CONFIG, superres_padding=padding)
-        assert built == [(config, "fast" if name == "ag3d_fast" else "snarf")]
+        assert built == [(config, "snarf")]
         assert model.state.keys() == torch.load(copy, weights_only=False)["model"].keys()
 
 

@@ -182,17 +182,14 @@ def test_the_ag3d_command_trains_with_fast_snarf(tmp_path):
 
 @pytest.mark.slow
 def test_the_normal_discriminators_bring_the_normal_maps_closer_to_real_ones():
-    # AG3D supp. Fig. 9's trend, on 16 held-out people x 4 pictures (measured: Frechet
-    # distance 0.176 with the normal discriminators against 0.231 without; 0.159 and 0.213 on
-    # 64 people, `python -m pipeline ag3d-measure`)
-    from avatarlib.frechet import FeatureNet, frechet_distance
-    from pipeline import ag3d
+    # AG3D supp. Fig. 9's trend, on the world's feature network: the normal maps of 16
+    # held-out people x 4 pictures against the training people's
+    from pipeline import ag3d, feature_net
 
     held = ag3d.held_out_data(16, ag3d.VIEWS)
-    features = FeatureNet()
-    real = features(held.normals)
+    real = ag3d.image_data(ag3d.SUBJECTS).normals
     fd = {
-        v: frechet_distance(features(ag3d.generate(ag3d.load(v)[0], held)[1]), real)
+        v: feature_net.frechet("normals", ag3d.generate(ag3d.load(v)[0], held)[1], real)
         for v in ("normal", "no_normal")
     }
     assert fd["normal"] < fd["no_normal"], fd
