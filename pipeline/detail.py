@@ -296,7 +296,7 @@ def ablation(
     from kornia.filters import gaussian_blur2d
 
     from . import feature_net
-    from .metric_sanity import _silhouettes
+    from .metric_sanity import silhouettes
 
     nets = {
         "": lambda maps: feature_net.features("scan_normals", maps),
@@ -317,7 +317,7 @@ def ablation(
         "real, held-out, without wrinkles": unwrinkled_maps(held_out, subjects, progress),
         "real, held-out, blurred": gaussian_blur2d(held, (5, 5), (1.0, 1.0)),
         "real, held-out, noised": normalize(held + noise, dim=1),
-        "real, held-out, silhouettes": _silhouettes(held, "normals"),
+        "real, held-out, silhouettes": silhouettes(held, "normals"),
     }
     rows = {
         name: distances("fd_samples", torch.where(on_figure, maps, held))

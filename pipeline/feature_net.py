@@ -253,6 +253,12 @@ def train(
     if set(kinds) != set(KINDS):
         fix = remedy(out) + f" (all of {KINDS}: it has no network to keep)"
         kept = load_checkpoint(out, fix, keys=tuple(k for k in KINDS if k not in kinds))
+        changed = [k for k in KINDS if k not in kinds and kept["heads"].get(k) != HEADS[k]]
+        if changed:
+            raise ValueError(
+                f"{out}: the heads of {changed} are not HEADS' any more; train them too "
+                f"(kinds={KINDS})"
+            )
     state = {"heads": HEADS, "channels": CHANNELS, "train": TRAIN, "scan_train": SCAN_TRAIN}
     state["steps"] = steps
     table = dict(kept.get("held_out_accuracy", {}))

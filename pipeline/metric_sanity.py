@@ -102,7 +102,9 @@ def restyled(change: str, people: int, first: int, views: int = ag3d_measure.MEA
     return {"images": stack("rgb").contiguous(), "normals": F.avg_pool2d(stack("normals"), 2)}
 
 
-def _silhouettes(pictures: torch.Tensor, kind: str) -> torch.Tensor:
+def silhouettes(pictures: torch.Tensor, kind: str) -> torch.Tensor:
+    """Pictures (N, 3, H, W) of ``kind`` ("images" or "normals") with the figure one flat value:
+    the figures' mean colour, or a normal map's normal facing the camera; the background kept."""
     if kind == "images":
         inside = (pictures < 0.98).any(1, keepdim=True)
         flat = pictures.permute(1, 0, 2, 3)[:, inside[:, 0]].mean(1)[None, :, None, None]
@@ -130,7 +132,7 @@ def cases(
         rows["blurred"][kind] = kornia.filters.gaussian_blur2d(x, (5, 5), (1.0, 1.0))
         noised = x + 0.1 * torch.randn(x.shape, generator=g)
         rows["noised"][kind] = noised.clamp(0, 1) if kind == "images" else noised
-        rows["silhouettes"][kind] = _silhouettes(x, kind)
+        rows["silhouettes"][kind] = silhouettes(x, kind)
     return {k: reference[k] for k in KINDS}, rows
 
 

@@ -163,7 +163,7 @@ def test_the_sanity_rows_change_what_they_say():
     nothing else changes, a silhouette is one colour inside and the background outside."""
     from data_synth.identity import PARTS
     from data_synth.scans import subject
-    from pipeline.metric_sanity import _restyle, _silhouettes
+    from pipeline.metric_sanity import _restyle, silhouettes
 
     person = subject(0, 3)
     turned = _restyle(person, "colours_permuted")
@@ -178,7 +178,7 @@ def test_the_sanity_rows_change_what_they_say():
     assert dressed.sleeve == person.sleeve and dressed.betas == person.betas
     pictures = torch.ones(2, 3, 16, 16)
     pictures[:, :, 4:12, 6:10] = torch.rand(2, 3, 8, 4)
-    flat = _silhouettes(pictures, "images")
+    flat = silhouettes(pictures, "images")
     inside = flat[:, :, 4:12, 6:10]
     assert torch.allclose(inside, inside[:1, :, :1, :1].expand_as(inside))
     assert torch.equal(flat[:, :, :4], pictures[:, :, :4])
@@ -193,11 +193,21 @@ def test_the_worlds_metric_puts_changed_pictures_above_real_ones():
     import kornia
 
     from pipeline import ag3d, feature_net
-    from pipeline.metric_sanity import _silhouettes
+    from pipeline.metric_sanity import silhouettes
 
     held = feature_net.collection(16, ag3d.HELD_OUT[0], views=16)["images"]
     others = feature_net.collection(64, 0)["images"]
     fd = lambda x: feature_net.frechet("images", x, others)
     floor = fd(held)
     assert fd(kornia.filters.gaussian_blur2d(held, (5, 5), (1.0, 1.0))) > 1.6 * floor
-    assert fd(_silhouettes(held, "images")) > 1.6 * floor
+    assert fd(silhouettes(held, "images")) > 1.6 * floor
+
+
+def test_training_some_networks_refuses_to_keep_others_whose_heads_changed(tmp_path, monkeypatch):
+    from pipeline import feature_net
+
+    changed = dict(feature_net.HEADS)
+    changed["images"] = {**changed["images"], "new_head": ("class", 3)}
+    monkeypatch.setattr(feature_net, "HEADS", changed)
+    with pytest.raises(ValueError, match=r"the heads of \['images'\] are not HEADS'"):
+        feature_net.train(work=str(tmp_path), kinds=("normals",))
