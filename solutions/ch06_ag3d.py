@@ -584,7 +584,7 @@ for name, h in (("all four D", history), ("no normal D", history_no_normal)):
     axes[0].plot(smooth(h["loss_g"]), "--", label=f"G, {name}")
     axes[1].plot(h["beta"], label=name)
     axes[2].plot(smooth(h["opacity"]), label=name)
-axes[0].axhline(2 * math.log(2), color="k", lw=0.5)
+axes[0].axhline(2 * 2 * math.log(2), color="k", lw=0.5)  # D at chance: image and face heads
 axes[0].set_title("losses (50-step means)", fontsize=9)
 axes[1].set_title("beta (surface sharpness, m)", fontsize=9)
 axes[2].set_title("mean opacity of the renders", fontsize=9)
@@ -605,14 +605,15 @@ for name, h in (("all four D", history), ("no normal D", history_no_normal)):
     )
 
 # %% [markdown]
-# Both runs went the same way: the discriminators pulled ahead within 300 steps (D's loss fell
-# from 2 log 2 = 1.39 to about 0.63 and stayed there, G's rose to about 2.2) and did not collapse.
-# The renders' mean opacity stayed near the real images' 0.115: the residual's 2 cm inward
-# bound keeps the body from being carved away (a first attempt with a symmetric 15 cm bound
-# and beta learned at G's full rate erased its people to blank images within 100 steps). beta
-# rose from 0.01 to about 0.018 by step 300 (a blurrier surface), fell back to 0.011 by step
-# 900, and ended at 0.014 with all four discriminators and 0.021 without: with nothing judging
-# the normals, a blurrier surface costs that run nothing.
+# Neither side of either run won, and neither collapsed: D's summed loss stays a little under
+# its value at chance (the line: $2 \log 2$ for each of the image and face heads; the normal
+# heads add only $0.05 \cdot 2 \log 2$ each from step 1000, and R1 lifts every 16th step),
+# and G's does not run away. The renders' opacity stays a little under the real figures'
+# share (printed; the real share counts every 32 x 32 pixel the figure touches): the residual's
+# 2 cm inward bound keeps the body from being carved away (a first attempt with a symmetric
+# 15 cm bound and beta learned at G's full rate erased its people to blank images within 100
+# steps). beta, the surface's blur in metres, first grows from its start and then falls back
+# in the second half of both runs: a sharper surface, as the clothes and hair take shape.
 
 # %% [markdown]
 # New people from the shipped model, each seen from eight cameras around it (novel views;
@@ -629,11 +630,12 @@ for i in range(3):
 show(turn.normals, normals=True)
 
 # %% [markdown]
-# What 2000 steps learned: a head with hair and a face colour, skin-coloured arms, a top and
-# darker trousers, the same from every side; and not what the collection varies most: the
-# people are much alike (little diversity across latents), no skirts grew out of the body, and
-# faint lines run along the image borders where the super-resolution's convolutions meet their
-# zero padding.
+# What 5000 steps learned: people who differ from one latent to the next in their clothes'
+# colours and kinds (trousers, shorts, skirts that flare out from the legs), with a head, hair
+# and skin, and who stay the same person as the camera goes round. What they do not have yet:
+# the world's saturated colours (the samples' are muddier), and clean hems (a skirt's lower
+# edge frays into loose blobs under it). The image border is white: the super-resolution pads
+# by repeating the edge (earlier models, padded with zeros, drew a frame round every picture).
 
 # %% [markdown]
 # Novel poses: one new person walking (poses the collection never had: its people stand in
@@ -728,9 +730,38 @@ show(fake_normals[:count], normals=True)
 # %% [markdown]
 # Read the table against its floor (the first row), and the front against the back only
 # where the interval excludes zero: with 16 people, and four pictures of each, the spread is
-# wide. `python -m pipeline ag3d-measure` measures 64 held-out people and writes the same
-# table, with the shares of skirts and long hair and the border's brightness, to
-# `out/ag3d_measurements.md`.
+# wide, and so is the spread of every other difference here. `python -m pipeline ag3d-measure`
+# measures 64 held-out people, 16 pictures each, against the 256 training people, and writes
+# the same table and goals to `out/ag3d_measurements.md`. On the shipped models it gives
+# (Frechet distances; the real floor 9.8 on images and 12.7 on normal maps):
+#
+# | renders | images | normal maps | attribute TV | skirts | long hair |
+# |---|---|---|---|---|---|
+# | untrained | 232.0 | 210.9 | 0.473 | 0.00 | 0.52 |
+# | all four D | 88.5 | 112.3 | 0.209 | 0.32 | 0.65 |
+# | no normal D | 68.7 | 105.7 | 0.226 | 0.33 | 0.35 |
+# | training people | | | | 0.29 | 0.34 |
+#
+# What the course's AG3D does, measured there:
+# - **it beats its prior**: images at 38% and normal maps at 53% of the untrained body's
+#   distance, the attribute distance at 44%, and skirts at the training people's rate (the
+#   grey body has none): the GAN learned colours, garments and hair from pictures alone;
+# - **it is not yet the world's people**: both distances are about 9 times the floor (the
+#   goal of within 5 times is not met), the colours are muddier, the hems fray;
+# - **the normal discriminators did not help here** (AG3D's supp. Fig. 9 is not reproduced):
+#   without them the normal maps are as close or closer (105.7 against 112.3) and the images
+#   closer (68.7 against 88.5), and the model with them draws long hair on 65% of its people
+#   against the training people's 34%. On 16 people (this notebook's table) the order of the
+#   two can come out either way; on 64 it is this. The normal heads join at step 1000 with a
+#   weight of 0.05, next to the image and face heads' 1, and the world's normal maps are exact
+#   (no estimator noise for a normal discriminator to be robust to, the paper's setting);
+# - **the front is worse than the back** for both trained models (front minus back 69 with
+#   all four D, 5% to 95% over people drawn again: 40 to 100; 77 without: 38 to 116), where
+#   the real pictures' difference is within its spread (8: -3 to 19). The seed's point runs
+#   the other way: from a collection of mostly fronts (here 74% of the cameras are within 45
+#   degrees of the front), AG3D's backs come out worse. Why the fronts are worse here is not
+#   measured (the front holds the face, the most detail at 32 x 32). The two models' intervals
+#   overlap, so the course does not claim the normal discriminators change it.
 #
 # The shipped model's front and back, for the same new people (front row: 0 degrees, back
 # row: 180 degrees):
