@@ -613,7 +613,7 @@ for name, h in (("all four D", history), ("no normal D", history_no_normal)):
 # 2 cm inward bound keeps the body from being carved away (a first attempt with a symmetric
 # 15 cm bound and beta learned at G's full rate erased its people to blank images within 100
 # steps). beta, the surface's blur in metres, first grows from its start and then falls back
-# in the second half of both runs: a sharper surface, as the clothes and hair take shape.
+# in the second half of both runs: a sharper surface again by the end.
 
 # %% [markdown]
 # New people from the shipped model, each seen from eight cameras around it (novel views;
@@ -753,8 +753,8 @@ show(fake_normals[:count], normals=True)
 #   closer (68.7 against 88.5), and the model with them draws long hair on 65% of its people
 #   against the training people's 34%. On 16 people (this notebook's table) the order of the
 #   two can come out either way; on 64 it is this. The normal heads join at step 1000 with a
-#   weight of 0.05, next to the image and face heads' 1, and the world's normal maps are exact
-#   (no estimator noise for a normal discriminator to be robust to, the paper's setting);
+#   weight of 0.05, next to the image and face heads' 1, and the world's normal maps are
+#   exact, where the paper's came from an estimator; which of these matters is not measured;
 # - **the front is worse than the back** for both trained models (front minus back 69 with
 #   all four D, 5% to 95% over people drawn again: 40 to 100; 77 without: 38 to 116), where
 #   the real pictures' difference is within its spread (8: -3 to 19). The seed's point runs
