@@ -750,11 +750,13 @@ show(fake_normals[:count], normals=True)
 #   goal of within 5 times is not met), the colours are muddier, the hems fray;
 # - **the normal discriminators did not help here** (AG3D's supp. Fig. 9 is not reproduced):
 #   without them the normal maps are as close or closer (105.7 against 112.3) and the images
-#   closer (68.7 against 88.5), and the model with them draws long hair on 65% of its people
-#   against the training people's 34%. On 16 people (this notebook's table) the order of the
-#   two can come out either way; on 64 it is this. The normal heads join at step 1000 with a
-#   weight of 0.05, next to the image and face heads' 1, and the world's normal maps are
-#   exact, where the paper's came from an estimator; which of these matters is not measured;
+#   closer (68.7 against 88.5), and the network reads long hair on 65% of the people of the
+#   model with them against the training people's 34% (a reading to take with care: it reads
+#   long hair on 52% of the grey, hairless body too). On 16 people (this notebook's table)
+#   the order of the two can come out either way; on 64 it is this. The normal heads join at
+#   step 1000 with a weight of 0.05, next to the image and face heads' 1, and the world's
+#   normal maps are exact, where the paper's came from an estimator; which of these matters
+#   is not measured;
 # - **the front is worse than the back** for both trained models (front minus back 69 with
 #   all four D, 5% to 95% over people drawn again: 40 to 100; 77 without: 38 to 116), where
 #   the real pictures' difference is within its spread (8: -3 to 19). The seed's point runs
