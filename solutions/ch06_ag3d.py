@@ -732,8 +732,10 @@ show(fake_normals[:count], normals=True)
 # where the interval excludes zero: with 16 people, and four pictures of each, the spread is
 # wide, and so is the spread of every other difference here. `python -m pipeline ag3d-measure`
 # measures 64 held-out people, 16 pictures each, against the 256 training people, and writes
-# the same table and goals to `out/ag3d_measurements.md`. On the shipped models it gives
-# (Frechet distances; the real floor 9.8 on images and 12.7 on normal maps):
+# the same table and goals to `out/ag3d_measurements.md`. On the shipped models it gave, when
+# they were shipped (26 minutes, too long for this notebook; rerun it after retraining: these
+# numbers are cited, not computed here; Frechet distances, the real floor 9.8 on images and
+# 12.7 on normal maps):
 #
 # | renders | images | normal maps | attribute TV | skirts | long hair |
 # |---|---|---|---|---|---|
