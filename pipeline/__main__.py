@@ -249,7 +249,7 @@ def _ag3d_reconstruct(args) -> None:
     import matplotlib.pyplot as plt
 
     from . import write_report
-    from .ag3d_measure import reconstruct
+    from .ag3d_reconstruct import reconstruct
 
     fit = reconstruct(args.person, args.steps)
     name = f"ag3d_reconstruct_{args.person}"

@@ -79,7 +79,7 @@ def test_reconstruct_fits_one_person_and_reads_the_fit():
     and to 0.080 from 0.137 in 400); the reading names a garment per view; a person outside the
     training set is refused."""
     from pipeline.ag3d import SUBJECTS, VIEWS
-    from pipeline.ag3d_measure import reconstruct
+    from pipeline.ag3d_reconstruct import reconstruct
 
     fit = reconstruct(0, steps=20, log=None)
     assert fit["loss"][-1] < 0.98 * fit["loss"][0], fit["loss"]
