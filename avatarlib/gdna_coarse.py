@@ -203,6 +203,7 @@ class CoarseRecipe(Recipe):
     points: int = 500  # near-surface points per scan, plus points // 8 box [2000]
     lr: float = 1e-3  # Adam, cosine decay to 5 % [constant 1e-3]
     warp_steps: int = 3000  # the warp fitted alone first (fit_warp) [none]
+    freeze_warp: bool = True  # kept as fit_warp left it, out of the joint training [trained]
     code_reg: float = 1e-3  # weight of the codes' mean square [1e-3]
     warp_weight: float = 10.0  # weight of the warp loss [10]
 
@@ -219,8 +220,9 @@ def fit_warp(
 ) -> float:
     """Fit the warp alone to the body model first: it depends on nothing else, and in joint
     training (gradients clipped together) its small loss is learned slowly. Joint training
-    afterwards pulls it away again (the BCE uses the warp as well), so the head start does not
-    last on its own: chapter 4, section 3 measures both.
+    afterwards pulls it away again (the BCE uses the warp as well: moving canonical points is
+    one more way to fit a scan), so :class:`CoarseRecipe` freezes it after this fit by default;
+    chapter 4, section 3 measures both.
 
     The loss is :func:`avatarlib.gdna_warp.warp_loss`; Adam with a cosine decay.
 
@@ -306,7 +308,8 @@ def train_coarse(
     loss on the batch's bodies, plus the bootstrapping losses (bone occupancy x 1, joint weights
     x 10) as in :func:`avatarlib.snarf_avatar.train_avatar`; the warm-up trains the
     bootstrapping and the warp alone, after the warp was fitted alone (:func:`fit_warp`) for
-    ``recipe.warp_steps``.
+    ``recipe.warp_steps``. With ``recipe.freeze_warp`` the warp keeps that fit: its loss is
+    logged, not trained, and nothing else moves it (gDNA trains it jointly).
 
     Args:
         model: the coarse model, trained in place.
@@ -328,18 +331,25 @@ def train_coarse(
         raise ValueError(
             f"codes: expected one per scan ({len(scans.near)}), got {len(codes.codes)}"
         )
+    if recipe.freeze_warp and not recipe.warp_steps:
+        raise ValueError(
+            "recipe: freeze_warp keeps the warp that fit_warp fitted, but warp_steps is 0 "
+            "(the warp would stay the identity); set warp_steps > 0 or freeze_warp=False"
+        )
     K = scans.betas.shape[1]
     da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
     neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
     both = nn.ModuleDict({"model": model, "codes": codes})
     if recipe.warp_steps and not (checkpoint and os.path.exists(checkpoint)):
         fit_warp(model.warp, body, canonical_pose, scans.betas, recipe.warp_steps)
+    model.warp.requires_grad_(not recipe.freeze_warp)
 
     def loss_fn(step):
         frames = torch.randint(len(scans.near), (recipe.batch,))
         z, betas = codes(frames), scans.betas[frames]
         vertices = body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10]
-        warp = warp_loss(model.warp, vertices, neutral, betas)
+        with torch.set_grad_enabled(not recipe.freeze_warp):
+            warp = warp_loss(model.warp, vertices, neutral, betas)
         loss, logs = recipe.warp_weight * warp, {"warp": warp.item()}
         volume = model.generator(z)  # once per step, for both losses
         if step >= recipe.warmup:
@@ -357,15 +367,18 @@ def train_coarse(
             logs.update({k: v.item() for k, v in b.items()})
         return loss, logs
 
-    return fit_recipe(
-        both,
-        loss_fn,
-        recipe,
-        checkpoint,
-        progress,
-        desc="gDNA coarse",
-        config={"model": "CoarseModel", **vars(recipe)},
-    )
+    try:
+        return fit_recipe(
+            both,
+            loss_fn,
+            recipe,
+            checkpoint,
+            progress,
+            desc="gDNA coarse",
+            config={"model": "CoarseModel", **vars(recipe)},
+        )
+    finally:
+        model.warp.requires_grad_(True)
 
 
 class ScanFit(NamedTuple):

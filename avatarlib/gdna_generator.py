@@ -71,6 +71,11 @@ class ShapeGenerator(nn.Module):
     def out_features(self) -> int:
         return self.convs[-1].out_channels
 
+    @property
+    def out_size(self) -> tuple:
+        """(D, H, W) of the volumes: the constant's, doubled by every block."""
+        return tuple(n * 2 ** len(self.convs) for n in self.constant.shape[2:])
+
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         check_tensor("z", z, ("B", self.code_dim))
         check_same("z", z, self.constant, "the generator's weights")

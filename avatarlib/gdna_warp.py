@@ -56,3 +56,16 @@ def warp_loss(
     check_tensor("vertices", vertices, ("B", "V", 3), dims)
     check_tensor("neutral", neutral, ("V", 3), dims)
     return (warp(vertices, betas) - neutral).square().mean()
+
+
+def warp_error(
+    warp: WarpField, vertices: torch.Tensor, neutral: torch.Tensor, betas: torch.Tensor
+) -> torch.Tensor:
+    """How far the warp leaves bodies from the neutral one: the mean Euclidean distance (m)
+    between the warped vertices (B, V, 3) of bodies of shape betas (B, K) and the neutral body's
+    vertices (V, 3). A scalar tensor, without gradients."""
+    dims = {}
+    check_tensor("vertices", vertices, ("B", "V", 3), dims)
+    check_tensor("neutral", neutral, ("V", 3), dims)
+    with torch.no_grad():
+        return (warp(vertices, betas) - neutral).norm(dim=-1).mean()

@@ -1,4 +1,5 @@
-"""Metrics of reconstructed shapes: IoU of occupancy, Chamfer distance, normal consistency.
+"""Metrics of reconstructed shapes: IoU of occupancy, Chamfer distance, normal consistency,
+and the share of a rendered mesh's pixels that show its inside.
 
 SNARF reports the IoU of inside / outside predictions on points uniform in the bounding box and
 on points near the surface (the harder number: box points are mostly far outside). Between two
@@ -8,6 +9,10 @@ meshes, points sampled on each are matched to the nearest point of the other:
     normal consistency = 1/2 (mean_a |n_a . n_b(a)| + mean_b |n_b . n_a(b)|)
 
 with b(a) the nearest point of B to a (the convention of custom-humans' evaluation of gDNA).
+
+A closed mesh with its faces wound outward shows only front faces to any camera; a pixel whose
+nearest face points away from the camera sees the mesh's inside, through a tear or a fold
+(LBS pulling a skirt between the legs, say): :func:`backfacing_share` counts them.
 
 Legend: ``N``, ``M`` points.
 """
@@ -19,7 +24,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ._checks import check_number, check_same, check_tensor
+from ._checks import check_index, check_number, check_same, check_tensor
+from .rasterize import rasterize, view_rotation
 
 
 def iou(predicted: torch.Tensor, target: torch.Tensor) -> float:
@@ -157,3 +163,39 @@ def mesh_distances(
             torch.as_tensor(np.asarray(mesh.face_normals[face]), dtype=torch.float32),
         ]
     return surface_distances(*out, threshold=threshold)
+
+
+def backfacing_share(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    azimuths,
+    resolution: int = 128,
+    extent: float = 2.2,
+    centre=(0.0, 0.0),
+) -> tuple[int, int]:
+    """Pixels of a mesh seen from several azimuths whose visible face points away from the
+    camera (its normal, by the faces' winding, has camera z < 0).
+
+    Args:
+        vertices: (V, 3) the mesh, faces wound counter-clockwise seen from outside.
+        faces: (F, 3) long.
+        azimuths: the views (radians about y, :func:`avatarlib.rasterize.view_rotation`).
+        resolution, extent, centre: the orthographic camera of
+            :func:`avatarlib.rasterize.rasterize`.
+
+    Returns:
+        (backfacing, seen): pixel counts over all views; their ratio is the share. Counts
+        rather than the ratio, so that many meshes add up.
+    """
+    check_tensor("vertices", vertices, ("V", 3))
+    check_tensor("faces", faces, ("F", 3), floating=False)
+    check_index("faces", faces, len(vertices), "vertex indices")
+    back = seen = 0
+    for azimuth in azimuths:
+        v = vertices @ view_rotation(float(azimuth)).T.to(vertices)
+        fragments = rasterize(v, faces, resolution, extent, centre)
+        corners = v[faces[fragments.face[fragments.mask]]]  # (M, 3, 3)
+        normals = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        back += int((normals[:, 2] < 0).sum())
+        seen += len(normals)
+    return back, seen

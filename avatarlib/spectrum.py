@@ -6,14 +6,21 @@ period is aliased (Nyquist), and a model cannot learn it from such maps. The pow
 r, averaged over rings of equal spatial frequency |f| (cycles a pixel), shows where its energy
 lies; its peak gives the dominant wavelength 1 / |f| in pixels.
 
+Banding, stripes across the body at one period (a feature volume's cell, say), shows in the
+*vertical* spectrum instead: the power of each column's 1D FFT, at one frequency along y.
+:func:`high_pass` gives the residual of a whole normal map (the map minus its local mean on the
+figure, away from the outline), so a model's maps and the real ones can be compared by
+:func:`band_power` without a smooth version of either.
+
 Legend: ``B`` maps, ``H`` = ``W`` map side.
 """
 
 from __future__ import annotations
 
 import torch
+from torch.nn import functional as F
 
-from ._checks import check_tensor
+from ._checks import check_number, check_tensor
 
 
 def radial_power_spectrum(
@@ -55,3 +62,68 @@ def dominant_wavelength(residual: torch.Tensor, mask: torch.Tensor | None = None
     (B, H, W, C), mask (B, H, W) or None."""
     frequencies, power = radial_power_spectrum(residual, mask)
     return float(1 / frequencies[power.argmax()])
+
+
+def high_pass(maps: torch.Tensor, mask: torch.Tensor, size: int = 5):
+    """Detail of images (B, H, W, C) on a figure mask (B, H, W) bool: the maps minus their mean
+    over the figure pixels of a ``size`` x ``size`` box, and the pixels whose box lies wholly
+    on the figure (the outline's step is not detail).
+
+    Returns:
+        (residual (B, H, W, C), inner (B, H, W) bool): the residual, zero off ``inner``.
+    """
+    dims = {}
+    check_tensor("maps", maps, ("B", "H", "W", "C"), dims)
+    check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
+    check_number("size", size, 1, integer=True)
+    if size % 2 == 0:
+        raise ValueError(f"size: expected an odd box side, got {size}")
+    box = lambda t: F.avg_pool2d(t, size, 1, size // 2, count_include_pad=True)
+    m = mask[:, None].to(maps.dtype)  # (B, 1, H, W)
+    x = maps.movedim(-1, 1) * m
+    mean = box(x) / box(m).clamp_min(1e-6)
+    inner = box(m)[:, 0] > 1 - 1e-6
+    return ((x - mean) * inner[:, None]).movedim(1, -1), inner
+
+
+def vertical_power_spectrum(
+    residual: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Power by frequency along y: the 1D FFT of every column of residual (B, H, W, C) inside
+    mask (B, H, W) bool (zeroed outside), |FFT|^2 averaged over maps, columns and channels and
+    divided by the share of pixels inside, so that figures of different sizes compare.
+
+    Returns:
+        frequencies (H // 2,) cycles a pixel (1 / H .. 1 / 2), power (H // 2,).
+    """
+    dims = {}
+    check_tensor("residual", residual, ("B", "H", "W", "C"), dims)
+    check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
+    H = dims["H"]
+    inside = mask[..., None].to(residual.dtype)
+    power = torch.fft.rfft(residual * inside, dim=1).abs().pow(2).mean((0, 2, 3))  # (H // 2 + 1,)
+    share = inside.mean().clamp_min(1e-12)
+    frequencies = torch.fft.rfftfreq(H, dtype=residual.dtype)
+    return frequencies[1 : H // 2 + 1], power[1 : H // 2 + 1] / share
+
+
+def band_power(
+    maps: torch.Tensor, mask: torch.Tensor, frequency: float, width: float = 0.1
+) -> float:
+    """The vertical power of the maps' detail (:func:`high_pass`, :func:`vertical_power_spectrum`)
+    summed over frequencies within ``width`` (relative) of ``frequency`` (cycles a pixel).
+
+    maps: (B, H, W, C) images; mask: (B, H, W) bool, the figure. Divide two of these (a model's
+    maps by real ones of the same people) for a banding ratio.
+    """
+    check_number("frequency", frequency, 0.0, strict=True)
+    check_number("width", width, 0.0)
+    residual, inner = high_pass(maps, mask)
+    f, power = vertical_power_spectrum(residual, inner)
+    band = (f >= frequency * (1 - width)) & (f <= frequency * (1 + width))
+    if not band.any():
+        raise ValueError(
+            f"frequency, width: no frequency of the {maps.shape[1]}-pixel maps lies within "
+            f"{width:.0%} of {frequency:.3f} cycles a pixel"
+        )
+    return float(power[band].sum())

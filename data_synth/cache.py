@@ -32,17 +32,23 @@ def default_cache_dir() -> str:
     )
 
 
+# Modules that draw pictures and parse commands but build nothing the cache holds: they are left
+# out of the fingerprint, so that a better picture does not rebuild the world.
+PICTURES_ONLY = ("__main__.py", "render.py", "world.py")
+
+
 @functools.lru_cache(maxsize=1)
 def world_fingerprint() -> str:
     """A hash of the world's code: any change to how the world is built renews the cache.
 
     It hashes each module's syntax tree without its docstrings, so that reformatting the code
-    or editing its documentation keeps the cache (comments are not in the tree either).
+    or editing its documentation keeps the cache (comments are not in the tree either), and
+    leaves out :data:`PICTURES_ONLY`.
     """
     folder = os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
     for name in sorted(os.listdir(folder)):
-        if name.endswith(".py"):
+        if name.endswith(".py") and name not in PICTURES_ONLY:
             with open(os.path.join(folder, name), encoding="utf-8") as f:
                 h.update(name.encode() + _code_only(f.read()).encode())
     return h.hexdigest()[:16]

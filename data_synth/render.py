@@ -57,7 +57,7 @@ def render_meshes(
 
     own = plotter is None
     p = plotter or pv.Plotter(off_screen=True, window_size=list(size))
-    p.clear()
+    p.clear_actors()  # clear() would remove the lights too: flat, unshaded pictures
     p.set_background("white")
     for i, (v, f, c) in enumerate(meshes):
         mesh = _pv_mesh(v, f, (spacing * (i - (len(meshes) - 1) / 2), 0.0, 0.0))

@@ -30,6 +30,10 @@ from .meshing import extract_mesh
 from .poses import motion, sample_poses
 
 MESH_STEP = 0.01  # marching cubes spacing of scan meshes (metres)
+# The meshing box is the posed naked body's, grown by this (metres): the widest skirts flare
+# 39 cm beyond the naked body (the first 64 subjects, Da-pose), and a box of 15 cm cut them
+# with flat walls, in the scans and every picture made from them.
+MESH_MARGIN = 0.5
 BOX_PADDING = 0.1  # the uniform box is the body's bounding box grown by this
 
 
@@ -51,7 +55,7 @@ def _body():
     return stick_figure_body().double()
 
 
-def posed_body_bounds(betas, pose, margin: float = 0.15):
+def posed_body_bounds(betas, pose, margin: float = MESH_MARGIN):
     """Bounding box (2, 3) of the posed body model, grown by ``margin``, in whole millimetres.
 
     The box places the meshing grid of a scan, so it must not depend on the process that builds

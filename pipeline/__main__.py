@@ -9,6 +9,7 @@ import sys
 from data_synth.__main__ import _Parser, _positive
 
 from . import CHECKPOINTS_DIR
+from .pictures import COLOURS
 
 
 def _training_command(
@@ -58,6 +59,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--motion", choices=["walk", "wave", "squat"], default="walk")
     run.add_argument("--resolution", type=_positive, default=128, help="meshing grid (MISE)")
     run.add_argument("--seed", type=int, default=0)
+    run.add_argument(
+        "--colour",
+        choices=COLOURS,
+        default="grey",
+        help="the meshes' colours: lit grey, by their normals, or by their bones' skinning "
+        "weights (a debugging view)",
+    )
     run.add_argument(
         "--train",
         action="store_true",
@@ -185,11 +193,13 @@ def _run(args) -> None:
         args.seed,
         checkpoint=args.checkpoint or coarse.CHECKPOINT,
         train=args.train,
+        colour=args.colour,
     )
     times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
     print(
         f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "
-        f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times})"
+        f"{len(report['paths']['meshes'])} meshes in {args.out}/meshes ({times}); "
+        f"{report['backfacing_share']:.2%} of the posed frames' pixels see a mesh's inside"
     )
 
 

@@ -3,9 +3,13 @@
 gDNA's sizes (code 64; generator 256 -> 128 -> 64 -> 64 channels to a 16 x 64 x 64 volume;
 occupancy 256 x 4; skinning and warp 128 x 4) are slow on a CPU (the benchmark's ``gdna``
 section times a step of both). The course scales them down: code 32, generator 32 -> 16 -> 16
-channels to an 8 x 32 x 32 volume, occupancy 128 x 5 with one skip, skinning and warp 64 wide;
+channels to a 16 x 32 x 32 volume, occupancy 128 x 5 with one skip, skinning and warp 64 wide;
 4 scans of 500 near points a step instead of 16 of 2000. The feature volume spans the
-shape-neutral Da-pose body with 15 cm to spare.
+shape-neutral Da-pose body with 15 cm to spare, 45 cm front and back: the world's skirts flare
+up to 39 cm beyond the naked body in depth (gDNA leaves skirts out), and a box that cuts them
+leaves the occupancy beyond it to the volume's border features, so that meshes come out open
+(chapter 4's people showed their insides through the cut). Its cells are about 6 cm on every
+axis.
 """
 
 from __future__ import annotations
@@ -27,16 +31,18 @@ from data_synth.skeleton import DA_POSE, PARENTS
 from . import CHECKPOINTS_DIR
 
 CODE_DIM = 32
-MARGIN = 0.15  # metres around the body that the volume and meshes span
+MARGIN = (0.15, 0.15, 0.45)  # metres around the naked body that the volume and meshes span
 RECIPE = CoarseRecipe(steps=8000, warmup=300, batch=4, points=500, lr=3e-3)
 SUBJECTS = 64  # training subjects 0..63 of world 0; 64.. are held out
 CHECKPOINT = os.path.join(CHECKPOINTS_DIR, "gdna_coarse.pt")
 
 
-def body_bounds(body, betas: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
-    """(2, 3) box around the Da-pose body of shape betas (1, K), with ``margin`` to spare."""
+def body_bounds(body, betas: torch.Tensor, margin=MARGIN) -> torch.Tensor:
+    """(2, 3) box around the Da-pose body of shape betas (1, K), with ``margin`` (metres, one
+    or one per axis) to spare."""
     da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
     vertices = body(betas, da).vertices[0]
+    margin = torch.as_tensor(margin, dtype=torch.float32)
     return torch.stack([vertices.min(0).values - margin, vertices.max(0).values + margin])
 
 
@@ -44,7 +50,7 @@ def build(body=None, seed: int = 0) -> CoarseModel:
     """The CPU-size coarse model, its volume over the shape-neutral body."""
     body = body if body is not None else stick_figure_body()
     torch.manual_seed(seed)
-    generator = ShapeGenerator(CODE_DIM, channels=(32, 16, 16), start=(2, 8, 8))
+    generator = ShapeGenerator(CODE_DIM, channels=(32, 16, 16), start=(4, 8, 8))
     return CoarseModel(
         PARENTS,
         body_bounds(body, torch.zeros(1, body.num_betas)),

@@ -3,15 +3,18 @@
     python -m pipeline detail            # trains both detail models, writes the ablation
 
 gDNA's normal field is 8 x 256 with 4 encoding frequencies on 64-d detail codes with 256 x 256
-maps; the course's is 4 x 128 with 9 frequencies (the world's wrinkles have wave numbers up to
-210 rad/m, and sin(2^l x) reaches 256 rad/m at l = 8) on 32-d codes with 128 x 128 maps
-(:mod:`avatarlib.gdna_detail` lists the other differences). The
-ablation of gDNA supp. Fig. 9 in miniature: the coarse shape's normals, the field trained with
-``1 - cos`` alone, and with the adversarial loss as well; each scored by the Frechet distance of
-its normal maps (sampled new people, and the training people) to the real ones, on chapter 5's
-fixed random high-pass ``FeatureNet`` (which sees the surface detail) and on the world's feature
-network (:mod:`pipeline.feature_net`, which reads garments and poses but not the wrinkles), and
-by normal consistency with the true maps of the training people.
+maps; the course's is 4 x 128 with 8 frequencies (the world's wrinkles are 7 to 12 cm long, wave
+numbers up to 90 rad/m, and sin(2^l x) reaches 128 rad/m at l = 7; more would reach waves
+shorter than 4 pixels of the maps, which the maps cannot show) on 32-d codes with 128 x 128 maps
+(:mod:`avatarlib.gdna_detail` lists the other differences). The ablation of gDNA supp. Fig. 9
+in miniature: the coarse shape's normals, the field trained with ``1 - cos`` alone, and with
+the adversarial loss as well; each scored by the Frechet distance of its normal maps (sampled
+new people, and the training people) to the real ones, on chapter 5's fixed random high-pass
+``FeatureNet`` (which sees the surface detail) and on the world's feature network
+(:mod:`pipeline.feature_net`, which reads garments and poses but not the wrinkles), by normal
+consistency with the true maps of the training people, by the banding ratio
+(:func:`banding_ratio`) and by the wavelength of what each detail model adds
+(:func:`detail_wavelength`) against the scans' wrinkles.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from avatarlib.gdna_detail import (
 )
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.normals import BACKGROUND
+from avatarlib.spectrum import band_power, dominant_wavelength, high_pass
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
 from data_synth.cache import default_cache_dir
@@ -64,7 +68,7 @@ def build(seed: int = 0) -> tuple[NormalField, Discriminator]:
     """The CPU-size normal field and discriminator."""
     torch.manual_seed(seed)
     return (
-        NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=9),
+        NormalField(DETAIL_DIM, feature_dim=16, width=128, depth=4, frequencies=8),
         Discriminator(normal_maps.RESOLUTION),
     )
 
@@ -166,6 +170,38 @@ def unwrinkled_maps(subjects: int, first: int = 0, progress: bool = False) -> to
     )
     maps = torch.as_tensor(np.stack([m["normals"] for m in maps])).float()
     return maps.flatten(0, 1).permute(0, 3, 1, 2).contiguous()
+
+
+def cell_frequency(model) -> float:
+    """The frequency (cycles a pixel of the normal maps) at which the coarse model's feature
+    volume repeats along y: a pixel's height over a cell's (the volume's y span over its H - 1
+    intervals, ``align_corners``)."""
+    H = model.generator.out_size[1]
+    cell = float(model.bounds[1, 1] - model.bounds[0, 1]) / (H - 1)
+    return normal_maps.EXTENT / normal_maps.RESOLUTION / cell
+
+
+def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> float:
+    """Banding of normal maps fake (B, 3, H, W) against real ones of the same people: the ratio
+    of their vertical detail power within 10 % of ``frequency`` (cycles a pixel;
+    :func:`avatarlib.spectrum.band_power`), each on its own figure."""
+    power = lambda maps: band_power(
+        maps.permute(0, 2, 3, 1), (maps != BACKGROUND).any(1), frequency
+    )
+    return power(fake) / power(real)
+
+
+def detail_wavelength(maps: torch.Tensor, base: torch.Tensor) -> float:
+    """The dominant wavelength (pixels, :func:`avatarlib.spectrum.dominant_wavelength`) of what
+    normal maps (B, 3, H, W) add to base maps (B, 3, H, W) of the same surfaces, a detail
+    model's over the coarse shape's or a scan's over the same scan without its wrinkles, after
+    the same 5 x 5 high-pass (:func:`avatarlib.spectrum.high_pass`): a detail model also
+    corrects the coarse shape at large scales, which would otherwise be the peak. Pixels 2
+    inside the figure count, where the two maps see the same surface."""
+    residual = (maps - base).permute(0, 2, 3, 1)
+    figure = ((maps != BACKGROUND) & (base != BACKGROUND)).all(1)
+    detail, inner = high_pass(residual, figure)
+    return dominant_wavelength(detail, inner & (residual.abs().amax(-1) < 0.5))
 
 
 def train(
@@ -274,7 +310,10 @@ def sample_cache(model, codes, n: int, subjects: int, seed: int = 0) -> SurfaceC
     )
 
 
-def _maps(field, cache: SurfaceCache, codes) -> torch.Tensor:
+def all_maps(field, cache: SurfaceCache, codes=None) -> torch.Tensor:
+    """Every image of a cache (I, 3, H, W), by
+    :func:`~avatarlib.gdna_detail.render_normal_maps` in batches of 64 (field None: the coarse
+    shape's normals)."""
     with torch.no_grad():
         return torch.cat(
             [
@@ -292,7 +331,16 @@ def ablation(
     blurred (Gaussian, sigma 1 pixel), noised (N(0, 0.3^2) per channel, renormalised) on the
     figure, and as silhouettes (every figure pixel facing the camera). Each Frechet distance
     twice: on the world's feature network (``fd_*``, :mod:`pipeline.feature_net`) and on
-    chapter 5's fixed random ``FeatureNet`` (``fd_*_random``), the one that sees the detail."""
+    chapter 5's fixed random ``FeatureNet`` (``fd_*_random``), the one that sees the detail.
+
+    Returns:
+        dict: ``rows`` (each set's distances, and the models' normal consistency and banding
+        ratio); ``fd`` and ``fd_random`` (new people's distances of ``coarse``, ``cosine`` and
+        ``adversarial``, and ``real``, the held-out people's), ``nc`` (normal consistency on the
+        training people); ``wavelengths_px`` (the dominant wavelength of what each detail model
+        adds to the coarse shape, and of what the wrinkles add to the held-out scans) and
+        ``wavelength_ratio`` (the adversarial model's over the scans').
+    """
     from kornia.filters import gaussian_blur2d
 
     from . import feature_net
@@ -312,9 +360,10 @@ def ablation(
     held = real_maps(held_out, first=subjects, progress=progress)
     on_figure = (held != BACKGROUND).any(1, keepdim=True)
     noise = 0.3 * torch.randn(held.shape, generator=torch.Generator().manual_seed(0))
+    unwrinkled = unwrinkled_maps(held_out, subjects, progress)
     damaged = {
         "real, held-out people": held,
-        "real, held-out, without wrinkles": unwrinkled_maps(held_out, subjects, progress),
+        "real, held-out, without wrinkles": unwrinkled,
         "real, held-out, blurred": gaussian_blur2d(held, (5, 5), (1.0, 1.0)),
         "real, held-out, noised": normalize(held + noise, dim=1),
         "real, held-out, silhouettes": silhouettes(held, "normals"),
@@ -325,10 +374,12 @@ def ablation(
     }
     train_cache = population_cache(model, codes, subjects, progress=progress)
     new_cache = sample_cache(model, codes, samples, subjects)
-    variants = {"coarse shape": (None, None)}
+    variants = {"coarse": (None, None)}
     for name, path in CHECKPOINTS.items():
         field, detail_codes, _ = load(path)
-        variants[f"detail, {name}"] = (field, detail_codes)
+        variants[name] = (field, detail_codes)
+    frequency = cell_frequency(model)
+    new_maps = {}
     for name, (field, detail_codes) in variants.items():
         trained = detail_codes.codes if detail_codes is not None else None
         sampled = (
@@ -336,32 +387,56 @@ def ablation(
             if detail_codes is not None
             else None
         )
-        fake_train = _maps(field, train_cache, trained)
-        rows[name] = {
-            **distances("fd_samples", _maps(field, new_cache, sampled)),
+        fake_train = all_maps(field, train_cache, trained)
+        new_maps[name] = all_maps(field, new_cache, sampled)
+        rows[name if name == "coarse" else f"detail, {name}"] = {
+            **distances("fd_samples", new_maps[name]),
             **distances("fd_training", fake_train),
             "normal_consistency": normal_consistency(fake_train, real),
+            "banding_ratio": banding_ratio(fake_train, real, frequency),
         }
-    return rows
+    named = {"coarse": "coarse", "cosine": "detail, cosine", "adversarial": "detail, adversarial"}
+    named["real"] = "real, held-out people"
+    wavelengths = {k: detail_wavelength(new_maps[k], new_maps["coarse"]) for k in CHECKPOINTS}
+    wavelengths["scans"] = detail_wavelength(held, unwrinkled)
+    return {
+        "rows": rows,
+        **{
+            f"fd{k}": {short: rows[long][f"fd_samples{k}"] for short, long in named.items()}
+            for k in nets
+        },
+        "nc": {k: rows[named[k]]["normal_consistency"] for k in ("coarse", *CHECKPOINTS)},
+        "wavelengths_px": wavelengths,
+        "wavelength_ratio": wavelengths["adversarial"] / wavelengths["scans"],
+    }
 
 
 def write_ablation(out_dir: str = "out") -> str:
     """Run :func:`ablation`, write out/gdna_ablation.json and .md; returns the table."""
-    rows = ablation()
+    report = ablation()
+    rows, w = report["rows"], report["wavelengths_px"]
     lines = [
         "Frechet distance (FD) to the training people's real maps on the world's feature network "
         "(random: on chapter 5's fixed random FeatureNet); normal consistency (NC)",
         "",
         "| normals | FD, new people | FD, training people | random FD, new people "
-        "| random FD, training people | NC, training people |",
-        "|---|---|---|---|---|---|",
+        "| random FD, training people | NC, training people | banding ratio |",
+        "|---|---|---|---|---|---|---|",
     ]
     keys = ("fd_samples", "fd_training", "fd_samples_random", "fd_training_random")
     cell = lambda r, key: f"{r[key]:.4g}" if key in r else "-"
     for name, r in rows.items():
         lines.append(
-            f"| {name} | " + " | ".join(cell(r, k) for k in (*keys, "normal_consistency")) + " |"
+            f"| {name} | "
+            + " | ".join(cell(r, k) for k in (*keys, "normal_consistency", "banding_ratio"))
+            + " |"
         )
+    lines += [
+        "",
+        f"dominant wavelength of the detail (pixels): adversarial {w['adversarial']:.1f}, "
+        f"cosine {w['cosine']:.1f}, the scans' wrinkles {w['scans']:.1f}; "
+        f"ratio {report['wavelength_ratio']:.2f}",
+    ]
     table = "\n".join(lines) + "\n"
-    write_report(out_dir, "gdna_ablation", rows, table)
+    write_report(out_dir, "gdna_ablation", report, table)
     return table

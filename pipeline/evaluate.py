@@ -9,6 +9,12 @@
   64 training subjects' true figures.
 - **Fitting**: held-out subjects 64 on, one random pose each: gDNA's fit (8 starts, 500 steps)
   against the naked body fitted alone, Chamfer distance and normal consistency to the scan.
+- **The warp**: the mean distance (mm) from 200 random bodies' warped Da-pose vertices to the
+  neutral body's (:func:`avatarlib.gdna_warp.warp_error`).
+- **Banding**: the coarse normal maps of the first training people against their real maps,
+  the vertical detail power at the feature volume's cell frequency
+  (:func:`pipeline.detail.banding_ratio`; 1 is the real maps' own), and, to show that the ratio
+  sees banding, the real maps with stripes of that period added.
 """
 
 from __future__ import annotations
@@ -17,11 +23,15 @@ import time
 
 import numpy as np
 import torch
+from torch.nn.functional import normalize
 
+from avatarlib.gdna_warp import warp_error
+from avatarlib.normals import BACKGROUND
 from data_synth.identity import sample_betas
 from data_synth.scans import scan_set, subject
+from data_synth.skeleton import DA_POSE
 
-from . import coarse, measure, write_report
+from . import coarse, detail, measure, write_report
 
 
 def _summary(values) -> dict:
@@ -40,6 +50,7 @@ def evaluate(
     samples: int = 50,
     codes_in_grid: int = 6,
     resolution: int = 128,
+    banding_people: int = 16,
     checkpoint: str = coarse.CHECKPOINT,
     progress: bool = True,
 ) -> dict:
@@ -52,25 +63,69 @@ def evaluate(
         samples: sampled people whose garments are measured against the training people's.
         codes_in_grid: codes of the code x beta_1 grid (5 values of beta_1 each).
         resolution: MISE resolution of the meshes.
+        banding_people: training people whose coarse normal maps (18 views) are scored for
+            banding.
         checkpoint: the coarse model.
         progress: show progress bars.
 
     Returns:
         the report: ``disentanglement`` (variance shares of height and garments between the
         code and beta_1), ``diversity`` (garment statistics of samples against training
-        people), ``fitting`` (Chamfer distances of gDNA's fits and of the naked body model).
+        people), ``fitting`` (Chamfer distances of gDNA's fits and of the naked body model),
+        ``warp_error_mm``, ``banding`` and its ``banding_ratio``, and ``sleeve_share_code``
+        (the disentanglement's).
     """
     model, codes, info = coarse.load(checkpoint)
     start = time.perf_counter()
+    disentanglement = _disentanglement(model, codes, codes_in_grid, resolution, progress)
+    banding = _banding(model, codes, banding_people, checkpoint, progress)
     report = {
         "checkpoint_steps": len(info["history"]),
-        "disentanglement": _disentanglement(model, codes, codes_in_grid, resolution, progress),
+        "warp_error_mm": _warp_error_mm(model),
+        "banding_ratio": banding["coarse"],
+        "sleeve_share_code": disentanglement["sleeve_share_code"],
+        "banding": banding,
+        "disentanglement": disentanglement,
         "diversity": _diversity(model, codes, samples, progress),
         "fitting": _fitting(model, codes, held_out, starts, steps, resolution, progress),
         "seconds": time.perf_counter() - start,
     }
     write_report(out_dir, "gdna_evaluation", report, markdown(report))
     return report
+
+
+def _warp_error_mm(model, bodies: int = 200) -> float:
+    """:func:`~avatarlib.gdna_warp.warp_error` over the Da-pose bodies of ``bodies`` shapes
+    from the world's prior, in mm."""
+    body = measure.stick_figure_body()
+    betas = torch.as_tensor(
+        np.stack([sample_betas(np.random.default_rng(i), body.num_betas) for i in range(bodies)]),
+        dtype=torch.float32,
+    )
+    da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
+    neutral = body(torch.zeros(1, body.num_betas), da).vertices[0]
+    shaped = body(betas, da.expand(bodies, -1, -1)).vertices
+    return 1000 * float(warp_error(model.warp, shaped, neutral, betas))
+
+
+def _banding(model, codes, people: int, checkpoint: str, progress: bool) -> dict:
+    """The banding ratio of the coarse maps of training people 0..people-1 (their scan poses,
+    18 views), and of their real maps with stripes of the cell's period (amplitude 0.1 in
+    n_y, renormalised) as a check that the ratio sees banding."""
+    frequency = detail.cell_frequency(model)
+    cache = detail.population_cache(model, codes, people, checkpoint, progress)
+    real = detail.real_maps(people)
+    y = torch.arange(real.shape[2], dtype=torch.float32)[:, None].expand(-1, real.shape[3])
+    wave = torch.stack([torch.zeros_like(y), torch.sin(2 * np.pi * frequency * y), 0 * y])
+    striped = torch.where(
+        (real != BACKGROUND).any(1, keepdim=True), normalize(real + 0.1 * wave, dim=1), real
+    )
+    return {
+        "cell_frequency": frequency,
+        "people": people,
+        "coarse": detail.banding_ratio(detail.all_maps(None, cache), real, frequency),
+        "real_with_stripes": detail.banding_ratio(striped, real, frequency),
+    }
 
 
 def _disentanglement(model, codes, codes_in_grid: int, resolution: int, progress: bool) -> dict:
@@ -160,8 +215,14 @@ def _fitting(model, codes, held_out, starts, steps, resolution, progress) -> dic
 
 def markdown(report: dict) -> str:
     """The report's tables."""
-    d = report["disentanglement"]
+    d, b = report["disentanglement"], report["banding"]
     lines = [
+        f"warp error: {report['warp_error_mm']:.1f} mm (mean vertex distance to the neutral body)",
+        "",
+        f"banding ratio (coarse maps against real ones at {b['cell_frequency']:.3f} cycles a "
+        f"pixel, the volume's cell): {b['coarse']:.2f}; real maps with stripes of that period: "
+        f"{b['real_with_stripes']:.2f}",
+        "",
         "| share of variance | follows beta_1 | follows the code |",
         "|---|---|---|",
         f"| height | {d['height_share_beta_1']:.1%} | {d['height_share_code']:.1%} |",

@@ -4,10 +4,14 @@
 2. new avatars: shape codes from the Gaussian of the learned codes, body shapes from the
    world's shape prior; their canonical meshes by MISE;
 3. each mesh reposed along a scripted motion by LBS with its predicted skinning weights;
-4. a picture grid, a GIF and the meshes (PLY canonical, GLB posed) in the output folder;
+4. a labelled picture grid (canonical, then frames of the motion), a GIF and the meshes (PLY
+   canonical, GLB posed) in the output folder, lit grey (``colour="normals"``: coloured by
+   their normals; ``"bones"``: by their skinning weights, a debugging view);
 5. with the detail model (the shipped ``checkpoints/gdna_detail.pt``), each avatar's normal
    maps front and back in the motion's middle frame, coarse against detailed (a sampled detail
-   code, aggregated with the coarse normals by gDNA supp. Eq. 11).
+   code, aggregated with the coarse normals by gDNA supp. Eq. 11);
+6. the share of the posed frames' pixels that see a mesh's inside (four views,
+   :func:`avatarlib.shape_metrics.backfacing_share`): where LBS folds a skirt between the legs.
 """
 
 from __future__ import annotations
@@ -19,24 +23,19 @@ import time
 import numpy as np
 import torch
 
+from avatarlib.shape_metrics import backfacing_share
+from data_synth import normal_maps
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
 from data_synth.poses import motion as motion_poses
-from data_synth.render import write_animation, write_grid
+from data_synth.render import SIDE, render_meshes
 from data_synth.subject import canonical_bones
 
 from . import coarse, detail
+from .pictures import COLOURS, captioned, labelled_grid, mesh_colours, write_gif
 
-
-def bone_colours(weights: torch.Tensor) -> np.ndarray:
-    """(V, 3) uint8: each vertex in the blend of its bones' colours, to show the learned
-    skinning weights (V, J)."""
-    import matplotlib
-
-    palette = np.concatenate(
-        [matplotlib.colormaps["tab20"].colors, matplotlib.colormaps["Set2"].colors]
-    )[: weights.shape[1]]
-    return (255 * np.clip(weights.numpy() @ palette, 0, 1)).astype(np.uint8)
+CELL = (320, 440)  # (width, height) of one mesh's picture in the grid
+VIEWS = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)  # the azimuths of the backfacing share
 
 
 def sample_avatars(
@@ -80,23 +79,43 @@ def sample_avatars(
     return avatars
 
 
-def _write_meshes(folder: str, avatars: list, posed: list) -> list[str]:
+def _write_meshes(folder: str, avatars: list, posed: list, colour: str) -> list[str]:
     import trimesh
 
     os.makedirs(folder, exist_ok=True)
     paths = []
     for i, (a, p) in enumerate(zip(avatars, posed)):
-        colours = bone_colours(a["weights"])
         for name, vertices in (
             (f"avatar_{i}.ply", a["vertices"]),
             (f"avatar_{i}_posed.glb", p[len(p) // 2]),
         ):
             path = os.path.join(folder, name)
+            colours = mesh_colours(colour, vertices, a["faces"], a["weights"])
             trimesh.Trimesh(
                 vertices.numpy(), a["faces"], vertex_colors=colours, process=False
             ).export(path)
             paths.append(path)
     return paths
+
+
+def posed_backfacing_share(people: list, posed: list) -> float:
+    """The share of the posed frames' figure pixels, over :data:`VIEWS` at the normal maps'
+    camera, whose visible face points away from the camera (the mesh's inside shows)."""
+    counts = np.array(
+        [
+            backfacing_share(
+                v,
+                torch.as_tensor(a["faces"], dtype=torch.long),
+                VIEWS,
+                normal_maps.RESOLUTION,
+                normal_maps.EXTENT,
+                normal_maps.CENTRE,
+            )
+            for a, frames in zip(people, posed)
+            for v in frames
+        ]
+    ).sum(0)
+    return float(counts[0] / max(counts[1], 1))
 
 
 def detail_grid(
@@ -118,7 +137,8 @@ def detail_grid(
         progress: show a progress bar.
 
     Returns:
-        (H, W, 3) uint8 picture.
+        (H, W, 3) uint8 picture: one row per avatar, columns labelled, maps at twice their
+        resolution.
     """
     from tqdm.auto import tqdm
 
@@ -150,8 +170,18 @@ def detail_grid(
                 render_normal_maps(field, cache, torch.tensor([0, 1]), z_detail, sigma=0.2),
             ]
         images = [maps[0][0], maps[1][0], maps[0][1], maps[1][1]]
-        rows.append(torch.cat([m.permute(1, 2, 0) for m in images], 1))
-    return (255 * (torch.cat(rows) * 0.5 + 0.5).clamp(0, 1)).byte().numpy()
+        rows.append(
+            [
+                (255 * (m.permute(1, 2, 0) * 0.5 + 0.5).clamp(0, 1))
+                .byte()
+                .numpy()
+                .repeat(2, 0)
+                .repeat(2, 1)
+                for m in images
+            ]
+        )
+    columns = ["front, coarse", "front, detail", "back, coarse", "back, detail"]
+    return labelled_grid(rows, columns, [f"person {i + 1}" for i in range(len(rows))])
 
 
 def run(
@@ -163,6 +193,7 @@ def run(
     seed: int = 0,
     checkpoint: str = coarse.CHECKPOINT,
     train: bool = False,
+    colour: str = "grey",
     progress: bool = True,
 ) -> dict:
     """The main job: sample avatars, walk them, write pictures, meshes and ``gdna_job.json``.
@@ -177,14 +208,18 @@ def run(
         checkpoint: the coarse model's file (trained first if missing).
         train: train the coarse model first even if ``checkpoint`` exists (resumable through
             ``out_dir/gdna_train.pt``).
+        colour: how the meshes are coloured, one of :data:`pipeline.pictures.COLOURS`
+            (``grey``: lit grey; ``normals``; ``bones``: the blend of their bones' colours).
         progress: show progress bars.
 
     Returns:
-        dict: the paths written, the time of each stage (seconds) and a summary, as written to
-        ``gdna_job.json``.
+        dict: the paths written, the time of each stage (seconds) and a summary (with
+        ``backfacing_share``), as written to ``gdna_job.json``.
     """
     import imageio.v2 as imageio
 
+    if colour not in COLOURS:
+        raise ValueError(f"colour: expected one of {COLOURS}, got {colour!r}")
     times, start = {}, time.perf_counter()
     if train or not os.path.exists(checkpoint):
         times["data"] = _train_first(checkpoint, out_dir, progress)
@@ -210,9 +245,12 @@ def run(
     times["repose"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    paths = _write_pictures(out_dir, people, posed)
-    paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed)
+    paths = _write_pictures(out_dir, people, posed, colour, motion)
+    paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed, colour)
     times["render_and_write"] = time.perf_counter() - t
+    t = time.perf_counter()
+    backfacing = posed_backfacing_share(people, posed)
+    times["backfacing"] = time.perf_counter() - t
     if detail_model is not None:
         t = time.perf_counter()
         paths["detail"] = os.path.join(out_dir, "gdna_detail.png")
@@ -229,6 +267,8 @@ def run(
         "frames": frames,
         "resolution": resolution,
         "checkpoint_steps": len(info["history"]),
+        "colour": colour,
+        "backfacing_share": backfacing,
         "heights_m": [float(a["vertices"][:, 1].max() - a["vertices"][:, 1].min()) for a in people],
     }
     with open(os.path.join(out_dir, "gdna_job.json"), "w") as f:
@@ -255,24 +295,40 @@ def _train_first(checkpoint: str, out_dir: str, progress: bool) -> float:
     return seconds
 
 
-def _write_pictures(out_dir: str, people: list, posed: list) -> dict:
-    """The picture grid (canonical, then 4 frames of the motion) and the GIF of everyone
-    walking, coloured by their bones; returns their paths."""
+def _write_pictures(out_dir: str, people: list, posed: list, colour: str, motion: str) -> dict:
+    """The labelled picture grid (canonical, then 4 frames of the motion, one row per person)
+    and the labelled GIF of everyone in motion; returns their paths."""
+    import imageio.v2 as imageio
+    import pyvista as pv
+
     os.makedirs(out_dir, exist_ok=True)
     frames = len(posed[0])
     meshes = [
-        [(v.numpy(), a["faces"], bone_colours(a["weights"])) for v in [a["vertices"], *p]]
+        [
+            (v.numpy(), a["faces"], mesh_colours(colour, v, a["faces"], a["weights"]))
+            for v in [a["vertices"], *p]
+        ]
         for a, p in zip(people, posed)
     ]
-    columns = [0] + [1 + k for k in range(0, frames, max(1, frames // 4))]
-    return {
-        "grid": write_grid(
-            [[row[k] for k in columns] for row in meshes],
-            os.path.join(out_dir, "gdna_samples.png"),
-        ),
-        "animation": write_animation(
-            [[row[1 + k] for row in meshes] for k in range(frames)],
-            os.path.join(out_dir, "gdna_walk.gif"),
-            size=(170 * len(people), 300),
-        ),
-    }
+    picked = list(range(0, frames, max(1, frames // 4)))
+    plotter = pv.Plotter(off_screen=True, window_size=list(CELL))
+    cells = [
+        [render_meshes([row[k]], plotter=plotter, view=SIDE) for k in [0, *(1 + k for k in picked)]]
+        for row in meshes
+    ]
+    plotter.close()
+    grid = os.path.join(out_dir, "gdna_samples.png")
+    columns = ["canonical"] + [f"{motion}, frame {k + 1} of {frames}" for k in picked]
+    labels = [f"person {i + 1}" for i in range(len(people))]
+    imageio.imwrite(grid, labelled_grid(cells, columns, labels))
+    size = (CELL[0] * 3 // 4 * len(people), CELL[1])
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    movie = [
+        captioned(
+            render_meshes([row[1 + k] for row in meshes], plotter=plotter, view=SIDE),
+            f"{len(people)} new people, {motion}, frame {k + 1} of {frames}",
+        )
+        for k in range(frames)
+    ]
+    plotter.close()
+    return {"grid": grid, "animation": write_gif(movie, os.path.join(out_dir, "gdna_walk.gif"))}

@@ -66,7 +66,7 @@ from data_synth.scans import scan_set, subject
 from data_synth.skeleton import DA_POSE
 from data_synth.subject import load_population
 from pipeline import coarse, measure
-from pipeline.job import bone_colours
+from pipeline.pictures import bone_colours
 
 OUT = "out/ch04"
 os.makedirs(OUT, exist_ok=True)

@@ -199,7 +199,14 @@ def test_coarse_training_lowers_every_loss(tmp_path):
     codes = LatentCodes(3, 4)
     before = warp_loss(model.warp, vertices, neutral, scans.betas).item()
     recipe = CoarseRecipe(
-        steps=40, warmup=20, bootstrap_steps=20, batch=2, points=100, lr=3e-3, warp_steps=0
+        steps=40,
+        warmup=20,
+        bootstrap_steps=20,
+        batch=2,
+        points=100,
+        lr=3e-3,
+        warp_steps=0,
+        freeze_warp=False,
     )  # the joint training alone moves the warp
     history = train_coarse(
         model,
@@ -218,6 +225,34 @@ def test_coarse_training_lowers_every_loss(tmp_path):
     assert codes.codes.abs().sum() > 0  # the codes were learned
     with pytest.raises(ValueError, match="codes: expected one per scan"):
         train_coarse(model, LatentCodes(2, 4), scans, body, da)
+
+
+def test_a_frozen_warp_keeps_its_fit_through_joint_training():
+    import copy
+
+    from avatarlib.gdna_coarse import CoarseRecipe, fit_warp, train_coarse
+    from data_synth.subject import load_population
+
+    scans = load_population(2, n_near=2000, n_box=250)
+    body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
+    model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=32, cond_features=4))
+    recipe = CoarseRecipe(steps=6, warmup=2, bootstrap_steps=2, batch=2, points=50, warp_steps=20)
+    # the same random stream: train_coarse fits the warp first, as fit_warp does here
+    reference = copy.deepcopy(model.warp)
+    torch.manual_seed(1)
+    fit_warp(reference, body, da, scans.betas, recipe.warp_steps)
+    torch.manual_seed(1)
+    history = train_coarse(model, LatentCodes(2, 4), scans, body, da, recipe, progress=False)
+    fitted, after = reference.state_dict(), model.warp.state_dict()
+    untrained = _small_coarse(None).warp.state_dict()
+    assert any(not torch.equal(fitted[k], untrained[k]) for k in fitted)  # the fit moved it
+    assert all(torch.equal(fitted[k], after[k]) for k in fitted)  # and nothing else did
+    assert all("warp" in h for h in history) and any("bce" in h for h in history)
+    assert all(p.requires_grad for p in model.warp.parameters())  # given back trainable
+    with pytest.raises(ValueError, match="freeze_warp"):
+        train_coarse(
+            model, LatentCodes(2, 4), scans, body, da, CoarseRecipe(warp_steps=0), progress=False
+        )
 
 
 def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():

@@ -18,7 +18,13 @@ from avatarlib.meshing import (
     marching_cubes,
     mise,
 )
-from avatarlib.shape_metrics import iou, mesh_distances, nearest, surface_distances
+from avatarlib.shape_metrics import (
+    backfacing_share,
+    iou,
+    mesh_distances,
+    nearest,
+    surface_distances,
+)
 
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
@@ -161,3 +167,22 @@ def test_normal_consistency_of_flipped_and_crossed_normals():
     assert surface_distances(p, n, p, -n).normal_consistency == 1.0  # orientation-free
     side = torch.tensor([[1.0, 0, 0]]).expand(4, 3)
     assert surface_distances(p, n, p, side).normal_consistency == 0.0
+
+
+def test_backfacing_share_of_a_sphere_closed_flipped_and_torn():
+    """trimesh's icosphere, wound outward: no pixel sees its inside; flipped, every pixel does;
+    its front half (z > 0) torn away, the front camera sees the back half's inside and the back
+    camera its outside."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    v = torch.as_tensor(sphere.vertices, dtype=torch.float32)
+    f = torch.as_tensor(sphere.faces, dtype=torch.long)
+    back, seen = backfacing_share(v, f, [0.0, 1.0, 2.5], resolution=64, extent=1.2)
+    assert back == 0 and seen > 0.5 * 3 * (64 * 0.5 / 1.2) ** 2 * np.pi
+    back, seen = backfacing_share(v, f.flip(1), [0.0, 1.0, 2.5], resolution=64, extent=1.2)
+    assert back == seen > 0
+    kept = f[(v[f][:, :, 2] < 0).all(1)]
+    back_front, seen_front = backfacing_share(v, kept, [0.0], resolution=64, extent=1.2)
+    back_back, seen_back = backfacing_share(v, kept, [np.pi], resolution=64, extent=1.2)
+    assert back_front == seen_front > 0 and back_back == 0 and seen_back > 0
+    with pytest.raises(ValueError, match="faces"):
+        backfacing_share(v, f + len(v), [0.0])

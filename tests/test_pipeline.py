@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import imageio.v2 as imageio
+import numpy as np
 import pytest
 import torch
 import trimesh
@@ -30,11 +31,36 @@ def test_job_writes_pictures_and_meshes_of_human_sized_people(tmp_path):
     assert len(posed.faces) == len(canonical.faces)
     # the shipped model draws people, not blobs: the world's heights are about 1.4 to 2.0 m
     assert all(1.3 < h < 2.2 for h in report["heights_m"]), report["heights_m"]
-    # the detail model's normal maps: 2 avatars x (front, back) x (coarse, detailed)
+    # the detail model's normal maps: 2 avatars x (front, back) x (coarse, detailed), at twice
+    # their size, under a row of column labels and right of a column of row labels
     grid = imageio.imread(paths["detail"])
-    assert grid.shape == (2 * 128, 4 * 128, 3)
+    assert grid.shape == (30 + 2 * 256, 30 + 4 * 256, 3)
+    # the grid of meshes: canonical and 2 frames for 2 people, labelled the same way
+    samples = imageio.imread(paths["grid"])
+    assert samples.shape == (30 + 2 * 440, 30 + 3 * 320, 3)
     saved = json.loads((tmp_path / "gdna_job.json").read_text())
     assert saved["seconds"]["total"] > 0 and saved["checkpoint_steps"] > 0
+    assert 0 <= saved["backfacing_share"] < 0.5 and saved["colour"] == "grey"
+    with pytest.raises(ValueError, match="colour: expected one of"):
+        run(str(tmp_path), avatars=1, colour="blue", progress=False)
+
+
+def test_labelled_grid_lays_out_pictures_under_their_labels():
+    from pipeline.pictures import labelled_grid, mesh_colours
+
+    red = np.zeros((20, 30, 3), np.uint8)
+    red[..., 0] = 255
+    picture = labelled_grid([[red, red, red]] * 2, ["a", "b", "c"], ["one", "two"], header=16)
+    assert picture.shape == (16 + 2 * 20, 16 + 3 * 30, 3)
+    assert (picture[16:, 16:] == red[0, 0]).all()  # the pictures, untouched
+    header = picture[:16, 16:]
+    assert (header == 255).mean() > 0.5 and (header < 128).any()  # white, with dark text
+    with pytest.raises(ValueError, match="one per column label"):
+        labelled_grid([[red, red]], ["a", "b", "c"])
+    with pytest.raises(ValueError, match="rows: expected 2 labels"):
+        labelled_grid([[red]] * 2, ["a"], ["one"])
+    with pytest.raises(ValueError, match="colour"):
+        mesh_colours("blue", torch.zeros(3, 3), np.array([[0, 1, 2]]), torch.ones(3, 1))
 
 
 def test_garments_follow_the_worlds_garment_parameters():

@@ -12,7 +12,14 @@ from data_synth import cache
 from data_synth.figure import Figure
 from data_synth.identity import SKIRT_FOLLOW, dress
 from data_synth.poses import sample_poses
-from data_synth.scans import make_scan, scan_set, subject, subject_figure
+from data_synth.scans import (
+    make_scan,
+    posed_body_bounds,
+    scan_poses,
+    scan_set,
+    subject,
+    subject_figure,
+)
 from data_synth.sdf import Primitives
 from data_synth.skeleton import JOINT
 
@@ -167,6 +174,26 @@ def test_checksum_catches_changed_values(tmp_path):
     assert cache.load(path) is None
 
 
+def test_the_widest_skirts_are_meshed_whole():
+    """Subjects 0 and 9 wear the world's widest skirts (39 cm beyond the naked body in depth):
+    their scans stay clear of the meshing box, which would cut them with flat walls, and the
+    mesh reaches the exact surface's extent (probed on a grid 2 cm apart)."""
+    for index in (0, 9):
+        who = subject(0, index)
+        assert who.bottom == "skirt"
+        pose = scan_poses(0, index, "random", 1)[0]
+        scan = make_scan(who, pose, n_near=0, n_box=0, n_surface=0)
+        lo, hi = posed_body_bounds(who.betas, pose)
+        v = scan["vertices"]
+        assert np.minimum(v - lo, hi - v).min() > 0.1, index
+        figure = subject_figure(who, pose)
+        axes = [torch.arange(a, b, 0.02) for a, b in zip(v.min(0) - 0.05, v.max(0) + 0.05)]
+        grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).float()
+        inside = grid[figure.sdf(grid) < 0].numpy()
+        assert np.abs(inside.min(0) - v.min(0)).max() < 0.025, index
+        assert np.abs(inside.max(0) - v.max(0)).max() < 0.025, index
+
+
 def test_world_fingerprint_sees_code_not_its_documentation():
     import inspect
 
@@ -180,6 +207,7 @@ def test_world_fingerprint_sees_code_not_its_documentation():
     assert cache._code_only(documented) == cache._code_only(source)
     assert cache._code_only(reformatted) == cache._code_only(source)
     assert cache._code_only(changed) != cache._code_only(source)
+    assert "render.py" in cache.PICTURES_ONLY and "scans.py" not in cache.PICTURES_ONLY
 
 
 def test_bad_arguments():

@@ -8,7 +8,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from avatarlib.spectrum import dominant_wavelength, radial_power_spectrum
+from avatarlib.spectrum import (
+    band_power,
+    dominant_wavelength,
+    high_pass,
+    radial_power_spectrum,
+    vertical_power_spectrum,
+)
 from data_synth.identity import WRINKLE_WAVELENGTH
 from data_synth.normal_maps import EXTENT, RESOLUTION, azimuths, render_normal_map
 from data_synth.scans import make_scan, scan_poses, subject, subject_figure
@@ -62,3 +68,43 @@ def test_world_wrinkles_are_resolved_by_the_normal_maps():
     assert dominant_wavelength(r, mask) >= 4
     assert float(power[frequencies > 0.25].sum() / power.sum()) < 0.2
     assert np.isfinite(power.numpy()).all()
+
+
+def stripes(wavelength, along="y", size=64):
+    """(1, size, size, 3) sin waves across y (horizontal bands) or x, on a square figure in the
+    middle; the mask."""
+    y, x = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    t = y if along == "y" else x
+    maps = torch.sin(2 * math.pi * t / wavelength)[None, ..., None].expand(1, size, size, 3)
+    mask = torch.zeros(1, size, size, dtype=torch.bool)
+    mask[:, 8:56, 8:56] = True
+    return maps.float(), mask
+
+
+def test_high_pass_keeps_detail_and_drops_ramps_and_the_outline():
+    y, x = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    ramp = (0.1 * x + 0.05 * y)[None, ..., None].expand(1, 32, 32, 2)
+    mask = torch.zeros(1, 32, 32, dtype=torch.bool)
+    mask[:, 4:28, 6:26] = True
+    residual, inner = high_pass(ramp, mask)
+    # the box mean of a linear function is its centre value; only pixels 2 inside count
+    assert torch.allclose(residual, torch.zeros_like(residual), atol=1e-5)
+    assert inner.sum() == (24 - 4) * (20 - 4) and not (inner & ~mask).any()
+    spikes = torch.zeros(1, 32, 32, 1)
+    spikes[0, 16, 16] = 1.0
+    residual, _ = high_pass(spikes, mask)
+    assert residual[0, 16, 16, 0] == pytest.approx(1 - 1 / 25)
+    with pytest.raises(ValueError, match="odd"):
+        high_pass(ramp, mask, size=4)
+
+
+def test_band_power_sees_horizontal_bands_at_their_frequency_only():
+    bands, mask = stripes(4.0, "y")
+    across, _ = stripes(4.0, "x")
+    f = 1 / 4
+    assert band_power(bands, mask, f) > 100 * band_power(bands, mask, f / 2)
+    assert band_power(bands, mask, f) > 100 * band_power(across, mask, f)
+    frequencies, power = vertical_power_spectrum(*high_pass(bands, mask))
+    assert frequencies[power.argmax()] == pytest.approx(f)
+    with pytest.raises(ValueError, match="no frequency"):
+        band_power(bands, mask, 0.3, width=0.01)
