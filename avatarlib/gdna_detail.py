@@ -21,7 +21,9 @@ Differences from gDNA, for a CPU budget: the field predicts a correction to the 
 its last layer starting at zero (so training starts at the coarse shape); its coarse features
 are the feature volume's (16 channels) and the coarse normal, not the occupancy network's 229
 last-layer features; the normal loss is on the surface points seen by the training views (gDNA
-samples 2000 scan points and finds them by root finding); 128 x 128 maps instead of 256 x 256.
+samples 2000 scan points and finds them by root finding); 128 x 128 maps instead of 256 x 256;
+the discriminator sees the pixels that the fake and the real map both cover, since the
+course's coarse outlines are further from the scans' than gDNA's (``DetailRecipe.shared_figure``).
 
 Legend: ``S`` subjects, ``I`` images (subject, view), ``P`` cached pixels of all images,
 ``M`` pixels of a batch, ``B`` batch of images, ``Z`` detail code size, ``C`` features.
@@ -266,6 +268,7 @@ class DetailRecipe:
     gamma: float = gan.GAMMA  # R1 [10]
     r1_every: int = gan.R1_EVERY  # [16]
     code_reg: float = 1e-3  # the detail codes' mean square [1e-3]
+    shared_figure: bool = True  # D sees the pixels both maps cover, not the coarse outline [no]
     every: int = 100  # steps between checkpoints
 
 
@@ -285,6 +288,10 @@ def train_detail(
     images, the discriminator (none when ``recipe.adversarial`` is 0) takes one step on them and
     their fakes (Eq. 10, lazy R1), then the field and codes take one on Eq. 9: 1 - cos +
     adversarial x Eq. 6 + code_reg x |z|^2. Adam (0, 0.99) for both.
+
+    With ``recipe.shared_figure`` the discriminator sees both maps cut to the pixels both
+    cover (:func:`shared_figure`): the field cannot move the coarse outline, so a discriminator
+    that sees it would push the field to paint over outline errors instead of drawing detail.
 
     Args:
         field, codes: trained in place.
@@ -316,11 +323,14 @@ def train_detail(
     for step in bar:
         batch = torch.randint(images, (recipe.batch,), generator=generator)
         fake = render_normal_maps(field, cache, batch, codes.codes)
-        logs = _discriminator_step(discriminator, d_opt, real[batch], fake, step, recipe)
+        shown_real, shown_fake = (
+            shared_figure(real[batch], fake) if recipe.shared_figure else (real[batch], fake)
+        )
+        logs = _discriminator_step(discriminator, d_opt, shown_real, shown_fake, step, recipe)
         normal = cosine_loss(fake, real[batch])
         loss = normal + recipe.code_reg * codes.regulariser(cache.image_subject[batch])
         if discriminator is not None:
-            g_adv = _adversarial_loss(discriminator, fake)
+            g_adv = _adversarial_loss(discriminator, shown_fake)
             loss = loss + recipe.adversarial * g_adv
             logs["g"] = g_adv.item()
         check_finite(loss, step, logs, "detail loss")
@@ -328,6 +338,15 @@ def train_detail(
         run.history.append({"step": step, "normal": normal.item(), **logs})
         bar.set_postfix(normal=f"{normal.item():.4f}", refresh=False)
     return run.history
+
+
+def shared_figure(real: torch.Tensor, fake: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normal maps real and fake (B, 3, H, W) with every pixel that is not on the figure in both
+    set to the background."""
+    check_tensor("real", real, ("B", 3, "H", "W"))
+    check_tensor("fake", fake, tuple(real.shape))
+    both = ((real != BACKGROUND).any(1) & (fake != BACKGROUND).any(1))[:, None]
+    return torch.where(both, real, BACKGROUND), torch.where(both, fake, BACKGROUND)
 
 
 def _trained_parts(

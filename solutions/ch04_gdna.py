@@ -58,6 +58,7 @@ import torch
 from torch import nn
 
 from avatarlib.gdna_coarse import CoarseRecipe
+from avatarlib.gdna_warp import warp_error
 from course.checks.ch04 import check
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
@@ -284,7 +285,7 @@ check("sample_features", sample_features)
 # | shape code | 64 | 32 |
 # | generator constant | 256 x 2 x 8 x 8 | 32 x 2 x 8 x 8 |
 # | generator channels | 256 -> 128 -> 64 -> 64 | 32 -> 16 -> 16 |
-# | feature volume | 64 x 16 x 64 x 64 | 16 x 8 x 32 x 32 |
+# | feature volume | 64 x 16 x 64 x 64 | 16 x 16 x 32 x 32, 45 cm to spare in depth (skirts) |
 # | occupancy MLP | 4 x 256 on (gamma(x), features), L = 4 | 5 x 128, skip at 2, L = 4 |
 # | skinning / warp MLPs | 4 x 128 | 4 x 64 |
 # | batch | 16 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
@@ -322,9 +323,14 @@ plt.show()
 # neutral ones (the warp loss, `avatarlib.gdna_warp.warp_loss`); the clothes then ride along.
 #
 # The warp depends on the body model alone, so the course fits it alone first
-# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps, half a minute, down to 3 mm of mean vertex error).
-# Then it trains with the rest, as in gDNA. How well does the shipped model's warp do?
-# Vertices of 200 random body shapes, Da-pose:
+# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps, half a minute) and then **freezes** it
+# (`CoarseRecipe.freeze_warp`). gDNA trains it on with the rest, and so did this course's first
+# model: in joint training the BCE uses the warp too (moving canonical points is one more way to
+# fit a scan), a warp loss of squared metres times 10 is too weak to hold it, and the warp drifted
+# from 3 mm of mean vertex error after its fit to 18.7 mm (`python -m pipeline evaluate` of that
+# model, `warp_error_mm`). What the warp leaves undone, the code and the generator must absorb,
+# which mixes body size into the clothing: that model's sleeves followed $\beta_1$ (section 5).
+# How well does the shipped model's warp do? Vertices of 200 random body shapes, Da-pose:
 
 # %%
 betas = torch.as_tensor(
@@ -334,22 +340,14 @@ da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
 neutral = body(torch.zeros(1, 10), da).vertices[0]
 with torch.no_grad():
     shaped = body(betas, da.expand(200, -1, -1)).vertices
-    warped = model.warp(shaped, betas)
 before = (shaped - neutral).norm(dim=-1).mean().item()
-after = (warped - neutral).norm(dim=-1).mean().item()
+after = warp_error(model.warp, shaped, neutral, betas).item()
 print(
     f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwarped, "
-    f"{1000 * after:.1f} mm warped"
+    f"{1000 * after:.1f} mm warped (frozen after its fit: {info['recipe']['freeze_warp']})"
 )
 
 # %% [markdown]
-# Far worse than the 3 mm it started from. In joint training the BCE uses the warp too (moving
-# canonical points is one more way to fit a scan), and a warp loss of squared metres times 10 is
-# too weak to hold it: trained only jointly, without the head start, it ended at 17 mm. What the
-# warp leaves undone, the code and the generator must absorb, which mixes body size into the
-# clothing (section 5 measures it). Freezing the warp after its fit, or weighting its loss
-# more, are the obvious next experiments.
-#
 # ## 4. Training the coarse stage
 #
 # One training step (`avatarlib.gdna_coarse.train_coarse`): draw a batch of scans and their codes, run

@@ -257,3 +257,18 @@ def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_pat
             path,
             progress=False,
         )
+
+
+def test_shared_figure_keeps_the_pixels_both_maps_cover():
+    from avatarlib.gdna_detail import shared_figure
+
+    real = torch.full((1, 3, 4, 4), BACKGROUND)
+    fake = torch.full((1, 3, 4, 4), BACKGROUND)
+    real[..., :3, :] = 0.5  # rows 0-2
+    fake[..., 1:, :] = -0.5  # rows 1-3
+    shown_real, shown_fake = shared_figure(real, fake)
+    assert (shown_real[..., 1:3, :] == 0.5).all() and (shown_fake[..., 1:3, :] == -0.5).all()
+    assert (shown_real[..., [0, 3], :] == BACKGROUND).all()
+    assert (shown_fake[..., [0, 3], :] == BACKGROUND).all()
+    with pytest.raises(ValueError, match="fake"):
+        shared_figure(real, fake[..., :3])
