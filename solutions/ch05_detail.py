@@ -447,7 +447,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 #
 # | | gDNA | this course |
 # |---|---|---|
-# | normal field | 8 x 256, 4 frequencies, 229 occupancy features | 4 x 128, 9 frequencies |
+# | normal field | 8 x 256, 4 frequencies, 229 occupancy features | 4 x 128, 8 frequencies |
 # | its other inputs | z_detail | z_detail, 16 volume features, the coarse normal |
 # | detail code | 64 | 32 |
 # | maps | 256 x 256, 18 views | 128 x 128, 18 views |
@@ -459,11 +459,17 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
 # shows the start; the shipped models ran 2000 steps on all 64.
 #
-# Nine encoding frequencies, not gDNA's four: the shipped models were trained on the world's
-# first wrinkles, 3 to 6 cm long (wave numbers up to 210 rad/m), and sin(2^l x) reaches 256
-# rad/m only at l = 8. With six, 1100 steps of an adversarial run on all 64 people drew no
-# texture at all; with nine, 300 steps on 16 people began to draw fine stripes. Today's
-# wrinkles, 7 to 12 cm, have wave numbers up to 90 rad/m (l = 7 reaches 128).
+# Eight encoding frequencies, not gDNA's four: the world's wrinkles are 7 to 12 cm long, wave
+# numbers up to 90 rad/m, and $\sin(2^l x)$ reaches 128 rad/m only at $l = 7$ (a wave of
+# 4.9 cm, 2.9 pixels). More would reach waves the 128 x 128 maps cannot show: the course's
+# first detail models had nine, for the world's first wrinkles (3 to 6 cm, aliased), and drew
+# stripes: what the adversarial one added peaked at a wavelength of 2.8 pixels, against the
+# scans' wrinkles' 5.8 (`pipeline.detail.detail_wavelength`, 2 new and 2 held-out people).
+#
+# One more difference: the discriminator sees the fake and the real map cut to the pixels both
+# cover (`DetailRecipe.shared_figure`). The field cannot move the coarse outline, and a
+# discriminator that sees the outline's errors (a skirt drawn a little too short, say) pushes
+# the field to paint over them instead of drawing the wrinkles.
 
 # %% tags=["experiment"]
 cache = stage.population_cache(model, codes, SUBJECTS, progress=not FAST)
