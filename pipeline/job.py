@@ -11,7 +11,8 @@
    maps front and back in the motion's middle frame, coarse against detailed (a sampled detail
    code, aggregated with the coarse normals by gDNA supp. Eq. 11);
 6. the share of the posed frames' pixels that see a mesh's inside (four views,
-   :func:`avatarlib.shape_metrics.backfacing_share`): where LBS folds a skirt between the legs.
+   :func:`avatarlib.shape_metrics.backfacing_share`): where LBS folds a skirt between the legs;
+   and the canonical meshes' share, which is not LBS's doing (an open mesh, cut by its box).
 """
 
 from __future__ import annotations
@@ -99,8 +100,10 @@ def _write_meshes(folder: str, avatars: list, posed: list, colour: str) -> list[
 
 
 def posed_backfacing_share(people: list, posed: list) -> float:
-    """The share of the posed frames' figure pixels, over :data:`VIEWS` at the normal maps'
-    camera, whose visible face points away from the camera (the mesh's inside shows)."""
+    """The share of the figure pixels of every mesh of ``posed`` (one list of frames (V, 3)
+    per person), over :data:`VIEWS` at the normal maps' camera, whose visible face points away
+    from the camera (the mesh's inside shows). Pass ``[[a["vertices"]] for a in people]`` for
+    the canonical meshes'."""
     counts = np.array(
         [
             backfacing_share(
@@ -250,6 +253,7 @@ def run(
     times["render_and_write"] = time.perf_counter() - t
     t = time.perf_counter()
     backfacing = posed_backfacing_share(people, posed)
+    backfacing_canonical = posed_backfacing_share(people, [[a["vertices"]] for a in people])
     times["backfacing"] = time.perf_counter() - t
     if detail_model is not None:
         t = time.perf_counter()
@@ -269,6 +273,7 @@ def run(
         "checkpoint_steps": len(info["history"]),
         "colour": colour,
         "backfacing_share": backfacing,
+        "backfacing_share_canonical": backfacing_canonical,
         "heights_m": [float(a["vertices"][:, 1].max() - a["vertices"][:, 1].min()) for a in people],
     }
     with open(os.path.join(out_dir, "gdna_job.json"), "w") as f:

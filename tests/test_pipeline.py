@@ -41,6 +41,7 @@ def test_job_writes_pictures_and_meshes_of_human_sized_people(tmp_path):
     saved = json.loads((tmp_path / "gdna_job.json").read_text())
     assert saved["seconds"]["total"] > 0 and saved["checkpoint_steps"] > 0
     assert 0 <= saved["backfacing_share"] < 0.5 and saved["colour"] == "grey"
+    assert 0 <= saved["backfacing_share_canonical"] < 0.5
     with pytest.raises(ValueError, match="colour: expected one of"):
         run(str(tmp_path), avatars=1, colour="blue", progress=False)
 
