@@ -272,3 +272,28 @@ def test_shared_figure_keeps_the_pixels_both_maps_cover():
     assert (shown_fake[..., [0, 3], :] == BACKGROUND).all()
     with pytest.raises(ValueError, match="fake"):
         shared_figure(real, fake[..., :3])
+
+
+def test_banding_ratio_sees_stripes_at_the_volumes_cell_period_and_not_elsewhere():
+    """Real maps of one subject (18 views) with faint horizontal stripes added (amplitude 0.1
+    in n_y): at the coarse volume's cell period the ratio rises well above 1; stripes of twice
+    the period leave the cell band alone."""
+    from torch.nn.functional import normalize
+
+    from pipeline import coarse
+    from pipeline.detail import banding_ratio, cell_frequency, real_maps
+
+    real = real_maps(1)
+    f = cell_frequency(coarse.build())
+    # the volume's 32 cells over the neutral body's height and 30 cm, at 1.7 cm a pixel
+    assert 0.2 < f < 0.35
+    figure = (real != BACKGROUND).any(1, keepdim=True)
+    y = torch.arange(real.shape[2], dtype=torch.float32)[:, None].expand(-1, real.shape[3])
+
+    def striped(frequency):
+        wave = torch.stack([0 * y, torch.sin(2 * math.pi * frequency * y), 0 * y])
+        return torch.where(figure, normalize(real + 0.1 * wave, dim=1), real)
+
+    assert banding_ratio(real, real, f) == pytest.approx(1.0)
+    assert banding_ratio(striped(f), real, f) > 1.3
+    assert banding_ratio(striped(f / 2), real, f) < 1.1
