@@ -482,9 +482,10 @@ for name in measure.GARMENTS:
     print(f"{name}:\n", table.round(2))
 
 
+slope = np.polyfit(np.tile([-2.0, 0.0, 2.0], 3), heights.ravel(), 1)[0]
 print(
     f"height: {measure.variance_share(heights, 1):.0%} of its variance follows beta_1, "
-    f"{measure.variance_share(heights, 0):.0%} the code"
+    f"{measure.variance_share(heights, 0):.0%} the code; {1000 * slope:.0f} mm per unit of beta_1"
 )
 for name in measure.GARMENTS:
     table = np.array([[garments[r, c][name] for c in range(3)] for r in range(3)])
@@ -494,14 +495,16 @@ for name in measure.GARMENTS:
     )
 
 # %% [markdown]
-# In this run height followed $\beta_1$ alone (100 % of its variance, 10 cm per unit, whatever
-# the code), and the skirt and the long hair followed the code alone (97 % and 100 %). The
-# sleeves did not: 75 % of their variance followed $\beta_1$. Two causes are plausible and
-# were not separated: the warp's 19 mm of error (section 3) leaves the arm's thickness to the
-# code and generator, and sleeves of 6 mm to 3 cm are near what an 8 x 32 x 32 volume (6 cm
-# cells) and $L = 4$ can draw. On a larger grid, 6 codes x 5 values of $\beta_1$
-# (`python -m pipeline evaluate`), the picture was clearer: height 99 % $\beta_1$, skirt 88 %
-# and long hair 99 % the code, sleeves 78 % the code and 15 % $\beta_1$.
+# Read the shares printed above. Height should follow $\beta_1$ alone (at the printed slope,
+# whatever the code), and the garments the code alone: the warp moves every body to the neutral
+# size first, so the volume holds only what the body model cannot. This needs a warp that holds
+# (section 3). The course's first model, whose warp drifted to 18.7 mm, had sleeves that
+# followed $\beta_1$: 15 % of their variance on the 6 x 5 grid of `python -m pipeline evaluate`,
+# and 75 % on this notebook's 3 x 3. The arm's thickness it left undone was taken up by the
+# code and the generator, and read as sleeve. With the frozen warp, `python -m pipeline
+# evaluate` gives the shipped model's shares on 6 codes x 5 values of $\beta_1$
+# (`out/gdna_evaluation.md`). A 3 x 3 grid is a small sample: a share here can move by
+# several points between runs.
 #
 # ## 6. Fitting a new scan
 #

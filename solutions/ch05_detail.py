@@ -246,9 +246,10 @@ print(
 )
 
 # %% [markdown]
-# In this run the regression came out almost flat (amplitude 0.012 against the real 0.718) and
-# the GAN's profiles as wavy as the real ones (0.706). The regression is not wrong: flat *is*
-# the L2-best guess of a wave of unknown phase. gDNA uses both losses: the cosine loss ties
+# The regression comes out almost flat, its amplitude (printed above) a small fraction of the
+# real one's, and the GAN's profiles about as wavy as the real ones (in fast mode, 50 steps, the
+# GAN has barely started). The regression is not wrong: flat *is* the L2-best guess of a wave
+# of unknown phase. gDNA uses both losses: the cosine loss ties
 # the normals to the training scans where they are predictable, the adversarial loss keeps
 # the rest sharp.
 #
