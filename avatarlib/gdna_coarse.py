@@ -404,7 +404,7 @@ def fit_scan(
     Sec. 1.5): Adam on (z, beta) against BCE(occupancy, labels) + code_reg |z|^2; the networks
     stay fixed. gDNA's code_reg is 50, on a BCE whose scale its text does not give; with this
     BCE (the mean over points) 50 pulls the code to the mean person, so the default is 1
-    (chapter 4, section 6 gives the Chamfer distances of both on a held-out scan).
+    (chapter 4, section 6 cites the Chamfer distances of both on a held-out scan).
 
     Pick the best start by comparing meshes (gDNA: the lowest Chamfer distance to the scan).
 

@@ -188,9 +188,8 @@ print(
 
 # %% [markdown]
 # The encoder answers a new shape in one pass; the auto-decoder pays an optimisation for it, and
-# in exchange each shape gets the code that fits it best. In this run (2000 steps each) the
-# encoder reached an IoU of 0.92 on its training ellipses and 0.88 on new ones, the
-# auto-decoder 0.98 and 0.98 (after 300 steps of optimisation per new ellipse).
+# in exchange each shape gets the code that fits it best: compare the printed IoUs, on the
+# training ellipses and on new ones.
 # A table of codes is also what gDNA samples from: new people are codes drawn from the
 # distribution of the learned ones, a Gaussian per dimension,
 #
@@ -289,7 +288,7 @@ check("sample_features", sample_features)
 # | occupancy MLP | 4 x 256 on (gamma(x), features), L = 4 | 5 x 128, skip at 2, L = 4 |
 # | skinning / warp MLPs | 4 x 128 | 4 x 64 |
 # | batch | 16 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
-# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps, about 40 min on 2 cores |
+# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps, 51 min with 2 threads |
 # | optimiser | Adam 1e-3 | Adam 3e-3, cosine decay |
 #
 # The model shipped with the course (`checkpoints/gdna_coarse.pt`) was trained by
@@ -513,9 +512,9 @@ for name in measure.GARMENTS:
 # $(z, \beta)$ against the BCE plus $\lambda\,\|z\|^2$, the networks fixed, from 8 random codes
 # at once (`avatarlib.gdna_coarse.fit_scan`); then each of the 8 is meshed, reposed and compared with
 # the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50; with
-# our BCE (a mean over points) that pulls every fit to the mean person (15.5 mm of Chamfer
-# distance on a held-out scan, against 7.7 mm with $\lambda = 1$, the course's default). The
-# Chamfer distance:
+# our BCE (a mean over points) that pulls every fit to the mean person (with the course's
+# first model, 15.5 mm of Chamfer distance on a held-out scan against 7.7 mm with
+# $\lambda = 1$, the course's default). The Chamfer distance:
 #
 # $$d_C(A, B) = \tfrac12\Big(\tfrac{1}{|A|}\sum_{a \in A} \min_{b \in B} \|a - b\| +
 #   \tfrac{1}{|B|}\sum_{b \in B} \min_{a \in A} \|a - b\|\Big)$$
@@ -581,10 +580,11 @@ plt.axis("off")
 plt.show()
 
 # %% [markdown]
-# In this run the fit beat the naked body: 7.9 mm of Chamfer distance against 10.2 mm, normal
-# consistency 0.949 against 0.945. The body size it found is not the scan's ($\beta_1$ 0.83
-# against 0.29): code and body size can trade against each other wherever the warp and the
-# generator overlap.
+# Compare the two printed Chamfer distances: the coarse model can draw the clothes, the naked
+# body cannot, so on a clothed scan the fit should come closer (in fast mode, 3 steps, it has
+# barely moved). Compare the fitted $\beta_1$ with the true one too: code and body size can
+# trade against each other wherever the warp and the generator overlap, so the fit need not
+# find the scan's body size to find its surface.
 #
 # ## 7. Closing experiment: are the samples as varied as the people?
 #
@@ -618,11 +618,12 @@ for name in measure.GARMENTS:
     )
 
 # %% [markdown]
-# In this run, all three kinds of clothing came out, each in a spread close to the training
-# set's, but the samples held more skirts (a mean skirt fill of 0.66 against 0.39) and more
-# sleeves (0.60 against 0.41). A per-dimension Gaussian ignores how the code dimensions move
-# together, so its samples need not follow the mixture that the 64 codes form (gDNA samples
-# with the same per-dimension Gaussian).
+# Compare the printed means and spreads: a collapsed model gives one value per garment, a
+# faithful one the training set's spread. Where the means differ, remember how new codes are
+# drawn: a per-dimension Gaussian ignores how the code dimensions move together, so its
+# samples need not follow the mixture that the 64 codes form (gDNA samples with the same
+# per-dimension Gaussian). `python -m pipeline evaluate` measures 50 samples
+# (`out/gdna_evaluation.md`).
 #
 # ## Paper vs this course
 #
@@ -631,8 +632,8 @@ for name in measure.GARMENTS:
 # | data | 588 scans from RenderPeople and 3DPeople (supp. Sec. 1.3); the official code's released model was trained on its list of 474 RenderPeople scans | 64 stick-figure subjects |
 # | poses and shapes | registered SMPL parameters from AGORA (supp. Sec. 1.3) | exact |
 # | networks | section 2's table, left column (supp. Sec. 1.1 and Fig. 1: 64-d codes, 4 frequencies) | section 2's table, right column |
-# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, about 40 minutes on 2 cores (`python -m pipeline train`) |
-# | warp | trained with the rest, weight 10 (supp. Eqs. 3-4) | fitted alone first (3000 steps), then with the rest, weight 10 |
+# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, 51 minutes with 2 threads on this project's 2-core machine (`python -m pipeline train`) |
+# | warp | trained with the rest, weight 10 (supp. Eqs. 3-4) | fitted alone first (3000 steps), then frozen |
 # | bootstrapping | first epoch, bone weight 1, joint weight 10 (supp. Eqs. 1-2 and 4) | a 300-step warm-up, then as chapter 3 |
 # | meshing | MISE at 256^3 (supp. Sec. 1.4, which also times 512^3) | MISE 32 -> 128 |
 # | fitting | 8 starts, 500 steps of Adam 1e-2, regulariser 50, best by Chamfer distance (supp. Sec. 1.5) | 8 starts, 500 steps, regulariser 1 |
