@@ -365,11 +365,10 @@ print(
 )
 
 # %% [markdown]
-# In this run, on subject 1: ray marching 1.8 s for 2304 rays, meshing and rasterising 1.2 s;
-# both routes saw the figure at the same pixels, and their depths agreed to a median of 0.44
-# mm, 97.5% of the pixels within 5 mm. The routes differ where LBS is not invertible: on
-# subject 0, in a skirt, only 62% of the pixels agreed within 5 mm, the posed mesh showing skirt
-# faces that LBS folded between the legs, which the search through the deformer does not see.
+# Compare the two routes in the printout: on a person in trousers they should see the figure at
+# the same pixels and agree in depth to well under a centimetre. They differ where LBS is not
+# invertible: a skirt's mesh, reposed by LBS, stretches between the legs where the search
+# through the deformer finds no canonical point (try a person in a skirt).
 # At 128 x 128 and 18 views, ray marching would take about 160 s a person (`python -m
 # benchmarks --only detail` times one 64 x 64 view, 2.3 s); the mesh route takes 2.2 s, so the
 # course caches with it (`avatarlib.gdna_detail.surface_cache`) and keeps the ray marcher for
@@ -427,10 +426,10 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
     )
 
 # %% [markdown]
-# In this run $M^{-T} n$ matched the posed mesh a little better: mean cos 0.99808 against
-# 0.99799, and 0.99692 against 0.99675 on the 56% of the vertices that no bone holds alone. The
-# difference is small because the blended bones turn by similar rotations; it grows with the
-# angle between them and with non-rigid bone transforms (the check uses a shear).
+# $M^{-T} n$ should match the posed mesh's normals at least as well as $M n$, and better on the
+# blended vertices, where the bones turn differently. The difference is small because the
+# blended bones turn by similar rotations; it grows with the angle between them and with
+# non-rigid bone transforms (the check uses a shear).
 #
 # ## 4. The detail stage
 #
