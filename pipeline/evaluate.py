@@ -116,7 +116,8 @@ def _banding(model, codes, people: int, checkpoint: str, progress: bool) -> dict
     cache = detail.population_cache(model, codes, people, checkpoint, progress)
     real = detail.real_maps(people)
     y = torch.arange(real.shape[2], dtype=torch.float32)[:, None].expand(-1, real.shape[3])
-    wave = torch.stack([torch.zeros_like(y), torch.sin(2 * np.pi * frequency * y), 0 * y])
+    zero = torch.zeros_like(y)
+    wave = torch.stack([zero, torch.sin(2 * np.pi * frequency * y), zero])
     striped = torch.where(
         (real != BACKGROUND).any(1, keepdim=True), normalize(real + 0.1 * wave, dim=1), real
     )
