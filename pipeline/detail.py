@@ -13,8 +13,8 @@ new people, and the training people) to the real ones, on chapter 5's fixed rand
 ``FeatureNet`` (which sees the surface detail) and on the world's feature network
 (:mod:`pipeline.feature_net`, which reads garments and poses but not the wrinkles), by normal
 consistency with the true maps of the training people, by the banding ratio
-(:func:`banding_ratio`) and by the wavelength of what each detail model adds
-(:func:`detail_wavelength`) against the scans' wrinkles.
+(:func:`pipeline.detail_metrics.banding_ratio`) and by the wavelength of what each detail model
+adds (:func:`pipeline.detail_metrics.detail_wavelength`) against the scans' wrinkles.
 """
 
 from __future__ import annotations
@@ -48,13 +48,13 @@ from avatarlib.gdna_detail import (
 )
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.normals import BACKGROUND
-from avatarlib.spectrum import band_power, dominant_wavelength, high_pass
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
 from data_synth.cache import default_cache_dir
 from data_synth.subject import load_population
 
 from . import CHECKPOINTS_DIR, coarse, write_report
+from .detail_metrics import banding_ratio, cell_frequency, detail_wavelength
 
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
@@ -170,38 +170,6 @@ def unwrinkled_maps(subjects: int, first: int = 0, progress: bool = False) -> to
     )
     maps = torch.as_tensor(np.stack([m["normals"] for m in maps])).float()
     return maps.flatten(0, 1).permute(0, 3, 1, 2).contiguous()
-
-
-def cell_frequency(model) -> float:
-    """The frequency (cycles a pixel of the normal maps) at which the coarse model's feature
-    volume repeats along y: a pixel's height over a cell's (the volume's y span over its H - 1
-    intervals, ``align_corners``)."""
-    H = model.generator.out_size[1]
-    cell = float(model.bounds[1, 1] - model.bounds[0, 1]) / (H - 1)
-    return normal_maps.EXTENT / normal_maps.RESOLUTION / cell
-
-
-def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> float:
-    """Banding of normal maps fake (B, 3, H, W) against real ones of the same people: the ratio
-    of their vertical detail power within 10 % of ``frequency`` (cycles a pixel;
-    :func:`avatarlib.spectrum.band_power`), each on its own figure."""
-    power = lambda maps: band_power(
-        maps.permute(0, 2, 3, 1), (maps != BACKGROUND).any(1), frequency
-    )
-    return power(fake) / power(real)
-
-
-def detail_wavelength(maps: torch.Tensor, base: torch.Tensor) -> float:
-    """The dominant wavelength (pixels, :func:`avatarlib.spectrum.dominant_wavelength`) of what
-    normal maps (B, 3, H, W) add to base maps (B, 3, H, W) of the same surfaces, a detail
-    model's over the coarse shape's or a scan's over the same scan without its wrinkles, after
-    the same 5 x 5 high-pass (:func:`avatarlib.spectrum.high_pass`): a detail model also
-    corrects the coarse shape at large scales, which would otherwise be the peak. Pixels 2
-    inside the figure count, where the two maps see the same surface."""
-    residual = (maps - base).permute(0, 2, 3, 1)
-    figure = ((maps != BACKGROUND) & (base != BACKGROUND)).all(1)
-    detail, inner = high_pass(residual, figure)
-    return dominant_wavelength(detail, inner & (residual.abs().amax(-1) < 0.5))
 
 
 def train(

@@ -13,8 +13,8 @@
   neutral body's (:func:`avatarlib.gdna_warp.warp_error`).
 - **Banding**: the coarse normal maps of the first training people against their real maps,
   the vertical detail power at the feature volume's cell frequency
-  (:func:`pipeline.detail.banding_ratio`; 1 is the real maps' own), and, to show that the ratio
-  sees banding, the real maps with stripes of that period added.
+  (:func:`pipeline.detail_metrics.banding_ratio`; 1 is the real maps' own), and, to show that
+  the ratio sees banding, the real maps with stripes of that period added.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from data_synth.identity import sample_betas
 from data_synth.scans import scan_set, subject
 from data_synth.skeleton import DA_POSE
 
-from . import coarse, detail, measure, write_report
+from . import coarse, detail, detail_metrics, measure, write_report
 
 
 def _summary(values) -> dict:
@@ -112,7 +112,7 @@ def _banding(model, codes, people: int, checkpoint: str, progress: bool) -> dict
     """The banding ratio of the coarse maps of training people 0..people-1 (their scan poses,
     18 views), and of their real maps with stripes of the cell's period (amplitude 0.1 in
     n_y, renormalised) as a check that the ratio sees banding."""
-    frequency = detail.cell_frequency(model)
+    frequency = detail_metrics.cell_frequency(model)
     cache = detail.population_cache(model, codes, people, checkpoint, progress)
     real = detail.real_maps(people)
     y = torch.arange(real.shape[2], dtype=torch.float32)[:, None].expand(-1, real.shape[3])
@@ -124,8 +124,8 @@ def _banding(model, codes, people: int, checkpoint: str, progress: bool) -> dict
     return {
         "cell_frequency": frequency,
         "people": people,
-        "coarse": detail.banding_ratio(detail.all_maps(None, cache), real, frequency),
-        "real_with_stripes": detail.banding_ratio(striped, real, frequency),
+        "coarse": detail_metrics.banding_ratio(detail.all_maps(None, cache), real, frequency),
+        "real_with_stripes": detail_metrics.banding_ratio(striped, real, frequency),
     }
 
 

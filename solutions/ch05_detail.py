@@ -464,7 +464,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # 4.9 cm, 2.9 pixels). More would reach waves the 128 x 128 maps cannot show: the course's
 # first detail models had nine, for the world's first wrinkles (3 to 6 cm, aliased), and drew
 # stripes: what the adversarial one added peaked at a wavelength of 2.8 pixels, against the
-# scans' wrinkles' 5.8 (`pipeline.detail.detail_wavelength`, 2 new and 2 held-out people).
+# scans' wrinkles' 5.8 (`pipeline.detail_metrics.detail_wavelength`, 2 new and 2 held-out people).
 #
 # One more difference: the discriminator sees the fake and the real map cut to the pixels both
 # cover (`DetailRecipe.shared_figure`). The field cannot move the coarse outline, and a

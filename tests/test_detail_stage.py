@@ -281,7 +281,8 @@ def test_banding_ratio_sees_stripes_at_the_volumes_cell_period_and_not_elsewhere
     from torch.nn.functional import normalize
 
     from pipeline import coarse
-    from pipeline.detail import banding_ratio, cell_frequency, real_maps
+    from pipeline.detail import real_maps
+    from pipeline.detail_metrics import banding_ratio, cell_frequency
 
     real = real_maps(1)
     f = cell_frequency(coarse.build())

@@ -1,0 +1,45 @@
+"""What a model's normal maps show beyond the real ones: banding at the coarse volume's cell
+period, and the wavelength of what a detail model adds (:mod:`avatarlib.spectrum`).
+
+Legend: ``B`` maps, ``H`` = ``W`` map side.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from avatarlib.normals import BACKGROUND
+from avatarlib.spectrum import band_power, dominant_wavelength, high_pass
+from data_synth import normal_maps
+
+
+def cell_frequency(model) -> float:
+    """The frequency (cycles a pixel of the normal maps) at which the coarse model's feature
+    volume repeats along y: a pixel's height over a cell's (the volume's y span over its H - 1
+    intervals, ``align_corners``)."""
+    H = model.generator.out_size[1]
+    cell = float(model.bounds[1, 1] - model.bounds[0, 1]) / (H - 1)
+    return normal_maps.EXTENT / normal_maps.RESOLUTION / cell
+
+
+def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> float:
+    """Banding of normal maps fake (B, 3, H, W) against real ones of the same people: the ratio
+    of their vertical detail power within 10 % of ``frequency`` (cycles a pixel;
+    :func:`avatarlib.spectrum.band_power`), each on its own figure."""
+    power = lambda maps: band_power(
+        maps.permute(0, 2, 3, 1), (maps != BACKGROUND).any(1), frequency
+    )
+    return power(fake) / power(real)
+
+
+def detail_wavelength(maps: torch.Tensor, base: torch.Tensor) -> float:
+    """The dominant wavelength (pixels, :func:`avatarlib.spectrum.dominant_wavelength`) of what
+    normal maps (B, 3, H, W) add to base maps (B, 3, H, W) of the same surfaces, a detail
+    model's over the coarse shape's or a scan's over the same scan without its wrinkles, after
+    the same 5 x 5 high-pass (:func:`avatarlib.spectrum.high_pass`): a detail model also
+    corrects the coarse shape at large scales, which would otherwise be the peak. Pixels 2
+    inside the figure count, where the two maps see the same surface."""
+    residual = (maps - base).permute(0, 2, 3, 1)
+    figure = ((maps != BACKGROUND) & (base != BACKGROUND)).all(1)
+    detail, inner = high_pass(residual, figure)
+    return dominant_wavelength(detail, inner & (residual.abs().amax(-1) < 0.5))
