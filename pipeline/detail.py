@@ -14,7 +14,9 @@ new people, and the training people) to the real ones, on chapter 5's fixed rand
 (:mod:`pipeline.feature_net`, which reads garments and poses but not the wrinkles), by normal
 consistency with the true maps of the training people, by the banding ratio
 (:func:`pipeline.detail_metrics.banding_ratio`) and by the wavelength of what each detail model
-adds (:func:`pipeline.detail_metrics.detail_wavelength`) against the scans' wrinkles.
+adds (:func:`pipeline.detail_metrics.detail_wavelength`) against the scans' wrinkles, over
+the whole spectrum and within the detail band (up to 16 pixels, where a detail model's larger
+corrections of the coarse shape do not count).
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from data_synth.cache import default_cache_dir
 from data_synth.subject import load_population
 
 from . import CHECKPOINTS_DIR, coarse, write_report
-from .detail_metrics import banding_ratio, cell_frequency, detail_wavelength
+from .detail_metrics import DETAIL_BAND, banding_ratio, cell_frequency, detail_wavelength
 
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
@@ -306,8 +308,10 @@ def ablation(
         ratio); ``fd`` and ``fd_random`` (new people's distances of ``coarse``, ``cosine`` and
         ``adversarial``, and ``real``, the held-out people's), ``nc`` (normal consistency on the
         training people); ``wavelengths_px`` (the dominant wavelength of what each detail model
-        adds to the coarse shape, and of what the wrinkles add to the held-out scans) and
-        ``wavelength_ratio`` (the adversarial model's over the scans').
+        adds to new coarse people, and of what the wrinkles add to the held-out scans) and
+        ``wavelength_ratio`` (the adversarial model's over the scans'); the same within the
+        detail band, ``wavelengths_band_px`` and ``wavelength_ratio_band``. Each detail row
+        also holds ``wavelength_px`` and ``wavelength_band_px`` on the training people.
     """
     from kornia.filters import gaussian_blur2d
 
@@ -347,7 +351,7 @@ def ablation(
         field, detail_codes, _ = load(path)
         variants[name] = (field, detail_codes)
     frequency = cell_frequency(model)
-    new_maps = {}
+    new_maps, train_maps = {}, {}
     for name, (field, detail_codes) in variants.items():
         trained = detail_codes.codes if detail_codes is not None else None
         sampled = (
@@ -355,7 +359,7 @@ def ablation(
             if detail_codes is not None
             else None
         )
-        fake_train = all_maps(field, train_cache, trained)
+        train_maps[name] = fake_train = all_maps(field, train_cache, trained)
         new_maps[name] = all_maps(field, new_cache, sampled)
         rows[name if name == "coarse" else f"detail, {name}"] = {
             **distances("fd_samples", new_maps[name]),
@@ -363,10 +367,19 @@ def ablation(
             "normal_consistency": normal_consistency(fake_train, real),
             "banding_ratio": banding_ratio(fake_train, real, frequency),
         }
+    for name in CHECKPOINTS:
+        row = rows[f"detail, {name}"]
+        for key, longest in (("wavelength_px", None), ("wavelength_band_px", DETAIL_BAND)):
+            row[key] = detail_wavelength(train_maps[name], train_maps["coarse"], longest)
     named = {"coarse": "coarse", "cosine": "detail, cosine", "adversarial": "detail, adversarial"}
     named["real"] = "real, held-out people"
-    wavelengths = {k: detail_wavelength(new_maps[k], new_maps["coarse"]) for k in CHECKPOINTS}
-    wavelengths["scans"] = detail_wavelength(held, unwrinkled)
+    wavelengths = {
+        band: {
+            **{k: detail_wavelength(new_maps[k], new_maps["coarse"], longest) for k in CHECKPOINTS},
+            "scans": detail_wavelength(held, unwrinkled, longest),
+        }
+        for band, longest in (("", None), ("_band", DETAIL_BAND))
+    }
     return {
         "rows": rows,
         **{
@@ -374,15 +387,15 @@ def ablation(
             for k in nets
         },
         "nc": {k: rows[named[k]]["normal_consistency"] for k in ("coarse", *CHECKPOINTS)},
-        "wavelengths_px": wavelengths,
-        "wavelength_ratio": wavelengths["adversarial"] / wavelengths["scans"],
+        **{f"wavelengths{b}_px": w for b, w in wavelengths.items()},
+        **{f"wavelength_ratio{b}": w["adversarial"] / w["scans"] for b, w in wavelengths.items()},
     }
 
 
 def write_ablation(out_dir: str = "out") -> str:
     """Run :func:`ablation`, write out/gdna_ablation.json and .md; returns the table."""
     report = ablation()
-    rows, w = report["rows"], report["wavelengths_px"]
+    rows = report["rows"]
     lines = [
         "Frechet distance (FD) to the training people's real maps on the world's feature network "
         "(random: on chapter 5's fixed random FeatureNet); normal consistency (NC)",
@@ -399,12 +412,14 @@ def write_ablation(out_dir: str = "out") -> str:
             + " | ".join(cell(r, k) for k in (*keys, "normal_consistency", "banding_ratio"))
             + " |"
         )
-    lines += [
-        "",
-        f"dominant wavelength of the detail (pixels): adversarial {w['adversarial']:.1f}, "
-        f"cosine {w['cosine']:.1f}, the scans' wrinkles {w['scans']:.1f}; "
-        f"ratio {report['wavelength_ratio']:.2f}",
-    ]
+    lines.append("")
+    for band, where in (("", "whole spectrum"), ("_band", f"up to {DETAIL_BAND:g} pixels")):
+        w = report[f"wavelengths{band}_px"]
+        lines.append(
+            f"dominant wavelength of the detail on new people ({where}, pixels): adversarial "
+            f"{w['adversarial']:.1f}, cosine {w['cosine']:.1f}, the scans' wrinkles "
+            f"{w['scans']:.1f}; ratio {report[f'wavelength_ratio{band}']:.2f}"
+        )
     table = "\n".join(lines) + "\n"
     write_report(out_dir, "gdna_ablation", report, table)
     return table

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from avatarlib.normals import BACKGROUND
-from avatarlib.spectrum import band_power, dominant_wavelength, high_pass
+from avatarlib.spectrum import band_power, dominant_wavelength, high_pass, radial_power_spectrum
 from data_synth import normal_maps
 
 
@@ -32,14 +32,38 @@ def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> f
     return power(fake) / power(real)
 
 
-def detail_wavelength(maps: torch.Tensor, base: torch.Tensor) -> float:
-    """The dominant wavelength (pixels, :func:`avatarlib.spectrum.dominant_wavelength`) of what
-    normal maps (B, 3, H, W) add to base maps (B, 3, H, W) of the same surfaces, a detail
-    model's over the coarse shape's or a scan's over the same scan without its wrinkles, after
-    the same 5 x 5 high-pass (:func:`avatarlib.spectrum.high_pass`): a detail model also
-    corrects the coarse shape at large scales, which would otherwise be the peak. Pixels 2
-    inside the figure count, where the two maps see the same surface."""
+# The longest wavelength (pixels, 27 cm) counted as detail by ``detail_wavelength(...,
+# longest=DETAIL_BAND)``: the 5 x 5 high-pass keeps less than 3 % of the power of longer waves,
+# and what a detail model adds there is a correction of the coarse shape, not a wrinkle.
+DETAIL_BAND = 16.0
+
+
+def detail_residual(maps: torch.Tensor, base: torch.Tensor):
+    """What normal maps (B, 3, H, W) add to base maps (B, 3, H, W) of the same surfaces (a
+    detail model's over the coarse shape's, or a scan's over the same scan without its
+    wrinkles), after a 5 x 5 high-pass (:func:`avatarlib.spectrum.high_pass`), which weakens
+    the large-scale corrections a detail model also makes to the coarse shape.
+
+    Returns:
+        (residual (B, H, W, 3), mask (B, H, W) bool): the pixels 2 inside the figure where the
+        two maps see the same surface (a difference of at most 0.5 in every channel).
+    """
     residual = (maps - base).permute(0, 2, 3, 1)
     figure = ((maps != BACKGROUND) & (base != BACKGROUND)).all(1)
     detail, inner = high_pass(residual, figure)
-    return dominant_wavelength(detail, inner & (residual.abs().amax(-1) < 0.5))
+    return detail, inner & (residual.abs().amax(-1) < 0.5)
+
+
+def detail_spectrum(maps: torch.Tensor, base: torch.Tensor):
+    """The radial power spectrum (:func:`avatarlib.spectrum.radial_power_spectrum`) of
+    :func:`detail_residual`: frequencies (H // 2,) in cycles a pixel, power (H // 2,)."""
+    return radial_power_spectrum(*detail_residual(maps, base))
+
+
+def detail_wavelength(
+    maps: torch.Tensor, base: torch.Tensor, longest: float | None = None
+) -> float:
+    """The dominant wavelength (pixels, :func:`avatarlib.spectrum.dominant_wavelength`) of
+    :func:`detail_residual`, among wavelengths up to ``longest`` pixels (:data:`DETAIL_BAND`;
+    None: all, where a detail model's corrections of the coarse shape can be the peak)."""
+    return dominant_wavelength(*detail_residual(maps, base), longest)

@@ -79,6 +79,7 @@ from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
 from pipeline import coarse, feature_net
 from pipeline import detail as stage
+from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum, detail_wavelength
 
 OUT = "out/ch05"
 os.makedirs(OUT, exist_ok=True)
@@ -454,7 +455,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # | discriminator | StyleGAN2, 64 to 512 channels | the same blocks, 16 to 128 channels |
 # | normal loss | 2000 scan points, found by root finding | the pixels of the cached views |
 # | surface cache | ray marching | posed coarse mesh, rasterised |
-# | training | about 1.5 days on 4 GPUs | 2000 steps, 26 min on one core (cosine alone: 4) |
+# | training | about 1.5 days on 4 GPUs | 2000 steps, 28 min on two threads (cosine alone: 6), as the shipped models took |
 #
 # (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
 # shows the start; the shipped models ran 2000 steps on all 64.
@@ -498,17 +499,25 @@ axes[1].legend(fontsize=8)
 axes[2].plot([x["r1"] for x in h if "r1" in x], lw=0.8)
 axes[2].set_title("R1 (every 16 steps)")
 plt.show()
+for key, name in (("d", "L_D"), ("g", "L_G")):
+    means = [np.mean([x[key] for x in h[i : i + 200]]) for i in range(0, len(h), 200)]
+    print(f"shipped run, {name} in 200-step means:", " ".join(f"{m:.3f}" for m in means))
+print(f"at chance: L_D = 2 log 2 = {2 * math.log(2):.3f}, L_G = log 2 = {math.log(2):.3f}")
 
 # %% [markdown]
-# In the shipped run the discriminator won most of the time: in 200-step means its loss fell
-# from 1.34, near its value at chance ($2 \log 2 = 1.39$), to between 0.82 and 1.08, and the
-# generator's loss spiked to 9.1 around steps 400 to 600 before settling between 1.2 and 3.2.
-# It can always tell some fakes by their silhouettes, which belong to the frozen coarse shape
-# and which the normal field cannot change. Now the three kinds of normals on two training
-# people, whole and on the torso. The real wrinkles are waves 7 to 12 cm long, 4 to 7 pixels a
-# period (section 2); the shipped fields learned from the world's first, aliased ones (3 to 6
-# cm, a checked texture at this resolution): the cosine field is smoother than the coarse
-# shape, and the adversarial field draws stripes where the clothes are.
+# Read the printed means against their values at chance. In the shipped run the discriminator's
+# loss never left chance, and the generator's stayed at $\log 2$: the discriminator sees the
+# fakes and the reals cut to the pixels both cover, so the silhouette gives nothing away, and
+# it did not learn to tell the rest apart in 2000 steps. It is not broken: the same network
+# learns within 60 steps to tell real maps from their silhouettes
+# (`tests/test_detail_stage.py`). What is left to see once the outline is gone, the wrinkles'
+# faint texture on a coarse shape that is already close, is a much weaker signal, and a
+# discriminator that learns it at this size is an open question of the course. Its gradients
+# still reach the field, and nudge it away from the cosine loss's average. Now the three kinds of normals on two training people,
+# whole and on the torso. The real wrinkles are waves 7 to 12 cm long, 4 to 7 pixels a period
+# (section 2). Look at the skirt and the trousers: the cosine field smooths the coarse shape,
+# the adversarial field draws waves across the clothes, like the real ones but not in their
+# places (the cosine loss asks for the real ones' places, and can only get them on average).
 
 # %% tags=["experiment"]
 fields = {"coarse": (None, None)}
@@ -595,13 +604,13 @@ print(
 )
 
 # %% [markdown]
-# In this run, on this notebook's 16 people: normal consistency 0.9016 coarse, 0.8987 predicted
-# (the adversarial model), 0.8970 aggregated; $\gamma$ had a median of 1.000 and fell below 0.5
-# at 2.1% of the pixels. The predicted texture costs a little consistency (its stripes are
-# not the scans' wrinkles, only like them), and the aggregation costs a little more, because
-# where the prediction strays far it is sometimes right, at places where the coarse shape itself
-# is wrong, such as skirts. Eq. 11 buys consistency between the mesh and its shading, not
-# accuracy.
+# Read the printed consistencies. With the shipped adversarial model the predicted normals
+# agree with the real maps better than the coarse ones (the field corrects the coarse shape
+# where it is wrong in the same way for everyone, at skirts and shoulders), and the aggregation
+# gives a little of that back: where the prediction strays far from the coarse surface it is
+# sometimes right, just where the coarse shape itself is wrong, and Eq. 11 distrusts it there.
+# The printed median of $\gamma$ says that at most pixels the two agree and the blend changes
+# little. Eq. 11 buys consistency between the mesh and its shading, not accuracy.
 #
 # ## 7. Closing experiment: the ablation of gDNA supp. Fig. 9, in miniature
 #
@@ -671,10 +680,12 @@ references = {k: net(real_all) for k, net in metrics.items()}
 people = 2 if FAST else 8
 held_out = stage.real_maps(people, first=coarse.SUBJECTS)
 new_people = stage.sample_cache(model, codes, people, SUBJECTS)
+unwrinkled = stage.unwrinkled_maps(people, coarse.SUBJECTS)
 sets = {
     "real, held-out people": (held_out, None),
-    "real, held-out, without wrinkles": (stage.unwrinkled_maps(people, coarse.SUBJECTS), None),
+    "real, held-out, without wrinkles": (unwrinkled, None),
 }
+own_maps = {}
 for name, (f, c) in fields.items():
     sampled = (
         None
@@ -688,8 +699,8 @@ for name, (f, c) in fields.items():
                 for i in torch.arange(len(new_people.offsets) - 1).split(36)
             ]
         )
-        own = render_normal_maps(f, cache, images, c)
-    sets[name] = (fakes, normal_consistency(own, real_all))
+        own_maps[name] = render_normal_maps(f, cache, images, c)
+    sets[name] = (fakes, normal_consistency(own_maps[name], real_all))
 table = {
     name: {k: frechet_distance(net(maps), references[k]) for k, net in metrics.items()}
     for name, (maps, _) in sets.items()
@@ -717,18 +728,56 @@ print("closest to the real maps on the high-pass features, first to last:", ", "
 #   itself noisy (fast mode's 2 can put the smoothed maps below it).
 # - **The three normals.** gDNA's ablation (supp. Fig. 9) finds the adversarial detail closest
 #   to real scans, before the coarse shape and the cosine-only detail; the last line printed is
-#   this run's order on the high-pass features. The shipped detail models do not reproduce
-#   gDNA's: `python -m pipeline ablation` (24 new people) puts the cosine-only detail closest,
-#   then the coarse shape, then the adversarial detail, whose texture is not the scans'
-#   wrinkles. Normal consistency there says the cosine loss fixes the coarse shape's errors
-#   where they are predictable (skirts) and raises it, and the adversarial loss trades some of
-#   it away.
+#   this run's order on the high-pass features. `python -m pipeline ablation` (24 new people,
+#   `out/gdna_ablation.md`) reproduces gDNA's order on the training people: on the high-pass
+#   features the adversarial detail is closest to their real maps (0.00053), then the coarse
+#   shape (0.00144), then the cosine-only detail (0.00306). On new people it does not: the
+#   coarse shape is closest (2.1 times the floor), then the adversarial detail (3.1), then the
+#   cosine-only one (4.5): the field's texture, learned on 64 people under a discriminator
+#   that stayed at chance, is less like real wrinkles on shapes it has not seen.
+#   Normal consistency on the training people: the cosine loss fixes the coarse shape's errors
+#   where they are predictable (skirts) and raises it most, and the adversarial loss trades
+#   some of that away for its texture.
 # - **On the world's features** the three normals sit close together: the same bodies, poses
 #   and garments, which is all it reads.
 #
 # `python -m pipeline ablation` measures the same table with all 64 training people, 24 new
 # ones and 32 held-out ones, and adds blurred, noised and silhouette-only real maps
 # (`out/gdna_ablation.json`).
+#
+# What does each detail model add to the coarse shape, and at which wavelengths? The radial
+# power spectrum of section 2, now of the detail model's maps minus the coarse shape's on the
+# training people (`pipeline.detail_metrics.detail_spectrum`: a 5 x 5 high-pass first), beside
+# the held-out scans' maps minus the same scans without their wrinkles. A detail model also
+# corrects the coarse shape at large scales (a skirt's flare, a shoulder), and that power can
+# outweigh the wrinkles' even after the high-pass; the peak within the detail band, up to
+# `DETAIL_BAND` = 16 pixels (27 cm), leaves it out.
+
+# %% tags=["experiment"]
+added = {name: (own_maps[name], own_maps["coarse"]) for name in stage.CHECKPOINTS}
+added["scans' wrinkles"] = (held_out, unwrinkled)
+plt.figure(figsize=(6, 3.5))
+for name, (maps, base) in added.items():
+    frequencies, power = detail_spectrum(maps, base)
+    plt.loglog(1 / frequencies, power, label=name)
+    print(
+        f"{name}: peak at {detail_wavelength(maps, base):.1f} pixels over the whole spectrum, "
+        f"{detail_wavelength(maps, base, DETAIL_BAND):.1f} within the detail band"
+    )
+plt.axvline(DETAIL_BAND, color="k", lw=0.5, ls="--")
+plt.xlabel("wavelength (pixels)")
+plt.ylabel("power of what is added")
+plt.legend(fontsize=8)
+plt.show()
+
+# %% [markdown]
+# Read the printed peaks. Within the detail band the adversarial field's peak should sit near
+# the scans' wrinkles, and the cosine field's has no such peak to find: it smooths, and
+# within the band its spectrum is nearly flat. Over the whole spectrum a detail model's peak is a
+# correction of the coarse shape, far longer than any wrinkle. `python -m pipeline ablation`
+# measures both peaks on its 24 new people (`wavelengths_px` and `wavelengths_band_px` in
+# `out/gdna_ablation.json`): the adversarial detail's wavelength over the scans' is 12 over
+# the whole spectrum and 1.00 within the band.
 #
 # ## Paper vs this course
 #
@@ -741,6 +790,6 @@ print("closest to the real maps on the high-pass features, first to last:", ", "
 # | code regulariser | Eq. 9, $10^{-3}$, printed on $z_{shape}$ | $10^{-3}$ on $z_{detail}$, the code this stage trains |
 # | optimiser | Adam, $2 \times 10^{-3}$ (Sec. 1.2) | Adam (0, 0.99), $2 \times 10^{-3}$ |
 # | FID | pytorch-fid's Inception, 500 samples x 18 = 9000 fakes against 588 x 18 = 10584 reals (Sec. 2.1) | a fixed random network, 144 against 288 |
-# | training | about 1.5 days on 4 GPUs (the official README) | 26 minutes on one core |
+# | training | about 1.5 days on 4 GPUs (the official README) | 28 minutes with two threads |
 #
 # Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.

@@ -298,3 +298,51 @@ def test_banding_ratio_sees_stripes_at_the_volumes_cell_period_and_not_elsewhere
     assert banding_ratio(real, real, f) == pytest.approx(1.0)
     assert banding_ratio(striped(f), real, f) > 1.3
     assert banding_ratio(striped(f / 2), real, f) < 1.1
+
+
+def test_detail_wavelength_finds_a_wave_added_to_real_maps():
+    """Real maps of one subject (18 views) with a wave of 6 pixels added (0.02 in n_x) and a
+    stronger one of 32 pixels (0.5; the high-pass keeps 4 % of it): over the whole spectrum
+    the long wave is the peak, within the detail band the short one; the maps over themselves
+    add nothing to find."""
+    from torch.nn.functional import normalize
+
+    from pipeline.detail import real_maps
+    from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum, detail_wavelength
+
+    real = real_maps(1)
+    figure = (real != BACKGROUND).any(1, keepdim=True)
+    y = torch.arange(real.shape[2], dtype=torch.float32)[:, None].expand(-1, real.shape[3])
+    wave = lambda length, size: torch.stack(
+        [size * torch.sin(2 * math.pi * y / length), 0 * y, 0 * y]
+    )
+    waved = torch.where(figure, normalize(real + wave(6.0, 0.02) + wave(32.0, 0.5), dim=1), real)
+    assert detail_wavelength(waved, real) > DETAIL_BAND
+    assert detail_wavelength(waved, real, DETAIL_BAND) == pytest.approx(6.0, rel=0.1)
+    frequencies, power = detail_spectrum(real, real)
+    assert len(frequencies) == real.shape[2] // 2 and float(power.abs().max()) == 0.0
+
+
+def test_the_detail_discriminator_learns_to_tell_real_maps_from_silhouettes():
+    """The detail stage's discriminator (``pipeline.detail.build``) on 4 subjects' real maps
+    against the same maps with every figure pixel facing the camera: L_D falls from chance
+    (2 log 2) to below 0.2 within 60 steps of Eq. 10 at the recipe's learning rate. A sign
+    error in the loss, a dead layer or a detached input keeps it at chance."""
+    from pipeline import detail as stage
+
+    torch.manual_seed(0)
+    real = stage.real_maps(4)
+    figure = (real != BACKGROUND).any(1, keepdim=True)
+    flat = torch.where(figure, torch.tensor([0.0, 0.0, 1.0])[None, :, None, None], real)
+    _, discriminator = stage.build()
+    optimiser = torch.optim.Adam(discriminator.parameters(), gan.LEARNING_RATE, betas=(0.0, 0.99))
+    generator, losses = torch.Generator().manual_seed(0), []
+    for _ in range(60):
+        batch = torch.randint(len(real), (8,), generator=generator)
+        loss = gan.discriminator_loss(discriminator(real[batch]), discriminator(flat[batch]))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert losses[0] == pytest.approx(2 * math.log(2), abs=0.1)
+    assert np.mean(losses[-10:]) < 0.2

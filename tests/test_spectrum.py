@@ -33,6 +33,15 @@ def test_dominant_wavelength_of_a_plane_wave(wavelength, angle):
     assert dominant_wavelength(wave(wavelength, angle)) == pytest.approx(128 / ring)
 
 
+def test_the_peak_among_short_wavelengths_only():
+    # a strong long wave over a weak short one: the whole spectrum peaks at the long one
+    r = 3 * wave(32.0, 0.0) + wave(8.0, 0.5)
+    assert dominant_wavelength(r) == pytest.approx(32.0)
+    assert dominant_wavelength(r, longest=16) == pytest.approx(128 / round(128 / 8))
+    with pytest.raises(ValueError, match="longest"):
+        dominant_wavelength(r, longest=1.0)
+
+
 def test_mask_and_mean():
     r = wave(8.0, 0.5) + 5.0  # an offset is not detail
     mask = torch.zeros(1, 128, 128, dtype=torch.bool)
