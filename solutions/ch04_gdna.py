@@ -58,6 +58,7 @@ import torch
 from torch import nn
 
 from avatarlib.gdna_coarse import CoarseRecipe
+from avatarlib.gdna_warp import warp_error
 from course.checks.ch04 import check
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
@@ -66,7 +67,7 @@ from data_synth.scans import scan_set, subject
 from data_synth.skeleton import DA_POSE
 from data_synth.subject import load_population
 from pipeline import coarse, measure
-from pipeline.job import bone_colours
+from pipeline.pictures import bone_colours
 
 OUT = "out/ch04"
 os.makedirs(OUT, exist_ok=True)
@@ -187,9 +188,8 @@ print(
 
 # %% [markdown]
 # The encoder answers a new shape in one pass; the auto-decoder pays an optimisation for it, and
-# in exchange each shape gets the code that fits it best. In this run (2000 steps each) the
-# encoder reached an IoU of 0.92 on its training ellipses and 0.88 on new ones, the
-# auto-decoder 0.98 and 0.98 (after 300 steps of optimisation per new ellipse).
+# in exchange each shape gets the code that fits it best: compare the printed IoUs, on the
+# training ellipses and on new ones.
 # A table of codes is also what gDNA samples from: new people are codes drawn from the
 # distribution of the learned ones, a Gaussian per dimension,
 #
@@ -284,11 +284,11 @@ check("sample_features", sample_features)
 # | shape code | 64 | 32 |
 # | generator constant | 256 x 2 x 8 x 8 | 32 x 2 x 8 x 8 |
 # | generator channels | 256 -> 128 -> 64 -> 64 | 32 -> 16 -> 16 |
-# | feature volume | 64 x 16 x 64 x 64 | 16 x 8 x 32 x 32 |
+# | feature volume | 64 x 16 x 64 x 64 | 16 x 16 x 32 x 32, 45 cm to spare in depth (skirts) |
 # | occupancy MLP | 4 x 256 on (gamma(x), features), L = 4 | 5 x 128, skip at 2, L = 4 |
 # | skinning / warp MLPs | 4 x 128 | 4 x 64 |
 # | batch | 16 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
-# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps, about 40 min on 2 cores |
+# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps, 51 min with 2 threads |
 # | optimiser | Adam 1e-3 | Adam 3e-3, cosine decay |
 #
 # The model shipped with the course (`checkpoints/gdna_coarse.pt`) was trained by
@@ -322,9 +322,14 @@ plt.show()
 # neutral ones (the warp loss, `avatarlib.gdna_warp.warp_loss`); the clothes then ride along.
 #
 # The warp depends on the body model alone, so the course fits it alone first
-# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps, half a minute, down to 3 mm of mean vertex error).
-# Then it trains with the rest, as in gDNA. How well does the shipped model's warp do?
-# Vertices of 200 random body shapes, Da-pose:
+# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps, half a minute) and then **freezes** it
+# (`CoarseRecipe.freeze_warp`). gDNA trains it on with the rest, and so did this course's first
+# model: in joint training the BCE uses the warp too (moving canonical points is one more way to
+# fit a scan), a warp loss of squared metres times 10 is too weak to hold it, and the warp drifted
+# from 3 mm of mean vertex error after its fit to 18.7 mm (`python -m pipeline evaluate` of that
+# model, `warp_error_mm`). What the warp leaves undone, the code and the generator must absorb,
+# which mixes body size into the clothing: that model's sleeves followed $\beta_1$ (section 5).
+# How well does the shipped model's warp do? Vertices of 200 random body shapes, Da-pose:
 
 # %%
 betas = torch.as_tensor(
@@ -334,22 +339,14 @@ da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
 neutral = body(torch.zeros(1, 10), da).vertices[0]
 with torch.no_grad():
     shaped = body(betas, da.expand(200, -1, -1)).vertices
-    warped = model.warp(shaped, betas)
 before = (shaped - neutral).norm(dim=-1).mean().item()
-after = (warped - neutral).norm(dim=-1).mean().item()
+after = warp_error(model.warp, shaped, neutral, betas).item()
 print(
     f"mean distance to the neutral body's vertex: {1000 * before:.1f} mm unwarped, "
-    f"{1000 * after:.1f} mm warped"
+    f"{1000 * after:.1f} mm warped (frozen after its fit: {info['recipe']['freeze_warp']})"
 )
 
 # %% [markdown]
-# Far worse than the 3 mm it started from. In joint training the BCE uses the warp too (moving
-# canonical points is one more way to fit a scan), and a warp loss of squared metres times 10 is
-# too weak to hold it: trained only jointly, without the head start, it ended at 17 mm. What the
-# warp leaves undone, the code and the generator must absorb, which mixes body size into the
-# clothing (section 5 measures it). Freezing the warp after its fit, or weighting its loss
-# more, are the obvious next experiments.
-#
 # ## 4. Training the coarse stage
 #
 # One training step (`avatarlib.gdna_coarse.train_coarse`): draw a batch of scans and their codes, run
@@ -484,9 +481,10 @@ for name in measure.GARMENTS:
     print(f"{name}:\n", table.round(2))
 
 
+slope = np.polyfit(np.tile([-2.0, 0.0, 2.0], 3), heights.ravel(), 1)[0]
 print(
     f"height: {measure.variance_share(heights, 1):.0%} of its variance follows beta_1, "
-    f"{measure.variance_share(heights, 0):.0%} the code"
+    f"{measure.variance_share(heights, 0):.0%} the code; {1000 * slope:.0f} mm per unit of beta_1"
 )
 for name in measure.GARMENTS:
     table = np.array([[garments[r, c][name] for c in range(3)] for r in range(3)])
@@ -496,14 +494,16 @@ for name in measure.GARMENTS:
     )
 
 # %% [markdown]
-# In this run height followed $\beta_1$ alone (100 % of its variance, 10 cm per unit, whatever
-# the code), and the skirt and the long hair followed the code alone (97 % and 100 %). The
-# sleeves did not: 75 % of their variance followed $\beta_1$. Two causes are plausible and
-# were not separated: the warp's 19 mm of error (section 3) leaves the arm's thickness to the
-# code and generator, and sleeves of 6 mm to 3 cm are near what an 8 x 32 x 32 volume (6 cm
-# cells) and $L = 4$ can draw. On a larger grid, 6 codes x 5 values of $\beta_1$
-# (`python -m pipeline evaluate`), the picture was clearer: height 99 % $\beta_1$, skirt 88 %
-# and long hair 99 % the code, sleeves 78 % the code and 15 % $\beta_1$.
+# Read the shares printed above. Height should follow $\beta_1$ alone (at the printed slope,
+# whatever the code), and the garments the code alone: the warp moves every body to the neutral
+# size first, so the volume holds only what the body model cannot. This needs a warp that holds
+# (section 3). The course's first model, whose warp drifted to 18.7 mm, had sleeves that
+# followed $\beta_1$: 15 % of their variance on the 6 x 5 grid of `python -m pipeline evaluate`,
+# and 75 % on this notebook's 3 x 3. The arm's thickness it left undone was taken up by the
+# code and the generator, and read as sleeve. With the frozen warp, `python -m pipeline
+# evaluate` gives the shipped model's shares on 6 codes x 5 values of $\beta_1$
+# (`out/gdna_evaluation.md`). A 3 x 3 grid is a small sample: a share here can move by
+# several points between runs.
 #
 # ## 6. Fitting a new scan
 #
@@ -512,9 +512,9 @@ for name in measure.GARMENTS:
 # $(z, \beta)$ against the BCE plus $\lambda\,\|z\|^2$, the networks fixed, from 8 random codes
 # at once (`avatarlib.gdna_coarse.fit_scan`); then each of the 8 is meshed, reposed and compared with
 # the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50; with
-# our BCE (a mean over points) that pulls every fit to the mean person (15.5 mm of Chamfer
-# distance on a held-out scan, against 7.7 mm with $\lambda = 1$, the course's default). The
-# Chamfer distance:
+# our BCE (a mean over points) that pulls every fit to the mean person (with the course's
+# first model, 15.5 mm of Chamfer distance on a held-out scan against 7.7 mm with
+# $\lambda = 1$, the course's default). The Chamfer distance:
 #
 # $$d_C(A, B) = \tfrac12\Big(\tfrac{1}{|A|}\sum_{a \in A} \min_{b \in B} \|a - b\| +
 #   \tfrac{1}{|B|}\sum_{b \in B} \min_{a \in A} \|a - b\|\Big)$$
@@ -580,10 +580,11 @@ plt.axis("off")
 plt.show()
 
 # %% [markdown]
-# In this run the fit beat the naked body: 7.9 mm of Chamfer distance against 10.2 mm, normal
-# consistency 0.949 against 0.945. The body size it found is not the scan's ($\beta_1$ 0.83
-# against 0.29): code and body size can trade against each other wherever the warp and the
-# generator overlap.
+# Compare the two printed Chamfer distances: the coarse model can draw the clothes, the naked
+# body cannot, so on a clothed scan the fit should come closer (in fast mode, 3 steps, it has
+# barely moved). Compare the fitted $\beta_1$ with the true one too: code and body size can
+# trade against each other wherever the warp and the generator overlap, so the fit need not
+# find the scan's body size to find its surface.
 #
 # ## 7. Closing experiment: are the samples as varied as the people?
 #
@@ -617,11 +618,12 @@ for name in measure.GARMENTS:
     )
 
 # %% [markdown]
-# In this run, all three kinds of clothing came out, each in a spread close to the training
-# set's, but the samples held more skirts (a mean skirt fill of 0.66 against 0.39) and more
-# sleeves (0.60 against 0.41). A per-dimension Gaussian ignores how the code dimensions move
-# together, so its samples need not follow the mixture that the 64 codes form (gDNA samples
-# with the same per-dimension Gaussian).
+# Compare the printed means and spreads: a collapsed model gives one value per garment, a
+# faithful one the training set's spread. Where the means differ, remember how new codes are
+# drawn: a per-dimension Gaussian ignores how the code dimensions move together, so its
+# samples need not follow the mixture that the 64 codes form (gDNA samples with the same
+# per-dimension Gaussian). `python -m pipeline evaluate` measures 50 samples
+# (`out/gdna_evaluation.md`).
 #
 # ## Paper vs this course
 #
@@ -630,8 +632,8 @@ for name in measure.GARMENTS:
 # | data | 588 scans from RenderPeople and 3DPeople (supp. Sec. 1.3); the official code's released model was trained on its list of 474 RenderPeople scans | 64 stick-figure subjects |
 # | poses and shapes | registered SMPL parameters from AGORA (supp. Sec. 1.3) | exact |
 # | networks | section 2's table, left column (supp. Sec. 1.1 and Fig. 1: 64-d codes, 4 frequencies) | section 2's table, right column |
-# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, about 40 minutes on 2 cores (`python -m pipeline train`) |
-# | warp | trained with the rest, weight 10 (supp. Eqs. 3-4) | fitted alone first (3000 steps), then with the rest, weight 10 |
+# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, 51 minutes with 2 threads on this project's 2-core machine (`python -m pipeline train`) |
+# | warp | trained with the rest, weight 10 (supp. Eqs. 3-4) | fitted alone first (3000 steps), then frozen |
 # | bootstrapping | first epoch, bone weight 1, joint weight 10 (supp. Eqs. 1-2 and 4) | a 300-step warm-up, then as chapter 3 |
 # | meshing | MISE at 256^3 (supp. Sec. 1.4, which also times 512^3) | MISE 32 -> 128 |
 # | fitting | 8 starts, 500 steps of Adam 1e-2, regulariser 50, best by Chamfer distance (supp. Sec. 1.5) | 8 starts, 500 steps, regulariser 1 |
