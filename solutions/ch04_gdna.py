@@ -541,8 +541,8 @@ check("chamfer", chamfer_distance)
 # `pipeline.measure.fit_coarse` runs the whole fit; `fit_naked_body` is the baseline, the body
 # model alone in the scan's pose with its shape fitted to the scan's surface. Scores: Chamfer
 # distance and normal consistency (the mean $|n \cdot n'|$ of matched points, both ways) against
-# the true scan mesh. The table in the README comes from `python -m pipeline evaluate` (more
-# scans, gDNA's 8 starts and 500 steps); here one scan and a shorter fit:
+# the true scan mesh. `python -m pipeline evaluate` writes the table over 4 held-out scans
+# (`out/gdna_evaluation.md`, gDNA's 8 starts and 500 steps); here one scan and a shorter fit:
 
 # %% tags=["experiment"]
 held_out = scan_set(1, 0, first=len(codes.codes), n_near=20_000, n_box=2_500, n_surface=0)[0]

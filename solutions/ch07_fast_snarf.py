@@ -53,7 +53,7 @@
 # %%
 from course import setup_notebook
 
-FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch.loads; AVATAR_FAST
+FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
 import os
 import time
