@@ -43,7 +43,11 @@
 # `torch` and `numpy` are yours to use. Names you choose yourself are always fine: a variable
 # `rotation` or a helper of your own called `lbs` is your code, not the reference.
 #
-# Set `AVATAR_FAST=1` to run everything fast. Cells tagged `experiment` build the figures and
+# Every chapter runs in one of two modes. **Student mode**, the default, runs every experiment
+# at its full size: a few minutes a chapter on 2 cores. **Fast mode** (`AVATAR_FAST=1` in the
+# environment) shrinks every training loop and every sample to seconds; CI and the grader run
+# the chapters that way, and its numbers are too small to show the trends the text describes.
+# The first cell prints which mode is on. Cells tagged `experiment` build the figures and
 # measurements; no exercise depends on them.
 
 # %%
