@@ -507,17 +507,17 @@ print(f"at chance: L_D = 2 log 2 = {2 * math.log(2):.3f}, L_G = log 2 = {math.lo
 # %% [markdown]
 # Read the printed means against their values at chance. In the shipped run the discriminator's
 # loss never left chance, and the generator's stayed at $\log 2$: the discriminator sees the
-# fakes and the reals cut to the pixels both cover, so the silhouette gives nothing away, and
-# it did not learn to tell the rest apart in 2000 steps. It is not broken: the same network
-# learns within 60 steps to tell real maps from their silhouettes
-# (`tests/test_detail_stage.py`). What is left to see once the outline is gone, the wrinkles'
-# faint texture on a coarse shape that is already close, is a much weaker signal, and a
-# discriminator that learns it at this size is an open question of the course. Its gradients
-# still reach the field, and nudge it away from the cosine loss's average. Now the three kinds of normals on two training people,
-# whole and on the torso. The real wrinkles are waves 7 to 12 cm long, 4 to 7 pixels a period
-# (section 2). Look at the skirt and the trousers: the cosine field smooths the coarse shape,
-# the adversarial field draws waves across the clothes, like the real ones but not in their
-# places (the cosine loss asks for the real ones' places, and can only get them on average).
+# fakes and the reals cut to the pixels both cover, so the silhouette gives nothing away, and it
+# did not learn to tell the rest apart in 2000 steps. It is not broken: the same network learns
+# within 60 steps to tell real maps from their silhouettes (`tests/test_detail_stage.py`). What
+# is left to see once the outline is gone, the wrinkles' faint texture on a coarse shape that is
+# already close, is a much weaker signal, and a discriminator that learns it at this size is an
+# open question of the course. Its gradients still reach the field, and nudge it away from the
+# cosine loss's average. Now the three kinds of normals on two training people, whole and on the
+# torso. The real wrinkles are waves 7 to 12 cm long, 4 to 7 pixels a period (section 2). Look
+# at the skirt and the trousers: the cosine field smooths the coarse shape, the adversarial
+# field draws waves across the clothes, like the real ones but not in their places (the cosine
+# loss asks for the real ones' places, and can only get them on average).
 
 # %% tags=["experiment"]
 fields = {"coarse": (None, None)}
@@ -772,12 +772,12 @@ plt.show()
 
 # %% [markdown]
 # Read the printed peaks. Within the detail band the adversarial field's peak should sit near
-# the scans' wrinkles, and the cosine field's has no such peak to find: it smooths, and
-# within the band its spectrum is nearly flat. Over the whole spectrum a detail model's peak is a
+# the scans' wrinkles, and the cosine field's has no such peak to find: it smooths, and within
+# the band its spectrum is nearly flat. Over the whole spectrum a detail model's peak is a
 # correction of the coarse shape, far longer than any wrinkle. `python -m pipeline ablation`
 # measures both peaks on its 24 new people (`wavelengths_px` and `wavelengths_band_px` in
-# `out/gdna_ablation.json`): the adversarial detail's wavelength over the scans' is 12 over
-# the whole spectrum and 1.00 within the band.
+# `out/gdna_ablation.json`): the adversarial detail's wavelength over the scans' is 12 over the
+# whole spectrum and 1.00 within the band.
 #
 # ## Paper vs this course
 #
