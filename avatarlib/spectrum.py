@@ -57,16 +57,24 @@ def radial_power_spectrum(
     return rings.to(residual.dtype) / H, total[1:] / count[1:].clamp_min(1)
 
 
-def dominant_wavelength(
-    residual: torch.Tensor, mask: torch.Tensor | None = None, longest: float | None = None
+def peak_wavelength(
+    frequencies: torch.Tensor, power: torch.Tensor, longest: float | None = None
 ) -> float:
-    """The wavelength (pixels) at the peak of :func:`radial_power_spectrum`, among wavelengths
-    up to ``longest`` pixels (None: all).  residual: (B, H, W, C), mask (B, H, W) or None."""
-    frequencies, power = radial_power_spectrum(residual, mask)
+    """The wavelength (pixels) at the peak of a spectrum (:func:`radial_power_spectrum`'s
+    frequencies (N,) in cycles a pixel and power (N,)), among wavelengths up to ``longest``
+    pixels (None: all)."""
     if longest is not None:
         check_number("longest", longest, 2.0)
         power = power.masked_fill(frequencies < 1 / longest, -1.0)
     return float(1 / frequencies[power.argmax()])
+
+
+def dominant_wavelength(
+    residual: torch.Tensor, mask: torch.Tensor | None = None, longest: float | None = None
+) -> float:
+    """:func:`peak_wavelength` of :func:`radial_power_spectrum`.  residual: (B, H, W, C), mask
+    (B, H, W) or None."""
+    return peak_wavelength(*radial_power_spectrum(residual, mask), longest)
 
 
 def high_pass(maps: torch.Tensor, mask: torch.Tensor, size: int = 5):

@@ -295,7 +295,7 @@ def _feature_net_sanity(args) -> None:
 
 
 def _ablation(args) -> None:
-    from .detail import write_ablation
+    from .detail_ablation import write_ablation
 
     print(write_ablation(args.out))
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from avatarlib.normals import BACKGROUND
-from avatarlib.spectrum import band_power, dominant_wavelength, high_pass, radial_power_spectrum
+from avatarlib.spectrum import band_power, high_pass, peak_wavelength, radial_power_spectrum
 from data_synth import normal_maps
 
 
@@ -32,9 +32,9 @@ def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> f
     return power(fake) / power(real)
 
 
-# The longest wavelength (pixels, 27 cm) counted as detail by ``detail_wavelength(...,
-# longest=DETAIL_BAND)``: the 5 x 5 high-pass keeps less than 3 % of the power of longer waves,
-# and what a detail model adds there is a correction of the coarse shape, not a wrinkle.
+# The longest wavelength (pixels, 27 cm) counted as detail by :func:`detail_wavelengths`: the
+# 5 x 5 high-pass keeps less than 3 % of the power of longer waves, and what a detail model adds
+# there is a correction of the coarse shape, not a wrinkle.
 DETAIL_BAND = 16.0
 
 
@@ -60,10 +60,9 @@ def detail_spectrum(maps: torch.Tensor, base: torch.Tensor):
     return radial_power_spectrum(*detail_residual(maps, base))
 
 
-def detail_wavelength(
-    maps: torch.Tensor, base: torch.Tensor, longest: float | None = None
-) -> float:
-    """The dominant wavelength (pixels, :func:`avatarlib.spectrum.dominant_wavelength`) of
-    :func:`detail_residual`, among wavelengths up to ``longest`` pixels (:data:`DETAIL_BAND`;
-    None: all, where a detail model's corrections of the coarse shape can be the peak)."""
-    return dominant_wavelength(*detail_residual(maps, base), longest)
+def detail_wavelengths(maps: torch.Tensor, base: torch.Tensor) -> tuple[float, float]:
+    """The dominant wavelengths (pixels, :func:`avatarlib.spectrum.peak_wavelength`) of
+    :func:`detail_spectrum`: over the whole spectrum, where a detail model's corrections of
+    the coarse shape can be the peak, and within the detail band, up to :data:`DETAIL_BAND`."""
+    spectrum = detail_spectrum(maps, base)
+    return peak_wavelength(*spectrum), peak_wavelength(*spectrum, DETAIL_BAND)

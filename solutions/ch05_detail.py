@@ -71,7 +71,7 @@ from avatarlib.gdna_detail import (
 from avatarlib.latent_codes import LatentCodes
 from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
 from avatarlib.raymarch import near_points_only, raymarch
-from avatarlib.spectrum import dominant_wavelength, radial_power_spectrum
+from avatarlib.spectrum import dominant_wavelength, peak_wavelength, radial_power_spectrum
 from course.checks.ch05 import check
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
@@ -79,7 +79,7 @@ from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
 from pipeline import coarse, feature_net
 from pipeline import detail as stage
-from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum, detail_wavelength
+from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum
 
 OUT = "out/ch05"
 os.makedirs(OUT, exist_ok=True)
@@ -465,7 +465,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # 4.9 cm, 2.9 pixels). More would reach waves the 128 x 128 maps cannot show: the course's
 # first detail models had nine, for the world's first wrinkles (3 to 6 cm, aliased), and drew
 # stripes: what the adversarial one added peaked at a wavelength of 2.8 pixels, against the
-# scans' wrinkles' 5.8 (`pipeline.detail_metrics.detail_wavelength`, 2 new and 2 held-out people).
+# scans' wrinkles' 5.8 (`pipeline.detail_metrics.detail_wavelengths`, 2 new and 2 held-out people).
 #
 # One more difference: the discriminator sees the fake and the real map cut to the pixels both
 # cover (`DetailRecipe.shared_figure`). The field cannot move the coarse outline, and a
@@ -728,13 +728,13 @@ print("closest to the real maps on the high-pass features, first to last:", ", "
 #   itself noisy (fast mode's 2 can put the smoothed maps below it).
 # - **The three normals.** gDNA's ablation (supp. Fig. 9) finds the adversarial detail closest
 #   to real scans, before the coarse shape and the cosine-only detail; the last line printed is
-#   this run's order on the high-pass features. `python -m pipeline ablation` (24 new people,
-#   `out/gdna_ablation.md`) reproduces gDNA's order on the training people: on the high-pass
-#   features the adversarial detail is closest to their real maps (0.00053), then the coarse
-#   shape (0.00144), then the cosine-only detail (0.00306). On new people it does not: the
-#   coarse shape is closest (2.1 times the floor), then the adversarial detail (3.1), then the
-#   cosine-only one (4.5): the field's texture, learned on 64 people under a discriminator
-#   that stayed at chance, is less like real wrinkles on shapes it has not seen.
+#   this run's order on the high-pass features. `python -m pipeline ablation` (24 new people;
+#   its values in `out/gdna_ablation.md`) reproduces gDNA's order on the training people: on
+#   the high-pass features the adversarial detail is closest to their real maps, then the
+#   coarse shape, then the cosine-only detail. On new people it does not: the coarse shape is
+#   closest, then the adversarial detail, then the cosine-only one. The field's texture,
+#   learned on 64 people under a discriminator that stayed at chance, is less like real
+#   wrinkles on shapes it has not seen.
 #   Normal consistency on the training people: the cosine loss fixes the coarse shape's errors
 #   where they are predictable (skirts) and raises it most, and the adversarial loss trades
 #   some of that away for its texture.
@@ -761,8 +761,8 @@ for name, (maps, base) in added.items():
     frequencies, power = detail_spectrum(maps, base)
     plt.loglog(1 / frequencies, power, label=name)
     print(
-        f"{name}: peak at {detail_wavelength(maps, base):.1f} pixels over the whole spectrum, "
-        f"{detail_wavelength(maps, base, DETAIL_BAND):.1f} within the detail band"
+        f"{name}: peak at {peak_wavelength(frequencies, power):.1f} pixels over the whole "
+        f"spectrum, {peak_wavelength(frequencies, power, DETAIL_BAND):.1f} within the detail band"
     )
 plt.axvline(DETAIL_BAND, color="k", lw=0.5, ls="--")
 plt.xlabel("wavelength (pixels)")
@@ -776,8 +776,9 @@ plt.show()
 # the band its spectrum is nearly flat. Over the whole spectrum a detail model's peak is a
 # correction of the coarse shape, far longer than any wrinkle. `python -m pipeline ablation`
 # measures both peaks on its 24 new people (`wavelengths_px` and `wavelengths_band_px` in
-# `out/gdna_ablation.json`): the adversarial detail's wavelength over the scans' is 12 over the
-# whole spectrum and 1.00 within the band.
+# `out/gdna_ablation.json`, their ratios to the scans' in `wavelength_ratio` and
+# `wavelength_ratio_band`): within the band the adversarial detail's peak is the scans'; over
+# the whole spectrum it is many times longer.
 #
 # ## Paper vs this course
 #

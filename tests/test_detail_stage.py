@@ -308,7 +308,7 @@ def test_detail_wavelength_finds_a_wave_added_to_real_maps():
     from torch.nn.functional import normalize
 
     from pipeline.detail import real_maps
-    from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum, detail_wavelength
+    from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum, detail_wavelengths
 
     real = real_maps(1)
     figure = (real != BACKGROUND).any(1, keepdim=True)
@@ -317,8 +317,9 @@ def test_detail_wavelength_finds_a_wave_added_to_real_maps():
         [size * torch.sin(2 * math.pi * y / length), 0 * y, 0 * y]
     )
     waved = torch.where(figure, normalize(real + wave(6.0, 0.02) + wave(32.0, 0.5), dim=1), real)
-    assert detail_wavelength(waved, real) > DETAIL_BAND
-    assert detail_wavelength(waved, real, DETAIL_BAND) == pytest.approx(6.0, rel=0.1)
+    whole, band = detail_wavelengths(waved, real)
+    assert whole > DETAIL_BAND
+    assert band == pytest.approx(6.0, rel=0.1)
     frequencies, power = detail_spectrum(real, real)
     assert len(frequencies) == real.shape[2] // 2 and float(power.abs().max()) == 0.0
 
