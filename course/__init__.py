@@ -29,3 +29,10 @@ def setup_notebook() -> bool:
     if not os.environ.get("DISPLAY"):
         matplotlib.use("Agg")
     return fast_mode()
+
+
+def load_my_solutions(chapter: str, notebook=None, quiet: bool = False):
+    """Your exercise functions of an earlier chapter (:mod:`course.my_solutions`)."""
+    from course.my_solutions import load_my_solutions as load
+
+    return load(chapter, notebook, quiet)

@@ -100,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     grade.add_argument(
         "--full", action="store_true", help="run at full size (default: AVATAR_FAST=1)"
     )
+    numbers = sub.add_parser(
+        "numbers", help="list the numbers the chapters' text states that no cell computes"
+    )
+    numbers.add_argument("chapter", nargs="*", help="chapters to read, e.g. ch03 (default: all)")
+    numbers.add_argument(
+        "--solutions", type=Path, default=Path("solutions"), metavar="DIR", help="(default: solutions)"
+    )
     return parser
 
 
@@ -146,6 +153,10 @@ def _grade(args) -> int:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:  # bad markers, unreadable notebooks (GradingError is a ValueError), unwritable files
+        if args.command == "numbers":
+            from .stated_numbers import main as numbers
+
+            return numbers(args.solutions, args.chapter)
         return _release(args) if args.command == "release" else _grade(args)
     except (ValueError, OSError) as error:
         sys.stderr.write(f"{PROG}: error: {error}\n")

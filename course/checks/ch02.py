@@ -7,6 +7,7 @@ import functools
 import torch
 
 from avatarlib.aggregation import hard_max
+from avatarlib.broyden import broyden
 from avatarlib.snarf import seed_points
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
@@ -249,3 +250,30 @@ EXERCISES = {
 }
 
 check = functools.partial(run_check, EXERCISES)
+
+
+def _reference_update(J_inv, dx, dg):
+    J_dg = (J_inv @ dg[..., None])[..., 0]
+    return J_inv + (dx - J_dg)[..., None] * (dx[:, None, :] @ J_inv) / (dx * J_dg).sum(-1)[
+        :, None, None
+    ]
+
+
+def _reference_broyden(g, x0, J_inv0, max_steps=50, cvg_thresh=1e-5):
+    result = broyden(g, x0, J_inv0, max_steps=max_steps, cvg_thresh=cvg_thresh)
+    return result.x, result.valid
+
+
+def _reference_implicit(x_opt, J_inv, xd):
+    return x_opt - (J_inv.detach() @ (xd - xd.detach())[..., None])[..., 0]
+
+
+# The reference behind each exercise's signature: what course.load_my_solutions("ch02") gives a
+# later chapter in place of a function of yours that does not pass its check.
+REFERENCE = {
+    "seeds": seed_points,
+    "broyden_update": _reference_update,
+    "solve_broyden": _reference_broyden,
+    "implicit_root": _reference_implicit,
+    "max_over_candidates": hard_max,
+}
