@@ -105,7 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     numbers.add_argument("chapter", nargs="*", help="chapters to read, e.g. ch03 (default: all)")
     numbers.add_argument(
-        "--solutions", type=Path, default=Path("solutions"), metavar="DIR", help="(default: solutions)"
+        "--solutions",
+        type=Path,
+        default=Path("solutions"),
+        metavar="DIR",
+        help="(default: solutions)",
     )
     return parser
 

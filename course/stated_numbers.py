@@ -40,11 +40,13 @@ _NUMBER = re.compile(
     r")"
 )
 _CITATION = re.compile(
-    r"\b(?:Eq|Eqs|Sec|Fig|Figs|Tab|Table|supp|Alg)[.~]*\s*\d|et al[.~]|\b(?:19|20)\d\d\b|\(a setting\)|"
-    r"\(an estimate\)"
+    r"\b(?:Eq|Eqs|Sec|Fig|Figs|Tab|Table|supp|Alg)[.~]*\s*\d|et al[.~]|\b(?:19|20)\d\d\b"
+    r"|\(a setting\)|\(an estimate\)"
 )
 # a sentence that reports a run: each of its numbers is a stated result, integers too
-_RUN = re.compile(r"\b(?:this run|a trial run|one trial|in a run|when (?:it was|they were) shipped)\b", re.I)
+_RUN = re.compile(
+    r"\b(?:this run|a trial run|one trial|in a run|when (?:it was|they were) shipped)\b", re.I
+)
 _INTEGER = re.compile(r"(?<![\w.])\d[\d ]*\d(?![\w.])|(?<![\w.])\d(?![\w.])")
 _SENTENCE = re.compile(r"(?<=[.!?])\s+(?=[A-Z*(|])|\n\s*\n|\n\s*[-|]")
 

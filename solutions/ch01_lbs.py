@@ -31,6 +31,20 @@
 #
 # Write your code between the marked lines only.
 #
+# **Objectives.** After this chapter you can:
+# - turn axis-angle vectors into rotations (Rodrigues' formula) and chain them down a kinematic
+#   tree into bone transforms;
+# - pose a mesh by linear blend skinning, and undo it when the weights are known;
+# - measure, on a mesh, the two artefacts LBS is known for (volume loss at bent joints, the
+#   candy-wrapper twist) and say why they happen.
+#
+# **Prerequisites.** Rotation matrices and homogeneous 4 x 4 transforms; PyTorch tensors,
+# broadcasting and `einsum`. No earlier chapter.
+#
+# **Time** (an estimate): sections 1 and 2, 20 min; section 3, 25 min; sections 4 and 5, 25 min;
+# sections 6 and 7, 20 min; about 1.5 h in all, plus the notebook's own running time (printed by
+# its last cell).
+#
 # **What the exercises may not call.** Using the reference in an exercise cell scores zero for
 # that exercise:
 #
@@ -56,6 +70,7 @@ from course import setup_notebook
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
 import os
+import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -66,6 +81,7 @@ from data_synth.body import stick_figure_body
 from data_synth.render import render_meshes
 from data_synth.skeleton import JOINT, JOINT_NAMES, PARENTS
 
+START = time.time()  # the notebook's running time is printed at the end
 OUT = "out/ch01"
 os.makedirs(OUT, exist_ok=True)
 body = stick_figure_body()
@@ -148,6 +164,20 @@ check("rodrigues", rodrigues)
 # **Exercise 2.** Write `chain_transforms(rotations, joints, parents)`:
 # rotations (B, J, 3, 3), rest joints (B, J, 3), parents (J,) with -1 at the root, returns the
 # posed joints (B, J, 3) and the bone transforms (B, J, 4, 4). A loop over the joints is fine.
+#
+# <details><summary>Hint 1</summary>
+#
+# Build every joint's *local* 4 x 4 first: rotation $R_j$, translation $J_j - J_{p(j)}$ (the
+# root's is $J_0$), last row $[0, 0, 0, 1]$. Then walk the joints in order, multiplying each
+# local transform onto its parent's world transform.
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# The order is $G_{p(j)} \cdot L_j$, parent on the left. The posed joint is $G_j$'s translation.
+# For the bone, $G_j [I \mid -J_j]$ keeps $G_j$'s rotation and changes only its translation, to
+# $t_j - R^{world}_j J_j$.
+# </details>
 
 
 # %%
@@ -434,6 +464,39 @@ print(
 # The file format is SMPL's: `python -m data_synth body` writes the stick figure as a pickle
 # that the `smplx` package loads, and `avatarlib.BodyModel.from_file` reads a real SMPL file.
 #
+# ## Recap
+#
+# - A pose is one axis-angle rotation per joint; Rodrigues' formula makes each a matrix, and the
+#   kinematic tree chains them into world transforms $G_j$ in one pass from the root.
+# - The bone transform $A_j = G_j [I \mid -J_j]$ takes a rest point to its posed place as if it
+#   belonged to bone $j$ alone; LBS blends these transforms with per-vertex weights.
+# - With the weights known, LBS is undone by inverting the blended transform of each point.
+# - Blending matrices is not blending rotations: bent joints lose volume and twisted limbs
+#   collapse (the candy wrapper). SMPL hides this with learned pose correctives; the stick
+#   figure has none, so the later chapters' learned fields see it.
+#
+# ## Questions (ungraded)
+#
+# 1. Why does `chain_transforms` need the parents to come before their children, and what would
+#    you do with a tree stored in another order?
+# 2. The blended transform of a vertex with weights 0.5 / 0.5 on two bones rotated by +90 and
+#    -90 degrees about the same axis: what is it, and what happens to the vertex?
+# 3. Rodrigues' formula has a removable singularity at $\theta = 0$. Where else in this chapter
+#    could a division by a small number appear, and how would a check catch it?
+# 4. Inverse skinning with known weights worked here. Why can it not work on a posed *scan*?
+#
+# ## References
+#
+# - M. Loper et al., *SMPL: A Skinned Multi-Person Linear Model*, SIGGRAPH Asia 2015
+#   ([project page](https://smpl.is.tue.mpg.de/)): Sec. 3, the model (forward kinematics, the
+#   bone transforms, LBS) whose format this chapter's stick figure copies.
+# - X. Chen et al., *SNARF: Differentiable Forward Skinning for Animating Non-Rigid Neural
+#   Implicit Shapes*, ICCV 2021 ([arXiv:2104.03953](https://arxiv.org/abs/2104.03953)): Sec. 3,
+#   LBS as the forward map that chapter 2 inverts.
+#
 # **Where next.** LBS maps rest points to posed points. Learning an avatar from *posed* scans
 # needs the opposite: for a posed point, which rest point did it come from? Backward skinning
 # (exercise 4) needs weights we do not have. Chapter 2 finds the answer by root finding.
+
+# %%
+print(f"this notebook ran in {time.time() - START:.0f} s ({'fast' if FAST else 'student'} mode)")

@@ -36,7 +36,9 @@ def test_a_number_the_code_writes_is_a_setting(tmp_path):
     assert stated_numbers(_cell(tmp_path, "# Noise of 0.015.", "sigma = 0.015")) == []
 
 
-@pytest.mark.parametrize("solution", sorted((ROOT / "solutions").glob("ch*.py")), ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "solution", sorted((ROOT / "solutions").glob("ch*.py")), ids=lambda p: p.stem
+)
 def test_no_chapter_states_a_number_no_cell_computes(solution):
     rows = stated_numbers(solution)
     assert rows == [], "\n".join(map(str, rows)) + "\n(python -m course numbers lists them)"

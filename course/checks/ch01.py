@@ -42,7 +42,17 @@ def _axis_angles(n: int = 200) -> torch.Tensor:
 
 def check_rodrigues(rodrigues) -> str:
     aa = _axis_angles()
-    got = as_tensor("rodrigues", call("rodrigues", rodrigues, aa), (len(aa), 3, 3))
+    got = call("rodrigues", rodrigues, aa)
+    if isinstance(got, torch.Tensor) and got.shape == (len(aa), 3, 3):
+        bad = ~torch.isfinite(got.flatten(1)).all(-1)
+        if bad.any() and bad[:2].any() and not bad[2:].any():
+            raise CheckFailed(
+                f"rotation {int(bad.nonzero()[0])} (axis-angle "
+                f"{aa[int(bad.nonzero()[0])].tolist()}) is NaN: the angle is (nearly) zero "
+                "there, and k = omega / theta divides by it. Keep theta away from 0 (clamp it) "
+                "or treat small angles apart: R = I at theta = 0."
+            )
+    got = as_tensor("rodrigues", got, (len(aa), 3, 3))
     want = avatarlib.axis_angle_to_matrix(aa)
     if got.dtype != aa.dtype:
         raise CheckFailed(f"rodrigues should keep the input dtype ({aa.dtype}), got {got.dtype}")
