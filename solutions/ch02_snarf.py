@@ -40,7 +40,24 @@
 # `torch` and `numpy` are yours to use. Names you choose yourself are always fine: a variable,
 # argument or helper of your own called `broyden` or `seeds` is your code, not the reference.
 #
-# `AVATAR_FAST=1` runs everything fast.
+# **Objectives.** After this chapter you can:
+# - state forward skinning's correspondence search as root finding, $g(x_c) = 0$, and start it
+#   from one seed per bone;
+# - derive the good-Broyden update of an inverse Jacobian and write a batched solver that
+#   evaluates only the rows still searching and never returns NaN;
+# - differentiate through the search by the implicit function theorem, without unrolling it;
+# - compare forward and backward skinning on poses outside the training set.
+#
+# **Prerequisites.** Chapter 1 (bone transforms, `skin`); Newton's method, the Jacobian of a map
+# from $\mathbb{R}^3$ to $\mathbb{R}^3$, the Sherman–Morrison formula (stated in section 2).
+# Chapters 3 and 7 call your `seeds`, `solve_broyden` and `max_over_candidates` again, through
+# `course.load_my_solutions("ch02")`.
+#
+# **Time** (an estimate): section 1, 15 min; section 2, 45 min; sections 3 and 4, 15 min;
+# section 5, 25 min; section 6, 10 min; section 7, 15 min; about 2 h in all, plus the notebook's
+# own running time (printed by its last cell).
+#
+# `AVATAR_FAST=1` runs everything fast (chapter 1 defines fast and student mode).
 
 # %%
 from course import setup_notebook
@@ -48,6 +65,7 @@ from course import setup_notebook
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
 import os
+import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -67,6 +85,7 @@ from data_synth.body import stick_figure_body
 from data_synth.poses import motion, sample_poses
 from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
 
+START = time.time()  # the notebook's running time is printed at the end
 OUT = "out/ch02"
 os.makedirs(OUT, exist_ok=True)
 torch.manual_seed(0)
@@ -156,6 +175,26 @@ check("update", broyden_update)
 # **Exercise 3.** Write `solve_broyden(g, x0, J_inv0, max_steps, cvg_thresh)` where
 # `g(x, rows)` returns the residual (m, 3) of the rows listed in `rows` (m,) at points x (m, 3).
 # Return the roots (M, 3) and a bool validity flag (M,).
+#
+# <details><summary>Hint 1</summary>
+#
+# Keep three things per row: the current iterate `x`, its residual, and a bool `active`. Evaluate
+# all rows once before the loop; inside it, evaluate only `rows = active.nonzero()[:, 0]`.
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# One step on the active rows: `dx = -J_inv[rows] @ residual[rows]`, `new = g(x[rows] + dx,
+# rows)`. Only where `new` is finite do you move `x`, store the residual and update `J_inv` with
+# your `broyden_update(J_inv, dx, new - old)`. A row stays active while its new residual is
+# finite, at least `cvg_thresh` and under 1.
+# </details>
+#
+# <details><summary>Hint 3</summary>
+#
+# Validity at the end is a property of the residual you kept: finite and under `cvg_thresh`. A
+# row that turned NaN was never moved to the NaN point, so its `x` is its last finite iterate.
+# </details>
 
 
 # %%
@@ -222,8 +261,11 @@ weights_fn = lambda x, batch: field(x)  # (one field for the whole batch)
 
 # %% [markdown]
 # Your seeds and your solver now find canonical points for a posed body. Each posed vertex should
-# come back to its canonical vertex. The plot shows how the residual falls step by step for a few
-# seeds: Broyden converges superlinearly once it is close.
+# come back to its canonical vertex. The left plot shows how the residual falls step by step for
+# a few seeds: Broyden converges superlinearly once it is close. The right one follows the nine
+# seeds of one posed point through canonical space (front view): each starts where one bone
+# alone would have put the point, and most walk to the same root, the true canonical point;
+# seeds of bones far from the point may stop elsewhere or fail.
 
 # %% tags=["experiment"]
 test_pose = torch.tensor(sample_poses(np.random.default_rng(3), 1, spread=0.5), dtype=torch.float32)
@@ -239,10 +281,14 @@ with torch.no_grad():
     # the inverse of the blended rotation at each seed starts the inverse Jacobian
     J0 = torch.linalg.inv(blended_rows(weights_fn(x0.reshape(-1, 3), batch), bones, batch)[..., :3])
     history = []
+    paths = [[] for _ in range(K)]  # the iterates of each of them
 
     def g(x, rows):
         r = skin_rows(x, weights_fn, bones, batch[rows]) - target[rows]
         history.append((rows[:5000].clone(), r.norm(dim=-1)[:5000].clone()))
+        for i, row in enumerate(rows.tolist()):
+            if row < K:
+                paths[row].append(x[i].clone())
         return r
 
     roots, valid = solve_broyden(g, x0.reshape(-1, 3), J0, 50, 1e-5)
@@ -258,13 +304,33 @@ for rows, norms in history:
     for r, n in zip(rows.tolist(), norms.tolist()):
         if r < 40:
             curves.setdefault(r, []).append(n)
-fig, ax = plt.subplots(figsize=(5, 3.5))
+fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1, 1]})
 for c in curves.values():
     ax.semilogy(c, alpha=0.7)
 ax.axhline(1e-5, color="k", ls="--", lw=1)
 ax.set_xlabel("evaluation")
 ax.set_ylabel("residual |g| (m)")
 ax.set_title("Broyden iterations of 40 seeds")
+cv = canonical_vertices.numpy()
+ax2.scatter(cv[:, 0], cv[:, 1], s=0.2, c="0.8")
+for k, path in enumerate(paths):
+    xy = torch.stack(path).numpy()[:, :2]
+    ok = bool(valid[0, 0, k])
+    ax2.plot(xy[:, 0], xy[:, 1], "-", lw=1, color="tab:blue" if ok else "tab:orange")
+    ax2.scatter(xy[0, 0], xy[0, 1], s=18, facecolors="none", edgecolors="k")
+    ax2.scatter(
+        xy[-1, 0],
+        xy[-1, 1],
+        s=30,
+        marker="*" if ok else "x",
+        color="tab:blue" if ok else "tab:orange",
+    )
+ax2.scatter(
+    *xc_true[0, 0, :2].numpy(), s=80, marker="+", color="tab:red", label="true canonical point"
+)
+ax2.set_aspect("equal")
+ax2.legend(loc="lower right", fontsize=7)
+ax2.set_title("one posed point: 9 seeds (o), their iterates, roots (*), failures (x)", fontsize=9)
 plt.savefig(f"{OUT}/convergence.png", dpi=120, bbox_inches="tight")
 plt.show()
 
@@ -405,8 +471,10 @@ check("aggregate", max_over_candidates)
 #   and inverse LBS with them gives the canonical point. Its weights live in posed space, so they
 #   depend on the pose.
 # - **Forward skinning** (SNARF): the field above lives in canonical space, pose-free; the search
-#   finds the canonical point. Of several valid candidates we keep the one closest to the
-#   canonical body surface (the occupancy network's job in chapter 3).
+#   finds the canonical point. Of several valid candidates we keep the one closest to the true
+#   canonical body surface. That is an oracle: SNARF has no true surface and lets its occupancy
+#   network choose (chapter 3), so the forward numbers below are an **upper bound** on the
+#   search's accuracy, not what a trained SNARF reaches.
 #
 # We measure the correspondence error, the distance between the found and the true canonical
 # point, on held-out random poses and on the scripted motions, which leave the training
@@ -501,10 +569,26 @@ print(
 for name, mb, fb, mf, ff, miss in rows:
     print(f"{name:>16} | {mb:8.2f} {fb:8.1%} | {mf:8.2f} {ff:8.1%} {miss:8.1%}")
 
+fig, ax = plt.subplots(figsize=(6, 3))
+at = np.arange(len(rows))
+ax.bar(at - 0.2, [r[1] for r in rows], 0.4, label="backward (pose-conditioned MLP)")
+ax.bar(at + 0.2, [r[3] for r in rows], 0.4, label="forward (SNARF search, oracle choice)")
+ax.set_xticks(at, [r[0] for r in rows])
+ax.set_ylabel("median correspondence error (cm)")
+ax.legend(fontsize=8)
+plt.savefig(f"{OUT}/forward_vs_backward.png", dpi=120, bbox_inches="tight")
+plt.show()
+if not FAST:  # the trend the text states; fast mode trains too little to show it
+    far = [r for r in rows if r[0] != "held-out random"]
+    assert all(r[3] < r[1] for r in far), (
+        f"forward skinning should beat backward skinning on every scripted motion: {far}"
+    )
+
 # %% [markdown]
 # The backward model is accurate on poses like its training poses and degrades on the motions
 # that leave them; the forward field does not know about poses at all, so its error stays at the
-# level of its fit to the weights. That is SNARF's argument, measured.
+# level of its fit to the weights. That is SNARF's argument, measured (the cell asserts that
+# forward beats backward on every scripted motion, in student mode).
 #
 # ## Paper vs this course
 #
@@ -515,3 +599,40 @@ for name, mb, fb, mf, ff, miss in rows:
 # | search | Broyden, 50 steps, cvg 1e-5, dvg 1, CUDA | the same, batched PyTorch on a CPU |
 # | gradients | implicit function theorem | the same, checked by gradcheck |
 # | aggregation | soft max in training, hard max at test | both in `avatarlib.aggregation` |
+# | choice among candidates (closing experiment) | the occupancy network | the nearest to the true canonical surface: an upper bound |
+#
+# ## Recap
+#
+# - Forward skinning keeps pose-free weights in canonical space and finds a posed point's
+#   canonical correspondences as the roots of $g(x_c) = \mathrm{LBS}(x_c) - x_d$.
+# - Each search starts from a seed $A_k^{-1} x_d$, the point's place had it belonged to bone $k$
+#   alone; several seeds find several roots where limbs touch.
+# - Good Broyden updates the inverse Jacobian by a rank-one correction that satisfies the
+#   secant condition; batching means evaluating only the rows still searching.
+# - The implicit function theorem gives the roots' gradients from one linear solve at the root:
+#   $\partial x_c / \partial \theta = -J^{-1} \partial g / \partial \theta$.
+# - Of the valid candidates, a network's largest value decides; a point with none is outside.
+#
+# ## Questions (ungraded)
+#
+# 1. Broyden starts from $J^{-1}$ of the blended rotation at the seed. What would happen with the
+#    identity instead, and for which points would it matter most?
+# 2. The solver stops a row whose residual rises above 1 m. Why is a fixed threshold safe for a
+#    body, and what would you use for a scene the size of a room?
+# 3. Exercise 4 never back-propagates through the Broyden iterations. What would it cost in
+#    memory to do so for 50 steps, and would the gradient be the same?
+# 4. In the closing experiment the forward search chose the candidate nearest the true surface.
+#    Describe a pose where that oracle and an occupancy network would choose differently.
+#
+# ## References
+#
+# - X. Chen et al., *SNARF: Differentiable Forward Skinning for Animating Non-Rigid Neural
+#   Implicit Shapes*, ICCV 2021 ([arXiv:2104.03953](https://arxiv.org/abs/2104.03953)): Sec. 3
+#   (the correspondence search, seeds, Broyden) and Eq. 12-13 (implicit gradients).
+# - C. G. Broyden, *A class of methods for solving nonlinear simultaneous equations*,
+#   Mathematics of Computation, 1965: the update of section 2.
+# - X. Chen et al., *Fast-SNARF*, 2022 ([arXiv:2211.15601](https://arxiv.org/abs/2211.15601)):
+#   the same search on a voxel grid, chapter 7.
+
+# %%
+print(f"this notebook ran in {time.time() - START:.0f} s ({'fast' if FAST else 'student'} mode)")

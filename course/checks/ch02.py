@@ -50,13 +50,25 @@ def check_seeds(seeds) -> str:
                 torch.einsum("ij,j->i", bones[b, bones_k[k], :3, :3], got[b, n, k])
                 + bones[b, bones_k[k], :3, 3]
             )
-            hint = (
-                " Moving your seed forward with that bone does give the posed point, so the "
-                "seed order is off: the last axis lists the seed bones in the order given."
-                if (moved - posed[b, n]).abs().max() < 1e-8
-                else " A seed is the posed point moved back by one bone: x_c = A_k^{-1} x_d "
-                "(the full 4x4 inverse, translation included)."
+            forward = (
+                torch.einsum("ij,j->i", bones[b, bones_k[k], :3, :3], posed[b, n])
+                + bones[b, bones_k[k], :3, 3]
             )
+            if (moved - posed[b, n]).abs().max() < 1e-8:
+                hint = (
+                    " Moving your seed forward with that bone does give the posed point, so "
+                    "the seed order is off: the last axis lists the seed bones in the order given."
+                )
+            elif (forward - got[b, n, k]).abs().max() < 1e-8:
+                hint = (
+                    " Your seed is A_k x_d: the posed point moved forward by the bone. A seed "
+                    "undoes the bone: x_c = A_k^{-1} x_d."
+                )
+            else:
+                hint = (
+                    " A seed is the posed point moved back by one bone: x_c = A_k^{-1} x_d "
+                    "(the full 4x4 inverse, translation included)."
+                )
             raise CheckFailed(
                 f"seed {k} (bone {bones_k[k]}) of point {n}, batch {b} is off by {err:.3g}.{hint}"
             )
@@ -99,15 +111,21 @@ def check_broyden_update(broyden_update) -> str:
 
 
 def _problem():
-    """Rows of g(x) = x + 0.3 sin(x) - c with known roots; one row diverges, one gives NaN."""
+    """Rows of g(x) = x + 0.3 sin(x) - c with known roots; row 18 diverges, row 19 gives NaN
+    from the start, row 17 gives NaN from its third evaluation on (mid-run)."""
     g_ = torch.Generator().manual_seed(3)
     root = torch.randn(20, 3, generator=g_, dtype=torch.float64)
     c = root + 0.3 * torch.sin(root)
+    seen = [0]  # evaluations of row 17
 
     def g(x, rows):
         out = x + 0.3 * torch.sin(x) - c[rows]
         out[rows == 18] = out[rows == 18] * 1e3  # diverges: residual above the threshold
         out[rows == 19] = float("nan")  # a broken row
+        if (rows == 17).any():
+            seen[0] += 1
+            if seen[0] >= 3:
+                out[rows == 17] = float("nan")  # breaks mid-run
         return out
 
     x0 = root + 0.2 * torch.randn(20, 3, generator=g_, dtype=torch.float64)
@@ -126,35 +144,51 @@ def check_solve_broyden(solve_broyden) -> str:
     out = call("solve_broyden", solve_broyden, counted, x0, J_inv0, 50, 1e-8)
     if not isinstance(out, (tuple, list)) or len(out) != 2:
         raise CheckFailed("solve_broyden should return (x, valid)")
+    # after the first call, rows 18 and 19 are never active again; one last call on every
+    # row (a final residual) is allowed
+    steps = calls[1:-1] if len(calls) > 1 and calls[-1] >= 20 else calls[1:]
+    if any(n >= 20 for n in steps):
+        step = 1 + next(i for i, n in enumerate(steps) if n >= 20)
+        raise CheckFailed(
+            f"call {step + 1} of g evaluated all 20 rows: after the first call, only the rows "
+            "still active (not converged, not diverged, not NaN) should be evaluated again"
+        )
     x = out[0]
     if isinstance(x, torch.Tensor) and torch.isnan(x).any():
+        rows = torch.isnan(x).any(-1).nonzero()[:, 0].tolist()
+        when = (
+            "row 17's residual turns NaN at its third evaluation, mid-run"
+            if rows == [17]
+            else f"rows {rows}"
+        )
         raise CheckFailed(
-            "solve_broyden returned NaN: a row whose residual becomes NaN must "
+            f"solve_broyden returned NaN ({when}): a row whose residual becomes NaN must "
             "stop and keep its last finite iterate"
         )
     x = as_tensor("the roots", x, (20, 3))
     valid = out[1]
     if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or valid.shape != (20,):
         raise CheckFailed("the validity flags should be a bool tensor of shape (20,)")
-    if valid[18] or valid[19]:
-        raise CheckFailed("a row that diverges (18) or returns NaN (19) must be flagged invalid")
-    if not valid[:18].all():
+    if valid[17] or valid[18] or valid[19]:
         raise CheckFailed(
-            f"rows {(~valid[:18]).nonzero()[:, 0].tolist()} should converge from "
+            "a row that diverges (18) or returns NaN (19 from the start, 17 from its third "
+            "evaluation) must be flagged invalid"
+        )
+    if not valid[:17].all():
+        raise CheckFailed(
+            f"rows {(~valid[:17]).nonzero()[:, 0].tolist()} should converge from "
             "0.2 away on this smooth problem; are you updating J_inv every step?"
         )
-    err = (x[:18] - root[:18]).norm(dim=-1)
+    err = (x[:17] - root[:17]).norm(dim=-1)
     if err.max() > 1e-6:
         raise CheckFailed(
             f"row {int(err.argmax())} is flagged valid but is {float(err.max()):.3g}"
             " from the true root"
         )
-    if calls and calls[-1] >= 20 and len(calls) > 2:
-        raise CheckFailed(
-            "every call to g evaluates all rows: only the rows still active "
-            "(not converged, not diverged) should be evaluated again"
-        )
-    return "18 roots found, the diverging and the NaN rows flagged, only active rows evaluated"
+    return (
+        "17 roots found; the diverging row, the NaN row and the row that turns NaN mid-run "
+        "flagged; only active rows evaluated"
+    )
 
 
 def check_implicit_root(implicit_root) -> str:
@@ -196,11 +230,16 @@ def check_max_over_candidates(max_over_candidates) -> str:
     values = torch.randn(2, 40, 9, generator=g)
     valid = torch.rand(2, 40, 9, generator=g) < 0.4
     valid[0, :5] = False  # points without any valid candidate
-    got = as_tensor(
-        "max_over_candidates",
-        call("max_over_candidates", max_over_candidates, values, valid, -100.0),
-        (2, 40),
-    )
+    got = call("max_over_candidates", max_over_candidates, values, valid, -100.0)
+    if isinstance(got, torch.Tensor) and got.shape == (2, 40):
+        bad = ~torch.isfinite(got)
+        if bad.any() and not (bad & valid.any(-1)).any():
+            b, n = (int(i) for i in bad.nonzero()[0])
+            raise CheckFailed(
+                f"point {n} of batch {b} has no valid candidate and got {float(got[b, n])}: "
+                "return `empty` where no candidate is valid (the maximum of nothing is -inf)"
+            )
+    got = as_tensor("max_over_candidates", got, (2, 40))
     want = hard_max(values, valid, -100.0)
     (b, n), err = worst(got[..., None], want[..., None])
     if err > 1e-6:
@@ -250,13 +289,6 @@ EXERCISES = {
 }
 
 check = functools.partial(run_check, EXERCISES)
-
-
-def _reference_update(J_inv, dx, dg):
-    J_dg = (J_inv @ dg[..., None])[..., 0]
-    return J_inv + (dx - J_dg)[..., None] * (dx[:, None, :] @ J_inv) / (dx * J_dg).sum(-1)[
-        :, None, None
-    ]
 
 
 def _reference_broyden(g, x0, J_inv0, max_steps=50, cvg_thresh=1e-5):
