@@ -6,9 +6,14 @@ import functools
 
 import torch
 
+from avatarlib.aggregation import hard_max
 from avatarlib.encoding import PositionalEncoding
+from avatarlib.kinematics import axis_angle_to_matrix
 from avatarlib.meshing import active_cells
-from avatarlib.snarf_avatar import joint_weight_targets
+from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
+from avatarlib.skinning_field import SkinningField
+from avatarlib.snarf import SnarfSearch, skin_rows
+from avatarlib.snarf_avatar import SnarfAvatar, joint_weight_targets
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
 
@@ -24,6 +29,17 @@ _REFERENCE = (
     "box_points",
     "iou",
 )
+# the capstone may not reach the library's posed occupancy either
+_CAPSTONE_REFERENCE = _REFERENCE + (
+    "SnarfAvatar",
+    "hard_max",
+    "soft_blend",
+    "occupancy_loss",
+    "SnarfSearch",
+    "correspondences",
+    "implicit_points",
+)
+EMPTY = -50.0  # the logit of a posed point without a valid candidate (train_avatar's clamp)
 
 
 def check_encode(encode) -> str:
@@ -170,6 +186,162 @@ def check_iou(iou) -> str:
     return "intersection over union, and 1.0 for two empty masks"
 
 
+def _capstone_problem(seed: int):
+    """Small float64 networks, random bones (24 joints), posed points that have roots, labels."""
+    from data_synth.skeleton import PARENTS
+
+    g = torch.Generator().manual_seed(seed)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        occ = OccupancyNetwork(frequencies=2, width=32, depth=3, skips=()).double()
+        field = SkinningField(parents=PARENTS.tolist(), width=16, depth=2).double()
+    B, N = 2, 30
+    bones = torch.eye(4, dtype=torch.float64).repeat(B, 24, 1, 1)
+    angles = 0.3 * torch.randn(B, 24, 3, generator=g, dtype=torch.float64)
+    bones[..., :3, :3] = axis_angle_to_matrix(angles)
+    bones[..., :3, 3] = 0.05 * torch.randn(B, 24, 3, generator=g, dtype=torch.float64)
+    canonical = 0.6 * (torch.rand(B, N, 3, generator=g, dtype=torch.float64) - 0.5)
+    rows = torch.zeros(N, dtype=torch.long)
+    with torch.no_grad():
+        posed = torch.stack(
+            [
+                skin_rows(canonical[b], lambda x, _: field(x), bones[b : b + 1], rows)
+                for b in range(B)
+            ]
+        )
+    labels = torch.rand(B, N, generator=g) < 0.5
+    return occ, field, bones, posed, labels
+
+
+def _library_search(posed, bones, weights):
+    """The library's search (chapter 2's, repeated roots dropped): candidates (B, N, K, 3) with
+    the implicit gradient, and valid (B, N, K)."""
+    corr, points = SnarfSearch()(posed, bones, lambda x, batch: weights(x))
+    return points, corr.valid
+
+
+def _harder_search(posed, bones, weights):
+    """The library's search plus two made-up candidates per point (near the root, with the
+    root's gradient), valid or not at random, and no valid candidate at all for the last 4
+    points: a test of the mask, the maximum and the empty value."""
+    points, valid = _library_search(posed, bones, weights)
+    g = torch.Generator().manual_seed(7)
+    B, N = valid.shape[:2]
+    first = points[:, :, :1]
+    offsets = 0.15 * torch.randn(B, N, 2, 3, generator=g, dtype=points.dtype)
+    points = torch.cat([first, first + offsets], 2)
+    valid = torch.cat([valid[:, :, :1], torch.rand(B, N, 2, generator=g) < 0.6], 2)
+    valid[:, -4:] = False
+    return points, valid
+
+
+def _library_loss(occ, field, bones, posed, labels, search):
+    """The library's posed BCE with the hard maximum, as train_avatar computes it."""
+    if search is _library_search:
+        from data_synth.skeleton import PARENTS
+
+        avatar = SnarfAvatar(PARENTS, occ, field)
+        logits = avatar(posed, bones, "hard").logits.clamp_min(EMPTY)
+    else:
+        points, valid = search(posed, bones, field)
+        values = torch.zeros(valid.shape, dtype=points.dtype).masked_scatter(
+            valid, occ(points[valid])
+        )
+        logits = hard_max(values, valid, EMPTY)
+    return occupancy_loss(logits, labels)
+
+
+def check_posed_occupancy_loss(posed_occupancy_loss) -> str:
+    for seed, search in ((0, _library_search), (1, _harder_search)):
+        occ, field, bones, posed, labels = _capstone_problem(seed)
+        occupancy, weights = (lambda x: occ(x)), (lambda x: field(x))
+        largest = lambda values, valid, empty: hard_max(values, valid, empty)
+        got = call(
+            "posed_occupancy_loss",
+            posed_occupancy_loss,
+            occupancy,
+            weights,
+            bones,
+            posed,
+            labels,
+            search,
+            largest,
+        )
+        got = as_tensor("posed_occupancy_loss", got, ())
+        want = _library_loss(occ, field, bones, posed, labels, search)
+        case = "the library's search" if seed == 0 else "a search with invalid candidates"
+        got_value, want_value = float(got.detach()), float(want.detach())
+        if abs(got_value - want_value) > 1e-8:
+            points, valid = search(posed, bones, field)
+            with torch.no_grad():
+                values = occ(points.reshape(-1, 3)).view(valid.shape)
+                every = occupancy_loss(values.amax(-1), labels)
+                logits = hard_max(values, valid, EMPTY)
+                summed = torch.nn.functional.binary_cross_entropy_with_logits(
+                    logits, labels.double(), reduction="sum"
+                )
+                huge = occupancy_loss(hard_max(values, valid, -1e4), labels)
+            if abs(got_value - float(every)) < 1e-8:
+                hint = (
+                    " That is the loss of the largest logit over every candidate, converged or"
+                    " not: take the maximum over the valid candidates only."
+                )
+            elif abs(got_value - float(summed)) < 1e-6:
+                hint = " That is the sum over the points; the loss is their mean."
+            elif abs(got_value - float(huge)) < 1e-6:
+                hint = (
+                    f" Points without a valid candidate should get the logit {EMPTY:g} (pass it"
+                    " as `empty`), not -1e4."
+                )
+            else:
+                hint = (
+                    " The loss is the mean binary cross-entropy of the posed logits (the largest"
+                    f" logit over valid candidates, {EMPTY:g} where there is none) against the"
+                    " labels."
+                )
+            raise CheckFailed(
+                f"with {case}: loss {got_value:.8g}, expected {want_value:.8g}.{hint}"
+            )
+        nets = {"occupancy network": occ, "skinning field": field}
+        params = [p for net in nets.values() for p in net.parameters()]
+        if not got.requires_grad:
+            raise CheckFailed(
+                f"with {case}: the loss has no gradient; do not compute it under torch.no_grad()"
+                " or from detached values"
+            )
+        got_grads = torch.autograd.grad(got, params, allow_unused=True)
+        want_grads = torch.autograd.grad(want, params)
+        start = 0
+        for name, net in nets.items():
+            n = len(list(net.parameters()))
+            mine = [
+                torch.zeros_like(w) if g is None else g
+                for g, w in zip(got_grads[start : start + n], want_grads[start : start + n])
+            ]
+            theirs = want_grads[start : start + n]
+            start += n
+            err = max(float((a - b).abs().max()) for a, b in zip(mine, theirs))
+            scale = max(float(b.abs().max()) for b in theirs)
+            if err > 1e-6 * max(scale, 1e-3):
+                if all(float(a.abs().max()) == 0 for a in mine):
+                    hint = (
+                        " Your loss gives it no gradient at all: the candidates must keep the"
+                        " implicit gradient the search gives them (do not detach them)."
+                        if name == "skinning field"
+                        else " Your loss gives it no gradient at all."
+                    )
+                else:
+                    hint = " Evaluate the occupancy network at the candidates the search returns."
+                raise CheckFailed(
+                    f"with {case}: the loss matches, but its gradient w.r.t. the {name}'s "
+                    f"parameters is off by {err:.3g} (largest entry {scale:.3g}).{hint}"
+                )
+    return (
+        "the posed BCE and its gradients w.r.t. both networks match the library's, with the "
+        "library's search and with invalid candidates"
+    )
+
+
 EXERCISES = {
     "encode": Exercise("encode", "encode", 2, check_encode, _REFERENCE, "NeRF positional encoding"),
     "sample": Exercise(
@@ -193,6 +365,14 @@ EXERCISES = {
     ),
     "iou": Exercise(
         "iou", "intersection_over_union", 1, check_iou, _REFERENCE, "intersection over union"
+    ),
+    "posed_loss": Exercise(
+        "posed_loss",
+        "posed_occupancy_loss",
+        3,
+        check_posed_occupancy_loss,
+        _CAPSTONE_REFERENCE,
+        "the posed occupancy loss on your chapter-2 search (capstone)",
     ),
 }
 
