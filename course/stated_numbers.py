@@ -12,7 +12,8 @@ a run (``in this run``, ``one trial``), every number, integers too. What does no
 
 - a size (``128 x 128``), which is a setting;
 - a number in a sentence that cites its source: a paper's equation, section, figure or table
-  (``Eq. 4``, ``supp. Sec. 1.1``, ``Fig. 9``, ``Tab. 2``), or an author and year (``et al. 2019``);
+  (``Eq. 4``, ``supp. Sec. 1.1``, ``Fig. 9``, ``Tab. 2``), or an author and year (``et al.``,
+  ``(Mescheder 2018)``);
 - a number that a code cell of the same chapter also writes (a setting such as ``sigma = 0.01``,
   stated as ``0.01``): the text then describes the code;
 - a sentence marked as a design choice, with ``(a setting)`` or ``(an estimate)``: the times
@@ -40,7 +41,8 @@ _NUMBER = re.compile(
     r")"
 )
 _CITATION = re.compile(
-    r"\b(?:Eq|Eqs|Sec|Fig|Figs|Tab|Table|supp|Alg)[.~]*\s*\d|et al[.~]|\b(?:19|20)\d\d\b"
+    r"\b(?:Eq|Eqs|Sec|Fig|Figs|Tab|Table|supp|Alg)[.~]*\s*\d|et al[.~]"
+    r"|\b(?:19|20)\d\d(?=[),;\]]| ?\)|$)"  # a year, as a citation closes it
     r"|\(a setting\)|\(an estimate\)"
 )
 # a sentence that reports a run: each of its numbers is a stated result, integers too

@@ -26,8 +26,9 @@
 # | 1 | `gan_losses`: the non-saturating losses (gDNA supp. Eqs. 6-7) | 2 |
 # | 2 | `r1_penalty`: the R1 gradient penalty (Eq. 8) | 2 |
 # | 3 | `skin_normals`: normals under blend skinning | 2 |
-# | 4 | `aggregate_normals`: predicted and coarse normals combined (Eq. 11) | 2 |
-# | 5 | `frechet_distance`: the distance between two sets of normal maps | 2 |
+# | 4 | `detail_gan_step`: one discriminator and one generator step with lazy R1 (capstone) | 3 |
+# | 5 | `aggregate_normals`: predicted and coarse normals combined (Eq. 11) | 2 |
+# | 6 | `frechet_distance`: the distance between two sets of normal maps | 2 |
 #
 # **What the exercises may not call.** Using the reference in an exercise cell scores zero for
 # that exercise:
@@ -41,6 +42,21 @@
 # always fine: variables `generator_loss` and `discriminator_loss`, or a home-made helper
 # `sqrtm`, are your code, not the reference.
 #
+# **Objectives.** After this chapter you can:
+# - explain why a per-pixel loss averages unpredictable detail away, and show it on a toy;
+# - write the non-saturating GAN losses and the R1 penalty, and assemble them into one
+#   discriminator and one generator step with lazy regularisation;
+# - derive how normals move under blend skinning ($M^{-T} n$) and why tangents differ;
+# - measure detail: a power spectrum of normal maps and a Frechet distance of their features.
+#
+# **Prerequisites.** Chapter 1 (LBS, bone transforms), chapter 4 (the coarse gDNA model, loaded
+# here from its shipped checkpoint); autograd's `torch.autograd.grad` with `create_graph`;
+# Gaussians, covariance and eigen-decompositions for the Frechet distance.
+#
+# **Time** (an estimate): section 1, 35 min; section 2, 15 min; section 3, 20 min; section 4
+# with the capstone, 40 min; sections 5 and 6, 20 min; section 7, 30 min; about 2.7 h in all,
+# plus the notebook's own running time in student mode (printed at the end).
+#
 # `AVATAR_FAST=1` runs everything fast.
 
 # %%
@@ -48,9 +64,12 @@ from course import setup_notebook
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
+import copy
 import math
 import os
 import time
+
+notebook_start = time.time()
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -63,9 +82,11 @@ from avatarlib.frechet import FeatureNet
 from avatarlib.gdna_detail import (
     DetailRecipe,
     camera_normals,
+    cosine_loss,
     normal_consistency,
     paint,
     render_normal_maps,
+    shared_figure,
     train_detail,
 )
 from avatarlib.latent_codes import LatentCodes
@@ -75,6 +96,7 @@ from avatarlib.spectrum import dominant_wavelength, peak_wavelength, radial_powe
 from course.checks.ch05 import check
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
+from data_synth.identity import WRINKLE_WAVELENGTH
 from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
 from pipeline import coarse, feature_net
@@ -191,7 +213,7 @@ check("r1", r1_penalty)
 # your two functions and lazy R1) get the same number of steps.
 
 
-# %%
+# %% tags=["experiment"]
 def real_profiles(n, generator):
     phase = 2 * math.pi * torch.rand(n, 1, generator=generator)
     return torch.sin(2 * math.pi * torch.arange(32.0) / 8 + phase)
@@ -245,14 +267,17 @@ print(
     f"mean amplitude (std over t): real {amplitude(reference):.3f}, regression "
     f"{regressor.detach().std().item():.3f}, GAN {amplitude(samples):.3f}"
 )
+if not FAST:  # the trend the text reads
+    assert regressor.detach().std() < 0.3 * amplitude(reference), "the regression is not flat"
+    assert amplitude(samples) > 0.5 * amplitude(reference), "the GAN's profiles are flat"
 
 # %% [markdown]
 # The regression comes out almost flat, its amplitude (printed above) a small fraction of the
-# real one's, and the GAN's profiles about as wavy as the real ones (in fast mode, 50 steps, the
-# GAN has barely started). The regression is not wrong: flat *is* the L2-best guess of a wave
-# of unknown phase. gDNA uses both losses: the cosine loss ties
-# the normals to the training scans where they are predictable, the adversarial loss keeps
-# the rest sharp.
+# real one's, and the GAN's profiles about as wavy as the real ones (the cell asserts both in
+# student mode; in fast mode, 50 steps, the GAN has barely started). The regression is not
+# wrong: flat *is* the L2-best guess of a wave of unknown phase. gDNA uses both losses: the
+# cosine loss ties the normals to the training scans where they are predictable, the adversarial
+# loss keeps the rest sharp.
 #
 # ## 2. Normal maps, true and coarse
 #
@@ -264,7 +289,7 @@ print(
 # onto the exact surface of the figure and take the distance gradient there: the wrinkles are
 # exact. Normals are in camera axes, shown as RGB = (n + 1) / 2; the background is 1.
 
-# %%
+# %% tags=["experiment"]
 real_all = stage.real_maps(SUBJECTS, progress=not FAST)  # (SUBJECTS x 18, 3, H, W)
 views = [0, 3, 6, 9, 12, 15]
 show(real_all[views], [f"{20 * v} degrees" for v in views])
@@ -274,12 +299,13 @@ show(real_all[[0, 18 if SUBJECTS > 1 else 1]], ["subject 0", "subject 1"], crop=
 # %% [markdown]
 # Can a model learn the wrinkles from these maps? A wave needs at least 2 pixels a period to be
 # seen at all (Nyquist) and about 4 to keep its shape. The world's wrinkles are three plane
-# waves per person, 7 to 12 cm long (`data_synth.identity.WRINKLE_WAVELENGTH`), at 1.7 cm a
-# pixel. Below: subject 1's map with and without its wrinkles (the same figure, the waves
-# left out), their difference, and the difference's power by spatial frequency
-# (`avatarlib.spectrum`, rings of equal |f| averaged), away from the outline.
+# waves per person, 7 to 12 cm long (`data_synth.identity.WRINKLE_WAVELENGTH`); the cell prints
+# the size of a pixel and the waves' length in pixels. Below: subject 1's map with and without
+# its wrinkles (the same figure, the waves left out), their difference, and the difference's
+# power by spatial frequency (`avatarlib.spectrum`, rings of equal |f| averaged), away from the
+# outline.
 
-# %%
+# %% tags=["experiment"]
 scan_1 = scan_set(2, 0, "random", 1, 20_000, 2_500, 0)[1]  # the scan the maps above come from
 who, pose = subject(0, 1), scan_1["pose"]
 v_1, f_1 = torch.as_tensor(scan_1["vertices"]), torch.as_tensor(scan_1["faces"]).long()
@@ -307,17 +333,21 @@ axes[3].set_xlabel("wavelength (pixels); dashed 4, dotted 2 (Nyquist)")
 axes[3].set_title("power of the difference")
 plt.tight_layout()
 plt.show()
+pixel_cm = 100 * normal_maps.EXTENT / normal_maps.RESOLUTION
+shortest, longest = (100 * w / pixel_cm for w in WRINKLE_WAVELENGTH)
+dominant = dominant_wavelength(residual[None], inside[None])
+below_4 = float(power[frequencies > 0.25].sum() / power.sum())
 print(
-    f"dominant wavelength {dominant_wavelength(residual[None], inside[None]):.1f} pixels; "
-    f"power below 4 pixels {power[frequencies > 0.25].sum() / power.sum():.1%}"
+    f"a pixel is {pixel_cm:.2f} cm: the wrinkles are {shortest:.1f} to {longest:.1f} pixels a period"
 )
+print(f"dominant wavelength {dominant:.1f} pixels; power below 4 pixels {below_4:.1%}")
+assert dominant >= 4 and below_4 < 0.2, "the maps no longer resolve the world's wrinkles"
 
 # %% [markdown]
-# The difference's power peaks at the waves' own wavelength, 4 to 7 pixels, and little of it
-# lies below 4 pixels (outlines and surfaces seen edge-on, which compress any wave). The
-# world's first wrinkles were 3 to 6 cm, 1.7 to 3.5 pixels a period: aliased, they showed as a
-# fine checked texture that no model could learn from 128 x 128 maps (`tests/test_spectrum.py`
-# checks the world's wrinkles against both numbers).
+# The difference's power peaks at the waves' own wavelength, in the range printed above, and
+# little of it lies below 4 pixels (outlines and surfaces seen edge-on, which compress any
+# wave): the cell asserts both, and so does `tests/test_spectrum.py`. Wrinkles shorter than
+# 4 pixels would be aliased, and no model could learn them from these maps (Design notes).
 
 # %% [markdown]
 # The fake maps come from the frozen chapter 4 model. gDNA ray marches the posed occupancy
@@ -325,7 +355,7 @@ print(
 # the body), caches the canonical surface point of each pixel, and trains the normal field on
 # the cache. `avatarlib.raymarch` does the ray marching; here one view of subject 0 at 48 x 48.
 
-# %%
+# %% tags=["experiment"]
 model, codes, _ = coarse.load()
 scans = load_population(SUBJECTS)
 # a person in trousers: LBS folds a skirt's mesh between the legs (see below)
@@ -358,6 +388,14 @@ frags = rasterize(
 mesh_time = time.time() - start
 both = frags.mask.flatten() & hits.hit
 gap = ((1.2 - hits.depth[both]) - frags.depth.flatten()[both]).abs()
+rays_per_person = normal_maps.RESOLUTION**2 * len(normal_maps.azimuths())
+march_person = march_time * rays_per_person / res**2  # an estimate: the time goes with the rays
+print(
+    f"ray marching 18 views at {normal_maps.RESOLUTION} x {normal_maps.RESOLUTION}, scaled "
+    f"from this view by the rays: about {march_person:.0f} s a person"
+)
+if not FAST:  # the mesh is built once a person; each further view is one rasterisation
+    assert march_person > 3 * mesh_time, "ray marching is no longer the slow route"
 print(
     f"subject {person}: ray marching {march_time:.1f} s, mesh + rasterising {mesh_time:.1f} s; "
     f"pixels seen by one route only: {(frags.mask.flatten() != hits.hit).float().mean():.1%}; "
@@ -370,10 +408,11 @@ print(
 # the same pixels and agree in depth to well under a centimetre. They differ where LBS is not
 # invertible: a skirt's mesh, reposed by LBS, stretches between the legs where the search
 # through the deformer finds no canonical point (try a person in a skirt).
-# At 128 x 128 and 18 views, ray marching would take about 160 s a person (`python -m
-# benchmarks --only detail` times one 64 x 64 view, 2.3 s); the mesh route takes 2.2 s, so the
-# course caches with it (`avatarlib.gdna_detail.surface_cache`) and keeps the ray marcher for
-# checking.
+# At 128 x 128 and 18 views, ray marching would take many times longer a person than the
+# mesh route, which meshes once and rasterises each view (the printout scales this view's time
+# by the rays; `python -m benchmarks --only detail` times one 64 x 64 view). So the course
+# caches with the mesh route (`avatarlib.gdna_detail.surface_cache`) and keeps the ray marcher
+# for checking.
 #
 # ## 3. Skinning normals
 #
@@ -407,7 +446,7 @@ check("skin_normals", skin_normals)
 # the posed mesh itself (trimesh's area-weighted face normals), and against the tangent rule
 # $M n$, on the same person.
 
-# %%
+# %% tags=["experiment"]
 vertex_normals = lambda v: torch.as_tensor(  # process=False keeps the vertex order
     trimesh.Trimesh(v, mesh_p.faces, process=False).vertex_normals.copy(), dtype=torch.float32
 )
@@ -455,39 +494,206 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # | discriminator | StyleGAN2, 64 to 512 channels | the same blocks, 16 to 128 channels |
 # | normal loss | 2000 scan points, found by root finding | the pixels of the cached views |
 # | surface cache | ray marching | posed coarse mesh, rasterised |
-# | training | about 1.5 days on 4 GPUs | 2000 steps, 28 min on two threads (cosine alone: 6), as the shipped models took |
+# | training | about 1.5 days on 4 GPUs | 2000 steps on two threads (the short run below prints what they take at its pace) |
 #
 # (`python -m pipeline detail` trains both shipped models.) A short run on this notebook's people
 # shows the start; the shipped models ran 2000 steps on all 64.
 #
-# Eight encoding frequencies, not gDNA's four: the world's wrinkles are 7 to 12 cm long, wave
-# numbers up to 90 rad/m, and $\sin(2^l x)$ reaches 128 rad/m only at $l = 7$ (a wave of
-# 4.9 cm, 2.9 pixels). More would reach waves the 128 x 128 maps cannot show: the course's
-# first detail models had nine, for the world's first wrinkles (3 to 6 cm, aliased), and drew
-# stripes: what the adversarial one added peaked at a wavelength of 2.8 pixels, against the
-# scans' wrinkles' 5.8 (`pipeline.detail_metrics.detail_wavelengths`, 2 new and 2 held-out people).
-#
+# Eight encoding frequencies, not gDNA's four: the world's wrinkles are waves of 7 to 12 cm, and
+# the encoding's $\sin(2^l x)$, $x$ in metres, has a wavelength of $2 \pi / 2^l$ m. The cell
+# below prints it for each $l$, in centimetres and in pixels: only the last frequencies are
+# short enough to draw a wrinkle, and a ninth would reach waves under 4 pixels, which the
+# 128 x 128 maps cannot show (the Design notes at the end say what such a field drew).
+
+# %% tags=["experiment"]
+pixel_cm = 100 * normal_maps.EXTENT / normal_maps.RESOLUTION
+levels = 8  # the field's, l = 0 ... 7 (pipeline.detail.build); the last line is a ninth
+for level in range(levels + 1):
+    wavelength_cm = 100 * 2 * math.pi / 2**level
+    print(
+        f"l = {level}: wavelength {wavelength_cm:5.1f} cm, {wavelength_cm / pixel_cm:5.1f} pixels"
+    )
+shortest_wrinkle = 100 * WRINKLE_WAVELENGTH[0]
+print(f"the shortest wrinkle: {shortest_wrinkle:.0f} cm, {shortest_wrinkle / pixel_cm:.1f} pixels")
+
+# %% [markdown]
 # One more difference: the discriminator sees the fake and the real map cut to the pixels both
 # cover (`DetailRecipe.shared_figure`). The field cannot move the coarse outline, and a
 # discriminator that sees the outline's errors (a skirt drawn a little too short, say) pushes
 # the field to paint over them instead of drawing the wrinkles.
+#
+# **Exercise 4 (capstone).** Assemble steps 2 and 3 from your own two functions: write
+# `detail_gan_step(step, generator, discriminator, g_opt, d_opt, real, fake_inputs, gan_losses,
+# r1, gamma, r1_every, extra_loss=None)`.
+#
+# - `generator(fake_inputs)` gives the fake maps (B', C, H, W) (below: the normal field painted
+#   into the cached views of a batch); `discriminator` is an `nn.Module` from maps to logits
+#   (B,); `g_opt` and `d_opt` are their optimisers; `real` is (B, C, H, W).
+# - `gan_losses` and `r1` have the signatures of exercises 1 and 2. The cell below passes in
+#   yours; the check passes its own, so that a mistake in one exercise never costs another.
+# - The discriminator's step: $L_D$ on the real maps and on the fakes, detached, plus the lazy
+#   R1 on the real maps with the weight $\gamma / 2 \cdot k$ when `step % r1_every == 0`
+#   ($k$ = `r1_every`, step 0 included); one step of `d_opt`.
+# - Then the generator's step, with the discriminator as its step left it: $L_G$, plus
+#   `extra_loss(fake)` when given (in the detail stage, the cosine loss and the codes'
+#   regulariser); one step of `g_opt`. The discriminator's weights get no gradient from it.
+# - Return a dict of floats: `d` ($L_D$ without R1), `g` ($L_G$), and `r1` (the penalty
+#   before its weight) on the steps that compute it, the keys of `train_detail`'s history.
+#
+# <details><summary>Hint 1</summary>
+#
+# Two rounds of `zero_grad`, `backward`, `step`: the discriminator's first, the generator's
+# second. Draw the fakes once. What the discriminator sees of them in its own step must not
+# lead back into the generator's graph.
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# The weight of R1 is $\gamma / 2 \cdot k$ on the R1 steps and 0 on the others. Over $k$
+# steps it averages $\gamma / 2$ a step, the weight of an R1 taken every step. Log the
+# penalty itself, and $L_D$ before R1 is added.
+# </details>
+#
+# <details><summary>Hint 3</summary>
+#
+# In the generator's step the discriminator must pass gradients to its input and keep none
+# for its own weights: switch them off on the module (`requires_grad_`) around that forward
+# pass, and on again after. $L_G$ does not depend on the real logits, so `gan_losses` may get
+# the discriminator step's real logits, detached.
+# </details>
+
+
+# %%
+# EXERCISE gan_step
+def detail_gan_step(
+    step,
+    generator,
+    discriminator,
+    g_opt,
+    d_opt,
+    real,
+    fake_inputs,
+    gan_losses,
+    r1,
+    gamma,
+    r1_every,
+    extra_loss=None,
+):
+    """One discriminator step (L_D + lazy R1 on the real maps) and one generator step (L_G +
+    extra_loss); returns {"d", "g"} and "r1" on the R1 steps, floats."""
+    # BEGIN SOLUTION
+    fake = generator(fake_inputs)
+    real_logits = discriminator(real)
+    d_loss, _ = gan_losses(real_logits, discriminator(fake.detach()))
+    loss, logs = d_loss, {"d": d_loss.item()}
+    if step % r1_every == 0:
+        penalty = r1(discriminator, real)
+        loss = loss + gamma / 2 * r1_every * penalty
+        logs["r1"] = penalty.item()
+    d_opt.zero_grad()
+    loss.backward()
+    d_opt.step()
+    discriminator.requires_grad_(False)  # L_G trains the generator only
+    _, g_loss = gan_losses(real_logits.detach(), discriminator(fake))
+    discriminator.requires_grad_(True)
+    logs["g"] = g_loss.item()
+    if extra_loss is not None:
+        g_loss = g_loss + extra_loss(fake)
+    g_opt.zero_grad()
+    g_loss.backward()
+    g_opt.step()
+    return logs
+    # END SOLUTION
+
+
+# %%
+check("gan_step", detail_gan_step)
+
+# %% [markdown]
+# Your step at work: a short run of the library's `train_detail`, and the same run with your
+# `detail_gan_step` (and your `gan_losses` and `r1_penalty`), from the same weights and on the
+# same batches. Below, the generator paints the field's normals into the batch's cached views,
+# and both maps are cut to the pixels both cover, as the library does.
 
 # %% tags=["experiment"]
 cache = stage.population_cache(model, codes, SUBJECTS, progress=not FAST)
 field, discriminator = stage.build()
+assert field.encoding.frequencies == levels
 short_codes = LatentCodes(SUBJECTS, stage.DETAIL_DIM)
-recipe = DetailRecipe(steps=3 if FAST else 150, batch=4 if FAST else 8)
+mine = copy.deepcopy((field, short_codes, discriminator))  # the same start for your run
+recipe = DetailRecipe(steps=2 if FAST else 33, batch=4 if FAST else 8)  # R1 at 0, 16, 32
 start = time.time()
-history = train_detail(
-    field, short_codes, discriminator, cache, real_all, recipe, progress=not FAST
+history = train_detail(field, short_codes, discriminator, cache, real_all, recipe, progress=False)
+library_time = time.time() - start
+
+my_field, my_codes, my_discriminator = mine
+adam = lambda parameters: torch.optim.Adam(parameters, lr=recipe.lr, betas=(0.0, 0.99))
+g_opt = adam([*my_field.parameters(), *my_codes.parameters()])
+d_opt = adam(my_discriminator.parameters())
+shown_real = shared_figure(real_all, stage.all_maps(None, cache))[0]  # the coarse outline's
+
+
+def paint_fakes(batch):
+    """The field's normal maps of cached images `batch`, cut to the real maps' figure."""
+    fake = render_normal_maps(my_field, cache, batch, my_codes.codes)
+    return shared_figure(real_all[batch], fake)[1]
+
+
+batches = torch.Generator().manual_seed(0)  # train_detail's (its seed)
+my_history = []
+start = time.time()
+for step in range(recipe.steps):
+    batch = torch.randint(len(real_all), (recipe.batch,), generator=batches)
+    subjects = cache.image_subject[batch]
+
+    def cosine_and_codes(fake):
+        return cosine_loss(fake, real_all[batch]) + recipe.code_reg * my_codes.regulariser(subjects)
+
+    logs = detail_gan_step(
+        step,
+        paint_fakes,
+        my_discriminator,
+        g_opt,
+        d_opt,
+        shown_real[batch],
+        batch,
+        gan_losses,
+        r1_penalty,
+        recipe.gamma,
+        recipe.r1_every,
+        cosine_and_codes,
+    )
+    my_history.append(logs)
+my_time = time.time() - start
+print(
+    f"{recipe.steps} steps: the library's in {library_time:.0f} s, yours in {my_time:.0f} s; "
+    f"2000 at the library's pace: {library_time / recipe.steps * 2000 / 60:.0f} min"
 )
-print(f"{recipe.steps} steps in {time.time() - start:.0f} s")
+early = min(4, recipe.steps)
+for key in ("d", "g"):
+    gaps = [abs(a[key] - b[key]) for a, b in zip(history, my_history)]
+    print(
+        f"{key}: the library's last {history[-1][key]:.4f}, yours {my_history[-1][key]:.4f}; "
+        f"largest difference over the first {early} steps {max(gaps[:early]):.1e}, "
+        f"over all {len(gaps)} {max(gaps):.1e}"
+    )
+gaps = [(a - b).abs().max().item() for a, b in zip(field.parameters(), my_field.parameters())]
+print(f"the two fields' weights after the run differ by at most {max(gaps):.1e}")
+
+# %% [markdown]
+# If your functions pass their checks, the first steps agree to float rounding, about
+# $10^{-7}$. Later the two runs drift apart, and that is no sign of a bug: two runs of the
+# library itself differ in the last bits (sums over threads are not reproducible to the bit),
+# and a GAN's two players amplify any difference, step after step. A step that disagrees from
+# the start is a bug. The shipped runs' curves:
+
+# %% tags=["experiment"]
 shipped = {name: stage.load(path) for name, path in stage.CHECKPOINTS.items()}
 fig, axes = plt.subplots(1, 3, figsize=(13, 3))
 smooth = lambda v: np.convolve(v, np.ones(25) / 25, "valid")
 for name, (_, _, h) in shipped.items():
     axes[0].plot(smooth([x["normal"] for x in h]), lw=0.8, label=f"shipped, {name}")
-axes[0].plot([x["normal"] for x in history], lw=0.6, label="this run")
+axes[0].plot([x["normal"] for x in history], lw=0.6, label="the short run above")
 axes[0].set_title("1 - cos")
 axes[0].legend(fontsize=8)
 h = shipped["adversarial"][2]
@@ -558,7 +764,7 @@ show(maps, [f"detail code of subject {d}" for d in range(len(maps))], crop=torso
 #
 # normalised. At $n = n_{coarse}$, $\gamma = 1$; at 90 degrees, $\gamma = e^{-3.125} = 0.044$.
 #
-# **Exercise 4.** Write `aggregate_normals(n, n_coarse, sigma)`: unit normals (..., 3) each;
+# **Exercise 5.** Write `aggregate_normals(n, n_coarse, sigma)`: unit normals (..., 3) each;
 # returns unit normals (..., 3).
 
 
@@ -625,7 +831,7 @@ print(
 # $\Sigma_a^{1/2} \Sigma_b \Sigma_a^{1/2}$, and the trace of the square root is the sum of
 # their square roots.
 #
-# **Exercise 5.** Write `frechet_distance(a, b)`: features a (N, D), b (M, D); returns a number.
+# **Exercise 6.** Write `frechet_distance(a, b)`: features a (N, D), b (M, D); returns a number.
 # Use the unbiased covariance (`torch.cov`, features as the columns) in float64.
 
 
@@ -721,14 +927,15 @@ print("closest to the real maps on the high-pass features, first to last:", ", "
 # %% [markdown]
 # Read the table row by row against the floor (held-out real people, 1.0 in each column):
 #
-# - **Without wrinkles.** With 32 held-out people (`python -m pipeline ablation`), the
-#   high-pass features put the smoothed real maps at 1.8 times the floor, and the world's
-#   network at 1.0: a metric can only see what its features were made to see, and the world's
-#   network was made to read garments and poses. With this notebook's few people the floor is
-#   itself noisy (fast mode's 2 can put the smoothed maps below it).
+# - **Without wrinkles.** A metric of detail must put the smoothed real maps above the floor.
+#   `python -m pipeline ablation` measures it on 32 held-out people (`out/gdna_ablation.md`):
+#   the high-pass features do, and the world's network puts them at the floor. A metric can
+#   only see what its features were made to see, and the world's network was made to read
+#   garments and poses. With this notebook's few people the floor is itself noisy (fast mode's
+#   2 people can put the smoothed maps below it).
 # - **The three normals.** gDNA's ablation (supp. Fig. 9) finds the adversarial detail closest
 #   to real scans, before the coarse shape and the cosine-only detail; the last line printed is
-#   this run's order on the high-pass features. `python -m pipeline ablation` (24 new people;
+#   the order on this notebook's people, on the high-pass features. `python -m pipeline ablation` (24 new people;
 #   its values in `out/gdna_ablation.md`) reproduces gDNA's order on the training people: on
 #   the high-pass features the adversarial detail is closest to their real maps, then the
 #   coarse shape, then the cosine-only detail. On new people it does not: the coarse shape is
@@ -751,7 +958,7 @@ print("closest to the real maps on the high-pass features, first to last:", ", "
 # the held-out scans' maps minus the same scans without their wrinkles. A detail model also
 # corrects the coarse shape at large scales (a skirt's flare, a shoulder), and that power can
 # outweigh the wrinkles' even after the high-pass; the peak within the detail band, up to
-# `DETAIL_BAND` = 16 pixels (27 cm), leaves it out.
+# `DETAIL_BAND` = 16 pixels (the cell prints it in centimetres), leaves it out.
 
 # %% tags=["experiment"]
 added = {name: (own_maps[name], own_maps["coarse"]) for name in stage.CHECKPOINTS}
@@ -764,6 +971,7 @@ for name, (maps, base) in added.items():
         f"{name}: peak at {peak_wavelength(frequencies, power):.1f} pixels over the whole "
         f"spectrum, {peak_wavelength(frequencies, power, DETAIL_BAND):.1f} within the detail band"
     )
+print(f"the detail band: up to {DETAIL_BAND} pixels, {DETAIL_BAND * pixel_cm:.0f} cm")
 plt.axvline(DETAIL_BAND, color="k", lw=0.5, ls="--")
 plt.xlabel("wavelength (pixels)")
 plt.ylabel("power of what is added")
@@ -791,6 +999,71 @@ plt.show()
 # | code regulariser | Eq. 9, $10^{-3}$, printed on $z_{shape}$ | $10^{-3}$ on $z_{detail}$, the code this stage trains |
 # | optimiser | Adam, $2 \times 10^{-3}$ (Sec. 1.2) | Adam (0, 0.99), $2 \times 10^{-3}$ |
 # | FID | pytorch-fid's Inception, 500 samples x 18 = 9000 fakes against 588 x 18 = 10584 reals (Sec. 2.1) | a fixed random network, 144 against 288 |
-# | training | about 1.5 days on 4 GPUs (the official README) | 28 minutes with two threads |
+# | training | about 1.5 days on 4 GPUs (the official README) | 2000 steps on two CPU threads |
 #
 # Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.
+#
+# ## Recap
+#
+# - A per-pixel loss is minimised by the average of what it cannot predict; detail of random
+#   phase averages to flat. A discriminator asks whether the output looks real instead.
+# - The non-saturating losses are softplus terms of the logits; R1 penalises the
+#   discriminator's gradient on real maps, lazily: every $k$ steps with $k$ times the weight.
+# - A GAN step is two steps: the discriminator's on detached fakes, then the generator's
+#   through a discriminator whose weights take no gradient.
+# - Normals move under blend skinning with $M^{-T}$, not $M$; they differ where bones blend.
+# - Detail is measured, not only shown: the power spectrum says at which wavelengths a model
+#   adds structure, and a Frechet distance is only as good as the features it compares.
+#
+# ## Questions (ungraded)
+#
+# 1. The toy's regressor is flat. What would an L1 regressor learn on the same data, and why?
+# 2. Lazy R1 changes the penalty's weight on the steps it is on but not its average. Why can
+#    that be harmless for the discriminator's training, and when might it not be?
+# 3. Your step freezes the discriminator during the generator's step. What would go wrong, and
+#    when, if it did not and the next discriminator step did not zero its gradients?
+# 4. The discriminator in this chapter stayed near chance. Which change to the data, the
+#    resolution or the discriminator would you try first to give it something to see, and how
+#    would you measure whether it helped?
+# 5. The world's feature network cannot tell wrinkled maps from smoothed ones. How would you
+#    build features that can, without using the wrinkles' own parameters as labels?
+#
+# ## References
+#
+# - Chen et al., gDNA: Towards Generative Detailed Neural Avatars, 2022,
+#   [arXiv:2201.04123](https://arxiv.org/abs/2201.04123): the detail stage (supp. Eqs. 5-10),
+#   the normal aggregation (supp. Eq. 11), the ablation of supp. Fig. 9 and the 18 views of
+#   supp. Sec. 1.2.
+# - Goodfellow et al., Generative Adversarial Networks, 2014,
+#   [arXiv:1406.2661](https://arxiv.org/abs/1406.2661): the non-saturating generator loss.
+# - Mescheder et al., Which Training Methods for GANs do actually Converge?, 2018,
+#   [arXiv:1801.04406](https://arxiv.org/abs/1801.04406): the R1 penalty on real data.
+# - Karras et al., Analyzing and Improving the Image Quality of StyleGAN (StyleGAN2), 2020,
+#   [arXiv:1912.04958](https://arxiv.org/abs/1912.04958): lazy regularisation and the
+#   discriminator's blocks.
+# - Heusel et al., GANs Trained by a Two Time-Scale Update Rule Converge to a Local Nash
+#   Equilibrium, 2017, [arXiv:1706.08500](https://arxiv.org/abs/1706.08500): the Frechet
+#   distance between feature Gaussians (FID).
+# - Chen et al., SNARF, 2021, [arXiv:2104.03953](https://arxiv.org/abs/2104.03953): the
+#   deformer through which the coarse shape is posed and ray marched.
+#
+# ## Design notes
+#
+# Lessons from building this chapter's world and models, for anyone who changes them.
+#
+# - **Check the detail against the sensor before training.** The world's wrinkles were first
+#   shorter than 4 pixels a period of the 128 x 128 maps: aliased, they showed as a fine
+#   checked texture that no model could learn. The wrinkles were lengthened until the
+#   spectrum of section 2 put their peak above 4 pixels; `tests/test_spectrum.py` holds them
+#   there.
+# - **Give the field no frequencies the maps cannot show.** Detail models with a ninth encoding
+#   frequency, trained on those first wrinkles, drew stripes: what the adversarial one added
+#   peaked at a wavelength well under the scans' wrinkles' (measured with
+#   `pipeline.detail_metrics.detail_wavelengths`). Eight frequencies reach the shortest
+#   wrinkle and stop there (section 4's printout).
+# - **Hide from the discriminator what the generator cannot change.** A discriminator that
+#   sees the coarse outline pushes the field to paint over outline errors; cutting both maps to
+#   the pixels both cover (`shared_figure`) removes that signal.
+
+# %%
+print(f"the notebook ran in {(time.time() - notebook_start) / 60:.1f} min")

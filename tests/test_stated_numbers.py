@@ -25,6 +25,8 @@ def _cell(tmp_path, text: str, code: str = "x = 1") -> Path:
         ("# Maps of 128 x 128 pixels.", []),
         ("# $\\sigma = 0.25$ and `lr = 3e-3`.", []),
         ("# Reading and exercises: 20 min (an estimate).", []),
+        ("# 2000 steps took 28 min.", ["28 min"]),
+        ("# R1 (Mescheder 2018) at 0.5 per pixel.", []),
     ],
 )
 def test_what_counts_as_a_stated_result(tmp_path, text, found):

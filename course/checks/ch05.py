@@ -261,6 +261,257 @@ def check_frechet(frechet_distance) -> str:
     return "|mu_a - mu_b|^2 + tr(S_a + S_b - 2 (S_a S_b)^1/2), as scipy's sqrtm gives it"
 
 
+def _ref_gan_losses(real_logits, fake_logits):
+    """The check's own L_D and L_G, passed to the student's capstone (not theirs)."""
+    softplus = torch.nn.functional.softplus
+    return softplus(fake_logits).mean() + softplus(-real_logits).mean(), softplus(
+        -fake_logits
+    ).mean()
+
+
+def _ref_r1(discriminator, real):
+    real = real.detach().requires_grad_(True)
+    (grad,) = torch.autograd.grad(discriminator(real).sum(), real, create_graph=True)
+    return grad.square().flatten(1).sum(1).mean()
+
+
+def _tiny_gan(seed):
+    """A generator from (B, 4) noise to (B, 2, 4, 4) images and a discriminator to (B,) logits."""
+    torch.manual_seed(seed)
+    nn = torch.nn
+    generator = nn.Sequential(nn.Linear(4, 32), nn.Tanh(), nn.Unflatten(1, (2, 4, 4))).double()
+    discriminator = nn.Sequential(
+        nn.Flatten(), nn.Linear(32, 6), nn.Tanh(), nn.Linear(6, 1), nn.Flatten(0)
+    ).double()
+    return generator, discriminator
+
+
+def _flat(parameters):
+    return torch.cat([p.detach().flatten() for p in parameters])
+
+
+def _reference_step(state, step, real, z, gamma, every, extra, r1_weight=None, d_first=True):
+    """Losses, the parameters after one D and one G step (SGD), and D's gradient of its step;
+    r1_weight overrides gamma / 2 * every on R1 steps (for the hints), d_first False takes the
+    generator's step with the discriminator before its step."""
+    generator, discriminator = _tiny_gan(0)
+    generator.load_state_dict(state[0])
+    discriminator.load_state_dict(state[1])
+    lr = 0.1
+    fake = generator(z)
+    d_loss, _ = _ref_gan_losses(discriminator(real), discriminator(fake.detach()))
+    loss, out = d_loss, {"d": d_loss.item()}
+    weight = (gamma / 2 * every if r1_weight is None else r1_weight) if step % every == 0 else 0
+    if step % every == 0:
+        penalty = _ref_r1(discriminator, real)
+        loss = loss + weight * penalty
+        out["r1"] = penalty.item()
+    d_params = list(discriminator.parameters())
+    d_grads = torch.autograd.grad(loss, d_params)
+    before = [p.detach().clone() for p in d_params]
+    with torch.no_grad():
+        for p, g in zip(d_params, d_grads):
+            p -= lr * g
+    if not d_first:
+        with torch.no_grad():
+            for p, b in zip(d_params, before):
+                p.copy_(b)
+    g_loss = _ref_gan_losses(discriminator(real), discriminator(fake))[1]
+    out["g"] = g_loss.item()
+    total = g_loss + (extra(fake) if extra is not None else 0)
+    g_params = list(generator.parameters())
+    g_grads = torch.autograd.grad(total, g_params)
+    with torch.no_grad():
+        for p, g in zip(g_params, g_grads):
+            p -= lr * g
+        if not d_first:
+            for p, g in zip(d_params, d_grads):
+                p -= lr * g
+    return out, _flat(d_params), _flat(g_params), _flat(d_grads)
+
+
+def check_gan_step(detail_gan_step) -> str:
+    gamma, every = 10.0, 4
+    g = torch.Generator().manual_seed(5)
+    real = torch.randn(6, 2, 4, 4, generator=g, dtype=torch.float64)
+    z = torch.randn(5, 4, generator=g, dtype=torch.float64)
+    generator, discriminator = _tiny_gan(0)
+    state = (
+        {k: v.clone() for k, v in generator.state_dict().items()},
+        {k: v.clone() for k, v in discriminator.state_dict().items()},
+    )
+    cases = (
+        (0, lambda fake: (fake - 0.3).square().mean(), "step 0 (an R1 step, with extra_loss)"),
+        (3, None, "step 3 (no R1, extra_loss None)"),
+    )
+    for step, extra, where in cases:
+        generator, discriminator = _tiny_gan(0)
+        generator.load_state_dict(state[0])
+        discriminator.load_state_dict(state[1])
+        g_opt = torch.optim.SGD(generator.parameters(), lr=0.1)
+        d_opt = torch.optim.SGD(discriminator.parameters(), lr=0.1)
+        passes = [0]
+        first = next(generator.parameters())  # counts the backward passes into G
+        hooks = [first.register_hook(lambda grad: passes.__setitem__(0, passes[0] + 1))]
+        try:
+            logs = call(
+                "detail_gan_step",
+                detail_gan_step,
+                step,
+                generator,
+                discriminator,
+                g_opt,
+                d_opt,
+                real,
+                z,
+                _ref_gan_losses,
+                _ref_r1,
+                gamma,
+                every,
+                extra,
+            )
+        except CheckFailed as error:
+            if "second time" in str(error):
+                raise CheckFailed(
+                    f"{where}: the discriminator's loss backpropagated into the generator's "
+                    "graph and freed it, so the generator's step could not use it "
+                    f"({str(error).split('. ')[0]}). Give the discriminator fake.detach() in "
+                    "its step: the fakes are its data, not something it trains."
+                ) from None
+            raise
+        finally:
+            for hook in hooks:
+                hook.remove()
+        want, d_after, g_after, d_grad = _reference_step(state, step, real, z, gamma, every, extra)
+        if not isinstance(logs, dict) or not {"d", "g"} <= set(logs):
+            raise CheckFailed(
+                f"{where}: detail_gan_step should return a dict with 'd' and 'g' (and 'r1' on "
+                f"the R1 steps), got {type(logs).__name__}"
+                + (f" with keys {sorted(logs)}" if isinstance(logs, dict) else "")
+            )
+        if passes[0] != 1:
+            raise CheckFailed(
+                f"{where}: gradients reached the generator's weights {passes[0]} times, "
+                "expected once (its own step). The discriminator's step should see the fakes "
+                "detached (fake.detach()): its loss trains D only."
+            )
+        if ("r1" in want) != ("r1" in logs):
+            raise CheckFailed(
+                f"{where}, r1_every {every}: "
+                + (
+                    "R1 should be computed here (step % r1_every == 0, step 0 included) and "
+                    "returned as logs['r1']"
+                    if "r1" in want
+                    else "R1 is lazy: it is computed only when step % r1_every == 0, not here"
+                )
+            )
+        for key in [k for k in want if k != "g"]:
+            got = _number(f"logs['{key}']", logs[key])
+            if abs(got - want[key]) > 1e-6 * max(1.0, abs(want[key])):
+                hint = {
+                    "d": " It is L_D without R1, on D(real) and D(fake) before D's step.",
+                    "r1": " It is the penalty itself, before the weight gamma / 2 * r1_every.",
+                    "g": " It is L_G on D(fake) after D's step.",
+                }[key]
+                if key == "g":
+                    before = _reference_step(
+                        state, step, real, z, gamma, every, extra, d_first=False
+                    )[0]["g"]
+                    if abs(got - before) < 1e-6 * max(1.0, abs(before)):
+                        hint = (
+                            " That is L_G with the discriminator before its step: take the "
+                            "generator's step after d_opt.step(), on D(fake) computed again."
+                        )
+                raise CheckFailed(
+                    f"{where}: logs['{key}'] = {got:.6f}, expected {want[key]:.6f}.{hint}"
+                )
+        if not all(p.requires_grad for p in discriminator.parameters()):
+            raise CheckFailed(
+                f"{where}: the discriminator's weights are left frozen (requires_grad False): "
+                "set requires_grad_(True) again after the generator's step"
+            )
+        got = _flat(discriminator.parameters())
+        if not torch.allclose(got, d_after, atol=1e-9):
+            hint = " Expected D to descend L_D + gamma / 2 * r1_every * R1 on the R1 steps."
+            for weight, what in (
+                (
+                    gamma / 2,
+                    "gamma / 2: the lazy R1 must be scaled by the interval, gamma / 2 * r1_every",
+                ),
+                (
+                    gamma * every,
+                    "gamma * r1_every: the weight is gamma / 2 * r1_every (gamma / 2 a step "
+                    "on average)",
+                ),
+                (gamma, "gamma: the weight is gamma / 2 * r1_every"),
+                (0.0, "0: R1 was not added to the discriminator's loss"),
+            ):
+                alt = _reference_step(state, step, real, z, gamma, every, extra, r1_weight=weight)[
+                    1
+                ]
+                if step % every == 0 and torch.allclose(got, alt, atol=1e-9):
+                    hint = f" That is R1 weighted {what}."
+            if torch.allclose(got, _flat(state[1].values()), atol=0):
+                hint = " The discriminator did not move: call d_opt.step() after its backward."
+            raise CheckFailed(
+                f"{where}: the discriminator's weights after the step are off by "
+                f"{float((got - d_after).abs().max()):.3g}.{hint}"
+            )
+        for p, start, stop in zip(discriminator.parameters(), *_offsets(discriminator)):
+            grad = p.grad
+            if grad is None or not grad.abs().max() > 0:
+                continue
+            if not torch.allclose(grad.flatten(), d_grad[start:stop], atol=1e-9):
+                raise CheckFailed(
+                    f"{where}: after the step the discriminator's weights hold gradients of the "
+                    "generator's loss. Freeze D during the generator's step "
+                    "(discriminator.requires_grad_(False), then True again): L_G trains the "
+                    "generator only, and a D step that does not zero its gradients first would "
+                    "climb L_G."
+                )
+        for key in ["g"]:
+            got = _number(f"logs['{key}']", logs[key])
+            if abs(got - want[key]) > 1e-6 * max(1.0, abs(want[key])):
+                hint = {
+                    "d": " It is L_D without R1, on D(real) and D(fake) before D's step.",
+                    "r1": " It is the penalty itself, before the weight gamma / 2 * r1_every.",
+                    "g": " It is L_G on D(fake) after D's step.",
+                }[key]
+                if key == "g":
+                    before = _reference_step(
+                        state, step, real, z, gamma, every, extra, d_first=False
+                    )[0]["g"]
+                    if abs(got - before) < 1e-6 * max(1.0, abs(before)):
+                        hint = (
+                            " That is L_G with the discriminator before its step: take the "
+                            "generator's step after d_opt.step(), on D(fake) computed again."
+                        )
+                raise CheckFailed(
+                    f"{where}: logs['{key}'] = {got:.6f}, expected {want[key]:.6f}.{hint}"
+                )
+        got = _flat(generator.parameters())
+        if not torch.allclose(got, g_after, atol=1e-9):
+            hint = (
+                " Add extra_loss(fake) to L_G in the generator's step."
+                if extra is not None
+                and torch.allclose(
+                    got, _reference_step(state, step, real, z, gamma, every, None)[2], atol=1e-9
+                )
+                else " Expected one g_opt step down L_G + extra_loss(fake), D after its step."
+            )
+            raise CheckFailed(
+                f"{where}: the generator's weights after the step are off by "
+                f"{float((got - g_after).abs().max()):.3g}.{hint}"
+            )
+    return "D on L_D + gamma/2 * r1_every * R1 every r1_every steps, fakes detached; then G on L_G"
+
+
+def _offsets(module):
+    sizes = [p.numel() for p in module.parameters()]
+    stops = list(np.cumsum(sizes))
+    return [0, *stops[:-1]], stops
+
+
 EXERCISES = {
     "gan_losses": Exercise(
         "gan_losses", "gan_losses", 2, check_gan_losses, _REFERENCE, "the non-saturating GAN losses"
@@ -273,6 +524,14 @@ EXERCISES = {
         check_skin_normals,
         _REFERENCE,
         "normals under blend skinning",
+    ),
+    "gan_step": Exercise(
+        "gan_step",
+        "detail_gan_step",
+        3,
+        check_gan_step,
+        _REFERENCE,
+        "one D and one G step with lazy R1 (capstone)",
     ),
     "aggregate": Exercise(
         "aggregate", "aggregate_normals", 2, check_aggregate, _REFERENCE, "gDNA's Eq. 11"
