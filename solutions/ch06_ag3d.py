@@ -26,7 +26,8 @@
 # | 2 | `composite`: the volume rendering equation, discretised | 2 |
 # | 3 | `sample_pdf`: importance sampling by the inverse CDF | 2 |
 # | 4 | `body_ray_bounds`: where each ray passes near the body (empty-space skipping) | 2 |
-# | 5 | `idw_weights`: canonical skinning weights from the body model | 2 |
+# | 5 | `render_triplane_rays`: EG3D's two-pass renderer from your four pieces (capstone) | 3 |
+# | 6 | `idw_weights`: canonical skinning weights from the body model | 2 |
 #
 # **What the exercises may not call.** Using the reference in an exercise cell scores zero for
 # that exercise:
@@ -34,22 +35,46 @@
 # - modules: `avatarlib` (importing it, or anything reached through it);
 # - functions and classes: the library's `sample_triplanes`, `composite`, `sample_pdf`,
 #   `body_ray_bounds`, `VertexWeights` and `WeightGrid`, and scipy's k-d tree `cKDTree`, however
-#   they are imported or reached.
+#   they are imported or reached; in the capstone also `render_rays`, `stratified_depths` and
+#   `importance_depths` (the capstone calls the four pieces through its `parts` argument).
 #
 # `torch` (`F.grid_sample` included) and `numpy` are yours to use. Names you choose yourself
 # are always fine: a variable `composite = ...` inside a helper, or a helper of your own called
 # `sample_pdf`, is your code, not the reference.
 #
 # `AVATAR_FAST=1` runs everything fast.
+#
+# **Objectives.** After this chapter you can:
+# - derive the discretised volume rendering equation (midpoint rule, exclusive transmittance)
+#   and write it;
+# - write a triplane lookup, inverse-CDF importance sampling and per-ray bounds around a body;
+# - assemble EG3D's two-pass renderer from those pieces and check it against the library's;
+# - explain why AG3D takes its skinning weights in canonical space, and measure what that does
+#   to a skirt;
+# - read a 3D-aware GAN's training curves and its closing measurement against a floor.
+#
+# **Prerequisites.** Chapter 2 (LBS, root finding from posed to canonical space: the deformer
+# here is chapter 2's, with weights from the body model); chapter 5 (the Frechet distance, a
+# GAN's losses). The maths: bilinear interpolation, the exponential of an integral, a CDF and
+# its inverse, a ray-sphere intersection.
+#
+# **Time** (an estimate): section 1, 10 min; section 2, 20 min; section 3, 30 min; section 4,
+# 30 min; section 5, 20 min; section 6 (capstone), 40 min; section 7, 20 min; section 8,
+# 30 min; section 9, 20 min; about 3.7 h in all, plus the notebook's own running time in
+# student mode (printed at the end).
 
 # %%
 from course import setup_notebook
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
+import json
 import math
 import os
 import time
+from types import SimpleNamespace
+
+START = time.time()
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -61,7 +86,7 @@ from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
 from avatarlib.rasterize import pixel_rays
 from avatarlib.volume_rendering import importance_depths, render_rays, stratified_depths
-from course.checks.ch06 import check
+from course.checks.ch06 import LIBRARY_PARTS, check
 from data_synth import images as collection
 from data_synth.body import stick_figure_body
 from data_synth.poses import walk
@@ -102,7 +127,7 @@ def show(images, titles=None, size=1.8, normals=False):
 # spread), the rest are uniform. The models below learn from 256 people x 4 photographs, at
 # 64 x 64 (their raw renders are 32 x 32, super-resolved by two).
 
-# %%
+# %% tags=["experiment"]
 data = ag3d.image_data(PEOPLE)
 show(data.rgb[:8], [f"person {i // 4}" for i in range(8)])
 show(data.normals[:8], normals=True)
@@ -133,6 +158,39 @@ print(
 # **averages** the planes where most write-ups say "sum". Coordinates are scaled by 2 / box into
 # `grid_sample`'s [-1, 1]; the first coordinate of each pair indexes the plane's width.
 #
+# The projection, drawn: a point x in the cube (black) and its three feet on the planes, each
+# plane drawn on the face of the cube it is read from.
+
+# %% tags=["experiment"]
+point = np.array([0.55, 0.6, 0.45])  # (x, y, z) in a unit cube, y up
+fig = plt.figure(figsize=(3.6, 3.4))
+ax = fig.add_subplot(projection="3d")
+show3d = lambda p: (p[..., 0], p[..., 2], p[..., 1])  # matplotlib's vertical axis is our y
+square = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]])
+faces = {  # plane: the axis it holds at 0, its two coordinates, colour
+    "(x, y)": (2, (0, 1), "tab:blue"),
+    "(x, z)": (1, (0, 2), "tab:orange"),
+    "(z, y)": (0, (2, 1), "tab:green"),
+}
+for name, (held, (i, j), colour) in faces.items():
+    corners = np.zeros((5, 3))
+    corners[:, i], corners[:, j] = square[:, 0], square[:, 1]
+    ax.plot(*show3d(corners), color=colour, lw=1)
+    foot = point.copy()
+    foot[held] = 0.0
+    ax.plot(*show3d(np.stack([point, foot])), "--", color=colour, lw=1)
+    ax.scatter(*show3d(foot), color=colour, s=20)
+    ax.text(*show3d(foot + 0.05), f"F{name}", color=colour, fontsize=8)
+ax.scatter(*show3d(point), color="k", s=25)
+ax.text(*show3d(point + 0.06), "x", fontsize=9)
+ax.set_xlabel("x")
+ax.set_ylabel("z")
+ax.set_zlabel("y")
+ax.view_init(elev=20, azim=-60)
+ax.set_title("f(x): the mean of the three lookups", fontsize=9)
+plt.show()
+
+# %% [markdown]
 # **Exercise 1.** Write `sample_triplanes(planes, x, box)`: planes (B, 3, C, R, R), points
 # (B, N, 3) in the cube of side `box` around the origin -> mean features (B, N, C). Use
 # `F.grid_sample` with `mode="bilinear"`, `padding_mode="zeros"`, `align_corners=False`.
@@ -202,7 +260,10 @@ plt.show()
 #
 # **Exercise 2.** Write `composite(depths, density, values, white_background)`: depths (R, N)
 # sorted, density (R, N) >= 0, values (R, N, C) -> (colour (R, C), opacity (R,), weights
-# (R, N - 1)).
+# (R, N - 1)). With `white_background=True` the colour is C above with c_bg = 1; with
+# `white_background=False` it is $\sum_i w_i \bar c_i$ alone (a black background, c_bg = 0:
+# nothing is added), which is what the coarse pass of section 6 uses, since only its weights
+# matter. The opacity and the weights are the same in both cases.
 
 
 # %%
@@ -235,7 +296,7 @@ check("composite", composite)
 # 1.5 m the slab's faces fall between samples, and the curve comes out in steps of a sample
 # spacing (the midpoint rule counts each face's interval at half density).
 
-# %%
+# %% tags=["experiment"]
 thickness = torch.linspace(0.02, 1.0, 50, dtype=torch.float64)
 fig, ax = plt.subplots(figsize=(4.2, 2.6))
 for n in (16, 256):
@@ -263,7 +324,25 @@ plt.show()
 #
 # **Exercise 3.** Write `sample_pdf(bins, weights, u)`: bin edges (R, M + 1), weights (R, M)
 # >= 0, uniforms u (R, n) in [0, 1) -> depths (R, n) with the piecewise-constant density
-# proportional to the weights.
+# proportional to the weights. The weights need not sum to one (add 1e-5 to each before
+# normalising, as the library does, so that all-zero weights give a uniform density).
+#
+# <details><summary>Hint 1</summary>
+# Normalise the weights to a pdf (each row sums to one), then cumulate it into a CDF of M + 1
+# values that starts at 0 and ends at 1 (set the last to exactly 1: rounding).
+# </details>
+#
+# <details><summary>Hint 2</summary>
+# <code>torch.searchsorted(cdf, u, right=True)</code> gives, for each u, the index k of the first
+# CDF value above it: u lies in interval k - 1, between cdf[k - 1] and cdf[k] (clamp k to
+# 1 .. M so that u = 0 and u near 1 stay inside). <code>gather</code> reads those two CDF values
+# and the two bin edges along each row.
+# </details>
+#
+# <details><summary>Hint 3</summary>
+# Inside the interval the CDF is linear: the depth is b0 + (u - c0) / (c1 - c0) (b1 - b0);
+# clamp c1 - c0 away from zero, for intervals of zero weight.
+# </details>
 
 
 # %%
@@ -328,7 +407,7 @@ plt.show()
 # code uses 0.12 m), and so does this course; the rest are given zero density without a network
 # call. This course also bounds each ray to the stretch where it passes that close to the body,
 # so that the samples are spent where the body is (AG3D's released code samples a fixed depth
-# slab, +-0.3 m around the body's plane).
+# slab around the body's plane).
 #
 # For a ray o + t d and a sphere of radius r around p: with s = d . (p - o) the depth of p along
 # the ray and q^2 = |p - o|^2 - s^2 its squared distance from the ray, the ray crosses the sphere
@@ -366,7 +445,8 @@ check("ray_bounds", body_ray_bounds)
 # %% [markdown]
 # What skipping saves on the shipped model, for four people from the collection's cameras: the
 # plain renderer (one sphere around the whole body, every sample evaluated), skipping alone
-# (the same samples, so the image should not change) and skipping with the body's ray bounds.
+# (the same samples: only which points are evaluated differs) and skipping with the body's
+# ray bounds.
 
 # %% tags=["experiment"]
 skip = ag3d_measure.skipping(model, data, count=2 if FAST else 4)
@@ -376,20 +456,214 @@ for name, row in skip.items():
     print(
         f"| {name} | {row['evaluations']:.0f} | {row['rays_per_second']:.0f} | {row['psnr']:.1f} |"
     )
+fewer = skip["plain"]["evaluations"] / skip["skipping"]["evaluations"]
+faster = skip["skipping"]["rays_per_second"] / skip["plain"]["rays_per_second"]
+print(f"skipping evaluates {fewer:.1f} times fewer points, {faster:.1f} times the rays per second")
+# where the pictures differ: one person, plain and skipping, the same samples
+with torch.no_grad():
+    z1 = torch.randn(1, model.config.latent_dim, generator=torch.Generator().manual_seed(0))
+    planes1, w1 = model.generator(z1)
+    haze = {
+        name: model.render(
+            planes1,
+            w1,
+            data.bones[:1],
+            data.cameras[:1],
+            skip=flag,
+            bounds="sphere",
+            generator=torch.Generator().manual_seed(0),
+        ).opacity[0]
+        for name, flag in (("plain", False), ("skipping", True))
+    }
+hazy = (haze["plain"] > 0.1) & (haze["skipping"] < 0.01)
 print(
-    f"skipping evaluates {skip['plain']['evaluations'] / skip['skipping']['evaluations']:.1f} "
-    "times fewer points"
+    f"one person: {int(hazy.sum())} of {hazy.numel()} pixels have opacity above 0.1 in the plain "
+    f"image and below 0.01 with skipping; total opacity {float(haze['plain'].sum()):.0f} "
+    f"(plain) against {float(haze['skipping'].sum()):.0f} (skipping)"
+)
+if not FAST:  # the trends the text states
+    assert fewer > 3 and faster > 1.5, "skipping no longer saves most of the work"
+    assert hazy.sum() > 0 and haze["plain"].sum() > haze["skipping"].sum(), "no haze any more"
+    assert (
+        skip["skipping"]["evaluations"]
+        < skip["skipping + body bounds"]["evaluations"]
+        < skip["plain"]["evaluations"]
+    ), "the body's bounds no longer sit between skipping and the plain renderer"
+
+# %% [markdown]
+# Skipping alone evaluates several times fewer points and renders several times the rays per
+# second. It also changes the picture (its PSNR against the plain renderer is low): with every
+# sample evaluated, the plain renderer finds a faint haze away from the body, pixels with
+# some opacity where skipping's image has none. The model was trained with skipping on, so
+# nothing ever taught its field to be empty there: skipping is part of the model, not only a
+# speed-up. The body's ray bounds spend more evaluations than skipping alone (the samples now
+# fall on the body rather than in the empty sphere) for a sharper picture of the same field.
+
+# %% [markdown]
+# ## 6. The renderer, assembled (capstone)
+#
+# The four pieces make EG3D's renderer (`avatarlib.volume_rendering.render_rays`, the one the
+# model of section 8 uses). For the rays of one person's triplane field:
+#
+# 1. **bounds**: `near, far` from `body_ray_bounds` around the body's points (a ray that misses
+#    has near = far = 0: all its samples sit at one depth, every interval has length zero, and
+#    it comes out empty and white with no special case);
+# 2. **coarse depths**, stratified: $t_k = \mathrm{near} + (k + u_k)\,(\mathrm{far} -
+#    \mathrm{near}) / (n_c - 1)$ for $k = 0, \dots, n_c - 1$, $u_k$ uniform in [0, 1) (EG3D's
+#    jitter; the last depth may pass `far` by up to a step);
+# 3. **evaluate**: the points o + t d, their triplane features (`sample_triplanes`, all points
+#    of all rays as one batch of one person), then `decoder(features, points)` -> density and
+#    colour;
+# 4. **fine depths**: composite the coarse samples (on black: only their weights are used), blur
+#    the weights as EG3D does (a max-pool of 2 with padding 1, then an average-pool of 2, both of
+#    stride 1, then + 0.01) and draw `fine` depths from them with `sample_pdf`, the coarse depths
+#    being the bin edges;
+# 5. **merge**: evaluate the fine samples, sort both sets together by depth (densities and
+#    colours reordered alike) and composite on white;
+# 6. **depth map**: the weights' mean interval midpoint, $\sum_i w_i m_i / \text{opacity}$ with
+#    $m_i = (t_i + t_{i+1}) / 2$, and the ray's last depth where the opacity is below 1e-8.
+#
+# **Exercise 5 (capstone).** Write `render_triplane_rays(planes, decoder, box, origin,
+# directions, body_points, radius, coarse, fine, generator, parts)`: planes (1, 3, C, R, R) in
+# the cube of side `box`; `decoder(features (M, C), points (M, 3))` -> (density (M,), colour
+# (M, K)); origin (3,), unit directions (R, 3), body points (S, 3), the skipping `radius`;
+# `coarse` and `fine` samples per ray -> (colour (R, K) on white, opacity (R,), depth (R,)).
+# Call the pieces through `parts` (`parts.sample_triplanes`, `parts.composite`,
+# `parts.sample_pdf`, `parts.body_ray_bounds`, in your exercises' signatures): the check passes
+# the library's, and the experiment below passes yours. So that the check can reproduce the
+# library's render exactly, draw the jitter first, as `torch.rand(R, coarse,
+# generator=generator, dtype=near.dtype)`, then the fine pass's uniforms, `torch.rand(R, fine,
+# generator=generator, dtype=near.dtype)`.
+#
+# <details><summary>Hint 1</summary>
+# Write a helper inside the function, <code>evaluate(t)</code>: depths (R, n) -> density (R, n)
+# and colour (R, n, K). It makes the points (R, n, 3) by broadcasting, flattens them to
+# (1, R n, 3) for <code>parts.sample_triplanes</code>, calls the decoder on the (R n, C)
+# features and the (R n, 3) points, and reshapes back. Both passes use it.
+# </details>
+#
+# <details><summary>Hint 2</summary>
+# The coarse weights are (R, coarse - 1), one per interval. <code>F.max_pool1d</code> and
+# <code>F.avg_pool1d</code> want a channel dimension: (R, 1, coarse - 1); the max-pool (kernel 2,
+# stride 1, padding 1) gives coarse values, the average-pool (kernel 2, stride 1) brings them
+# back to coarse - 1, one per interval again, which is what <code>sample_pdf(t0, w, u)</code>
+# needs with the coarse depths as edges.
+# </details>
+#
+# <details><summary>Hint 3</summary>
+# <code>t, order = torch.cat([t0, t1], 1).sort(1)</code> sorts the depths; the densities need
+# <code>.gather(1, order)</code> and the colours the same indices expanded over their last
+# dimension. Then <code>parts.composite(t, density, colour, True)</code> gives the colour, the
+# opacity and the weights the depth map needs.
+# </details>
+
+
+# %%
+# EXERCISE capstone
+def render_triplane_rays(
+    planes, decoder, box, origin, directions, body_points, radius, coarse, fine, generator, parts
+):
+    """(colour (R, K), opacity (R,), depth (R,)) of rays through one triplane field."""
+    # BEGIN SOLUTION
+    near, far, _ = parts.body_ray_bounds(origin, directions, body_points, radius)
+    R = len(directions)
+
+    def evaluate(t):  # depths (R, n) -> density (R, n), colour (R, n, K)
+        x = origin + t[..., None] * directions[:, None]  # (R, n, 3)
+        features = parts.sample_triplanes(planes, x.reshape(1, -1, 3), box)[0]
+        density, colour = decoder(features, x.reshape(-1, 3))
+        return density.view(t.shape), colour.view(*t.shape, -1)
+
+    jitter = torch.rand(R, coarse, generator=generator, dtype=near.dtype)
+    step = (far - near) / (coarse - 1)
+    t0 = near[:, None] + (torch.arange(coarse, dtype=near.dtype) + jitter) * step[:, None]
+    d0, c0 = evaluate(t0)
+    w = parts.composite(t0, d0, c0, False)[2]
+    w = F.max_pool1d(w[:, None], 2, 1, padding=1)
+    w = F.avg_pool1d(w, 2, 1)[:, 0] + 0.01
+    u = torch.rand(R, fine, generator=generator, dtype=near.dtype)
+    t1 = parts.sample_pdf(t0, w, u)
+    d1, c1 = evaluate(t1)
+    t, order = torch.cat([t0, t1], 1).sort(1)
+    density = torch.cat([d0, d1], 1).gather(1, order)
+    colour = torch.cat([c0, c1], 1).gather(1, order[..., None].expand(-1, -1, c0.shape[-1]))
+    values, opacity, weights = parts.composite(t, density, colour, True)
+    mid = (t[:, 1:] + t[:, :-1]) / 2
+    depth = torch.where(opacity > 1e-8, (weights * mid).sum(1) / opacity.clamp_min(1e-8), t[:, -1])
+    return values, opacity, depth
+    # END SOLUTION
+
+
+# %%
+check("capstone", render_triplane_rays)
+
+# %% [markdown]
+# Your renderer on your own pieces, beside the same renderer on the library's: the shipped
+# generator's person of section 2 in its canonical pose, seen from the front (colour and depth;
+# the density is the model's, the body's distance plus the learned residual, without the
+# deformer of section 7). Where every exercise of this chapter passes, the two agree to
+# rounding, and the difference printed is tiny.
+
+# %% tags=["experiment"]
+cfg = model.config
+_, rest_body = ag3d.canonical_body()
+centre = model.centre  # the planes' cube is centred on the canonical body
+
+
+def canonical_decoder(features, x):  # triplane features, points in the cube's frame
+    raw, rgb = model.decoder(features)
+    bound = torch.where(raw > 0, cfg.bound, cfg.inward)
+    sdf = model.prior(x + centre) + bound * torch.tanh(raw / bound)
+    return model.density(sdf), rgb[:, :3]
+
+
+front = collection.world_to_camera(0.0, 0.0)
+rays = pixel_rays(cfg.resolution, cfg.focal).reshape(-1, 3) @ front[:3, :3]
+eye = -front[:3, :3].T @ front[:3, 3] - centre
+mine = SimpleNamespace(
+    sample_triplanes=sample_triplanes,
+    composite=composite,
+    sample_pdf=sample_pdf,
+    body_ray_bounds=body_ray_bounds,
+)
+renders = {}
+tic = time.perf_counter()
+for name, parts in (("your pieces", mine), ("the library's pieces", LIBRARY_PARTS)):
+    with torch.no_grad():
+        rgb, alpha, depth = render_triplane_rays(
+            planes,
+            canonical_decoder,
+            cfg.box,
+            eye,
+            rays,
+            rest_body.vertices[0, ::10] - centre,
+            cfg.threshold,
+            cfg.coarse,
+            cfg.fine,
+            torch.Generator().manual_seed(0),
+            parts,
+        )
+    renders[name] = (rgb, alpha, depth)
+print(f"two renders of {len(rays)} rays in {time.perf_counter() - tic:.1f} s")
+side = cfg.resolution
+fig, axes = plt.subplots(1, 4, figsize=(7.2, 2.2))
+for k, (name, (rgb, alpha, depth)) in enumerate(renders.items()):
+    axes[2 * k].imshow(rgb.view(side, side, 3).clamp(0, 1).numpy())
+    axes[2 * k].set_title(f"{name}: colour", fontsize=7)
+    shown = torch.where(alpha > 0.5, depth, torch.nan).view(side, side)
+    axes[2 * k + 1].imshow(shown.numpy(), cmap="viridis")
+    axes[2 * k + 1].set_title("depth", fontsize=7)
+for ax in axes:
+    ax.axis("off")
+plt.show()
+(a_rgb, a_alpha, _), (b_rgb, b_alpha, _) = renders.values()
+print(
+    f"largest difference: colour {float((a_rgb - b_rgb).abs().max()):.2e}, "
+    f"opacity {float((a_alpha - b_alpha).abs().max()):.2e}"
 )
 
 # %% [markdown]
-# In this run (student mode, 4 people): 39 480 evaluations per image without skipping, 4 970
-# with it (7.9 times fewer) at 67 dB against the plain image, and 4.6 times the rays per second.
-# The body's ray bounds spend more evaluations (12 922: the samples now fall on the body rather
-# than in the empty sphere) for a sharper picture; their PSNR, 47.6 dB, measures a different
-# sampling of the same field, not an error.
-
-# %% [markdown]
-# ## 6. Skinning weights from the body model, and a skirt
+# ## 7. Skinning weights from the body model, and a skirt
 #
 # gDNA learned a canonical skinning field from scans. AG3D has no scans and takes the weights
 # from the body model: a canonical point gets the inverse-distance average of the weights of its
@@ -404,7 +678,7 @@ print(
 # the nearest posed vertices and inverts LBS with them; between the legs of a walking person
 # the nearest vertices belong to the other leg, and the skirt tears.
 #
-# **Exercise 5.** Write `idw_weights(x, vertices, weights, k)`: points (N, 3), vertices (V, 3),
+# **Exercise 6.** Write `idw_weights(x, vertices, weights, k)`: points (N, 3), vertices (V, 3),
 # their weights (V, J) -> (N, J), the inverse-distance average over the k nearest vertices
 # (clamp distances at 1e-9).
 
@@ -490,8 +764,10 @@ for name, sdf_of in routes.items():
 truth = pictures["exact posed person"]
 iou = lambda a, b: float((a & b).sum() / (a | b).sum())
 fig, axes = plt.subplots(2, 3, figsize=(7, 4.8))
+skirt_iou = {}
 for k, (name, (sil, cut)) in enumerate(pictures.items()):
-    scores = f"IoU {iou(sil, truth[0]):.3f} / {iou(cut, truth[1]):.3f}"
+    skirt_iou[name] = (iou(sil, truth[0]), iou(cut, truth[1]))
+    scores = f"IoU {skirt_iou[name][0]:.3f} / {skirt_iou[name][1]:.3f}"
     print(f"{name}: silhouette and middle-plane {scores}")
     axes[0, k].imshow(sil.numpy(), cmap="gray_r")
     axes[0, k].set_title(f"{name}\n{scores}", fontsize=7)
@@ -499,6 +775,12 @@ for k, (name, (sil, cut)) in enumerate(pictures.items()):
     for ax in axes[:, k]:
         ax.axis("off")
 plt.show()
+if not FAST:  # the text's claim: the two routes score about the same
+    (sil_a, cut_a), (sil_b, cut_b) = (
+        skirt_iou["(a) canonical weights"],
+        skirt_iou["(b) nearest posed vertex"],
+    )
+    assert abs(sil_a - sil_b) < 0.03 and abs(cut_a - cut_b) < 0.05, skirt_iou
 
 # %% [markdown]
 # Both skinned versions carry the hem with the swinging legs: a skirt point takes the weights of
@@ -506,25 +788,25 @@ plt.show()
 # from the pelvis and its hem takes half of it (`data_synth.identity.SKIRT_FOLLOW`), the two
 # halves of the skirt following their own thighs and its middle staying put, which no weights
 # taken from the body reproduce: both routes split the skirt between the legs (the V in the
-# middle plane). In this run (student mode) both scored about the same: silhouette IoU 0.837
-# (a) and 0.839 (b), middle plane 0.600 and 0.610. They differ in
+# middle plane). Both score about the same on both IoUs (printed above). They differ in
 # *continuity*: (b)'s outline is jagged where the nearest posed vertex switches from one leg to
 # the other, tearing the skirt along the seam; (a)'s weights vary smoothly in canonical space,
 # so its skirt stretches instead. A smooth deformation is what a generator can correct with its
 # residual; a tear that moves with every pose is not.
 
 # %% [markdown]
-# ## 7. The 3D-aware GAN
+# ## 8. The 3D-aware GAN
 #
 # The whole model (`avatarlib.ag3d`), at CPU size:
 #
 # - **generator**: z (64) -> mapping -> w -> a StyleGAN2 synthesis network (modulated 3 x 3
 #   convolutions from a 4 x 4 constant) -> 3 planes x 16 channels x 64 x 64;
 # - **field**: triplane features -> decoder (16 -> 64 -> 1 + 16); the signed distance is the
-#   body model's (precomputed on a 2 cm grid) plus a bounded residual (up to 15 cm outward for
-#   clothes and hair, 2 cm inward), and 16 colour features, RGB first;
-# - **deformer**: section 6's canonical weights, root finding from three seeds;
-# - **renderer**: section 3-5's, 24 + 24 samples per ray, 32 x 32 rays; normals from the
+#   body model's (precomputed on a grid) plus a bounded residual (`AG3DConfig.bound` outward
+#   for clothes and hair, `AG3DConfig.inward` inward: the training cell prints both), and 16
+#   colour features, RGB first;
+# - **deformer**: section 7's canonical weights, root finding from three seeds;
+# - **renderer**: sections 3-6's, 24 + 24 samples per ray, 32 x 32 rays; normals from the
 #   distance's gradient, skinned (M^-T n) and composited like colours;
 # - **super-resolution**: two modulated blocks, 32 x 32 features -> 64 x 64 RGB;
 # - **discriminators**, conditioned on camera, pose and body shape (EG3D's projection: the
@@ -553,6 +835,11 @@ recipe = AG3DRecipe(steps=2 if FAST else 80, batch=4)
 tic = time.perf_counter()
 ema, short = train_ag3d(run_model, run_disc, data, recipe)
 print(f"{recipe.steps} steps in {time.perf_counter() - tic:.0f} s")
+print(
+    f"the residual's bounds: {run_model.config.bound * 100:.0f} cm outward, "
+    f"{run_model.config.inward * 100:.0f} cm inward; the EMA (decay {recipe.ema}) keeps "
+    f"{recipe.ema**recipe.steps:.0%} of its start after {recipe.steps} steps"
+)
 with torch.no_grad():
     early = ema(
         torch.randn(4, 64, generator=torch.Generator().manual_seed(0)),
@@ -562,8 +849,8 @@ with torch.no_grad():
 show(early.rgb, [f"after {recipe.steps} steps"] * 4)
 
 # %% [markdown]
-# After 80 steps the EMA generator still draws the grey body: EMA weights move slowly
-# ($0.998^{80} = 0.85$: 85% of the start is left after 80 steps), and the raw generator has
+# After 80 steps the EMA generator still draws the grey body: EMA weights move slowly (most
+# of the start is left after 80 steps, $0.998^{80}$, printed above), and the raw generator has
 # only begun to colour the limbs.
 
 # %% [markdown]
@@ -610,10 +897,9 @@ for name, h in (("all four D", history), ("no normal D", history_no_normal)):
 # heads add only $0.05 \cdot 2 \log 2$ each from step 1000, and R1 lifts every 16th step),
 # and G's does not run away. The renders' opacity stays a little under the real figures'
 # share (printed; the real share counts every 32 x 32 pixel the figure touches): the residual's
-# 2 cm inward bound keeps the body from being carved away (a first attempt with a symmetric
-# 15 cm bound and beta learned at G's full rate erased its people to blank images within 100
-# steps). beta, the surface's blur in metres, first grows from its start and then falls back
-# in the second half of both runs: a sharper surface again by the end.
+# small inward bound keeps the body from being carved away (see the design notes at the end).
+# beta, the surface's blur in metres, first grows from its start and then falls back in the
+# second half of both runs: a sharper surface again by the end.
 
 # %% [markdown]
 # New people from the shipped model, each seen from eight cameras around it (novel views;
@@ -635,7 +921,7 @@ show(turn.normals, normals=True)
 # and skin, and who stay the same person as the camera goes round. What they do not have yet:
 # the world's saturated colours (the samples' are muddier), and clean hems (a skirt's lower
 # edge frays into loose blobs under it). The image border is white: the super-resolution pads
-# by repeating the edge (earlier models, padded with zeros, drew a frame round every picture).
+# by repeating the edge (the design notes at the end say why).
 
 # %% [markdown]
 # Novel poses: one new person walking (poses the collection never had: its people stand in
@@ -658,7 +944,7 @@ with torch.no_grad():
 show(walking.rgb)
 
 # %% [markdown]
-# ## 8. Closing experiment: what the normal discriminator adds, and the back
+# ## 9. Closing experiment: what the normal discriminator adds, and the back
 #
 # AG3D's ablation (supp. Fig. 9) trains without the normal discriminators and finds worse
 # geometry. With real photographs the paper could only judge geometry by eye; here the world
@@ -668,10 +954,11 @@ show(walking.rgb)
 # network** (`pipeline.feature_net`): two small CNNs, one on pictures and one on normal maps,
 # trained on 1024 other people to read what the world knows of them (the garments, sleeves,
 # hair, colours, body shape, joints and camera), the course's Inception network.
-# `python -m pipeline feature-net-sanity` shows it on cases whose order is known (blurred,
-# noised, recoloured, re-dressed people, silhouettes, the grey body): on 64 held-out people,
-# each scores 4 to 24 times the distance of the real pictures, where chapter 5's fixed random
-# network cannot tell recoloured or re-dressed people from real ones (1.3 times). Its heads also read what the samples wear: the attribute distance is the
+# `python -m pipeline feature-net-sanity` (it writes `out/feature_net_sanity.md`) tests it on
+# cases whose order is known (blurred, noised, recoloured, re-dressed people, silhouettes, the
+# grey body), on 64 held-out people: its table (the "x floor" columns) puts each case at
+# several times the real pictures' distance, where chapter 5's fixed random network cannot
+# tell recoloured or re-dressed people from real ones. Its heads also read what the samples wear: the attribute distance is the
 # total variation between the shares of garments, sleeves, hair and colours in the samples
 # and in the training pictures. The first row is the floor: the held-out people's own
 # pictures, measured the same way.
@@ -706,6 +993,8 @@ for name, d in report["front_minus_back"].items():
 print("\nthe goals:")
 for goal, g in ag3d_measure.goals(report).items():
     print(f"  [{'met' if g['met'] else 'NOT met'}] {goal}: {g['measured']}")
+if not FAST:  # the trend the text reads first: the trained model beats its prior
+    assert fd["images"]["ag3d"] < fd["images"]["untrained"], fd["images"]
 
 # %% [markdown]
 # Real held-out people (top) and new people from the shipped model with their labels (the
@@ -732,40 +1021,70 @@ show(fake_normals[:count], normals=True)
 # where the interval excludes zero: with 16 people, and four pictures of each, the spread is
 # wide, and so is the spread of every other difference here. `python -m pipeline ag3d-measure`
 # measures 64 held-out people, 16 pictures each, against the 256 training people, and writes
-# the same table and goals to `out/ag3d_measurements.md`. On the shipped models it gave, when
-# they were shipped (26 minutes, too long for this notebook; rerun it after retraining: these
-# numbers are cited, not computed here; Frechet distances, the real floor 9.8 on images and
-# 12.7 on normal maps):
-#
-# | renders | images | normal maps | attribute TV | skirts | long hair |
-# |---|---|---|---|---|---|
-# | untrained | 232.0 | 210.9 | 0.473 | 0.00 | 0.52 |
-# | all four D | 88.5 | 112.3 | 0.209 | 0.32 | 0.65 |
-# | no normal D | 68.7 | 105.7 | 0.226 | 0.33 | 0.35 |
-# | training people | | | | 0.29 | 0.34 |
-#
-# What the course's AG3D does, measured there:
-# - **it beats its prior**: images at 38% and normal maps at 53% of the untrained body's
-#   distance, the attribute distance at 44%, and skirts at the training people's rate (the
-#   grey body has none): the GAN learned colours, garments and hair from pictures alone;
-# - **it is not yet the world's people**: both distances are about 9 times the floor (the
-#   goal of within 5 times is not met), the colours are muddier, the hems fray;
+# the same table and goals to `out/ag3d_measurements.md` and `out/ag3d_measurements.json`. It
+# takes too long for this notebook (about half an hour), and the repository ships
+# no measurement file: one would only describe the models it was run on. Run the command once
+# (and again after retraining); the next cell prints its table when the file is there, and
+# checks the readings below against it.
+
+# %% tags=["experiment"]
+measured = "out/ag3d_measurements.json"
+if os.path.exists(measured):
+    with open(measured) as f:
+        big = json.load(f)
+    bfd, batt = big["fd"], big["attributes"]
+    print(f"{measured}: Frechet distances (images, normal maps), attribute TV, skirts, long hair")
+    for name in bfd["images"]:
+        extra = (
+            f" | {batt[name]:.3f} | {batt['skirt_share'][name]:.2f} "
+            f"| {batt['long_hair_share'][name]:.2f}"
+            if name in batt
+            else ""
+        )
+        print(f"| {name} | {bfd['images'][name]:.1f} | {bfd['normals'][name]:.1f}{extra} |")
+    print(
+        f"| training people | | | | {batt['skirt_share']['training']:.2f} "
+        f"| {batt['long_hair_share']['training']:.2f} |"
+    )
+    for name, d in big["front_minus_back"].items():
+        print(f"front minus back, {name}: {d['mean']:+.1f} ({d['p05']:+.1f} to {d['p95']:+.1f})")
+    for goal, g in big["goals"].items():
+        print(f"[{'met' if g['met'] else 'NOT met'}] {goal}: {g['measured']}")
+    # the readings the text gives of the shipped models: a retrained model may break them
+    for kind in ("images", "normals"):
+        assert bfd[kind]["ag3d"] < bfd[kind]["untrained"], f"{kind}: no better than the prior"
+        assert bfd[kind]["ag3d"] > 3 * bfd[kind]["real"], f"{kind}: close to the floor now"
+    assert batt["ag3d"] < batt["untrained"], "the attributes: no better than the prior"
+    assert bfd["images"]["ag3d_no_normal"] < bfd["images"]["ag3d"], "normal D helps images now"
+    fmb = big["front_minus_back"]
+    assert fmb["ag3d"]["p05"] > 0 and fmb["ag3d_no_normal"]["p05"] > 0, "front no longer worse"
+    assert fmb["real"]["p05"] < 0 < fmb["real"]["p95"], "the real front and back differ"
+else:
+    print(f"no {measured}: run `python -m pipeline ag3d-measure` to write it")
+
+# %% [markdown]
+# What the course's AG3D does, as that command measured the shipped models (the cell above
+# checks each reading when the file is there):
+# - **it beats its prior**: both Frechet distances and the attribute distance are well below
+#   the untrained body's, and skirts come at about the training people's rate (the grey body
+#   has none): the GAN learned colours, garments and hair from pictures alone;
+# - **it is not yet the world's people**: both distances are many times the floor, the colours
+#   are muddier, the hems fray;
 # - **the normal discriminators did not help here** (AG3D's supp. Fig. 9 is not reproduced):
-#   without them the normal maps are as close or closer (105.7 against 112.3) and the images
-#   closer (68.7 against 88.5), and the network reads long hair on 65% of the people of the
-#   model with them against the training people's 34% (a reading to take with care: it reads
-#   long hair on 52% of the grey, hairless body too). On 16 people (this notebook's table)
-#   the order of the two can come out either way; on 64 it is this. The normal heads join at
-#   step 1000 with a weight of 0.05, next to the image and face heads' 1, and the world's
-#   normal maps are exact, where the paper's came from an estimator; which of these matters
-#   is not measured;
-# - **the front is worse than the back** for both trained models (front minus back 69 with
-#   all four D, 5% to 95% over people drawn again: 40 to 100; 77 without: 38 to 116), where
-#   the real pictures' difference is within its spread (8: -3 to 19). The seed's point runs
-#   the other way: from a collection of mostly fronts (here 74% of the cameras are within 45
-#   degrees of the front), AG3D's backs come out worse. Why the fronts are worse here is not
-#   measured (the front holds the face, the most detail at 32 x 32). The two models' intervals
-#   overlap, so the course does not claim the normal discriminators change it.
+#   without them the images are closer and the normal maps as close or closer, and the network
+#   reads long hair on far more of the people of the model with them than of the training
+#   people (a reading to take with care: it reads long hair on about half of the grey,
+#   hairless body too). On 16 people (this notebook's table) the order of the two can come out
+#   either way. The normal heads join at step 1000 with a weight of 0.05, next to the image and
+#   face heads' 1, and the world's normal maps are exact, where the paper's came from an
+#   estimator; which of these matters is not measured;
+# - **the front is worse than the back** for both trained models (the 5% to 95% interval of
+#   front minus back, over people drawn again, lies above zero), where the real pictures'
+#   difference is within its spread. The seed's point runs the other way: from a collection of
+#   mostly fronts (section 1 printed the share of cameras within 45 degrees of the front),
+#   AG3D's backs come out worse. Why the fronts are worse here is not measured (the front holds
+#   the face, the most detail at 32 x 32). The two models' intervals overlap, so the course
+#   does not claim the normal discriminators change it.
 #
 # The shipped model's front and back, for the same new people (front row: 0 degrees, back
 # row: 180 degrees):
@@ -800,7 +1119,74 @@ show(fb.normals[1::2], normals=True)
 # | stages | first image and face alone, then the normal discriminators added (supp. Sec. 1.1, after Eq. 1) | the same, the normal ones from step 1000 of 5000 |
 # | R1 | $\lambda_{R_1} = 5$ on each discriminator's $\lVert \nabla D_i \rVert^2$, inside its weight $\lambda_i$ (supp. Eq. 1) | the same, lazily every 16 steps |
 # | eikonal | 0.1 (supp. Sec. 1.1, after Eq. 1) | 0.1 |
-# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 5000 steps of 4 images on one core (the hours: section 7's curves) |
+# | training | not given in the supplement (the released code: 1 to 8 GPUs) | 5000 steps of 4 images on one core (the hours: section 8's curves) |
 #
 # Chapter 7 makes the deformer fast (Fast-SNARF): the search that costs about half of every
 # training step here.
+
+# %% [markdown]
+# ## Recap
+# - A triplane stores a 3D field as three axis-aligned feature planes; a point's feature is the
+#   mean of three bilinear lookups, decoded by a small MLP.
+# - Volume rendering composites the intervals between sorted samples: midpoint density and
+#   colour, alpha = 1 - exp(-sigma delta), exclusive transmittance; the weights sum to the
+#   opacity, and the background fills the rest.
+# - Two passes: stratified coarse samples find the surface, inverse-CDF samples from their
+#   blurred weights refine it, and both sets are composited together, sorted.
+# - Empty-space skipping and per-ray bounds around the body spend the field's evaluations where
+#   the body is.
+# - AG3D's skinning weights come from the body model in canonical space and are found in posed
+#   space by root finding; a 3D-aware GAN learns clothed people from posed images alone.
+#
+# ## Questions (ungraded)
+# 1. Why does the midpoint rule see a thin slab between two samples at half its density, and
+#    what does that do to a surface sharper than the sample spacing?
+# 2. The fine samples are drawn from the blurred coarse weights plus a constant. What would go
+#    wrong in training with the raw weights, on a ray whose coarse samples all miss a thin
+#    surface?
+# 3. The triplane averages three lookups. Which fields can three planes not represent that a
+#    full voxel grid can, and why does the decoder MLP help?
+# 4. The body's ray bounds changed the picture (a lower PSNR against the plain renderer), where
+#    skipping alone did not. Which is closer to the field's true image, and how would you
+#    measure it?
+# 5. Both skirt routes split the skirt between the legs. What would a skinning field need to
+#    know to make the hem follow half of the thighs' motion?
+#
+# ## References
+# - Dong et al., AG3D: Learning to Generate 3D Avatars from 2D Image Collections, 2023,
+#   [arXiv:2305.02312](https://arxiv.org/abs/2305.02312): supp. Sec. 1.1 (generator, deformer,
+#   renderer, skipping radius, discriminators), supp. Eq. 1 (the losses), supp. Fig. 9 (the
+#   normal-discriminator ablation).
+# - Chan et al., Efficient Geometry-aware 3D Generative Adversarial Networks (EG3D), 2022,
+#   [arXiv:2112.07945](https://arxiv.org/abs/2112.07945): the triplane representation and the
+#   two-pass renderer (its released code: the averaged planes, the midpoint rule, the blurred
+#   importance weights).
+# - Mildenhall et al., NeRF: Representing Scenes as Neural Radiance Fields for View Synthesis,
+#   2020, [arXiv:2003.08934](https://arxiv.org/abs/2003.08934): the volume rendering equation
+#   and its quadrature, hierarchical sampling.
+# - Chen et al., Fast-SNARF, 2022, [arXiv:2211.15601](https://arxiv.org/abs/2211.15601): the
+#   skinning-weight grid and the root finding the deformer uses (chapter 7).
+# - Karras et al., Analyzing and Improving the Image Quality of StyleGAN (StyleGAN2), 2020,
+#   [arXiv:1912.04958](https://arxiv.org/abs/1912.04958): the modulated convolutions of the
+#   generator and the super-resolution.
+# - Mescheder et al., Which Training Methods for GANs do actually Converge?, 2018,
+#   [arXiv:1801.04406](https://arxiv.org/abs/1801.04406): the R1 penalty.
+# - Heusel et al., GANs Trained by a Two Time-Scale Update Rule Converge to a Local Nash
+#   Equilibrium, 2017, [arXiv:1706.08500](https://arxiv.org/abs/1706.08500): the Frechet
+#   distance (FID), here on the world's feature network.
+#
+# ## Design notes
+# Lessons from building this chapter's models:
+# - **Bound the residual asymmetrically.** A residual allowed as far inward as outward, with
+#   beta learned at the generator's full rate, let the GAN carve the body away: the people
+#   became blank images within the first hundred steps. A small inward bound (the body cannot
+#   be carved away) and beta at a tenth of G's learning rate keep the body.
+# - **Pad the super-resolution by repeating the edge.** With zero padding the convolutions see a
+#   dark border, and the models drew a frame round every picture; replicate padding keeps the
+#   white background white up to the edge (the goals check the border).
+# - **Measure on a network that knows the world.** A fixed random feature network could not
+#   tell recoloured or re-dressed people from real ones; the world's feature network, trained on
+#   other people of the same world, can, and its heads read the samples' garments too.
+
+# %%
+print(f"the notebook ran in {(time.time() - START) / 60:.1f} min (fast mode: {FAST})")

@@ -1,8 +1,10 @@
 """Checks of chapter 6, triplane volume rendering and AG3D.
 
-Every reference here is written out independently of ``avatarlib``: bilinear interpolation by
-hand, transmittance by its closed form, sampling checked against the distribution's own CDF,
-ray bounds by the quadratic formula, inverse-distance weights with scipy's k-d tree.
+Every piece's reference is written out independently of ``avatarlib``: bilinear interpolation
+by hand, transmittance by its closed form, sampling checked against the distribution's own CDF,
+ray bounds by the quadratic formula, inverse-distance weights with scipy's k-d tree. The
+capstone is compared with the library's renderer (``avatarlib.volume_rendering.render_rays``)
+on the same random stream, with the library's pieces passed in (:data:`LIBRARY_PARTS`).
 """
 
 from __future__ import annotations
@@ -150,6 +152,23 @@ def check_composite(composite) -> str:
         else:
             hint = " Composite the interval values, each the mean of its two samples'."
         raise CheckFailed(f"colour {values.tolist()}, expected {want_values.tolist()}.{hint}")
+    # white_background=False: the composited colour alone (a black background, nothing added)
+    black = as_tensor(
+        "the composited values (white_background=False)",
+        call("composite", composite, t, density, colour, False)[0],
+        (2, 3),
+    )
+    if not torch.allclose(black, colour[:, 0] * want_opacity[:, None], atol=1e-6):
+        hint = (
+            " That adds the background anyway: with white_background=False return "
+            "sum_i w_i c_i alone (a black background)."
+            if torch.allclose(black, want_values, atol=1e-6)
+            else " With white_background=False the colour is sum_i w_i c_i, nothing added."
+        )
+        raise CheckFailed(
+            f"white_background=False: colour {black.tolist()}, expected "
+            f"{(colour[:, 0] * want_opacity[:, None]).tolist()}.{hint}"
+        )
     # exclusive transmittance: the first interval's weight is its own alpha
     d = torch.tensor([[0.0, 0.5, 1.0, 1.5]], dtype=torch.float64)
     s = torch.tensor([[2.0, 2.0, 2.0, 2.0]], dtype=torch.float64)
@@ -168,8 +187,63 @@ def check_composite(composite) -> str:
             f"three intervals of alpha {alpha:.4f}: weights {w.tolist()}, "
             f"expected {want.tolist()}.{hint}"
         )
+    # uneven spacing, density and colour changing along the ray: the midpoint rule exactly
+    d = torch.tensor([[0.0, 0.2, 0.7, 1.0], [0.5, 0.6, 1.4, 1.5]], dtype=torch.float64)
+    s = torch.tensor([[0.0, 2.0, 1.0, 3.0], [1.0, 0.0, 4.0, 0.5]], dtype=torch.float64)
+    c = torch.tensor(
+        [
+            [[0.1, 0.9], [0.8, 0.2], [0.3, 0.3], [1.0, 0.0]],
+            [[0.5, 0.5], [0.0, 1.0], [0.9, 0.1], [0.2, 0.7]],
+        ],
+        dtype=torch.float64,
+    )
+
+    def by_hand(pick):  # pick(a, i) -> the value of interval i from its samples a[i], a[i + 1]
+        colours, opacities = [], []
+        for r in range(2):
+            T, total, acc = 1.0, np.zeros(2), 0.0
+            for i in range(3):
+                a = 1 - math.exp(-pick(s[r].tolist(), i) * (d[r, i + 1] - d[r, i]).item())
+                total += T * a * np.array([pick(c[r, :, k].tolist(), i) for k in range(2)])
+                acc, T = acc + T * a, T * (1 - a)
+            colours.append(total)
+            opacities.append(acc)
+        return torch.tensor(np.array(colours)), torch.tensor(opacities, dtype=torch.float64)
+
+    got = call("composite", composite, d, s, c, False)
+    got_c = as_tensor("the composited values", got[0], (2, 2))
+    got_o = as_tensor("the opacity", got[1], (2,))
+    want_c, want_o = by_hand(lambda a, i: (a[i] + a[i + 1]) / 2)
+    if not (torch.allclose(got_c, want_c, atol=1e-6) and torch.allclose(got_o, want_o, atol=1e-6)):
+        variants = {
+            "the density and colour of each interval's first sample (a left-endpoint rule)": (
+                lambda a, i: a[i]
+            ),
+            "the density and colour of each interval's last sample (a right-endpoint rule)": (
+                lambda a, i: a[i + 1]
+            ),
+        }
+        hint = ""
+        for name, pick in variants.items():
+            vc, vo = by_hand(pick)
+            if torch.allclose(got_o, vo, atol=1e-6):
+                hint = (
+                    f" That uses {name}. EG3D's midpoint rule gives each interval the mean of "
+                    "its two samples' density and colour."
+                )
+        if not hint:
+            hint = (
+                " Expected the midpoint rule on unevenly spaced samples: delta_i = t_{i+1} - "
+                "t_i, each interval's density and colour the mean of its two ends."
+            )
+        raise CheckFailed(
+            f"depths {d[0].tolist()} with densities {s[0].tolist()}: opacity "
+            f"{got_o.tolist()}, colour {got_c.numpy().round(5).tolist()}; expected "
+            f"{want_o.numpy().round(5).tolist()}, {want_c.numpy().round(5).tolist()}.{hint}"
+        )
     return (
-        "midpoint intervals, exclusive transmittance, white background; a slab gives exp(-sigma d)"
+        "midpoint intervals, exclusive transmittance, white or black background; a slab gives "
+        "exp(-sigma d)"
     )
 
 
@@ -193,6 +267,18 @@ def check_sample_pdf(sample_pdf) -> str:
     )
     (r, i), err = worst(got[..., None], torch.as_tensor(want)[..., None])
     if err > 1e-3:
+        normalised = as_tensor(
+            "sample_pdf",
+            call("sample_pdf", sample_pdf, bins, weights / weights.sum(1, keepdim=True), u),
+            (2, 5),
+        )
+        if torch.allclose(normalised, torch.as_tensor(want), atol=1e-3):
+            raise CheckFailed(
+                f"ray {r}, u = {u[r, i].item()}: got {got[r, i].item():.4f}, expected "
+                f"{want[r, i]:.4f}; with the same weights divided by their sum your samples "
+                "are right. Normalise: pdf = weights / weights.sum(1, keepdim=True) (plus a "
+                "small 1e-5 first), so that the CDF ends at 1."
+            )
         hint = (
             " Draw inside the interval by linear interpolation of the CDF, not at its edge."
             if np.isclose(got[r, i].item(), bins[r].numpy(), atol=1e-6).any()
@@ -322,6 +408,257 @@ def check_idw(idw_weights) -> str:
     return "sum_i w_i / d_i / sum_i 1 / d_i over the k nearest body vertices"
 
 
+# ---------------------------------------------------------------------------------------------
+# The capstone: EG3D's two-pass renderer assembled from the four pieces, passed in as ``parts``
+# (a planted bug in one piece never fails the capstone: the check passes the library's).
+
+
+def _library_sample_triplanes(planes, x, box):
+    from avatarlib.triplane import sample_triplanes
+
+    return sample_triplanes(planes, x, box)
+
+
+def _library_composite(depths, density, values, white_background):
+    from avatarlib.volume_rendering import composite
+
+    out = composite(depths, density, values, white_background)
+    return out.values, out.opacity, out.weights
+
+
+def _library_sample_pdf(bins, weights, u):
+    """The library's inverse CDF (``avatarlib.volume_rendering.sample_pdf``) with the uniforms
+    given, in the exercise's signature."""
+    pdf = (weights + 1e-5) / (weights + 1e-5).sum(1, keepdim=True)
+    cdf = torch.nn.functional.pad(torch.cumsum(pdf, 1), (1, 0))
+    cdf[:, -1] = 1.0
+    k = torch.searchsorted(cdf, u.contiguous(), right=True).clamp(1, cdf.shape[1] - 1)
+    c0, c1 = cdf.gather(1, k - 1), cdf.gather(1, k)
+    b0, b1 = bins.gather(1, k - 1), bins.gather(1, k)
+    return b0 + (u - c0) / (c1 - c0).clamp_min(1e-8) * (b1 - b0)
+
+
+def _library_ray_bounds(origin, directions, points, radius):
+    from avatarlib.ag3d import body_ray_bounds
+
+    return body_ray_bounds(origin, directions, points, radius)
+
+
+class Parts:
+    """The four pieces of the renderer, in the exercises' signatures: ``sample_triplanes``,
+    ``composite``, ``sample_pdf``, ``body_ray_bounds``. ``Parts()`` holds the library's;
+    ``Parts(sample_triplanes=..., ...)`` yours (chapter 6 builds one from your exercises)."""
+
+    def __init__(
+        self, sample_triplanes=None, composite=None, sample_pdf=None, body_ray_bounds=None
+    ):
+        self.sample_triplanes = sample_triplanes or _library_sample_triplanes
+        self.composite = composite or _library_composite
+        self.sample_pdf = sample_pdf or _library_sample_pdf
+        self.body_ray_bounds = body_ray_bounds or _library_ray_bounds
+
+
+LIBRARY_PARTS = Parts()
+
+
+class _Watched(Parts):
+    """The library's pieces, counting their calls; composite refuses unsorted depths."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = dict.fromkeys(
+            ("sample_triplanes", "composite", "sample_pdf", "body_ray_bounds"), 0
+        )
+        for name in self.calls:
+            setattr(self, name, self._count(name, getattr(self, name)))
+
+    def _count(self, name, function):
+        def counted(*args):
+            self.calls[name] += 1
+            if name == "composite":
+                depths = args[0]
+                if isinstance(depths, torch.Tensor) and (depths.diff(dim=1) < 0).any():
+                    raise CheckFailed(
+                        "parts.composite got depths that are not sorted along each ray: sort "
+                        "the coarse and fine depths together (torch.sort along dim 1), and "
+                        "reorder the densities and colours by the same indices."
+                    )
+            return function(*args)
+
+        return counted
+
+
+def _capstone_reference(
+    planes,
+    decoder,
+    box,
+    origin,
+    directions,
+    points,
+    radius,
+    coarse,
+    fine,
+    generator,
+    blur=True,
+    reorder=True,
+    white=True,
+    parts=None,
+):
+    """The renderer written out here, with switches for the typical mistakes (for hints), on
+    ``parts`` (None: the library's)."""
+    parts = parts or LIBRARY_PARTS
+    near, far, _ = parts.body_ray_bounds(origin, directions, points, radius)
+    R = len(directions)
+
+    def evaluate(t):
+        x = origin + t[..., None] * directions[:, None]
+        feats = parts.sample_triplanes(planes, x.reshape(1, -1, 3), box)[0]
+        density, colour = decoder(feats, x.reshape(-1, 3))
+        return density.view(t.shape), colour.view(*t.shape, -1)
+
+    jitter = torch.rand(R, coarse, generator=generator, dtype=near.dtype)
+    t0 = (
+        near[:, None]
+        + (torch.arange(coarse, dtype=near.dtype) + jitter) * ((far - near) / (coarse - 1))[:, None]
+    )
+    d0, c0 = evaluate(t0)
+    w = parts.composite(t0, d0, c0, False)[2]
+    if blur:
+        w = torch.nn.functional.max_pool1d(w[:, None], 2, 1, padding=1)
+        w = torch.nn.functional.avg_pool1d(w, 2, 1)[:, 0] + 0.01
+    u = torch.rand(R, fine, generator=generator, dtype=near.dtype)
+    t1 = parts.sample_pdf(t0, w, u)
+    d1, c1 = evaluate(t1)
+    t, order = torch.cat([t0, t1], 1).sort(1)
+    d, c = torch.cat([d0, d1], 1), torch.cat([c0, c1], 1)
+    if reorder:
+        d, c = d.gather(1, order), c.gather(1, order[..., None].expand(-1, -1, c.shape[-1]))
+    values, opacity, weights = parts.composite(t, d, c, white)
+    mid = (t[:, 1:] + t[:, :-1]) / 2
+    depth = torch.where(opacity > 1e-8, (weights * mid).sum(1) / opacity.clamp_min(1e-8), t[:, -1])
+    return values, opacity, depth
+
+
+def _capstone_problem():
+    """A tiny triplane field: a soft ball of radius 0.5 whose colour and density the planes
+    modulate, three body points, a camera 3 m away, 14 rays (two miss the body)."""
+    g = torch.Generator().manual_seed(6)
+    planes = torch.randn(1, 3, 4, 8, 8, generator=g, dtype=torch.float64)
+    mix = torch.randn(4, 3, generator=g, dtype=torch.float64)
+
+    def decoder(features, x):
+        inside = torch.sigmoid((0.5 - x.norm(dim=-1)) / 0.03)
+        density = 20 * inside * torch.sigmoid(features[:, 0] + 1)
+        return density, torch.sigmoid(features @ mix)
+
+    points = torch.tensor(
+        [[0.0, 0.0, 0.0], [0.3, 0.2, 0.0], [-0.2, -0.3, 0.1]], dtype=torch.float64
+    )
+    origin = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+    targets = torch.cat(
+        [
+            torch.rand(12, 3, generator=g, dtype=torch.float64) * 0.8 - 0.4,
+            torch.tensor([[1.5, 0.0, 0.0], [0.0, -1.6, 0.0]], dtype=torch.float64),
+        ]
+    )
+    directions = torch.nn.functional.normalize(targets - origin, dim=-1)
+    return planes, decoder, 2.0, origin, directions, points, 0.35, 8, 8
+
+
+def check_capstone(render_triplane_rays) -> str:
+    from avatarlib.volume_rendering import render_rays
+
+    problem = _capstone_problem()
+    planes, decoder, box, origin, directions, points, radius, coarse, fine = problem
+    parts = _Watched()
+    out = call(
+        "render_triplane_rays",
+        render_triplane_rays,
+        *problem,
+        torch.Generator().manual_seed(11),
+        parts,
+    )
+    if not isinstance(out, tuple) or len(out) != 3:
+        raise CheckFailed(
+            "render_triplane_rays should return (colour (R, K), opacity (R,), depth (R,))"
+        )
+    R = len(directions)
+    colour = as_tensor("the colour", out[0], (R, 3))
+    opacity = as_tensor("the opacity", out[1], (R,))
+    depth = as_tensor("the depth", out[2], (R,))
+    unused = [name for name, n in parts.calls.items() if n == 0]
+    if unused:
+        raise CheckFailed(
+            f"parts.{unused[0]} was never called: build the renderer from the pieces in "
+            "`parts` (parts.sample_triplanes, parts.composite, parts.sample_pdf, "
+            "parts.body_ray_bounds), not from your own functions of this notebook."
+        )
+    # the library's renderer, on the same field, bounds and random stream
+    near, far, _ = _library_ray_bounds(origin, directions, points, radius)
+
+    def field(x):
+        return decoder(_library_sample_triplanes(planes, x[None], box)[0], x)
+
+    want = render_rays(
+        field,
+        origin.expand(R, 3),
+        directions,
+        near,
+        far,
+        coarse,
+        fine,
+        white_background=True,
+        generator=torch.Generator().manual_seed(11),
+    ).composite
+    got = {"colour": colour, "opacity": opacity, "depth": depth}
+    expected = {"colour": want.values, "opacity": want.opacity, "depth": want.depth}
+    for name in ("opacity", "depth", "colour"):
+        g_, w_ = got[name].reshape(R, -1), expected[name].reshape(R, -1)
+        err = (g_ - w_).abs().amax(1)
+        if err.max() <= 1e-6:
+            continue
+        r = int(err.argmax())
+
+        def matches(**switch):
+            v = _capstone_reference(*problem, torch.Generator().manual_seed(11), **switch)
+            return all(
+                torch.allclose(a.reshape(R, -1), b.reshape(R, -1), atol=1e-6)
+                for a, b in zip(v, (colour, opacity, depth))
+            )
+
+        if matches(blur=False):
+            hint = (
+                " The fine samples follow the raw coarse weights: EG3D first blurs them "
+                "(max-pool of 2 with padding 1, average-pool of 2, both stride 1) and adds "
+                "0.01, so that a few samples land everywhere."
+            )
+        elif matches(reorder=False):
+            hint = (
+                " The depths were sorted but the densities and colours were not: gather them "
+                "with the indices torch.sort returned."
+            )
+        elif matches(white=False):
+            hint = " Composite the final samples on the white background (True)."
+        elif name == "depth":
+            hint = (
+                " The depth is sum_i w_i m_i / opacity with m_i the interval midpoints, and "
+                "the last depth of the ray where the opacity is below 1e-8."
+            )
+        else:
+            hint = (
+                " Check the order of the random draws: first torch.rand(R, coarse, "
+                "generator=generator, dtype=near.dtype) for the jitter, then torch.rand(R, "
+                "fine, ...) for sample_pdf; depths near + (k + jitter) (far - near) / "
+                "(coarse - 1), k = 0 .. coarse - 1."
+            )
+        raise CheckFailed(
+            f"ray {r}: {name} {g_[r].numpy().round(5).tolist()}, expected "
+            f"{w_[r].numpy().round(5).tolist()} (the library's render_rays with the same "
+            f"random stream).{hint}"
+        )
+    return "the library's two-pass render: stratified, importance-sampled, merged, composited"
+
+
 EXERCISES = {
     "triplanes": Exercise(
         "triplanes", "sample_triplanes", 2, check_triplanes, _REFERENCE, "the triplane lookup"
@@ -349,6 +686,14 @@ EXERCISES = {
         check_ray_bounds,
         _REFERENCE,
         "ray bounds around the body, for empty-space skipping",
+    ),
+    "capstone": Exercise(
+        "capstone",
+        "render_triplane_rays",
+        3,
+        check_capstone,
+        _REFERENCE + ("render_rays", "stratified_depths", "importance_depths"),
+        "(capstone) EG3D's two-pass renderer from your pieces",
     ),
     "idw": Exercise(
         "idw",
