@@ -35,6 +35,7 @@
 # | 3 | `inverse_3x3`: 3 x 3 inverses by the adjugate | 2 |
 # | 4 | `broyden_step`: one step on the precomputed transforms | 2 |
 # | 5 | `drop_duplicates`: one copy of each root | 2 |
+# | 6 | `fast_search_loss`: a training loss through your search, with implicit gradients (capstone) | 3 |
 #
 # **What the exercises may not call.** Using the reference in an exercise cell scores zero for
 # that exercise:
@@ -49,6 +50,24 @@
 # helper of your own called `lookup`, or a variable `inverse3`, is your code, not the reference.
 #
 # `AVATAR_FAST=1` runs everything fast.
+#
+# **Objectives.** After this chapter you can:
+# - explain why interpolating blended transforms on a grid solves chapter 2's equation exactly,
+#   with the grid's weights as the skinning field;
+# - write trilinear interpolation, 3 x 3 inverses and a Broyden step as element-wise code that
+#   a compiler can fuse;
+# - derive the implicit gradient of a root and attach it to roots found without gradients;
+# - measure what the grid costs in accuracy and what it saves in time.
+#
+# **Prerequisites.** Chapter 1 (bones, linear blend skinning), chapter 2 (the search: seeds,
+# Broyden's "good" update, validity, `unique_candidates`, the implicit gradient, SNARF Eq. 12-13)
+# and chapter 6 (AG3D's deformer, for the closing experiment). The maths: trilinear
+# interpolation, the inverse of a 3 x 3 matrix by its adjugate, the implicit function theorem.
+#
+# **Time** (an estimate): section 1, 10 min; section 2, 15 min; section 3, 20 min; section 4,
+# 30 min; section 5, 15 min; sections 6 and 7, 20 min; section 8 (the capstone), 40 min;
+# sections 9 and 10, 15 min; about 3 h in all, plus the notebook's own running time in
+# student mode (printed at the end).
 
 # %%
 from course import setup_notebook
@@ -57,6 +76,7 @@ FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads
 
 import os
 import time
+from types import SimpleNamespace
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -81,6 +101,7 @@ from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, PARENTS
 from pipeline import ag3d
 
+START = time.time()  # the notebook's running time, printed at the end
 OUT = "out/ch07"
 os.makedirs(OUT, exist_ok=True)
 POINTS = 1000 if FAST else 10000  # posed points in the measurements
@@ -116,15 +137,16 @@ print(
 # %% [markdown]
 # ## 1. The voxel grid
 #
-# The grid spans the canonical body's bounding box grown by 1.2 about its centre (Fast-SNARF's
-# `global_scale`), with 64 nodes along x and y and 16 along z: the Da-posed body is about
-# 1.7 m wide and tall, and 0.3 m deep. A node's weights come from the body model
+# The grid spans the canonical body's bounding box grown about its centre by Fast-SNARF's
+# `global_scale` (its deformer's configuration), with 64 nodes along x and y and 16 along z:
+# the Da-posed body is flat, about as wide as it is tall and a few times less deep (the cell
+# prints its size and the box's margins). A node's weights come from the body model
 # (inverse-distance over the 10 nearest vertices, as AG3D does) or from a skinning MLP
 # evaluated at the node (Fast-SNARF's default when the weights are learned, re-evaluated at
 # every training step).
 
-# %%
-lo, hi = WeightGrid.box(canonical_vertices)
+# %% tags=["experiment"]
+lo, hi = WeightGrid.box(canonical_vertices, scale=1.2)
 grid_body = WeightGrid.from_body(canonical_vertices, body.weights)
 tic = time.perf_counter()
 with torch.no_grad():
@@ -132,10 +154,17 @@ with torch.no_grad():
 fill = time.perf_counter() - tic
 D, H, W = grid_mlp.grid.shape[2:]
 spacing = ((hi - lo) / torch.tensor([W - 1, H - 1, D - 1])) * 100
+extent = canonical_vertices.amax(0) - canonical_vertices.amin(0)
+print(
+    f"the body: {extent[0]:.2f} m wide, {extent[1]:.2f} m tall, {extent[2]:.2f} m deep; "
+    f"the box: {(hi - lo)[0]:.2f} x {(hi - lo)[1]:.2f} x {(hi - lo)[2]:.2f} m, the body's "
+    f"largest extent x {((hi - lo).max() / extent.max()):.2f}; margin beyond the body "
+    f"(x, y, z): {', '.join(f'{v:.1f}' for v in (hi - canonical_vertices.amax(0)) * 100)} cm"
+)
 print(
     f"grid {D} x {H} x {W} = {D * H * W} nodes x 24 bones, "
     f"{grid_mlp.grid.numel() * 4 / 2**20:.1f} MB; node spacing (x, y, z) "
-    f"{spacing.numpy().round(1).tolist()} cm; the MLP at every node: {1e3 * fill:.0f} ms"
+    f"{', '.join(f'{v:.1f}' for v in spacing)} cm; the MLP at every node: {1e3 * fill:.0f} ms"
 )
 
 # %% tags=["experiment"]
@@ -186,7 +215,7 @@ check("precompute", precompute_transforms)
 # values, and so is the blend: interpolating the transforms gives exactly the blend of the
 # interpolated weights, at any point.
 
-# %%
+# %% tags=["experiment"]
 T = fast_snarf.transform_grid(grid_mlp, bones)
 x = canonical_vertices[::5][None] + 0.02 * torch.randn(1, len(canonical_vertices[::5]), 3)
 difference = (fast_snarf.lookup(T, x) - blend_transforms(grid_mlp(x[0]), bones)).abs().max()
@@ -242,7 +271,7 @@ check("interpolate", interpolate)
 # that writes its (M, 12) result to memory. The library's `fast_snarf.trilinear` is this
 # function, for several grids at once.
 
-# %%
+# %% tags=["experiment"]
 mine = interpolate(T.values[0], x[0], lo, hi).view(-1, 3, 4)
 print(
     f"your interpolation against the library's lookup: largest difference "
@@ -305,6 +334,20 @@ check("inverse", inverse_3x3)
 # their residuals g (M, 3), inverse Jacobians J_inv (M, 3, 3), the posed points target (M, 3),
 # and a function transform_at (M, 3) -> (M, 3, 4) (the lookup). Return x_new, g_new (the
 # residual $T(x) [x; 1] - x_d$ at x_new) and the updated J_inv.
+#
+# <details><summary>Hint 1</summary>
+#
+# Every quantity is a batch of M small vectors or matrices: a matrix times a vector row by row
+# is `(J_inv @ g[..., None])[..., 0]`, a row vector times a matrix `(dx[:, None, :] @ J_inv)[:, 0]`.
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# Compute, in order: $\Delta x = -J^{-1} g$; x_new; the transform there and g_new; $\Delta g$ =
+# g_new - g; the column $u = \Delta x - J^{-1} \Delta g$ (M, 3); the row $v = \Delta x^\top
+# J^{-1}$ (M, 3); the number $\Delta x^\top J^{-1} \Delta g$ (M,). The update adds the outer
+# product of u and v divided by that number.
+# </details>
 
 
 # %%
@@ -332,13 +375,14 @@ check("broyden_step", broyden_step)
 # candidates frozen once converged. Against the library's on the same points:
 
 
-# %%
-def my_search(posed, seeds, values, steps=10, cvg=1e-4, dvg=0.5):
-    """(points (M, 3), valid (M,)) from your functions; M = N K candidates of one body.
+# %% tags=["experiment"]
+def my_search(posed, seeds, values, lo, hi, steps=10, cvg=1e-4, dvg=0.5):
+    """(points (N, K, 3), valid (N, K)) from your functions, for posed points (N, 3) of one
+    body, seeds (N, K, 3) and the transforms values (D, H, W, 12) over the box lo, hi.
     A candidate stops once |g| < cvg (converged) or |g| > dvg (diverged, and stays invalid)."""
-    K = seeds.shape[2]
-    target = posed[0, :, None].expand(-1, K, -1).reshape(-1, 3)
-    x = seeds[0].reshape(-1, 3)
+    N, K = seeds.shape[:2]
+    target = posed[:, None].expand(-1, K, -1).reshape(-1, 3)
+    x = seeds.reshape(-1, 3)
 
     def transform_at(p):
         return interpolate(values, p, lo, hi).view(-1, 3, 4)
@@ -360,14 +404,14 @@ def my_search(posed, seeds, values, steps=10, cvg=1e-4, dvg=0.5):
             J_inv.index_put((active,), J_a),
         )
     inside = ((x >= lo) & (x <= hi)).all(-1)
-    return x, (g.norm(dim=-1) < cvg) & inside
+    return x.view(N, K, 3), ((g.norm(dim=-1) < cvg) & inside).view(N, K)
 
 
 with torch.no_grad():
     few = posed[:, :300]
-    mine, mine_valid = my_search(few, seeds[:, :300], T.values[0])
+    mine, mine_valid = my_search(few[0], seeds[0, :300], T.values[0], lo, hi)
     lib = fast_snarf.search(few, T, seeds[:, :300], polish=1e-4, compile=False)  # frozen at cvg
-lib_points, lib_valid = lib.points.reshape(-1, 3), lib.valid.reshape(-1)
+lib_points, lib_valid = lib.points[0], lib.valid[0]
 both = mine_valid & lib_valid
 print(
     f"valid candidates: yours {int(mine_valid.sum())}, the library's {int(lib_valid.sum())}; "
@@ -382,8 +426,7 @@ print(
 #   point, best iterate, best and current residual, steps), and one step is one compiled
 #   function of those rows (`fast_snarf.advance`);
 # - finished candidates stay in place until a quarter of the active set has finished; then the
-#   set is compacted in one gather (any share up to a half measured the same; never compacting
-#   was 1.4 times slower);
+#   set is compacted in one gather (see the design notes at the end);
 # - a converged candidate keeps stepping until its residual is under 1e-6 (`polish`),
 #   section 7 shows why.
 #
@@ -413,8 +456,15 @@ print(
 # for the networks evaluated at them, and no root counted many times in a soft blend.
 #
 # **Exercise 5.** Write `drop_duplicates(points, valid, tol)`: candidates (B, N, K, 3) and their
-# validity (B, N, K) -> the validity with every valid candidate within tol of an *earlier* valid
-# candidate of the same point switched off.
+# validity (B, N, K) -> the validity with every valid candidate within tol of an *earlier*
+# candidate of the same point that is valid **on input** switched off.
+#
+# "Valid on input" settles a chain: candidates A, B, C (in that order) with B within tol of A,
+# C within tol of B, but C farther than tol from A. B goes, a copy of A; C goes too, a copy of
+# B, although B itself was dropped. Every comparison uses the input's validity, so the answer
+# is one comparison of all pairs, with no order of removals to follow (the library's
+# `unique_candidates` does the same). At tol $10^{-4}$ such a chain is one root found three
+# times, never two roots.
 
 
 # %%
@@ -479,13 +529,15 @@ print(
 print(f"{'fast search':>38} | roots | found by chapter 2 | finds chapter 2's (within 1e-4)")
 for name, n, a, b in rows:
     print(f"{name:>38} | {n:5d} | {a:17.2%} | {b:.2%}")
+assert rows[0][2] > rows[1][2] and rows[0][3] >= rows[1][3], "polishing should agree better"
 
 # %% [markdown]
 # Frozen at $|g| < 10^{-4}$, a root is only known to about $10^{-4}$: two seeds of one root can
 # stop $2 \cdot 10^{-4}$ apart, too far to be merged, and too far from chapter 2's sharper root.
 # One or two more Broyden steps take the residual from $10^{-4}$ to below $10^{-6}$ (the method
 # converges superlinearly), and in our compacted loop those steps cost only the few candidates
-# that take them. Polished, the two searches agree on about 99.9% of their roots.
+# that take them. Polished, the two searches agree on nearly all of their roots, both ways
+# (the cell asserts that polishing helps).
 #
 # **The grid's price.** Against chapter 2 *with the MLP*, the grid adds its own error: it
 # replaces the MLP by its trilinear interpolation. How far do the roots move, by resolution?
@@ -600,18 +652,219 @@ print(
 )
 
 # %% [markdown]
-# Some percent: 4% in the benchmark's field (`python -m benchmarks --only fast_snarf`), 15% in
-# this notebook's in student mode. Broyden's estimate is built from the steps the search took,
+# Some percent (printed above; `python -m benchmarks --only fast_snarf` measures it on the
+# benchmark's field). Broyden's estimate is built from the steps the search took,
 # so it is accurate along them and rougher across; the exact one costs three backward passes and
 # an inverse per root. For a gradient that only has to point downhill Fast-SNARF takes the free
 # one; `jacobian="exact"` is there when the gradient itself is what you study.
 #
-# ## 8. Speed
+# ## 8. Capstone: a training loss through your search
+#
+# In training, the roots come from a search that runs without gradients (ten steps of Broyden,
+# branches, compaction: nothing autograd should record), and the loss needs their gradient
+# with respect to everything that shapes the field: the bones, the weight grid, the networks
+# behind them. The implicit function theorem gives it from the root alone. At a root
+# $g(x^*; \theta) = T_\theta(x^*) [x^*; 1] - x_d = 0$, so
+# $\partial x^* / \partial \theta = -J^{-1} \partial g / \partial \theta$ with
+# $J = \partial g / \partial x$ at $x^*$ (SNARF Eq. 12-13). One line builds a tensor with
+# that value and that gradient:
+#
+# $$x_c = x^* - J^{-1} \big(g(x^*; \theta) - \mathrm{sg}[g(x^*; \theta)]\big),$$
+#
+# with $\mathrm{sg}$ the stop-gradient (`.detach()`) and $J^{-1}$ held constant: the bracket
+# is zero in value and carries $\partial g / \partial \theta$ backwards.
+#
+# **Exercise 6 (capstone).** Write `fast_search_loss(posed, bones, weights, lo, hi, seeds,
+# loss_fn, pieces)`: posed points (N, 3) of one body, bones (1, J, 4, 4), the grid's weights
+# (J, D, H, W) over the box lo, hi (3,), seeds (N, K, 3), and `loss_fn(x_c, valid)`, a
+# function of the candidates (N, K, 3) and their validity (N, K) returning a number. Return
+# the loss, differentiable with respect to the bones and the weights. Assemble it from
+# `pieces`, a namespace holding `precompute_transforms`, `interpolate`, `inverse_3x3`,
+# `drop_duplicates` (your exercises 1, 2, 3 and 5) and `search`, with `my_search`'s signature
+# `search(posed, seeds, values, lo, hi) -> (points (N, K, 3), valid (N, K))`:
+#
+# 1. the transforms of every node, with gradients;
+# 2. the roots, without gradients: the search on the transforms, then one copy of each root
+#    (tol $10^{-4}$);
+# 3. the exact Jacobian $J$ at each root, the transforms held fixed (section 7's
+#    `jacobian="exact"`), and its inverse;
+# 4. $x_c$ as above, and `loss_fn(x_c, valid)`.
+#
+# The check gives your function its own pieces (the library's, so a slip in exercises 1-5
+# costs nothing here) on a tiny float64 problem, and compares the loss and its gradients with
+# respect to the bones and the weights with the library's pipeline (`search`,
+# `unique_candidates`, `implicit_points(..., "exact")`).
+#
+# <details><summary>Hint 1</summary>
+#
+# Three kinds of tensors: the transforms T, with gradients; the roots x* and their validity,
+# found inside `torch.no_grad()` from `T.detach()`; and $J^{-1}$, which must be a constant.
+# Only the bracket $g(x^*) - \mathrm{sg}[g(x^*)]$ connects the roots to T. `pieces.search`
+# returns (N, K, ...) and `pieces.drop_duplicates` wants a batch dimension: `x[None]`.
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# Write a helper `residual(p, values)` that reads the transforms at points p (M, 3) with
+# `pieces.interpolate(values, p, lo, hi).view(-1, 3, 4)` and returns $T(p)[p; 1] - x_d$ (the
+# posed point of each candidate repeated K times). For J, take a copy of the roots that
+# requires grad, evaluate `residual(copy, T.detach())` inside `torch.enable_grad()`, and call
+# `torch.autograd.grad` once per row r of g (the sum of g[:, r]): each call gives row r of J
+# for every root at once.
+# </details>
+#
+# <details><summary>Hint 3</summary>
+#
+# The bracket is `residual(x, T)` minus its `.detach()`, with x the detached roots and T the
+# transforms with gradients; multiply it by `pieces.inverse_3x3(J)` row by row, subtract from x
+# and reshape to (N, K, 3) before `loss_fn`. Invalid candidates may keep any gradient:
+# `loss_fn` ignores them.
+# </details>
+
+
+# %%
+# EXERCISE fast_search_loss
+def fast_search_loss(posed, bones, weights, lo, hi, seeds, loss_fn, pieces):
+    """loss_fn at the canonical roots of posed (N, 3), differentiable in bones and weights."""
+    # BEGIN SOLUTION
+    N, K, _ = seeds.shape
+    T = pieces.precompute_transforms(weights, bones)[0]  # (D, H, W, 12), with gradients
+    with torch.no_grad():
+        x, valid = pieces.search(posed, seeds, T.detach(), lo, hi)  # (N, K, 3), (N, K)
+        valid = pieces.drop_duplicates(x[None], valid[None], 1e-4)[0]
+    x = x.reshape(-1, 3)
+    target = posed[:, None].expand(-1, K, -1).reshape(-1, 3)
+
+    def residual(p, values):
+        A = pieces.interpolate(values, p, lo, hi).view(-1, 3, 4)
+        return (A[..., :3] @ p[..., None])[..., 0] + A[..., 3] - target
+
+    with torch.enable_grad():  # J = dg/dx at the roots, the transforms held fixed
+        p = x.clone().requires_grad_(True)
+        g = residual(p, T.detach())
+        rows = [torch.autograd.grad(g[:, r].sum(), p, retain_graph=r < 2)[0] for r in range(3)]
+    J_inv = pieces.inverse_3x3(torch.stack(rows, 1))
+    g = residual(x, T)  # about zero in value; its gradient is dg/dtheta
+    x_c = x - (J_inv @ (g - g.detach())[..., None])[..., 0]
+    return loss_fn(x_c.view(N, K, 3), valid)
+    # END SOLUTION
+
+
+# %%
+check("fast_search_loss", fast_search_loss)
+
+# %% [markdown]
+# **Your capstone in a training loop.** A small inverse problem: posed points on the body
+# (noise-free this time) and the canonical points they came from are known; the pose is not.
+# Start from the true pose disturbed by $\mathcal{N}(0, 0.15^2)$ rad on every joint but the
+# root, and let Adam move the pose so that each point's nearest valid root lands on its
+# canonical origin (squared distance, capped at 5 cm so that a wrong root does not dominate).
+# The gradient reaches the pose through your implicit step, the bones and the body model; the
+# search itself records nothing. Once with your pieces and your `fast_search_loss`, once with
+# the library's deformer (`FastSnarf`, frozen at $10^{-4}$ like your search, exact Jacobian):
+
+# %% tags=["experiment"]
+my_pieces = SimpleNamespace(
+    precompute_transforms=precompute_transforms,
+    interpolate=interpolate,
+    inverse_3x3=inverse_3x3,
+    search=my_search,
+    drop_duplicates=drop_duplicates,
+)
+library_deformer = fast_snarf.FastSnarf(polish=1e-4, jacobian="exact")
+with torch.no_grad():
+    origins, targets = surface_points(mlp, canonical_vertices, body.faces, bones, POINTS // 5, 5)
+    true_vertices = body(betas, pose).vertices[0]
+
+
+def fit_loss(x_c, valid):
+    """Mean over the points with a root of the squared distance (capped at 5 cm) from the
+    nearest valid candidate to the point's canonical origin."""
+    d = ((x_c - origins[:, None]) ** 2).sum(-1)
+    d = torch.where(valid, d, torch.inf).amin(-1)
+    return d[torch.isfinite(d)].clamp(max=0.05**2).mean()
+
+
+def fit_pose(loss_of, steps):
+    """Adam on the pose from the disturbed start: (rms distance in cm, mean vertex error in
+    cm) after each step."""
+    start = pose + 0.15 * torch.randn(pose.shape, generator=torch.Generator().manual_seed(1))
+    start[:, 0] = pose[:, 0]
+    guess = start.requires_grad_(True)
+    optimiser = torch.optim.Adam([guess], lr=0.05)
+    history = []
+    for _ in range(steps):
+        b = relative_bones(guess)
+        seeds_now = seed_points(targets, b.detach(), SNARF_SEED_BONES)  # (1, N, 9, 3)
+        loss = loss_of(b, seeds_now)
+        optimiser.zero_grad()
+        loss.backward()
+        with torch.no_grad():
+            vertex_error = (body(betas, guess).vertices[0] - true_vertices).norm(dim=-1).mean()
+        history.append((100 * loss.item() ** 0.5, 100 * vertex_error.item()))
+        optimiser.step()
+    return np.array(history)
+
+
+def mine_loss(b, seeds_now):
+    return fast_search_loss(
+        targets[0], b, grid_mlp.grid[0], lo, hi, seeds_now[0], fit_loss, my_pieces
+    )
+
+
+def library_loss(b, seeds_now):
+    corr, points = library_deformer(targets, b, grid_mlp, seeds_now)
+    return fit_loss(points[0], corr.valid[0])
+
+
+b0 = relative_bones(pose.clone()).requires_grad_(True)  # one gradient, at the true pose
+seeds0 = seed_points(targets, b0.detach(), SNARF_SEED_BONES)
+(g_mine,) = torch.autograd.grad(mine_loss(b0, seeds0), b0)
+(g_lib,) = torch.autograd.grad(library_loss(b0, seeds0), b0)
+print(
+    f"the gradient with respect to the bones, yours against the library's: relative "
+    f"difference {(g_mine - g_lib).norm() / g_lib.norm():.1e}"
+)
+steps = 5 if FAST else 60
+fits = {}
+for name, loss_of in (("yours", mine_loss), ("the library's", library_loss)):
+    tic = time.perf_counter()
+    fits[name] = fit_pose(loss_of, steps)
+    print(
+        f"{name:>13}: rms distance {fits[name][0, 0]:.2f} -> {fits[name][-1, 0]:.2f} cm, "
+        f"mean vertex error {fits[name][0, 1]:.2f} -> {fits[name][-1, 1]:.2f} cm, "
+        f"{(time.perf_counter() - tic) / steps:.2f} s a step"
+    )
+if not FAST:
+    for name, h in fits.items():
+        assert h[-1, 0] < 0.5 * h[0, 0] and h[-1, 1] < h[0, 1], f"{name}: the fit did not converge"
+fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+for (name, h), style in zip(fits.items(), ("-", "--")):
+    for ax, column in zip(axes, h.T):
+        ax.plot(column, style, label=name, lw=1.5 if style == "-" else 2.5)
+axes[0].set_ylabel("rms distance to the origins (cm)")
+axes[1].set_ylabel("mean vertex error of the pose (cm)")
+for ax in axes:
+    ax.set_xlabel("Adam step")
+    ax.legend(fontsize=8)
+plt.savefig(f"{OUT}/pose_fit.png", dpi=120, bbox_inches="tight")
+plt.show()
+
+# %% [markdown]
+# The two curves lie on each other: the same roots (to the search's $10^{-4}$), the same
+# implicit gradient (their difference is printed above). The pose is found from surface points
+# alone, and the body's vertices follow it (the right panel; in student mode the cell asserts
+# that both errors fall). A loss through the correspondences constrains only what the points
+# observe: a twist about a limb's own axis moves its surface points little, and a joint with
+# few points is barely seen. In chapter 3's training the same step feeds an occupancy loss, and the gradient reaches the
+# skinning weights as well: through `weights` here, which the check tests too.
+#
+# ## 9. Speed
 #
 # Same posed points, same nine seeds, same process, each timed three times (the median).
 # "Chapter 2, grid weights" is chapter 2's search with the grid as its field: the network is
 # gone but the search is not compiled. The first compiled call, earlier in this notebook, paid
-# for the compilation (about 10 s, once per process).
+# for the compilation, once per process.
 
 
 # %% tags=["experiment"]
@@ -631,19 +884,41 @@ base = speed["chapter 2, MLP"]
 for name, t in speed.items():
     print(f"{name:>24}: {1e3 * t:7.1f} ms  ({base / t:5.1f} x)")
 print(f"{'filling the grid (MLP)':>24}: {1e3 * fill:7.1f} ms, once per training step")
+if not FAST:
+    assert speed["fast, compiled"] < speed["fast, plain PyTorch"] < base, "the order changed"
+    assert base / speed["fast, compiled"] > 10, "the compiled search is no longer 10 x faster"
+fig, ax = plt.subplots(figsize=(6, 2.6))
+names = list(speed)
+bars = ax.barh(names, [1e3 * speed[n] for n in names], color=["C7", "C7", "C0", "C2"])
+for bar, name in zip(bars, names):
+    ax.text(
+        bar.get_width() * 1.05,
+        bar.get_y() + bar.get_height() / 2,
+        f"{base / speed[name]:.1f} x",
+        va="center",
+        fontsize=8,
+    )
+ax.set_xscale("log")
+ax.set_xlim(right=3e3 * base)
+ax.invert_yaxis()
+ax.set_xlabel(f"ms for {POINTS} points x {seeds.shape[2]} seeds (log scale)")
+ax.set_title("one correspondence search, speed-up over chapter 2 with the MLP", fontsize=9)
+plt.savefig(f"{OUT}/speed.png", dpi=120, bbox_inches="tight")
+plt.show()
 
 # %% [markdown]
-# The official CUDA kernels report 150 times on a GPU. On two CPU cores the compiled PyTorch
-# search is about 19 times faster than chapter 2's with the MLP (10 000 points x 9 seeds: 0.92 s
-# against 0.049 s in the benchmark), and the uncompiled one about 5 times. Half of the compiled
-# search is the step itself (eight gathers of 12 numbers and the 3 x 3 algebra, about 1 ms per
-# 10 000 active candidates on two threads), the rest the bookkeeping between steps and the
-# first lookup. Where the MLP is re-evaluated at the 65 536 nodes every training step (a learned
-# field, chapter 3), that costs 0.1 s and its backward more: chapter 3's avatar trains no
-# faster (0.20 s against 0.19 s a step in the benchmark). With the body model's weights, as in
-# AG3D, the grid is built once.
+# Fast-SNARF reports a speed-up of 150 times over SNARF (its abstract, Chen et al. 2023), with
+# CUDA kernels on a GPU. On two CPU cores the compiled PyTorch search is more than ten times
+# faster than chapter 2's with the MLP and the uncompiled one several times (the table and the
+# bars; in student mode the cell asserts the order and the tenfold). The compiled search
+# spends its time on the step itself (eight gathers of 12 numbers and the 3 x 3 algebra) and on
+# the bookkeeping between steps and the first lookup. Where the MLP is re-evaluated at the
+# 65 536 nodes every training step (a learned field, chapter 3), that costs the fill time
+# printed above, and its backward more: there the saving of the search is mostly spent again
+# (`python -m benchmarks --only fast_snarf` times chapter 3's avatar step with both). With the
+# body model's weights, as in AG3D, the grid is built once.
 #
-# ## 9. Closing experiment: chapter 6 with Fast-SNARF
+# ## 10. Closing experiment: chapter 6 with Fast-SNARF
 #
 # AG3D's deformer (`BodyDeformer`) already keeps its weights on this grid; `search="fast"`
 # swaps chapter 2's search for this chapter's, same seeds. First, one generator step of the
@@ -706,7 +981,7 @@ for name, search in (("chapter 2", "snarf"), ("Fast-SNARF", "fast")):
     tic = time.perf_counter()
     _, h = train_ag3d(run_model, run_disc, data, AG3DRecipe(steps=2 if FAST else 40, batch=4))
     runs[name] = (h, time.perf_counter() - tic)
-fig, ax = plt.subplots(figsize=(5, 3))
+fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3), width_ratios=(3, 2))
 for name, (h, seconds) in runs.items():
     ax.plot(h["loss_d"], label=f"D, {name}")
     ax.plot(h["loss_g"], "--", label=f"G, {name}")
@@ -715,6 +990,13 @@ for name, (h, seconds) in runs.items():
     )
 ax.set_xlabel("step")
 ax.legend(fontsize=7)
+labels = ["generator step,\nshipped model", "training step,\nfrom scratch"]
+for i, name in enumerate(("chapter 2", "Fast-SNARF")):
+    values = [step_time[name], np.mean(runs[name][0]["seconds"])]
+    bx.bar(np.arange(2) + 0.38 * i, values, 0.38, label=f"{name}'s search")
+bx.set_xticks(np.arange(2) + 0.19, labels, fontsize=8)
+bx.set_ylabel("seconds")
+bx.legend(fontsize=7)
 plt.savefig(f"{OUT}/ag3d_runs.png", dpi=120, bbox_inches="tight")
 plt.show()
 
@@ -733,7 +1015,7 @@ plt.show()
 #
 # | | Fast-SNARF | this chapter |
 # |---|---|---|
-# | grid | 16 x 64 x 64 over SMPL's box x 1.2 | the same over the stick figure's |
+# | grid | 16 x 64 x 64 over SMPL's box grown by `global_scale` | the same over the stick figure's |
 # | weights | an MLP at every node each step, or SMPL's nearest vertex, or a voxel parameter | the MLP at every node, or the body model (IDW, k = 10), or a voxel parameter (`LearnedWeightGrid`) |
 # | first inverse Jacobian | transpose of the blended rotation | its inverse (adjugate) |
 # | steps | 10, one CUDA thread per candidate | at most 10, a compiled PyTorch step over the active candidates |
@@ -741,4 +1023,54 @@ plt.show()
 # | validity | converged, not diverged (0.5), inside the box | the same |
 # | duplicates | a later copy within 1e-4 removes the earlier | the earlier kept, later copies removed |
 # | gradient | Broyden's final inverse Jacobian | the same, or the exact inverse |
-# | speed | 150 x (GPU, CUDA) | about 19 x compiled, 5 x plain (2 CPU cores) |
+# | speed | 150 times SNARF's (abstract, Chen et al. 2023; GPU, CUDA) | more than ten times chapter 2's compiled, several times plain (2 CPU cores; section 9) |
+# | training | the deformer inside every training step | a pose fitted through your search (section 8) and chapter 6's model retrained (section 10) |
+#
+# ## Recap
+# - Blending is linear in the weights, so interpolating precomputed blended transforms on a
+#   grid solves chapter 2's equation exactly, with the grid's weights as the skinning field.
+# - With the network gone, a Broyden step is a lookup and a few 3 x 3 products: element-wise
+#   code that a compiler fuses into one loop over the candidates.
+# - The first inverse Jacobian is the inverse of the blended rotation, not its transpose; a
+#   converged candidate is worth one or two more steps (polish) before duplicates are merged.
+# - The roots need no gradient from the search: $x_c = x^* - J^{-1}(g - \mathrm{sg}[g])$
+#   re-attaches them, with Broyden's final $J^{-1}$ for free or the exact one.
+# - The grid has a price, measured against the MLP (sub-millimetre at 16 x 64 x 64 for most
+#   roots, more in the joints); for weights from the body model the grid is the field.
+#
+# ## Questions (ungraded)
+# 1. Your capstone inverts the exact Jacobian; Fast-SNARF reuses Broyden's estimate. When would
+#    a training loop notice the difference, and how would you measure it?
+# 2. The grid is thin along depth. What would go wrong with a grid thin along x for a person
+#    lying down, and how would you choose the box for a moving subject?
+# 3. Which joints would section 8's fit struggle to recover from surface points alone (think
+#    of a twist about a limb's own axis), and what extra data would pin them down?
+# 4. Where the MLP is evaluated at every node each step, the search is fast but the grid is
+#    not. When is a learned voxel grid (`LearnedWeightGrid`) the better choice, and what does it
+#    lose?
+# 5. The chain rule of `drop_duplicates` drops C, which is near nothing that is kept. Construct
+#    a case where this loses a real root, and say which tolerance prevents it.
+#
+# ## References
+# - Chen et al., [Fast-SNARF: A Fast Deformer for Articulated Neural
+#   Fields](https://arxiv.org/abs/2211.15601), TPAMI 2023 (arXiv 2022): the voxel grid of
+#   weights, the precomputed blended transforms, the fixed budget of Broyden steps, the reuse of
+#   Broyden's inverse Jacobian, and the 150 times speed-up of its abstract.
+# - Chen et al., [SNARF: Differentiable Forward Skinning for Animating Non-Rigid Neural
+#   Implicit Shapes](https://arxiv.org/abs/2104.03953), ICCV 2021: the root-finding
+#   problem (Eq. 5) and the implicit gradient (Eq. 12-13) used in sections 7 and 8.
+# - Dong et al., [AG3D: Learning to Generate 3D Avatars from 2D Image
+#   Collections](https://arxiv.org/abs/2305.02312), ICCV 2023: weights from the body model on the
+#   grid, the deformer of chapter 6 retrained in section 10.
+#
+# ## Design notes
+# - Compacting the active set is a trade: a gather after every step costs more than it saves
+#   once few candidates finish per step, and never compacting makes every step pay for the
+#   finished candidates. The library compacts once a quarter of the active set has finished;
+#   measure the threshold on your own machine before trusting it.
+# - Freezing at the convergence threshold is what the official kernel does; it leaves copies of
+#   one root too far apart to be merged. Polishing converged candidates costs little where the
+#   loop is compacted, and makes the de-duplication and the comparison with chapter 2 sharp.
+
+# %%
+print(f"this notebook ran in {(time.time() - START) / 60:.1f} min (fast mode: {FAST})")

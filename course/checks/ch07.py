@@ -3,11 +3,16 @@
 Every reference here is written out independently of ``avatarlib``, point by point in numpy:
 the blend of the bones at each node, trilinear interpolation from the eight corners,
 ``numpy.linalg.inv``, Broyden's update as in chapter 2, duplicates by pairwise distances.
+The capstone's reference is the library's pipeline (``fast_snarf.search``,
+``snarf.unique_candidates``, ``fast_snarf.implicit_points`` with the exact Jacobian), and the
+pieces the student's capstone is given are the check's own, so that the capstone's grade does
+not depend on the chapter's other exercises.
 """
 
 from __future__ import annotations
 
 import functools
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -260,6 +265,10 @@ def check_duplicates(drop_duplicates) -> str:
     valid[1, 2] = True
     points[0, 3, 4] = points[0, 3, 2]  # a copy of an invalid candidate
     valid[0, 3, 2], valid[0, 3, 4] = False, True
+    step = torch.tensor([0.7e-4, 0.0, 0.0], dtype=torch.float64)
+    points[1, 4, 1] = points[1, 4, 0] + step  # a chain A ~ B ~ C: B near A, C near B,
+    points[1, 4, 3] = points[1, 4, 0] + 2 * step  # and C 1.4e-4 from A
+    valid[1, 4] = True
     got = call("drop_duplicates", drop_duplicates, points, valid.clone(), 1e-4)
     if not isinstance(got, torch.Tensor) or got.shape != valid.shape or got.dtype != torch.bool:
         raise CheckFailed(
@@ -286,13 +295,209 @@ def check_duplicates(drop_duplicates) -> str:
             hint = " An invalid candidate is not a root: it cannot make a valid one a duplicate."
         elif (b, n) == (1, 2):
             hint = " Candidates 2e-4 apart are two roots at tol 1e-4: compare the distance to tol."
+        elif (b, n, k) == (1, 4, 3) and got[1, 4, 3]:
+            hint = (
+                " A chain A ~ B ~ C: candidate 3 is within tol of candidate 1, which was valid on "
+                "input, so it goes, although candidate 1 goes too. Compare each candidate with "
+                "every earlier candidate that was valid on input, not only with those still kept."
+            )
         else:
             hint = ""
         raise CheckFailed(
             f"batch {b}, point {n}, candidate {k}: got valid={bool(got[b, n, k])},"
             f" expected {bool(want[b, n, k])}.{hint}"
         )
-    return "each valid candidate within tol of an earlier valid one dropped"
+    return "each valid candidate within tol of an earlier valid one dropped, chains included"
+
+
+# ---------------------------------------------------------------------------------------------
+# the capstone: a training loss through the fast search
+
+
+def _pieces(counts: dict, steps: int = 30, polish: float = 1e-12) -> SimpleNamespace:
+    """The check's own pieces for the capstone (the library's, wrapped to the chapter's
+    signatures), each counting its calls in ``counts``."""
+    from avatarlib import fast_snarf, snarf
+
+    def counted(name, fn):
+        def piece(*args):
+            counts[name] = counts.get(name, 0) + 1
+            return fn(*args)
+
+        return piece
+
+    def precompute(weights, bones):
+        return torch.einsum("jzyx,bjrc->bzyxrc", weights, bones[:, :, :3, :]).flatten(-2)
+
+    def interpolate(values, x, lo, hi):
+        D, H, W = values.shape[:3]
+        spacing = (hi - lo) / torch.tensor([W - 1, H - 1, D - 1], dtype=x.dtype)
+        offset = torch.zeros(len(x), dtype=torch.long)
+        return fast_snarf.trilinear(values[None], x, offset, lo, spacing)
+
+    def search(posed, seeds, values, lo, hi):
+        grid = fast_snarf.TransformGrid(values[None], lo, hi)
+        c = fast_snarf.search(posed[None], grid, seeds[None], steps, polish=polish, compile=False)
+        return c.points[0], c.valid[0]
+
+    def duplicates(points, valid, tol):
+        corr = snarf.Correspondences(points, valid, torch.zeros(valid.shape, dtype=points.dtype))
+        return snarf.unique_candidates(corr, tol).valid
+
+    return SimpleNamespace(
+        precompute_transforms=counted("precompute_transforms", precompute),
+        interpolate=counted("interpolate", interpolate),
+        inverse_3x3=counted("inverse_3x3", snarf.inverse3),
+        search=counted("search", search),
+        drop_duplicates=counted("drop_duplicates", duplicates),
+    )
+
+
+def capstone_problem(seed: int = 5):
+    """A tiny float64 problem: (posed (N, 3), bones (1, J, 4, 4), weights (J, D, H, W), lo, hi,
+    seeds (N, K, 3), loss_fn). Three bones, a 4 x 6 x 6 grid of smooth weights, eight points,
+    three seeds each: two near the root (one root found twice), one far."""
+    from avatarlib import fast_snarf
+
+    g = torch.Generator().manual_seed(seed)
+    J, D, H, W, N = 3, 4, 6, 6, 8
+    lo = torch.tensor([-1.0, -1.0, -0.5], dtype=torch.float64)
+    hi = torch.tensor([1.0, 1.0, 0.5], dtype=torch.float64)
+    z, y, x = torch.meshgrid(
+        *(
+            torch.linspace(float(lo[i]), float(hi[i]), n, dtype=torch.float64)
+            for i, n in ((2, D), (1, H), (0, W))
+        ),
+        indexing="ij",
+    )
+    nodes = torch.stack([x, y, z], -1)  # (D, H, W, 3)
+    logits = nodes @ (2 * torch.randn(3, J, generator=g, dtype=torch.float64))
+    weights = logits.softmax(-1).permute(3, 0, 1, 2).contiguous()  # (J, D, H, W)
+    bones = torch.eye(4, dtype=torch.float64).repeat(1, J, 1, 1)
+    axis = 0.3 * torch.randn(J, 3, generator=g, dtype=torch.float64)
+    skew = torch.zeros(J, 3, 3, dtype=torch.float64)
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    bones[0, :, :3, :3] = torch.matrix_exp(skew - skew.transpose(1, 2))
+    bones[0, :, :3, 3] = 0.1 * torch.randn(J, 3, generator=g, dtype=torch.float64)
+    canonical = 0.5 * (2 * torch.rand(N, 3, generator=g, dtype=torch.float64) - 1) * (hi - lo) / 2
+    values = torch.einsum("jzyx,bjrc->bzyxrc", weights, bones[:, :, :3, :]).flatten(-2)
+    posed = fast_snarf.skin(fast_snarf.TransformGrid(values, lo, hi), canonical[None])[0]
+    near = canonical[:, None] + 0.03 * torch.randn(N, 2, 3, generator=g, dtype=torch.float64)
+    far = canonical[:, None] + 0.6 * torch.randn(N, 1, 3, generator=g, dtype=torch.float64)
+    seeds = torch.cat([near, far], 1)  # (N, 3, 3)
+    anchor = torch.randn(N, 3, 3, generator=g, dtype=torch.float64)
+
+    def loss_fn(x_c, valid):
+        """A smooth loss of the valid candidates (N, K, 3); invalid ones count nothing."""
+        per = torch.sin(3 * x_c + anchor).sum(-1) + (x_c**2).sum(-1)
+        return torch.where(valid, per, torch.zeros_like(per)).sum()
+
+    return posed, bones, weights, lo, hi, seeds, loss_fn
+
+
+def _capstone_reference(posed, bones, weights, lo, hi, seeds, loss_fn, steps=30, polish=1e-12):
+    """The library's pipeline: (loss, bones' gradient, weights' gradient), and the loss and
+    gradients of two typical mistakes (duplicates kept; the sign of the step flipped)."""
+    from avatarlib import fast_snarf, snarf
+
+    bones, weights = bones.clone().requires_grad_(True), weights.clone().requires_grad_(True)
+    grid = fast_snarf.TransformGrid(
+        torch.einsum("jzyx,bjrc->bzyxrc", weights, bones[:, :, :3, :]).flatten(-2), lo, hi
+    )
+    with torch.no_grad():
+        raw = fast_snarf.search(posed[None], grid, seeds[None], steps, polish=polish, compile=False)
+    corr = snarf.unique_candidates(raw, 1e-4)
+    x_c = fast_snarf.implicit_points(corr, posed[None], grid, "exact")[0]
+    loss = loss_fn(x_c, corr.valid[0])
+    grads = torch.autograd.grad(loss, (bones, weights), retain_graph=True)
+    flipped = 2 * raw.points[0].detach() - x_c  # the same value, the gradient negated
+    flipped_grads = torch.autograd.grad(loss_fn(flipped, corr.valid[0]), (bones, weights))
+    with torch.no_grad():
+        kept = loss_fn(raw.points[0], raw.valid[0])
+    return loss.detach(), grads, kept, flipped_grads
+
+
+def check_fast_search_loss(fast_search_loss) -> str:
+    posed, bones, weights, lo, hi, seeds, loss_fn = capstone_problem()
+    loss, (d_bones, d_weights), kept_loss, flipped = _capstone_reference(
+        posed, bones, weights, lo, hi, seeds, loss_fn
+    )
+    counts = {}
+    b = bones.clone().requires_grad_(True)
+    w = weights.clone().requires_grad_(True)
+    got = call(
+        "fast_search_loss",
+        fast_search_loss,
+        posed,
+        b,
+        w,
+        lo,
+        hi,
+        seeds,
+        loss_fn,
+        _pieces(counts),
+    )
+    got = as_tensor("fast_search_loss", got, ())
+    value = float(got.detach())
+    missing = [
+        name
+        for name in ("precompute_transforms", "search", "drop_duplicates", "inverse_3x3")
+        if not counts.get(name)
+    ]
+    if missing:
+        raise CheckFailed(
+            f"fast_search_loss never called pieces.{missing[0]}: assemble the loss from the "
+            "pieces it is given (pieces.precompute_transforms, pieces.search, "
+            "pieces.drop_duplicates, pieces.interpolate, pieces.inverse_3x3), not from your "
+            "own functions of this notebook, so that the capstone is graded on its own"
+        )
+    if abs(value - float(loss)) > 1e-8 * max(1.0, abs(float(loss))):
+        if abs(value - float(kept_loss)) < 1e-8 * max(1.0, abs(float(kept_loss))):
+            hint = (
+                " That is the loss with every valid candidate, a root found by two seeds "
+                "counted twice: drop the duplicates (pieces.drop_duplicates, tol 1e-4) first."
+            )
+        else:
+            hint = (
+                " Its value should be loss_fn at the roots the search found (x_c equals x* in "
+                "value), with the candidates pieces.search and pieces.drop_duplicates call valid."
+            )
+        raise CheckFailed(f"loss {value:.8f}, expected {float(loss):.8f}.{hint}")
+    if not got.requires_grad:
+        raise CheckFailed(
+            "the loss carries no gradient: compute the transforms with gradients "
+            "(pieces.precompute_transforms outside torch.no_grad) and re-attach the roots, "
+            "x_c = x* - J^-1 (g(x*) - g(x*).detach())"
+        )
+    grads = torch.autograd.grad(got, (b, w), allow_unused=True)
+    for name, have, want, bad in (
+        ("bones", grads[0], d_bones, flipped[0]),
+        ("weights", grads[1], d_weights, flipped[1]),
+    ):
+        have = torch.zeros_like(want) if have is None else have
+        error = float((have - want).norm() / want.norm())
+        if error > 1e-6:
+            if float(have.norm()) < 1e-12:
+                hint = (
+                    f" No gradient reaches the {name}: re-attach the roots by the implicit "
+                    "function theorem, x_c = x* - J^-1 (g(x*) - g(x*).detach()), with g "
+                    "computed from the transforms that carry gradients."
+                )
+            elif float((have - bad).norm() / want.norm()) < 1e-6:
+                hint = (
+                    " The gradient has the wrong sign: dx_c = -J^-1 dg, so x_c = x* - J^-1 "
+                    "(g - g.detach())."
+                )
+            else:
+                hint = (
+                    " Expected dx_c = -J^-1 dg/dtheta, with J the exact Jacobian dg/dx at the "
+                    "root (the transforms held fixed) and J^-1 from pieces.inverse_3x3."
+                )
+            raise CheckFailed(
+                f"the gradient with respect to the {name} differs from the library's "
+                f"(relative error {error:.1e}).{hint}"
+            )
+    return "the loss at the de-duplicated roots; the implicit gradients of the bones and weights"
 
 
 EXERCISES = {
@@ -325,6 +530,14 @@ EXERCISES = {
     ),
     "duplicates": Exercise(
         "duplicates", "drop_duplicates", 2, check_duplicates, _REFERENCE, "removing duplicate roots"
+    ),
+    "fast_search_loss": Exercise(
+        "fast_search_loss",
+        "fast_search_loss",
+        3,
+        check_fast_search_loss,
+        _REFERENCE,
+        "a training loss through your fast search (capstone)",
     ),
 }
 
