@@ -27,6 +27,7 @@
 # | 2 | `adain`: adaptive instance normalisation | 2 |
 # | 3 | `sample_features`: trilinear lookup in the feature volume | 2 |
 # | 4 | `chamfer_distance`: the fitting score | 2 |
+# | 5 | `auto_decoder_step`: one training step of the coarse stage (capstone) | 4 |
 #
 # **What the exercises may not call.** Using the reference in an exercise cell scores zero for
 # that exercise:
@@ -41,6 +42,27 @@
 # yourself are always fine: a variable or helper of your own called `adain` or `tree` is your
 # code, not the reference.
 #
+# The capstone (exercise 5) may call the model's networks (`model.occupancy`, `model.skinning`,
+# `model.warp`, the layers inside `model.generator`) and its search `model.deformer`, but not
+# the assembled pieces: `model(...)`, `model.canonical`, `model.generator(z)` itself (the
+# library's `ShapeGenerator`, `CoarseModel`), `occupancy_loss`, `warp_loss`, `hard_max`,
+# `train_coarse`, `coarse_bootstrap`, `fit_recipe`, `descend`.
+#
+# **Objectives.** After this chapter you can:
+# - explain what auto-decoding buys against an encoder, and measure it on a toy;
+# - write the pieces of gDNA's shape generator: code sampling, AdaIN, the trilinear lookup;
+# - assemble one training step of gDNA's coarse stage from them (supp. Eq. 4) and check it
+#   against the library's;
+# - measure shape-code against body-size disentanglement, and fit the model to a new scan.
+#
+# **Prerequisites.** Chapter 2 (the SNARF search, here `model.deformer`) and chapter 3
+# (occupancy networks, the BCE, bootstrapping, MISE); PyTorch autograd and optimisers; the
+# normal distribution and the sample standard deviation.
+#
+# **Time** (an estimate): section 1, 15 min; section 2, 30 min; section 3, 10 min; section 4
+# (the capstone), 45 min; sections 5 to 7, 30 min; about 2 h 10 min in all, plus the
+# notebook's own running time in student mode (printed at the end).
+#
 # `AVATAR_FAST=1` runs everything fast.
 
 # %%
@@ -48,6 +70,7 @@ from course import setup_notebook
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
+import copy
 import dataclasses
 import os
 import time
@@ -57,8 +80,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from avatarlib.gdna_coarse import CoarseRecipe
+from avatarlib.gdna_coarse import CoarseRecipe, train_coarse
 from avatarlib.gdna_warp import warp_error
+from avatarlib.latent_codes import LatentCodes
+from avatarlib.sampling import sample_scans
+from avatarlib.training import cosine_schedule
 from course.checks.ch04 import check
 from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
@@ -74,6 +100,7 @@ os.makedirs(OUT, exist_ok=True)
 RES = 32 if FAST else 128  # meshing resolution (MISE from 32^3)
 body = stick_figure_body()
 torch.manual_seed(0)
+notebook_start = time.time()
 print(f"fast mode: {FAST}")
 
 # %% [markdown]
@@ -175,9 +202,10 @@ with torch.no_grad():
         ]
     }
 fit_steps = 20 if FAST else 300
+test_codes = toy_fit_codes(auto_decoder, toy_test, fit_steps)
 toy["auto-decoder"] = [
     toy_iou(auto_decoder, table.detach(), toy_train),
-    toy_iou(auto_decoder, toy_fit_codes(auto_decoder, toy_test, fit_steps), toy_test),
+    toy_iou(auto_decoder, test_codes, toy_test),
 ]
 for name, (train_iou, test_iou) in toy.items():
     print(f"{name:>13}: IoU on its training ellipses {train_iou:.3f}, on new ones {test_iou:.3f}")
@@ -185,11 +213,42 @@ print(
     f"({toy_steps} steps each, {time.time() - start:.0f} s; new codes of the auto-decoder: "
     f"{fit_steps} steps of optimisation)"
 )
+if not FAST:  # the trend the text below reads: the code table fits its own shapes better
+    assert toy["auto-decoder"][0] > toy["encoder"][0], toy
+
+# the same results as pictures: 3 training and 3 new ellipses, the truth and both models
+u = torch.linspace(-1, 1, 96)
+pixels = torch.stack(torch.meshgrid(u, u, indexing="xy"), -1).reshape(1, -1, 2)
+shown = [("train", i) for i in range(3)] + [("test", i) for i in range(3)]
+fig, axes = plt.subplots(3, 6, figsize=(11, 5.6))
+with torch.no_grad():
+    for col, (split, i) in enumerate(shown):
+        shapes = (toy_train if split == "train" else toy_test)[i : i + 1]
+        c, s_ = shapes[0, 2].cos(), shapes[0, 2].sin()
+        a, b = pixels[0, :, 0], pixels[0, :, 1]
+        truth = ((c * a + s_ * b) / shapes[0, 0]) ** 2 + ((-s_ * a + c * b) / shapes[0, 1]) ** 2 < 1
+        z_enc = encode(*(t[i : i + 1] for t in probe[split]))
+        z_auto = (table if split == "train" else test_codes)[i : i + 1]
+        images = (
+            truth,
+            decode(enc_decoder, pixels, z_enc)[0] > 0,
+            decode(auto_decoder, pixels, z_auto)[0] > 0,
+        )
+        for row, image in enumerate(images):
+            axes[row, col].imshow(image.reshape(96, 96).numpy(), origin="lower", cmap="gray")
+            axes[row, col].set_xticks([])
+            axes[row, col].set_yticks([])
+        axes[0, col].set_title(f"{'training' if split == 'train' else 'new'} ellipse {i}")
+for row, name in enumerate(("truth", "encoder", "auto-decoder")):
+    axes[row, 0].set_ylabel(name)
+plt.tight_layout()
+plt.show()
 
 # %% [markdown]
 # The encoder answers a new shape in one pass; the auto-decoder pays an optimisation for it, and
 # in exchange each shape gets the code that fits it best: compare the printed IoUs, on the
-# training ellipses and on new ones.
+# training ellipses and on new ones, and the pictures (rows: the true ellipse, the encoder's,
+# the auto-decoder's): look for where the encoder's shapes miss the radii or the angle.
 # A table of codes is also what gDNA samples from: new people are codes drawn from the
 # distribution of the learned ones, a Gaussian per dimension,
 #
@@ -199,7 +258,8 @@ print(
 # dimension over the table, and $s \le 1$ a scale that trades variety for typical shapes.
 #
 # **Exercise 1.** Write `sample_codes(codes, n, scale, generator)`: codes (S, Z) the learned
-# table, returns (n, Z). Draw $\epsilon$ as `torch.randn(n, Z, generator=generator)`.
+# table, returns (n, Z) in the table's dtype (float32 or float64). Draw $\epsilon$ once, as
+# `torch.randn(n, Z, generator=generator, dtype=codes.dtype)`.
 
 
 # %%
@@ -208,7 +268,8 @@ def sample_codes(codes, n, scale, generator):
     """n new codes from the per-dimension Gaussian of the learned codes (S, Z)."""
     # BEGIN SOLUTION
     mean, std = codes.mean(0), codes.std(0)
-    return mean + scale * std * torch.randn(n, codes.shape[1], generator=generator)
+    eps = torch.randn(n, codes.shape[1], generator=generator, dtype=codes.dtype)
+    return mean + scale * std * eps
     # END SOLUTION
 
 
@@ -257,6 +318,19 @@ check("adain", adain)
 # **Exercise 3.** Write `sample_features(volume, x, bounds)`: volume (B, C, D, H, W), points x
 # (B, N, 3), bounds (2, 3) the box corners; returns (B, N, C). Points outside the box take the
 # value of the nearest face (`padding_mode="border"`).
+#
+# <details><summary>Hint 1</summary>
+#
+# Three steps: map each coordinate from [lo, hi] to [-1, 1]; call `grid_sample` with a grid
+# shaped like a tiny volume of points; bring the result back to (B, N, C).
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# A grid of shape (B, N, 1, 1, 3) gives an output (B, C, N, 1, 1): drop the two unit axes
+# and swap C and N. Keep the points' (x, y, z) order in the grid's last axis: that is the
+# (W, H, D) order that `grid_sample` reads.
+# </details>
 
 
 # %%
@@ -284,11 +358,11 @@ check("sample_features", sample_features)
 # | shape code | 64 | 32 |
 # | generator constant | 256 x 2 x 8 x 8 | 32 x 2 x 8 x 8 |
 # | generator channels | 256 -> 128 -> 64 -> 64 | 32 -> 16 -> 16 |
-# | feature volume | 64 x 16 x 64 x 64 | 16 x 16 x 32 x 32, 45 cm to spare in depth (skirts) |
+# | feature volume | 64 x 16 x 64 x 64 | 16 x 16 x 32 x 32, more room in depth (skirts) |
 # | occupancy MLP | 4 x 256 on (gamma(x), features), L = 4 | 5 x 128, skip at 2, L = 4 |
 # | skinning / warp MLPs | 4 x 128 | 4 x 64 |
 # | batch | 16 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
-# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps, 51 min with 2 threads |
+# | training | 300 epochs, 12 hours on 4 GPUs | 300 + 8000 steps with 2 threads |
 # | optimiser | Adam 1e-3 | Adam 3e-3, cosine decay |
 #
 # The model shipped with the course (`checkpoints/gdna_coarse.pt`) was trained by
@@ -300,7 +374,9 @@ check("sample_features", sample_features)
 model, codes, info = coarse.load()
 print(
     f"the shipped model: {len(info['history'])} steps, {len(codes.codes)} codes; final posed "
-    f"BCE {np.mean([h['bce'] for h in info['history'][-200:]]):.3f}"
+    f"BCE {np.mean([h['bce'] for h in info['history'][-200:]]):.3f}; the volume spans the "
+    f"neutral body with {', '.join(f'{100 * m:.0f}' for m in coarse.MARGIN)} cm to spare "
+    "along x, y, z"
 )
 identities = [subject(0, i) for i in range(len(codes.codes))]
 with torch.no_grad():
@@ -315,21 +391,18 @@ plt.show()
 # %% [markdown]
 # ## 3. The warp: one neutral body for every size
 #
-# The generator's volume is fixed in space, but people differ in height by 30 cm. gDNA moves
+# The generator's volume is fixed in space, but people differ in height (the cell below
+# prints by how much among 200 bodies of the world's prior). gDNA moves
 # each canonical point of a body of shape $\beta$ to the neutral body's space first, with a
 # learned residual field $x_n = x + d(x, \beta / 10)$, and reads the volume there. The warp is
 # trained alongside, with weight 10, to map the body model's vertices of shape $\beta$ onto the
 # neutral ones (the warp loss, `avatarlib.gdna_warp.warp_loss`); the clothes then ride along.
 #
 # The warp depends on the body model alone, so the course fits it alone first
-# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps, half a minute) and then **freezes** it
-# (`CoarseRecipe.freeze_warp`). gDNA trains it on with the rest, and so did this course's first
-# model: in joint training the BCE uses the warp too (moving canonical points is one more way to
-# fit a scan), a warp loss of squared metres times 10 is too weak to hold it, and the warp drifted
-# from 3 mm of mean vertex error after its fit to 18.7 mm (`python -m pipeline evaluate` of that
-# model, `warp_error_mm`). What the warp leaves undone, the code and the generator must absorb,
-# which mixes body size into the clothing: that model's sleeves followed $\beta_1$ (section 5).
-# How well does the shipped model's warp do? Vertices of 200 random body shapes, Da-pose:
+# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps) and then **freezes** it
+# (`CoarseRecipe.freeze_warp`); gDNA trains it on with the rest. Why the course freezes it is
+# a lesson of the "Design notes" at the end. How well does the shipped model's warp do?
+# Vertices of 200 random body shapes, Da-pose:
 
 # %%
 betas = torch.as_tensor(
@@ -339,6 +412,11 @@ da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
 neutral = body(torch.zeros(1, 10), da).vertices[0]
 with torch.no_grad():
     shaped = body(betas, da.expand(200, -1, -1)).vertices
+heights = shaped[..., 1].amax(1) - shaped[..., 1].amin(1)
+print(
+    f"heights of the 200 bodies: {heights.min():.2f} to {heights.max():.2f} m, a spread of "
+    f"{100 * (heights.max() - heights.min()):.0f} cm"
+)
 before = (shaped - neutral).norm(dim=-1).mean().item()
 after = warp_error(model.warp, shaped, neutral, betas).item()
 print(
@@ -349,25 +427,213 @@ print(
 # %% [markdown]
 # ## 4. Training the coarse stage
 #
-# One training step (`avatarlib.gdna_coarse.train_coarse`): draw a batch of scans and their codes, run
-# the generator once, and sum
+# One training step (`avatarlib.gdna_coarse.train_coarse`): draw a batch of scans and their
+# codes, run the generator once, and sum (gDNA supp. Eq. 4)
 #
-# - the posed occupancy BCE: each posed point's canonical candidates from the SNARF search with
-#   the code-conditioned skinning field, each warped to the neutral space and read from the
-#   volume, the largest logit kept (gDNA takes the hard max, also in training);
-# - $10^{-3}$ times the mean square of the batch's codes;
-# - 10 times the warp loss on the batch's bodies;
-# - in the first steps, SNARF's bootstrapping losses (chapter 3) in each scan's canonical space.
+# $$\mathcal{L}_\text{coarse} = \mathcal{L}_\text{occ} + \lambda_\text{warp}\mathcal{L}_\text{warp}
+#   + \lambda_\text{reg}\,\mathcal{L}_\text{reg} \;\big(+\;\lambda_\text{bone}\mathcal{L}_\text{bone}
+#   + \lambda_\text{joint}\mathcal{L}_\text{joint}\text{ in the first steps}\big):$$
 #
-# A short run from scratch shows the start of it (the shipped model ran 8300 steps of this):
+# - $\mathcal{L}_\text{occ}$, the posed occupancy BCE: each posed point's canonical candidates
+#   from the SNARF search with the code-conditioned skinning field, each warped to the neutral
+#   space and read from the volume, the largest logit over the valid candidates kept (gDNA
+#   takes the hard max, also in training);
+# - $\mathcal{L}_\text{warp}$ (supp. Eq. 3), weight 10: the warped body-model vertices of the
+#   batch's shapes against the neutral body's, a mean square;
+# - $\mathcal{L}_\text{reg}$, weight $10^{-3}$: the mean square of the batch's codes, which
+#   keeps the table near the origin, where new codes are drawn;
+# - in the first steps only, SNARF's bootstrapping losses (supp. Eqs. 1-2, chapter 3) in each
+#   scan's canonical space, switched off afterwards.
+#
+# The gradient reaches the codes too: that is auto-decoding. The networks and the codes share
+# one Adam optimiser, and the gradients of all of them are clipped together at norm 0.1 before
+# each step.
+#
+# **Exercise 5 (capstone).** Write `auto_decoder_step(model, codes, optimiser, batch, adain,
+# sample_features, code_reg=1e-3, warp_weight=10.0, clip=0.1)`: one step after the
+# bootstrapping, with **your** `adain` and `sample_features` passed in. It returns the floats
+# `{"loss", "bce", "reg", "warp"}` and leaves the model and the codes stepped.
+#
+# - `model`: a `CoarseModel`. `model.generator` holds `constant` (1, C, D, H, W), `style_in`
+#   (the AdaIN of the constant), `convs` (one 3D convolution per block), `styles` (the AdaIN of
+#   every block but the last) and `activation` (the leaky ReLU); each AdaIN layer's `.style` is
+#   the linear map from a code to its 2C numbers, $\gamma$ the first C and $\beta$ the last C.
+#   The generator: $h$ = activation(AdaIN(constant, z)); then per block: trilinear upsampling
+#   x 2 (`align_corners=True`), the convolution, AdaIN (not in the last block), activation.
+#   `model.deformer(posed, bones, weights_fn)` is chapter 2's search: it returns `corr` (with
+#   `corr.valid` (B, N, K)) and the candidates (B, N, K, 3) carrying the implicit gradient;
+#   `weights_fn(x, rows)` gives the weights (M, J) of points x (M, 3) that belong to scans
+#   `rows` (M,): `model.skinning(x, z[rows])`. `model.warp(x, betas)` maps (B, M, 3) to the
+#   neutral space, `model.occupancy(x, features)` maps (M, 3) and (M, C) to logits (M,), and
+#   `model.bounds` is the box of the volume.
+# - `codes`: the table (S, Z), a parameter the optimiser holds; `optimiser`: over the model's
+#   parameters and the codes.
+# - `batch`: a dict of `frames` (B,) the scans' rows in the table, `points` (B, N, 3) posed
+#   points and `inside` (B, N) their labels, `bones` (B, J, 4, 4), `betas` (B, K), `vertices`
+#   (B, V, 3) the body model's canonical vertices of those shapes and `neutral` (V, 3) the
+#   neutral body's.
+#
+# Give invalid candidates a logit of $-10^4$ before the max, and clamp the max at $-50$ before
+# the BCE (a point without any root: a large, finite loss), as the library does.
+#
+# <details><summary>Hint 1</summary>
+#
+# Four stages, in order: the codes of the batch (`z = codes[batch["frames"]]`, an index of the
+# table itself so that its rows get a gradient) and the volume from them; the posed logits;
+# the three losses and their weighted sum; the optimiser step (zero the gradients, backward,
+# clip, step).
+# </details>
+#
+# <details><summary>Hint 2</summary>
+#
+# A small helper `modulate(layer, h)` that computes `gamma, beta = layer.style(z).chunk(2, 1)`
+# and returns `adain(h, gamma, beta)` makes the generator four lines. For the logits, flatten
+# the candidates to (B, N K, 3): warp them with the batch's `betas`, read the features there
+# with `sample_features(volume, warped, model.bounds)`, run the occupancy on the (B N K, 3)
+# warped points and (B N K, C) features, reshape to (B, N, K), mask, take the max over K.
+# </details>
+#
+# <details><summary>Hint 3</summary>
+#
+# The BCE is `binary_cross_entropy_with_logits` of the clamped max against `inside.float()`;
+# the regulariser `z.square().mean()`, the warp loss the mean square of
+# `model.warp(vertices, betas) - neutral`. Clip with `torch.nn.utils.clip_grad_norm_` over every
+# parameter of `optimiser.param_groups`, after `loss.backward()`, before `optimiser.step()`.
+# </details>
+
+
+# %%
+# EXERCISE auto_decoder_step
+def auto_decoder_step(
+    model, codes, optimiser, batch, adain, sample_features, code_reg=1e-3, warp_weight=10.0, clip=0.1
+):
+    """One step of gDNA's coarse stage after the bootstrapping (supp. Eq. 4); the losses."""
+    # BEGIN SOLUTION
+    z = codes[batch["frames"]]  # (B, Z): rows of the table itself, so the codes learn
+    G = model.generator
+
+    def modulate(layer, h):  # gamma and beta from the code, then your AdaIN
+        gamma, beta = layer.style(z).chunk(2, 1)
+        return adain(h, gamma, beta)
+
+    h = G.activation(modulate(G.style_in, G.constant.expand(len(z), -1, -1, -1, -1)))
+    for i, conv in enumerate(G.convs):
+        h = nn.functional.interpolate(h, scale_factor=2, mode="trilinear", align_corners=True)
+        h = conv(h)
+        if i < len(G.styles):  # the last block has no AdaIN
+            h = modulate(G.styles[i], h)
+        h = G.activation(h)
+    weights_fn = lambda x, rows: model.skinning(x, z[rows])
+    corr, points = model.deformer(batch["points"], batch["bones"], weights_fn)
+    B, N, K, _ = points.shape
+    warped = model.warp(points.reshape(B, N * K, 3), batch["betas"])
+    features = sample_features(h, warped, model.bounds)  # (B, N K, C)
+    logits = model.occupancy(warped.reshape(-1, 3), features.reshape(B * N * K, -1))
+    logits = logits.view(B, N, K).masked_fill(~corr.valid, -1e4).amax(-1)  # hard max
+    bce = nn.functional.binary_cross_entropy_with_logits(
+        logits.clamp_min(-50), batch["inside"].float()
+    )
+    reg = z.square().mean()
+    warp = (model.warp(batch["vertices"], batch["betas"]) - batch["neutral"]).square().mean()
+    loss = bce + code_reg * reg + warp_weight * warp
+    optimiser.zero_grad()
+    loss.backward()
+    params = [p for group in optimiser.param_groups for p in group["params"]]
+    nn.utils.clip_grad_norm_(params, clip)
+    optimiser.step()
+    return {"loss": loss.item(), "bce": bce.item(), "reg": reg.item(), "warp": warp.item()}
+    # END SOLUTION
+
+
+# %%
+check("auto_decoder_step", auto_decoder_step)
+
+# %% [markdown]
+# **Your step beside the library's.** From the shipped model and its codes, a few steps of
+# `train_coarse` (with the bootstrapping and the warp's pre-fit off, and the warp trained, as
+# in your step) and the same number of steps of your `auto_decoder_step`, built from your
+# `adain` and `sample_features`, on the same batches (the same random seed, drawn in the
+# same order), with the same Adam and learning-rate schedule. With correct pieces the two runs
+# are the same computation: their losses agree to float precision, step after step. (The
+# point is the agreement, not the descent: a fresh Adam moves every parameter by about its
+# learning rate in its first steps, whatever the gradient's size, so a trained model's loss
+# can rise first.)
 
 # %% tags=["experiment"]
 scans = load_population(8 if FAST else 64, progress=not FAST)
+side_steps = 2 if FAST else 5
+side = CoarseRecipe(
+    steps=side_steps, warmup=0, bootstrap_steps=0, bootstrap_after=0.0, warp_steps=0,
+    freeze_warp=False, batch=4, points=500, lr=1e-4,
+)
+da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
+neutral_v = body(torch.zeros(1, 10), da).vertices[0, ::10]
+
+
+def side_start():
+    """A copy of the shipped model and a table of its first codes, one per scan loaded."""
+    m = copy.deepcopy(model)
+    table = LatentCodes(len(scans.near), codes.codes.shape[1])
+    with torch.no_grad():
+        table.codes.copy_(codes.codes[: len(scans.near)])
+    return m, table
+
+
+start = time.time()
+lib_model, lib_codes = side_start()
+torch.manual_seed(7)
+lib_history = train_coarse(
+    lib_model, lib_codes, scans, body, torch.as_tensor(DA_POSE), side, progress=False
+)
+my_model, my_codes = side_start()
+optimiser = torch.optim.Adam([*my_model.parameters(), my_codes.codes], lr=side.lr)
+schedule = cosine_schedule(optimiser, side.steps)
+torch.manual_seed(7)  # the library's draws, in its order: the scans, then their points
+my_history = []
+for step in range(side.steps):
+    frames = torch.randint(len(scans.near), (side.batch,))
+    points, inside = sample_scans(
+        scans.near, scans.near_inside, scans.box, scans.box_inside, frames, side.points
+    )
+    betas = scans.betas[frames]
+    batch = {
+        "frames": frames, "points": points, "inside": inside, "bones": scans.bones[frames],
+        "betas": betas, "vertices": body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10],
+        "neutral": neutral_v,
+    }
+    my_model.train()
+    my_history.append(
+        auto_decoder_step(my_model, my_codes.codes, optimiser, batch, adain, sample_features)
+    )
+    schedule.step()
+print(f"{side.steps} steps of each in {time.time() - start:.0f} s")
+print(" step   library loss   your loss")
+for step, (a, b) in enumerate(zip(lib_history, my_history)):
+    print(f"{step:5d}   {a['loss']:12.6f}   {b['loss']:9.6f}")
+gap = max(abs(a["loss"] - b["loss"]) for a, b in zip(lib_history, my_history))
+drift = (my_codes.codes - lib_codes.codes).abs().max().item()
+print(
+    f"largest loss difference {gap:.2g}, codes apart by {drift:.2g} after the steps: "
+    + ("the same computation" if gap < 1e-4 and drift < 1e-4 else "they differ: see the checks")
+)
+fig, ax = plt.subplots(figsize=(5, 3))
+ax.plot([h["loss"] for h in lib_history], "o-", label="library (train_coarse)")
+ax.plot([h["loss"] for h in my_history], "x--", label="your auto_decoder_step")
+ax.set_xlabel("step")
+ax.set_ylabel("loss (supp. Eq. 4)")
+ax.legend()
+plt.show()
+
+# %% [markdown]
+# A short run from scratch shows the start of training, with the warp's pre-fit and the
+# bootstrapping (the shipped model ran 8300 steps of this):
+
+# %% tags=["experiment"]
 short = (
     CoarseRecipe(steps=4, warmup=4, bootstrap_steps=2, batch=2, points=100, warp_steps=10)
     if FAST
     else dataclasses.replace(
-        coarse.RECIPE, steps=250, warmup=150, bootstrap_steps=100, warp_steps=1000
+        coarse.RECIPE, steps=150, warmup=100, bootstrap_steps=100, warp_steps=500
     )
 )
 start = time.time()
@@ -497,11 +763,8 @@ for name in measure.GARMENTS:
 # Read the shares printed above. Height should follow $\beta_1$ alone (at the printed slope,
 # whatever the code), and the garments the code alone: the warp moves every body to the neutral
 # size first, so the volume holds only what the body model cannot. This needs a warp that holds
-# (section 3). The course's first model, whose warp drifted to 18.7 mm, had sleeves that
-# followed $\beta_1$: 15 % of their variance on the 6 x 5 grid of `python -m pipeline evaluate`,
-# and 75 % on this notebook's 3 x 3. The arm's thickness it left undone was taken up by the
-# code and the generator, and read as sleeve. With the frozen warp, `python -m pipeline
-# evaluate` gives the shipped model's shares on 6 codes x 5 values of $\beta_1$
+# (section 3, and the Design notes). `python -m pipeline evaluate` gives the shipped model's
+# shares on 6 codes x 5 values of $\beta_1$
 # (`out/gdna_evaluation.md`). A 3 x 3 grid is a small sample: a share here can move by
 # several points between runs.
 #
@@ -511,10 +774,9 @@ for name in measure.GARMENTS:
 # posed occupancy matches the scan's labelled points (gDNA supp. Sec. 1.5). Adam at $10^{-2}$ on
 # $(z, \beta)$ against the BCE plus $\lambda\,\|z\|^2$, the networks fixed, from 8 random codes
 # at once (`avatarlib.gdna_coarse.fit_scan`); then each of the 8 is meshed, reposed and compared with
-# the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50; with
-# our BCE (a mean over points) that pulls every fit to the mean person (with the course's
-# first model, 15.5 mm of Chamfer distance on a held-out scan against 7.7 mm with
-# $\lambda = 1$, the course's default). The Chamfer distance:
+# the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50
+# (supp. Sec. 1.5); with our BCE (a mean over points) that pulls every fit towards the mean
+# person, so the course's default is $\lambda = 1$ (the Design notes). The Chamfer distance:
 #
 # $$d_C(A, B) = \tfrac12\Big(\tfrac{1}{|A|}\sum_{a \in A} \min_{b \in B} \|a - b\| +
 #   \tfrac{1}{|B|}\sum_{b \in B} \min_{a \in A} \|a - b\|\Big)$$
@@ -632,7 +894,7 @@ for name in measure.GARMENTS:
 # | data | 588 scans from RenderPeople and 3DPeople (supp. Sec. 1.3); the official code's released model was trained on its list of 474 RenderPeople scans | 64 stick-figure subjects |
 # | poses and shapes | registered SMPL parameters from AGORA (supp. Sec. 1.3) | exact |
 # | networks | section 2's table, left column (supp. Sec. 1.1 and Fig. 1: 64-d codes, 4 frequencies) | section 2's table, right column |
-# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, 51 minutes with 2 threads on this project's 2-core machine (`python -m pipeline train`) |
+# | training | Adam 1e-3 (supp. Sec. 1.2); about 12 hours on 4 GPUs (the official README) | Adam 3e-3, 2 threads on this project's 2-core machine (`python -m pipeline train`) |
 # | warp | trained with the rest, weight 10 (supp. Eqs. 3-4) | fitted alone first (3000 steps), then frozen |
 # | bootstrapping | first epoch, bone weight 1, joint weight 10 (supp. Eqs. 1-2 and 4) | a 300-step warm-up, then as chapter 3 |
 # | meshing | MISE at 256^3 (supp. Sec. 1.4, which also times 512^3) | MISE 32 -> 128 |
@@ -641,3 +903,71 @@ for name in measure.GARMENTS:
 #
 # The next stage of gDNA (chapter 5) adds the detail the coarse surface smooths away: wrinkles,
 # as predicted normals trained with an adversarial loss.
+#
+# ## Recap
+# - An auto-decoder has no encoder: each training shape's code is a free parameter, learned
+#   with the decoder by the same loss; a new shape's code is found by optimisation.
+# - gDNA's code acts through a 3D generator: a constant volume modulated by AdaIN, upsampled and
+#   convolved, read by trilinear interpolation at canonical points.
+# - A warp learned from the body model alone moves every body size to one neutral body, so the
+#   code has to hold only the clothes and the hair.
+# - One training step is supp. Eq. 4: the posed BCE through the SNARF search (hard max over
+#   valid roots), the warp loss and the code regulariser, all the parameters and the batch's
+#   codes stepped together.
+# - New people are codes from a per-dimension Gaussian of the learned ones; a new scan is
+#   fitted by optimising its code and body shape against its occupancy.
+#
+# ## Questions (ungraded)
+# 1. The toy's encoder fits its training ellipses worse than the auto-decoder. Which of the two
+#    would you rather have for 10 000 new shapes a second, and what would you change to close
+#    the gap?
+# 2. Why does the code regulariser matter for sampling new people from a Gaussian, and what
+#    would happen to the samples with a weight of 0?
+# 3. In the hard max over candidates, only one candidate of each point gets a gradient. What
+#    does this mean for the skinning field early in training, and how do the bootstrapping
+#    losses help?
+# 4. The warp's loss uses only the naked body's vertices. What could go wrong for a skirt far
+#    from any vertex?
+# 5. A per-dimension Gaussian ignores how code dimensions move together. How would you sample
+#    from the codes' full covariance instead, and how would you tell which sampler is better?
+#
+# ## References
+# - Chen, Jiang, Song, Tang, Hilliges, Geiger, *gDNA: Towards Generative Detailed Neural
+#   Avatars*, 2022, [arXiv:2201.04123](https://arxiv.org/abs/2201.04123): the coarse stage
+#   (Sec. 3), supp. Eqs. 1-4 (the losses of the capstone), supp. Sec. 1.5 (fitting) and
+#   supp. Fig. 10 (shape against size).
+# - Park, Florence, Straub, Newcombe, Lovegrove, *DeepSDF: Learning Continuous Signed Distance
+#   Functions for Shape Representation*, 2019, [arXiv:1901.05103](https://arxiv.org/abs/1901.05103):
+#   auto-decoding (section 1).
+# - Chen, Zheng, Black, Hilliges, Geiger, *SNARF: Differentiable Forward Skinning for Animating
+#   Non-Rigid Neural Implicit Shapes*, 2021, [arXiv:2104.03953](https://arxiv.org/abs/2104.03953):
+#   the correspondence search and the bootstrapping losses the coarse stage reuses.
+# - Mescheder, Oechsle, Niemeyer, Nowozin, Geiger, *Occupancy Networks: Learning 3D
+#   Reconstruction in Function Space*, 2019, [arXiv:1812.03828](https://arxiv.org/abs/1812.03828):
+#   the occupancy BCE.
+# - Karras, Laine, Aittala, Hellsten, Lehtinen, Aila, *Analyzing and Improving the Image Quality
+#   of StyleGAN*, 2020, [arXiv:1912.04958](https://arxiv.org/abs/1912.04958): the style-modulated
+#   generator that gDNA's 3D generator follows.
+#
+# ## Design notes
+#
+# Lessons from building the course's model, kept because each one changed a default:
+#
+# - **Freeze the warp after fitting it alone.** gDNA trains the warp with everything else. In
+#   joint training the BCE uses the warp too (moving canonical points is one more way to fit a
+#   scan), and a warp loss of squared metres times 10 is too weak to hold it: a model trained
+#   that way let its warp drift several times further from the neutral body than its fit had
+#   left it (`python -m pipeline evaluate` reports `warp_error_mm`). What the warp leaves
+#   undone, the code and the generator absorb, which mixes body size into the clothing: that
+#   model's sleeves followed $\beta_1$ in the shape-against-size grid of section 5. Hence
+#   `fit_warp`, then `CoarseRecipe.freeze_warp`.
+# - **Mind the scale of a regulariser's weight.** gDNA's fitting weight of 50 on $\|z\|^2$ was
+#   set against its BCE; against a BCE that is a mean over points it pulled the fits to the mean
+#   person and roughly doubled the Chamfer distance on a held-out scan. A weight copied from a
+#   paper carries the paper's normalisation with it.
+# - **Give the volume room for what the body model lacks.** A box that cuts the flared skirts
+#   leaves the occupancy beyond it to the border features, and meshes come out open; the
+#   volume spans the body with more room in depth (`pipeline.coarse.MARGIN`).
+
+# %%
+print(f"the notebook ran in {time.time() - notebook_start:.0f} s")

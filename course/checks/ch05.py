@@ -330,6 +330,27 @@ def _reference_step(state, step, real, z, gamma, every, extra, r1_weight=None, d
     return out, _flat(d_params), _flat(g_params), _flat(d_grads)
 
 
+def _compare_log(key, logs, want, where, g_before_d_step) -> None:
+    """logs[key] against the reference's want[key], with the likely cause; for "g",
+    ``g_before_d_step()`` is L_G computed before D's step (the step order mixed up)."""
+    got = _number(f"logs['{key}']", logs[key])
+    if abs(got - want[key]) <= 1e-6 * max(1.0, abs(want[key])):
+        return
+    hint = {
+        "d": " It is L_D without R1, on D(real) and D(fake) before D's step.",
+        "r1": " It is the penalty itself, before the weight gamma / 2 * r1_every.",
+        "g": " It is L_G on D(fake) after D's step.",
+    }[key]
+    if key == "g":
+        before = g_before_d_step()
+        if abs(got - before) < 1e-6 * max(1.0, abs(before)):
+            hint = (
+                " That is L_G with the discriminator before its step: take the "
+                "generator's step after d_opt.step(), on D(fake) computed again."
+            )
+    raise CheckFailed(f"{where}: logs['{key}'] = {got:.6f}, expected {want[key]:.6f}.{hint}")
+
+
 def check_gan_step(detail_gan_step) -> str:
     gamma, every = 10.0, 4
     g = torch.Generator().manual_seed(5)
@@ -405,26 +426,12 @@ def check_gan_step(detail_gan_step) -> str:
                     else "R1 is lazy: it is computed only when step % r1_every == 0, not here"
                 )
             )
-        for key in [k for k in want if k != "g"]:
-            got = _number(f"logs['{key}']", logs[key])
-            if abs(got - want[key]) > 1e-6 * max(1.0, abs(want[key])):
-                hint = {
-                    "d": " It is L_D without R1, on D(real) and D(fake) before D's step.",
-                    "r1": " It is the penalty itself, before the weight gamma / 2 * r1_every.",
-                    "g": " It is L_G on D(fake) after D's step.",
-                }[key]
-                if key == "g":
-                    before = _reference_step(
-                        state, step, real, z, gamma, every, extra, d_first=False
-                    )[0]["g"]
-                    if abs(got - before) < 1e-6 * max(1.0, abs(before)):
-                        hint = (
-                            " That is L_G with the discriminator before its step: take the "
-                            "generator's step after d_opt.step(), on D(fake) computed again."
-                        )
-                raise CheckFailed(
-                    f"{where}: logs['{key}'] = {got:.6f}, expected {want[key]:.6f}.{hint}"
-                )
+
+        def g_before_d_step():  # L_G as a step in the wrong order would log it
+            return _reference_step(state, step, real, z, gamma, every, extra, d_first=False)[0]["g"]
+
+        for key in [k for k in want if k != "g"]:  # D's logs first, L_G after D's weights
+            _compare_log(key, logs, want, where, g_before_d_step)
         if not all(p.requires_grad for p in discriminator.parameters()):
             raise CheckFailed(
                 f"{where}: the discriminator's weights are left frozen (requires_grad False): "
@@ -469,26 +476,7 @@ def check_gan_step(detail_gan_step) -> str:
                     "generator only, and a D step that does not zero its gradients first would "
                     "climb L_G."
                 )
-        for key in ["g"]:
-            got = _number(f"logs['{key}']", logs[key])
-            if abs(got - want[key]) > 1e-6 * max(1.0, abs(want[key])):
-                hint = {
-                    "d": " It is L_D without R1, on D(real) and D(fake) before D's step.",
-                    "r1": " It is the penalty itself, before the weight gamma / 2 * r1_every.",
-                    "g": " It is L_G on D(fake) after D's step.",
-                }[key]
-                if key == "g":
-                    before = _reference_step(
-                        state, step, real, z, gamma, every, extra, d_first=False
-                    )[0]["g"]
-                    if abs(got - before) < 1e-6 * max(1.0, abs(before)):
-                        hint = (
-                            " That is L_G with the discriminator before its step: take the "
-                            "generator's step after d_opt.step(), on D(fake) computed again."
-                        )
-                raise CheckFailed(
-                    f"{where}: logs['{key}'] = {got:.6f}, expected {want[key]:.6f}.{hint}"
-                )
+        _compare_log("g", logs, want, where, g_before_d_step)
         got = _flat(generator.parameters())
         if not torch.allclose(got, g_after, atol=1e-9):
             hint = (
