@@ -505,7 +505,15 @@ print(
 # %%
 # EXERCISE auto_decoder_step
 def auto_decoder_step(
-    model, codes, optimiser, batch, adain, sample_features, code_reg=1e-3, warp_weight=10.0, clip=0.1
+    model,
+    codes,
+    optimiser,
+    batch,
+    adain,
+    sample_features,
+    code_reg=1e-3,
+    warp_weight=10.0,
+    clip=0.1,
 ):
     """One step of gDNA's coarse stage after the bootstrapping (supp. Eq. 4); the losses."""
     # BEGIN SOLUTION
@@ -563,8 +571,15 @@ check("auto_decoder_step", auto_decoder_step)
 scans = load_population(8 if FAST else 64, progress=not FAST)
 side_steps = 2 if FAST else 5
 side = CoarseRecipe(
-    steps=side_steps, warmup=0, bootstrap_steps=0, bootstrap_after=0.0, warp_steps=0,
-    freeze_warp=False, batch=4, points=500, lr=1e-4,
+    steps=side_steps,
+    warmup=0,
+    bootstrap_steps=0,
+    bootstrap_after=0.0,
+    warp_steps=0,
+    freeze_warp=False,
+    batch=4,
+    points=500,
+    lr=1e-4,
 )
 da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
 neutral_v = body(torch.zeros(1, 10), da).vertices[0, ::10]
@@ -590,15 +605,19 @@ optimiser = torch.optim.Adam([*my_model.parameters(), my_codes.codes], lr=side.l
 schedule = cosine_schedule(optimiser, side.steps)
 torch.manual_seed(7)  # the library's draws, in its order: the scans, then their points
 my_history = []
-for step in range(side.steps):
+for _ in range(side.steps):
     frames = torch.randint(len(scans.near), (side.batch,))
     points, inside = sample_scans(
         scans.near, scans.near_inside, scans.box, scans.box_inside, frames, side.points
     )
     betas = scans.betas[frames]
     batch = {
-        "frames": frames, "points": points, "inside": inside, "bones": scans.bones[frames],
-        "betas": betas, "vertices": body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10],
+        "frames": frames,
+        "points": points,
+        "inside": inside,
+        "bones": scans.bones[frames],
+        "betas": betas,
+        "vertices": body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10],
         "neutral": neutral_v,
     }
     my_model.train()

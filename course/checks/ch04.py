@@ -42,7 +42,11 @@ def check_sample_codes(sample_codes) -> str:
     g = torch.Generator().manual_seed(0)
     spread = torch.tensor([0.1, 2.0, 0.5, 1.0, 0.01, 3.0], dtype=torch.float64)
     table64 = torch.randn(40, 6, generator=g, dtype=torch.float64) * spread + torch.arange(6.0)
-    for dtype, n, scale in ((torch.float32, 5, 1.0), (torch.float64, 5, 1.0), (torch.float64, 3, 0.5)):
+    for dtype, n, scale in (
+        (torch.float32, 5, 1.0),
+        (torch.float64, 5, 1.0),
+        (torch.float64, 3, 0.5),
+    ):
         table = table64.to(dtype)
         name = f"sample_codes(codes ({str(dtype)[6:]}), {n}, {scale}, generator)"
         got = call(name, sample_codes, table, n, scale, torch.Generator().manual_seed(1))
@@ -76,9 +80,7 @@ def check_sample_codes(sample_codes) -> str:
                     " Expected mean + scale * std * eps per dimension, with eps = "
                     "torch.randn(n, Z, generator=generator, dtype=codes.dtype) drawn once."
                 )
-            raise CheckFailed(
-                f"{name}: code {i}, dimension {j} is off by {err:.3g}.{hint}"
-            )
+            raise CheckFailed(f"{name}: code {i}, dimension {j} is off by {err:.3g}.{hint}")
     return "mean + scale * std * eps per dimension, in the table's dtype (float32 and float64)"
 
 
@@ -322,7 +324,9 @@ def _library_step(model, codes, optimiser, batch, code_reg, warp_weight, clip, *
     if optimiser is not None:
         optimiser.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for g in optimiser.param_groups for p in g["params"]], clip)
+        torch.nn.utils.clip_grad_norm_(
+            [p for g in optimiser.param_groups for p in g["params"]], clip
+        )
         optimiser.step()
     return {"loss": loss.item(), "bce": bce.item(), "reg": reg.item(), "warp": warp.item()}
 
@@ -341,7 +345,10 @@ def _bce_hint(got, model, codes, batch) -> str:
                 "negative number (corr.valid is False there) before taking the max over K",
             ),
         ):
-            if abs(_library_step(model, codes, None, batch, 0, 0, 0, **variant)["bce"] - got) < 1e-5:
+            if (
+                abs(_library_step(model, codes, None, batch, 0, 0, 0, **variant)["bce"] - got)
+                < 1e-5
+            ):
                 return hint
     return (
         "check each stage: the volume (the generator's constant, then per block: trilinear x 2 "
@@ -433,8 +440,9 @@ def _compare_first_step(got, runs, model, codes, batch, code_reg, warp_weight, c
     params = [p for p in ms.parameters()] + [cs]
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
-        raise CheckFailed("the losses are right, but no gradient reached the parameters: "
-                          "call loss.backward().")
+        raise CheckFailed(
+            "the losses are right, but no gradient reached the parameters: call loss.backward()."
+        )
     norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
     if norm > clip * (1 + 1e-3):
         raise CheckFailed(
@@ -453,12 +461,13 @@ def _compare_first_step(got, runs, model, codes, batch, code_reg, warp_weight, c
                 "then optimiser.step()."
             )
             raise CheckFailed(
-                f"the losses are right, but after the step model.{name} is off by {err:.3g}: "
-                f"{hint}"
+                f"the losses are right, but after the step model.{name} is off by {err:.3g}: {hint}"
             )
     err = float((cs - cl).detach().abs().max())
     if err > 1e-6:
-        raise CheckFailed(f"the losses are right, but after the step the codes are off by {err:.3g}.")
+        raise CheckFailed(
+            f"the losses are right, but after the step the codes are off by {err:.3g}."
+        )
 
 
 EXERCISES = {
