@@ -28,6 +28,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 from course.exercises import chapter_exercises, checks_module
+from course.syntax import parse
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,7 +72,7 @@ def _define(cells: list[str]) -> dict:
         if exercise_id(source):
             continue
         try:
-            tree = ast.parse(source)
+            tree = parse(source)
         except SyntaxError:
             continue
         for node in tree.body:
