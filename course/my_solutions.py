@@ -27,7 +27,7 @@ from contextlib import redirect_stdout
 from pathlib import Path
 from types import SimpleNamespace
 
-from course.exercises import chapter_exercises, checks_module
+from course.exercises import _EXERCISE, chapter_exercises, checks_module
 from course.syntax import parse
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,11 +62,16 @@ def _cells(path: Path) -> list[str]:
     return ["".join(c["source"]) for c in cells if c["cell_type"] == "code"]
 
 
+def exercise_id(source: str) -> str | None:
+    """The id of an exercise cell (first line ``# EXERCISE <id>``), else None. (As
+    ``course.release.exercise_id``, without importing jupytext, which takes seconds.)"""
+    match = _EXERCISE.match((source.strip().splitlines() or [""])[0].strip())
+    return match[1] if match else None
+
+
 def _define(cells: list[str]) -> dict:
     """A namespace with every exercise cell run, after the imports of the other cells (the
     other cells are not run: they train models and draw figures)."""
-    from course.release import exercise_id
-
     namespace: dict = {}
     for source in cells:
         if exercise_id(source):
@@ -124,12 +129,12 @@ def load_my_solutions(chapter: str, notebook: str | Path | None = None, quiet: b
     functions, origin = {}, {}
     for exercise in exercises.values():
         name = exercise.function
-        why = _verdict(exercise, yours.get(name)) if path else "no notebook found"
-        if why is None:
+        why = _verdict(exercise, yours.get(name)) if path else None
+        if path and why is None:
             functions[name], origin[name] = yours[name], "yours"
             continue
         functions[name] = reference[name]
-        origin[name] = f"the reference (yours {why})"
+        origin[name] = f"the reference (yours {why})" if path else "the reference (no notebook)"
     solutions = Solutions(chapter, functions, origin)
     if not quiet:
         where = path if path else "no notebook"
