@@ -23,9 +23,16 @@ import sysconfig
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-# an exercise cell's first line, as course.release reads it (importing that module, which loads
+# an exercise cell's first line (here, not in course.release: importing that module, which loads
 # jupytext, would take seconds in a check cell)
 _EXERCISE = re.compile(r"^#\s*EXERCISE\s+([\w.-]+)\s*$")
+
+
+def exercise_id(source: str) -> str | None:
+    """The id of an exercise cell (first non-blank line ``# EXERCISE <id>``), else None."""
+    lines = source.strip().splitlines()
+    match = _EXERCISE.match(lines[0].strip()) if lines else None
+    return match[1] if match else None
 
 
 class CheckFailed(AssertionError):
@@ -181,7 +188,7 @@ def run_check(exercises: dict, exercise_id: str, function) -> None:
     print(f"✓ {exercise_id}: {summary}")
 
 
-def _exercise_cell(exercise_id: str) -> tuple[str, list[str]] | None:
+def _exercise_cell(wanted: str) -> tuple[str, list[str]] | None:
     """In IPython: the source of the latest cell run whose first line is ``# EXERCISE <id>``, and
     those of the cells run before it; None elsewhere or when no such cell was run."""
     try:
@@ -191,8 +198,6 @@ def _exercise_cell(exercise_id: str) -> tuple[str, list[str]] | None:
     shell = get_ipython()
     history = shell.history_manager.input_hist_raw if shell is not None else []
     for index in range(len(history) - 1, -1, -1):
-        first = (history[index].strip().splitlines() or [""])[0]
-        match = _EXERCISE.match(first.strip())
-        if match and match[1] == exercise_id:
+        if exercise_id(history[index]) == wanted:
             return history[index], history[:index]
     return None

@@ -27,7 +27,7 @@ from contextlib import redirect_stdout
 from pathlib import Path
 from types import SimpleNamespace
 
-from course.exercises import _EXERCISE, chapter_exercises, checks_module
+from course.exercises import chapter_exercises, checks_module, exercise_id
 from course.syntax import parse
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,13 +60,6 @@ def _cells(path: Path) -> list[str]:
     """The code cells of a notebook."""
     cells = json.loads(path.read_text())["cells"]
     return ["".join(c["source"]) for c in cells if c["cell_type"] == "code"]
-
-
-def exercise_id(source: str) -> str | None:
-    """The id of an exercise cell (first line ``# EXERCISE <id>``), else None. (As
-    ``course.release.exercise_id``, without importing jupytext, which takes seconds.)"""
-    match = _EXERCISE.match((source.strip().splitlines() or [""])[0].strip())
-    return match[1] if match else None
 
 
 def _define(cells: list[str]) -> dict:

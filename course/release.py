@@ -20,6 +20,8 @@ from pathlib import Path
 import jupytext
 import nbformat
 
+from course.exercises import exercise_id  # noqa: F401 (one definition, re-exported here)
+
 BEGIN, END = "# BEGIN SOLUTION", "# END SOLUTION"
 KERNELSPEC = {"display_name": "Python 3 (ipykernel)", "language": "python", "name": "python3"}
 JUPYTEXT_CELL_METADATA = ("cell_marker", "lines_to_next_cell", "lines_to_end_of_cell_marker")
@@ -27,19 +29,11 @@ JUPYTEXT_CELL_METADATA = ("cell_marker", "lines_to_next_cell", "lines_to_end_of_
 _CELL_MARKER = re.compile(r"^\s*#\s*%%+(\s.*)?$")  # a cell delimiter, as jupytext reads it
 _TEXT_CELL = re.compile(r"^\s*\[(markdown|md|raw)\]")  # ... of a markdown or raw cell
 _LOOSE_MARKER = re.compile(r"#+\s*(BEGIN|END)[\s_-]*SOLUTION", re.IGNORECASE)
-_EXERCISE = re.compile(r"^#\s*EXERCISE\s+([\w.-]+)\s*$")
 _CHAPTER_FILE = re.compile(r"^(ch\d\d)_")
 
 
 class MarkerError(ValueError):
     """A solution file's ``BEGIN``/``END SOLUTION`` markers do not pair up; names file and line."""
-
-
-def exercise_id(source: str) -> str | None:
-    """The id of an exercise cell (first non-blank line ``# EXERCISE <id>``), else None."""
-    lines = source.strip().splitlines()
-    match = _EXERCISE.match(lines[0].strip()) if lines else None
-    return match[1] if match else None
 
 
 def course_metadata(nb: nbformat.NotebookNode) -> dict:

@@ -9,23 +9,8 @@ from course.exercises import CheckFailed
 
 
 def _as_student(**switch):
-    def render(
-        planes, decoder, box, origin, directions, points, radius, coarse, fine, generator, parts
-    ):
-        return ch06._capstone_reference(
-            planes,
-            decoder,
-            box,
-            origin,
-            directions,
-            points,
-            radius,
-            coarse,
-            fine,
-            generator,
-            parts=parts,
-            **switch,
-        )
+    def render(*args):  # the student's signature: the reference's arguments, then parts
+        return ch06._capstone_reference(*args[:-1], parts=args[-1], **switch)
 
     return render
 

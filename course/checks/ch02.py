@@ -8,7 +8,7 @@ import torch
 
 from avatarlib.aggregation import hard_max
 from avatarlib.broyden import broyden
-from avatarlib.snarf import seed_points
+from avatarlib.snarf import implicit_step, seed_points
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
 
@@ -296,8 +296,8 @@ def _reference_broyden(g, x0, J_inv0, max_steps=50, cvg_thresh=1e-5):
     return result.x, result.valid
 
 
-def _reference_implicit(x_opt, J_inv, xd):
-    return x_opt - (J_inv.detach() @ (xd - xd.detach())[..., None])[..., 0]
+def _reference_implicit(x_opt, J_inv, xd):  # the posed points are fixed: target = xd's value
+    return implicit_step(x_opt, xd, xd.detach(), J_inv)
 
 
 # The reference behind each exercise's signature: what course.load_my_solutions("ch02") gives a
