@@ -523,7 +523,7 @@ check("posed_loss", posed_occupancy_loss)
 # %% tags=["experiment"]
 scans = subject.scans("random", 48)
 train_scans, held_out = scans.subset(slice(0, 40)), scans.subset(slice(40, 48))
-recipe = Recipe(steps=30, warmup=30, bootstrap_steps=10, points=200) if FAST else Recipe()
+recipe = Recipe(steps=30, warmup=30, bootstrap_steps=10, points=200) if FAST else Recipe(steps=600)
 RUN = f"_seed{SEED}{'_fast' if FAST else ''}"  # checkpoints: a rerun resumes (or reloads) them
 
 
@@ -705,7 +705,7 @@ frames = 2 if FAST else 4
 test_sets = {"held-out random": held_out}
 for name in ("walk", "wave", "squat"):
     test_sets[name] = subject.scans(name, 8)
-n_test = 500 if FAST else 3000
+n_test = 500 if FAST else 2000
 table = {}
 with torch.no_grad():
     for set_name, data in test_sets.items():
@@ -773,20 +773,20 @@ if not FAST:  # the trends the text states
 # student mode): one network must hold 40 differently posed shapes, where SNARF's holds one
 # canonical shape.
 #
-# SNARF comes within a few hundredths of the ceiling on every set (asserted in student mode),
-# and may even pass it: the ceiling is not a bound, since the scans bulge and crease at the
-# joints with the pose, and no skinning of one canonical shape, not even the true one, does that. SNARF's answer is to
-# give $f$ the pose as well (`OccupancyNetwork(cond_features=8)` in `SnarfAvatar` embeds
+# SNARF comes within a few hundredths of the ceiling on every set (asserted in student mode).
+# The ceiling is not an upper bound, and a longer run can pass it: the scans bulge and crease
+# at the joints with the pose, and no skinning of one canonical shape, not even the true one,
+# does that. SNARF's answer is to give $f$ the pose as well (`OccupancyNetwork(cond_features=8)` in `SnarfAvatar` embeds
 # $\theta / \pi$ to 8 numbers, as SNARF does on DFaust); in this budget it did not help (see the
 # design notes).
 #
-# **What the bootstrapping buys.** The same short run (150 steps after the warm-up) with and
+# **What the bootstrapping buys.** The same short run (100 steps after the warm-up) with and
 # without the bootstrapping losses (and without the warm-up): without them the search starts from
 # a random field, finds a tangle of wrong correspondences, and joint training has little to
 # hold on to.
 
 # %% tags=["experiment"]
-short = Recipe(**{**vars(recipe), "steps": 150 if not FAST else 20, "bootstrap_steps": 75})
+short = Recipe(**{**vars(recipe), "steps": 100 if not FAST else 20, "bootstrap_steps": 50})
 ablation_scores = {}
 for name, variant in (
     ("with bootstrapping", short),
@@ -831,7 +831,7 @@ if not FAST:  # the trend the text states
 # | encoding | NeRF's, 4 frequencies (gDNA supp. Sec. 1.1 cites NeRF); NeRF's Eq. 4 has $\pi$ and no raw x, NeRF's and SNARF's released code drop the $\pi$ and put x first | the released code's form, section 1 |
 # | skinning field | 4 x 128, hierarchical softmax | 4 x 64, hierarchical softmax |
 # | batch | 8 scans x (2000 + 250) points | 4 scans x (500 + 62) points |
-# | training | 45,000 steps (12 GPU hours), Adam 1e-3 | 300 + 800 steps (2 CPU cores), Adam 3e-3 |
+# | training | 45,000 steps (12 GPU hours), Adam 1e-3 | 300 + 600 steps (2 CPU cores), Adam 3e-3 |
 # | bootstrapping | first epoch (gDNA too, following SNARF: supp. Sec. 1.2) | warm-up alone, 200 steps full, then a tenth |
 # | candidates | all converged seeds | converged seeds, repeated roots dropped (Fast-SNARF) |
 # | maximum over candidates | soft in training, hard at test (gDNA: hard in both) | the capstone: hard; `train_avatar`: soft; tests: hard |
