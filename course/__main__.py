@@ -100,6 +100,23 @@ def build_parser() -> argparse.ArgumentParser:
     grade.add_argument(
         "--full", action="store_true", help="run at full size (default: AVATAR_FAST=1)"
     )
+    grade.add_argument(
+        "--roster",
+        type=Path,
+        metavar="ROSTER",
+        help="a CSV of the students (id first, or --id-column; a 'file' column, or files "
+        "named <id>_*.ipynb or <id>/*.ipynb): grade their notebooks in FOLDER",
+    )
+    grade.add_argument(
+        "--id-column", metavar="NAME", help="the roster's column that identifies a student"
+    )
+    grade.add_argument(
+        "--wide",
+        type=Path,
+        metavar="GRADEBOOK",
+        help="with --roster: write one row per student, one column per chapter total and "
+        "per exercise (an LMS gradebook import)",
+    )
     numbers = sub.add_parser(
         "numbers", help="list the numbers the chapters' text states that no cell computes"
     )
@@ -136,6 +153,10 @@ def _grade(args) -> int:
     from .gradebook import format_table, grade_folder, job_count, write_table
 
     options = dict(timeout=args.timeout, fast=not args.full, memory=int(args.memory * 2**30))
+    if args.wide and not args.roster:
+        raise ValueError("--wide needs --roster: the roster says whose each notebook is")
+    if args.roster:
+        return _grade_roster(args, options)
     if args.notebook.is_dir():
         start = time.perf_counter()
         reports = grade_folder(args.notebook, jobs=args.jobs, **options)
@@ -151,6 +172,37 @@ def _grade(args) -> int:
         args.json.write_text(
             json.dumps(report, indent=1, ensure_ascii=False) + "\n", encoding="utf-8"
         )
+    return 0
+
+
+def _grade_roster(args, options) -> int:
+    """Grade the roster's notebooks in a folder; print the per-notebook table, what the roster
+    misses and what no student claims; write the gradebook (--wide) and the long tables."""
+    from .gradebook import format_table, grade_paths, job_count, write_table
+    from .roster import read_roster, student_files, unclaimed, wide_table, write_wide
+
+    if not args.notebook.is_dir():
+        raise ValueError(f"{args.notebook}: --roster grades a folder, not one notebook")
+    columns, id_column, rows = read_roster(args.roster, args.id_column)
+    files = student_files(args.notebook, columns, id_column, rows)
+    present = sorted({path for paths in files.values() for path in paths if path.is_file()})
+    start = time.perf_counter()
+    reports = grade_paths(present, jobs=args.jobs, **options)
+    if reports:
+        seconds = time.perf_counter() - start
+        print(format_table(reports, seconds, job_count(args.jobs, len(reports))))
+    header, table = wide_table(
+        columns, id_column, rows, files, dict(zip(present, reports, strict=True))
+    )
+    for row in table:
+        if row["notes"]:
+            print(f"{row[id_column]}: {row['notes']}")
+    for path in unclaimed(args.notebook, files):
+        print(f"{path}: in the folder, but no student of {args.roster} claims it", file=sys.stderr)
+    if args.wide:
+        write_wide(args.wide, header, table)
+        print(f"wrote {args.wide}: {len(table)} students, {len(header)} columns")
+    write_table(reports, args.csv, args.json)
     return 0
 
 

@@ -54,7 +54,13 @@ def grade_folder(folder: str | Path, jobs: int | None = None, **options) -> list
     """The reports of every notebook in ``folder``, graded ``jobs`` at a time (default: one per
     core), each with the seconds it took. ``options`` go to
     :func:`course.grade.grade_notebook`."""
-    paths = submissions(Path(folder))
+    return grade_paths(submissions(Path(folder)), jobs, **options)
+
+
+def grade_paths(paths: list[Path], jobs: int | None = None, **options) -> list[dict]:
+    """The reports of the notebooks ``paths``, in order, as :func:`grade_folder` grades them."""
+    if not paths:
+        return []
     jobs = job_count(jobs, len(paths))
     threads = max(1, (os.cpu_count() or 1) // jobs)
     with ThreadPoolExecutor(jobs) as pool:
