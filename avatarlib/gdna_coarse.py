@@ -221,8 +221,8 @@ def fit_warp(
     """Fit the warp alone to the body model first: it depends on nothing else, and in joint
     training (gradients clipped together) its small loss is learned slowly. Joint training
     afterwards pulls it away again (the BCE uses the warp as well: moving canonical points is
-    one more way to fit a scan), so :class:`CoarseRecipe` freezes it after this fit by default;
-    chapter 4, section 3 measures both.
+    one more way to fit a scan), so :class:`CoarseRecipe` freezes it after this fit by default
+    (chapter 4's questions ask why).
 
     The loss is :func:`avatarlib.gdna_warp.warp_loss`; Adam with a cosine decay.
 

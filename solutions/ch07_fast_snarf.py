@@ -652,8 +652,8 @@ print(
 )
 
 # %% [markdown]
-# Some percent (printed above; `python -m benchmarks --only fast_snarf` measures it on the
-# benchmark's field). Broyden's estimate is built from the steps the search took,
+# The error is far from rounding (printed above; `python -m benchmarks --only fast_snarf`
+# measures it on the benchmark's field). Broyden's estimate is built from the steps the search took,
 # so it is accurate along them and rougher across; the exact one costs three backward passes and
 # an inverse per root. For a gradient that only has to point downhill Fast-SNARF takes the free
 # one; `jacobian="exact"` is there when the gradient itself is what you study.
