@@ -117,6 +117,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --roster: write one row per student, one column per chapter total and "
         "per exercise (an LMS gradebook import)",
     )
+    export = sub.add_parser(
+        "export", help="write the course for another grading tool: nbgrader or Gradescope"
+    )
+    export.add_argument("tool", choices=["nbgrader", "gradescope"])
+    export.add_argument(
+        "out",
+        type=Path,
+        metavar="OUT",
+        help="nbgrader: a course folder to write; gradescope: the autograder's .zip",
+    )
+    sub.add_parser(
+        "gradescope",
+        help="grade a Gradescope submission (the bundle's run_autograder calls it; "
+        "GRADESCOPE_ROOT replaces /autograder)",
+    )
     numbers = sub.add_parser(
         "numbers", help="list the numbers the chapters' text states that no cell computes"
     )
@@ -175,6 +190,21 @@ def _grade(args) -> int:
     return 0
 
 
+def _export(args) -> int:
+    """Write the nbgrader course folder or the Gradescope bundle."""
+    if args.tool == "gradescope":
+        from .gradescope import export_bundle
+
+        count = export_bundle(args.out)
+        print(f"wrote {args.out}: {count} files; upload it as the assignment's autograder")
+        return 0
+    from .nbgrader import export_course
+
+    for path in export_course(args.out):
+        print(f"wrote {path}")
+    return 0
+
+
 def _grade_roster(args, options) -> int:
     """Grade the roster's notebooks in a folder; print the per-notebook table, what the roster
     misses and what no student claims; write the gradebook (--wide) and the long tables."""
@@ -213,6 +243,13 @@ def main(argv=None) -> int:
             from .stated_numbers import main as numbers
 
             return numbers(args.solutions, args.chapter)
+        if args.command == "export":
+            return _export(args)
+        if args.command == "gradescope":
+            from .gradescope import run
+
+            run()
+            return 0
         return _release(args) if args.command == "release" else _grade(args)
     except (ValueError, OSError) as error:
         sys.stderr.write(f"{PROG}: error: {error}\n")
