@@ -7,6 +7,7 @@ dependencies:
   - python=3.11
   - pip
   - pip:
+      - alembic==1.20.1
       - anyio==4.16.0
       - argon2-cffi==25.1.0
       - argon2-cffi-bindings==26.2.0
@@ -68,6 +69,7 @@ dependencies:
       - kornia_rs==0.2.0
       - lark==1.3.1
       - lazy-loader==0.6
+      - Mako==1.4.3
       - markdown-it-py==4.3.0
       - MarkupSafe==3.0.4
       - matplotlib==3.11.2
@@ -79,6 +81,7 @@ dependencies:
       - nbclient==0.11.0
       - nbconvert==7.18.0
       - nbformat==5.11.1
+      - nbgrader==0.9.6
       - nest-asyncio2==1.7.4
       - networkx==3.6.1
       - notebook==7.6.6
@@ -108,6 +111,7 @@ dependencies:
       - pyvista-validation==0.2.2
       - PyYAML==6.0.4
       - pyzmq==27.3.0
+      - RapidFuzz==4.0.1
       - referencing==0.37.0
       - requests==2.34.2
       - rfc3339-validator==0.1.4
@@ -125,6 +129,7 @@ dependencies:
       - six==1.17.0
       - smplx==0.1.28
       - soupsieve==4.1.4
+      - SQLAlchemy==2.1.10
       - stack-data==0.6.3
       - sympy==1.14.0
       - terminado==0.19.0

@@ -14,12 +14,14 @@ in the notebook means the points.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import os
 import re
 import sys
 import sysconfig
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -160,8 +162,17 @@ def run_check(exercises: dict, exercise_id: str, function) -> None:
 
     As the grader does: the exercise cell is scanned for uses of the reference first (in IPython,
     where the cell can be found), and the check runs while :func:`watched` looks for calls of
-    the reference; either gives the grader's message.
+    the reference; either gives the grader's message. With ``COURSE_QUIET_CHECKS=1`` (nbgrader,
+    which scores a cell that writes to stderr zero) warnings are off and stderr goes to stdout.
     """
+    if os.environ.get("COURSE_QUIET_CHECKS") != "1":
+        return _run_check(exercises, exercise_id, function)
+    with warnings.catch_warnings(), contextlib.redirect_stderr(sys.stdout):
+        warnings.simplefilter("ignore")
+        return _run_check(exercises, exercise_id, function)
+
+
+def _run_check(exercises: dict, exercise_id: str, function) -> None:
     if exercise_id not in exercises:
         raise KeyError(f"no exercise {exercise_id!r}; known: {sorted(exercises)}")
     if function is None or not callable(function):
