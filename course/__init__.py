@@ -1,6 +1,7 @@
 """Course machinery: releasing student notebooks, check cells, grading. Kept out of avatarlib."""
 
 import os
+import sys
 
 
 def fast_mode() -> bool:
@@ -17,7 +18,9 @@ def setup_notebook() -> bool:
       case (two spinning kernels ran 5 times slower than two passive ones), so the grader,
       which runs two, sets ``PASSIVE`` for its kernels (:func:`course.execution.kernel_env`).
     - Denormal floats flushed to zero (:mod:`avatarlib.runtime`).
-    - matplotlib's Agg backend when there is no display.
+    - matplotlib's Agg backend in a script run without a display. A Jupyter kernel keeps its
+      inline backend, which draws the figures into the notebook with no display at all (Agg
+      there would show none).
 
     returns: fast_mode()
     """
@@ -26,7 +29,7 @@ def setup_notebook() -> bool:
     from avatarlib.runtime import flush_denormals
 
     flush_denormals()
-    if not os.environ.get("DISPLAY"):
+    if not os.environ.get("DISPLAY") and "ipykernel" not in sys.modules:
         matplotlib.use("Agg")
     return fast_mode()
 
