@@ -7,6 +7,8 @@ dependencies:
   - python=3.11
   - pip
   - pip:
+      - accessible-pygments==0.0.5
+      - alabaster==1.0.0
       - alembic==1.20.1
       - anyio==4.16.0
       - argon2-cffi==25.1.0
@@ -20,6 +22,7 @@ dependencies:
       - certifi==2026.10.19.post1
       - cffi==2.1.1
       - charset-normalizer==3.5.3
+      - click==8.5.1
       - comm==0.2.3
       - contourpy==1.3.3
       - cycler==0.12.1
@@ -27,6 +30,7 @@ dependencies:
       - debugpy==1.8.22
       - defusedxml==0.7.1
       - docstring_parser==0.18.0
+      - docutils==0.22.4
       - executing==2.3.0
       - fastjsonschema==2.22.3
       - filelock==4.5.1
@@ -38,6 +42,8 @@ dependencies:
       - httpx==0.29.0
       - idna==3.22
       - ImageIO==2.38.2
+      - imagesize==2.0.1
+      - importlib_metadata==10.2.0
       - iniconfig==2.3.1
       - ipykernel==7.4.0
       - ipython==9.19.1
@@ -50,6 +56,7 @@ dependencies:
       - jsonpointer==3.12
       - jsonschema==4.26.0
       - jsonschema-specifications==2025.9.1
+      - jupyter-cache==1.0.1
       - jupyter==1.1.1
       - jupyter-console==6.6.3
       - jupyter-events==0.12.1
@@ -68,6 +75,7 @@ dependencies:
       - kornia==0.9.2
       - kornia_rs==0.2.0
       - lark==1.3.1
+      - lazy-importer==0.1.0
       - lazy-loader==0.6
       - Mako==1.4.3
       - markdown-it-py==4.3.0
@@ -78,6 +86,8 @@ dependencies:
       - mdurl==0.1.2
       - mistune==3.4.0
       - mpmath==1.3.0
+      - myst-nb==1.4.0
+      - myst-parser==5.2.0
       - nbclient==0.11.0
       - nbconvert==7.18.0
       - nbformat==5.11.1
@@ -102,6 +112,7 @@ dependencies:
       - ptyprocess==0.7.0
       - pure_eval==0.2.4
       - pycparser==3.12
+      - pydata-sphinx-theme==0.20.0
       - Pygments==2.21.0
       - pyparsing==3.3.3
       - pytest==9.2.0
@@ -119,6 +130,7 @@ dependencies:
       - rfc3987-syntax==1.1.0
       - rich==15.0.0
       - rich-rst==2.2.0
+      - roman-numerals==4.1.0
       - ruff==0.17.7
       - rpds-py==2026.9.1
       - rtree==1.4.1
@@ -128,10 +140,20 @@ dependencies:
       - Send2Trash==2.2.0
       - six==1.17.0
       - smplx==0.1.28
+      - snowballstemmer==3.2.1
       - soupsieve==4.1.4
+      - sphinx-book-theme==1.4.0
+      - Sphinx==9.0.4
+      - sphinxcontrib-applehelp==2.0.0
+      - sphinxcontrib-devhelp==2.0.0
+      - sphinxcontrib-htmlhelp==2.1.0
+      - sphinxcontrib-jsmath==2.0.0
+      - sphinxcontrib-qthelp==2.0.0
+      - sphinxcontrib-serializinghtml==2.0.0
       - SQLAlchemy==2.1.10
       - stack-data==0.6.3
       - sympy==1.14.0
+      - tabulate==0.10.0
       - terminado==0.19.0
       - tifffile==2026.3.3
       - torch==2.13.0
@@ -149,3 +171,4 @@ dependencies:
       - webcolors==25.10.0
       - websocket-client==1.9.2
       - widgetsnbextension==4.0.16
+      - zipp==4.1.2

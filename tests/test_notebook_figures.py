@@ -2,7 +2,6 @@
 (without a display, Agg would draw nothing there), while the grader's kernels, which set
 ``MPLBACKEND=Agg``, still draw none."""
 
-import os
 
 import nbformat
 import pytest
