@@ -5,8 +5,9 @@
    world's shape prior; their canonical meshes by MISE;
 3. each mesh reposed along a scripted motion by LBS with its predicted skinning weights;
 4. a labelled picture grid (canonical, then frames of the motion), a GIF and the meshes (PLY
-   canonical, GLB posed) in the output folder, lit grey (``colour="normals"``: coloured by
-   their normals; ``"bones"``: by their skinning weights, a debugging view);
+   canonical, GLB posed, and an animated GLB of the motion) in the output folder, lit grey
+   (``colour="normals"``: coloured by their normals; ``"bones"``: by their skinning weights,
+   a debugging view);
 5. with the detail model (the shipped ``checkpoints/gdna_detail.pt``), each avatar's normal
    maps front and back in the motion's middle frame, coarse against detailed (a sampled detail
    code, aggregated with the coarse normals by gDNA supp. Eq. 11);
@@ -33,10 +34,12 @@ from data_synth.render import SIDE, render_meshes
 from data_synth.subject import canonical_bones
 
 from . import coarse, detail
+from .glb import animated_glb
 from .pictures import COLOURS, captioned, labelled_grid, mesh_colours, write_gif
 
 CELL = (320, 440)  # (width, height) of one mesh's picture in the grid
 VIEWS = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)  # the azimuths of the backfacing share
+GIF_FPS = 8  # frames per second of the GIF and of the animated meshes
 
 
 def sample_avatars(
@@ -80,7 +83,9 @@ def sample_avatars(
     return avatars
 
 
-def _write_meshes(folder: str, avatars: list, posed: list, colour: str) -> list[str]:
+def _write_meshes(folder: str, avatars: list, posed: list, colour: str, motion: str) -> list[str]:
+    """Each avatar's canonical mesh (PLY), its middle frame (GLB) and its whole motion (an
+    animated GLB, :mod:`pipeline.glb`, at the GIF's frame rate)."""
     import trimesh
 
     os.makedirs(folder, exist_ok=True)
@@ -96,6 +101,11 @@ def _write_meshes(folder: str, avatars: list, posed: list, colour: str) -> list[
                 vertices.numpy(), a["faces"], vertex_colors=colours, process=False
             ).export(path)
             paths.append(path)
+        path = os.path.join(folder, f"avatar_{i}_{motion}.glb")
+        colours = mesh_colours(colour, a["vertices"], a["faces"], a["weights"])
+        with open(path, "wb") as file:
+            file.write(animated_glb(torch.stack(list(p)).numpy(), a["faces"], colours, GIF_FPS))
+        paths.append(path)
     return paths
 
 
@@ -249,7 +259,7 @@ def run(
 
     t = time.perf_counter()
     paths = _write_pictures(out_dir, people, posed, colour, motion)
-    paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed, colour)
+    paths["meshes"] = _write_meshes(os.path.join(out_dir, "meshes"), people, posed, colour, motion)
     times["render_and_write"] = time.perf_counter() - t
     t = time.perf_counter()
     backfacing = posed_backfacing_share(people, posed)
@@ -336,4 +346,7 @@ def _write_pictures(out_dir: str, people: list, posed: list, colour: str, motion
         for k in range(frames)
     ]
     plotter.close()
-    return {"grid": grid, "animation": write_gif(movie, os.path.join(out_dir, "gdna_walk.gif"))}
+    return {
+        "grid": grid,
+        "animation": write_gif(movie, os.path.join(out_dir, "gdna_walk.gif"), GIF_FPS),
+    }

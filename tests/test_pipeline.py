@@ -2,6 +2,7 @@
 garment measurements against the world's own garment parameters, fitting against known shapes."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -24,11 +25,15 @@ def test_job_writes_pictures_and_meshes_of_human_sized_people(tmp_path):
     paths = report["paths"]
     assert (tmp_path / "gdna_samples.png").stat().st_size > 0
     assert (tmp_path / "gdna_walk.gif").stat().st_size > 0
-    assert len(paths["meshes"]) == 4
+    assert [os.path.basename(p) for p in paths["meshes"][:3]] == [
+        "avatar_0.ply", "avatar_0_posed.glb", "avatar_0_walk.glb"
+    ] and len(paths["meshes"]) == 6  # fmt: skip
     canonical = trimesh.load(paths["meshes"][0], process=False)
     assert len(canonical.faces) > 1000 and canonical.visual.vertex_colors.shape[1] == 4
     posed = trimesh.load(paths["meshes"][1], force="mesh", process=False)
     assert len(posed.faces) == len(canonical.faces)
+    walking = trimesh.load(paths["meshes"][2], force="mesh", process=False)  # its first frame
+    assert len(walking.faces) == len(canonical.faces)
     # the shipped model draws people, not blobs: the world's heights are about 1.4 to 2.0 m
     assert all(1.3 < h < 2.2 for h in report["heights_m"]), report["heights_m"]
     # the detail model's normal maps: 2 avatars x (front, back) x (coarse, detailed), at twice
