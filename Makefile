@@ -4,11 +4,14 @@
 # make bench - the benchmark (ratios measured in one process)
 # make release - regenerate the student notebooks in chapters/ from solutions/
 # make grade NB=path/to/notebook.ipynb - grade one notebook
+# make book  - the course as a static web site in out/book/ (BOOK_FULL=1: student mode), then
+#              checked in headless Chromium
+# make book-deps - Chromium for the book's browser check (Debian's package, as root)
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run lint test bench release grade clean
+.PHONY: install run lint test bench release grade book book-deps clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -36,6 +39,14 @@ release: $(STAMP)
 
 grade: $(STAMP)
 	$(PY) -m course grade $(NB)
+
+book: $(STAMP)
+	$(PY) book/build.py
+	$(PY) book/browser_check.py out/book
+
+book-deps:
+	command -v chromium >/dev/null || (apt-get update -q && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium)
 
 clean:
 	rm -rf out .pytest_cache

@@ -1,14 +1,14 @@
 """An animated mesh as one glTF 2.0 binary file (GLB): one morph target per frame of a motion.
 
 A reposed avatar keeps its vertices and faces from frame to frame (LBS moves the vertices), so
-its motion is a base mesh and, for each frame, the displacement of every vertex: glTF's morph
-targets. One animation turns the frames on in turn (the weight of target k rises from 0 at
-frame k - 1 to 1 at frame k and falls back by frame k + 1), so a glTF viewer (three.js,
-model-viewer, Blender) plays the walk, interpolating linearly between frames.
+its motion is a base mesh and, for each frame, the displacement of every vertex and of its
+normal: glTF's morph targets. One animation turns the frames on in turn (the weight of target
+k rises from 0 at frame k - 1 to 1 at frame k and falls back by frame k + 1), so a glTF viewer
+(three.js, model-viewer, Blender) plays the walk, interpolating linearly between frames.
 
 The file: a 12-byte header, a JSON chunk (the scene, its one node and mesh, the accessors, the
-animation) and a binary chunk (positions, colours, indices, the displacements, the key times and
-weights), each padded to 4 bytes as the glTF 2.0 specification requires.
+animation) and a binary chunk (positions, normals, colours, indices, the displacements, the key
+times and weights), each padded to 4 bytes as the glTF 2.0 specification requires.
 """
 
 from __future__ import annotations
@@ -69,10 +69,11 @@ def animated_glb(
         accessors.append(accessor)
         return len(accessors) - 1
 
-    base = frames[0]
+    base, normals = frames[0], [vertex_normals(frame, faces) for frame in frames]
     primitive = {
         "attributes": {
             "POSITION": add(base, "VEC3", FLOAT, ARRAY_BUFFER, bounds=True),
+            "NORMAL": add(normals[0], "VEC3", FLOAT, ARRAY_BUFFER),
             "COLOR_0": add(colours, "VEC4", FLOAT, ARRAY_BUFFER),
         },
         "indices": add(
@@ -82,8 +83,11 @@ def animated_glb(
     }
     if len(frames) > 1:  # glTF: a targets array, when present, is not empty
         primitive["targets"] = [
-            {"POSITION": add(frame - base, "VEC3", FLOAT, ARRAY_BUFFER, bounds=True)}
-            for frame in frames[1:]
+            {
+                "POSITION": add(frame - base, "VEC3", FLOAT, ARRAY_BUFFER, bounds=True),
+                "NORMAL": add(normal - normals[0], "VEC3", FLOAT, ARRAY_BUFFER),
+            }
+            for frame, normal in zip(frames[1:], normals[1:])
         ]
     mesh = {"primitives": [primitive], "name": "avatar"}
     gltf = {
@@ -116,6 +120,18 @@ def animated_glb(
     chunks = struct.pack("<II", len(text), JSON_CHUNK) + text
     chunks += struct.pack("<II", len(blob), BIN_CHUNK) + bytes(blob)
     return struct.pack("<III", MAGIC, VERSION, 12 + len(chunks)) + chunks
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit normals: the area-weighted mean of the normals of the faces around each
+    vertex (a smooth shading; a viewer without them shades every face flat)."""
+    corners = vertices[faces]  # (F, 3, 3)
+    area_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], area_normals)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return (normals / np.maximum(length, 1e-12)).astype(np.float32)
 
 
 def _colours(colours, count: int) -> np.ndarray:

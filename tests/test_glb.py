@@ -74,6 +74,21 @@ def test_every_frame_colour_and_key_is_in_the_file(walk):
         assert np.allclose(mesh, frames[k], atol=1e-6), k
 
 
+def test_normals_of_a_sphere_point_outward_in_every_frame():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    stretch = np.array([[1.0, 1.0, 1.0], [2.0, 1.0, 1.0]])  # frame 1: an ellipsoid
+    frames = sphere.vertices[None] * stretch[:, None]
+    gltf, accessor = read_glb(animated_glb(frames, sphere.faces))
+    primitive = gltf["meshes"][0]["primitives"][0]
+    normals = accessor(primitive["attributes"]["NORMAL"])
+    stretched = normals + accessor(primitive["targets"][0]["NORMAL"])
+    for frame, normal, axes in ((frames[0], normals, 1.0), (frames[1], stretched, stretch[1])):
+        exact = frame / axes**2  # the gradient of x^2/a^2 + y^2/b^2 + z^2/c^2
+        exact /= np.linalg.norm(exact, axis=1, keepdims=True)
+        assert np.allclose(np.linalg.norm(normal, axis=1), 1, atol=1e-5)
+        assert (normal * exact).sum(1).min() > 0.99
+
+
 def test_trimesh_reads_the_first_frame(walk, tmp_path):
     frames, faces, colours = walk
     path = tmp_path / "walk.glb"
