@@ -19,19 +19,15 @@ from .runtime import flush_denormals
 
 flush_denormals()
 
-# the body model and skinning
+# the re-exports, sorted by module (the docstring above groups them by system)
 from .ag3d import AG3D, AG3DConfig  # noqa: E402
 from .ag3d_body_sdf import BodySdf  # noqa: E402
 from .ag3d_deformer import BodyDeformer  # noqa: E402
 from .ag3d_generator import TriplaneGenerator  # noqa: E402
 from .ag3d_training import AG3DRecipe, train_ag3d  # noqa: E402
 from .body_model import BodyModel, BodyOutput  # noqa: E402
-
-# SNARF: the correspondence search and an avatar of one subject
 from .discriminator import Discriminator  # noqa: E402
 from .encoding import PositionalEncoding  # noqa: E402
-
-# Fast-SNARF: the search on a voxel grid
 from .fast_snarf import FastSnarf  # noqa: E402
 from .frechet import frechet_distance  # noqa: E402
 from .gdna_coarse import CoarseModel, CoarseRecipe, train_coarse  # noqa: E402
@@ -39,13 +35,9 @@ from .gdna_detail import DetailRecipe, NormalField, train_detail  # noqa: E402
 from .gdna_generator import ShapeGenerator  # noqa: E402
 from .gdna_warp import WarpField  # noqa: E402
 from .kinematics import axis_angle_to_matrix, forward_kinematics  # noqa: E402
-
-# gDNA: the coarse stage (shapes) and the detail stage (normals)
 from .latent_codes import LatentCodes  # noqa: E402
 from .lbs import blend_transforms, inverse_lbs, lbs  # noqa: E402
 from .meshing import extract_mesh, marching_cubes  # noqa: E402
-
-# shared: networks, training, meshing, rendering, metrics
 from .mlp import ImplicitMLP  # noqa: E402
 from .occupancy import OccupancyNetwork  # noqa: E402
 from .shape_metrics import iou, surface_distances  # noqa: E402
@@ -54,8 +46,6 @@ from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
 from .snarf_avatar import SnarfAvatar  # noqa: E402
 from .supervised_features import SupervisedFeatureNet  # noqa: E402
 from .training import Checkpointed, fit  # noqa: E402
-
-# AG3D: a 3D-aware GAN of people from images
 from .triplane import TriplaneDecoder, sample_triplanes  # noqa: E402
 from .volume_rendering import render_rays  # noqa: E402
 from .weight_grid import LearnedWeightGrid, VertexWeights, WeightGrid  # noqa: E402
