@@ -66,7 +66,38 @@ def build_parser() -> argparse.ArgumentParser:
     pictures.add_argument("--subjects", type=_positive, default=8)
     pictures.add_argument("--views", type=_positive, default=4, help="pictures per subject")
     pictures.add_argument("--seed", type=int, default=0)
+    export = sub.add_parser(
+        "export",
+        help="write the world in a format of the field: amass (its scripted motions as AMASS "
+        "clips, SMPL-H layout, z-up, 30 frames a second)",
+    )
+    export.add_argument("--format", choices=["amass"], required=True)
+    export.add_argument("out", metavar="DIR")
     return parser
+
+
+EXPORT_FPS = 30  # the exported clips' frame rate, a common one of AMASS's
+EXPORT_CYCLES = 2  # cycles of each scripted motion per clip
+
+
+def export_amass(folder: str) -> list[str]:
+    """Each scripted motion as an AMASS clip ``<folder>/<motion>.npz``; the paths."""
+    import os
+
+    import numpy as np
+
+    from avatarlib.mocap import write_amass
+
+    from .poses import MOTIONS, motion
+
+    os.makedirs(folder, exist_ok=True)
+    paths = []
+    for name in sorted(MOTIONS):
+        poses = np.concatenate([motion(name, EXPORT_FPS)] * EXPORT_CYCLES)  # a cycle a second
+        path = os.path.join(folder, f"{name}.npz")
+        write_amass(path, poses, EXPORT_FPS)
+        paths.append(path)
+    return paths
 
 
 def main(argv=None) -> int:
@@ -127,6 +158,8 @@ def main(argv=None) -> int:
             path = os.path.join(args.out, "images.png")
             imageio.imwrite(path, (255 * np.concatenate(rows, 0).clip(0, 1)).astype(np.uint8))
             print(f"{len(data['rgb'])} pictures ready in the cache; wrote {path}")
+        elif args.command == "export":
+            print("wrote " + ", ".join(export_amass(args.out)))
     except (ValueError, OSError) as error:
         sys.stderr.write(f"python -m data_synth: error: {error}\n")
         return 2

@@ -12,6 +12,19 @@ from . import CHECKPOINTS_DIR
 from .pictures import COLOURS
 
 
+def _motion(text: str) -> str:
+    """A scripted motion's name or an existing AMASS clip (.npz)."""
+    if text in ("walk", "wave", "squat"):
+        return text
+    if text.endswith(".npz"):
+        if not os.path.isfile(text):
+            raise argparse.ArgumentTypeError(f"no AMASS clip at {text}")
+        return text
+    raise argparse.ArgumentTypeError(
+        f"expected walk, wave, squat or an AMASS clip FILE.npz, got {text!r}"
+    )
+
+
 def _training_command(
     sub, name: str, help: str, variants: tuple, files: str, work: str = "out"
 ) -> None:
@@ -55,8 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="sample new avatars, walk them, write pictures and meshes")
     run.add_argument("--out", default="out")
     run.add_argument("--avatars", type=_positive, default=6)
-    run.add_argument("--frames", type=_positive, default=12)
-    run.add_argument("--motion", choices=["walk", "wave", "squat"], default="walk")
+    run.add_argument(
+        "--frames", type=_positive, default=12, help="frames (of a clip: the most to take)"
+    )
+    run.add_argument(
+        "--motion",
+        type=_motion,
+        default="walk",
+        help="walk, wave, squat, or an AMASS clip FILE.npz (poses (T, 156) or (T, 72), "
+        "mocap_framerate; resampled to 8 frames a second)",
+    )
     run.add_argument("--resolution", type=_positive, default=128, help="meshing grid (MISE)")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument(
@@ -195,6 +216,8 @@ def _run(args) -> None:
         train=args.train,
         colour=args.colour,
     )
+    for note in report["motion_notes"]:
+        print(f"{args.motion}: {note}")
     times = ", ".join(f"{k} {v:.1f} s" for k, v in report["seconds"].items())
     print(
         f"wrote {report['paths']['grid']}, {report['paths']['animation']} and "

@@ -25,6 +25,7 @@ import time
 import numpy as np
 import torch
 
+from avatarlib.mocap import read_amass, resample
 from avatarlib.shape_metrics import backfacing_share
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
@@ -197,6 +198,21 @@ def detail_grid(
     return labelled_grid(rows, columns, [f"person {i + 1}" for i in range(len(rows))])
 
 
+def _motion(motion: str, frames: int) -> tuple[torch.Tensor, str, list[str]]:
+    """(T, 24, 3) poses of a scripted motion (``frames`` of them), or of an AMASS clip
+    (``.npz``, resampled to the GIF's rate, its first ``frames`` frames); the motion's name;
+    what reading the clip changed."""
+    if not motion.endswith(".npz"):
+        return torch.as_tensor(motion_poses(motion, frames), dtype=torch.float32), motion, []
+    clip = resample(read_amass(motion), GIF_FPS)
+    notes = list(clip.notes)
+    if len(clip.poses) > frames:
+        notes.append(f"its first {frames} of {len(clip.poses)} frames (--frames)")
+    notes.append("the root's translation left out: the people walk on the spot")
+    poses = torch.as_tensor(clip.poses[:frames], dtype=torch.float32)
+    return poses, os.path.splitext(os.path.basename(motion))[0], notes
+
+
 def run(
     out_dir: str = "out",
     avatars: int = 6,
@@ -214,8 +230,11 @@ def run(
     Args:
         out_dir: where everything is written.
         avatars: new avatars to sample.
-        frames: frames of the motion.
-        motion: one of :data:`data_synth.poses.MOTIONS` (``"walk"``, ``"wave"``, ``"squat"``).
+        frames: frames of the motion (of an AMASS clip: the most to take).
+        motion: one of :data:`data_synth.poses.MOTIONS` (``"walk"``, ``"wave"``, ``"squat"``),
+            or an AMASS clip (a ``.npz`` path, :func:`avatarlib.mocap.read_amass`: SMPL-H's
+            finger joints dropped, resampled to the GIF's frame rate, the root's translation
+            left out).
         resolution: the canonical meshes' cells per axis.
         seed: seeds the avatars and the detail codes.
         checkpoint: the coarse model's file (trained first if missing).
@@ -233,6 +252,8 @@ def run(
 
     if colour not in COLOURS:
         raise ValueError(f"colour: expected one of {COLOURS}, got {colour!r}")
+    poses, motion, motion_notes = _motion(motion, frames)  # a bad clip stops the job here
+    frames = len(poses)
     times, start = {}, time.perf_counter()
     if train or not os.path.exists(checkpoint):
         times["data"] = _train_first(checkpoint, out_dir, progress)
@@ -248,7 +269,6 @@ def run(
 
     t = time.perf_counter()
     body = stick_figure_body()
-    poses = torch.as_tensor(motion_poses(motion, frames), dtype=torch.float32)
     posed = [
         model.repose(
             a["vertices"], a["z"], canonical_bones(body, a["betas"].expand(frames, -1), poses)[0]
@@ -279,6 +299,8 @@ def run(
         "seconds": times,
         "avatars": avatars,
         "frames": frames,
+        "motion": motion,
+        "motion_notes": motion_notes,
         "resolution": resolution,
         "checkpoint_steps": len(info["history"]),
         "colour": colour,
