@@ -82,7 +82,7 @@ def body_ray_bounds(
     perp2 = rel.square().sum(-1) - s.square()
     half = (radius**2 - perp2).clamp_min(0).sqrt()
     crossed = (perp2 < radius**2) & (s + half > 0)
-    inf = torch.tensor(float("inf"), dtype=s.dtype)
+    inf = torch.tensor(float("inf"), dtype=s.dtype, device=s.device)
     near = torch.where(crossed, s - half, inf).amin(1)
     far = torch.where(crossed, s + half, -inf).amax(1)
     hit = crossed.any(1)
@@ -176,15 +176,14 @@ class AG3D(nn.Module):
         valid = corr.valid[0]  # (M, K)
         rows, ks = valid.nonzero(as_tuple=True)
         sdf_c, colour_c, grad_c = self.canonical_field(planes, corr.points[0][rows, ks])
-        score = torch.full(valid.shape, float("-inf")).index_put((rows, ks), sdf_c.detach())
-        index = torch.full(valid.shape, -1, dtype=torch.long).index_put(
-            (rows, ks), torch.arange(len(rows))
-        )
+        score = sdf_c.new_full(valid.shape, float("-inf")).index_put((rows, ks), sdf_c.detach())
+        count = torch.arange(len(rows), device=rows.device)
+        index = rows.new_full(valid.shape, -1).index_put((rows, ks), count)
         cand = index.gather(1, score.argmax(1, keepdim=True))[:, 0]  # (M,)
         has = cand >= 0
         chosen = cand[has]
         M = len(x)
-        sdf = torch.full((M,), -self.prior.band).index_put((has,), sdf_c[chosen])
+        sdf = sdf_c.new_full((M,), -self.prior.band).index_put((has,), sdf_c[chosen])
         colour = colour_c.new_zeros(M, colour_c.shape[1]).index_put((has,), colour_c[chosen])
         x_c = corr.points[0][rows[chosen], ks[chosen]]
         weights = self.deformer.field(x_c)
@@ -227,7 +226,7 @@ class AG3D(nn.Module):
         check_tensor("bones", bones, ("B", self.deformer.weights.shape[1], 4, 4), dims)
         check_tensor("cameras", cameras, ("B", 4, 4), dims)
         c, r = self.config, self.config.resolution
-        directions = pixel_rays(r, c.focal).reshape(-1, 3)
+        directions = pixel_rays(r, c.focal).reshape(-1, 3).to(cameras)  # their device, dtype
         n_features, images, gradients, evaluations = c.features, [], [], 0
         for b in range(len(planes)):
             R, t = cameras[b, :3, :3], cameras[b, :3, 3]
@@ -266,10 +265,10 @@ class AG3D(nn.Module):
                 generator,
             )
             evaluations += out.evaluations
-            image = torch.ones(r * r, n_features + 4).index_put(
-                (rays,), torch.cat([out.composite.values, out.composite.opacity[:, None]], 1)
-            )
-            empty = torch.cat([torch.ones(n_features + 3), torch.zeros(1)])  # white, opacity 0
+            values = torch.cat([out.composite.values, out.composite.opacity[:, None]], 1)
+            image = values.new_ones(r * r, n_features + 4).index_put((rays,), values)
+            empty = values.new_ones(n_features + 4)
+            empty[-1] = 0  # white, opacity 0
             images.append(image.where(hit[:, None], empty))
         image = torch.stack(images).view(len(planes), r, r, -1).permute(0, 3, 1, 2)
         features, normals, opacity = (

@@ -161,20 +161,21 @@ def _rasterize_screen(tri: torch.Tensor, key: torch.Tensor, resolution: int):
     lo = tri.amin(1).ceil().long().clamp_min(0)
     hi = tri.amax(1).floor().long().clamp_max(resolution - 1)
     size = (hi - lo + 1).clamp_min(0).amax(1)  # (F,) box side
-    nearest = torch.full((resolution * resolution,), float("-inf"))
-    best_face = torch.full((resolution * resolution,), -1, dtype=torch.long)
-    best_bary = torch.zeros(resolution * resolution, 3)
+    pixels = resolution * resolution  # the buffers, on the faces' device and in their dtype
+    nearest = key.new_full((pixels,), float("-inf"))
+    best_face = torch.full((pixels,), -1, dtype=torch.long, device=tri.device)
+    best_bary = tri.new_zeros(pixels, 3)
     hits = []
     for side in size.unique().tolist():
         if side == 0:
             continue
         f = torch.where(size == side)[0]
-        grid = torch.arange(side)
+        grid = torch.arange(side, device=tri.device)
         du, dr = torch.meshgrid(grid, grid, indexing="xy")
         pu = lo[f, 0, None] + du.reshape(1, -1)  # (Fs, S^2)
         pr = lo[f, 1, None] + dr.reshape(1, -1)
         a, b, c = (tri[f, i, None] for i in range(3))  # (Fs, 1, 2)
-        p = torch.stack([pu, pr], -1).float()
+        p = torch.stack([pu, pr], -1).to(tri.dtype)
         area = _edge(a, b, c)  # (Fs, 1)
         w = torch.stack([_edge(b, c, p), _edge(c, a, p), _edge(a, b, p)], -1)
         w = w / torch.where(area.abs() < 1e-12, torch.ones_like(area), area)[..., None]

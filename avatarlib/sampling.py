@@ -20,6 +20,12 @@ def _check_count(name: str, n) -> None:
         raise ValueError(f"{name}: expected a number of points (int >= 0), got {n!r}")
 
 
+def _draw_device(generator: torch.Generator | None, like: torch.Tensor) -> torch.device:
+    """Where to draw: on the generator's device (the same numbers whatever device the points
+    are on; they move there afterwards), or without one on the points' own."""
+    return generator.device if generator is not None else like.device
+
+
 def near_surface_points(
     surface: torch.Tensor, n: int, sigma: float = 0.01, generator: torch.Generator | None = None
 ) -> torch.Tensor:
@@ -29,8 +35,10 @@ def near_surface_points(
     check_number("sigma", sigma, 0)
     if len(surface) == 0:
         raise ValueError("surface: expected at least one point, got none")
-    pick = torch.randint(len(surface), (n,), generator=generator)
-    return surface[pick] + sigma * torch.randn(n, 3, generator=generator, dtype=surface.dtype)
+    device = _draw_device(generator, surface)
+    pick = torch.randint(len(surface), (n,), generator=generator, device=device)
+    noise = torch.randn(n, 3, generator=generator, dtype=surface.dtype, device=device)
+    return surface[pick.to(surface.device)] + sigma * noise.to(surface.device)
 
 
 def box_points(
@@ -41,8 +49,10 @@ def box_points(
     _check_count("n", n)
     if not (bounds[0] <= bounds[1]).all():
         raise ValueError(f"bounds: expected min <= max on every axis, got {bounds.tolist()}")
-    u = torch.rand(n, 3, generator=generator, dtype=bounds.dtype)
-    return bounds[0] + u * (bounds[1] - bounds[0])
+    u = torch.rand(
+        n, 3, generator=generator, dtype=bounds.dtype, device=_draw_device(generator, bounds)
+    )
+    return bounds[0] + u.to(bounds.device) * (bounds[1] - bounds[0])
 
 
 def training_points(
@@ -109,9 +119,11 @@ def sample_scans(
             f"{dims['P']} and {dims['Q']}"
         )
     _check_count("n", n)
-    i = torch.randint(dims["P"], (len(frames), n), generator=generator)
-    j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator)
-    f = frames[:, None]
+    device = _draw_device(generator, near)
+    i = torch.randint(dims["P"], (len(frames), n), generator=generator, device=device)
+    j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator, device=device)
+    i, j = i.to(near.device), j.to(near.device)
+    f = frames.to(near.device)[:, None]
     return (
         torch.cat([near[f, i], box[f, j]], 1),
         torch.cat([near_inside[f, i], box_inside[f, j]], 1),
