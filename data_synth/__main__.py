@@ -69,15 +69,30 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser(
         "export",
         help="write the world in a format of the field: amass (its scripted motions as AMASS "
-        "clips, SMPL-H layout, z-up, 30 frames a second)",
+        "clips, SMPL-H layout, z-up, 30 frames a second) or scans (the coarse stage's training "
+        "scans: meshes, SMPL fits, labelled samples)",
     )
-    export.add_argument("--format", choices=["amass"], required=True)
+    export.add_argument("--format", choices=["amass", "scans"], required=True)
+    export.add_argument(
+        "--subjects", type=_positive, default=64, help="scans: the first subjects (gDNA's data)"
+    )
     export.add_argument("out", metavar="DIR")
     return parser
 
 
 EXPORT_FPS = 30  # the exported clips' frame rate, a common one of AMASS's
 EXPORT_CYCLES = 2  # cycles of each scripted motion per clip
+
+
+def export_scans(folder: str, subjects: int) -> list[str]:
+    """The training scans of the coarse stage (:func:`data_synth.subject.load_population`'s:
+    one random pose per subject) as a scan folder (:mod:`pipeline.scan_folder`: meshes, SMPL
+    fits, labelled samples); the meshes written."""
+    from pipeline.scan_folder import write_scan_folder  # the format's reader lives there too
+
+    from .scans import scan_set
+
+    return write_scan_folder(folder, scan_set(subjects, 0, "random", 1, 20_000, 2_500, 0))
 
 
 def export_amass(folder: str) -> list[str]:
@@ -158,8 +173,10 @@ def main(argv=None) -> int:
             path = os.path.join(args.out, "images.png")
             imageio.imwrite(path, (255 * np.concatenate(rows, 0).clip(0, 1)).astype(np.uint8))
             print(f"{len(data['rgb'])} pictures ready in the cache; wrote {path}")
-        elif args.command == "export":
+        elif args.command == "export" and args.format == "amass":
             print("wrote " + ", ".join(export_amass(args.out)))
+        elif args.command == "export":
+            print(f"wrote {len(export_scans(args.out, args.subjects))} scans to {args.out}")
     except (ValueError, OSError) as error:
         sys.stderr.write(f"python -m data_synth: error: {error}\n")
         return 2

@@ -61,6 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--steps", type=_positive, default=None)
     train.add_argument("--subjects", type=_positive, default=None)
     train.add_argument(
+        "--scans",
+        metavar="DIR",
+        default=None,
+        help="train on a folder of posed scans with SMPL fits (<name>.ply or .obj, <name>.npz "
+        "or .pkl; see pipeline/scan_folder.py) instead of the world's",
+    )
+    train.add_argument(
         "--work",
         default="out/gdna_train.pt",
         help="resumable training state (kept until training ends)",
@@ -193,7 +200,13 @@ def _train(args) -> None:
     from . import coarse
 
     recipe = _with_steps(coarse.RECIPE, args.steps)
-    scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
+    if args.scans:
+        from .scan_folder import read_scan_folder
+
+        scans = read_scan_folder(args.scans)
+        print(f"{len(scans)} scans from {args.scans}")
+    else:
+        scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
     model, codes, history = coarse.train(scans, recipe, args.work)
     out = args.out or coarse.CHECKPOINT
     coarse.save(out, model, codes, history, recipe)
