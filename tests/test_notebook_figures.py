@@ -2,7 +2,6 @@
 (without a display, Agg would draw nothing there), while the grader's kernels, which set
 ``MPLBACKEND=Agg``, still draw none."""
 
-
 import nbformat
 import pytest
 from nbclient import NotebookClient
