@@ -72,9 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
         "clips, SMPL-H layout, z-up, 30 frames a second) or scans (the coarse stage's training "
         "scans: meshes, SMPL fits, labelled samples)",
     )
-    export.add_argument("--format", choices=["amass", "scans"], required=True)
+    export.add_argument("--format", choices=["amass", "scans", "images"], required=True)
     export.add_argument(
-        "--subjects", type=_positive, default=64, help="scans: the first subjects (gDNA's data)"
+        "--subjects",
+        type=_positive,
+        default=None,
+        help="scans, images: the first subjects (default: gDNA's 64, AG3D's 256)",
     )
     export.add_argument("out", metavar="DIR")
     return parser
@@ -93,6 +96,19 @@ def export_scans(folder: str, subjects: int) -> list[str]:
     from .scans import scan_set
 
     return write_scan_folder(folder, scan_set(subjects, 0, "random", 1, 20_000, 2_500, 0))
+
+
+def export_images(folder: str, subjects: int, views: int = 4) -> int:
+    """AG3D's training collection (``views`` pictures of each of the first ``subjects``, at the
+    side :func:`pipeline.ag3d.image_data` reads) in EG3D's layout
+    (:mod:`pipeline.image_folder`); the number of pictures."""
+    from pipeline.ag3d import CONFIG
+    from pipeline.image_folder import write_image_folder
+
+    from .images import FOCAL, RESOLUTION, image_set
+
+    shots = image_set(subjects, views, resolution=2 * CONFIG.resolution)
+    return write_image_folder(folder, shots, FOCAL / RESOLUTION)
 
 
 def export_amass(folder: str) -> list[str]:
@@ -175,8 +191,11 @@ def main(argv=None) -> int:
             print(f"{len(data['rgb'])} pictures ready in the cache; wrote {path}")
         elif args.command == "export" and args.format == "amass":
             print("wrote " + ", ".join(export_amass(args.out)))
+        elif args.command == "export" and args.format == "scans":
+            print(f"wrote {len(export_scans(args.out, args.subjects or 64))} scans to {args.out}")
         elif args.command == "export":
-            print(f"wrote {len(export_scans(args.out, args.subjects))} scans to {args.out}")
+            count = export_images(args.out, args.subjects or 256)
+            print(f"wrote {count} pictures to {args.out}")
     except (ValueError, OSError) as error:
         sys.stderr.write(f"python -m data_synth: error: {error}\n")
         return 2

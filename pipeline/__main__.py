@@ -27,9 +27,9 @@ def _motion(text: str) -> str:
 
 def _training_command(
     sub, name: str, help: str, variants: tuple, files: str, work: str = "out"
-) -> None:
+) -> argparse.ArgumentParser:
     """A command that trains shipped checkpoints in variants, resumably (the states in
-    ``work`` unless told otherwise)."""
+    ``work`` unless told otherwise); its parser."""
     command = sub.add_parser(name, help=help)
     command.add_argument("--variant", choices=[*variants, "both"], default="both")
     command.add_argument("--steps", type=_positive, default=None)
@@ -40,6 +40,7 @@ def _training_command(
         default=None,
         help=f"folder to write {files} to (default: the shipped checkpoints/)",
     )
+    return command
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         "detail without and with the adversarial loss",
     )
     ablation.add_argument("--out", default="out")
-    _training_command(
+    ag3d = _training_command(
         sub,
         "ag3d",
         "train AG3D on the image collection, with and without the "
@@ -141,6 +142,13 @@ def build_parser() -> argparse.ArgumentParser:
         ("normal", "no_normal", "fast"),
         "ag3d.pt, ag3d_no_normal.pt and (not shipped) ag3d_fast.pt",
         work=os.path.join(CHECKPOINTS_DIR, "training"),
+    )
+    ag3d.add_argument(
+        "--images",
+        metavar="DIR",
+        default=None,
+        help="train on a collection in EG3D's layout (dataset.json, smpl.json, pictures, "
+        "normals/; see pipeline/image_folder.py) instead of the world's",
     )
     ag3d_measure = sub.add_parser(
         "ag3d-measure",
@@ -278,7 +286,8 @@ def _ag3d(args) -> None:
     variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
     for variant in variants:
         out = _in_folder(ag3d.CHECKPOINTS[variant], args.out)
-        ag3d.train(variant, recipe, args.subjects or ag3d.SUBJECTS, args.work, out)
+        subjects = args.subjects or ag3d.SUBJECTS
+        ag3d.train(variant, recipe, subjects, args.work, out, images=args.images)
         print(f"wrote {out}")
 
 

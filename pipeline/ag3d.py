@@ -141,6 +141,7 @@ def train(
     work: str = "out",
     out: str | None = None,
     progress: bool = True,
+    images: str | None = None,
 ) -> dict:
     """Train one shipped model, resumable, and save its EMA generator.
 
@@ -153,12 +154,19 @@ def train(
             once the model is saved).
         out: where to save the model (None: the shipped checkpoint of ``variant``).
         progress: show a progress bar.
+        images: a collection in EG3D's layout to train on instead of the world's
+            (:mod:`pipeline.image_folder`).
 
     Returns:
         dict: the training history (lists per logged quantity, such as ``loss_g`` and
         ``loss_d``).
     """
-    data = image_data(subjects, progress=progress)
+    if images:
+        from .image_folder import read_image_folder
+
+        data = read_image_folder(images, normals=variant != "no_normal")
+    else:
+        data = image_data(subjects, progress=progress)
     model, disc = build(normal=variant != "no_normal", search=_search(variant))
     state = os.path.join(work, f"ag3d_{variant}_train.pt")
     bar = None
