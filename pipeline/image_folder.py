@@ -149,8 +149,13 @@ def read_image_folder(folder: str, config=None, normals: bool = True):
         raise ImageFolderError(f"{folder}/dataset.json: no pictures in 'labels'")
     rgb, maps, cameras, betas, poses = [], [], [], [], []
     side, expected_focal = 2 * config.resolution, config.focal / config.resolution
-    for entry in dataset["labels"]:
-        name, numbers = entry[0], entry[1]
+    for number, entry in enumerate(dataset["labels"]):
+        if not (isinstance(entry, list) and len(entry) == 2 and isinstance(entry[0], str)):
+            raise ImageFolderError(
+                f"{folder}/dataset.json: label {number} is {str(entry)[:60]}, expected "
+                "[file, [25 numbers]]"
+            )
+        name, numbers = entry
         where = f"{folder}/dataset.json, {name}"
         label = _numbers(numbers, 25, where)
         if abs(label[16] - expected_focal) > 1e-3 or abs(label[20] - expected_focal) > 1e-3:

@@ -115,6 +115,7 @@ def change_json(name, change):
         ),  # fmt: skip
         (lambda out: (out / "normals" / "00003.png").unlink(), "no_normal variant"),
         (lambda out: (out / "dataset.json").unlink(), "dataset.json: missing"),
+        (change_json("dataset.json", lambda d: d["labels"].append(7)), "label 8 is 7"),
     ],
 )
 def test_bad_files_are_named_with_what_is_wrong(folder, tmp_path, edit, message):
