@@ -17,7 +17,8 @@ What it builds, from the repository's own sources:
 
 Nothing is fetched when the pages are viewed. MathJax and ``@google/model-viewer`` (which
 bundles three.js) come from the npm registry at build time. Each is pinned with its integrity
-hash, downloaded once into ``out/book_cache/npm/``, and copied into the site with its licence.
+hash, downloaded once into the data cache (``$AVATAR_CACHE/npm/``, beside the world's data),
+and copied into the site with its licence.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ import tarfile
 import time
 import urllib.request
 from pathlib import Path
+
+from data_synth.cache import default_cache_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 CONF = Path(__file__).resolve().parent
@@ -70,7 +73,8 @@ CSS = """\
 
 def npm_tarball(name: str, version: str, integrity: str) -> bytes:
     """The package's tarball from the cache or the npm registry, checked against its hash."""
-    path = CACHE / "npm" / f"{name.replace('/', '__')}-{version}.tgz"
+    # kept with the world's data, not in out/: a clean checkout (CI's) reuses the download
+    path = Path(default_cache_dir()) / "npm" / f"{name.replace('/', '__')}-{version}.tgz"
     if not path.exists():
         url = f"https://registry.npmjs.org/{name}/-/{name.split('/')[-1]}-{version}.tgz"
         print(f"downloading {url}")
