@@ -69,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         "or .pkl; see pipeline/scan_folder.py) instead of the world's",
     )
     train.add_argument(
+        "--body-model",
+        metavar="PKL",
+        default=None,
+        help="with --scans: the SMPL model file their fits use (official .pkl, read without "
+        "chumpy; default: the world's stick figure)",
+    )
+    train.add_argument(
         "--work",
         default="out/gdna_train.pt",
         help="resumable training state (kept until training ends)",
@@ -104,6 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint",
         default=None,
         help="the coarse model to load (default: the shipped checkpoints/gdna_coarse.pt)",
+    )
+    run.add_argument(
+        "--body-model",
+        metavar="PKL",
+        default=None,
+        help="the SMPL model file the checkpoint was trained with (default: the world's)",
     )
     evaluate = sub.add_parser(
         "evaluate",
@@ -208,16 +221,19 @@ def _train(args) -> None:
     from . import coarse
 
     recipe = _with_steps(coarse.RECIPE, args.steps)
+    body = coarse.load_body(args.body_model)
     if args.scans:
         from .scan_folder import read_scan_folder
 
-        scans = read_scan_folder(args.scans)
+        scans = read_scan_folder(args.scans, body)
         print(f"{len(scans)} scans from {args.scans}")
+    elif args.body_model:
+        raise ValueError("--body-model needs --scans: the world's scans are fitted with its body")
     else:
         scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
-    model, codes, history = coarse.train(scans, recipe, args.work)
+    model, codes, history = coarse.train(scans, recipe, args.work, body=body)
     out = args.out or coarse.CHECKPOINT
-    coarse.save(out, model, codes, history, recipe)
+    coarse.save(out, model, codes, history, recipe, body)
     os.remove(args.work)
     print(f"wrote {out}")
 
@@ -236,6 +252,7 @@ def _run(args) -> None:
         checkpoint=args.checkpoint or coarse.CHECKPOINT,
         train=args.train,
         colour=args.colour,
+        body_model=args.body_model,
     )
     for note in report["motion_notes"]:
         print(f"{args.motion}: {note}")

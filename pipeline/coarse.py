@@ -14,10 +14,13 @@ axis.
 
 from __future__ import annotations
 
+import hashlib
 import os
 
+import numpy as np
 import torch
 
+from avatarlib.body_model import BodyModel
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
 from avatarlib.gdna_coarse import CoarseModel, CoarseRecipe, train_coarse
 from avatarlib.gdna_generator import ShapeGenerator
@@ -35,6 +38,28 @@ MARGIN = (0.15, 0.15, 0.45)  # metres around the naked body that the volume and 
 RECIPE = CoarseRecipe(steps=8000, warmup=300, batch=4, points=500, lr=3e-3)
 SUBJECTS = 64  # training subjects 0..63 of world 0; 64.. are held out
 CHECKPOINT = os.path.join(CHECKPOINTS_DIR, "gdna_coarse.pt")
+
+
+def load_body(path: str | None = None) -> BodyModel:
+    """The body model in SMPL's file at ``path`` (an official ``.pkl`` works, read without
+    chumpy), or the world's stick figure when None."""
+    if path is None:
+        return stick_figure_body()
+    body = BodyModel.from_file(path)
+    if body.parents.tolist() != PARENTS.tolist():
+        raise ValueError(
+            f"{path}: a kinematic tree of {body.num_joints} joints unlike SMPL's 24: the "
+            "course's coarse model (its skinning field and bootstrapping) assumes SMPL's"
+        )
+    return body
+
+
+def body_fingerprint(body) -> str:
+    """A hash of a body model's arrays: the body a checkpoint was trained with."""
+    digest = hashlib.sha256()
+    for key, value in sorted(body.smpl_arrays().items()):
+        digest.update(key.encode() + np.ascontiguousarray(value).tobytes())
+    return digest.hexdigest()[:16]
 
 
 def body_bounds(body, betas: torch.Tensor, margin=MARGIN) -> torch.Tensor:
@@ -70,6 +95,7 @@ def train(
     checkpoint: str | None = None,
     progress: bool = True,
     seed: int = 0,
+    body=None,
 ):
     """Train the CPU-size model and one code per scan.
 
@@ -80,13 +106,14 @@ def train(
         checkpoint: a file to resume from and save to.
         progress: show a progress bar.
         seed: seeds the networks' initial weights.
+        body: the body model the scans are fitted with (None: the world's, :func:`load_body`).
 
     Returns:
         tuple: the :class:`~avatarlib.gdna_coarse.CoarseModel`, the
         :class:`~avatarlib.latent_codes.LatentCodes` (one per scan) and the history (list of
         dicts).
     """
-    body = stick_figure_body()
+    body = body if body is not None else stick_figure_body()
     model = build(body, seed)
     codes = LatentCodes(len(scans), CODE_DIM)
     history = train_coarse(
@@ -95,9 +122,11 @@ def train(
     return model, codes, history
 
 
-def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recipe) -> None:
-    """Write the trained weights and codes alone (no optimiser state), with the recipe and
-    losses.
+def save(
+    path: str, model: CoarseModel, codes: LatentCodes, history: list, recipe, body=None
+) -> None:
+    """Write the trained weights and codes alone (no optimiser state), with the recipe, the
+    losses and the fingerprint of the body model (:func:`body_fingerprint`).
 
     Args:
         path: the file, written atomically.
@@ -105,10 +134,12 @@ def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recip
         codes: its training codes.
         history: the training history.
         recipe: the recipe it was trained with (a dataclass).
+        body: the body model it was trained with (None: the world's).
 
     Returns:
         None.
     """
+    body = body if body is not None else stick_figure_body()
     save_atomic(
         path,
         {
@@ -116,6 +147,7 @@ def save(path: str, model: CoarseModel, codes: LatentCodes, history: list, recip
             "codes": codes.state_dict(),
             "recipe": vars(recipe),
             "history": history,
+            "body": body_fingerprint(body),
         },
     )
 
@@ -128,15 +160,24 @@ def remedy(path: str = CHECKPOINT) -> str:
     return shipped_remedy(path, CHECKPOINT, command)
 
 
-def load(path: str = CHECKPOINT):
+def load(path: str = CHECKPOINT, body=None):
     """(model, codes, info) from :func:`save`'s file; info holds the recipe and the losses.
-    A damaged file is a :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do."""
+    A damaged file is a :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do;
+    a model trained with another body model than ``body`` (None: the world's) a ValueError."""
     if not os.path.exists(path):
         raise FileNotFoundError(
             f"no trained coarse model at {path}: train one with `python -m pipeline train`"
         )
     state = load_checkpoint(path, remedy(path), keys=("model", "codes", "recipe", "history"))
-    model = build()
+    body = body if body is not None else stick_figure_body()
+    trained_with = state.get("body", body_fingerprint(stick_figure_body()))  # older: the world's
+    if trained_with != body_fingerprint(body):
+        raise ValueError(
+            f"{path} was trained with another body model (fingerprint {trained_with}, this one "
+            f"{body_fingerprint(body)}): give the one it was trained with (--body-model), or "
+            "train a model on this body"
+        )
+    model = build(body)
     with applying(path, remedy(path)):
         model.load_state_dict(state["model"])
         codes = LatentCodes(len(state["codes"]["codes"]), CODE_DIM)

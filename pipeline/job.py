@@ -44,7 +44,7 @@ GIF_FPS = 8  # frames per second of the GIF and of the animated meshes
 
 
 def sample_avatars(
-    model, codes, n: int, seed: int = 0, resolution: int = 128, progress: bool = True
+    model, codes, n: int, seed: int = 0, resolution: int = 128, progress: bool = True, body=None
 ) -> list[dict]:
     """n new avatars, each a code from the codes' fitted Gaussian and a sampled body shape.
 
@@ -55,6 +55,7 @@ def sample_avatars(
         seed: seeds the codes and the body shapes.
         resolution: the canonical meshes' cells per axis.
         progress: show a progress bar.
+        body: the body model (None: the world's). Its shapes are drawn from the world's prior.
 
     Returns:
         list of n dicts: ``z`` (1, Z), ``betas`` (1, K), the canonical mesh's ``vertices``
@@ -62,7 +63,7 @@ def sample_avatars(
     """
     from tqdm.auto import tqdm
 
-    body = stick_figure_body()
+    body = body if body is not None else stick_figure_body()
     rng = np.random.default_rng(seed)
     z = codes.sample(n, generator=torch.Generator().manual_seed(seed))
     avatars = []
@@ -224,6 +225,7 @@ def run(
     train: bool = False,
     colour: str = "grey",
     progress: bool = True,
+    body_model: str | None = None,
 ) -> dict:
     """The main job: sample avatars, walk them, write pictures, meshes and ``gdna_job.json``.
 
@@ -243,6 +245,9 @@ def run(
         colour: how the meshes are coloured, one of :data:`pipeline.pictures.COLOURS`
             (``grey``: lit grey; ``normals``; ``bones``: the blend of their bones' colours).
         progress: show progress bars.
+        body_model: SMPL's file of the body the checkpoint was trained with (None: the
+            world's; :func:`pipeline.coarse.load_body`). With another body the detail stage,
+            trained on the world's, is left out, and body shapes come from the world's prior.
 
     Returns:
         dict: the paths written, the time of each stage (seconds) and a summary (with
@@ -255,20 +260,25 @@ def run(
     poses, motion, motion_notes = _motion(motion, frames)  # a bad clip stops the job here
     frames = len(poses)
     times, start = {}, time.perf_counter()
+    body = coarse.load_body(body_model)
     if train or not os.path.exists(checkpoint):
+        if body_model:
+            raise ValueError(f"no model at {checkpoint}: train one on scans fitted with "
+                             f"{body_model} first (python -m pipeline train --scans DIR "
+                             f"--body-model {body_model})")  # fmt: skip
         times["data"] = _train_first(checkpoint, out_dir, progress)
-    model, codes, info = coarse.load(checkpoint)
+    model, codes, info = coarse.load(checkpoint, body)
     # the detail model too, before anything is written: a damaged one stops the job here
     detail_path = detail.CHECKPOINTS["adversarial"]
-    detail_model = detail.load(detail_path) if os.path.exists(detail_path) else None
+    has_detail = os.path.exists(detail_path) and body_model is None  # it knows the world's body
+    detail_model = detail.load(detail_path) if has_detail else None
     times["model"] = time.perf_counter() - start - times.get("data", 0.0)
 
     t = time.perf_counter()
-    people = sample_avatars(model, codes, avatars, seed, resolution, progress)
+    people = sample_avatars(model, codes, avatars, seed, resolution, progress, body)
     times["sample_and_mesh"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    body = stick_figure_body()
     posed = [
         model.repose(
             a["vertices"], a["z"], canonical_bones(body, a["betas"].expand(frames, -1), poses)[0]
@@ -301,6 +311,7 @@ def run(
         "frames": frames,
         "motion": motion,
         "motion_notes": motion_notes,
+        "body_model": body_model or "the world's stick figure",
         "resolution": resolution,
         "checkpoint_steps": len(info["history"]),
         "colour": colour,
