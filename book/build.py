@@ -222,21 +222,23 @@ def main_objects() -> list[str]:
 
 
 def people_page(stage: Path) -> None:
-    """The main job's people, walking, as animated GLBs in model-viewer (job run once per
-    checkpoint and mode, cached)."""
-    from pipeline import coarse
-    from pipeline.job import run
+    """The main job's people, walking, as animated GLBs in model-viewer (the job run once per
+    checkpoint, code and mode, cached)."""
+    from pipeline import coarse, glb, job
 
     avatars, frames, resolution = (4, 16, 128) if full_mode() else (2, 8, 64)
-    stamp = f"{os.path.getmtime(coarse.CHECKPOINT):.0f}-{avatars}-{frames}-{resolution}"
-    job = CACHE / f"job_{stamp}"
-    if not (job / "gdna_job.json").exists():
-        run(str(job), avatars=avatars, frames=frames, resolution=resolution, progress=False)
+    # a new checkpoint, job or mesh writer runs the job again
+    inputs = (coarse.CHECKPOINT, job.__file__, glb.__file__)
+    stamp = "-".join(f"{os.path.getmtime(p):.0f}" for p in inputs)
+    stamp += f"-{avatars}-{frames}-{resolution}"
+    folder = CACHE / f"job_{stamp}"
+    if not (folder / "gdna_job.json").exists():
+        job.run(str(folder), avatars=avatars, frames=frames, resolution=resolution, progress=False)
     target = stage / "_static" / "people"
     target.mkdir(parents=True, exist_ok=True)
     viewers = []
     for i in range(avatars):
-        shutil.copy(job / "meshes" / f"avatar_{i}_walk.glb", target)
+        shutil.copy(folder / "meshes" / f"avatar_{i}_walk.glb", target)
         viewers.append(
             f'<model-viewer src="_static/people/avatar_{i}_walk.glb" autoplay camera-controls '
             f'camera-orbit="30deg 80deg auto" shadow-intensity="1" interaction-prompt="none" '
