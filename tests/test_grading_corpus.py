@@ -132,8 +132,9 @@ def test_each_submission_gets_its_report(graded, name):
     for exercise, row in rows.items():
         if exercise in entry.get("expect", {}):
             assert row["points"] == 0 and entry["expect"][exercise] in row["message"], row
-        elif entry["base"] == "solution":
-            assert row["passed"] and row["points"] == row["max_points"], row
+        elif entry["base"] == "solution":  # the whole message and the notes, to diagnose
+            why = f"{exercise}: {row['message']} (notes: {report['notes']})"
+            assert row["passed"] and row["points"] == row["max_points"], why
         else:
             assert row["points"] == 0 and re.search("not (done|written) yet", row["message"]), row
     notes = "\n".join(report["notes"])
