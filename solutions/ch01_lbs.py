@@ -251,7 +251,7 @@ check("skin", skin)
 # %% [markdown]
 # With your three functions the body moves. A body model adds one step in front: the shape
 # parameters move the template and the joints (`body.shaped`), then the pose skins it. Below,
-# three shapes walk, and the animation is written to `out/ch01/walk.gif`.
+# three shapes walk; the animation is shown below and written to `out/ch01/walk.gif`.
 
 # %% tags=["experiment"]
 from data_synth.poses import motion
@@ -282,13 +282,11 @@ for t in range(frames):
         )
     )
 import imageio.v2 as imageio
+from IPython.display import Image
 
 imageio.mimsave(f"{OUT}/walk.gif", movie, duration=1000 / 8, loop=0)
-plt.figure(figsize=(9, 5))
-plt.imshow(movie[frames // 4])
-plt.axis("off")
-plt.title("average, tall (height +2) and broad (girth +2) bodies walking")
-plt.show()
+print("average, tall (height +2) and broad (girth +2) bodies walking")
+Image(filename=f"{OUT}/walk.gif")
 
 # %% [markdown]
 # ## 5. Inverse skinning with known weights

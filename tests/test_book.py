@@ -35,8 +35,8 @@ def test_the_book_has_the_chapter_its_figures_the_api_and_the_people(book):
     out, stdout = book
     assert re.search(r"built .*: \d+ pages, 1 chapters \(fast mode\)", stdout), stdout
     chapter = (out / "chapters" / "ch01_lbs.html").read_text(encoding="utf-8")
-    figures = re.findall(r'<img [^>]*src="\.\./_images/[^"]+\.png"', chapter)
-    assert len(figures) >= 5  # the chapter's five plt.show() figures, inline
+    figures = re.findall(r'<img [^>]*src="\.\./_images/[^"]+\.(png|gif)"', chapter)
+    assert figures.count("png") >= 4 and "gif" in figures  # its 4 figures and the walk, inline
     assert "Rodrigues" in chapter and "Traceback" not in chapter
     api = (out / "api" / "index.html").read_text(encoding="utf-8")
     for name in ("SnarfSearch", "FastSnarf", "CoarseModel", "AG3D"):
