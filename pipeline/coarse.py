@@ -169,8 +169,9 @@ def load(path: str = CHECKPOINT, body=None):
             f"no trained coarse model at {path}: train one with `python -m pipeline train`"
         )
     state = load_checkpoint(path, remedy(path), keys=("model", "codes", "recipe", "history"))
-    body = body if body is not None else stick_figure_body()
-    trained_with = state.get("body", body_fingerprint(stick_figure_body()))  # older: the world's
+    world = stick_figure_body()
+    body = body if body is not None else world
+    trained_with = state.get("body") or body_fingerprint(world)  # older files: the world's body
     if trained_with != body_fingerprint(body):
         raise ValueError(
             f"{path} was trained with another body model (fingerprint {trained_with}, this one "

@@ -37,7 +37,6 @@ from torch.nn import functional as F
 from avatarlib.normals import BACKGROUND
 
 OPENCV_TO_OPENGL = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))  # flips y and z
-NUM_BETAS = 10  # the world's body model's shape parameters
 
 
 class ImageFolderError(ValueError):
@@ -138,9 +137,10 @@ def read_image_folder(folder: str, config=None, normals: bool = True):
     """
     from avatarlib.ag3d_training import ImageData
 
-    from .ag3d import CONFIG, labels
+    from .ag3d import CONFIG, canonical_body, labels
 
     config = config or CONFIG
+    body, _ = canonical_body()  # the body the fits' betas are padded or cut for
     dataset = _json(os.path.join(folder, "dataset.json"))
     fits = _json(os.path.join(folder, "smpl.json"))
     if not isinstance(dataset, dict) or not isinstance(dataset.get("labels"), list):
@@ -173,7 +173,8 @@ def read_image_folder(folder: str, config=None, normals: bool = True):
             if key not in fit:
                 raise ImageFolderError(f"{at}: no {key!r}")
         shape = np.asarray(fit["betas"], dtype=np.float64).reshape(-1)  # padded or cut to K
-        betas.append(np.concatenate([shape, np.zeros(max(0, NUM_BETAS - len(shape)))])[:NUM_BETAS])
+        count = body.num_betas
+        betas.append(np.concatenate([shape, np.zeros(max(0, count - len(shape)))])[:count])
         orient = _numbers(fit["global_orient"], 3, f"{at}, global_orient")
         body_pose = _numbers(fit["body_pose"], 69, f"{at}, body_pose")
         poses.append(np.concatenate([orient, body_pose]).reshape(24, 3))

@@ -2,44 +2,18 @@
 regressor) of a body unlike the world's trains the coarse stage on a scan folder fitted with
 it, the checkpoint remembers the body, and the main job runs with it and refuses without it."""
 
-import pickle
 import subprocess
 import sys
-import types
 
 import pytest
-import scipy.sparse
 import torch
+from smpl_files import official_pickle
 
 from avatarlib.gdna_coarse import CoarseRecipe
 from data_synth.body import stick_figure_body
 from data_synth.scans import scan_set
 from pipeline import coarse
 from pipeline.scan_folder import read_scan_folder, write_scan_folder
-
-
-def official_pickle(path, arrays):
-    """``arrays`` as SMPL's official files hold them: shapedirs a chumpy object, J_regressor
-    scipy sparse (chumpy stood in for while pickling, as tests/test_smplx_interop.py does)."""
-    ch = types.ModuleType("chumpy.ch")
-
-    class Ch:
-        def __init__(self, x):
-            self.__dict__.update(x=x, _dirty_vars=set())
-
-    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
-    ch.Ch = Ch
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = types.ModuleType("chumpy"), ch
-    try:
-        official = dict(
-            arrays,
-            shapedirs=Ch(arrays["shapedirs"]),
-            J_regressor=scipy.sparse.csc_matrix(arrays["J_regressor"]),
-            bs_style="lbs",
-        )
-        path.write_bytes(pickle.dumps(official, protocol=2))
-    finally:
-        del sys.modules["chumpy"], sys.modules["chumpy.ch"]
 
 
 @pytest.fixture(scope="module")

@@ -2,11 +2,11 @@
 
 import pickle
 import sys
-import types
 
 import numpy as np
 import pytest
 import torch
+from smpl_files import official_pickle
 
 from avatarlib import BodyModel
 from avatarlib.smpl_io import read_smpl_file
@@ -52,29 +52,9 @@ def test_file_round_trip(smpl_file, body):
 
 def test_reads_chumpy_pickles_without_chumpy(tmp_path, body):
     """An official-style file: shapedirs as a chumpy object, J_regressor as scipy sparse."""
-    import scipy.sparse
-
     arrays = body.smpl_arrays()
-    ch = types.ModuleType("chumpy.ch")
-
-    class Ch:  # pickled as chumpy.ch.Ch with its array under "x", as chumpy does
-        def __init__(self, x):
-            self.__dict__.update(x=x, _dirty_vars=set())
-
-    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
-    ch.Ch = Ch
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = types.ModuleType("chumpy"), ch
-    try:
-        official = dict(
-            arrays,
-            shapedirs=Ch(arrays["shapedirs"]),
-            J_regressor=scipy.sparse.csc_matrix(arrays["J_regressor"]),
-            bs_style="lbs",
-        )
-        path = tmp_path / "official.pkl"
-        path.write_bytes(pickle.dumps(official, protocol=2))
-    finally:
-        del sys.modules["chumpy"], sys.modules["chumpy.ch"]
+    path = tmp_path / "official.pkl"
+    official_pickle(path, arrays)
     assert "chumpy" not in sys.modules
     loaded = read_smpl_file(str(path))
     np.testing.assert_array_equal(loaded["shapedirs"], arrays["shapedirs"])
