@@ -26,6 +26,7 @@ from torch import nn
 
 from ._checks import check_number, check_same, check_tensor
 from .aggregation import hard_max
+from .distributed import ONE, Ranks, current
 from .gdna_generator import ShapeGenerator, sample_volume
 from .gdna_warp import WarpField, warp_loss
 from .latent_codes import LatentCodes
@@ -35,7 +36,14 @@ from .occupancy import OccupancyNetwork, occupancy_loss
 from .sampling import sample_scans
 from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, SnarfSearch
-from .snarf_avatar import EMPTY_LOGIT, PosedOccupancy, Recipe, bootstrap_terms, bootstrap_weight
+from .snarf_avatar import (
+    EMPTY_LOGIT,
+    PosedOccupancy,
+    Recipe,
+    bone_points,
+    bootstrap_terms,
+    bootstrap_weight,
+)
 from .training import cosine_schedule, fit_recipe
 
 
@@ -263,6 +271,7 @@ def coarse_bootstrap(
     z: torch.Tensor,
     betas: torch.Tensor,
     volume: torch.Tensor | None = None,
+    inside: torch.Tensor | None = None,
 ) -> dict:
     """SNARF's bootstrapping losses (:func:`avatarlib.snarf_avatar.bootstrap_terms`) for each
     scan of a batch, in its own canonical space, averaged over the batch.
@@ -273,11 +282,14 @@ def coarse_bootstrap(
         z: (B, Z) their codes.
         betas: (B, K) their body shapes.
         volume: G(z) if already computed (None: computed here).
+        inside: (B, P, 3) the bone points if already drawn (:func:`bone_points_of`; None:
+            drawn here).
 
     Returns:
         dict of scalar tensors, keyed as :func:`~avatarlib.snarf_avatar.bootstrap_terms`'s.
     """
     volume = model.generator(z) if volume is None else volume
+    inside = bone_points_of(joints, model.parents) if inside is None else inside
     terms = [
         bootstrap_terms(
             lambda x: model.canonical(x[None], z[i : i + 1], betas[i : i + 1], volume[i : i + 1])[
@@ -286,10 +298,70 @@ def coarse_bootstrap(
             lambda x: model.weights(x, z[i].expand(len(x), -1)),
             joints[i],
             model.parents,
+            inside=inside[i],
         )
         for i in range(len(z))
     ]
     return {key: torch.stack([t[key] for t in terms]).mean() for key in terms[0]}
+
+
+def bone_points_of(joints: torch.Tensor, parents) -> torch.Tensor:
+    """(B, P, 3) bootstrapping's random bone points (:func:`~avatarlib.snarf_avatar.bone_points`,
+    5 a bone, jittered 1 cm) of each of B canonical skeletons (B, J, 3), drawn in turn."""
+    return torch.stack([bone_points(j, parents, per_bone=5, jitter=0.01) for j in joints])
+
+
+def coarse_loss(
+    model: CoarseModel,
+    codes: LatentCodes,
+    scans,
+    body,
+    canonical_pose: torch.Tensor,
+    recipe: CoarseRecipe,
+    ranks: Ranks = ONE,
+):
+    """The loss of a step of :func:`train_coarse`, as a function ``step -> (loss, logs)``.
+
+    The step's random draws (its scans, their points, their bone points) are made for the whole
+    batch of ``recipe.batch`` scans on every rank, in one order; the loss is computed on this
+    rank's share of them (:meth:`~avatarlib.distributed.Ranks.shard`), a mean over it, so that
+    the ranks' averaged gradient is the whole batch's.
+    """
+    K = scans.betas.shape[1]
+    da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
+    neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
+    mine = ranks.shard(recipe.batch)
+
+    def loss_fn(step):
+        frames = torch.randint(len(scans.near), (recipe.batch,))
+        search = step >= recipe.warmup
+        weight = bootstrap_weight(recipe, step)
+        if search:
+            points, inside = sample_scans(
+                scans.near, scans.near_inside, scans.box, scans.box_inside, frames, recipe.points
+            )
+            points, inside = points[mine], inside[mine]
+        if weight > 0:
+            on_bones = bone_points_of(scans.joints[frames], model.parents)[mine]
+        frames = frames[mine]
+        z, betas = codes(frames), scans.betas[frames]
+        vertices = body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10]
+        with torch.set_grad_enabled(not recipe.freeze_warp):
+            warp = warp_loss(model.warp, vertices, neutral, betas)
+        loss, logs = recipe.warp_weight * warp, {"warp": warp.item()}
+        volume = model.generator(z)  # once per step, for both losses
+        if search:
+            logits = model(points, scans.bones[frames], z, betas, volume).logits
+            bce = occupancy_loss(logits.clamp_min(-50), inside)  # no root: large, finite
+            loss = loss + bce + recipe.code_reg * codes.regulariser(frames)
+            logs["bce"] = bce.item()
+        if weight > 0:
+            b = coarse_bootstrap(model, scans.joints[frames], z, betas, volume, on_bones)
+            loss = loss + weight * (b["bone_occupancy"] + 10 * b["joint_weights"])
+            logs.update({k: v.item() for k, v in b.items()})
+        return loss, logs
+
+    return loss_fn
 
 
 def train_coarse(
@@ -301,15 +373,18 @@ def train_coarse(
     recipe: CoarseRecipe = CoarseRecipe(),
     checkpoint: str | None = None,
     progress: bool = True,
+    every: int = 50,
 ) -> list[dict]:
     """Train gDNA's coarse stage: the networks and one shape code per scan, jointly.
 
-    Each step: posed BCE (hard max) + code_reg x the codes' mean square + warp_weight x the warp
-    loss on the batch's bodies, plus the bootstrapping losses (bone occupancy x 1, joint weights
-    x 10) as in :func:`avatarlib.snarf_avatar.train_avatar`; the warm-up trains the
-    bootstrapping and the warp alone, after the warp was fitted alone (:func:`fit_warp`) for
-    ``recipe.warp_steps``. With ``recipe.freeze_warp`` the warp keeps that fit: its loss is
-    logged, not trained, and nothing else moves it (gDNA trains it jointly).
+    Each step (:func:`coarse_loss`): posed BCE (hard max) + code_reg x the codes' mean square +
+    warp_weight x the warp loss on the batch's bodies, plus the bootstrapping losses (bone
+    occupancy x 1, joint weights x 10) as in :func:`avatarlib.snarf_avatar.train_avatar`; the
+    warm-up trains the bootstrapping and the warp alone, after the warp was fitted alone
+    (:func:`fit_warp`) for ``recipe.warp_steps``. With ``recipe.freeze_warp`` the warp keeps
+    that fit: its loss is logged, not trained, and nothing else moves it (gDNA trains it
+    jointly). Under torchrun each rank computes its share of every batch
+    (:mod:`avatarlib.distributed`).
 
     Args:
         model: the coarse model, trained in place.
@@ -323,6 +398,7 @@ def train_coarse(
         checkpoint: a file to resume from and save to (with it present, :func:`fit_warp` is
             skipped).
         progress: show a progress bar.
+        every: steps between checkpoints.
 
     Returns:
         list[dict]: the history (see :func:`avatarlib.training.fit`).
@@ -336,37 +412,11 @@ def train_coarse(
             "recipe: freeze_warp keeps the warp that fit_warp fitted, but warp_steps is 0 "
             "(the warp would stay the identity); set warp_steps > 0 or freeze_warp=False"
         )
-    K = scans.betas.shape[1]
-    da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
-    neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
     both = nn.ModuleDict({"model": model, "codes": codes})
     if recipe.warp_steps and not (checkpoint and os.path.exists(checkpoint)):
         fit_warp(model.warp, body, canonical_pose, scans.betas, recipe.warp_steps)
     model.warp.requires_grad_(not recipe.freeze_warp)
-
-    def loss_fn(step):
-        frames = torch.randint(len(scans.near), (recipe.batch,))
-        z, betas = codes(frames), scans.betas[frames]
-        vertices = body(betas, da.expand(len(frames), -1, -1)).vertices[:, ::10]
-        with torch.set_grad_enabled(not recipe.freeze_warp):
-            warp = warp_loss(model.warp, vertices, neutral, betas)
-        loss, logs = recipe.warp_weight * warp, {"warp": warp.item()}
-        volume = model.generator(z)  # once per step, for both losses
-        if step >= recipe.warmup:
-            points, inside = sample_scans(
-                scans.near, scans.near_inside, scans.box, scans.box_inside, frames, recipe.points
-            )
-            logits = model(points, scans.bones[frames], z, betas, volume).logits
-            bce = occupancy_loss(logits.clamp_min(-50), inside)  # no root: large, finite
-            loss = loss + bce + recipe.code_reg * codes.regulariser(frames)
-            logs["bce"] = bce.item()
-        weight = bootstrap_weight(recipe, step)
-        if weight > 0:
-            b = coarse_bootstrap(model, scans.joints[frames], z, betas, volume)
-            loss = loss + weight * (b["bone_occupancy"] + 10 * b["joint_weights"])
-            logs.update({k: v.item() for k, v in b.items()})
-        return loss, logs
-
+    loss_fn = coarse_loss(model, codes, scans, body, canonical_pose, recipe, current())
     try:
         return fit_recipe(
             both,
@@ -375,6 +425,7 @@ def train_coarse(
             checkpoint,
             progress,
             desc="gDNA coarse",
+            every=every,
             config={"model": "CoarseModel", **vars(recipe)},
         )
     finally:

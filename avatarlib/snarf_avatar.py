@@ -192,7 +192,13 @@ def joint_weight_targets(joints: torch.Tensor, parents) -> tuple[torch.Tensor, t
 
 
 def bootstrap_terms(
-    occupancy_fn, weights_fn, joints: torch.Tensor, parents, per_bone: int = 5, jitter: float = 0.01
+    occupancy_fn,
+    weights_fn,
+    joints: torch.Tensor,
+    parents,
+    per_bone: int = 5,
+    jitter: float = 0.01,
+    inside: torch.Tensor | None = None,
 ) -> dict:
     """The two first-epoch losses of SNARF for canonical fields given as functions, unweighted.
 
@@ -203,13 +209,15 @@ def bootstrap_terms(
         parents: (J,) kinematic tree.
         per_bone: bone points per segment (:func:`bone_points`).
         jitter: their N(0, jitter^2) offset.
+        inside: (P, 3) the bone points when already drawn (None: drawn here, with per_bone and
+            jitter).
 
     Returns:
         dict of scalar tensors: ``bone_occupancy``, the BCE pulling points on the bones inside,
         and ``joint_weights``, the squared error of the weights against
         :func:`joint_weight_targets` (SNARF weights the two 1 and 10).
     """
-    inside = bone_points(joints, parents, per_bone, jitter)
+    inside = bone_points(joints, parents, per_bone, jitter) if inside is None else inside
     points, targets = joint_weight_targets(joints, parents)
     bone = occupancy_loss(occupancy_fn(inside), torch.ones(len(inside), dtype=torch.bool))
     weights = (weights_fn(points) - targets).square().sum(-1).mean()

@@ -3,17 +3,19 @@
 :class:`Checkpointed` is what makes a loop resumable. It holds the loop's named parts (anything
 with ``state_dict``: models, optimisers, schedules, EMA copies), the generator the loop draws
 its random numbers from (torch's global one by default), the step and the history, and saves
-them atomically every ``every`` steps and after the last; made again with the same path it
-loads them, and the loop continues from the last save. An interrupted run resumed therefore
-gives the same result as one never interrupted. A ``config`` (any picklable description of the
-run) is saved too, and resuming a file made with another config is an error, not a silent mix
-of two runs. The file, a dict::
+them atomically every ``every`` steps and after the last (on several ranks, rank 0 writes,
+after checking that all ranks' random streams agree: :mod:`avatarlib.distributed`); made again
+with the same path it loads them, and the loop continues from the last save. An interrupted
+run resumed therefore gives the same result as one never interrupted. A ``config`` (any
+picklable description of the run) is saved too, and resuming a file made with another config
+is an error, not a silent mix of two runs. The file, a dict::
 
     {<part name>: part.state_dict() (None for an absent part), "rng": generator state,
      "step": steps done, "history": the loop's history, "config": config}
 
 :func:`fit` is the plain loop on it: a chapter supplies ``loss_fn(step) -> (loss, logs)``, and
 each step is  theta <- optimiser(theta, clip(grad_theta loss, clip))  with an optional schedule.
+Under torchrun the gradient is averaged over the ranks, and the history holds the ranks' mean.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import torch
 
 from ._checks import check_number
 from .checkpoint import applying, load_checkpoint, save_atomic
+from .distributed import current
 
 LossFn = Callable[[int], tuple]
 
@@ -82,6 +85,7 @@ class Checkpointed:
         self.path, self.parts, self.config = path, parts, config
         self.generator, self.every = generator, every
         self.step, self.history = 0, [] if history is None else history
+        self.ranks = current()
         if path and os.path.exists(path):
             self._resume()
 
@@ -101,9 +105,14 @@ class Checkpointed:
         self.step, self.history = state["step"], state["history"]
 
     def save(self) -> None:
-        """Write the state to ``path`` atomically (:func:`~avatarlib.checkpoint.save_atomic`)."""
+        """Write the state to ``path`` atomically (:func:`~avatarlib.checkpoint.save_atomic`);
+        on several ranks, every rank calls it and rank 0 writes."""
+        rng = self.generator.get_state()
+        self.ranks.check_same(f"the random stream at step {self.step}", rng.numpy().tobytes())
+        if not self.ranks.main:
+            return
         parts = {k: None if p is None else p.state_dict() for k, p in self.parts.items()}
-        state = {"rng": self.generator.get_state(), "step": self.step, "history": self.history}
+        state = {"rng": rng, "step": self.step, "history": self.history}
         save_atomic(self.path, {**parts, **state, "config": self.config})
 
     def steps(self, total: int, desc: str = "training", progress: bool = False):
@@ -184,16 +193,19 @@ def fit(
         check_number("clip", clip, 0, strict=True)
     parts = {"model": model, "optimiser": optimiser, "scheduler": scheduler}
     run = Checkpointed(checkpoint, parts, config, every=every)
-    bar = run.steps(steps, desc, progress)
+    bar = run.steps(steps, desc, progress and run.ranks.main)
+    step_loss = run.ranks.loss_runner(model, loss_fn)
     model.train()
     for step in bar:
-        loss, logs = loss_fn(step)
-        check_finite(loss, step, logs)
+        loss, logs = step_loss(step)
+        mean, *values = run.ranks.mean([loss.item(), *logs.values()])  # the whole batch's
+        logs = dict(zip(logs, values))
+        check_finite(torch.tensor(mean), step, logs)
         descend(optimiser, loss, None if clip is None else (model.parameters(), clip))
         if scheduler is not None:
             scheduler.step()
-        run.history.append({"step": step, "loss": loss.item(), **logs})
-        bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
+        run.history.append({"step": step, "loss": mean, **logs})
+        bar.set_postfix(loss=f"{mean:.4f}", refresh=False)
     model.eval()
     return run.history
 

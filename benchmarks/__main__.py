@@ -4,7 +4,7 @@
 
 One module per benchmark, each with ``run()`` (its measurements) and ``report(result)``; what
 each measures is in its module's docstring: lbs, scans, snarf, meshing, avatar, gdna, detail,
-fast_snarf, ag3d.
+fast_snarf, ag3d, distributed.
 """
 
 from __future__ import annotations
@@ -19,7 +19,18 @@ from avatarlib.runtime import flush_denormals
 
 flush_denormals()
 
-BENCHMARKS = ("lbs", "scans", "snarf", "meshing", "avatar", "gdna", "detail", "fast_snarf", "ag3d")
+BENCHMARKS = (
+    "lbs",
+    "scans",
+    "snarf",
+    "meshing",
+    "avatar",
+    "gdna",
+    "detail",
+    "fast_snarf",
+    "ag3d",
+    "distributed",
+)
 
 
 def main(argv=None) -> None:

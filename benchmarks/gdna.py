@@ -15,9 +15,25 @@ from avatarlib.fast_snarf import median_time
 from .problems import median
 
 
+def timed_recipe(steps: int):
+    """``steps`` steps of the occupancy loss alone (no warm-up, bootstrapping or warp fit) at
+    the course's batch: what a timed training step does."""
+    from avatarlib.gdna_coarse import CoarseRecipe
+
+    return CoarseRecipe(
+        steps=steps,
+        warmup=0,
+        bootstrap_steps=0,
+        batch=4,
+        points=500,
+        warp_steps=0,
+        freeze_warp=False,
+    )
+
+
 def _step_seconds(scans, body, repeats: int) -> dict:
     """Seconds a training step, for the trained, a fresh and a gDNA-size model."""
-    from avatarlib.gdna_coarse import CoarseModel, CoarseRecipe, train_coarse
+    from avatarlib.gdna_coarse import CoarseModel, train_coarse
     from avatarlib.latent_codes import LatentCodes
     from data_synth.skeleton import DA_POSE, PARENTS
     from pipeline import coarse
@@ -25,9 +41,6 @@ def _step_seconds(scans, body, repeats: int) -> dict:
     trained, _, _ = coarse.load()
 
     def seconds(model, dim, steps):
-        recipe = CoarseRecipe(
-            steps=steps, warmup=0, bootstrap_steps=0, batch=4, points=500, warp_steps=0
-        )
         start = time.perf_counter()
         train_coarse(
             model,
@@ -35,7 +48,7 @@ def _step_seconds(scans, body, repeats: int) -> dict:
             scans,
             body,
             torch.as_tensor(DA_POSE),
-            recipe,
+            timed_recipe(steps),
             progress=False,
         )
         return time.perf_counter() - start

@@ -216,26 +216,31 @@ def _in_folder(path: str, folder: str | None) -> str:
 def _train(args) -> None:
     import os
 
+    from avatarlib.distributed import current
     from data_synth.subject import load_population
 
     from . import coarse
 
+    ranks = current()  # under torchrun: each rank computes its share of every batch
     recipe = _with_steps(coarse.RECIPE, args.steps)
     body = coarse.load_body(args.body_model)
-    if args.scans:
-        from .scan_folder import read_scan_folder
-
-        scans = read_scan_folder(args.scans, body)
-        print(f"{len(scans)} scans from {args.scans}")
-    elif args.body_model:
+    if args.body_model and not args.scans:
         raise ValueError("--body-model needs --scans: the world's scans are fitted with its body")
-    else:
-        scans = load_population(args.subjects or coarse.SUBJECTS, progress=True)
-    model, codes, history = coarse.train(scans, recipe, args.work, body=body)
-    out = args.out or coarse.CHECKPOINT
-    coarse.save(out, model, codes, history, recipe, body)
-    os.remove(args.work)
-    print(f"wrote {out}")
+    with ranks.main_first():  # rank 0 builds a missing cache; the others then read it
+        if args.scans:
+            from .scan_folder import read_scan_folder
+
+            scans = read_scan_folder(args.scans, body)
+        else:
+            scans = load_population(args.subjects or coarse.SUBJECTS, progress=ranks.main)
+    if args.scans and ranks.main:
+        print(f"{len(scans)} scans from {args.scans}")
+    model, codes, history = coarse.train(scans, recipe, args.work, ranks.main, body=body)
+    if ranks.main:
+        out = args.out or coarse.CHECKPOINT
+        coarse.save(out, model, codes, history, recipe, body)
+        os.remove(args.work)
+        print(f"wrote {out}" + (f" (trained on {ranks.world} ranks)" if ranks.world > 1 else ""))
 
 
 def _run(args) -> None:
@@ -376,13 +381,26 @@ COMMANDS = {
 }
 
 
+DISTRIBUTED = ("train",)  # the commands that train on several ranks under torchrun
+
+
 def main(argv=None) -> int:
+    from avatarlib import distributed
+
     args = build_parser().parse_args(argv)
     try:
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1 and args.command not in DISTRIBUTED:
+            raise ValueError(
+                f"{args.command} runs in one process; under torchrun only "
+                f"{', '.join(DISTRIBUTED)} trains on several ranks"
+            )
+        distributed.init_from_env()
         COMMANDS[args.command](args)
     except (ValueError, OSError) as error:  # a damaged file among them (DamagedFileError)
         sys.stderr.write(f"python -m pipeline: error: {error}\n")
         return 2
+    finally:
+        distributed.shutdown()
     return 0
 
 

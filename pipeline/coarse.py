@@ -96,8 +96,9 @@ def train(
     progress: bool = True,
     seed: int = 0,
     body=None,
+    every: int = 50,
 ):
-    """Train the CPU-size model and one code per scan.
+    """Train the CPU-size model and one code per scan (on every rank under torchrun).
 
     Args:
         scans: the training scans (see :func:`avatarlib.gdna_coarse.train_coarse`), such as
@@ -107,6 +108,7 @@ def train(
         progress: show a progress bar.
         seed: seeds the networks' initial weights.
         body: the body model the scans are fitted with (None: the world's, :func:`load_body`).
+        every: steps between saves of ``checkpoint``.
 
     Returns:
         tuple: the :class:`~avatarlib.gdna_coarse.CoarseModel`, the
@@ -117,7 +119,7 @@ def train(
     model = build(body, seed)
     codes = LatentCodes(len(scans), CODE_DIM)
     history = train_coarse(
-        model, codes, scans, body, torch.as_tensor(DA_POSE), recipe, checkpoint, progress
+        model, codes, scans, body, torch.as_tensor(DA_POSE), recipe, checkpoint, progress, every
     )
     return model, codes, history
 
