@@ -163,6 +163,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="train on a collection in EG3D's layout (dataset.json, smpl.json, pictures, "
         "normals/; see pipeline/image_folder.py) instead of the world's",
     )
+    ag3d.add_argument(
+        "--body-model",
+        metavar="PKL",
+        default=None,
+        help="with --images: the SMPL model file their fits use (official .pkl, read without "
+        "chumpy; default: the world's stick figure); the checkpoint records it",
+    )
     ag3d_measure = sub.add_parser(
         "ag3d-measure",
         help="chapter 6's closing measurements of the shipped AG3D models (about 10 minutes)",
@@ -302,14 +309,15 @@ def _detail(args) -> None:
 
 
 def _ag3d(args) -> None:
-    from . import ag3d
+    from . import ag3d, coarse
 
     recipe = _with_steps(ag3d.RECIPE, args.steps)
+    body = coarse.load_body(args.body_model) if args.body_model else None
     variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
     for variant in variants:
         out = _in_folder(ag3d.CHECKPOINTS[variant], args.out)
         subjects = args.subjects or ag3d.SUBJECTS
-        ag3d.train(variant, recipe, subjects, args.work, out, images=args.images)
+        ag3d.train(variant, recipe, subjects, args.work, out, images=args.images, body=body)
         print(f"wrote {out}")
 
 

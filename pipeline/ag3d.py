@@ -30,6 +30,7 @@ from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, JOINT
 
 from . import CHECKPOINTS_DIR
+from .coarse import body_fingerprint, trained_body
 
 CONFIG = AG3DConfig()
 RECIPE = AG3DRecipe(steps=5000, normal_from=1000)  # AG3D: the normal heads in a second stage
@@ -44,38 +45,45 @@ CHECKPOINTS = {
 }
 
 
-def canonical_body():
-    """The body model and its canonical body: mean shape in the Da-pose (AG3D: SMPL's T-pose)."""
-    body = stick_figure_body()
+def canonical_body(body=None):
+    """The body model (None: the world's stick figure) and its canonical body: mean shape in the
+    Da-pose (AG3D: SMPL's T-pose)."""
+    body = body if body is not None else stick_figure_body()
     rest = body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
     return body, rest
 
 
-@functools.lru_cache(maxsize=1)
-def _body_sdf():
-    body, rest = canonical_body()
+def _body_sdf(body=None):
+    body, rest = canonical_body(body)
     return BodySdf(rest.vertices[0], body.faces)
 
 
-@functools.lru_cache(maxsize=4)
-def _body_deformer(threshold: float, search: str):
-    body, rest = canonical_body()
+def _body_deformer(threshold: float, search: str, body=None):
+    body, rest = canonical_body(body)
     return BodyDeformer(rest.vertices[0], body.weights, threshold=threshold, search=search)
 
 
-def build(config: AG3DConfig = CONFIG, normal: bool = True, seed: int = 0, search: str = "snarf"):
-    """The model and its discriminators (the body's distance grid and deformer are built once
-    per process and shared). search: the deformer's, chapter 2's or Fast-SNARF's (``"fast"``)."""
-    body, rest = canonical_body()
+_world_sdf = functools.lru_cache(maxsize=1)(_body_sdf)
+_world_deformer = functools.lru_cache(maxsize=4)(_body_deformer)
+
+
+def build(
+    config: AG3DConfig = CONFIG,
+    normal: bool = True,
+    seed: int = 0,
+    search: str = "snarf",
+    body=None,
+):
+    """The model and its discriminators. search: the deformer's, chapter 2's or Fast-SNARF's
+    (``"fast"``). body: the body model (None: the world's, whose distance grid and deformer are
+    built once per process and shared; :func:`pipeline.coarse.load_body` reads SMPL's file)."""
+    if body is None:
+        sdf, deformer = _world_sdf(), _world_deformer(config.threshold, search)
+    else:
+        sdf, deformer = _body_sdf(body), _body_deformer(config.threshold, search, body)
+    body, rest = canonical_body(body)
     torch.manual_seed(seed)
-    model = AG3D(
-        rest.vertices[0],
-        body.faces,
-        body.weights,
-        config,
-        _body_sdf(),
-        _body_deformer(config.threshold, search),
-    )
+    model = AG3D(rest.vertices[0], body.faces, body.weights, config, sdf, deformer)
     disc = AG3DDiscriminator(config.resolution, condition_dim(body), FACE, normal=normal)
     return model, disc
 
@@ -85,11 +93,16 @@ def condition_dim(body) -> int:
 
 
 def labels(
-    betas: torch.Tensor, poses: torch.Tensor, cameras: torch.Tensor, config: AG3DConfig = CONFIG
+    betas: torch.Tensor,
+    poses: torch.Tensor,
+    cameras: torch.Tensor,
+    config: AG3DConfig = CONFIG,
+    body=None,
 ):
     """Bones (N, J, 4, 4) from the canonical body, discriminator conditions (N, c) and face
-    centres (N, 2) of people with betas (N, K) and poses (N, J, 3) seen by cameras (N, 4, 4)."""
-    body, rest = canonical_body()
+    centres (N, 2) of people with betas (N, K) and poses (N, J, 3) seen by cameras (N, 4, 4);
+    body: their body model (None: the world's)."""
+    body, rest = canonical_body(body)
     posed = body(betas, poses)
     bones = posed.bones @ torch.linalg.inv(rest.bones)
     head = posed.joints[:, JOINT["head"]] + posed.bones[:, JOINT["head"], :3, 1] * 0.08
@@ -142,6 +155,7 @@ def train(
     out: str | None = None,
     progress: bool = True,
     images: str | None = None,
+    body=None,
 ) -> dict:
     """Train one shipped model, resumable, and save its EMA generator.
 
@@ -156,6 +170,8 @@ def train(
         progress: show a progress bar.
         images: a collection in EG3D's layout to train on instead of the world's
             (:mod:`pipeline.image_folder`).
+        body: with ``images``, the body model of its SMPL fits (None: the world's); the
+            checkpoint records it.
 
     Returns:
         dict: the training history (lists per logged quantity, such as ``loss_g`` and
@@ -164,10 +180,12 @@ def train(
     if images:
         from .image_folder import read_image_folder
 
-        data = read_image_folder(images, normals=variant != "no_normal")
+        data = read_image_folder(images, normals=variant != "no_normal", body=body)
+    elif body is not None:
+        raise ValueError("--body-model needs --images: the world's pictures show its body")
     else:
         data = image_data(subjects, progress=progress)
-    model, disc = build(normal=variant != "no_normal", search=_search(variant))
+    model, disc = build(normal=variant != "no_normal", search=_search(variant), body=body)
     state = os.path.join(work, f"ag3d_{variant}_train.pt")
     bar = None
     if progress:
@@ -184,7 +202,7 @@ def train(
             bar.update(0)
 
     ema, history = train_ag3d(model, disc, data, recipe, state, log=log)
-    save(out or CHECKPOINTS[variant], ema, history, recipe, variant)
+    save(out or CHECKPOINTS[variant], ema, history, recipe, variant, body)
     os.remove(state)
     return history
 
@@ -195,8 +213,11 @@ def _search(variant: str) -> str:
     return "fast" if variant == "fast" else "snarf"
 
 
-def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str) -> None:
-    """Write a trained model (its weights and config), its training history, recipe and variant.
+def save(
+    path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str, body=None
+) -> None:
+    """Write a trained model (its weights and config), its training history, recipe, variant
+    and the fingerprint of its body model (:func:`pipeline.coarse.body_fingerprint`).
 
     Args:
         path: the file, written atomically.
@@ -204,6 +225,7 @@ def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str
         history: its training history.
         recipe: the recipe it was trained with.
         variant: one of :data:`CHECKPOINTS`'s keys.
+        body: the body model it was trained with (None: the world's).
 
     Returns:
         None.
@@ -216,6 +238,7 @@ def save(path: str, model: AG3D, history: dict, recipe: AG3DRecipe, variant: str
             "recipe": dataclasses.asdict(recipe),
             "history": history,
             "variant": variant,
+            "body": body_fingerprint(body if body is not None else stick_figure_body()),
         },
     )
 
@@ -228,19 +251,21 @@ def remedy(variant: str = "normal", path: str | None = None) -> str:
     )
 
 
-def load(variant: str = "normal", path: str | None = None) -> tuple[AG3D, dict]:
+def load(variant: str = "normal", path: str | None = None, body=None) -> tuple[AG3D, dict]:
     """A shipped EMA generator and its training history (``path``: another file of
-    ``variant``). A damaged file is a :class:`~avatarlib.checkpoint.DamagedFileError` saying
-    what to do."""
+    ``variant``; ``body``: the body model it was trained with, None: the world's). A damaged
+    file is a :class:`~avatarlib.checkpoint.DamagedFileError` saying what to do; a model of
+    another body than ``body`` a ValueError."""
     _search(variant)
     path, fix = path or CHECKPOINTS[variant], remedy(variant, path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no trained AG3D model at {path}: {fix}")
     state = load_checkpoint(path, fix, keys=("model", "config", "history", "variant"))
+    trained_body(path, state, body)
     with applying(path, fix):
         # models saved before the padding was a setting were trained with zero padding
         config = AG3DConfig(**{"superres_padding": "zeros", **state["config"]})
-        model, _ = build(config, search=_search(state["variant"]))
+        model, _ = build(config, search=_search(state["variant"]), body=body)
         model.load_state_dict(state["model"])
     return model.eval().requires_grad_(False), state["history"]
 

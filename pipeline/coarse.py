@@ -62,6 +62,22 @@ def body_fingerprint(body) -> str:
     return digest.hexdigest()[:16]
 
 
+def trained_body(path: str, state: dict, body=None) -> BodyModel:
+    """``body`` (None: the world's) when the checkpoint ``state`` read from ``path`` was trained
+    with it (its ``"body"`` fingerprint; files without one were trained with the world's); a
+    ValueError saying which body to give otherwise."""
+    world = stick_figure_body()
+    body = body if body is not None else world
+    trained_with = state.get("body") or body_fingerprint(world)
+    if trained_with != body_fingerprint(body):
+        raise ValueError(
+            f"{path} was trained with another body model (fingerprint {trained_with}, this one "
+            f"{body_fingerprint(body)}): give the one it was trained with (--body-model), or "
+            "train a model on this body"
+        )
+    return body
+
+
 def body_bounds(body, betas: torch.Tensor, margin=MARGIN) -> torch.Tensor:
     """(2, 3) box around the Da-pose body of shape betas (1, K), with ``margin`` (metres, one
     or one per axis) to spare."""
@@ -171,15 +187,7 @@ def load(path: str = CHECKPOINT, body=None):
             f"no trained coarse model at {path}: train one with `python -m pipeline train`"
         )
     state = load_checkpoint(path, remedy(path), keys=("model", "codes", "recipe", "history"))
-    world = stick_figure_body()
-    body = body if body is not None else world
-    trained_with = state.get("body") or body_fingerprint(world)  # older files: the world's body
-    if trained_with != body_fingerprint(body):
-        raise ValueError(
-            f"{path} was trained with another body model (fingerprint {trained_with}, this one "
-            f"{body_fingerprint(body)}): give the one it was trained with (--body-model), or "
-            "train a model on this body"
-        )
+    body = trained_body(path, state, body)
     model = build(body)
     with applying(path, remedy(path)):
         model.load_state_dict(state["model"])

@@ -123,7 +123,7 @@ def _picture(path: str, side: int, channels: int = 3) -> torch.Tensor:
     return tensor
 
 
-def read_image_folder(folder: str, config=None, normals: bool = True):
+def read_image_folder(folder: str, config=None, normals: bool = True, body=None):
     """An EG3D folder as AG3D's training data (:class:`~avatarlib.ag3d_training.ImageData`).
 
     Args:
@@ -131,6 +131,7 @@ def read_image_folder(folder: str, config=None, normals: bool = True):
         config: the model's :class:`~avatarlib.ag3d.AG3DConfig` (its resolution r and focal
             length; None: the course's).
         normals: read the normal maps (the normal discriminators need them).
+        body: the body model of the SMPL fits (None: the world's).
 
     Returns:
         ImageData: rgb (N, 3, 2r, 2r), normals (N, 3, r, r), bones, cameras, condition, faces.
@@ -140,7 +141,7 @@ def read_image_folder(folder: str, config=None, normals: bool = True):
     from .ag3d import CONFIG, canonical_body, labels
 
     config = config or CONFIG
-    body, _ = canonical_body()  # the body the fits' betas are padded or cut for
+    body, _ = canonical_body(body)  # the body the fits' betas are padded or cut for
     dataset = _json(os.path.join(folder, "dataset.json"))
     fits = _json(os.path.join(folder, "smpl.json"))
     if not isinstance(dataset, dict) or not isinstance(dataset.get("labels"), list):
@@ -189,7 +190,7 @@ def read_image_folder(folder: str, config=None, normals: bool = True):
             maps.append(_picture(path, side) * 2 - 1)
     cameras, poses = torch.stack(cameras), torch.as_tensor(np.stack(poses), dtype=torch.float32)
     betas = torch.as_tensor(np.stack(betas), dtype=torch.float32)
-    bones, condition, faces = labels(betas, poses, cameras, config)
+    bones, condition, faces = labels(betas, poses, cameras, config, body)
     rgb, r = torch.stack(rgb), config.resolution
     # normal maps at the rendered side, as the world's (averaged from 2r); else the background
     maps = (

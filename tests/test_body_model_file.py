@@ -81,3 +81,34 @@ def test_the_world_scans_refuse_another_body(tall):
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 2 and "--body-model needs --scans" in done.stderr
+
+
+def test_ag3d_trains_on_pictures_fitted_with_the_body_model(tall, tmp_path):
+    import dataclasses
+
+    from data_synth.__main__ import export_images
+    from pipeline import ag3d
+
+    path, body = tall
+    folder = str(tmp_path / "pictures")
+    assert export_images(folder, 1) == 4
+    out = str(tmp_path / "ag3d_no_normal.pt")
+    recipe = dataclasses.replace(ag3d.RECIPE, steps=1)
+    ag3d.train("no_normal", recipe, 1, str(tmp_path), out, False, folder, body)
+    with pytest.raises(ValueError, match="trained with another body model"):
+        ag3d.load("no_normal", out)  # the world's body by default
+    model, _ = ag3d.load("no_normal", out, body)
+    # the model's canonical body, prior and deformer are the file's body, not the world's
+    for b, expected in ((body, True), (stick_figure_body(), False)):
+        vertices = ag3d.canonical_body(b)[1].vertices[0]
+        centre = (vertices.min(0).values + vertices.max(0).values) / 2
+        assert torch.allclose(model.centre, centre) == expected
+        fresh = ag3d.build(normal=False, body=b)[0]
+        assert torch.equal(fresh.prior.grid, model.prior.grid) == expected
+
+
+def test_the_worlds_pictures_refuse_another_body(tall, capsys):
+    from pipeline.__main__ import main
+
+    assert main(["ag3d", "--body-model", tall[0], "--steps", "1"]) == 2
+    assert "--body-model needs --images" in capsys.readouterr().err

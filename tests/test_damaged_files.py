@@ -113,7 +113,7 @@ def test_intact_copies_still_load(tmp_path, monkeypatch, name):
         monkeypatch.setattr(
             ag3d,
             "build",
-            lambda config, search: built.append((config, search)) or (_Weights(), None),
+            lambda config, search, body=None: built.append((config, search)) or (_Weights(), None),
         )
     model, *_ = load(str(copy))
     if name.startswith("ag3d"):
