@@ -94,6 +94,7 @@ dependencies:
       - nbgrader==0.9.6
       - nest-asyncio2==1.7.4
       - networkx==3.6.1
+      - ninja==1.13.2
       - notebook==7.6.6
       - notebook_shim==0.2.4
       - numpy==2.4.6

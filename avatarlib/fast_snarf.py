@@ -42,6 +42,7 @@ from typing import NamedTuple
 
 import torch
 
+from . import fast_snarf_kernel
 from ._checks import check_number, check_same, check_tensor
 from .snarf import (
     SNARF_SEED_BONES,
@@ -274,6 +275,7 @@ def search(
     dvg_thresh: float = 0.5,
     polish: float = 1e-6,
     compile: bool = True,
+    kernel: bool = True,
 ) -> FastCorrespondences:
     """Fast-SNARF's Broyden search from seeds for posed points.
 
@@ -290,8 +292,11 @@ def search(
         seeds: (B, N, K, 3) canonical starting points.
         steps: the budget of steps of each candidate.
         cvg_thresh, dvg_thresh, polish: thresholds on |g|, 0 < polish <= cvg_thresh < dvg_thresh.
-        compile: fuse each step with ``torch.compile`` (the first call compiles; without a
-            working compiler it warns and runs uncompiled).
+        compile: run fast: on the CPU the fused C++ kernel (with ``kernel``), else each step
+            fused by ``torch.compile`` (the first call compiles); each falls back to the next
+            with one warning when it cannot be built. False: plain PyTorch steps, the
+            reference the others are tested against.
+        kernel: use the fused kernel (:mod:`avatarlib.fast_snarf_kernel`) when compiling.
 
     Returns:
         the :class:`FastCorrespondences` of the B N K candidates.
@@ -316,6 +321,21 @@ def search(
         D, H, W = values.shape[1:4]
         target = posed[:, :, None].expand(-1, -1, K, -1).reshape(M, 3)
         offset = (torch.arange(B, device=posed.device) * (D * H * W)).repeat_interleave(N * K)
+        fused = None
+        if compile and kernel and values.device.type == "cpu":
+            fused = fast_snarf_kernel.search(
+                values, target, seeds.reshape(M, 3), N * K, lo, hi, spacing, steps,
+                cvg_thresh, dvg_thresh, polish,
+            )  # fmt: skip
+        if fused is not None:
+            best_x, valid, best, J_inv, taken = fused
+            return FastCorrespondences(
+                best_x.view(B, N, K, 3),
+                valid.view(B, N, K),
+                best.view(B, N, K),
+                J_inv.view(B, N, K, 3, 3),
+                taken.view(B, N, K),
+            )
         grid = (values, lo, spacing)
         state = _compiled_call(
             "start", start, compile, M, seeds.reshape(M, 3), target, offset, *grid

@@ -36,19 +36,20 @@ class Problem(NamedTuple):
     hi: torch.Tensor  # (3,)
 
 
-def _fast(p: Problem, grid: WeightGrid, compile: bool = True):
+def _fast(p: Problem, grid: WeightGrid, compile: bool = True, kernel: bool = True):
     return fast_snarf.search(
-        p.posed, fast_snarf.transform_grid(grid, p.bones), p.seeds, compile=compile
+        p.posed, fast_snarf.transform_grid(grid, p.bones), p.seeds, compile=compile, kernel=kernel
     )
 
 
 def _search_times(p: Problem, grid: WeightGrid, repeats: int) -> dict:
-    """The four searches, interleaved so that machine noise hits all."""
+    """The five searches, interleaved so that machine noise hits all."""
     runs = {
         "chapter 2, MLP": lambda: correspondences(p.posed, p.bones, p.mlp),
         "chapter 2, grid weights": lambda: correspondences(p.posed, p.bones, grid),
         "fast, plain PyTorch": lambda: _fast(p, grid, False),
-        "fast, compiled": lambda: _fast(p, grid, True),
+        "fast, compiled steps": lambda: _fast(p, grid, True, kernel=False),
+        "fast, fused kernel": lambda: _fast(p, grid, True),
     }
     times = {k: [] for k in runs}
     for _ in range(repeats):
@@ -189,8 +190,9 @@ def run(points: int = 10_000, fit_steps: int = 300, repeats: int = 5) -> dict:
         grid = WeightGrid.from_field(p.mlp, p.lo, p.hi)
         out["grid_fill_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        _fast(p, grid)
+        _fast(p, grid, kernel=False)
         out["first_compiled_call_s"] = time.perf_counter() - start
+        out["candidate_steps"] = int(_fast(p, grid).steps.sum())
         out["times"] = _search_times(p, grid, repeats)
         out["agreement"] = _agreement(p, grid)
         out.update(_grid_price(p))
@@ -208,10 +210,12 @@ def _report_search(r: dict) -> None:
         f"{1e3 * r['grid_fill_s']:.0f} ms; first compiled call "
         f"{r['first_compiled_call_s']:.1f} s"
     )
+    steps = r["candidate_steps"]
     for name, t in r["times"].items():
+        per_step = f", {1e9 * t / steps:.1f} ns per candidate-step" if "fast" in name else ""
         print(
             f"fast   search, {name}: {1e3 * t:.1f} ms ({base / t:.1f} x faster than chapter "
-            f"2 with the MLP; goal for the compiled search: >= 50 x)"
+            f"2 with the MLP{per_step}; goal for the fused kernel: >= 50 x)"
         )
     a = r["agreement"]
     print(

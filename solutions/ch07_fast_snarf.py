@@ -863,8 +863,32 @@ plt.show()
 #
 # Same posed points, same nine seeds, same process, each timed three times (the median).
 # "Chapter 2, grid weights" is chapter 2's search with the grid as its field: the network is
-# gone but the search is not compiled. The first compiled call, earlier in this notebook, paid
-# for the compilation, once per process.
+# gone but the search is not compiled. Then the library's three implementations of this
+# chapter's search, one arithmetic:
+#
+# - **plain PyTorch**: your step, as the library writes it (`fast_snarf.advance`), one tensor
+#   operation after another over all active candidates;
+# - **compiled steps**: the same step fused by `torch.compile` into one loop over the
+#   candidates, with Python between steps to drop the finished ones (the first compiled call,
+#   earlier in this notebook, paid for the compilation, once per process);
+# - **fused kernel**: the whole search of each candidate in one C++ loop
+#   (`avatarlib/csrc/fast_snarf_search.cpp`, compiled at `make install`), its 24 numbers in
+#   registers from the seed to the last step, the candidates shared among the threads. This
+#   is how the official Fast-SNARF runs on a GPU: one CUDA thread per candidate. Its inner
+#   loop reads as your step does:
+#
+#   ```c++
+#   for (; taken < steps; ++taken) {
+#     if (best < polish || !(norm <= dvg)) break;         // converged or diverged
+#     dx = -J g;  x += dx;                                  // the Broyden step
+#     trilinear(grid, x, t);  g_new = T(x) [x; 1] - x_d;    // one lookup, Eq. 5
+#     J += (dx - J dg) (dx^T J) / (dx^T J dg);              // "good" Broyden
+#     ...                                                   // keep the best iterate
+#   }
+#   ```
+#
+# `python -m benchmarks --only fast_snarf` gives the same table at 10 000 points, with the
+# nanoseconds per candidate-step.
 
 
 # %% tags=["experiment"]
@@ -874,7 +898,10 @@ runs = {
     "fast, plain PyTorch": lambda: fast_snarf.search(
         posed, fast_snarf.transform_grid(grid_mlp, bones), seeds, compile=False
     ),
-    "fast, compiled": lambda: fast_snarf.search(
+    "fast, compiled steps": lambda: fast_snarf.search(
+        posed, fast_snarf.transform_grid(grid_mlp, bones), seeds, kernel=False
+    ),
+    "fast, fused kernel": lambda: fast_snarf.search(
         posed, fast_snarf.transform_grid(grid_mlp, bones), seeds
     ),
 }
@@ -885,11 +912,13 @@ for name, t in speed.items():
     print(f"{name:>24}: {1e3 * t:7.1f} ms  ({base / t:5.1f} x)")
 print(f"{'filling the grid (MLP)':>24}: {1e3 * fill:7.1f} ms, once per training step")
 if not FAST:
-    assert speed["fast, compiled"] < speed["fast, plain PyTorch"] < base, "the order changed"
-    assert base / speed["fast, compiled"] > 10, "the compiled search is no longer 10 x faster"
-fig, ax = plt.subplots(figsize=(6, 2.6))
+    order = ["fast, fused kernel", "fast, compiled steps", "fast, plain PyTorch"]
+    assert [speed[n] for n in order] == sorted(speed[n] for n in order), "the order changed"
+    assert speed["fast, plain PyTorch"] < base, "the plain search is slower than chapter 2's"
+    assert base / speed["fast, compiled steps"] > 10, "the compiled steps are not 10 x faster"
+fig, ax = plt.subplots(figsize=(6, 3))
 names = list(speed)
-bars = ax.barh(names, [1e3 * speed[n] for n in names], color=["C7", "C7", "C0", "C2"])
+bars = ax.barh(names, [1e3 * speed[n] for n in names], color=["C7", "C7", "C0", "C2", "C3"])
 for bar, name in zip(bars, names):
     ax.text(
         bar.get_width() * 1.05,
@@ -908,11 +937,12 @@ plt.show()
 
 # %% [markdown]
 # Fast-SNARF reports a speed-up of 150 times over SNARF (its abstract, Chen et al. 2023), with
-# CUDA kernels on a GPU. On two CPU cores the compiled PyTorch search is more than ten times
-# faster than chapter 2's with the MLP and the uncompiled one several times (the table and the
-# bars; in student mode the cell asserts the order and the tenfold). The compiled search
-# spends its time on the step itself (eight gathers of 12 numbers and the 3 x 3 algebra) and on
-# the bookkeeping between steps and the first lookup. Where the MLP is re-evaluated at the
+# CUDA kernels on a GPU. On two CPU cores the compiled PyTorch steps are more than ten times
+# faster than chapter 2's with the MLP and the plain ones several times; the fused kernel is
+# faster again (the table and the bars; in student mode the cell asserts the order and the
+# tenfold). The compiled steps spend their time on the step itself (eight gathers of 12
+# numbers and the 3 x 3 algebra) and on the bookkeeping between steps and the first lookup;
+# the kernel has no bookkeeping, and each candidate's numbers never leave the core. Where the MLP is re-evaluated at the
 # 65 536 nodes every training step (a learned field, chapter 3), that costs the fill time
 # printed above, and its backward more: there the saving of the search is mostly spent again
 # (`python -m benchmarks --only fast_snarf` times chapter 3's avatar step with both). With the

@@ -147,7 +147,7 @@ def test_compiled_and_plain_searches_agree_and_compilation_fails_cleanly(world, 
     xd, bones, grid = world["xd"], world["bones"], world["grid"]
     T, seeds = transform_grid(grid, bones), seed_points(xd, bones, SNARF_SEED_BONES)
     plain = search(xd, T, seeds, compile=False)
-    compiled = search(xd, T, seeds, compile=True)
+    compiled = search(xd, T, seeds, compile=True, kernel=False)  # torch.compile's steps
     same = plain.valid == compiled.valid
     assert same.double().mean() > 0.999
     both = plain.valid & compiled.valid
@@ -162,11 +162,11 @@ def test_compiled_and_plain_searches_agree_and_compilation_fails_cleanly(world, 
     monkeypatch.setattr(torch, "compile", broken)
     monkeypatch.setattr(fast_snarf, "_compiled", {})
     with pytest.warns(RuntimeWarning, match="no C.. compiler found"):
-        fallback = search(xd, T, seeds, compile=True)
+        fallback = search(xd, T, seeds, compile=True, kernel=False)
     assert torch.equal(fallback.valid, plain.valid)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # warned once, then quietly uncompiled
-        search(xd, T, seeds, compile=True)
+        search(xd, T, seeds, compile=True, kernel=False)
 
 
 def _toy_roots(jacobian):
