@@ -120,13 +120,19 @@ def test_the_search_agrees_with_chapter_2_on_the_same_field(world):
     assert fast.valid.any(-1).double().mean() > 0.95
 
 
-def test_roots_are_roots_and_invalid_ones_say_why():
+def toy_roots(n: int):
+    """The toy's transform grid (float32), n canonical points (1, n, 3) in its box and their
+    posed points (1, n, 3): known roots."""
     grid, bones = toy(torch.float32)
     T = transform_grid(grid, bones)
     g = torch.Generator().manual_seed(0)
-    xc = 1.6 * torch.rand(1, 50, 3, generator=g) - 0.8
+    xc = 1.6 * torch.rand(1, n, 3, generator=g) - 0.8
     Tx = lookup(T, xc)
-    xd = (Tx[..., :3] @ xc[..., None])[..., 0] + Tx[..., 3]
+    return T, xc, (Tx[..., :3] @ xc[..., None])[..., 0] + Tx[..., 3]
+
+
+def test_roots_are_roots_and_invalid_ones_say_why():
+    T, xc, xd = toy_roots(50)
     seeds = torch.stack([xc + 0.05, xc + 5.0], 2)  # near the root / far outside
     out = search(xd, T, seeds, compile=False)
     assert out.valid[..., 0].all() and not out.valid[..., 1].any()

@@ -5,7 +5,7 @@ import warnings
 
 import pytest
 import torch
-from test_fast_snarf import toy, world  # noqa: F401  (the fixture)
+from test_fast_snarf import toy_roots, world  # noqa: F401  (the fixture)
 
 from avatarlib import fast_snarf, fast_snarf_kernel
 from avatarlib.fast_snarf import lookup, search, transform_grid
@@ -39,12 +39,7 @@ def test_the_kernel_finds_the_plain_searchs_roots(world, dtype):  # noqa: F811
 
 @needs_kernel
 def test_nan_outside_and_singular_candidates_are_handled_as_the_plain_search_does():
-    grid, bones = toy(torch.float32)
-    T = transform_grid(grid, bones)
-    g = torch.Generator().manual_seed(0)
-    xc = 1.6 * torch.rand(1, 40, 3, generator=g) - 0.8
-    Tx = lookup(T, xc)
-    xd = (Tx[..., :3] @ xc[..., None])[..., 0] + Tx[..., 3]
+    T, xc, xd = toy_roots(40)
     xd[0, 0] = float("nan")  # a NaN posed point
     outside = torch.tensor([1.2, 0.0, 0.0])  # a root outside the box: converges, not valid
     To = lookup(T, outside[None, None])[0, 0]
