@@ -1072,7 +1072,7 @@ else:
 #   are muddier, the hems fray;
 # - **the normal discriminators did not help here** (AG3D's supp. Fig. 9 is not reproduced):
 #   without them the images are closer and the normal maps as close or closer, and the network
-#   reads long hair on far more of the people of the model with them than of the training
+#   reads long hair on more of the people of the model with them than of the training
 #   people (a reading to take with care: it reads long hair on about half of the grey,
 #   hairless body too). On 16 people (this notebook's table) the order of the two can come out
 #   either way. The normal heads join at step 1000 with a weight of 0.05, next to the image and

@@ -215,8 +215,8 @@ def test_the_ag3d_command_trains_with_fast_snarf(tmp_path):
 @pytest.mark.slow
 def test_both_trained_models_bring_the_normal_maps_closer_to_real_ones_than_the_body():
     # on the world's feature network, the normal maps of 16 held-out people x 4 against the
-    # 256 training people's (measured on 64 people, `python -m pipeline ag3d-measure`: 112 with
-    # the normal discriminators, 106 without, 211 the untrained body). AG3D supp. Fig. 9's
+    # 256 training people's (measured on 64 people, `python -m pipeline ag3d-measure`: 141 with
+    # the normal discriminators, 132 without, 220 the untrained body). AG3D supp. Fig. 9's
     # trend, the normal discriminators below the model without them, is not reproduced on 64
     # people, so it is not asserted
     from pipeline import ag3d, feature_net
