@@ -15,9 +15,11 @@ step cost one trilinear lookup and a few 3x3 products:
        g(x_c) = T(x_c) [x_c; 1] - x_d = 0                             (SNARF Eq. 5)
 
 3. **a fixed budget of steps for all candidates at once** (Fast-SNARF: 10). The official CUDA
-   kernel runs one thread per candidate; here one Broyden step of all active candidates is one
-   compiled function (``torch.compile`` of :func:`advance`; plain PyTorch where no compiler is
-   present), and finished candidates leave the active set once a quarter of it has finished.
+   kernel runs one thread per candidate, and so does this one on the CPU
+   (:mod:`avatarlib.fast_snarf_kernel`, C++ with OpenMP). Without it, one Broyden step of all
+   active candidates is one compiled function (``torch.compile`` of :func:`advance`; plain
+   PyTorch where no compiler is present, and with ``compile=False``, the reference), and
+   finished candidates leave the active set once a quarter of it has finished.
 
 A candidate is valid when its residual fell under ``cvg_thresh`` (1e-4), it never exceeded
 ``dvg_thresh`` (0.5) and it lies inside the grid's box; valid candidates within 1e-4 of an
