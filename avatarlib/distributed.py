@@ -101,7 +101,8 @@ class Ranks:
             return loss_fn
         from torch.nn.parallel import DistributedDataParallel
 
-        devices = [model_device(model)] if model_device(model).type == "cuda" else None
+        device = model_device(model)
+        devices = [device] if device.type == "cuda" else None
         # the warm-up leaves whole networks unused (no occupancy loss before the search)
         return DistributedDataParallel(
             _LossAsForward(model, loss_fn), device_ids=devices, find_unused_parameters=True

@@ -322,7 +322,6 @@ def search(
         lo, hi, spacing = _grid_geometry(transforms, posed)
         D, H, W = values.shape[1:4]
         target = posed[:, :, None].expand(-1, -1, K, -1).reshape(M, 3)
-        offset = (torch.arange(B, device=posed.device) * (D * H * W)).repeat_interleave(N * K)
         fused = None
         if compile and kernel and values.device.type == "cpu":
             fused = fast_snarf_kernel.search(
@@ -338,6 +337,7 @@ def search(
                 J_inv.view(B, N, K, 3, 3),
                 taken.view(B, N, K),
             )
+        offset = (torch.arange(B, device=posed.device) * (D * H * W)).repeat_interleave(N * K)
         grid = (values, lo, spacing)
         state = _compiled_call(
             "start", start, compile, M, seeds.reshape(M, 3), target, offset, *grid
