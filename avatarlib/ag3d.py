@@ -215,7 +215,9 @@ class AG3D(nn.Module):
             bounds: ``"body"`` samples each ray where it passes within ``config.threshold`` of
                 the posed body's vertices (:func:`body_ray_bounds`), ``"sphere"`` inside one
                 sphere around the whole body.
-            generator: random generator of the ray samples (None: torch's global one).
+            generator: random generator of the ray samples, or a sequence of one per image
+                (so that an image's samples do not depend on the images before it: a batch
+                split over ranks draws them alike); None: torch's global one.
 
         Returns:
             :class:`Rendered`: rgb (B, 3, 2r, 2r), raw (B, 3, r, r), normals (B, 3, r, r),
@@ -228,6 +230,11 @@ class AG3D(nn.Module):
         c, r = self.config, self.config.resolution
         directions = pixel_rays(r, c.focal).reshape(-1, 3).to(cameras)  # their device, dtype
         n_features, images, gradients, evaluations = c.features, [], [], 0
+        streams = generator if isinstance(generator, (list, tuple)) else [generator] * len(planes)
+        if len(streams) != len(planes):
+            raise ValueError(
+                f"generator: expected one per image ({len(planes)}), got {len(streams)}"
+            )
         for b in range(len(planes)):
             R, t = cameras[b, :3, :3], cameras[b, :3, 3]
             origin, dirs = -R.T @ t, directions @ R
@@ -262,7 +269,7 @@ class AG3D(nn.Module):
                 c.fine,
                 keep if skip else None,
                 True,
-                generator,
+                streams[b],
             )
             evaluations += out.evaluations
             values = torch.cat([out.composite.values, out.composite.opacity[:, None]], 1)

@@ -128,7 +128,7 @@ class BodyDeformer:
         w_sub = self.weights[:: self.every].to(x)[idx]  # (B, N, k, J)
         w = (inv[..., None] * w_sub).sum(2) / inv.sum(-1, keepdim=True)
         top = w.topk(2, -1).indices  # (B, N, 2)
-        one_hot = torch.zeros(*top.shape, w.shape[-1], dtype=x.dtype)
+        one_hot = w.new_zeros(*top.shape, w.shape[-1])
         one_hot.scatter_(-1, top[..., None], 1)
         weights = torch.cat([w[:, :, None], one_hot], 2)  # (B, N, 3, J)
         T = torch.linalg.inv(torch.einsum("bnkj,bjrc->bnkrc", weights, bones))

@@ -15,6 +15,12 @@ with its weight lambda_i (1, 1, 0.05, 0.05) and R1 weight 5 (gamma = 10); and in
 normal discriminators joining at step ``normal_from`` (heads whose weight is 0 are not run).
 
 The fakes of the D step are the G step's, detached, which saves a second rendering.
+
+Under torchrun each rank renders its share of every batch (whole minibatch-deviation groups of
+the discriminators, :meth:`~avatarlib.distributed.Ranks.shard`), each image's ray samples from
+its own stream, seeded from the run's; the gradients are averaged (``descend``), and the steps
+and EMA are then the same on every rank: the run equals one process's on the whole batch.
+
 The run saves a checkpoint every ``every`` steps (:class:`~avatarlib.training.Checkpointed`)
 and resumes from it to the same result; its recipe (but the number of steps), seed and face
 size are its config, and resuming it with others is an error.
@@ -34,6 +40,7 @@ import torch
 from . import adversarial as gan
 from ._checks import check_tensor
 from .ag3d import AG3D, AG3DDiscriminator, discriminator_inputs
+from .discriminator import STDDEV_GROUP
 from .training import Checkpointed, descend
 from .triplane import eikonal_loss
 
@@ -118,23 +125,27 @@ def train_ag3d(
     config = {"model": "AG3D", **dataclasses.asdict(recipe), "steps": None}
     config.update(seed=seed, face=face)
     run = Checkpointed(checkpoint, parts, config, gen, recipe.every, {k: [] for k in HISTORY})
+    ranks = run.ranks
+    mine = ranks.shard(recipe.batch, STDDEV_GROUP)  # this rank's share of every batch
     for step in run.steps(recipe.steps):
         tic = time.perf_counter()
-        real_idx = torch.randint(N, (recipe.batch,), generator=gen)
-        fake_idx = torch.randint(N, (recipe.batch,), generator=gen)
-        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen)
-        out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=gen)
+        real_idx = torch.randint(N, (recipe.batch,), generator=gen)[mine]
+        fake_idx = torch.randint(N, (recipe.batch,), generator=gen)[mine]
+        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen)[mine].to(data.rgb)
+        seeds = torch.randint(2**62, (recipe.batch,), generator=gen)[mine]
+        rays = [torch.Generator().manual_seed(int(s)) for s in seeds]  # one stream an image
+        out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=rays)
         fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
         fake = (fake, data.condition[fake_idx])
         weights = head_weights(disc, recipe, step)
-        loss_g, eik = _generator_step(disc, opt_g, out, fake, weights, recipe.eikonal)
+        loss_g, eik = _generator_step(disc, opt_g, out, fake, weights, recipe.eikonal, ranks)
         real = (data.inputs(real_idx, face), data.condition[real_idx])
         loss_d, r1 = _discriminator_step(disc, opt_d, real, fake, weights, step, recipe)
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - recipe.ema)
         values = [loss_g, loss_d, eik, r1, model.density.sharpness, out.opacity.mean()]
-        values = [float(v.detach()) for v in values] + [time.perf_counter() - tic]
+        values = ranks.mean([float(v.detach()) for v in values] + [time.perf_counter() - tic])
         for k, v in zip(HISTORY, values):
             run.history[k].append(v)
         if log is not None:
@@ -167,11 +178,11 @@ def head_weights(disc: AG3DDiscriminator, recipe: AG3DRecipe, step: int) -> dict
     return weights
 
 
-def _generator_step(disc, optimiser, out, fake: tuple, weights: dict, eikonal: float):
+def _generator_step(disc, optimiser, out, fake: tuple, weights: dict, eikonal: float, ranks):
     """One step of G on sum_i lambda_i softplus(-D_i(fake)) + eikonal x mean (|grad d| - 1)^2;
     fake: (``out``'s discriminator inputs, (B, c) their condition). Returns (the loss, the
-    eikonal term)."""
-    eik = eikonal_loss(out.gradients) if len(out.gradients) else out.rgb.new_zeros(())
+    eikonal term; on several ``ranks``, this rank's share of them)."""
+    eik = eikonal_loss(out.gradients, ranks)
     logits = disc.logits(*fake, weights)
     loss = sum(w * gan.generator_loss(logits[k]) for k, w in weights.items()) + eikonal * eik
     descend(optimiser, loss)

@@ -103,7 +103,10 @@ class ResBlock(nn.Module):
         return (h + self.skip(self.skip_blur(x))) / math.sqrt(2)
 
 
-def minibatch_stddev(x: torch.Tensor, group: int = 4) -> torch.Tensor:
+STDDEV_GROUP = 4  # images a minibatch standard deviation is taken over (StyleGAN2's)
+
+
+def minibatch_stddev(x: torch.Tensor, group: int = STDDEV_GROUP) -> torch.Tensor:
     """(B, C, H, W) -> (B, C + 1, H, W): one more channel, the mean standard deviation of the
     features over groups of ``group`` images (StyleGAN's cue against collapse to one image)."""
     B, C, H, W = x.shape

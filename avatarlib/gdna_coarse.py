@@ -249,8 +249,8 @@ def fit_warp(
         float: the last step's loss.
     """
     check_tensor("betas", betas, ("T", warp.num_betas))
-    pose = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
-    neutral = body(torch.zeros(1, betas.shape[1]), pose).vertices[0, ::every]
+    pose = torch.as_tensor(canonical_pose).to(betas)[None]
+    neutral = body(betas.new_zeros(1, betas.shape[1]), pose).vertices[0, ::every]
     mean, std = betas.mean(0), betas.std(0) if len(betas) > 1 else torch.ones_like(betas[0])
     optimiser = torch.optim.Adam(warp.parameters(), lr=lr)
     schedule = cosine_schedule(optimiser, steps)
@@ -328,8 +328,8 @@ def coarse_loss(
     the ranks' averaged gradient is the whole batch's.
     """
     K = scans.betas.shape[1]
-    da = torch.as_tensor(canonical_pose, dtype=torch.float32)[None]
-    neutral = body(torch.zeros(1, K), da).vertices[0, ::10]
+    da = torch.as_tensor(canonical_pose).to(scans.betas)[None]
+    neutral = body(scans.betas.new_zeros(1, K), da).vertices[0, ::10]
     mine = ranks.shard(recipe.batch)
 
     def loss_fn(step):
@@ -485,7 +485,7 @@ def fit_scan(
     check_number("steps", steps, 1, integer=True)  # the result holds the last step's BCE
     check_number("batch_points", batch_points, 1, integer=True)
     z = z0.detach().clone().requires_grad_()
-    betas = torch.zeros(len(z0), model.warp.num_betas, requires_grad=True)
+    betas = z0.new_zeros(len(z0), model.warp.num_betas, requires_grad=True)
     optimiser = torch.optim.Adam([z, betas], lr=lr)
     for p in model.parameters():
         p.requires_grad_(False)

@@ -40,7 +40,8 @@ from torch.nn.functional import normalize
 
 from . import adversarial as gan
 from ._checks import check_tensor
-from .discriminator import Discriminator
+from .discriminator import STDDEV_GROUP, Discriminator
+from .distributed import ONE, Ranks
 from .encoding import PositionalEncoding
 from .gdna_generator import sample_volume
 from .latent_codes import LatentCodes
@@ -249,12 +250,14 @@ def render_normal_maps(
     return paint(cache, images, (rows, batch), camera_normals(cache, rows, n))
 
 
-def cosine_loss(fake: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+def cosine_loss(fake: torch.Tensor, real: torch.Tensor, ranks: Ranks = ONE) -> torch.Tensor:
     """gDNA supp. Eq. 5, mean 1 - cos over the pixels where both maps (B, 3, H, W) see the
-    figure (a pixel off the figure holds BACKGROUND in every channel)."""
+    figure (a pixel off the figure holds BACKGROUND in every channel); 0 where none does. On
+    several ``ranks``, this rank's share of the mean over all ranks' pixels
+    (:meth:`~avatarlib.distributed.Ranks.mean_over`)."""
     both = (fake != BACKGROUND).any(1) & (real != BACKGROUND).any(1)  # (B, H, W)
     cos = (normalize(fake, dim=1) * normalize(real, dim=1)).sum(1)
-    return (1 - cos[both]).mean() if both.any() else fake.sum() * 0
+    return ranks.mean_over(1 - cos[both])
 
 
 @dataclass
@@ -293,6 +296,10 @@ def train_detail(
     cover (:func:`shared_figure`): the field cannot move the coarse outline, so a discriminator
     that sees it would push the field to paint over outline errors instead of drawing detail.
 
+    Under torchrun each rank renders its share of every batch (whole minibatch-deviation
+    groups of the discriminator, :meth:`~avatarlib.distributed.Ranks.shard`) and the gradients
+    are averaged: the run equals one process's on the whole batch (``tests/test_distributed.py``).
+
     Args:
         field, codes: trained in place.
         discriminator: on (B, 3, H, W) normal maps, trained in place; None when
@@ -306,8 +313,9 @@ def train_detail(
         seed: of the generator the batches are drawn from.
 
     Returns:
-        The history: per step, a dict of its losses (``step``, ``normal``, and with the
-        adversarial loss ``d``, ``g``, and ``r1`` on the steps that compute it).
+        The history: per step, a dict of its losses over the whole batch (``step``,
+        ``normal``, and with the adversarial loss ``d``, ``g``, and ``r1`` on the steps that
+        compute it).
     """
     images = len(cache.offsets) - 1
     check_tensor("real", real, (images, 3, cache.resolution, cache.resolution))
@@ -319,24 +327,27 @@ def train_detail(
     config = {"model": "NormalField", **vars(recipe), "steps": None, "seed": seed}
     generator = torch.Generator().manual_seed(seed)
     run = Checkpointed(checkpoint, parts, config, generator, recipe.every)
-    bar = run.steps(recipe.steps, "gDNA detail", progress)
+    bar = run.steps(recipe.steps, "gDNA detail", progress and run.ranks.main)
+    mine = run.ranks.shard(recipe.batch, STDDEV_GROUP if discriminator is not None else 1)
     for step in bar:
-        batch = torch.randint(images, (recipe.batch,), generator=generator)
+        batch = torch.randint(images, (recipe.batch,), generator=generator)[mine]
         fake = render_normal_maps(field, cache, batch, codes.codes)
         shown_real, shown_fake = (
             shared_figure(real[batch], fake) if recipe.shared_figure else (real[batch], fake)
         )
         logs = _discriminator_step(discriminator, d_opt, shown_real, shown_fake, step, recipe)
-        normal = cosine_loss(fake, real[batch])
+        normal = cosine_loss(fake, real[batch], run.ranks)
         loss = normal + recipe.code_reg * codes.regulariser(cache.image_subject[batch])
         if discriminator is not None:
             g_adv = _adversarial_loss(discriminator, shown_fake)
             loss = loss + recipe.adversarial * g_adv
             logs["g"] = g_adv.item()
-        check_finite(loss, step, logs, "detail loss")
+        total, normal, *values = run.ranks.mean([loss.item(), normal.item(), *logs.values()])
+        logs = dict(zip(logs, values))  # the whole batch's, on every rank
+        check_finite(torch.tensor(total), step, logs, "detail loss")
         descend(g_opt, loss)
-        run.history.append({"step": step, "normal": normal.item(), **logs})
-        bar.set_postfix(normal=f"{normal.item():.4f}", refresh=False)
+        run.history.append({"step": step, "normal": normal, **logs})
+        bar.set_postfix(normal=f"{normal:.4f}", refresh=False)
     return run.history
 
 

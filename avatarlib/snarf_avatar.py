@@ -219,7 +219,7 @@ def bootstrap_terms(
     """
     inside = bone_points(joints, parents, per_bone, jitter) if inside is None else inside
     points, targets = joint_weight_targets(joints, parents)
-    bone = occupancy_loss(occupancy_fn(inside), torch.ones(len(inside), dtype=torch.bool))
+    bone = occupancy_loss(occupancy_fn(inside), inside.new_ones(len(inside), dtype=torch.bool))
     weights = (weights_fn(points) - targets).square().sum(-1).mean()
     return {"bone_occupancy": bone, "joint_weights": weights}
 

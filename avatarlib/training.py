@@ -138,10 +138,12 @@ class Checkpointed:
 
 
 def descend(optimiser: torch.optim.Optimizer, loss: torch.Tensor, clip=None) -> None:
-    """One step of ``optimiser`` down ``loss``: the gradients zeroed, backpropagated, with
-    ``clip = (parameters, max_norm)`` their norm clipped to max_norm (None: not clipped)."""
+    """One step of ``optimiser`` down ``loss``: the gradients zeroed, backpropagated, averaged
+    over the ranks under torchrun (:meth:`~avatarlib.distributed.Ranks.average_gradients`),
+    with ``clip = (parameters, max_norm)`` their norm clipped to max_norm (None: not clipped)."""
     optimiser.zero_grad(set_to_none=True)
     loss.backward()
+    current().average_gradients(p for group in optimiser.param_groups for p in group["params"])
     if clip is not None:
         torch.nn.utils.clip_grad_norm_(*clip)
     optimiser.step()
@@ -194,10 +196,9 @@ def fit(
     parts = {"model": model, "optimiser": optimiser, "scheduler": scheduler}
     run = Checkpointed(checkpoint, parts, config, every=every)
     bar = run.steps(steps, desc, progress and run.ranks.main)
-    step_loss = run.ranks.loss_runner(model, loss_fn)
     model.train()
     for step in bar:
-        loss, logs = step_loss(step)
+        loss, logs = loss_fn(step)
         mean, *values = run.ranks.mean([loss.item(), *logs.values()])  # the whole batch's
         logs = dict(zip(logs, values))
         check_finite(torch.tensor(mean), step, logs)

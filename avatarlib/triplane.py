@@ -18,6 +18,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ._checks import check_same, check_tensor
+from .distributed import ONE, Ranks
 
 PLANES = ((0, 1), (0, 2), (2, 1))  # the coordinates read by each plane's (width, height) axes
 
@@ -90,10 +91,9 @@ class SdfDensity(nn.Module):
         return torch.sigmoid(sdf / beta) / beta
 
 
-def eikonal_loss(gradients: torch.Tensor) -> torch.Tensor:
+def eikonal_loss(gradients: torch.Tensor, ranks: Ranks = ONE) -> torch.Tensor:
     """Mean (|grad d| - 1)^2 of distance gradients (..., 3): zero for a true distance field,
-    and zero (with a gradient) for no gradients at all."""
+    and zero (with a gradient) for no gradients at all. On several ``ranks``, this rank's share
+    of the mean over all ranks' gradients (:meth:`~avatarlib.distributed.Ranks.mean_over`)."""
     check_tensor("gradients", gradients, (..., 3))
-    if gradients.numel() == 0:
-        return gradients.sum()
-    return (gradients.norm(dim=-1) - 1).square().mean()
+    return ranks.mean_over((gradients.norm(dim=-1) - 1).square())

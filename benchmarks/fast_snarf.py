@@ -5,6 +5,7 @@ a training step of chapter 3's avatar and AG3D's generator step with each search
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import NamedTuple
 
@@ -114,15 +115,26 @@ def _gradient_error(p: Problem, grid: WeightGrid, g: torch.Generator) -> float:
 
 
 def _avatar_steps(vertices, g: torch.Generator, repeats: int) -> dict:
-    """Chapter 3's avatar, one training step (4 scans x 562 points) with each deformer."""
+    """Chapter 3's avatar, one training step (4 scans x 562 points) with each deformer: SNARF's
+    search on the MLP, the fast search on the MLP at a grid's nodes (every step), and on a
+    learned weight grid (Fast-SNARF's voxel mode: no network at the nodes; its logits start at
+    the MLP's weights, so the search meets the same field)."""
     from avatarlib.occupancy import occupancy_loss
     from avatarlib.sampling import sample_scans
     from avatarlib.snarf import SnarfSearch
+    from avatarlib.weight_grid import LearnedWeightGrid
 
     avatar, scans = warm_avatar()
+    lo, hi = WeightGrid.box(vertices, 1.3)
+    learned = LearnedWeightGrid(lo, hi, len(avatar.parents))
+    with torch.no_grad():
+        mlp_grid = WeightGrid.from_field(avatar.weights, lo, hi).grid
+        learned.logits.copy_(mlp_grid.clamp_min(1e-6).log() / learned.scale)
+    fast = fast_snarf.FastSnarf()
     deformers = {
         "snarf": SnarfSearch(),
-        "fast": fast_snarf.FastSnarf(WeightGrid.box(vertices, 1.3)),
+        "fast, the MLP at the nodes": fast_snarf.FastSnarf((lo, hi)),
+        "fast, a learned grid": lambda posed, bones, _mlp: fast(posed, bones, learned()),
     }
     steps = {name: [] for name in deformers}
     for _ in range(repeats):
@@ -139,19 +151,26 @@ def _avatar_steps(vertices, g: torch.Generator, repeats: int) -> dict:
 
 
 def _ag3d_steps(repeats: int) -> dict:
-    """AG3D's generator step with each search, interleaved."""
+    """AG3D's generator step with chapter 2's search, the fast one's compiled steps and its
+    fused kernel, interleaved."""
+    from unittest import mock
+
+    from avatarlib import fast_snarf_kernel
     from pipeline import ag3d
 
     model, _ = ag3d.load("normal")
     model.requires_grad_(True)
     _, disc = ag3d.build()
     data = ag3d.image_data(4)
-    deformers = {"snarf": model.deformer, "fast": model.deformer.with_search("fast")}
+    fast = model.deformer.with_search("fast")
+    deformers = {"snarf": model.deformer, "fast, compiled steps": fast, "fast, fused kernel": fast}
+    no_kernel = mock.patch.object(fast_snarf_kernel, "search", lambda *args: None)
     steps = {name: [] for name in deformers}
     for _ in range(repeats):
         for name, deformer in deformers.items():
             model.deformer = deformer
-            steps[name].append(step_parts(model, disc, data, 1))
+            with no_kernel if "compiled" in name else contextlib.nullcontext():
+                steps[name].append(step_parts(model, disc, data, 1))
     return {
         name: {k: median([p[k] for p in parts]) for k in parts[0]} for name, parts in steps.items()
     }
@@ -245,13 +264,16 @@ def report(r: dict) -> None:
         f"fast   implicit gradient (bones, 500 points): Broyden's inverse Jacobian against "
         f"the exact one, relative error {r['gradient_relative_error']:.2e}"
     )
+    base = r["avatar_step_s"]["snarf"]
     for name, t in r["avatar_step_s"].items():
         print(
-            f"fast   chapter 3's avatar, one training step (4 scans x 562 points) with the "
-            f"{name} search: {t:.2f} s"
+            f"fast   chapter 3's avatar, one training step (4 scans x 562 points), search "
+            f"{name}: {t:.2f} s ({base / t:.2f} x SNARF's)"
         )
+    base = r["ag3d"]["snarf"]
     for name, parts in r["ag3d"].items():
         print(
-            f"fast   AG3D generator step with the {name} search: step {parts['step']:.2f} s, "
-            f"of which the search {parts['deformation']:.2f} s"
+            f"fast   AG3D generator step, search {name}: step {parts['step']:.2f} s "
+            f"({base['step'] / parts['step']:.2f} x chapter 2's), of which the search "
+            f"{parts['deformation']:.2f} s ({base['deformation'] / parts['deformation']:.2f} x)"
         )

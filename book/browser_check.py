@@ -14,7 +14,8 @@ page:
 On the API page the main objects are listed (``SnarfSearch``, ``FastSnarf``, ``CoarseModel``,
 ``AG3D``, ...). On the 3D page every viewer has loaded its model and draws a figure (its
 screenshot differs from its background). The figure moves: two screenshots a second apart
-differ. A screenshot of the first chapter page goes to ``<book>/screenshots/``.
+differ (on a loaded machine, which draws few frames, up to ten seconds apart). A screenshot
+of the first chapter page goes to ``<book>/screenshots/``.
 
 Prints one line per page and a summary; exits 1 when a check fails. Needs Chromium (Debian's
 ``chromium``; ``make book-deps`` installs it).
@@ -198,16 +199,30 @@ def check_viewers(page: Page) -> list[str]:
     )
     time.sleep(1.0)
     first = page.screenshot(box)
-    time.sleep(1.0)
-    second = page.screenshot(box)
+    clock = "document.querySelector('model-viewer').currentTime"
+    start = page.evaluate(clock)
     background = np.median(first[:4].reshape(-1, 3), 0)
     figure = (np.abs(first.astype(int) - background).sum(-1) > 30).mean()
-    moved = (np.abs(first.astype(int) - second.astype(int)).sum(-1) > 30).mean()
-    print(f"  3D viewer: figure covers {figure:.1%} of it, {moved:.2%} changed in a second")
+    # a second apart; on a loaded machine the browser may draw few frames, so up to 10 tries
+    begun = time.perf_counter()
+    for _ in range(10):
+        time.sleep(1.0)
+        later = page.screenshot(box)
+        moved = (np.abs(first.astype(int) - later.astype(int)).sum(-1) > 30).mean()
+        if moved >= 0.001:
+            break
+    seconds, played = time.perf_counter() - begun, page.evaluate(clock) - start
+    print(
+        f"  3D viewer: figure covers {figure:.1%} of it, {moved:.2%} changed after {seconds:.0f} s "
+        f"(its animation played {played:.1f} s)"
+    )
     if figure < 0.01:
         problems.append(f"the viewer draws nothing: {figure:.2%} of it differs from its background")
     if moved < 0.001:
-        problems.append(f"the viewer does not move: {moved:.3%} changed in a second")
+        problems.append(
+            f"the viewer does not move: {moved:.3%} changed in {seconds:.0f} s, its animation "
+            f"played {played:.1f} s"
+        )
     return problems
 
 

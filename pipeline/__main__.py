@@ -25,6 +25,9 @@ def _motion(text: str) -> str:
     )
 
 
+BATCH_HELP = "items a step (default: the recipe's); under torchrun, split over the ranks"
+
+
 def _training_command(
     sub, name: str, help: str, variants: tuple, files: str, work: str = "out"
 ) -> argparse.ArgumentParser:
@@ -33,6 +36,7 @@ def _training_command(
     command = sub.add_parser(name, help=help)
     command.add_argument("--variant", choices=[*variants, "both"], default="both")
     command.add_argument("--steps", type=_positive, default=None)
+    command.add_argument("--batch", type=_positive, default=None, help=BATCH_HELP)
     command.add_argument("--subjects", type=_positive, default=None)
     command.add_argument("--work", default=work, help="folder of the resumable training states")
     command.add_argument(
@@ -60,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint to write (default: the shipped checkpoints/gdna_coarse.pt)",
     )
     train.add_argument("--steps", type=_positive, default=None)
+    train.add_argument("--batch", type=_positive, default=None, help=BATCH_HELP)
     train.add_argument("--subjects", type=_positive, default=None)
     train.add_argument(
         "--scans",
@@ -206,11 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _with_steps(recipe, steps):
-    """``recipe`` with ``--steps`` in place of its own, if given."""
+def _recipe(recipe, args):
+    """``recipe`` with ``--steps`` and ``--batch`` in place of its own, where given."""
     import dataclasses
 
-    return recipe if steps is None else dataclasses.replace(recipe, steps=steps)
+    given = {k: getattr(args, k) for k in ("steps", "batch") if getattr(args, k) is not None}
+    return dataclasses.replace(recipe, **given)
 
 
 def _in_folder(path: str, folder: str | None) -> str:
@@ -229,7 +235,7 @@ def _train(args) -> None:
     from . import coarse
 
     ranks = current()  # under torchrun: each rank computes its share of every batch
-    recipe = _with_steps(coarse.RECIPE, args.steps)
+    recipe = _recipe(coarse.RECIPE, args)
     body = coarse.load_body(args.body_model)
     if args.body_model and not args.scans:
         raise ValueError("--body-model needs --scans: the world's scans are fitted with its body")
@@ -247,7 +253,12 @@ def _train(args) -> None:
         out = args.out or coarse.CHECKPOINT
         coarse.save(out, model, codes, history, recipe, body)
         os.remove(args.work)
-        print(f"wrote {out}" + (f" (trained on {ranks.world} ranks)" if ranks.world > 1 else ""))
+        print(f"wrote {out}" + _on_ranks(ranks))
+
+
+def _on_ranks(ranks) -> str:
+    """What a written checkpoint's line adds under torchrun."""
+    return f" (trained on {ranks.world} ranks)" if ranks.world > 1 else ""
 
 
 def _run(args) -> None:
@@ -293,32 +304,40 @@ def _evaluate(args) -> None:
 def _detail(args) -> None:
     import os
 
+    from avatarlib.distributed import current
+
     from . import coarse, detail
 
-    recipe = _with_steps(detail.RECIPE, args.steps)
+    ranks = current()
+    recipe = _recipe(detail.RECIPE, args)
     variants = ["cosine", "adversarial"] if args.variant == "both" else [args.variant]
     for variant in variants:
         work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
         field, codes, history = detail.train(
-            variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work
+            variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work, ranks.main
         )
-        out = _in_folder(detail.CHECKPOINTS[variant], args.out)
-        detail.save(out, field, codes, history)
-        os.remove(work)
-        print(f"wrote {out}")
+        if ranks.main:
+            out = _in_folder(detail.CHECKPOINTS[variant], args.out)
+            detail.save(out, field, codes, history)
+            os.remove(work)
+            print(f"wrote {out}" + _on_ranks(ranks))
 
 
 def _ag3d(args) -> None:
+    from avatarlib.distributed import current
+
     from . import ag3d, coarse
 
-    recipe = _with_steps(ag3d.RECIPE, args.steps)
+    ranks = current()
+    recipe = _recipe(ag3d.RECIPE, args)
     body = coarse.load_body(args.body_model) if args.body_model else None
     variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
     for variant in variants:
         out = _in_folder(ag3d.CHECKPOINTS[variant], args.out)
         subjects = args.subjects or ag3d.SUBJECTS
         ag3d.train(variant, recipe, subjects, args.work, out, images=args.images, body=body)
-        print(f"wrote {out}")
+        if ranks.main:
+            print(f"wrote {out}" + _on_ranks(ranks))
 
 
 def _ag3d_measure(args) -> None:
@@ -389,7 +408,7 @@ COMMANDS = {
 }
 
 
-DISTRIBUTED = ("train",)  # the commands that train on several ranks under torchrun
+DISTRIBUTED = ("train", "detail", "ag3d")  # the commands that train on several ranks under torchrun
 
 
 def main(argv=None) -> int:
@@ -399,8 +418,8 @@ def main(argv=None) -> int:
     try:
         if int(os.environ.get("WORLD_SIZE", "1")) > 1 and args.command not in DISTRIBUTED:
             raise ValueError(
-                f"{args.command} runs in one process; under torchrun only "
-                f"{', '.join(DISTRIBUTED)} trains on several ranks"
+                f"{args.command} runs in one process; the commands that train on several "
+                f"ranks under torchrun are {', '.join(DISTRIBUTED)}"
             )
         distributed.init_from_env()
         COMMANDS[args.command](args)

@@ -25,6 +25,7 @@ from avatarlib.ag3d_body_sdf import BodySdf
 from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, variant_remedy
+from avatarlib.distributed import current
 from data_synth import images
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, JOINT
@@ -167,7 +168,8 @@ def train(
         work: the folder of the resumable training state (``ag3d_<variant>_train.pt``, removed
             once the model is saved).
         out: where to save the model (None: the shipped checkpoint of ``variant``).
-        progress: show a progress bar.
+        progress: show a progress bar (on rank 0 alone under torchrun, where rank 0 alone
+            saves).
         images: a collection in EG3D's layout to train on instead of the world's
             (:mod:`pipeline.image_folder`).
         body: with ``images``, the body model of its SMPL fits (None: the world's); the
@@ -177,14 +179,17 @@ def train(
         dict: the training history (lists per logged quantity, such as ``loss_g`` and
         ``loss_d``).
     """
-    if images:
-        from .image_folder import read_image_folder
-
-        data = read_image_folder(images, normals=variant != "no_normal", body=body)
-    elif body is not None:
+    ranks = current()  # under torchrun: each rank renders its share of every batch
+    progress = progress and ranks.main
+    if body is not None and not images:
         raise ValueError("--body-model needs --images: the world's pictures show its body")
-    else:
-        data = image_data(subjects, progress=progress)
+    with ranks.main_first():  # rank 0 builds a missing cache; the others then read it
+        if images:
+            from .image_folder import read_image_folder
+
+            data = read_image_folder(images, normals=variant != "no_normal", body=body)
+        else:
+            data = image_data(subjects, progress=progress)
     model, disc = build(normal=variant != "no_normal", search=_search(variant), body=body)
     state = os.path.join(work, f"ag3d_{variant}_train.pt")
     bar = None
@@ -202,8 +207,9 @@ def train(
             bar.update(0)
 
     ema, history = train_ag3d(model, disc, data, recipe, state, log=log)
-    save(out or CHECKPOINTS[variant], ema, history, recipe, variant, body)
-    os.remove(state)
+    if ranks.main:
+        save(out or CHECKPOINTS[variant], ema, history, recipe, variant, body)
+        os.remove(state)
     return history
 
 

@@ -28,6 +28,7 @@ from avatarlib.checkpoint import (
     warn,
 )
 from avatarlib.discriminator import Discriminator
+from avatarlib.distributed import current
 from avatarlib.gdna_detail import (
     DetailRecipe,
     NormalField,
@@ -181,9 +182,11 @@ def train(
         :class:`~avatarlib.latent_codes.LatentCodes` (one per subject) and the history (see
         :func:`avatarlib.gdna_detail.train_detail`).
     """
+    ranks = current()  # under torchrun: each rank renders its share of every batch
     model, codes, _ = coarse.load()
-    cache = population_cache(model, codes, subjects, progress=progress)
-    real = real_maps(subjects, progress=progress)
+    with ranks.main_first():  # rank 0 builds the missing caches; the others then read them
+        cache = population_cache(model, codes, subjects, progress=progress and ranks.main)
+        real = real_maps(subjects, progress=progress and ranks.main)
     field, discriminator = build()
     detail_codes = LatentCodes(subjects, DETAIL_DIM)
     recipe = recipe if adversarial else dataclasses.replace(recipe, adversarial=0.0)

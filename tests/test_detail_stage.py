@@ -180,17 +180,19 @@ def test_minibatch_stddev_matches_numpy_and_the_discriminator_checks_its_input()
         Discriminator(48)
 
 
-def _toy_cache(images=6, resolution=16, seed=0):
-    """A cache of flat random pixels with identity camera transforms, and 'true' maps whose
-    normals tilt by a per-subject amount: learnable from the detail code alone."""
+def toy_cache(images=6, resolution=16, seed=0, pixels=(60,)):
+    """A cache of flat random pixels (image i has ``pixels[i % len(pixels)]`` of them) with
+    identity camera transforms, and 'true' maps whose normals tilt by a per-subject amount
+    (3 subjects): learnable from the detail code alone."""
     g = torch.Generator().manual_seed(seed)
-    pixel = [torch.randperm(resolution**2, generator=g)[:60].sort().values for _ in range(images)]
-    P = 60 * images
+    counts = [pixels[i % len(pixels)] for i in range(images)]
+    pixel = [torch.randperm(resolution**2, generator=g)[:n].sort().values for n in counts]
+    P = sum(counts)
     coarse = torch.tensor([[0.0, 0.0, 1.0]]).repeat(P, 1)
     cache = SurfaceCache(
         torch.arange(images) % 3,
         torch.arange(images) // 3,
-        torch.arange(images + 1) * 60,
+        torch.cumsum(torch.tensor([0, *counts]), 0),
         torch.cat(pixel),
         torch.rand(P, 3, generator=g),
         torch.randn(P, 4, generator=g),
@@ -207,7 +209,7 @@ def _toy_cache(images=6, resolution=16, seed=0):
 
 
 def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
-    cache, real = _toy_cache()
+    cache, real = toy_cache()
     field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3)
     maps = render_normal_maps(field, cache, torch.tensor([4, 3]), torch.randn(3, 2))
     coarse_maps = render_normal_maps(None, cache, torch.tensor([4, 3]))
@@ -226,7 +228,7 @@ def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
 
 
 def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_path):
-    cache, real = _toy_cache()
+    cache, real = toy_cache()
     recipe = DetailRecipe(steps=40, batch=4, lr=1e-2, every=10)
 
     def run(checkpoint=None, steps=None):
