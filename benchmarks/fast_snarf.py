@@ -163,13 +163,17 @@ def _ag3d_steps(repeats: int) -> dict:
     _, disc = ag3d.build()
     data = ag3d.image_data(4)
     fast = model.deformer.with_search("fast")
-    deformers = {"snarf": model.deformer, "fast, compiled steps": fast, "fast, fused kernel": fast}
     no_kernel = mock.patch.object(fast_snarf_kernel, "search", lambda *args: None)
-    steps = {name: [] for name in deformers}
+    runs = {  # the deformer, and what the step runs inside
+        "snarf": (model.deformer, contextlib.nullcontext()),
+        "fast, compiled steps": (fast, no_kernel),
+        "fast, fused kernel": (fast, contextlib.nullcontext()),
+    }
+    steps = {name: [] for name in runs}
     for _ in range(repeats):
-        for name, deformer in deformers.items():
+        for name, (deformer, context) in runs.items():
             model.deformer = deformer
-            with no_kernel if "compiled" in name else contextlib.nullcontext():
+            with context:
                 steps[name].append(step_parts(model, disc, data, 1))
     return {
         name: {k: median([p[k] for p in parts]) for k in parts[0]} for name, parts in steps.items()

@@ -314,7 +314,7 @@ def _detail(args) -> None:
     for variant in variants:
         work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
         field, codes, history = detail.train(
-            variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work, ranks.main
+            variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work
         )
         if ranks.main:
             out = _in_folder(detail.CHECKPOINTS[variant], args.out)
