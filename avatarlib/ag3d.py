@@ -228,7 +228,7 @@ class AG3D(nn.Module):
         check_tensor("bones", bones, ("B", self.deformer.weights.shape[1], 4, 4), dims)
         check_tensor("cameras", cameras, ("B", 4, 4), dims)
         c, r = self.config, self.config.resolution
-        directions = pixel_rays(r, c.focal).reshape(-1, 3).to(cameras)  # their device, dtype
+        directions = pixel_rays(r, c.focal, cameras.dtype, cameras.device).reshape(-1, 3)
         n_features, images, gradients, evaluations = c.features, [], [], 0
         streams = generator if isinstance(generator, (list, tuple)) else [generator] * len(planes)
         if len(streams) != len(planes):

@@ -126,7 +126,8 @@ class BodySdf:
         distance smoothed over a voxel. The trilinear field's own gradient jumps at every voxel
         face, which would draw the voxel layers into the rendered normal maps as bands."""
         h = self.step
-        offsets = torch.cat([torch.eye(3), -torch.eye(3)]).to(x) * h  # (6, 3)
+        eye = torch.eye(3, dtype=x.dtype, device=x.device)
+        offsets = torch.cat([eye, -eye]) * h  # (6, 3)
         d = self(x.detach().repeat_interleave(6, 0) + offsets.repeat(len(x), 1)).view(-1, 6)
         return (d[:, :3] - d[:, 3:]) / (2 * h)
 

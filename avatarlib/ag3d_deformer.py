@@ -142,6 +142,7 @@ class BodyDeformer:
         check_same("x", x, bones, "bones")
         seeds = self.seeds(x, bones)
         if self.search == "fast":
+            self.field = self.field.to(bones)  # moved once to the bones' device and dtype
             fast = fast_snarf.search(
                 x, fast_snarf.transform_grid(self.field, bones), seeds, cvg_thresh=self.cvg_thresh
             )

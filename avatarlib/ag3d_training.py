@@ -129,10 +129,11 @@ def train_ag3d(
     mine = ranks.shard(recipe.batch, STDDEV_GROUP)  # this rank's share of every batch
     for step in run.steps(recipe.steps):
         tic = time.perf_counter()
-        real_idx = torch.randint(N, (recipe.batch,), generator=gen)[mine]
-        fake_idx = torch.randint(N, (recipe.batch,), generator=gen)[mine]
-        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen)[mine].to(data.rgb)
-        seeds = torch.randint(2**62, (recipe.batch,), generator=gen)[mine]
+        real_idx = torch.randint(N, (recipe.batch,), generator=gen, device=gen.device)[mine]
+        fake_idx = torch.randint(N, (recipe.batch,), generator=gen, device=gen.device)[mine]
+        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen, device=gen.device)
+        z = z[mine].to(data.rgb)
+        seeds = torch.randint(2**62, (recipe.batch,), generator=gen, device=gen.device)[mine]
         rays = [torch.Generator().manual_seed(int(s)) for s in seeds]  # one stream an image
         out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=rays)
         fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
@@ -201,7 +202,7 @@ def _discriminator_step(disc, optimiser, real: tuple, fake: tuple, weights: dict
     loss = sum(
         w * gan.discriminator_loss(real_logits[k], fake_logits[k]) for k, w in weights.items()
     )
-    r1 = torch.zeros(())
+    r1 = loss.new_zeros(())
     r1_weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
     if r1_weight:
         r1 = sum(w * gan.r1_penalty(disc.heads[k], real[k], c_real) for k, w in weights.items())

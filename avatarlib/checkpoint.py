@@ -110,13 +110,14 @@ def damage_reason(path, error: Exception, kind: str = "checkpoint") -> str:
 
 
 def load_checkpoint(path, what_to_do: str, keys=(), weights_only: bool = False):
-    """``torch.load(path)``, or a :class:`DamagedFileError` ``"<path> is damaged (<reason>):
-    <what_to_do>"`` when the file cannot be read or (with ``keys``) is not a dict holding all of
-    ``keys``. A missing or unreadable (permissions) file is left to ``torch.load``'s ``OSError``:
-    callers say what to do about a missing file themselves."""
+    """``torch.load(path)`` onto the CPU (a file written from a GPU loads anywhere), or a
+    :class:`DamagedFileError` ``"<path> is damaged (<reason>): <what_to_do>"`` when the file
+    cannot be read or (with ``keys``) is not a dict holding all of ``keys``. A missing or
+    unreadable (permissions) file is left to ``torch.load``'s ``OSError``: callers say what to
+    do about a missing file themselves."""
     path = os.fspath(path)
     try:
-        state = torch.load(path, weights_only=weights_only)
+        state = torch.load(path, weights_only=weights_only, map_location="cpu")
     except OSError:
         raise
     except Exception as error:  # whatever the unpickler meets in a damaged file

@@ -163,7 +163,7 @@ def current() -> Ranks:
     return Ranks(torch.distributed.get_rank(), torch.distributed.get_world_size())
 
 
-def init_from_env(device: str = "cpu") -> Ranks:
+def init_from_env(device: torch.device | str = "cpu") -> Ranks:
     """Join the process group torchrun describes in the environment (``WORLD_SIZE`` > 1),
     gloo for ``device`` "cpu", nccl for "cuda" (each rank on GPU ``LOCAL_RANK``); without
     torchrun, :data:`ONE`."""

@@ -333,7 +333,7 @@ def coarse_loss(
     mine = ranks.shard(recipe.batch)
 
     def loss_fn(step):
-        frames = torch.randint(len(scans.near), (recipe.batch,))
+        frames = torch.randint(len(scans.near), (recipe.batch,), device=scans.near.device)
         search = step >= recipe.warmup
         weight = bootstrap_weight(recipe, step)
         if search:

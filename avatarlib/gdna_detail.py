@@ -125,9 +125,9 @@ class SurfaceCache(NamedTuple):
             )
         start, stop = self.offsets[images], self.offsets[images + 1]
         counts = stop - start
-        batch = torch.repeat_interleave(torch.arange(len(images)), counts)
+        batch = torch.repeat_interleave(torch.arange(len(images), device=images.device), counts)
         first = torch.repeat_interleave(start - torch.cumsum(counts, 0) + counts, counts)
-        return first + torch.arange(int(counts.sum())), batch
+        return first + torch.arange(int(counts.sum()), device=images.device), batch
 
     @classmethod
     def concatenate(cls, caches: list) -> SurfaceCache:
@@ -330,7 +330,8 @@ def train_detail(
     bar = run.steps(recipe.steps, "gDNA detail", progress and run.ranks.main)
     mine = run.ranks.shard(recipe.batch, STDDEV_GROUP if discriminator is not None else 1)
     for step in bar:
-        batch = torch.randint(images, (recipe.batch,), generator=generator)[mine]
+        batch = torch.randint(images, (recipe.batch,), generator=generator, device=generator.device)
+        batch = batch[mine]
         fake = render_normal_maps(field, cache, batch, codes.codes)
         shown_real, shown_fake = (
             shared_figure(real[batch], fake) if recipe.shared_figure else (real[batch], fake)
@@ -344,7 +345,7 @@ def train_detail(
             logs["g"] = g_adv.item()
         total, normal, *values = run.ranks.mean([loss.item(), normal.item(), *logs.values()])
         logs = dict(zip(logs, values))  # the whole batch's, on every rank
-        check_finite(torch.tensor(total), step, logs, "detail loss")
+        check_finite(total, step, logs, "detail loss")
         descend(g_opt, loss)
         run.history.append({"step": step, "normal": normal, **logs})
         bar.set_postfix(normal=f"{normal:.4f}", refresh=False)

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from ._checks import check_device, check_index, check_number, check_tensor
+from .sampling import draw_device
 
 
 class LatentCodes(nn.Module):
@@ -52,5 +53,6 @@ class LatentCodes(nn.Module):
         check_number("n", n, 0, integer=True)
         check_number("scale", scale, 0)
         mean, std = self.gaussian()
-        eps = torch.randn(n, len(mean), generator=generator, dtype=mean.dtype)
+        drawn = draw_device(generator, mean)
+        eps = torch.randn(n, len(mean), generator=generator, dtype=mean.dtype, device=drawn)
         return mean + scale * std * eps.to(mean.device)

@@ -43,7 +43,8 @@ class Grid(NamedTuple):
 
 
 def _check_bounds(bounds) -> torch.Tensor:
-    bounds = torch.as_tensor(bounds, dtype=torch.float32)
+    floats = torch.float32
+    bounds = bounds.to(floats) if torch.is_tensor(bounds) else torch.tensor(bounds, dtype=floats)
     check_tensor("bounds", bounds, (2, 3))
     if not (bounds[1] > bounds[0]).all():
         raise ValueError(f"bounds: expected min < max on every axis, got {bounds.tolist()}")
@@ -60,7 +61,8 @@ def node_points(bounds, resolution: int, index: torch.Tensor) -> torch.Tensor:
 def grid_points(bounds, resolution: int) -> torch.Tensor:
     """((R+1)^3, 3) the nodes of a grid of R >= 1 cells per axis over bounds (2, 3) = (min, max)."""
     check_number("resolution", resolution, 1, integer=True)
-    axis = torch.arange(resolution + 1)
+    bounds = _check_bounds(bounds)
+    axis = torch.arange(resolution + 1, device=bounds.device)
     index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     return node_points(bounds, resolution, index)
 
@@ -144,7 +146,7 @@ def mise(
         values = F.interpolate(
             values[None, None], size=(r + 1,) * 3, mode="trilinear", align_corners=True
         )[0, 0]
-        done = torch.zeros((r + 1,) * 3, dtype=torch.bool)
+        done = torch.zeros((r + 1,) * 3, dtype=torch.bool, device=values.device)
         done[::2, ::2, ::2] = evaluated
         fine = active.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
         corner = (
@@ -177,7 +179,8 @@ def marching_cubes(values: torch.Tensor, bounds, level: float = 0.0) -> tuple:
     spacing = ((bounds[1] - bounds[0]) / (values.shape[0] - 1)).tolist()
     verts, faces, _, _ = skimage_marching_cubes(v, level, spacing=spacing)
     # scikit-image orients faces for a field that grows outwards; ours grows inwards
-    return (verts + bounds[0].numpy()).astype(np.float32), faces[:, ::-1].astype(np.int64).copy()
+    verts = (verts + bounds[0].cpu().numpy()).astype(np.float32)
+    return verts, faces[:, ::-1].astype(np.int64).copy()
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple:

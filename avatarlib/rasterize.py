@@ -135,12 +135,14 @@ def rasterize_perspective(
     return Fragments(original, bary, depth)
 
 
-def pixel_rays(resolution: int, focal: float) -> torch.Tensor:
+def pixel_rays(
+    resolution: int, focal: float, dtype: torch.dtype = torch.float32, device=None
+) -> torch.Tensor:
     """(H, W, 3) unit directions in camera axes through every pixel centre of the pinhole
     camera of :func:`rasterize_perspective`; resolution >= 1, focal > 0."""
     check_number("resolution", resolution, 1, integer=True)
     check_number("focal", focal, 0, strict=True)
-    k = (torch.arange(resolution, dtype=torch.float32) + 0.5 - resolution / 2) / focal
+    k = (torch.arange(resolution, dtype=dtype, device=device) + 0.5 - resolution / 2) / focal
     y, x = torch.meshgrid(-k, k, indexing="ij")
     return torch.nn.functional.normalize(torch.stack([x, y, -torch.ones_like(x)], -1), dim=-1)
 

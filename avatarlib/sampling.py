@@ -20,7 +20,7 @@ def _check_count(name: str, n) -> None:
         raise ValueError(f"{name}: expected a number of points (int >= 0), got {n!r}")
 
 
-def _draw_device(generator: torch.Generator | None, like: torch.Tensor) -> torch.device:
+def draw_device(generator: torch.Generator | None, like: torch.Tensor) -> torch.device:
     """Where to draw: on the generator's device (the same numbers whatever device the points
     are on; they move there afterwards), or without one on the points' own."""
     return generator.device if generator is not None else like.device
@@ -35,7 +35,7 @@ def near_surface_points(
     check_number("sigma", sigma, 0)
     if len(surface) == 0:
         raise ValueError("surface: expected at least one point, got none")
-    device = _draw_device(generator, surface)
+    device = draw_device(generator, surface)
     pick = torch.randint(len(surface), (n,), generator=generator, device=device)
     noise = torch.randn(n, 3, generator=generator, dtype=surface.dtype, device=device)
     return surface[pick.to(surface.device)] + sigma * noise.to(surface.device)
@@ -50,7 +50,7 @@ def box_points(
     if not (bounds[0] <= bounds[1]).all():
         raise ValueError(f"bounds: expected min <= max on every axis, got {bounds.tolist()}")
     u = torch.rand(
-        n, 3, generator=generator, dtype=bounds.dtype, device=_draw_device(generator, bounds)
+        n, 3, generator=generator, dtype=bounds.dtype, device=draw_device(generator, bounds)
     )
     return bounds[0] + u.to(bounds.device) * (bounds[1] - bounds[0])
 
@@ -119,7 +119,7 @@ def sample_scans(
             f"{dims['P']} and {dims['Q']}"
         )
     _check_count("n", n)
-    device = _draw_device(generator, near)
+    device = draw_device(generator, near)
     i = torch.randint(dims["P"], (len(frames), n), generator=generator, device=device)
     j = torch.randint(dims["Q"], (len(frames), n // 8), generator=generator, device=device)
     i, j = i.to(near.device), j.to(near.device)

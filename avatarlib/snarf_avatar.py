@@ -30,7 +30,7 @@ from torch import nn
 from ._checks import check_same, check_tensor
 from .aggregation import hard_max, soft_blend
 from .occupancy import OccupancyNetwork, occupancy_loss
-from .sampling import sample_scans
+from .sampling import draw_device, sample_scans
 from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, Correspondences, SnarfSearch
 from .training import fit_recipe
@@ -164,15 +164,14 @@ def bone_points(
         (P, 3) points, P = per_bone (J-1).
     """
     check_tensor("joints", joints, ("J", 3))
-    parents = torch.as_tensor(parents, dtype=torch.long)
+    parents = torch.as_tensor(parents, dtype=torch.long, device=joints.device)
     child = (parents >= 0).nonzero()[:, 0]
-    t = torch.rand(len(child), per_bone, 1, generator=generator, dtype=joints.dtype)
+    drawn = dict(generator=generator, dtype=joints.dtype, device=draw_device(generator, joints))
+    t = torch.rand(len(child), per_bone, 1, **drawn).to(joints.device)
     start, end = joints[parents[child]][:, None], joints[child][:, None]
     points = (start + t * (end - start)).reshape(-1, 3)
     if jitter > 0:
-        points = points + jitter * torch.randn(
-            points.shape, generator=generator, dtype=joints.dtype
-        )
+        points = points + jitter * torch.randn(points.shape, **drawn).to(joints.device)
     return points
 
 
@@ -183,11 +182,11 @@ def joint_weight_targets(joints: torch.Tensor, parents) -> tuple[torch.Tensor, t
     its parent's bone (the two targets meet halfway, as the blend at a joint should).
     """
     check_tensor("joints", joints, ("J", 3))
-    parents = torch.as_tensor(parents, dtype=torch.long)
+    parents = torch.as_tensor(parents, dtype=torch.long, device=joints.device)
     J = len(joints)
     child = (parents >= 0).nonzero()[:, 0]
     points = torch.cat([joints, joints[child]])
-    bones = torch.cat([torch.arange(J), parents[child]])
+    bones = torch.cat([torch.arange(J, device=joints.device), parents[child]])
     return points, nn.functional.one_hot(bones, J).to(joints.dtype)
 
 

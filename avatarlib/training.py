@@ -149,11 +149,11 @@ def descend(optimiser: torch.optim.Optimizer, loss: torch.Tensor, clip=None) -> 
     optimiser.step()
 
 
-def check_finite(loss: torch.Tensor, step: int, logs: dict, what: str = "loss") -> None:
+def check_finite(loss: float, step: int, logs: dict, what: str = "loss") -> None:
     """A FloatingPointError naming the step when ``loss`` is not finite: training stops
     instead of writing NaN into the weights."""
-    if not torch.isfinite(loss):
-        raise FloatingPointError(f"step {step}: the {what} is {loss.item()} ({logs})")
+    if not math.isfinite(loss):
+        raise FloatingPointError(f"step {step}: the {what} is {loss} ({logs})")
 
 
 def fit(
@@ -201,7 +201,7 @@ def fit(
         loss, logs = loss_fn(step)
         mean, *values = run.ranks.mean([loss.item(), *logs.values()])  # the whole batch's
         logs = dict(zip(logs, values))
-        check_finite(torch.tensor(mean), step, logs)
+        check_finite(mean, step, logs)
         descend(optimiser, loss, None if clip is None else (model.parameters(), clip))
         if scheduler is not None:
             scheduler.step()

@@ -14,6 +14,8 @@ Legend: ``N`` points, ``V`` vertices, ``J`` bones.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -169,6 +171,14 @@ class WeightGrid:
             lo,
             hi,
         )
+
+    def to(self, like: torch.Tensor) -> WeightGrid:
+        """This grid in the device and dtype of ``like`` (itself when it is there already)."""
+        if (self.grid.device, self.grid.dtype) == (like.device, like.dtype):
+            return self
+        moved = copy.copy(self)
+        moved.grid, moved.lo, moved.hi = (t.to(like) for t in (self.grid, self.lo, self.hi))
+        return moved
 
     def __call__(self, x: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
         check_tensor("x", x, ("N", 3))

@@ -34,6 +34,31 @@ def setup_notebook() -> bool:
     return fast_mode()
 
 
+BODY_MODEL = "AVATAR_BODY_MODEL"  # an SMPL file for chapters 1 and 2 (course_body)
+
+
+def course_body():
+    """The body model of chapters 1 and 2: the SMPL file that ``AVATAR_BODY_MODEL`` names (an
+    official ``.pkl``, read without chumpy, for those who hold SMPL's licence), or the world's
+    stick figure when the variable is unset or empty.
+
+    Those two chapters build on the body alone. Chapters 3 to 7 learn from the world's scans
+    and pictures, which are made of the stick figure, so they keep it whatever the variable
+    says; ``python -m pipeline train --scans DIR --body-model PKL`` (and ``ag3d --images``)
+    train on your own data fitted with your SMPL.
+    """
+    from data_synth.body import load_body
+
+    path = os.environ.get(BODY_MODEL, "")
+    if path and not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"{BODY_MODEL}={path}: no such file; unset it to use the world's stick figure"
+        )
+    if path:
+        print(f"the body model of {path} ({BODY_MODEL})")
+    return load_body(path or None)
+
+
 def load_my_solutions(chapter: str, notebook=None, quiet: bool = False):
     """Your exercise functions of an earlier chapter (:mod:`course.my_solutions`)."""
     from course.my_solutions import load_my_solutions as load

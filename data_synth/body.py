@@ -136,6 +136,20 @@ def stick_figure_body() -> BodyModel:
     )
 
 
+def load_body(path: str | None = None) -> BodyModel:
+    """The body model in SMPL's file at ``path`` (an official ``.pkl`` works, read without
+    chumpy), or the world's stick figure when None. Its kinematic tree must be SMPL's."""
+    if path is None:
+        return stick_figure_body()
+    body = BodyModel.from_file(path)
+    if body.parents.tolist() != PARENTS.tolist():
+        raise ValueError(
+            f"{path}: a kinematic tree of {body.num_joints} joints unlike SMPL's 24: the "
+            "course's coarse model (its skinning field and bootstrapping) assumes SMPL's"
+        )
+    return body
+
+
 def shaped_joints(betas: np.ndarray) -> np.ndarray:
     """(24, 3) rest joints of a body shape, from the body model's regressor (float64)."""
     a = stick_figure_arrays()

@@ -104,7 +104,7 @@ class PopulationScans(SubjectScans):
 def canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
     """Bones (T, J, 4, 4) from each body's canonical Da-pose to its pose, and its canonical
     joints (T, J, 3); betas (T, K), poses (T, J, 3)."""
-    da = torch.as_tensor(DA_POSE, dtype=torch.float32).expand(len(betas), -1, -1)
+    da = torch.as_tensor(DA_POSE, dtype=betas.dtype, device=betas.device).expand(len(betas), -1, -1)
     canonical = body(betas, da)
     return body(betas, poses).bones @ torch.linalg.inv(canonical.bones), canonical.joints
 

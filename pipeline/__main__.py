@@ -28,6 +28,15 @@ def _motion(text: str) -> str:
 BATCH_HELP = "items a step (default: the recipe's); under torchrun, split over the ranks"
 
 
+def _device_option(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--device",
+        default="cpu",
+        help="where to compute: cpu (default), cuda or cuda:N; under torchrun, cuda gives each "
+        "rank the GPU of its LOCAL_RANK",
+    )
+
+
 def _training_command(
     sub, name: str, help: str, variants: tuple, files: str, work: str = "out"
 ) -> argparse.ArgumentParser:
@@ -38,6 +47,7 @@ def _training_command(
     command.add_argument("--steps", type=_positive, default=None)
     command.add_argument("--batch", type=_positive, default=None, help=BATCH_HELP)
     command.add_argument("--subjects", type=_positive, default=None)
+    _device_option(command)
     command.add_argument("--work", default=work, help="folder of the resumable training states")
     command.add_argument(
         "--out",
@@ -66,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--steps", type=_positive, default=None)
     train.add_argument("--batch", type=_positive, default=None, help=BATCH_HELP)
     train.add_argument("--subjects", type=_positive, default=None)
+    _device_option(train)
     train.add_argument(
         "--scans",
         metavar="DIR",
@@ -100,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--resolution", type=_positive, default=128, help="meshing grid (MISE)")
     run.add_argument("--seed", type=int, default=0)
+    _device_option(run)
     run.add_argument(
         "--colour",
         choices=COLOURS,
@@ -230,13 +242,14 @@ def _train(args) -> None:
     import os
 
     from avatarlib.distributed import current
+    from data_synth.body import load_body
     from data_synth.subject import load_population
 
     from . import coarse
 
     ranks = current()  # under torchrun: each rank computes its share of every batch
     recipe = _recipe(coarse.RECIPE, args)
-    body = coarse.load_body(args.body_model)
+    body = load_body(args.body_model)
     if args.body_model and not args.scans:
         raise ValueError("--body-model needs --scans: the world's scans are fitted with its body")
     with ranks.main_first():  # rank 0 builds a missing cache; the others then read it
@@ -248,7 +261,9 @@ def _train(args) -> None:
             scans = load_population(args.subjects or coarse.SUBJECTS, progress=ranks.main)
     if args.scans and ranks.main:
         print(f"{len(scans)} scans from {args.scans}")
-    model, codes, history = coarse.train(scans, recipe, args.work, ranks.main, body=body)
+    model, codes, history = coarse.train(
+        scans, recipe, args.work, ranks.main, body=body, device=args.device
+    )
     if ranks.main:
         out = args.out or coarse.CHECKPOINT
         coarse.save(out, model, codes, history, recipe, body)
@@ -276,6 +291,7 @@ def _run(args) -> None:
         train=args.train,
         colour=args.colour,
         body_model=args.body_model,
+        device=args.device,
     )
     for note in report["motion_notes"]:
         print(f"{args.motion}: {note}")
@@ -314,7 +330,11 @@ def _detail(args) -> None:
     for variant in variants:
         work = os.path.join(args.work, f"gdna_detail_{variant}_train.pt")
         field, codes, history = detail.train(
-            variant == "adversarial", args.subjects or coarse.SUBJECTS, recipe, work
+            variant == "adversarial",
+            args.subjects or coarse.SUBJECTS,
+            recipe,
+            work,
+            device=args.device,
         )
         if ranks.main:
             out = _in_folder(detail.CHECKPOINTS[variant], args.out)
@@ -325,17 +345,27 @@ def _detail(args) -> None:
 
 def _ag3d(args) -> None:
     from avatarlib.distributed import current
+    from data_synth.body import load_body
 
-    from . import ag3d, coarse
+    from . import ag3d
 
     ranks = current()
     recipe = _recipe(ag3d.RECIPE, args)
-    body = coarse.load_body(args.body_model) if args.body_model else None
+    body = load_body(args.body_model) if args.body_model else None
     variants = ["normal", "no_normal"] if args.variant == "both" else [args.variant]
     for variant in variants:
         out = _in_folder(ag3d.CHECKPOINTS[variant], args.out)
         subjects = args.subjects or ag3d.SUBJECTS
-        ag3d.train(variant, recipe, subjects, args.work, out, images=args.images, body=body)
+        ag3d.train(
+            variant,
+            recipe,
+            subjects,
+            args.work,
+            out,
+            images=args.images,
+            body=body,
+            device=args.device,
+        )
         if ranks.main:
             print(f"wrote {out}" + _on_ranks(ranks))
 
@@ -414,6 +444,8 @@ DISTRIBUTED = ("train", "detail", "ag3d")  # the commands that train on several 
 def main(argv=None) -> int:
     from avatarlib import distributed
 
+    from .devices import resolve
+
     args = build_parser().parse_args(argv)
     try:
         if int(os.environ.get("WORLD_SIZE", "1")) > 1 and args.command not in DISTRIBUTED:
@@ -421,7 +453,9 @@ def main(argv=None) -> int:
                 f"{args.command} runs in one process; the commands that train on several "
                 f"ranks under torchrun are {', '.join(DISTRIBUTED)}"
             )
-        distributed.init_from_env()
+        if hasattr(args, "device"):
+            args.device = resolve(args.device)
+        distributed.init_from_env(getattr(args, "device", "cpu"))
         COMMANDS[args.command](args)
     except (ValueError, OSError) as error:  # a damaged file among them (DamagedFileError)
         sys.stderr.write(f"python -m pipeline: error: {error}\n")

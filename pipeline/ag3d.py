@@ -32,6 +32,7 @@ from data_synth.skeleton import DA_POSE, JOINT
 
 from . import CHECKPOINTS_DIR
 from .coarse import body_fingerprint, trained_body
+from .devices import moved
 
 CONFIG = AG3DConfig()
 RECIPE = AG3DRecipe(steps=5000, normal_from=1000)  # AG3D: the normal heads in a second stage
@@ -77,7 +78,7 @@ def build(
 ):
     """The model and its discriminators. search: the deformer's, chapter 2's or Fast-SNARF's
     (``"fast"``). body: the body model (None: the world's, whose distance grid and deformer are
-    built once per process and shared; :func:`pipeline.coarse.load_body` reads SMPL's file)."""
+    built once per process and shared; :func:`data_synth.body.load_body` reads SMPL's file)."""
     if body is None:
         sdf, deformer = _world_sdf(), _world_deformer(config.threshold, search)
     else:
@@ -157,6 +158,7 @@ def train(
     progress: bool = True,
     images: str | None = None,
     body=None,
+    device: torch.device | str = "cpu",
 ) -> dict:
     """Train one shipped model, resumable, and save its EMA generator.
 
@@ -174,6 +176,8 @@ def train(
             (:mod:`pipeline.image_folder`).
         body: with ``images``, the body model of its SMPL fits (None: the world's); the
             checkpoint records it.
+        device: where to train (:mod:`pipeline.devices`); the pictures, read on the CPU,
+            move there.
 
     Returns:
         dict: the training history (lists per logged quantity, such as ``loss_g`` and
@@ -191,6 +195,7 @@ def train(
         else:
             data = image_data(subjects, progress=progress)
     model, disc = build(normal=variant != "no_normal", search=_search(variant), body=body)
+    model, disc, data = model.to(device), disc.to(device), moved(data, device)
     state = os.path.join(work, f"ag3d_{variant}_train.pt")
     bar = None
     if progress:

@@ -32,26 +32,13 @@ from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
 from . import CHECKPOINTS_DIR
+from .devices import moved
 
 CODE_DIM = 32
 MARGIN = (0.15, 0.15, 0.45)  # metres around the naked body that the volume and meshes span
 RECIPE = CoarseRecipe(steps=8000, warmup=300, batch=4, points=500, lr=3e-3)
 SUBJECTS = 64  # training subjects 0..63 of world 0; 64.. are held out
 CHECKPOINT = os.path.join(CHECKPOINTS_DIR, "gdna_coarse.pt")
-
-
-def load_body(path: str | None = None) -> BodyModel:
-    """The body model in SMPL's file at ``path`` (an official ``.pkl`` works, read without
-    chumpy), or the world's stick figure when None."""
-    if path is None:
-        return stick_figure_body()
-    body = BodyModel.from_file(path)
-    if body.parents.tolist() != PARENTS.tolist():
-        raise ValueError(
-            f"{path}: a kinematic tree of {body.num_joints} joints unlike SMPL's 24: the "
-            "course's coarse model (its skinning field and bootstrapping) assumes SMPL's"
-        )
-    return body
 
 
 def body_fingerprint(body) -> str:
@@ -81,9 +68,9 @@ def trained_body(path: str, state: dict, body=None) -> BodyModel:
 def body_bounds(body, betas: torch.Tensor, margin=MARGIN) -> torch.Tensor:
     """(2, 3) box around the Da-pose body of shape betas (1, K), with ``margin`` (metres, one
     or one per axis) to spare."""
-    da = torch.as_tensor(DA_POSE, dtype=torch.float32)[None]
+    da = torch.as_tensor(DA_POSE, dtype=betas.dtype, device=betas.device)[None]
     vertices = body(betas, da).vertices[0]
-    margin = torch.as_tensor(margin, dtype=torch.float32)
+    margin = torch.as_tensor(margin, dtype=betas.dtype, device=betas.device)
     return torch.stack([vertices.min(0).values - margin, vertices.max(0).values + margin])
 
 
@@ -113,6 +100,7 @@ def train(
     seed: int = 0,
     body=None,
     every: int = 50,
+    device: torch.device | str = "cpu",
 ):
     """Train the CPU-size model and one code per scan (on every rank under torchrun).
 
@@ -125,18 +113,20 @@ def train(
         seed: seeds the networks' initial weights.
         body: the body model the scans are fitted with (None: the world's, :func:`load_body`).
         every: steps between saves of ``checkpoint``.
+        device: where to train (:mod:`pipeline.devices`); the scans and the body move there.
 
     Returns:
         tuple: the :class:`~avatarlib.gdna_coarse.CoarseModel`, the
-        :class:`~avatarlib.latent_codes.LatentCodes` (one per scan) and the history (list of
-        dicts).
+        :class:`~avatarlib.latent_codes.LatentCodes` (one per scan), both on ``device``, and
+        the history (list of dicts).
     """
     body = body if body is not None else stick_figure_body()
-    model = build(body, seed)
-    codes = LatentCodes(len(scans), CODE_DIM)
-    history = train_coarse(
-        model, codes, scans, body, torch.as_tensor(DA_POSE), recipe, checkpoint, progress, every
-    )
+    model = build(body, seed).to(device)  # built on the CPU: the same weights on any device
+    body = body.to(device)
+    codes = LatentCodes(len(scans), CODE_DIM).to(device)
+    da_pose = torch.as_tensor(DA_POSE, device=device)
+    scans = moved(scans, device)
+    history = train_coarse(model, codes, scans, body, da_pose, recipe, checkpoint, progress, every)
     return model, codes, history
 
 

@@ -44,6 +44,7 @@ from data_synth.cache import default_cache_dir
 from data_synth.subject import load_population
 
 from . import CHECKPOINTS_DIR, coarse
+from .devices import moved
 
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
@@ -167,6 +168,7 @@ def train(
     recipe: DetailRecipe = RECIPE,
     work: str | None = None,
     progress: bool = True,
+    device: torch.device | str = "cpu",
 ):
     """Train a detail model on the shipped coarse model.
 
@@ -176,26 +178,28 @@ def train(
         recipe: the training recipe (:class:`~avatarlib.gdna_detail.DetailRecipe`).
         work: a file to save to and resume from (None: no checkpoints).
         progress: show progress bars.
+        device: where to train (:mod:`pipeline.devices`); the caches, built on the CPU, move
+            there.
 
     Returns:
         tuple: the :class:`~avatarlib.gdna_detail.NormalField`, its
-        :class:`~avatarlib.latent_codes.LatentCodes` (one per subject) and the history (see
-        :func:`avatarlib.gdna_detail.train_detail`).
+        :class:`~avatarlib.latent_codes.LatentCodes` (one per subject), both on ``device``, and
+        the history (see :func:`avatarlib.gdna_detail.train_detail`).
     """
     ranks = current()  # under torchrun: each rank renders its share of every batch
     model, codes, _ = coarse.load()
     with ranks.main_first():  # rank 0 builds the missing caches; the others then read them
         cache = population_cache(model, codes, subjects, progress=progress and ranks.main)
         real = real_maps(subjects, progress=progress and ranks.main)
-    field, discriminator = build()
-    detail_codes = LatentCodes(subjects, DETAIL_DIM)
+    field, discriminator = (part.to(device) for part in build())
+    detail_codes = LatentCodes(subjects, DETAIL_DIM).to(device)
     recipe = recipe if adversarial else dataclasses.replace(recipe, adversarial=0.0)
     history = train_detail(
         field,
         detail_codes,
         discriminator if adversarial else None,
-        cache,
-        real,
+        moved(cache, device),
+        real.to(device),
         recipe,
         work,
         progress,

@@ -28,7 +28,7 @@ import torch
 from avatarlib.mocap import read_amass, resample
 from avatarlib.shape_metrics import backfacing_share
 from data_synth import normal_maps
-from data_synth.body import stick_figure_body
+from data_synth.body import load_body, stick_figure_body
 from data_synth.identity import sample_betas
 from data_synth.poses import motion as motion_poses
 from data_synth.render import SIDE, render_meshes
@@ -59,7 +59,8 @@ def sample_avatars(
 
     Returns:
         list of n dicts: ``z`` (1, Z), ``betas`` (1, K), the canonical mesh's ``vertices``
-        (V, 3) and ``faces`` (F, 3), and its skinning ``weights`` (V, J).
+        (V, 3) and ``faces`` (F, 3), and its skinning ``weights`` (V, J), on the device of
+        the model, the codes and the body.
     """
     from tqdm.auto import tqdm
 
@@ -68,9 +69,10 @@ def sample_avatars(
     z = codes.sample(n, generator=torch.Generator().manual_seed(seed))
     avatars = []
     for i in tqdm(range(n), desc="avatars", disable=not progress):
-        betas = torch.tensor(sample_betas(rng, body.num_betas), dtype=torch.float32)[None]
+        betas = torch.tensor(sample_betas(rng, body.num_betas), dtype=z.dtype, device=z.device)
+        betas = betas[None]
         mesh = model.mesh(z[i : i + 1], betas, coarse.body_bounds(body, betas), resolution)
-        vertices = torch.as_tensor(mesh.vertices)
+        vertices = torch.as_tensor(mesh.vertices, device=z.device)
         with torch.no_grad():
             weights = model.weights(vertices, z[i : i + 1].expand(len(vertices), -1))
         avatars.append(
@@ -226,6 +228,7 @@ def run(
     colour: str = "grey",
     progress: bool = True,
     body_model: str | None = None,
+    device: torch.device | str = "cpu",
 ) -> dict:
     """The main job: sample avatars, walk them, write pictures, meshes and ``gdna_job.json``.
 
@@ -246,8 +249,10 @@ def run(
             (``grey``: lit grey; ``normals``; ``bones``: the blend of their bones' colours).
         progress: show progress bars.
         body_model: SMPL's file of the body the checkpoint was trained with (None: the
-            world's; :func:`pipeline.coarse.load_body`). With another body the detail stage,
+            world's; :func:`data_synth.body.load_body`). With another body the detail stage,
             trained on the world's, is left out, and body shapes come from the world's prior.
+        device: where to sample, mesh and repose (:mod:`pipeline.devices`); the pictures,
+            the meshes' files and the detail stage are made on the CPU.
 
     Returns:
         dict: the paths written, the time of each stage (seconds) and a summary (with
@@ -260,7 +265,7 @@ def run(
     poses, motion, motion_notes = _motion(motion, frames)  # a bad clip stops the job here
     frames = len(poses)
     times, start = {}, time.perf_counter()
-    body = coarse.load_body(body_model)
+    body = load_body(body_model)
     if train or not os.path.exists(checkpoint):
         if body_model:
             raise ValueError(f"no model at {checkpoint}: train one on scans fitted with "
@@ -275,6 +280,7 @@ def run(
     times["model"] = time.perf_counter() - start - times.get("data", 0.0)
 
     t = time.perf_counter()
+    model, codes, body, poses = (part.to(device) for part in (model, codes, body, poses))
     people = sample_avatars(model, codes, avatars, seed, resolution, progress, body)
     times["sample_and_mesh"] = time.perf_counter() - t
 
@@ -282,9 +288,11 @@ def run(
     posed = [
         model.repose(
             a["vertices"], a["z"], canonical_bones(body, a["betas"].expand(frames, -1), poses)[0]
-        )
+        ).cpu()
         for a in people
     ]
+    people = [{k: v.cpu() if torch.is_tensor(v) else v for k, v in a.items()} for a in people]
+    model, body, poses = model.cpu(), body.cpu(), poses.cpu()  # pictures, detail: on the CPU
     times["repose"] = time.perf_counter() - t
 
     t = time.perf_counter()

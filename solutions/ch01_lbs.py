@@ -65,7 +65,7 @@
 # measurements; no exercise depends on them.
 
 # %%
-from course import setup_notebook
+from course import course_body, setup_notebook
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
@@ -77,14 +77,13 @@ import numpy as np
 import torch
 
 from course.checks.ch01 import check
-from data_synth.body import stick_figure_body
 from data_synth.render import render_meshes
 from data_synth.skeleton import JOINT, JOINT_NAMES, PARENTS
 
 START = time.time()  # the notebook's running time is printed at the end
 OUT = "out/ch01"
 os.makedirs(OUT, exist_ok=True)
-body = stick_figure_body()
+body = course_body()  # the stick figure, or your SMPL file: AVATAR_BODY_MODEL
 print(
     f"{len(body.v_template)} vertices, {len(body.faces)} faces, {body.num_joints} joints, "
     f"{body.num_betas} shape parameters; fast mode: {FAST}"
@@ -99,7 +98,7 @@ print(
 # parent always comes before its children, which lets us walk the tree in one pass.
 
 # %% tags=["experiment"]
-_, rest_joints = body.shaped(torch.zeros(1, 10))
+_, rest_joints = body.shaped(torch.zeros(1, body.num_betas))
 j = rest_joints[0].numpy()
 fig, ax = plt.subplots(figsize=(5, 5))
 for child, parent in enumerate(PARENTS):
@@ -269,7 +268,7 @@ def pose_body(betas, pose):
 
 frames = 6 if FAST else 24
 walk = torch.tensor(motion("walk", frames), dtype=torch.float32)
-shapes = torch.zeros(3, 10)
+shapes = torch.zeros(3, body.num_betas)
 shapes[1, SHAPE_NAMES.index("height")] = 2.0
 shapes[2, SHAPE_NAMES.index("girth")] = 2.0
 faces = body.faces.numpy()
@@ -363,7 +362,7 @@ volume_change = {}
 for name, (joint, axis, sign) in bends.items():
     poses = torch.zeros(len(angles), 24, 3)
     poses[:, joint, axis] = sign * torch.tensor(np.radians(angles), dtype=torch.float32)
-    v, _ = pose_body(torch.zeros(len(angles), 10), poses)
+    v, _ = pose_body(torch.zeros(len(angles), body.num_betas), poses)
     lbs_volume = mesh_volume(v.double(), body.faces).numpy()
     rigid_volume = []
     for pose, posed in zip(poses.numpy(), v.numpy()):
@@ -407,7 +406,7 @@ for name, (lbs_dv, rigid_dv) in volume_change.items():
 twists = np.linspace(0, 180, 4 if FAST else 10)
 poses = torch.zeros(len(twists), 24, 3)
 poses[:, JOINT["left_wrist"], 0] = torch.tensor(np.radians(twists), dtype=torch.float32)
-v, _ = pose_body(torch.zeros(len(twists), 10), poses)
+v, _ = pose_body(torch.zeros(len(twists), body.num_betas), poses)
 elbow, wrist = rest_joints[0, JOINT["left_elbow"]], rest_joints[0, JOINT["left_wrist"]]
 axis = (wrist - elbow) / (wrist - elbow).norm()
 along = ((body.v_template - elbow) @ axis) / (wrist - elbow).norm()  # 0 at elbow, 1 at wrist

@@ -60,7 +60,7 @@
 # `AVATAR_FAST=1` runs everything fast (chapter 1 defines fast and student mode).
 
 # %%
-from course import setup_notebook
+from course import course_body, setup_notebook
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
@@ -81,7 +81,6 @@ from avatarlib.snarf import (
     skin_rows,
 )
 from course.checks.ch02 import check
-from data_synth.body import stick_figure_body
 from data_synth.poses import motion, sample_poses
 from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
 
@@ -89,8 +88,8 @@ START = time.time()  # the notebook's running time is printed at the end
 OUT = "out/ch02"
 os.makedirs(OUT, exist_ok=True)
 torch.manual_seed(0)
-body = stick_figure_body()
-betas = torch.zeros(1, 10)
+body = course_body()  # the stick figure, or your SMPL file: AVATAR_BODY_MODEL
+betas = torch.zeros(1, body.num_betas)
 canonical = body(betas, torch.tensor(DA_POSE[None], dtype=torch.float32))
 canonical_vertices = canonical.vertices[0]  # (V, 3)
 

@@ -4,6 +4,7 @@ import pickle
 import sys
 import types
 
+import numpy as np
 import scipy.sparse
 
 
@@ -30,3 +31,24 @@ def official_pickle(path, arrays: dict) -> None:
         path.write_bytes(pickle.dumps(official, protocol=2))
     finally:
         del sys.modules["chumpy"], sys.modules["chumpy.ch"]
+
+
+def subdivided(arrays: dict) -> dict:
+    """A body model's SMPL arrays with every triangle split in four: the same body with about
+    four times the vertices, each new one (an edge's midpoint) given its edge's mean shape
+    directions and weights; the regressor reads the old vertices alone."""
+    import trimesh
+
+    V = len(arrays["v_template"])
+    per_vertex = {
+        "shapedirs": arrays["shapedirs"].reshape(V, -1),
+        "posedirs": arrays["posedirs"].reshape(V, -1),
+        "weights": arrays["weights"],
+    }
+    vertices, faces, extra = trimesh.remesh.subdivide(
+        arrays["v_template"], arrays["f"], vertex_attributes=per_vertex
+    )
+    out = dict(arrays, v_template=vertices.astype(np.float32), f=faces.astype(np.int64))
+    out.update({k: extra[k].reshape(len(vertices), *arrays[k].shape[1:]) for k in per_vertex})
+    out["J_regressor"] = np.pad(arrays["J_regressor"], ((0, 0), (0, len(vertices) - V)))
+    return out

@@ -1,16 +1,17 @@
 """A licensed SMPL file through gDNA's path: a fake official pickle (chumpy arrays, a sparse
 regressor) of a body unlike the world's trains the coarse stage on a scan folder fitted with
-it, the checkpoint remembers the body, and the main job runs with it and refuses without it."""
+it, the checkpoint remembers the body, and the main job runs with it and refuses without it;
+chapters 1 and 2 run on another body named by ``AVATAR_BODY_MODEL``."""
 
 import subprocess
 import sys
 
 import pytest
 import torch
-from smpl_files import official_pickle
+from smpl_files import official_pickle, subdivided
 
 from avatarlib.gdna_coarse import CoarseRecipe
-from data_synth.body import stick_figure_body
+from data_synth.body import load_body, stick_figure_body
 from data_synth.scans import scan_set
 from pipeline import coarse
 from pipeline.scan_folder import read_scan_folder, write_scan_folder
@@ -23,7 +24,7 @@ def tall(tmp_path_factory):
     arrays["v_template"] = arrays["v_template"] * 1.05
     path = tmp_path_factory.mktemp("smpl") / "SMPL_NEUTRAL.pkl"
     official_pickle(path, arrays)
-    return str(path), coarse.load_body(str(path))
+    return str(path), load_body(str(path))
 
 
 def test_the_file_is_another_body(tall):
@@ -72,7 +73,7 @@ def test_a_body_with_another_skeleton_is_refused(tmp_path):
     path = tmp_path / "odd.pkl"
     official_pickle(path, arrays)
     with pytest.raises(ValueError, match="kinematic tree"):
-        coarse.load_body(str(path))
+        load_body(str(path))
 
 
 def test_the_world_scans_refuse_another_body(tall):
@@ -112,3 +113,47 @@ def test_the_worlds_pictures_refuse_another_body(tall, capsys):
 
     assert main(["ag3d", "--body-model", tall[0], "--steps", "1"]) == 2
     assert "--body-model needs --images" in capsys.readouterr().err
+
+
+def test_the_course_body_is_the_variables_file(tall, monkeypatch):
+    from course import BODY_MODEL, course_body
+
+    path, body = tall
+    monkeypatch.delenv(BODY_MODEL, raising=False)
+    assert torch.equal(course_body().v_template, stick_figure_body().v_template)
+    monkeypatch.setenv(BODY_MODEL, path)
+    assert torch.equal(course_body().v_template, body.v_template)
+    monkeypatch.setenv(BODY_MODEL, path + ".missing")
+    with pytest.raises(FileNotFoundError, match=f"{BODY_MODEL}=.*missing: no such file; unset"):
+        course_body()
+
+
+@pytest.mark.slow
+def test_chapters_1_and_2_run_on_another_body(tmp_path, monkeypatch):
+    """On a body with four times the world's vertices, the chapters' solutions get full marks
+    and the body their cells see is that one."""
+    from concurrent.futures import ThreadPoolExecutor
+    from pathlib import Path
+
+    import nbformat
+
+    from course import BODY_MODEL
+    from course.grade import grade_and_run
+    from course.release import read_solution
+
+    arrays = subdivided(stick_figure_body().smpl_arrays())
+    official_pickle(tmp_path / "SMPL_FINE.pkl", arrays)
+    monkeypatch.setenv(BODY_MODEL, str(tmp_path / "SMPL_FINE.pkl"))
+    paths = []
+    for chapter in ("ch01_lbs", "ch02_snarf"):
+        nb = read_solution(Path(__file__).parents[1] / "solutions" / f"{chapter}.py")
+        nb.cells.append(
+            nbformat.v4.new_code_cell(f"assert len(body.v_template) == {len(arrays['v_template'])}")
+        )
+        nbformat.write(nb, tmp_path / f"{chapter}.ipynb")
+        paths.append(tmp_path / f"{chapter}.ipynb")
+    with ThreadPoolExecutor(2) as pool:
+        graded = list(pool.map(lambda p: grade_and_run(p, timeout=300), paths))
+    for (report, run), path in zip(graded, paths):
+        assert run.failure is None and run.errors == {}, (path.name, run.failure, run.errors)
+        assert report["total"] == report["max_total"] > 0, report

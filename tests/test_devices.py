@@ -1,15 +1,32 @@
 """Tensors the library creates follow their inputs' device and dtype.
 
-Without a second device here, the ``meta`` device stands in for one where PyTorch allows it
-(random draws, indexing), and float64 for "not the default dtype" in the renderers. The
-random draws are made on the generator's device, then moved to the data's."""
+Without a second device here, two stand-ins:
+
+- **The default device set to meta.** The training loops and the main job run with inputs on
+  the CPU while torch's default device is ``meta``: a tensor made without naming a device
+  (``torch.zeros(3)`` rather than ``x.new_zeros(3)``) lands on meta, and :class:`MadeOnDefault`
+  stops the run where it was made. On a GPU the same tensor would be on the CPU, beside
+  inputs on the GPU.
+- **The meta device itself** where PyTorch allows it (random draws, indexing), and float64 for
+  "not the default dtype" in the renderers.
+
+The random draws are made on the generator's device, then moved to the data's."""
+
+import argparse
+import contextlib
+import functools
 
 import numpy as np
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
+from torch.utils._pytree import tree_flatten
 
+import avatarlib.ag3d
 from avatarlib.ag3d import AG3D, AG3DConfig
+from avatarlib.ag3d_deformer import BodyDeformer
 from avatarlib.sampling import near_surface_points, sample_scans, training_points
+from avatarlib.training import Checkpointed
 
 META = torch.device("meta")
 SMALL = AG3DConfig(
@@ -50,3 +67,113 @@ def test_ag3d_renders_in_its_models_dtype(body):
     for image in (out.rgb, out.raw, out.normals, out.opacity):
         assert image.dtype == torch.float64 and torch.isfinite(image).all()
     assert (out.opacity > 0.5).any()  # the body is there
+
+
+class MadeOnDefault(TorchFunctionMode):
+    """Stops at any torch call that returns a meta tensor from inputs none of which is meta:
+    a tensor made on the default device instead of its inputs'."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        tensors = lambda tree: [t for t in tree_flatten(tree)[0] if isinstance(t, torch.Tensor)]
+        if any(t.is_meta for t in tensors(out)) and not any(
+            t.is_meta for t in tensors((args, kwargs))
+        ):
+            raise AssertionError(f"{func.__name__} made a tensor on the default device")
+        return out
+
+
+@contextlib.contextmanager
+def default_device_meta():
+    torch.set_default_device("meta")
+    try:
+        with MadeOnDefault():
+            yield
+    finally:
+        torch.set_default_device(None)
+
+
+def three_steps_the_last_two_on_meta(monkeypatch) -> None:
+    """Every training loop (Checkpointed._steps) runs three steps; the first makes the
+    optimisers' state (Adam keeps its step count on the CPU by design), the next two run with
+    the default device set to meta."""
+    plain = Checkpointed._steps
+
+    def steps(self, total):
+        for step in plain(self, min(total, 3)):
+            if step == 0:
+                yield step
+                continue
+            with default_device_meta():
+                yield step
+
+    monkeypatch.setattr(Checkpointed, "_steps", steps)
+
+
+@pytest.mark.parametrize("loop", ["coarse", "detail", "ag3d", "ag3d_fast"])
+def test_training_steps_make_their_tensors_on_their_inputs_device(loop, monkeypatch):
+    import ddp_worker
+
+    from avatarlib.distributed import ONE
+
+    three_steps_the_last_two_on_meta(monkeypatch)
+    if loop == "ag3d_fast":  # Fast-SNARF's search in the deformer, the fused kernel with it
+        fast = functools.partial(BodyDeformer, search="fast")
+        monkeypatch.setattr(avatarlib.ag3d, "BodyDeformer", fast)
+    ddp_worker.MODES[loop.removesuffix("_fast")](argparse.Namespace(checkpoint=None), ONE)
+
+
+def test_the_job_samples_meshes_and_reposes_on_its_inputs_device():
+    from data_synth.body import load_body
+    from data_synth.poses import motion
+    from data_synth.subject import canonical_bones
+    from pipeline import coarse
+    from pipeline.job import sample_avatars
+
+    model, codes, _ = coarse.load()
+    body = load_body()
+    poses = torch.as_tensor(motion("walk", 2), dtype=torch.float32)
+    with default_device_meta():
+        (person,) = sample_avatars(model, codes, 1, resolution=32, progress=False, body=body)
+        bones = canonical_bones(body, person["betas"].expand(2, -1), poses)[0]
+        posed = model.repose(person["vertices"], person["z"], bones)
+    assert len(person["vertices"]) > 100 and posed.shape == (2, *person["vertices"].shape)
+
+
+@pytest.mark.parametrize(
+    "name, world, message",
+    [
+        ("meta", "1", "--device: expected cpu, cuda or cuda:N, got 'meta'"),
+        ("gpu", "1", "--device: expected cpu, cuda or cuda:N, got 'gpu'"),
+        ("cuda:1", "2", "--device cuda:1 under torchrun: each rank takes the GPU of its"),
+    ],
+)
+def test_device_names_are_checked(name, world, message, monkeypatch):
+    from pipeline.devices import resolve
+
+    monkeypatch.setenv("WORLD_SIZE", world)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        resolve(name)
+    assert resolve("cpu") == torch.device("cpu")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU")
+def test_a_gpu_this_machine_lacks_is_one_line(monkeypatch):
+    from pipeline.devices import resolve
+
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    with pytest.raises(ValueError, match="--device cuda: this PyTorch sees no CUDA GPU"):
+        resolve("cuda")
+
+
+def test_moved_moves_the_tensor_fields_alone():
+    from avatarlib.gdna_detail import SurfaceCache
+    from data_synth.subject import SubjectScans
+    from pipeline.devices import moved
+
+    t = torch.zeros(2, 3)
+    scans = moved(SubjectScans(*[t] * 6), META)  # a dataclass
+    assert all(getattr(scans, f).is_meta for f in ("near", "box", "bones", "poses"))
+    cache = moved(SurfaceCache(*[t] * 8, resolution=16), META)  # a NamedTuple with an int
+    assert all(v.is_meta for v in cache[:-1]) and cache.resolution == 16
+    assert t.device.type == "cpu"  # the original stays

@@ -182,7 +182,7 @@ def _train_into(tmp_path, command: str, subjects: int, *extra: str) -> None:
 def test_the_detail_command_trains_both_variants_into_the_given_folder(tmp_path):
     from pipeline import detail
 
-    _train_into(tmp_path, "detail", 2)
+    _train_into(tmp_path, "detail", 2, "--device", "cpu")  # --device's path, on this machine
     for name in ("gdna_detail.pt", "gdna_detail_cosine.pt"):
         field, codes, history = detail.load(str(tmp_path / name))
         assert len(history) == 2 and codes.codes.shape == (2, detail.DETAIL_DIM)
@@ -206,7 +206,7 @@ def test_the_ag3d_command_trains_both_variants_into_the_given_folder(tmp_path):
 def test_the_ag3d_command_trains_with_fast_snarf(tmp_path):
     from pipeline import ag3d
 
-    _train_into(tmp_path, "ag3d", 1, "--variant", "fast")
+    _train_into(tmp_path, "ag3d", 1, "--variant", "fast", "--device", "cpu")
     model, history = ag3d.load(path=str(tmp_path / "ag3d_fast.pt"))
     assert len(history["loss_d"]) == 2 and model.deformer.search == "fast"
     assert ag3d.load("normal")[0].deformer.search == "snarf"  # its own deformer, not shared
