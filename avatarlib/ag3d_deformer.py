@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from . import fast_snarf
+from . import fast_snarf, fast_snarf_kernel
 from ._checks import check_same, check_tensor
 from .lbs import lbs
 from .snarf import Correspondences, correspondences, unique_candidates
@@ -55,6 +55,15 @@ def _nearest(x: torch.Tensor, points: torch.Tensor, k: int, bound: float = float
     )
     d = torch.as_tensor(np.stack(d), dtype=x.dtype, device=x.device)
     return d, torch.as_tensor(np.stack(idx), device=x.device).clamp_max(points.shape[1] - 1)
+
+
+def _kernel_runs(x: torch.Tensor, bones: torch.Tensor) -> bool:
+    """Whether the seeds' fused kernel takes x (B, N, 3) and bones (B, J, 4, 4): both float32 or
+    both float64 on the CPU, and no gradient asked of the seeds."""
+    grad = torch.is_grad_enabled() and (x.requires_grad or bones.requires_grad)
+    cpu = x.device.type == bones.device.type == "cpu"
+    floating = x.dtype == bones.dtype and x.dtype in (torch.float32, torch.float64)
+    return cpu and floating and not grad
 
 
 def _check_search(search: str) -> None:
@@ -121,11 +130,19 @@ class BodyDeformer:
 
     def seeds(self, x: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
         """(B, N, 3, 3) starting points of x (B, N, 3): inverse LBS by posed-space weights,
-        then the rigid inverses of the two most-weighted bones."""
+        then the rigid inverses of the two most-weighted bones. On the CPU without gradients
+        (the searches take none through their seeds) by the fused kernel
+        (:func:`avatarlib.fast_snarf_kernel.body_seeds`), else, or without the kernel, as
+        PyTorch."""
         posed = self.posed_vertices(bones)
-        d, idx = _nearest(x, posed, min(self.k, posed.shape[1]))
+        k, weights = min(self.k, posed.shape[1]), self.weights[:: self.every].to(x)
+        if _kernel_runs(x, bones):
+            fused = fast_snarf_kernel.body_seeds(x, posed, weights, bones, k)
+            if fused is not None:
+                return fused
+        d, idx = _nearest(x, posed, k)
         inv = 1 / d.clamp_min(1e-6)
-        w_sub = self.weights[:: self.every].to(x)[idx]  # (B, N, k, J)
+        w_sub = weights[idx]  # (B, N, k, J)
         w = (inv[..., None] * w_sub).sum(2) / inv.sum(-1, keepdim=True)
         top = w.topk(2, -1).indices  # (B, N, 2)
         one_hot = w.new_zeros(*top.shape, w.shape[-1])

@@ -1,5 +1,6 @@
 """Fast-SNARF's search as one fused C++ loop per candidate, the CPU's counterpart of the
-official CUDA kernel (``csrc/fast_snarf_search.cpp``).
+official CUDA kernel (``csrc/fast_snarf_search.cpp``); and AG3D's posed-space seeds as one fused
+loop per posed point (``csrc/body_seeds.cpp``), in the same extension.
 
 :func:`avatarlib.fast_snarf.search` runs a Broyden step of all active candidates as one
 compiled PyTorch function, and between steps gathers and scatters the active set in Python.
@@ -8,11 +9,20 @@ registers, the candidates spread over torch's threads: no per-step Python, no co
 state written to memory between steps. Its arithmetic is :mod:`avatarlib.fast_snarf`'s, in
 the same order, so the two agree to rounding (``tests/test_fast_snarf_kernel.py``).
 
-The extension is compiled on first use by ``torch.utils.cpp_extension`` (g++ with OpenMP and
-ninja, about a minute) into torch's extension folder (``TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``), and loaded from there afterwards. When it cannot be built (no
-compiler, a failed build) :func:`load` warns once and returns None, and the search falls back
-to the compiled PyTorch steps.
+:meth:`avatarlib.ag3d_deformer.BodyDeformer.seeds` finds each posed point's nearest posed
+vertices with a k-d tree (scipy), then blends, selects and inverts transforms as batched
+PyTorch. The seeds kernel does it all per point: the nearest vertices by brute force (a few
+hundred), the weights, the top two bones and the three 4 x 4 inverses (by the adjugate), with
+no tensors in between; it agrees with the PyTorch seeds to rounding
+(``tests/test_body_seeds_kernel.py``).
+
+The extension, one module of both files, is compiled on first use by
+``torch.utils.cpp_extension`` (g++ with OpenMP and ninja, about a minute; the seeds' file, on
+ATen's headers alone, compiles beside the search's in a third of its time) into torch's
+extension folder (``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``), and
+loaded from there afterwards. When it cannot be built (no compiler, a failed build)
+:func:`load` warns once and returns None, the search falls back to the compiled PyTorch steps
+and the seeds to their PyTorch path.
 """
 
 from __future__ import annotations
@@ -24,7 +34,10 @@ import warnings
 
 import torch
 
-SOURCE = os.path.join(os.path.dirname(__file__), "csrc", "fast_snarf_search.cpp")
+SOURCES = [
+    os.path.join(os.path.dirname(__file__), "csrc", name)
+    for name in ("fast_snarf_search.cpp", "body_seeds.cpp")
+]
 NAME = "avatar_fast_snarf_search"
 _loaded: dict = {}
 
@@ -37,7 +50,7 @@ def _build():
     here = os.path.dirname(sys.executable)
     if here not in os.environ.get("PATH", "").split(os.pathsep):
         os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
-    return build(NAME, [SOURCE], extra_cflags=cflags(), extra_ldflags=["-fopenmp"], verbose=False)
+    return build(NAME, SOURCES, extra_cflags=cflags(), extra_ldflags=["-fopenmp"], verbose=False)
 
 
 def cflags() -> list[str]:
@@ -59,7 +72,8 @@ def load():
             first = str(error).strip().splitlines()[0] if str(error).strip() else ""
             warnings.warn(
                 f"the fused Fast-SNARF kernel could not be built ({type(error).__name__}: "
-                f"{first[:200]}); the search runs as compiled PyTorch steps instead",
+                f"{first[:200]}); the search runs as compiled PyTorch steps instead, AG3D's "
+                f"seeds as PyTorch",
                 RuntimeWarning,
                 stacklevel=3,
             )
@@ -100,11 +114,35 @@ def search(
     )
 
 
+def body_seeds(
+    x: torch.Tensor, posed: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor, k: int
+):
+    """The kernel's seeds of AG3D's deformer (:meth:`~avatarlib.ag3d_deformer.BodyDeformer.
+    seeds`), all tensors of one dtype on the CPU.
+
+    Args:
+        x: (B, N, 3) posed points.
+        posed: (B, P, 3) the posed vertices searched for each point's k nearest.
+        weights: (P, J) their skinning weights.
+        bones: (B, J, 4, 4) bone transforms.
+        k: the nearest vertices averaged, 1 <= k <= P.
+
+    Returns:
+        (B, N, 3, 3): x moved back by the inverse of its blended transform, then by those of its
+        two most-weighted bones; or None when the kernel is not available.
+    """
+    module = load()
+    if module is None:
+        return None
+    return module.body_seeds(x, posed, weights, bones, k)
+
+
 def main() -> None:
-    """Build the kernel now and say how long it took (``make install`` calls it)."""
+    """Build the kernels now and say how long it took (``make install`` calls it)."""
     start = time.perf_counter()
     built = load() is not None
     print(
-        f"the fused Fast-SNARF kernel: {'ready' if built else 'not built (see the warning)'} "
+        f"the fused Fast-SNARF kernels (search, AG3D's seeds): "
+        f"{'ready' if built else 'not built (see the warning)'} "
         f"in {time.perf_counter() - start:.1f} s"
     )

@@ -1,7 +1,8 @@
 """fast_snarf: Fast-SNARF's voxel search against chapter 2's MLP search, same 10k posed points
 and 9 seeds (goal: 50 x faster); agreement with chapter 2 on the same (grid) field; the grid's
 price against the MLP at three resolutions; Broyden's implicit gradient against the exact one;
-a training step of chapter 3's avatar and AG3D's generator step with each search."""
+a training step of chapter 3's avatar and AG3D's generator step with each search, and AG3D's
+seeds by their fused kernel and as PyTorch."""
 
 from __future__ import annotations
 
@@ -150,12 +151,14 @@ def _avatar_steps(vertices, g: torch.Generator, repeats: int) -> dict:
     return {k: median(v) for k, v in steps.items()}
 
 
-def _ag3d_steps(repeats: int) -> dict:
+def _ag3d_steps(repeats: int) -> tuple[dict, dict]:
     """AG3D's generator step with chapter 2's search, the fast one's compiled steps and its
-    fused kernel, interleaved."""
+    fused kernel, the last also with the seeds as PyTorch (k-d tree) instead of their kernel,
+    interleaved; and the seeds alone (:func:`_seeds_times`)."""
     from unittest import mock
 
     from avatarlib import fast_snarf_kernel
+    from avatarlib.ag3d_deformer import BodyDeformer
     from pipeline import ag3d
 
     model, _ = ag3d.load("normal")
@@ -164,10 +167,12 @@ def _ag3d_steps(repeats: int) -> dict:
     data = ag3d.image_data(4)
     fast = model.deformer.with_search("fast")
     no_kernel = mock.patch.object(fast_snarf_kernel, "search", lambda *args: None)
+    no_seeds_kernel = mock.patch.object(fast_snarf_kernel, "body_seeds", lambda *args: None)
     runs = {  # the deformer, and what the step runs inside
         "snarf": (model.deformer, contextlib.nullcontext()),
         "fast, compiled steps": (fast, no_kernel),
         "fast, fused kernel": (fast, contextlib.nullcontext()),
+        "fast, fused kernel, PyTorch seeds": (fast, no_seeds_kernel),
     }
     steps = {name: [] for name in runs}
     for _ in range(repeats):
@@ -175,8 +180,40 @@ def _ag3d_steps(repeats: int) -> dict:
             model.deformer = deformer
             with context:
                 steps[name].append(step_parts(model, disc, data, 1))
-    return {
+    # one step's searches, recorded: the posed points and bones their seeds are made for
+    spy = mock.patch.object(
+        BodyDeformer, "canonical", autospec=True, side_effect=BodyDeformer.canonical
+    )
+    with spy as canonical:
+        step_parts(model, disc, data, 1)
+    inputs = [call.args[1:] for call in canonical.call_args_list]
+    parts = {
         name: {k: median([p[k] for p in parts]) for k in parts[0]} for name, parts in steps.items()
+    }
+    return parts, _seeds_times(fast, inputs, no_seeds_kernel, 3 * repeats)
+
+
+def _seeds_times(deformer, inputs: list, no_seeds_kernel, repeats: int) -> dict:
+    """AG3D's seeds of one generator step's posed points (inputs: each search's x (1, N, 3) and
+    bones), by the fused kernel and as PyTorch, interleaved."""
+
+    def seeds(context):
+        with context:
+            start = time.perf_counter()
+            for x, bones in inputs:
+                deformer.seeds(x, bones)
+            return time.perf_counter() - start
+
+    runs = {"fused kernel": contextlib.nullcontext(), "PyTorch": no_seeds_kernel}
+    times = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, context in runs.items():
+            times[name].append(seeds(context))
+    return {
+        "calls": len(inputs),
+        "points": sum(x.shape[1] for x, _ in inputs),
+        "posed_vertices": deformer.posed_vertices(inputs[0][1]).shape[1],
+        **{name: median(t) for name, t in times.items()},
     }
 
 
@@ -203,7 +240,8 @@ def run(points: int = 10_000, fit_steps: int = 300, repeats: int = 5) -> dict:
     resolutions against chapter 2 on the MLP, roots within 1 mm. The implicit gradient with
     Broyden's inverse Jacobian against the exact one (on the bones, float64). Then a training
     step of chapter 3's avatar (the MLP at the grid's nodes every step) and AG3D's generator
-    step with each search.
+    step with each search (and the fused search with PyTorch seeds), and the seeds of one such
+    step's searches by their kernel and as PyTorch.
     """
     g = torch.Generator().manual_seed(0)
     p, fit_error = _problem(points, fit_steps, g)
@@ -221,7 +259,7 @@ def run(points: int = 10_000, fit_steps: int = 300, repeats: int = 5) -> dict:
         out.update(_grid_price(p))
     out["gradient_relative_error"] = _gradient_error(p, grid, g)
     out["avatar_step_s"] = _avatar_steps(p.vertices, g, repeats)
-    out["ag3d"] = _ag3d_steps(repeats)
+    out["ag3d"], out["ag3d_seeds"] = _ag3d_steps(repeats)
     return out
 
 
@@ -281,3 +319,10 @@ def report(r: dict) -> None:
             f"({base['step'] / parts['step']:.2f} x chapter 2's), of which the search "
             f"{parts['deformation']:.2f} s ({base['deformation'] / parts['deformation']:.2f} x)"
         )
+    seeds = r["ag3d_seeds"]
+    print(
+        f"fast   AG3D's seeds of one generator step ({seeds['calls']} searches, "
+        f"{seeds['points']} posed points, {seeds['posed_vertices']} posed vertices): fused "
+        f"kernel {1e3 * seeds['fused kernel']:.1f} ms, PyTorch (k-d tree) "
+        f"{1e3 * seeds['PyTorch']:.1f} ms ({seeds['PyTorch'] / seeds['fused kernel']:.1f} x)"
+    )

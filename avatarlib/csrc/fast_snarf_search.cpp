@@ -170,6 +170,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> search(
 
 }  // namespace
 
+// AG3D's posed-space seeds (body_seeds.cpp), bound here: one extension, one build, both kernels.
+at::Tensor body_seeds(const at::Tensor& x, const at::Tensor& posed, const at::Tensor& weights,
+                      const at::Tensor& bones, int64_t k);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("search", &search, "Fast-SNARF's fused Broyden search (see fast_snarf_kernel.py)");
+  m.def("body_seeds", &body_seeds, "AG3D's fused posed-space seeds (see fast_snarf_kernel.py)");
 }
