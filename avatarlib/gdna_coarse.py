@@ -254,9 +254,9 @@ def fit_warp(
     mean, std = betas.mean(0), betas.std(0) if len(betas) > 1 else torch.ones_like(betas[0])
     optimiser = torch.optim.Adam(warp.parameters(), lr=lr)
     schedule = cosine_schedule(optimiser, steps)
-    loss = torch.zeros(())
+    loss = betas.new_zeros(())
     for _ in range(steps):
-        b = mean + std * torch.randn(batch, len(mean))
+        b = mean + std * torch.randn(batch, len(mean), dtype=betas.dtype, device=betas.device)
         loss = warp_loss(warp, body(b, pose.expand(batch, -1, -1)).vertices[:, ::every], neutral, b)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -493,7 +493,7 @@ def fit_scan(
 
     try:
         for _ in tqdm(range(steps), desc="fitting", disable=not progress, mininterval=1.0):
-            pick = torch.randint(len(points), (batch_points,), generator=rng)
+            pick = torch.randint(len(points), (batch_points,), generator=rng, device=rng.device)
             posed = points[pick][None].expand(len(z), -1, -1)
             logits = model(posed, bones_fn(betas), z, betas).logits.clamp_min(-50)
             labels = inside[pick].float()[None].expand_as(logits)

@@ -149,18 +149,14 @@ def fit_to_body(
     check_index("faces", faces, len(vertices), "vertex indices")
     check_number("steps", steps, 0, integer=True)
     g = torch.Generator().manual_seed(seed)
-    mesh = trimesh.Trimesh(vertices.detach().numpy(), faces.numpy(), process=False)
+    mesh = trimesh.Trimesh(vertices.detach().cpu().numpy(), faces.cpu().numpy(), process=False)
     samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=seed)
-    x = torch.cat(
-        [
-            vertices.detach(),
-            torch.tensor(samples, dtype=torch.float32) + 0.01 * torch.randn(20000, 3, generator=g),
-        ]
-    )
+    noise = 0.01 * torch.randn(20000, 3, generator=g)  # drawn on the CPU generator's device
+    x = torch.cat([vertices.detach().cpu(), torch.tensor(samples).float() + noise]).to(vertices)
     target = VertexWeights(vertices.double(), weights.double())(x.double()).float()
     optimiser = torch.optim.Adam(field.parameters(), lr=lr)
     for _ in range(steps):
-        i = torch.randint(len(x), (1024,), generator=g)
+        i = torch.randint(len(x), (1024,), generator=g).to(x.device)
         loss = -(target[i] * torch.log(field(x[i]).clamp_min(1e-8))).sum(-1).mean()
         optimiser.zero_grad()
         loss.backward()

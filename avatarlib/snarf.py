@@ -27,6 +27,7 @@ import torch
 
 from ._checks import check_number, check_same, check_tensor, has_values
 from .broyden import broyden
+from .sampling import draw_device
 
 #: SNARF's seeds: pelvis, hips, knees, shoulders, elbows.
 SNARF_SEED_BONES = (0, 1, 2, 4, 5, 16, 17, 18, 19)
@@ -282,13 +283,16 @@ def surface_points(
     """
     import trimesh
 
-    mesh = trimesh.Trimesh(vertices.numpy(), faces.numpy(), process=False)
+    mesh = trimesh.Trimesh(vertices.cpu().numpy(), faces.cpu().numpy(), process=False)
     samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    canonical = torch.tensor(samples, dtype=torch.float32)
+    canonical = torch.tensor(samples, dtype=bones.dtype, device=bones.device)
+    rows = torch.zeros(count, dtype=torch.long, device=bones.device)
     with torch.no_grad():
-        posed = skin_rows(canonical, weights_fn, bones, torch.zeros(count, dtype=torch.long))[None]
+        posed = skin_rows(canonical, weights_fn, bones, rows)[None]
         if noise:
-            posed = posed + noise * torch.randn(posed.shape, generator=generator)
+            drawn = draw_device(generator, posed)
+            noise = noise * torch.randn(posed.shape, generator=generator, device=drawn)
+            posed = posed + noise.to(posed)
     return canonical, posed
 
 

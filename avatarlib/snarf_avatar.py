@@ -318,7 +318,7 @@ def train_avatar(
     def loss_fn(step):
         if step < recipe.warmup:
             return bootstrap()
-        frames = torch.randint(len(scans.near), (recipe.batch,))
+        frames = torch.randint(len(scans.near), (recipe.batch,), device=scans.near.device)
         points, inside = sample_scans(
             scans.near, scans.near_inside, scans.box, scans.box_inside, frames, recipe.points
         )

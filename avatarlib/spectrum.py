@@ -45,16 +45,15 @@ def radial_power_spectrum(
         residual = (residual - mean) * inside
     H = dims["H"]
     power = torch.fft.fft2(residual.movedim(-1, 1)).abs().pow(2).mean((0, 1))  # (H, W)
-    f = torch.fft.fftfreq(H, dtype=residual.dtype)
+    like = dict(dtype=residual.dtype, device=residual.device)
+    f = torch.fft.fftfreq(H, **like)
     radius = (f[:, None] ** 2 + f[None, :] ** 2).sqrt()
     ring = (radius * H).round().long()  # ring index
     keep = (ring >= 1) & (ring <= H // 2)
-    total = torch.zeros(H // 2 + 1, dtype=residual.dtype).index_add_(0, ring[keep], power[keep])
-    count = torch.zeros(H // 2 + 1, dtype=residual.dtype).index_add_(
-        0, ring[keep], torch.ones_like(power[keep])
-    )
-    rings = torch.arange(1, H // 2 + 1)
-    return rings.to(residual.dtype) / H, total[1:] / count[1:].clamp_min(1)
+    total = torch.zeros(H // 2 + 1, **like).index_add_(0, ring[keep], power[keep])
+    count = torch.zeros(H // 2 + 1, **like).index_add_(0, ring[keep], torch.ones_like(power[keep]))
+    rings = torch.arange(1, H // 2 + 1, **like)
+    return rings / H, total[1:] / count[1:].clamp_min(1)
 
 
 def peak_wavelength(

@@ -177,3 +177,20 @@ def test_moved_moves_the_tensor_fields_alone():
     cache = moved(SurfaceCache(*[t] * 8, resolution=16), META)  # a NamedTuple with an int
     assert all(v.is_meta for v in cache[:-1]) and cache.resolution == 16
     assert t.device.type == "cpu"  # the original stays
+
+
+def test_the_searches_problem_and_the_spectrum_are_made_on_their_inputs_device(body):
+    from avatarlib.snarf import surface_points
+    from avatarlib.spectrum import radial_power_spectrum
+    from avatarlib.weight_grid import VertexWeights
+
+    weights = VertexWeights(body.v_template, body.weights)
+    bones = torch.eye(4).repeat(1, body.num_joints, 1, 1)
+    g = torch.Generator().manual_seed(0)
+    maps, mask = torch.rand(2, 32, 32, 3, generator=g), torch.ones(2, 32, 32, dtype=torch.bool)
+    with default_device_meta():
+        canonical, posed = surface_points(
+            weights, body.v_template, body.faces, bones, 50, noise=0.01, generator=g
+        )
+        frequencies, power = radial_power_spectrum(maps, mask)
+    assert torch.allclose(posed[0], canonical, atol=0.1) and len(frequencies) == len(power) == 16
