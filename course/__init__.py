@@ -59,6 +59,22 @@ def course_body():
     return load_body(path or None)
 
 
+def world_body():
+    """The world's stick figure, the body of chapters 3 to 7, which learn from the world's
+    scans and pictures; with ``AVATAR_BODY_MODEL`` set, one line saying why it is not that
+    file (:func:`course_body`)."""
+    from data_synth.body import stick_figure_body
+
+    if os.environ.get(BODY_MODEL):
+        print(
+            f"{BODY_MODEL} is set, but this chapter learns from the world's scans and pictures, "
+            "which are made of the stick figure, so it uses the stick figure; chapters 1 and 2 "
+            "use your file, and python -m pipeline train --scans DIR --body-model PKL trains "
+            "on your own scans"
+        )
+    return stick_figure_body()
+
+
 def load_my_solutions(chapter: str, notebook=None, quiet: bool = False):
     """Your exercise functions of an earlier chapter (:mod:`course.my_solutions`)."""
     from course.my_solutions import load_my_solutions as load

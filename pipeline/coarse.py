@@ -111,7 +111,8 @@ def train(
         checkpoint: a file to resume from and save to.
         progress: show a progress bar.
         seed: seeds the networks' initial weights.
-        body: the body model the scans are fitted with (None: the world's, :func:`load_body`).
+        body: the body model the scans are fitted with (None: the world's; see
+            :func:`data_synth.body.load_body`).
         every: steps between saves of ``checkpoint``.
         device: where to train (:mod:`pipeline.devices`); the scans and the body move there.
 

@@ -66,7 +66,7 @@
 # `AVATAR_FAST=1` runs everything fast.
 
 # %%
-from course import setup_notebook
+from course import setup_notebook, world_body
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
@@ -86,7 +86,6 @@ from avatarlib.latent_codes import LatentCodes
 from avatarlib.sampling import sample_scans
 from avatarlib.training import cosine_schedule
 from course.checks.ch04 import check
-from data_synth.body import stick_figure_body
 from data_synth.identity import sample_betas
 from data_synth.render import render_meshes
 from data_synth.scans import scan_set, subject
@@ -98,7 +97,7 @@ from pipeline.pictures import bone_colours
 OUT = "out/ch04"
 os.makedirs(OUT, exist_ok=True)
 RES = 32 if FAST else 128  # meshing resolution (MISE from 32^3)
-body = stick_figure_body()
+body = world_body()  # the stick figure: the world's scans and pictures are made of it
 torch.manual_seed(0)
 notebook_start = time.time()
 print(f"fast mode: {FAST}")

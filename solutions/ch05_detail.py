@@ -60,7 +60,7 @@
 # `AVATAR_FAST=1` runs everything fast.
 
 # %%
-from course import setup_notebook
+from course import setup_notebook, world_body
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
@@ -95,7 +95,6 @@ from avatarlib.raymarch import near_points_only, raymarch
 from avatarlib.spectrum import dominant_wavelength, peak_wavelength, radial_power_spectrum
 from course.checks.ch05 import check
 from data_synth import normal_maps
-from data_synth.body import stick_figure_body
 from data_synth.identity import WRINKLE_WAVELENGTH
 from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
@@ -106,7 +105,7 @@ from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum
 OUT = "out/ch05"
 os.makedirs(OUT, exist_ok=True)
 SUBJECTS = 2 if FAST else 16  # training people used in this notebook (of 64)
-body = stick_figure_body()
+body = world_body()  # the stick figure: the world's scans and pictures are made of it
 torch.manual_seed(0)
 print(f"fast mode: {FAST}")
 

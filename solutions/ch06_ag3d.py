@@ -64,7 +64,7 @@
 # student mode (printed at the end).
 
 # %%
-from course import setup_notebook
+from course import setup_notebook, world_body
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
@@ -88,7 +88,6 @@ from avatarlib.rasterize import pixel_rays
 from avatarlib.volume_rendering import importance_depths, render_rays, stratified_depths
 from course.checks.ch06 import LIBRARY_PARTS, check
 from data_synth import images as collection
-from data_synth.body import stick_figure_body
 from data_synth.poses import walk
 from data_synth.scans import subject, subject_figure
 from data_synth.skeleton import DA_POSE, JOINT
@@ -98,7 +97,7 @@ from pipeline import ag3d, ag3d_measure
 OUT = "out/ch06"
 os.makedirs(OUT, exist_ok=True)
 PEOPLE = 4 if FAST else 16  # people per measurement in this notebook
-body = stick_figure_body()
+body = world_body()  # the stick figure: the world's scans and pictures are made of it
 torch.manual_seed(0)
 print(f"fast mode: {FAST}")
 

@@ -70,7 +70,7 @@
 # student mode (printed at the end).
 
 # %%
-from course import setup_notebook
+from course import setup_notebook, world_body
 
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
@@ -96,7 +96,6 @@ from avatarlib.snarf import (
 )
 from avatarlib.weight_grid import WeightGrid
 from course.checks.ch07 import check
-from data_synth.body import stick_figure_body
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, PARENTS
 from pipeline import ag3d
@@ -106,7 +105,7 @@ OUT = "out/ch07"
 os.makedirs(OUT, exist_ok=True)
 POINTS = 1000 if FAST else 10000  # posed points in the measurements
 torch.manual_seed(0)
-body = stick_figure_body()
+body = world_body()  # the stick figure: the world's scans and pictures are made of it
 betas = torch.zeros(1, 10)
 canonical = body(betas, torch.tensor(DA_POSE[None], dtype=torch.float32))
 canonical_vertices = canonical.vertices[0]  # (V, 3)

@@ -128,6 +128,17 @@ def test_the_course_body_is_the_variables_file(tall, monkeypatch):
         course_body()
 
 
+def test_the_later_chapters_keep_the_world_body_and_say_why(tall, monkeypatch, capsys):
+    from course import BODY_MODEL, world_body
+
+    monkeypatch.delenv(BODY_MODEL, raising=False)
+    assert torch.equal(world_body().v_template, stick_figure_body().v_template)
+    assert capsys.readouterr().out == ""
+    monkeypatch.setenv(BODY_MODEL, tall[0])
+    assert torch.equal(world_body().v_template, stick_figure_body().v_template)
+    assert "made of the stick figure, so it uses the stick figure" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_chapters_1_and_2_run_on_another_body(tmp_path, monkeypatch):
     """On a body with four times the world's vertices, the chapters' solutions get full marks
