@@ -33,7 +33,7 @@ from .latent_codes import LatentCodes
 from .lbs import lbs
 from .meshing import Mesh, extract_mesh
 from .occupancy import OccupancyNetwork, occupancy_loss
-from .sampling import sample_scans
+from .sampling import draw_device, sample_scans
 from .skinning_field import SkinningField
 from .snarf import SNARF_SEED_BONES, SnarfSearch
 from .snarf_avatar import (
@@ -491,9 +491,12 @@ def fit_scan(
         p.requires_grad_(False)
     from tqdm.auto import tqdm
 
+    drawn = draw_device(rng, points)
+
     try:
         for _ in tqdm(range(steps), desc="fitting", disable=not progress, mininterval=1.0):
-            pick = torch.randint(len(points), (batch_points,), generator=rng, device=rng.device)
+            pick = torch.randint(len(points), (batch_points,), generator=rng, device=drawn)
+            pick = pick.to(points.device)
             posed = points[pick][None].expand(len(z), -1, -1)
             logits = model(posed, bones_fn(betas), z, betas).logits.clamp_min(-50)
             labels = inside[pick].float()[None].expand_as(logits)

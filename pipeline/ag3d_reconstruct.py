@@ -57,7 +57,7 @@ def reconstruct(person: int, steps: int = 400, seed: int = 0, log=print) -> dict
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
         if log is not None and (step % 50 == 0 or step == steps - 1):
             log(f"step {step}: L1 {losses[-1]:.4f}")
     with torch.no_grad():
