@@ -127,13 +127,13 @@ def train_ag3d(
     run = Checkpointed(checkpoint, parts, config, gen, recipe.every, {k: [] for k in HISTORY})
     ranks = run.ranks
     mine = ranks.shard(recipe.batch, STDDEV_GROUP)  # this rank's share of every batch
+    drawn = dict(generator=gen, device=gen.device)  # the whole batch's draws, on every rank
     for step in run.steps(recipe.steps):
         tic = time.perf_counter()
-        real_idx = torch.randint(N, (recipe.batch,), generator=gen, device=gen.device)[mine]
-        fake_idx = torch.randint(N, (recipe.batch,), generator=gen, device=gen.device)[mine]
-        z = torch.randn(recipe.batch, model.config.latent_dim, generator=gen, device=gen.device)
-        z = z[mine].to(data.rgb)
-        seeds = torch.randint(2**62, (recipe.batch,), generator=gen, device=gen.device)[mine]
+        real_idx = torch.randint(N, (recipe.batch,), **drawn)[mine]
+        fake_idx = torch.randint(N, (recipe.batch,), **drawn)[mine]
+        z = torch.randn(recipe.batch, model.config.latent_dim, **drawn)[mine].to(data.rgb)
+        seeds = torch.randint(2**62, (recipe.batch,), **drawn)[mine]
         rays = [torch.Generator().manual_seed(int(s)) for s in seeds]  # one stream an image
         out = model(z, data.bones[fake_idx], data.cameras[fake_idx], generator=rays)
         fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
