@@ -250,9 +250,13 @@ def _session(
     timeout: int,
     fast: bool,
     threads: int | None,
+    forks=None,
+    fork_seconds: int = 0,
 ) -> tuple[str, object, str] | None:
     """Run ``nb`` (less the killed cells) and the checks of ``todo`` in one fresh kernel, in an
-    empty temporary folder removed afterwards.
+    empty temporary folder removed afterwards; in the first kernel, the hidden cells
+    ``forks(index, nonce)`` before each cell (see :mod:`course.forked`), each given
+    ``fork_seconds``.
 
     Records into ``run``; returns None if every cell ran, else what stopped the kernel:
     ("cell", index, how) or ("check", exercise, how), where how says it died or hung.
@@ -316,6 +320,10 @@ def _session(
             if name is None and (index in run.killed or cell.cell_type != "code"):
                 continue
             stop = ("check", name) if name else ("cell", index)
+            for source in forks(index, nonce) if forks and not name and run.kernels == 1 else []:
+                error, _ = hidden(source, fork_seconds)
+                if error:
+                    raise RuntimeError(f"the grader's fork before cell {index} failed ({error})")
             try:
                 client.execute_cell(cell, index, store_history=name is None)
             except Exception as error:  # DeadKernelError, or the kernel's channels broke
@@ -355,12 +363,15 @@ def execute(
     fast: bool,
     config: dict | None = None,
     threads: int | None = None,
+    forks=None,
+    fork_seconds: int = 0,
 ) -> Execution:
     """Run a copy of ``nb``, then a grading cell per exercise, in fresh kernels; never raises.
 
     A cell that kills the kernel, or hangs past the interrupt, is left out and the notebook run
     again in a fresh kernel; a check that does so scores zero and the remaining checks go on in
-    a fresh kernel, so that every other exercise keeps its own score.
+    a fresh kernel, so that every other exercise keeps its own score. ``forks`` and
+    ``fork_seconds``: see :func:`_session`.
     """
     run, todo = Execution(), list(exercises)
     config = config or guard_config(module, 0)
@@ -369,7 +380,9 @@ def execute(
             run.failure = f"gave up after {MAX_KERNELS} kernels died or hung"
             break
         try:
-            stop = _session(nb, run, module, todo, config, timeout, fast, threads)
+            stop = _session(
+                nb, run, module, todo, config, timeout, fast, threads, forks, fork_seconds
+            )
         except Exception as error:  # the kernel did not start, or nbclient failed
             run.failure = f"execution stopped: {type(error).__name__}: {error}"
             break

@@ -311,10 +311,25 @@ def grade_and_run(
     path = Path(path)
     nb = load_notebook(path)
     exercises, module = load_exercises(nb, path)
-    cells = exercise_cells(nb)
     config = guard_config(module, memory)
     files = GraderFiles(config["grader"])
     run = execute(nb, module, list(exercises), timeout, fast, config, threads)
+    report = report_of(path, nb, exercises, run, memory)
+    changed, kept = files.restore()
+    if changed:
+        report["notes"].append(
+            f"the grader's files changed on disk while this notebook ran: "
+            f"{', '.join(changed)}; they were put back (the changed ones are kept in "
+            f"{kept})"
+        )
+    return report, run
+
+
+def report_of(
+    path: Path, nb: nbformat.NotebookNode, exercises: dict, run: Execution, memory: int
+) -> dict:
+    """The report of the notebook ``nb`` (read from ``path``) from its execution ``run``."""
+    cells = exercise_cells(nb)
     rows = []
     for name, exercise in exercises.items():
         passed, message = _score(name, exercise, cells.get(name, []), nb, run, memory)
@@ -328,22 +343,14 @@ def grade_and_run(
                 "check_cell": check_cell(nb, run, name),
             }
         )
-    notes = _notes(nb, run, {index for found in cells.values() for index in found})
-    changed, kept = files.restore()
-    if changed:
-        notes.append(
-            f"the grader's files changed on disk while this notebook ran: "
-            f"{', '.join(changed)}; they were put back (the changed ones are kept in "
-            f"{kept})"
-        )
     return {
         "notebook": str(path),
         "chapter": chapter_of(nb, path),
         "total": sum(row["points"] for row in rows),
         "max_total": sum(row["max_points"] for row in rows),
         "exercises": rows,
-        "notes": notes,
-    }, run
+        "notes": _notes(nb, run, {index for found in cells.values() for index in found}),
+    }
 
 
 def format_report(report: dict) -> str:

@@ -109,7 +109,7 @@ def install_guard(nonce, config):
         inner = getattr(value, "__wrapped__", None)
         return (
             code is not None
-            and code.co_filename.startswith(trusted)
+            and where(code).startswith(trusted)  # its real path, as ``trusted`` holds
             and (same(inner, original) or library_wrapper(inner, original))
         )
 

@@ -23,3 +23,27 @@ def body():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+# The modules whose tests run notebooks (the chapters, the grader and its exports, the book) or
+# train in subprocesses (torchrun, kill and resume): `make test-fast` (-m "not slow") leaves
+# them out, with the tests marked slow one by one elsewhere.
+SLOW_MODULES = {
+    "test_body_model_file",
+    "test_book",
+    "test_chapters",
+    "test_course_grade",
+    "test_distributed",
+    "test_gradescope",
+    "test_grading_corpus",
+    "test_kill_and_resume",
+    "test_nbgrader",
+    "test_notebook_figures",
+    "test_roster",
+}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.module.__name__ in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)

@@ -110,13 +110,21 @@ def train_coarse(args, ranks) -> dict:
 def detail(args, ranks) -> dict:
     """The weights after 20 steps of :func:`train_detail` at batch 8, R1 every 4 steps."""
     cache, real = toy_cache(images=12, pixels=(30, 60, 100, 45))  # pixels weigh unequally
+    # in float64, as the GAN's chaos turns a last-bit difference into 1e-2 in 20 float32 steps
+    cache = type(cache)(*(doubled(part) for part in cache))
     torch.manual_seed(0)
-    field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3)
-    codes, disc = LatentCodes(3, 2), Discriminator(16, channels=(4, 8))
+    field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3).double()
+    codes, disc = LatentCodes(3, 2).double(), Discriminator(16, channels=(4, 8)).double()
+    real = real.double()
     recipe = DetailRecipe(steps=20, batch=8, lr=1e-2, r1_every=4, every=5)
     history = train_detail(field, codes, disc, cache, real, recipe, args.checkpoint, False)
     parts = {"field": field, "codes": codes, "discriminator": disc}
     return {**{k: p.state_dict() for k, p in parts.items()}, "history": history}
+
+
+def doubled(part):
+    """A float tensor in float64; any other part as it is."""
+    return part.double() if torch.is_tensor(part) and part.is_floating_point() else part
 
 
 def ag3d(args, ranks) -> dict:
@@ -137,7 +145,7 @@ def ag3d(args, ranks) -> dict:
         torch.randn(6, 5, generator=g),
         torch.rand(6, 2, generator=g) - 0.5,
     )
-    data = ImageData(*(t.double() for t in data))  # float32's sums in another order, chaotic
+    data = ImageData(*map(doubled, data))  # float32's sums in another order, chaotic
     torch.manual_seed(0)
     model = AG3D(rest, body.faces, body.weights, dataclasses.replace(SMALL, coarse=8, fine=8))
     model, disc = model.double(), AG3DDiscriminator(r, 5, 16, channels=(8, 8, 8)).double()

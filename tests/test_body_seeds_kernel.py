@@ -14,6 +14,9 @@ from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE
 from data_synth.subject import canonical_bones
 
+# the C++ kernel against PyTorch's ops: their AVX2 and scalar paths alike
+pytestmark = pytest.mark.float_compare
+
 needs_kernel = pytest.mark.skipif(
     fast_snarf_kernel.load() is None, reason="the kernel cannot be built here (see its warning)"
 )

@@ -13,6 +13,9 @@ import torch
 from avatarlib.discriminator import minibatch_stddev
 from avatarlib.distributed import ONE, Ranks
 
+# 2 ranks' sums run in another order than 1 process's: tolerances that hold on any CPU path
+pytestmark = pytest.mark.float_compare
+
 WORKER = os.path.join(os.path.dirname(__file__), "ddp_worker.py")
 
 
@@ -111,10 +114,13 @@ def test_20_detail_steps_on_2_ranks_equal_20_on_1_and_a_killed_rank_resumes_bit_
     tmp_path,
 ):
     # the GAN: two optimisers, R1 (every 4 steps), the discriminator's minibatch groups
-    # spanning a shard, and images covering unequal numbers of pixels. Measured: apart by at
-    # most 1.3e-5; contiguous shards (groups mixed) 0.60, the normal loss a mean per rank 0.63
+    # spanning a shard, and images covering unequal numbers of pixels. In float64: in float32
+    # 20 GAN steps turn the two orders of summation's last-bit difference into 4e-3 (measured
+    # on two machines, and on one between AVX2 and scalar kernels); in float64 they stay
+    # within 6e-14 (measured, both kernels). Contiguous shards (groups mixed) move them 0.60,
+    # the normal loss as a mean per rank 0.63
     runs = runs_on_1_and_2_ranks("detail", tmp_path)
-    assert_same_runs(*runs, ("field", "codes", "discriminator"), atol=1e-4, loss="normal")
+    assert_same_runs(*runs, ("field", "codes", "discriminator"), atol=1e-9, loss="normal")
     assert any("r1" in h for h in runs[0]["history"][1:])
 
 

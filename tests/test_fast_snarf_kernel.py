@@ -27,6 +27,7 @@ def assert_same_search(reference, fused, tolerance=1e-6):
 
 
 @needs_kernel
+@pytest.mark.float_compare  # the C++ kernel against PyTorch's ops, on either of their paths
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_kernel_finds_the_plain_searchs_roots(world, dtype):  # noqa: F811
     xd, bones, grid = world["xd"].to(dtype), world["bones"].to(dtype), world["grid"]

@@ -101,6 +101,7 @@ def test_scan_set_is_deterministic_and_cached(tmp_path):
     assert len(files) == 2 and not any(f.name.endswith(".tmp.npz") for f in files)
 
 
+@pytest.mark.float_compare
 def test_workers_build_the_scans_the_main_process_builds(tmp_path):
     """Forked workers (one thread each) and the main process (two threads) build bit-identical
     scans. Subject 8 of seed 11 differed before the meshing box was made thread-independent:
