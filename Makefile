@@ -1,17 +1,21 @@
 # make run   - the main job: new people from the trained gDNA model, walking, in out/
 # make lint  - ruff check and ruff format --check (CI runs it before the tests)
-# make test  - the test suite (what CI runs)
+# make test  - the test suite (what CI runs), the slowest tests listed at the end
+# make test-fast  - the tests that run no notebook and train nothing in a subprocess (edit-test loop)
+# make test-float - the tests that compare floating-point results across processes, threads or
+#              runs, under PyTorch's scalar kernels (ATEN_CPU_CAPABILITY=default): another CPU path
 # make bench - the benchmark (ratios measured in one process)
 # make release - regenerate the student notebooks in chapters/ from solutions/
 # make grade NB=path/to/notebook.ipynb - grade one notebook
-# make book  - the course as a static web site in out/book/ (BOOK_FULL=1: student mode), then
-#              checked in headless Chromium
+# make book  - the course as a static web site in out/book/ (BOOK_FULL=1: student mode); builds only
+# make book-check - the built book checked in headless Chromium (Chromium: make book-deps)
 # make book-deps - Chromium for the book's browser check (Debian's package, as root)
+# make readme-picture - the main job, then the README's picture (book/images/people.png) cut from it
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run lint test bench release grade book book-deps clean
+.PHONY: install run lint test test-fast test-float bench release grade book book-deps clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -30,7 +34,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest --durations=15
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow" --durations=10
+
+test-float: $(STAMP)
+	ATEN_CPU_CAPABILITY=default $(PY) -m pytest -m float_compare
 
 bench: $(STAMP)
 	$(PY) -m benchmarks
@@ -43,7 +53,14 @@ grade: $(STAMP)
 
 book: $(STAMP)
 	$(PY) book/build.py
+
+.PHONY: book-check readme-picture
+book-check: $(STAMP)
 	$(PY) book/browser_check.py out/book
+
+readme-picture: $(STAMP)
+	$(PY) -m pipeline run --out out
+	$(PY) book/readme_picture.py out/gdna_samples.png book/images/people.png
 
 book-deps:
 	command -v chromium >/dev/null || (apt-get update -q && \

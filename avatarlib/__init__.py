@@ -1,6 +1,7 @@
 """avatarlib: a compact, tested reference implementation of gDNA and AG3D, by system.
 
-The README's module map says which file holds which idea. The main objects, re-exported here:
+The module map (``book/pages/library.md``) says which file holds which idea. The main objects,
+re-exported here:
 
     body:       BodyModel, lbs, inverse_lbs, blend_transforms, forward_kinematics
     SNARF:      correspondences, SnarfSearch, SkinningField, OccupancyNetwork, SnarfAvatar

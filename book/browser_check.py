@@ -11,11 +11,14 @@ page:
 - every image has a non-zero natural size;
 - every internal link reaches a file of the site.
 
+Every guide page of ``book/pages/`` is among the pages checked (built, and linked from the
+landing page's toctree).
+
 On the API page the main objects are listed (``SnarfSearch``, ``FastSnarf``, ``CoarseModel``,
 ``AG3D``, ...). On the 3D page every viewer has loaded its model and draws a figure (its
 screenshot differs from its background). The figure moves: two screenshots a second apart
 differ (on a loaded machine, which draws few frames, up to ten seconds apart). A screenshot
-of the first chapter page goes to ``<book>/screenshots/``.
+of the first chapter page and of the first guide page goes to ``<book>/screenshots/``.
 
 Prints one line per page and a summary; exits 1 when a check fails. Needs Chromium (Debian's
 ``chromium``; ``make book-deps`` installs it).
@@ -238,6 +241,10 @@ def check_book(book: Path) -> dict:
         text=True,
     )
     report = {"pages": {}, "failed": []}
+    guide = sorted(f"pages/{path.stem}.html" for path in (ROOT / "book" / "pages").glob("*.md"))
+    report["failed"] += [
+        f"{name}: the guide page was not built" for name in guide if name not in pages
+    ]
     try:
         port = None
         for line in browser.stderr:  # "DevTools listening on ws://127.0.0.1:PORT/devtools/..."
@@ -270,6 +277,11 @@ def check_book(book: Path) -> dict:
                 shot = book / "screenshots" / f"{Path(name).stem}.png"
                 Image.fromarray(page.screenshot()).save(shot)
                 report["screenshot"] = str(shot)
+            if name.startswith("pages/") and "guide_screenshot" not in report:
+                (book / "screenshots").mkdir(exist_ok=True)
+                shot = book / "screenshots" / f"{Path(name).stem}.png"
+                Image.fromarray(page.screenshot()).save(shot)
+                report["guide_screenshot"] = str(shot)
             report["pages"][name] = {"images": len(images), "problems": problems}
             status = "ok" if not problems else f"{len(problems)} problems"
             print(f"{name}: {len(images)} images, {status}")
@@ -295,7 +307,8 @@ def main(argv=None) -> int:
     seconds = time.perf_counter() - start
     print(
         f"{len(report['pages'])} pages checked in {seconds:.0f} s: "
-        f"{len(report['failed'])} problems; screenshot {report.get('screenshot')}"
+        f"{len(report['failed'])} problems; screenshots {report.get('screenshot')}, "
+        f"{report.get('guide_screenshot')}"
     )
     return 1 if report["failed"] else 0
 

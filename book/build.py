@@ -9,7 +9,12 @@ What it builds, from the repository's own sources:
 - every chapter, executed from its solution file (``solutions/chNN_*.py``) by myst-nb, in fast
   mode unless ``BOOK_FULL=1``. Outputs are cached per mode in ``out/book_cache/``, so an
   unchanged chapter is not run again. Figures are inline;
-- a landing page with the chapter map (the README's chapter table);
+- a landing page with the README's opening and picture and the chapter map (the students'
+  page's chapter table);
+- the guide pages, MyST markdown in ``book/pages/`` (``PAGES``, in the order of the toctree),
+  which the README links to: the main job, students, instructors, the library file by file,
+  your own data, a licensed SMPL, processes and GPUs, training, the world, development, the
+  book itself;
 - the API reference of ``avatarlib``, one page per module, from its docstrings (autodoc;
   napoleon reads the ``Args:``/``Returns:`` blocks);
 - a page of people the main job generates, walking, as animated GLBs (:mod:`pipeline.glb`) in
@@ -44,6 +49,22 @@ ROOT = Path(__file__).resolve().parent.parent
 CONF = Path(__file__).resolve().parent
 OUT = ROOT / "out" / "book"
 CACHE = ROOT / "out" / "book_cache"
+PAGES = ROOT / "book" / "pages"
+IMAGES = ROOT / "book" / "images"
+# the guide pages of book/pages/, in the order of the toctree (a page left out here is an error)
+GUIDE = (
+    "main-job",
+    "students",
+    "instructors",
+    "library",
+    "your-data",
+    "smpl",
+    "processes-and-gpus",
+    "training",
+    "world",
+    "development",
+    "the-book",
+)
 SKIPPED_MODULES = ("__init__", "_checks")
 # npm package: version, integrity (sha512 of the tarball), {file or folder in it: under _static}
 NPM = {
@@ -126,9 +147,9 @@ def favicon(path: Path) -> None:
 
 
 def chapter_map() -> list[tuple[str, str, str]]:
-    """(number, chapter file stem, what it builds) from the README's chapter table."""
+    """(number, chapter file stem, what it builds) from the students' page's chapter table."""
     rows = []
-    for line in (ROOT / "README.md").read_text(encoding="utf-8").splitlines():
+    for line in (PAGES / "students.md").read_text(encoding="utf-8").splitlines():
         match = re.match(r"^\| (\d) \| `(ch\d\d_\w+)` ([^|]+) \| ([^|]+) \|", line)
         if match:
             rows.append((match[1], match[2], f"{match[3].strip()}: {match[4].strip()}"))
@@ -136,10 +157,12 @@ def chapter_map() -> list[tuple[str, str, str]]:
 
 
 def index_page(chapters: list[str], people: bool) -> str:
-    """The landing page: the README's opening, the chapter map, the toctrees."""
+    """The landing page: the README's opening (its picture included), the chapter map, the
+    toctrees."""
     mode = "student mode" if full_mode() else "fast mode: small runs, too small for the trends"
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     opening = readme.split("\n## ", 1)[0].split("\n", 1)[1].strip()
+    opening = opening.replace("](book/", "](")  # the README's links into book/, from the site
     lines = ["# Neural avatars from first principles", "", opening, "", "## The chapters", ""]
     lines += ["| | chapter | what you build and measure |", "|---|---|---|"]
     for number, stem, what in chapter_map():
@@ -151,11 +174,22 @@ def index_page(chapters: list[str], people: bool) -> str:
         f"Each chapter is shown here completed and executed ({mode}).",
         "The exercises to fill in are the notebooks of `chapters/` in the repository.",
         "",
+        "## The guide",
+        "",
+        *[f"- [{page_title(PAGES / f'{name}.md')}](pages/{name}.md)" for name in GUIDE],
+        "",
         "```{toctree}",
         ":hidden:",
         ":caption: Chapters",
         "",
         *[f"chapters/{stem}" for stem in chapters],
+        "```",
+        "",
+        "```{toctree}",
+        ":hidden:",
+        ":caption: Guide",
+        "",
+        *[f"pages/{name}" for name in GUIDE],
         "```",
         "",
         "```{toctree}",
@@ -168,6 +202,26 @@ def index_page(chapters: list[str], people: bool) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def page_title(path: Path) -> str:
+    """A guide page's ``# `` heading."""
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("# "):
+            return line[2:].strip()
+    return path.stem
+
+
+def guide_pages(stage: Path) -> None:
+    """The guide pages of ``book/pages/`` and the README's images, into the staged sources."""
+    found = sorted(path.stem for path in PAGES.glob("*.md"))
+    if found != sorted(GUIDE):
+        raise SystemExit(
+            f"book/pages/ holds {found}, build.py's GUIDE lists {sorted(GUIDE)}: "
+            "add the page to GUIDE (or remove it)"
+        )
+    shutil.copytree(PAGES, stage / "pages")
+    shutil.copytree(IMAGES, stage / "images")
 
 
 def chapter_title(path: Path) -> str:
@@ -288,6 +342,7 @@ def stage_sources(only: list[str] | None, people: bool) -> tuple[Path, list[str]
     (static / "book.css").write_text(CSS, encoding="utf-8")
     favicon(static / "favicon.png")
     api_pages(stage / "api")
+    guide_pages(stage)
     if people:
         people_page(stage)
     (stage / "index.md").write_text(index_page(chapters, people), encoding="utf-8")

@@ -1,4 +1,5 @@
-"""The library's public names: ``avatarlib.__all__`` and the module map in the README."""
+"""The library's public names: ``avatarlib.__all__`` and the module map of the book's library
+page (``book/pages/library.md``, which the README links to)."""
 
 import pathlib
 import pkgutil
@@ -24,8 +25,8 @@ def test_no_export_hides_a_module():
     assert not hidden, f"names that hide the module of the same name: {hidden}"
 
 
-def test_the_readme_maps_every_module():
-    text = (ROOT / "README.md").read_text()
-    section = text.split("### The library, file by file", 1)[1].split("\n## ", 1)[0]
+def test_the_library_page_maps_every_module():
+    text = (ROOT / "book" / "pages" / "library.md").read_text()
+    section = text.split("\n## The module map\n", 1)[1].split("\n## ", 1)[0]
     mapped = set(re.findall(r"`([a-z_0-9]+)\.py`", section))
     assert mapped == MODULES - {"__init__"}, (MODULES - mapped, mapped - MODULES)
