@@ -33,11 +33,15 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# two workers, a test file each at a time (pytest-xdist): one grades the chapters while the other
+# runs the rest
+XDIST := -n 2 --dist loadfile
+
 test: $(STAMP)
-	$(PY) -m pytest --durations=15
+	$(PY) -m pytest $(XDIST) --durations=15
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow" --durations=10
+	$(PY) -m pytest $(XDIST) -m "not slow" --durations=10
 
 test-float: $(STAMP)
 	ATEN_CPU_CAPABILITY=default $(PY) -m pytest -m float_compare

@@ -31,6 +31,7 @@ dependencies:
       - defusedxml==0.7.1
       - docstring_parser==0.18.0
       - docutils==0.22.4
+      - execnet==2.1.2
       - executing==2.3.0
       - fastjsonschema==2.22.3
       - filelock==4.5.1
@@ -117,6 +118,7 @@ dependencies:
       - Pygments==2.21.0
       - pyparsing==3.3.3
       - pytest==9.2.0
+      - pytest-xdist==3.9.0
       - python-dateutil==4.0.0
       - python-json-logger==4.2.0
       - pyvista==0.49.3
