@@ -85,6 +85,17 @@ def figure_of(maps: torch.Tensor) -> torch.Tensor:
     return (maps != BACKGROUND).any(1)
 
 
+def _checked_maps(maps: torch.Tensor, mask: torch.Tensor | None) -> tuple[dict, torch.Tensor]:
+    """maps (B, 3, H, W) and mask (B, H, W) bool checked (None: each map's own figure); their
+    sizes by name, and the mask."""
+    dims = {}
+    check_tensor("maps", maps, ("B", 3, "H", "W"), dims)
+    if mask is None:
+        mask = figure_of(maps)
+    check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
+    return dims, mask
+
+
 def band_powers(
     maps: torch.Tensor, mask: torch.Tensor | None = None, bands: tuple = DETAIL_BANDS
 ) -> torch.Tensor:
@@ -106,11 +117,7 @@ def band_powers(
         (B, K, 3) band powers (mean square detail a figure pixel, per channel); a map without
         inner figure pixels gives zeros.
     """
-    dims = {}
-    check_tensor("maps", maps, ("B", 3, "H", "W"), dims)
-    if mask is None:
-        mask = figure_of(maps)
-    check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
+    dims, mask = _checked_maps(maps, mask)
     edges = torch.as_tensor(bands, dtype=torch.float64)
     if len(edges) < 2 or not bool((edges[1:] > edges[:-1]).all()) or float(edges[0]) < 2.0:
         raise ValueError(f"bands: expected >= 2 increasing wavelengths >= 2 pixels, got {bands}")
@@ -210,11 +217,7 @@ def detail_energy_features(
     Returns:
         (B, F) float; a map without inner pixels gives the floor, -8.
     """
-    dims = {}
-    check_tensor("maps", maps, ("B", 3, "H", "W"), dims)
-    if mask is None:
-        mask = figure_of(maps)
-    check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
+    dims, mask = _checked_maps(maps, mask)
     q = torch.as_tensor(quantiles, dtype=maps.dtype)
     if not bool(((q > 0) & (q < 1)).all()):
         raise ValueError(f"quantiles: expected values in (0, 1), got {quantiles}")
