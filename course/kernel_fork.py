@@ -50,14 +50,12 @@ def _child(job: dict) -> None:
         results = []
         for cell in job["cells"]:
             printed.clear()
-            start = time.perf_counter()
             outcome = shell.run_cell(cell["source"], store_history=cell["history"])
             error = outcome.error_before_exec or outcome.error_in_exec
             results.append(
                 {
                     "stdout": "".join(printed),
                     "error": f"{type(error).__name__}: {error}" if error else None,
-                    "seconds": time.perf_counter() - start,
                 }
             )
         partial = job["result"] + ".part"
