@@ -23,7 +23,12 @@ are the feature volume's (16 channels) and the coarse normal, not the occupancy 
 last-layer features; the normal loss is on the surface points seen by the training views (gDNA
 samples 2000 scan points and finds them by root finding); 128 x 128 maps instead of 256 x 256;
 the discriminator sees the pixels that the fake and the real map both cover, since the
-course's coarse outlines are further from the scans' than gDNA's (``DetailRecipe.shared_figure``).
+course's coarse outlines are further from the scans' than gDNA's (``DetailRecipe.shared_figure``),
+and sees them high-passed (``DetailRecipe.high_pass``, :class:`DiscriminatorInput`): on the
+maps themselves a discriminator this size never leaves chance against the coarse maps; it
+learns for its first 300 steps before the field feels it (``DetailRecipe.warmup``: a field that
+starts at the coarse shape gives it nothing else to learn from) with R1 at StyleGAN2-ADA's rule
+of thumb for 128 x 128 maps in batches of 8 (gamma 0.4, gDNA's 10 is for 256 x 256).
 
 Legend: ``S`` subjects, ``I`` images (subject, view), ``P`` cached pixels of all images,
 ``M`` pixels of a batch, ``B`` batch of images, ``Z`` detail code size, ``C`` features.
@@ -39,7 +44,7 @@ from torch import nn
 from torch.nn.functional import normalize
 
 from . import adversarial as gan
-from ._checks import check_tensor
+from ._checks import check_number, check_tensor
 from .discriminator import STDDEV_GROUP, Discriminator
 from .distributed import ONE, Ranks
 from .encoding import PositionalEncoding
@@ -48,8 +53,9 @@ from .latent_codes import LatentCodes
 from .lbs import blend_transforms
 from .meshing import field_normals
 from .mlp import ImplicitMLP
-from .normals import BACKGROUND, aggregate_normals
+from .normals import BACKGROUND, aggregate_normals, figure_of
 from .rasterize import rasterize, view_rotation
+from .spectrum import gaussian_high_pass
 from .training import Checkpointed, check_finite, descend
 
 
@@ -255,7 +261,7 @@ def cosine_loss(fake: torch.Tensor, real: torch.Tensor, ranks: Ranks = ONE) -> t
     figure (a pixel off the figure holds BACKGROUND in every channel); 0 where none does. On
     several ``ranks``, this rank's share of the mean over all ranks' pixels
     (:meth:`~avatarlib.distributed.Ranks.mean_over`)."""
-    both = (fake != BACKGROUND).any(1) & (real != BACKGROUND).any(1)  # (B, H, W)
+    both = figure_of(fake) & figure_of(real)  # (B, H, W)
     cos = (normalize(fake, dim=1) * normalize(real, dim=1)).sum(1)
     return ranks.mean_over(1 - cos[both])
 
@@ -267,11 +273,14 @@ class DetailRecipe:
     steps: int = 2000
     batch: int = 8  # images a step [8 scans, one view each]
     lr: float = gan.LEARNING_RATE  # both networks [2e-3]
-    adversarial: float = 1.0  # weight of Eq. 6; 0 trains with Eq. 5 alone [1]
-    gamma: float = gan.GAMMA  # R1 [10]
+    adversarial: float = 0.2  # weight of Eq. 6; 0: Eq. 5 alone [1; at 1 here, more noise]
+    gamma: float = 0.4  # R1; StyleGAN2-ADA's rule 0.0002 x 128^2 / 8 [10 at 256^2]
     r1_every: int = gan.R1_EVERY  # [16]
     code_reg: float = 1e-3  # the detail codes' mean square [1e-3]
     shared_figure: bool = True  # D sees the pixels both maps cover, not the coarse outline [no]
+    high_pass: float = 2.0  # D sees the maps minus a blur of this many pixels; 0: the maps [0]
+    warmup: int = 300  # first steps: D learns, the field takes 1 - cos alone [0]
+    g_betas: tuple = (0.9, 0.999)  # the field's and codes' Adam; D's is (0, 0.99) [same]
     every: int = 100  # steps between checkpoints
 
 
@@ -290,11 +299,14 @@ def train_detail(
     ``configure_optimizers`` of the fine stage) on cached images: each step draws ``batch``
     images, the discriminator (none when ``recipe.adversarial`` is 0) takes one step on them and
     their fakes (Eq. 10, lazy R1), then the field and codes take one on Eq. 9: 1 - cos +
-    adversarial x Eq. 6 + code_reg x |z|^2. Adam (0, 0.99) for both.
+    adversarial x Eq. 6 + code_reg x |z|^2, without Eq. 6 during the first ``recipe.warmup``
+    steps. Adam ``recipe.g_betas`` for the field and codes, (0, 0.99) for the discriminator.
 
-    With ``recipe.shared_figure`` the discriminator sees both maps cut to the pixels both
-    cover (:func:`shared_figure`): the field cannot move the coarse outline, so a discriminator
-    that sees it would push the field to paint over outline errors instead of drawing detail.
+    The discriminator sees both maps as :class:`DiscriminatorInput` shows them: with
+    ``recipe.shared_figure`` cut to the pixels both cover (:func:`shared_figure`; the field
+    cannot move the coarse outline, so a discriminator that sees it would push the field to
+    paint over outline errors instead of drawing detail), with ``recipe.high_pass`` minus their
+    blur; R1 is taken on the real maps as it sees them.
 
     Under torchrun each rank renders its share of every batch (whole minibatch-deviation
     groups of the discriminator, :meth:`~avatarlib.distributed.Ranks.shard`) and the gradients
@@ -322,7 +334,8 @@ def train_detail(
     if recipe.adversarial > 0 and discriminator is None:
         raise ValueError("discriminator: needed when recipe.adversarial > 0")
     discriminator = discriminator if recipe.adversarial > 0 else None  # no D steps without Eq. 6
-    parts = _trained_parts(field, codes, discriminator, recipe.lr)
+    shown = DiscriminatorInput(real, recipe)
+    parts = _trained_parts(field, codes, discriminator, recipe)
     g_opt, d_opt = parts["g_opt"], parts.get("d_opt")
     config = {"model": "NormalField", **vars(recipe), "steps": None, "seed": seed}
     generator = torch.Generator().manual_seed(seed)
@@ -333,15 +346,14 @@ def train_detail(
         batch = torch.randint(images, (recipe.batch,), generator=generator, device=generator.device)
         batch = batch[mine]
         fake = render_normal_maps(field, cache, batch, codes.codes)
-        shown_real, shown_fake = (
-            shared_figure(real[batch], fake) if recipe.shared_figure else (real[batch], fake)
-        )
+        shown_real, shown_fake = shown(real[batch], fake)
         logs = _discriminator_step(discriminator, d_opt, shown_real, shown_fake, step, recipe)
         normal = cosine_loss(fake, real[batch], run.ranks)
         loss = normal + recipe.code_reg * codes.regulariser(cache.image_subject[batch])
         if discriminator is not None:
             g_adv = _adversarial_loss(discriminator, shown_fake)
-            loss = loss + recipe.adversarial * g_adv
+            if step >= recipe.warmup:
+                loss = loss + recipe.adversarial * g_adv
             logs["g"] = g_adv.item()
         total, normal, *values = run.ranks.mean([loss.item(), normal.item(), *logs.values()])
         logs = dict(zip(logs, values))  # the whole batch's, on every rank
@@ -352,28 +364,60 @@ def train_detail(
     return run.history
 
 
+class DiscriminatorInput:
+    """What the discriminator sees of a real map and a fake one (B, 3, H, W) each.
+
+    With ``recipe.shared_figure``, both cut to the pixels both cover (:func:`shared_figure`).
+    With ``recipe.high_pass`` sigma > 0, both minus their blur over the figure
+    (:func:`avatarlib.spectrum.gaussian_high_pass`), times one gain that gives the training
+    maps' residual unit standard deviation: the wrinkles, 4 to 8 pixels a period, are most of
+    what is left, while pose, view and the shading of the limbs, which vary far more from map to
+    map than the wrinkles do, are taken away. On whole maps a discriminator stays at chance
+    against the coarse maps however it is trained; on the residual it tells them apart on new
+    people within a few hundred steps (``python -m pipeline.detail_audit --part ladder``).
+    """
+
+    def __init__(self, real: torch.Tensor, recipe: DetailRecipe):
+        """real: (I, 3, H, W) all training maps, for the gain."""
+        self.shared, self.sigma, self.gain = recipe.shared_figure, recipe.high_pass, 1.0
+        check_number("recipe.high_pass", self.sigma, 0.0)
+        if self.sigma > 0:
+            residual = gaussian_high_pass(real, figure_of(real), self.sigma)
+            self.gain = 1.0 / float(residual[figure_of(real)[:, None].expand_as(residual)].std())
+
+    def __call__(self, real: torch.Tensor, fake: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.shared:
+            real, fake = shared_figure(real, fake)
+        if self.sigma > 0:
+            real, fake = (
+                self.gain * gaussian_high_pass(m, figure_of(m), self.sigma) for m in (real, fake)
+            )
+        return real, fake
+
+
 def shared_figure(real: torch.Tensor, fake: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Normal maps real and fake (B, 3, H, W) with every pixel that is not on the figure in both
     set to the background."""
     check_tensor("real", real, ("B", 3, "H", "W"))
     check_tensor("fake", fake, tuple(real.shape))
-    both = ((real != BACKGROUND).any(1) & (fake != BACKGROUND).any(1))[:, None]
+    both = (figure_of(real) & figure_of(fake))[:, None]
     return torch.where(both, real, BACKGROUND), torch.where(both, fake, BACKGROUND)
 
 
 def _trained_parts(
-    field: NormalField, codes: LatentCodes, discriminator: Discriminator | None, lr: float
+    field: NormalField, codes: LatentCodes, discriminator: Discriminator | None, recipe
 ) -> dict:
-    """The parts a run trains and saves: the field and codes with their Adam (0, 0.99) at
-    ``lr``, and the discriminator with its own unless it is None."""
-    adam = lambda parameters: torch.optim.Adam(parameters, lr=lr, betas=gan.ADAM_BETAS)
+    """The parts a run trains and saves: the field and codes with their Adam (``g_betas``),
+    and the discriminator with its own (0, 0.99) unless it is None, both at ``lr``."""
+    adam = lambda parameters, betas: torch.optim.Adam(parameters, lr=recipe.lr, betas=betas)
     parts = {
         "field": field,
         "codes": codes,
-        "g_opt": adam([*field.parameters(), *codes.parameters()]),
+        "g_opt": adam([*field.parameters(), *codes.parameters()], tuple(recipe.g_betas)),
     }
     if discriminator is not None:
-        parts.update(discriminator=discriminator, d_opt=adam(discriminator.parameters()))
+        d_opt = adam(discriminator.parameters(), gan.ADAM_BETAS)
+        parts.update(discriminator=discriminator, d_opt=d_opt)
     return parts
 
 

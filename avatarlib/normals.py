@@ -22,6 +22,11 @@ from .lbs import blend_transforms
 BACKGROUND = 1.0  # the value of a normal map off the figure, in every channel (gDNA's val_pad)
 
 
+def figure_of(maps: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) bool: the pixels of normal maps (B, 3, H, W) that are not the background."""
+    return (maps != BACKGROUND).any(1)
+
+
 def skin_normals(normals: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
     """Unit posed normals (B, N, 3) of rest-pose normals (B, N, 3) with weights (B, N, J) or
     (N, J) under bones (B, J, 4, 4). A zero normal stays zero; a singular blended transform is

@@ -17,6 +17,8 @@ Legend: ``B`` maps, ``H`` = ``W`` map side.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch.nn import functional as F
 
@@ -96,6 +98,35 @@ def high_pass(maps: torch.Tensor, mask: torch.Tensor, size: int = 5):
     mean = box(x) / box(m).clamp_min(1e-6)
     inner = box(m)[:, 0] > 1 - 1e-6
     return ((x - mean) * inner[:, None]).movedim(1, -1), inner
+
+
+def gaussian_high_pass(maps: torch.Tensor, mask: torch.Tensor, sigma: float = 2.0) -> torch.Tensor:
+    """Detail of images (B, C, H, W) on a figure mask (B, H, W) bool: the maps minus their
+    Gaussian blur of ``sigma`` pixels taken over the figure alone (a normalised convolution, so
+    the background does not bleed into the outline), zero off the figure; differentiable.
+
+    :func:`high_pass`'s box keeps only the pixels whose box lies on the figure, for measuring;
+    this one keeps every figure pixel, for a network to look at (gDNA's detail discriminator
+    looks at the residual, :class:`avatarlib.gdna_detail.DetailRecipe`'s ``high_pass``).
+    """
+    dims = {}
+    check_tensor("maps", maps, ("B", "C", "H", "W"), dims)
+    check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
+    check_number("sigma", sigma, 0.0, strict=True)
+    radius = math.ceil(3 * sigma)
+    x = torch.arange(-radius, radius + 1, dtype=maps.dtype, device=maps.device)
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    g = g / g.sum()
+
+    def blur(t):  # separable, reflected at the image border
+        c = t.shape[1]
+        t = F.pad(t, (radius,) * 4, mode="reflect")
+        t = F.conv2d(t, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+        return F.conv2d(t, g.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
+
+    m = mask[:, None].to(maps.dtype)
+    smooth = blur(maps * m) / blur(m).clamp_min(1e-6)
+    return (maps - smooth) * m
 
 
 def vertical_power_spectrum(

@@ -42,9 +42,9 @@ def _step_parts(model, codes, repeats: int) -> dict:
     out["discriminator_s"] = median_time(discriminator_pass, repeats)
     out["r1_s"] = median_time(lambda: gan.r1_penalty(D, real[batch]).backward(), repeats)
     out["r1_per_step_s"] = out["r1_s"] / gan.R1_EVERY
-    for name, weight in (("step_adversarial_s", 1.0), ("step_cosine_s", 0.0)):
+    for name, weight in (("step_adversarial_s", DetailRecipe.adversarial), ("step_cosine_s", 0.0)):
         steps = 2 * gan.R1_EVERY
-        recipe = DetailRecipe(steps=steps, adversarial=weight)
+        recipe = DetailRecipe(steps=steps, adversarial=weight, warmup=0)  # Eq. 6 from step 0
         start = time.perf_counter()
         train_detail(field, detail_codes, D, cache, real, recipe, progress=False)
         out[name] = (time.perf_counter() - start) / steps

@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--checkpoint", default=None, help="the coarse model to evaluate (default: the shipped one)"
     )
-    _training_command(
+    detail = _training_command(
         sub,
         "detail",
         "train the detail stage (normal field) on the shipped "
@@ -156,12 +156,26 @@ def build_parser() -> argparse.ArgumentParser:
         ("adversarial", "cosine"),
         "gdna_detail.pt and gdna_detail_cosine.pt",
     )
+    detail.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="of the initialisation, codes and batches; seed S > 0 writes gdna_detail_seedS.pt",
+    )
     ablation = sub.add_parser(
         "ablation",
         help="gDNA supp. Fig. 9 in miniature: coarse normals, "
         "detail without and with the adversarial loss",
     )
     ablation.add_argument("--out", default="out")
+    for variant in ("adversarial", "cosine"):
+        ablation.add_argument(
+            f"--{variant}",
+            nargs="+",
+            default=None,
+            metavar="PATH",
+            help=f"{variant} detail models to score in place of the shipped ones (one a training)",
+        )
     ag3d = _training_command(
         sub,
         "ag3d",
@@ -335,9 +349,10 @@ def _detail(args) -> None:
             recipe,
             work,
             device=args.device,
+            seed=args.seed,
         )
         if ranks.main:
-            out = _in_folder(detail.CHECKPOINTS[variant], args.out)
+            out = _in_folder(detail.checkpoint(variant, args.seed), args.out)
             detail.save(out, field, codes, history)
             os.remove(work)
             print(f"wrote {out}" + _on_ranks(ranks))
@@ -421,7 +436,8 @@ def _feature_net_sanity(args) -> None:
 def _ablation(args) -> None:
     from .detail_ablation import write_ablation
 
-    print(write_ablation(args.out))
+    files = {k: getattr(args, k) for k in ("adversarial", "cosine") if getattr(args, k)}
+    print(write_ablation(args.out, files))
 
 
 COMMANDS = {

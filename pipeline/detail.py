@@ -52,6 +52,15 @@ CHECKPOINTS = {
     "cosine": os.path.join(CHECKPOINTS_DIR, "gdna_detail_cosine.pt"),
     "adversarial": os.path.join(CHECKPOINTS_DIR, "gdna_detail.pt"),
 }
+# The training seeds shipped: seed 0 is the model above, the others measure the spread between
+# trainings (``python -m pipeline ablation``).
+TRAINING_SEEDS = (0, 1)
+
+
+def checkpoint(variant: str, seed: int = 0) -> str:
+    """The shipped file of ``variant`` ("cosine" or "adversarial") trained with ``seed``."""
+    path = CHECKPOINTS[variant]
+    return path if seed == 0 else path.replace(".pt", f"_seed{seed}.pt")
 
 
 def build(seed: int = 0) -> tuple[NormalField, Discriminator]:
@@ -169,6 +178,7 @@ def train(
     work: str | None = None,
     progress: bool = True,
     device: torch.device | str = "cpu",
+    seed: int = 0,
 ):
     """Train a detail model on the shipped coarse model.
 
@@ -180,6 +190,7 @@ def train(
         progress: show progress bars.
         device: where to train (:mod:`pipeline.devices`); the caches, built on the CPU, move
             there.
+        seed: of the networks' initialisation, the detail codes' and the batches.
 
     Returns:
         tuple: the :class:`~avatarlib.gdna_detail.NormalField`, its
@@ -191,7 +202,7 @@ def train(
     with ranks.main_first():  # rank 0 builds the missing caches; the others then read them
         cache = population_cache(model, codes, subjects, progress=progress and ranks.main)
         real = real_maps(subjects, progress=progress and ranks.main)
-    field, discriminator = (part.to(device) for part in build())
+    field, discriminator = (part.to(device) for part in build(seed))
     detail_codes = LatentCodes(subjects, DETAIL_DIM).to(device)
     recipe = recipe if adversarial else dataclasses.replace(recipe, adversarial=0.0)
     history = train_detail(
@@ -203,6 +214,7 @@ def train(
         recipe,
         work,
         progress,
+        seed,
     )
     return field, detail_codes, history
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import time
 
@@ -40,7 +39,7 @@ from avatarlib import adversarial as gan
 from avatarlib.discriminator import Discriminator
 from avatarlib.gdna_detail import shared_figure
 from avatarlib.normals import BACKGROUND
-from avatarlib.spectrum import high_pass
+from avatarlib.spectrum import gaussian_high_pass, high_pass
 from data_synth import normal_maps
 
 from . import coarse
@@ -226,19 +225,6 @@ def metric_audit(held: dict, train: dict | None = None, splits: int = 5) -> dict
 
 
 # --- 3. the discriminator ladder -----------------------------------------------------------
-
-
-def masked_high_pass(maps: torch.Tensor, sigma: float = 2.0, gain: float = 1.0) -> torch.Tensor:
-    """Maps (B, 3, H, W) minus their Gaussian blur (``sigma`` pixels) taken over the figure only
-    (normalised convolution, so the background does not bleed in), times ``gain``; 0 off the
-    figure."""
-    from kornia.filters import gaussian_blur2d
-
-    m = figure_of(maps)[:, None].to(maps.dtype)
-    k = 2 * math.ceil(3 * sigma) + 1
-    blur = lambda t: gaussian_blur2d(t, (k, k), (sigma, sigma))
-    smooth = blur(maps * m) / blur(m).clamp_min(1e-6)
-    return (maps - smooth) * m * gain
 
 
 def crude_maps(cache, seed: int = 0) -> torch.Tensor:
@@ -513,9 +499,9 @@ def rung_data(name: str, sets: dict, crude: torch.Tensor | None = None) -> dict:
     r, f = shared_figure(real, fake_of) if rung.shared else (real, fake_of)
     corners = patch_corners(r, f) if "patches" in rung.input else None
     if rung.input in ("high_pass", "high_pass_patches"):
-        residual = masked_high_pass(r[train_idx])
+        residual = gaussian_high_pass(r[train_idx], figure_of(r[train_idx]))
         gain = 1 / float(residual[figure_of(r[train_idx])[:, None].expand_as(residual)].std())
-        r, f = masked_high_pass(r, gain=gain), masked_high_pass(f, gain=gain)
+        r, f = (gain * gaussian_high_pass(m, figure_of(m)) for m in (r, f))
     elif rung.input == "paired":
         on = (figure_of(real) & figure_of(fake_of) & figure_of(coarse_maps))[:, None]
         keep = lambda maps: torch.where(on, maps, BACKGROUND)

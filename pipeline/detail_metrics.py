@@ -10,7 +10,7 @@ import torch
 
 from avatarlib._checks import check_tensor
 from avatarlib.frechet import frechet_distance
-from avatarlib.normals import BACKGROUND
+from avatarlib.normals import BACKGROUND, figure_of
 from avatarlib.spectrum import band_power, high_pass, peak_wavelength, radial_power_spectrum
 from data_synth import normal_maps
 
@@ -28,9 +28,7 @@ def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> f
     """Banding of normal maps fake (B, 3, H, W) against real ones of the same people: the ratio
     of their vertical detail power within 10 % of ``frequency`` (cycles a pixel;
     :func:`avatarlib.spectrum.band_power`), each on its own figure."""
-    power = lambda maps: band_power(
-        maps.permute(0, 2, 3, 1), (maps != BACKGROUND).any(1), frequency
-    )
+    power = lambda maps: band_power(maps.permute(0, 2, 3, 1), figure_of(maps), frequency)
     return power(fake) / power(real)
 
 
@@ -78,11 +76,6 @@ def detail_wavelengths(maps: torch.Tensor, base: torch.Tensor) -> tuple[float, f
 DETAIL_BANDS = (2.0, 2.0 * 2**0.5, 4.0, 4.0 * 2**0.5, 8.0, 8.0 * 2**0.5, DETAIL_BAND)
 # The band the wrinkles live in (pixels a period), for the cue audit.
 WRINKLE_BAND = (4.0, 8.0)
-
-
-def figure_of(maps: torch.Tensor) -> torch.Tensor:
-    """(B, H, W) bool: the pixels of normal maps (B, 3, H, W) that are not the background."""
-    return (maps != BACKGROUND).any(1)
 
 
 def _checked_maps(maps: torch.Tensor, mask: torch.Tensor | None) -> tuple[dict, torch.Tensor]:

@@ -81,6 +81,7 @@ from torch.nn import functional as F
 from avatarlib.frechet import FeatureNet
 from avatarlib.gdna_detail import (
     DetailRecipe,
+    DiscriminatorInput,
     camera_normals,
     cosine_loss,
     normal_consistency,
@@ -100,7 +101,7 @@ from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
 from pipeline import coarse, feature_net
 from pipeline import detail as stage
-from pipeline.detail_metrics import DETAIL_BAND, detail_spectrum
+from pipeline.detail_metrics import DETAIL_BAND, detail_energy_features, detail_spectrum
 
 OUT = "out/ch05"
 os.makedirs(OUT, exist_ok=True)
@@ -480,9 +481,11 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 # are trained; the coarse geometry is frozen (gDNA's `configure_optimizers`). A step:
 #
 # 1. draw 8 cached images (a person and a view each) and paint their fake maps;
-# 2. one discriminator step: $L_D$ on the real and fake maps, plus lazy R1;
-# 3. one step of the field and codes on $1 - \cos$ (pixels both maps see) $+ L_G +
-#    10^{-3} |z_{detail}|^2$ (gDNA supp. Eq. 9). Adam, betas (0, 0.99), learning rate 2e-3.
+# 2. one discriminator step: $L_D$ on the real and fake maps as it sees them (below: high-passed),
+#    plus lazy R1; Adam, betas (0, 0.99), learning rate 2e-3;
+# 3. one step of the field and codes on $1 - \cos$ (pixels both maps see) $+ \lambda L_G +
+#    10^{-3} |z_{detail}|^2$ (gDNA supp. Eq. 9; $\lambda$ is `DetailRecipe.adversarial`, and
+#    0 during the discriminator's warm-up); Adam, betas (0.9, 0.999), as gDNA's code.
 #
 # | | gDNA | this course |
 # |---|---|---|
@@ -612,7 +615,11 @@ check("gan_step", detail_gan_step)
 # Your step at work: a short run of the library's `train_detail`, and the same run with your
 # `detail_gan_step` (and your `gan_losses` and `r1_penalty`), from the same weights and on the
 # same batches. Below, the generator paints the field's normals into the batch's cached views,
-# and both maps are cut to the pixels both cover, as the library does.
+# and the discriminator sees both maps as the library shows them (`DiscriminatorInput`: cut to
+# the pixels both cover, then high-passed, section 4 says why), so `paint_fakes` returns what
+# the discriminator sees and keeps the maps themselves for the cosine loss. The library's
+# recipe lets the discriminator learn alone for its first 300 steps (`DetailRecipe.warmup`);
+# this short run turns the adversarial loss on from the first step, as your function does.
 
 # %% tags=["experiment"]
 cache = stage.population_cache(model, codes, SUBJECTS, progress=not FAST)
@@ -620,22 +627,25 @@ field, discriminator = stage.build()
 assert field.encoding.frequencies == levels
 short_codes = LatentCodes(SUBJECTS, stage.DETAIL_DIM)
 mine = copy.deepcopy((field, short_codes, discriminator))  # the same start for your run
-recipe = DetailRecipe(steps=2 if FAST else 33, batch=4 if FAST else 8)  # R1 at 0, 16, 32
+recipe = DetailRecipe(steps=2 if FAST else 33, batch=4 if FAST else 8, warmup=0)  # R1: 0, 16, 32
 start = time.time()
 history = train_detail(field, short_codes, discriminator, cache, real_all, recipe, progress=False)
 library_time = time.time() - start
 
 my_field, my_codes, my_discriminator = mine
-adam = lambda parameters: torch.optim.Adam(parameters, lr=recipe.lr, betas=(0.0, 0.99))
-g_opt = adam([*my_field.parameters(), *my_codes.parameters()])
-d_opt = adam(my_discriminator.parameters())
-shown_real = shared_figure(real_all, stage.all_maps(None, cache))[0]  # the coarse outline's
+adam = lambda parameters, betas: torch.optim.Adam(parameters, lr=recipe.lr, betas=betas)
+g_opt = adam([*my_field.parameters(), *my_codes.parameters()], recipe.g_betas)  # (0.9, 0.999)
+d_opt = adam(my_discriminator.parameters(), (0.0, 0.99))
+shown = DiscriminatorInput(real_all, recipe)
+shown_real = shown(real_all, stage.all_maps(None, cache))[0]  # within the coarse outline
+painted = {}
 
 
 def paint_fakes(batch):
-    """The field's normal maps of cached images `batch`, cut to the real maps' figure."""
-    fake = render_normal_maps(my_field, cache, batch, my_codes.codes)
-    return shared_figure(real_all[batch], fake)[1]
+    """What the discriminator sees of the field's normal maps of cached images `batch`; the
+    maps themselves are kept in `painted` for the cosine loss."""
+    painted["maps"] = render_normal_maps(my_field, cache, batch, my_codes.codes)
+    return shown(real_all[batch], painted["maps"])[1]
 
 
 batches = torch.Generator().manual_seed(0)  # train_detail's (its seed)
@@ -645,7 +655,8 @@ for step in range(recipe.steps):
     batch = torch.randint(len(real_all), (recipe.batch,), generator=batches)
     subjects = cache.image_subject[batch]
 
-    def cosine_and_codes(fake):
+    def cosine_and_codes(shown_fake):  # on the maps themselves, not what the discriminator sees
+        fake = painted["maps"]
         return cosine_loss(fake, real_all[batch]) + recipe.code_reg * my_codes.regulariser(subjects)
 
     logs = detail_gan_step(
@@ -684,7 +695,94 @@ print(f"the two fields' weights after the run differ by at most {max(gaps):.1e}"
 # $10^{-7}$. Later the two runs drift apart, and that is no sign of a bug: two runs of the
 # library itself differ in the last bits (sums over threads are not reproducible to the bit),
 # and a GAN's two players amplify any difference, step after step. A step that disagrees from
-# the start is a bug. The shipped runs' curves:
+# the start is a bug.
+#
+# **What the discriminator is shown.** The course's first detail runs showed the discriminator
+# the maps themselves, as gDNA does, and its loss never left chance in 2000 steps: on whole
+# maps, pose, view, body shape and the shading of the limbs vary far more from one map to the
+# next than the wrinkles change a map, and a small discriminator on a few thousand maps does
+# not find the faint texture among them. The same maps minus their blur over the figure (a
+# high-pass, `avatarlib.spectrum.gaussian_high_pass`, sigma 2 pixels, times one gain that gives
+# the real residual unit spread) keep the wrinkles and little else. The cell below trains two
+# copies of the detail discriminator against fixed fakes, the coarse shape's maps, on this
+# notebook's first people, with your `gan_losses` and `r1_penalty`, and scores each on the
+# last quarter of the people, whom it never saw: one on the maps as they are (both cut to the
+# pixels both cover), one on the same maps high-passed, as `DiscriminatorInput` shows them.
+# (`python -m pipeline.detail_audit --part ladder` climbs a longer ladder of such variants on
+# all 64 people, `out/detail_audit.md`.)
+
+# %% tags=["experiment"]
+coarse_all = stage.all_maps(None, cache)
+held_people = max(1, SUBJECTS // 4)
+train_images = torch.arange((SUBJECTS - held_people) * 18)
+held_images = torch.arange(len(train_images), SUBJECTS * 18)
+ladder_steps = 4 if FAST else 150
+
+
+def held_out_accuracy(shown_pair, steps, seed=0):
+    """(step, held-out accuracy) every 25 steps of the detail discriminator trained on the
+    training images of shown_pair = (real, fake) maps (N, 3, H, W) as it sees them."""
+    real, fake = shown_pair
+    torch.manual_seed(seed)
+    _, d = stage.build(seed)
+    d_opt = torch.optim.Adam(d.parameters(), lr=recipe.lr, betas=(0.0, 0.99))
+    batches, curve = torch.Generator().manual_seed(seed), []
+    for step in range(steps + 1):
+        if step % 25 == 0 or step == steps:
+            with torch.no_grad():
+                right = torch.cat([d(real[held_images]) > 0, d(fake[held_images]) < 0])
+            curve.append((step, right.float().mean().item()))
+        if step == steps:
+            break
+        b = train_images[torch.randint(len(train_images), (8,), generator=batches)]
+        loss = gan_losses(d(real[b]), d(fake[b]))[0]
+        if step % recipe.r1_every == 0:
+            loss = loss + recipe.gamma / 2 * recipe.r1_every * r1_penalty(d, real[b])
+        d_opt.zero_grad()
+        loss.backward()
+        d_opt.step()
+    return curve
+
+
+views_of = {
+    "whole maps": shared_figure(real_all, coarse_all),
+    "high-passed": DiscriminatorInput(real_all, recipe)(real_all, coarse_all),
+}
+curves = {name: held_out_accuracy(pair, ladder_steps) for name, pair in views_of.items()}
+fig, axes = plt.subplots(1, 3, figsize=(11, 3), gridspec_kw={"width_ratios": [1.3, 1, 1]})
+for name, curve in curves.items():
+    axes[0].plot(*zip(*curve), marker=".", label=name)
+    print(f"{name}: held-out accuracy after {curve[-1][0]} steps {curve[-1][1]:.2f}")
+rule = 0.0002 * real_all.shape[-1] ** 2 / stage.RECIPE.batch  # StyleGAN2-ADA's R1 rule of thumb
+print(f"R1: gamma {recipe.gamma} (the rule of thumb 0.0002 x side^2 / batch = {rule:.2f})")
+axes[0].axhline(0.5, color="k", lw=0.5, ls="--")
+axes[0].set(xlabel="discriminator steps", ylabel="held-out accuracy", title="real vs coarse")
+axes[0].legend(fontsize=8)
+k = held_images[0]
+for ax, (name, maps) in zip(
+    axes[1:],
+    (
+        ("real, high-passed", views_of["high-passed"][0]),
+        ("coarse, high-passed", views_of["high-passed"][1]),
+    ),
+):
+    ax.imshow(maps[k].abs().sum(0).clamp(max=3), cmap="magma")
+    ax.set_title(name, fontsize=9)
+    ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# Read the printed accuracies against chance, 0.5 (dashed): on the whole maps the
+# discriminator stays near it, on the high-passed maps it tells real from coarse on people it
+# never saw. The two pictures show why: what is left after the high-pass is the texture of the
+# surface, the real clothes' folds against the coarse shape's faint horizontal bands (the
+# feature volume's cells, `python -m pipeline evaluate` measures them as `banding_ratio`). The
+# library's recipe shows its
+# discriminator the high-passed maps, lets it learn for 300 steps before the field feels it
+# (`DetailRecipe.warmup`: the field starts at the coarse maps, the fakes it is to learn from),
+# and uses R1 at StyleGAN2-ADA's rule of thumb for its map size and batch (`DetailRecipe.gamma`,
+# printed above; gDNA's 10 is for 256 x 256 maps and a wider network, and slows learning on
+# these, `out/detail_audit.md`). The shipped runs' curves:
 
 # %% tags=["experiment"]
 shipped = {name: stage.load(path) for name, path in stage.CHECKPOINTS.items()}
@@ -699,6 +797,7 @@ h = shipped["adversarial"][2]
 axes[1].plot(smooth([x["d"] for x in h]), lw=0.8, label="L_D")
 axes[1].plot(smooth([x["g"] for x in h]), lw=0.8, label="L_G")
 axes[1].axhline(2 * math.log(2), color="k", lw=0.5, ls="--")
+axes[1].axvline(stage.RECIPE.warmup, color="k", lw=0.5, ls=":")  # the end of the warm-up
 axes[1].set_title("shipped adversarial run (dashed: L_D at chance)")
 axes[1].legend(fontsize=8)
 axes[2].plot([x["r1"] for x in h if "r1" in x], lw=0.8)
@@ -710,19 +809,19 @@ for key, name in (("d", "L_D"), ("g", "L_G")):
 print(f"at chance: L_D = 2 log 2 = {2 * math.log(2):.3f}, L_G = log 2 = {math.log(2):.3f}")
 
 # %% [markdown]
-# Read the printed means against their values at chance. In the shipped run the discriminator's
-# loss never left chance, and the generator's stayed at $\log 2$: the discriminator sees the
-# fakes and the reals cut to the pixels both cover, so the silhouette gives nothing away, and it
-# did not learn to tell the rest apart in 2000 steps. It is not broken: the same network learns
-# within 60 steps to tell real maps from their silhouettes (`tests/test_detail_stage.py`). What
-# is left to see once the outline is gone, the wrinkles' faint texture on a coarse shape that is
-# already close, is a much weaker signal, and a discriminator that learns it at this size is an
-# open question of the course. Its gradients still reach the field, and nudge it away from the
-# cosine loss's average. Now the three kinds of normals on two training people, whole and on the
-# torso. The real wrinkles are waves 7 to 12 cm long, 4 to 7 pixels a period (section 2). Look
-# at the skirt and the trousers: the cosine field smooths the coarse shape, the adversarial
-# field draws waves across the clothes, like the real ones but not in their places (the cosine
-# loss asks for the real ones' places, and can only get them on average).
+# Read the printed means against their values at chance. In the shipped run the
+# discriminator's loss falls well below chance during the warm-up (dotted), when only it
+# learns; once the field feels it, the field's texture pulls it back towards chance, and over
+# the rest of the run the two settle into a game: $L_D$ below chance and $L_G$ above $\log 2$,
+# neither player winning outright, which is what a working GAN looks like. The cosine loss
+# jumps when the adversarial loss comes on and then recovers only partly: the field now draws
+# a texture the cosine loss cannot ask for (a wrinkle's place is not predictable), and pays
+# for it in consistency with the real maps (section 7 measures it). Now the three kinds of
+# normals on two training people, whole and on the torso. The real wrinkles are waves 7 to
+# 12 cm long, 4 to 7 pixels a period (section 2). Look at the skirt and the trousers: the
+# cosine field smooths the coarse shape, the adversarial field draws waves across the clothes,
+# like the real ones but not in their places (the cosine loss asks for the real ones' places,
+# and can only get them on average).
 
 # %% tags=["experiment"]
 fields = {"coarse": (None, None)}
@@ -854,21 +953,27 @@ check("frechet", frechet_distance)
 
 # %% [markdown]
 # The features: FID uses an Inception network trained on ImageNet, which cannot be downloaded
-# here and knows photographs, not normal maps. Two stand-ins, and the table shows what each
+# here and knows photographs, not normal maps. Three stand-ins, and the table shows what each
 # sees:
 #
+# - **detail energy** (`pipeline.detail_metrics.detail_energy_features`, the course's detail
+#   metric `detail_distance`): per map, the log of five quantiles, over the figure, of the
+#   squared high-pass of the normals at two scales (3 x 3 and 5 x 5 boxes). Ten numbers a map,
+#   made to read the texture of the cloth between the strong edges (hems, limbs, the face),
+#   which the wrinkles raise several times;
 # - `avatarlib.frechet.FeatureNet`, a fixed random network on the maps' high-pass residual
-#   inside the figure (its docstring says why): built to look at surface detail;
+#   inside the figure (its docstring says why), which this chapter used before;
 # - the world's feature network (`pipeline.feature_net`, whose siblings chapter 6 uses on
 #   pictures): trained on 512 other people's maps to read their bottom garment, sleeves, hair,
 #   body shape, pose and view. It sees what its labels need; the clothes' wrinkles are not
-#   among them (the world's wrinkles vary too little between people to learn, the module's
-#   docstring says how that was tried).
+#   among them.
 #
 # The sets: new people (codes sampled for both stages, in the body shapes and poses of training
 # scans) against the training people's real maps; and, for scale, held-out real people against
 # the same, as they are and with their clothes' wrinkles smoothed away (the same scans, their
-# surface found without the wrinkles): what a metric of detail must tell apart.
+# surface found without the wrinkles): what a metric of detail must tell apart. The floor, the
+# held-out real people's distance, is what "as close as real" reads: each entry is printed
+# with its ratio to it.
 
 # %% tags=["experiment"]
 reading = feature_net.load()[1]["scan_normals"]
@@ -878,6 +983,7 @@ print(
     f"{reading['bottom']['chance']:.2f}), joints within {reading['joints_px']:.1f} pixels"
 )
 metrics = {
+    "detail energy": detail_energy_features,
     "random high-pass": FeatureNet(),
     "world": lambda maps: feature_net.features("scan_normals", maps),
 }
@@ -911,8 +1017,10 @@ table = {
     for name, (maps, _) in sets.items()
 }
 floor = table["real, held-out people"]
-print("| normals | FD, random high-pass (x floor) | FD, world (x floor) | NC, training people |")
-print("|---|---|---|---|")
+print(
+    "| normals | " + " | ".join(f"FD, {k} (x floor)" for k in metrics) + " | NC, training people |"
+)
+print("|---|---|---|---|---|")
 for name, fd in table.items():
     nc = sets[name][1]
     print(
@@ -920,36 +1028,38 @@ for name, fd in table.items():
         + " | ".join(f"{fd[k]:.3g} ({fd[k] / floor[k]:.1f})" for k in metrics)
         + f" | {'-' if nc is None else f'{nc:.4f}'} |"
     )
-order = sorted(fields, key=lambda name: table[name]["random high-pass"])
-print("closest to the real maps on the high-pass features, first to last:", ", ".join(order))
+for k in metrics:
+    order = sorted(fields, key=lambda name: table[name][k])
+    print(f"closest to the real maps on {k}, first to last: " + ", ".join(order))
 
 # %% [markdown]
 # Read the table row by row against the floor (held-out real people, 1.0 in each column):
 #
-# - **Without wrinkles.** A metric of detail must put the smoothed real maps above the floor.
-#   `python -m pipeline ablation` measures it on 32 held-out people (`out/gdna_ablation.md`):
-#   the high-pass features do, and the world's network puts them at the floor. A metric can
-#   only see what its features were made to see, and the world's network was made to read
-#   garments and poses. With this notebook's few people the floor is itself noisy (fast mode's
-#   2 people can put the smoothed maps below it).
+# - **Without wrinkles.** A metric of detail must put the smoothed real maps far above the
+#   floor. The detail energy does; the random high-pass network barely moves, and the world's
+#   network puts them at the floor. A metric can only see what its features were made to see.
+#   `python -m pipeline.detail_audit --part metric` measures the detail energy's separation on
+#   32 held-out people, with blurred and noised maps beside (`out/detail_audit.md`). With this
+#   notebook's few people the floor is itself noisy (fast mode's 2 people can put the smoothed
+#   maps below it).
 # - **The three normals.** gDNA's ablation (supp. Fig. 9) finds the adversarial detail closest
-#   to real scans, before the coarse shape and the cosine-only detail; the last line printed is
-#   the order on this notebook's people, on the high-pass features. `python -m pipeline ablation` (24 new people;
-#   its values in `out/gdna_ablation.md`) reproduces gDNA's order on the training people: on
-#   the high-pass features the adversarial detail is closest to their real maps, then the
-#   coarse shape, then the cosine-only detail. On new people it does not: the coarse shape is
-#   closest, then the adversarial detail, then the cosine-only one. The field's texture,
-#   learned on 64 people under a discriminator that stayed at chance, is less like real
-#   wrinkles on shapes it has not seen.
-#   Normal consistency on the training people: the cosine loss fixes the coarse shape's errors
-#   where they are predictable (skirts) and raises it most, and the adversarial loss trades
-#   some of that away for its texture.
+#   to real scans, before the coarse shape and the cosine-only detail; the last lines printed
+#   are the order on this notebook's people on each metric. `python -m pipeline ablation`
+#   measures the same on the detail energy with 24 new people, three samplings and two
+#   trainings of each model, and reads an order only where a gap exceeds twice the spread
+#   between seeds (`out/gdna_ablation.md`). It finds gDNA's order on the training people. On
+#   new people the spread between samplings of people is as large as the gaps, and paired on
+#   the same people the coarse shape comes first in every pair, then the adversarial detail,
+#   then the cosine-only one: the field's texture, learned on 64 people in 2000 steps, carries
+#   more energy at the finest scales than real cloth on shapes it has not seen (the same
+#   happens with the training people's own detail codes, so the sampled codes are not the
+#   cause).
+# - **Normal consistency** on the training people: the cosine loss fixes the coarse shape's
+#   errors where they are predictable (skirts) and raises it most; the adversarial loss trades
+#   that away, and more, for its texture. Wrinkles drawn in the wrong places cost consistency
+#   twice: the real ones are missing, and the drawn ones are where none are.
 # - **On the world's features** the three normals sit close together: the same bodies, poses
 #   and garments, which is all it reads.
-#
-# `python -m pipeline ablation` measures the same table with all 64 training people, 24 new
-# ones and 32 held-out ones, and adds blurred, noised and silhouette-only real maps
-# (`out/gdna_ablation.json`).
 #
 # What does each detail model add to the coarse shape, and at which wavelengths? The radial
 # power spectrum of section 2, now of the detail model's maps minus the coarse shape's on the
@@ -980,12 +1090,13 @@ plt.show()
 # %% [markdown]
 # Read the printed peaks. Within the detail band the adversarial field's peak should sit near
 # the scans' wrinkles, and the cosine field's has no such peak to find: it smooths, and within
-# the band its spectrum is nearly flat. Over the whole spectrum a detail model's peak is a
-# correction of the coarse shape, far longer than any wrinkle. `python -m pipeline ablation`
-# measures both peaks on its 24 new people (`wavelengths_px` and `wavelengths_band_px` in
-# `out/gdna_ablation.json`, their ratios to the scans' in `wavelength_ratio` and
-# `wavelength_ratio_band`): within the band the adversarial detail's peak is the scans'; over
-# the whole spectrum it is many times longer.
+# the band its spectrum is nearly flat. Over the whole spectrum a detail model's peak can be a
+# correction of the coarse shape, far longer than any wrinkle: the cosine field's is.
+# `python -m pipeline ablation` measures both peaks on its new people (`wavelengths_px` and
+# `wavelengths_band_px` in `out/gdna_ablation.json`, their ratios to the scans' in
+# `wavelength_ratio` and `wavelength_ratio_band`) and the power added in the wrinkle band
+# against the scans' (`band_strength_ratio`): the adversarial detail has the scans'
+# wavelength, within the band and over the whole spectrum, and their order of strength.
 #
 # ## Paper vs this course
 #
@@ -994,10 +1105,13 @@ plt.show()
 # | data | 588 scans (RenderPeople and 3DPeople, supp. Sec. 1.3), 18 views of 256 x 256 (Sec. 1.2) | 64 stick figures, 18 views of 128 x 128 |
 # | networks | section 4's table, left column | section 4's table, right column |
 # | discriminator loss | Eq. 7 as printed, $h(D(I)) - h(D(I_{real}))$: a sign lost inside $h$ | the intended $\mathrm{softplus}(D(I)) + \mathrm{softplus}(-D(I_{real}))$, as the official code |
-# | R1 | Eq. 8 at the predicted maps $I$; Eq. 10, $\lambda_{R_1} = 10$ on $\lVert \nabla D \rVert^2$ | at the real maps, $\gamma / 2 = 5$ on $\lVert \nabla D \rVert^2$ ($\gamma = 10$), lazy every 16 steps, as the official code |
+# | R1 | Eq. 8 at the predicted maps $I$; Eq. 10, $\lambda_{R_1} = 10$ on $\lVert \nabla D \rVert^2$ (the official code: $\gamma = 10$ at the real maps) | at the real maps as the discriminator sees them, $\gamma$ by StyleGAN2-ADA's rule of thumb for 128 x 128 and batch 8, lazy every 16 steps |
+# | what the discriminator sees | the whole map, outline included (the official code) | the pixels both maps cover, high-passed (`DiscriminatorInput`) |
+# | schedule | the adversarial loss from the first step, on a field that starts crude | the discriminator alone for 300 steps on a field that starts at the coarse shape (`DetailRecipe.warmup`) |
+# | adversarial weight | 1 | `DetailRecipe.adversarial`, below 1: at 1 the field's texture carries more noise (`out/gdna_ablation.md` with `--adversarial`) |
 # | code regulariser | Eq. 9, $10^{-3}$, printed on $z_{shape}$ | $10^{-3}$ on $z_{detail}$, the code this stage trains |
-# | optimiser | Adam, $2 \times 10^{-3}$ (Sec. 1.2) | Adam (0, 0.99), $2 \times 10^{-3}$ |
-# | FID | pytorch-fid's Inception, 500 samples x 18 = 9000 fakes against 588 x 18 = 10584 reals (Sec. 2.1) | a fixed random network, 144 against 288 |
+# | optimiser | Adam, $2 \times 10^{-3}$ (Sec. 1.2); the official code: (0.9, 0.999) for the field, (0, 0.99) for the discriminator | the same |
+# | FID | pytorch-fid's Inception, 500 samples x 18 = 9000 fakes against 588 x 18 = 10584 reals (Sec. 2.1) | the detail energy's Frechet distance, 144 against 288 in this notebook |
 # | training | about 1.5 days on 4 GPUs (the official README) | 2000 steps on two CPU threads |
 #
 # Chapter 6 learns avatars from 2D images alone, with volume rendering instead of a 3D scan.
@@ -1010,6 +1124,8 @@ plt.show()
 #   discriminator's gradient on real maps, lazily: every $k$ steps with $k$ times the weight.
 # - A GAN step is two steps: the discriminator's on detached fakes, then the generator's
 #   through a discriminator whose weights take no gradient.
+# - What a discriminator is shown decides whether it can learn: on whole maps the wrinkles
+#   drown in pose, view and shading; high-passed, they are most of what is left.
 # - Normals move under blend skinning with $M^{-T}$, not $M$; they differ where bones blend.
 # - Detail is measured, not only shown: the power spectrum says at which wavelengths a model
 #   adds structure, and a Frechet distance is only as good as the features it compares.
@@ -1021,9 +1137,9 @@ plt.show()
 #    that be harmless for the discriminator's training, and when might it not be?
 # 3. Your step freezes the discriminator during the generator's step. What would go wrong, and
 #    when, if it did not and the next discriminator step did not zero its gradients?
-# 4. The discriminator in this chapter stayed near chance. Which change to the data, the
-#    resolution or the discriminator would you try first to give it something to see, and how
-#    would you measure whether it helped?
+# 4. On the whole maps the discriminator stays near chance; high-passed, it learns. What else
+#    could give it the wrinkles and not the pose (patches, a wider network, larger maps), and
+#    how would you measure, before training any generator, whether it helped?
 # 5. The world's feature network cannot tell wrinkled maps from smoothed ones. How would you
 #    build features that can, without using the wrinkles' own parameters as labels?
 #
@@ -1063,6 +1179,14 @@ plt.show()
 # - **Hide from the discriminator what the generator cannot change.** A discriminator that
 #   sees the coarse outline pushes the field to paint over outline errors; cutting both maps to
 #   the pixels both cover (`shared_figure`) removes that signal.
+# - **Ask whether a discriminator can learn before asking a generator to fool it.** The first
+#   shipped runs' discriminator stayed at chance for all 2000 steps, and the field it trained
+#   drew only a faint texture. Trained alone against fixed fakes (`python -m pipeline.
+#   detail_audit --part ladder`), it stayed at chance on whole maps at every learning rate and
+#   R1 weight tried, with the outline visible, with the coarse map as extra channels, on
+#   patches and four times wider; on high-passed maps it left chance within a few hundred
+#   steps. A metric had to be checked the same way first: the feature distances of the first
+#   ablations put real maps without their wrinkles at the floor (`--part metric`).
 
 # %%
 print(f"the notebook ran in {(time.time() - notebook_start) / 60:.1f} min")

@@ -108,7 +108,8 @@ def train_coarse(args, ranks) -> dict:
 
 
 def detail(args, ranks) -> dict:
-    """The weights after 20 steps of :func:`train_detail` at batch 8, R1 every 4 steps."""
+    """The weights after 20 steps of :func:`train_detail` at batch 8, R1 every 4 steps, the
+    adversarial loss from step 4."""
     cache, real = toy_cache(images=12, pixels=(30, 60, 100, 45))  # pixels weigh unequally
     # in float64, as the GAN's chaos turns a last-bit difference into 1e-2 in 20 float32 steps
     cache = type(cache)(*(doubled(part) for part in cache))
@@ -116,7 +117,7 @@ def detail(args, ranks) -> dict:
     field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3).double()
     codes, disc = LatentCodes(3, 2).double(), Discriminator(16, channels=(4, 8)).double()
     real = real.double()
-    recipe = DetailRecipe(steps=20, batch=8, lr=1e-2, r1_every=4, every=5)
+    recipe = DetailRecipe(steps=20, batch=8, lr=1e-2, r1_every=4, warmup=4, every=5)
     history = train_detail(field, codes, disc, cache, real, recipe, args.checkpoint, False)
     parts = {"field": field, "codes": codes, "discriminator": disc}
     return {**{k: p.state_dict() for k, p in parts.items()}, "history": history}

@@ -156,3 +156,25 @@ def test_blur_and_noise_are_seen():
     floor = detail_distance(real, other)
     assert detail_distance(blurred, other) > 5 * floor
     assert detail_distance(noised, other) > 5 * floor
+
+
+def test_band_strength_counts_what_is_added_in_the_wrinkle_band_only():
+    """Waves in the 4-8 pixel band added to the smooth figures carry power there; the same
+    added at 12-14 pixels carry several times less (the 5 x 5 high-pass and the band edges);
+    the figures against themselves carry none."""
+    from pipeline.detail_ablation import band_strength
+
+    base = figures(8, 1)
+    inside = band_strength(figures(8, 1, True, (5.0, 6.0)), base)
+    outside = band_strength(figures(8, 1, True, (12.0, 14.0)), base)
+    assert band_strength(base, base) == 0.0
+    assert inside > 5 * outside > 0
+
+
+def test_the_order_marks_only_gaps_beyond_twice_the_spread():
+    from pipeline.detail_ablation import order
+
+    report = {"m": {"a": 1.0, "b": 2.0, "c": 2.3}, "m_spread": {"a": 0.2, "b": 0.4, "c": 0.1}}
+    assert order(report, "m") == "a < b ~ c"  # 1.0 > 2 x 0.4; 0.3 < 2 x 0.4
+    report["m_spread"]["a"] = 0.6
+    assert order(report, "m") == "a ~ b ~ c"

@@ -4,6 +4,7 @@ discriminators whose gradients are known in closed form, the Frechet distance ag
 sqrtm, minibatch stddev against numpy, and the training loop's resume against an uninterrupted
 run."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from avatarlib.discriminator import Discriminator, minibatch_stddev
 from avatarlib.frechet import FeatureNet, frechet_distance
 from avatarlib.gdna_detail import (
     DetailRecipe,
+    DiscriminatorInput,
     NormalField,
     SurfaceCache,
     cosine_loss,
@@ -228,23 +230,30 @@ def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
 
 
 def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_path):
+    """On a toy cache, 1 - cos falls 90-fold while the discriminator warms up (measured 0.047 to
+    0.0005); the field's steps equal a cosine-only run's until the warm-up ends and differ
+    after it; a run stopped in the adversarial phase resumes to the uninterrupted one."""
     cache, real = toy_cache()
-    recipe = DetailRecipe(steps=40, batch=4, lr=1e-2, every=10)
+    recipe = DetailRecipe(steps=120, batch=4, lr=1e-2, warmup=100, every=10)
 
-    def run(checkpoint=None, steps=None):
+    def run(checkpoint=None, steps=None, adversarial=1.0):
         torch.manual_seed(0)
         field = NormalField(code_dim=2, feature_dim=4, width=16, depth=3)
         codes = LatentCodes(3, 2)
-        D = Discriminator(16, channels=(4, 8))
-        r = recipe if steps is None else DetailRecipe(**{**vars(recipe), "steps": steps})
+        D = Discriminator(16, channels=(4, 8)) if adversarial else None
+        r = dataclasses.replace(recipe, steps=steps or recipe.steps, adversarial=adversarial)
         history = train_detail(field, codes, D, cache, real, r, checkpoint, progress=False)
         return field, codes, history
 
     field, codes, history = run()
-    assert np.mean([h["normal"] for h in history[-5:]]) < 0.5 * history[0]["normal"]
+    normal = [h["normal"] for h in history]
+    assert np.mean(normal[90:100]) < 0.5 * np.mean(normal[:10])
     assert "r1" in history[0] and "r1" not in history[1] and "d" in history[1]
+    cosine = [h["normal"] for h in run(adversarial=0.0)[2]]
+    assert normal[:101] == pytest.approx(cosine[:101], rel=1e-6)  # step 100's loss: before its step
+    assert normal[101:] != pytest.approx(cosine[101:], rel=1e-3)
     path = str(tmp_path / "detail.pt")
-    run(path, steps=20)  # interrupted after 20 of 40 steps
+    run(path, steps=110)  # interrupted after 110 of 120 steps
     _, resumed_codes, resumed = run(path)
     assert [h["normal"] for h in resumed] == pytest.approx([h["normal"] for h in history])
     assert torch.equal(resumed_codes.codes, codes.codes)
@@ -255,7 +264,7 @@ def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_pat
             None,
             cache,
             real,
-            DetailRecipe(steps=40, batch=4, adversarial=0.0),
+            DetailRecipe(steps=120, batch=4, adversarial=0.0),
             path,
             progress=False,
         )
@@ -349,3 +358,57 @@ def test_the_detail_discriminator_learns_to_tell_real_maps_from_silhouettes():
         losses.append(loss.item())
     assert losses[0] == pytest.approx(2 * math.log(2), abs=0.1)
     assert np.mean(losses[-10:]) < 0.2
+
+
+@pytest.mark.slow
+def test_the_recipes_discriminator_tells_real_from_coarse_maps_of_new_people():
+    """What the detail recipe shows its discriminator (``DiscriminatorInput``: the pixels both
+    maps cover, high-passed) lets it tell 9 subjects' real maps from their coarse shape's, and
+    then 3 new subjects' too: held-out accuracy >= 0.7 after 300 steps of Eq. 10 with the
+    recipe's R1 (measured: 0.95 by step 300 on 48 subjects, ``python -m pipeline.detail_audit
+    --part ladder``, rung R3). On the whole maps it stays at chance (rung R2); a high-pass that
+    kept the pose's shading, or a gain that drowned the residual, fails this."""
+    from pipeline import detail as stage
+
+    model, codes, _ = stage.coarse.load()
+    real, coarse = (
+        stage.real_maps(12),
+        stage.all_maps(None, stage.population_cache(model, codes, 12)),
+    )
+    recipe = DetailRecipe()
+    shown = DiscriminatorInput(real[:162], recipe)
+    real, coarse = shown(real, coarse)
+    _, discriminator = stage.build()
+    optimiser = torch.optim.Adam(discriminator.parameters(), recipe.lr, betas=gan.ADAM_BETAS)
+    generator = torch.Generator().manual_seed(0)
+    for step in range(300):
+        batch = torch.randint(162, (recipe.batch,), generator=generator)
+        loss = gan.discriminator_loss(discriminator(real[batch]), discriminator(coarse[batch]))
+        weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
+        if weight:
+            loss = loss + weight * gan.r1_penalty(discriminator, real[batch])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    with torch.no_grad():
+        right = torch.cat([discriminator(real[162:]) > 0, discriminator(coarse[162:]) < 0])
+    assert right.float().mean() >= 0.7
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_shipped_adversarial_runs_played_a_real_game(seed):
+    """Over the second half of each shipped adversarial run (``python -m pipeline detail``),
+    the discriminator's mean loss stays below chance (<= 1.30, chance 2 log 2 = 1.386) while
+    the field's stays above log 2 (>= 0.75): neither player wins outright. A discriminator
+    that never learns (the course's first recipe: 1.379 and 0.700) fails it, and so does one
+    that wins (L_D near 0, L_G large). The cosine runs of the same seed load and have no
+    discriminator."""
+    from pipeline import detail as stage
+
+    _, codes, history = stage.load(stage.checkpoint("adversarial", seed))
+    tail = history[len(history) // 2 :]
+    assert len(history) == stage.RECIPE.steps and codes.codes.shape[0] == stage.coarse.SUBJECTS
+    assert np.mean([h["d"] for h in tail]) <= 1.30
+    assert np.mean([h["g"] for h in tail]) >= 0.75
+    _, _, cosine = stage.load(stage.checkpoint("cosine", seed))
+    assert len(cosine) == stage.RECIPE.steps and "d" not in cosine[-1]

@@ -58,6 +58,7 @@ from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
 from avatarlib.discriminator import Discriminator
 from avatarlib.gdna_coarse import CoarseModel, fit_scan, train_coarse
 from avatarlib.gdna_detail import (
+    DetailRecipe,
     NormalField,
     SurfaceCache,
     cosine_loss,
@@ -2639,6 +2640,13 @@ CASES = [
         "train_detail-discriminator-missing",
         lambda: train_detail(NORMAL_FIELD, CODES, None, CACHE, torch.zeros(1, 3, 2, 2)),
         Raises("discriminator", "needed when recipe.adversarial > 0"),
+    ),
+    case(
+        "train_detail-high-pass-negative",
+        lambda: train_detail(
+            NORMAL_FIELD, CODES, DISC, CACHE, torch.zeros(1, 3, 2, 2), DetailRecipe(high_pass=-1.0)
+        ),
+        Raises("recipe.high_pass", ">= 0"),
     ),
     case(
         "train_ag3d-images-not-square",

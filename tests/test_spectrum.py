@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from avatarlib.spectrum import (
     band_power,
     dominant_wavelength,
+    gaussian_high_pass,
     high_pass,
     radial_power_spectrum,
     vertical_power_spectrum,
@@ -117,3 +118,43 @@ def test_band_power_sees_horizontal_bands_at_their_frequency_only():
     assert frequencies[power.argmax()] == pytest.approx(f)
     with pytest.raises(ValueError, match="no frequency"):
         band_power(bands, mask, 0.3, width=0.01)
+
+
+def test_gaussian_high_pass_is_scipys_normalised_convolution():
+    """The maps minus sum(g * m * x) / sum(g * m), g scipy's Gaussian (mirrored at the image
+    border, cut at 3 sigma), on a random figure; zero off it; a ramp far from the outline is
+    smooth (its blur is itself) and leaves nothing; the gradient is the float64 gradcheck's."""
+    from scipy.ndimage import gaussian_filter
+
+    generator = torch.Generator().manual_seed(0)
+    maps = torch.randn(2, 3, 40, 36, generator=generator, dtype=torch.float64)
+    mask = torch.zeros(2, 40, 36, dtype=torch.bool)
+    mask[0, 5:30, 8:30] = True
+    mask[1, 12:40, 0:20] = True  # touching the border
+    blur = lambda a: gaussian_filter(a, 2.0, mode="mirror", truncate=3.0)
+    expected = np.zeros(maps.shape)
+    for b in range(2):
+        m = mask[b].double().numpy()
+        for c in range(3):
+            x = maps[b, c].numpy()
+            expected[b, c] = (x - blur(x * m) / np.maximum(blur(m), 1e-6)) * m
+    residual = gaussian_high_pass(maps, mask, 2.0)
+    np.testing.assert_allclose(residual.numpy(), expected, atol=1e-12)
+    assert (
+        residual.dtype == torch.float64
+        and float(residual[~mask[:, None].expand_as(maps)].abs().max()) == 0.0
+    )
+
+    y, x = torch.meshgrid(torch.arange(40.0), torch.arange(36.0), indexing="ij")
+    ramp = (0.02 * x + 0.03 * y).expand(1, 3, 40, 36)
+    big = torch.zeros(1, 40, 36, dtype=torch.bool)
+    big[0, 2:38, 2:34] = True
+    inner = gaussian_high_pass(ramp, big, 2.0)[0, :, 9:31, 9:27]  # 7 px (> 3 sigma) inside
+    assert float(inner.abs().max()) < 1e-5
+
+    small = maps[:1, :1, :16, :16].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: gaussian_high_pass(t, mask[:1, :16, :16], 1.5), small)
+    with pytest.raises(ValueError, match="sigma"):
+        gaussian_high_pass(maps, mask, 0.0)
+    with pytest.raises(ValueError, match="mask"):
+        gaussian_high_pass(maps, mask[:, :, :10], 2.0)
