@@ -334,7 +334,7 @@ def train_detail(
     if recipe.adversarial > 0 and discriminator is None:
         raise ValueError("discriminator: needed when recipe.adversarial > 0")
     discriminator = discriminator if recipe.adversarial > 0 else None  # no D steps without Eq. 6
-    shown = DiscriminatorInput(real, recipe)
+    shown = DiscriminatorInput(real, recipe) if discriminator is not None else None
     parts = _trained_parts(field, codes, discriminator, recipe)
     g_opt, d_opt = parts["g_opt"], parts.get("d_opt")
     config = {"model": "NormalField", **vars(recipe), "steps": None, "seed": seed}
@@ -346,11 +346,12 @@ def train_detail(
         batch = torch.randint(images, (recipe.batch,), generator=generator, device=generator.device)
         batch = batch[mine]
         fake = render_normal_maps(field, cache, batch, codes.codes)
-        shown_real, shown_fake = shown(real[batch], fake)
-        logs = _discriminator_step(discriminator, d_opt, shown_real, shown_fake, step, recipe)
         normal = cosine_loss(fake, real[batch], run.ranks)
         loss = normal + recipe.code_reg * codes.regulariser(cache.image_subject[batch])
+        logs = {}
         if discriminator is not None:
+            shown_real, shown_fake = shown(real[batch], fake)
+            logs = _discriminator_step(discriminator, d_opt, shown_real, shown_fake, step, recipe)
             g_adv = _adversarial_loss(discriminator, shown_fake)
             if step >= recipe.warmup:
                 loss = loss + recipe.adversarial * g_adv
@@ -430,7 +431,7 @@ def _adversarial_loss(discriminator: Discriminator, fake: torch.Tensor) -> torch
 
 
 def _discriminator_step(
-    discriminator: Discriminator | None,
+    discriminator: Discriminator,
     optimiser: torch.optim.Optimizer,
     real: torch.Tensor,
     fake: torch.Tensor,
@@ -438,10 +439,7 @@ def _discriminator_step(
     recipe: DetailRecipe,
 ) -> dict:
     """One step of the discriminator on Eq. 10 with the lazy R1 on the real maps (B, 3, H, W)
-    and the fakes (B, 3, H, W), detached; returns its logs (``r1`` on the steps it is on).
-    Without a discriminator, nothing: no logs."""
-    if discriminator is None:
-        return {}
+    and the fakes (B, 3, H, W), detached; returns its logs (``r1`` on the steps it is on)."""
     d_loss = gan.discriminator_loss(discriminator(real), discriminator(fake.detach()))
     weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
     loss, logs = d_loss, {}

@@ -114,6 +114,10 @@ def gaussian_high_pass(maps: torch.Tensor, mask: torch.Tensor, sigma: float = 2.
     check_tensor("mask", mask, ("B", "H", "W"), dims, floating=False)
     check_number("sigma", sigma, 0.0, strict=True)
     radius = math.ceil(3 * sigma)
+    if min(dims["H"], dims["W"]) <= radius:  # the image is mirrored at its border
+        raise ValueError(
+            f"maps: expected H and W above 3 sigma ({radius} pixels), got {dims['H']} x {dims['W']}"
+        )
     x = torch.arange(-radius, radius + 1, dtype=maps.dtype, device=maps.device)
     g = torch.exp(-0.5 * (x / sigma) ** 2)
     g = g / g.sum()

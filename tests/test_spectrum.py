@@ -158,3 +158,5 @@ def test_gaussian_high_pass_is_scipys_normalised_convolution():
         gaussian_high_pass(maps, mask, 0.0)
     with pytest.raises(ValueError, match="mask"):
         gaussian_high_pass(maps, mask[:, :, :10], 2.0)
+    with pytest.raises(ValueError, match=r"above 3 sigma \(6 pixels\), got 6 x 36"):
+        gaussian_high_pass(maps[:, :, :6], mask[:, :6], 2.0)
