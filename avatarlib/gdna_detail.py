@@ -373,9 +373,11 @@ class DiscriminatorInput:
     (:func:`avatarlib.spectrum.gaussian_high_pass`), times one gain that gives the training
     maps' residual unit standard deviation: the wrinkles, 4 to 8 pixels a period, are most of
     what is left, while pose, view and the shading of the limbs, which vary far more from map to
-    map than the wrinkles do, are taken away. On whole maps a discriminator stays at chance
-    against the coarse maps however it is trained; on the residual it tells them apart on new
-    people within a few hundred steps (``python -m pipeline.detail_audit --part ladder``).
+    map than the wrinkles do, are taken away. On whole maps the discriminator stayed at chance
+    against the coarse maps in every variant tried (learning rates, R1 weights, the outline
+    shown, the coarse map as extra channels, patches, 4 x the width); on the residual it tells
+    them apart on new people within a few hundred steps (``python -m pipeline.detail_audit
+    --part ladder``, ``tests/test_detail_stage.py``).
     """
 
     def __init__(self, real: torch.Tensor, recipe: DetailRecipe):

@@ -106,8 +106,8 @@ def gaussian_high_pass(maps: torch.Tensor, mask: torch.Tensor, sigma: float = 2.
     the background does not bleed into the outline), zero off the figure; differentiable.
 
     :func:`high_pass`'s box keeps only the pixels whose box lies on the figure, for measuring;
-    this one keeps every figure pixel, for a network to look at (gDNA's detail discriminator
-    looks at the residual, :class:`avatarlib.gdna_detail.DetailRecipe`'s ``high_pass``).
+    this one keeps every figure pixel, for a network to look at (the course's detail
+    discriminator sees it, :class:`avatarlib.gdna_detail.DiscriminatorInput`).
     """
     dims = {}
     check_tensor("maps", maps, ("B", "C", "H", "W"), dims)

@@ -101,6 +101,7 @@ def test_the_weight_grid_reads_its_nodes_trilinearly(body, rest):
     assert (w >= -1e-6).all() and torch.allclose(w.sum(1), torch.ones(len(w)), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_the_body_distance_of_a_sphere_is_analytic():
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.3)
     sdf = BodySdf(
@@ -279,6 +280,7 @@ def _train_tiny(body, rest, labels, path, disc=None, **recipe):
     return train_ag3d(model, disc, data, recipe, path)
 
 
+@pytest.mark.slow
 def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
     def run(steps, path):
         return _train_tiny(body, rest, labels, path, steps=steps)
@@ -291,6 +293,7 @@ def test_training_resumes_to_the_same_result(body, rest, labels, tmp_path):
         assert torch.allclose(p, q, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_the_normal_discriminators_join_in_the_second_stage(body, rest, labels):
     """AG3D supp. Eq. 1's two stages: before ``normal_from`` the normal heads take no part (their
     weights do not move), the image and face heads do; from it on, all four train."""
@@ -339,6 +342,7 @@ def test_super_resolution_of_a_white_image_draws_no_frame(padding, framed):
     assert (spread > 1e-3) == framed, spread
 
 
+@pytest.mark.slow
 def test_resuming_with_another_recipe_is_an_error(body, rest, labels, tmp_path):
     """A resume state holds its recipe: another one (here R1 weighted 0.5, not 1) would mix two
     runs, so it is refused, before any step; more steps of the same recipe are not another run."""

@@ -39,6 +39,7 @@ def test_bad_arguments_one_line_exit_2(tmp_path, args):
     assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in out.stderr, out.stderr
 
 
+@pytest.mark.slow
 def test_body_file_loads(tmp_path):
     out = run("body", "--out", str(tmp_path / "SMPL_NEUTRAL.pkl"), cache=tmp_path)
     assert out.returncode == 0, out.stderr
@@ -47,6 +48,7 @@ def test_body_file_loads(tmp_path):
     assert BodyModel.from_file(str(tmp_path / "SMPL_NEUTRAL.pkl")).num_joints == 24
 
 
+@pytest.mark.slow
 def test_scans_command(tmp_path):
     out = run(
         "scans", "--subjects", "1", "--near", "100", "--box", "10", "--workers", "1", cache=tmp_path
@@ -55,6 +57,7 @@ def test_scans_command(tmp_path):
     assert len(list((tmp_path / "scans").iterdir())) == 1
 
 
+@pytest.mark.slow
 def test_images_command(tmp_path):
     out = run(
         "images", "--subjects", "1", "--views", "2", "--out", str(tmp_path / "out"), cache=tmp_path

@@ -362,6 +362,7 @@ def test_damaged_surface_cache_entry_is_rebuilt_with_a_warning(tmp_path, monkeyp
     assert sorted(os.listdir(folder)) == [f"subject0_r{r}.pt", f"subject1_r{r}.pt"]
 
 
+@pytest.mark.slow
 def test_command_line_damaged_cache_entry_is_rebuilt(tmp_path):
     args = [
         sys.executable,

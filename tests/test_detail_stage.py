@@ -229,6 +229,7 @@ def test_an_untrained_field_paints_the_coarse_normals_at_the_cached_pixels():
     )
 
 
+@pytest.mark.slow
 def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_path):
     """On a toy cache, 1 - cos falls 90-fold while the discriminator warms up (measured 0.047 to
     0.0005); the field's steps equal a cosine-only run's until the warm-up ends and differ
@@ -335,6 +336,7 @@ def test_detail_wavelength_finds_a_wave_added_to_real_maps():
     assert len(frequencies) == real.shape[2] // 2 and float(power.abs().max()) == 0.0
 
 
+@pytest.mark.slow
 def test_the_detail_discriminator_learns_to_tell_real_maps_from_silhouettes():
     """The detail stage's discriminator (``pipeline.detail.build``) on 4 subjects' real maps
     against the same maps with every figure pixel facing the camera: L_D falls from chance

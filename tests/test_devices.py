@@ -50,6 +50,7 @@ def test_random_points_are_drawn_for_the_points_device(seeded):
     assert points.dtype == torch.float64 and points.shape == (18, 3)
 
 
+@pytest.mark.slow
 def test_ag3d_renders_in_its_models_dtype(body):
     from data_synth.images import world_to_camera
     from data_synth.poses import sample_poses
@@ -111,6 +112,7 @@ def three_steps_the_last_two_on_meta(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("loop", ["coarse", "detail", "ag3d", "ag3d_fast"])
+@pytest.mark.slow
 def test_training_steps_make_their_tensors_on_their_inputs_device(loop, monkeypatch):
     import ddp_worker
 

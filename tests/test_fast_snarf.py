@@ -149,6 +149,7 @@ def test_roots_are_roots_and_invalid_ones_say_why():
     assert not nan.valid.any()
 
 
+@pytest.mark.slow
 def test_compiled_and_plain_searches_agree_and_compilation_fails_cleanly(world, monkeypatch):
     xd, bones, grid = world["xd"], world["bones"], world["grid"]
     T, seeds = transform_grid(grid, bones), seed_points(xd, bones, SNARF_SEED_BONES)

@@ -62,6 +62,7 @@ def test_nan_outside_and_singular_candidates_are_handled_as_the_plain_search_doe
     assert empty.points.shape == (1, 0, 3, 3) and empty.valid.shape == (1, 0, 3)
 
 
+@pytest.mark.slow
 def test_without_the_kernel_the_compiled_search_runs_after_one_warning(world, monkeypatch):  # noqa: F811
     xd, bones, grid = world["xd"], world["bones"], world["grid"]
     T, seeds = transform_grid(grid, bones), seed_points(xd, bones, SNARF_SEED_BONES)

@@ -255,6 +255,7 @@ def test_a_frozen_warp_keeps_its_fit_through_joint_training():
         )
 
 
+@pytest.mark.slow
 def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
     from avatarlib.gdna_coarse import fit_warp
 

@@ -51,6 +51,7 @@ def test_eg3d_cameras_are_camera_to_world_in_opencv_axes(folder):
     assert np.allclose([u, v], [0.5 + f * ours[0] / -ours[2], 0.5 - f * ours[1] / -ours[2]])
 
 
+@pytest.mark.slow
 def test_one_training_step_on_the_folder_agrees_with_the_world(folder):
     from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
     from pipeline import ag3d
@@ -124,6 +125,7 @@ def test_bad_files_are_named_with_what_is_wrong(folder, tmp_path, edit, message)
     assert "\n" not in str(error.value)
 
 
+@pytest.mark.slow
 def test_ag3d_trains_from_an_exported_folder(tmp_path):
     out = tmp_path / "exported"
     done = subprocess.run(

@@ -76,6 +76,7 @@ def test_a_picture_matches_trimesh_rays_and_the_palette():
     assert (nearest < 2e-3).float().mean() > 0.999  # float32 rounding of shade x colour
 
 
+@pytest.mark.slow
 def test_the_collection_is_labelled_subject_major(tmp_path):
     data = images.image_set(2, views=3, resolution=16, cache_dir=str(tmp_path))
     assert data["rgb"].shape == (6, 16, 16, 3) and data["masks"].dtype == torch.bool

@@ -85,6 +85,7 @@ def test_marching_cubes_of_an_empty_field_is_empty():
     assert v.shape == (0, 3) and f.shape == (0, 3)
 
 
+@pytest.mark.slow
 def test_mise_equals_dense_with_far_fewer_evaluations():
     dense = extract_mesh(stick_man, BOX, 256, "dense", largest=False)
     refined = extract_mesh(stick_man, BOX, 256, "mise", largest=False)
@@ -150,6 +151,7 @@ def test_nearest_matches_scipy(rng):
     np.testing.assert_allclose(d.numpy(), want_d, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_chamfer_of_concentric_spheres():
     inner, outer = trimesh.creation.icosphere(5, 0.5), trimesh.creation.icosphere(5, 0.55)
     out = mesh_distances(inner, outer, samples=20000)

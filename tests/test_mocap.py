@@ -107,6 +107,7 @@ def test_a_file_that_is_not_npz(tmp_path):
         read_amass(path)
 
 
+@pytest.mark.slow
 def test_an_exported_world_motion_drives_the_main_job(tmp_path):
     import subprocess
     import sys

@@ -83,6 +83,7 @@ def test_garments_follow_the_worlds_garment_parameters():
         assert (g["long_hair"] > 0.5) == identity.long_hair, (index, g)
 
 
+@pytest.mark.slow
 def test_fit_scan_moves_only_the_code_and_shape_and_lowers_the_loss():
     # labels made by the shipped model itself at a training code (a fit that reaches that code
     # scores zero loss); the untrained model's occupancy ignores its features (geometric init)
@@ -117,6 +118,7 @@ def test_fit_scan_moves_only_the_code_and_shape_and_lowers_the_loss():
         fit_scan(model, torch.zeros(2, 5), points, inside, lambda b: bones)
 
 
+@pytest.mark.slow
 def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
     # nearest-point matching lets height trade against leg and torso length, so the shape is
     # not recovered exactly; the surface nearly is (measured: 20 mm from the mean body, 4.6 mm
@@ -139,6 +141,7 @@ def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
     assert fit["distances"].normal_consistency > 0.97
 
 
+@pytest.mark.slow
 def test_cli_help_and_bad_arguments():
     out = subprocess.run(
         [sys.executable, "-m", "pipeline", "--help"], capture_output=True, text=True, timeout=60

@@ -52,6 +52,7 @@ def test_one_training_step_from_the_folder_is_the_worlds(folder):
     assert runs[0] == runs[1] and len(runs[0]) > 0
 
 
+@pytest.mark.slow
 def test_a_folder_without_samples_is_labelled_by_its_meshes(folder, tmp_path):
     bare = tmp_path / "bare"
     bare.mkdir()
@@ -113,6 +114,7 @@ def test_bad_files_are_named_with_what_is_wrong(folder, tmp_path, change, messag
     assert "scan_0000" in str(error.value) and "\n" not in str(error.value)
 
 
+@pytest.mark.slow
 def test_the_command_line_exports_and_refuses_a_bad_folder(tmp_path):
     out = tmp_path / "exported"
     done = subprocess.run(

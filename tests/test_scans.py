@@ -41,6 +41,7 @@ def test_mesh_is_watertight(scan):
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0.05
 
 
+@pytest.mark.slow
 def test_labels_agree_with_mesh_inside_test(scan, figure):
     """Exact labels against trimesh's ray-based inside test on the marching-cubes mesh.
 
