@@ -814,7 +814,7 @@ print(f"at chance: L_D = 2 log 2 = {2 * math.log(2):.3f}, L_G = log 2 = {math.lo
 # learns; once the field feels it, the field's texture pulls it back towards chance, and over
 # the rest of the run the two settle into a game: $L_D$ below chance and $L_G$ above $\log 2$,
 # neither player winning outright, which is what a working GAN looks like. The cosine loss
-# jumps when the adversarial loss comes on and then recovers only partly: the field now draws
+# rises when the adversarial loss comes on and recovers only a little: the field now draws
 # a texture the cosine loss cannot ask for (a wrinkle's place is not predictable), and pays
 # for it in consistency with the real maps (section 7 measures it). Now the three kinds of
 # normals on two training people, whole and on the torso. The real wrinkles are waves 7 to
@@ -908,13 +908,14 @@ print(
 )
 
 # %% [markdown]
-# Read the printed consistencies. With the shipped adversarial model the predicted normals
-# agree with the real maps better than the coarse ones (the field corrects the coarse shape
-# where it is wrong in the same way for everyone, at skirts and shoulders), and the aggregation
-# gives a little of that back: where the prediction strays far from the coarse surface it is
-# sometimes right, just where the coarse shape itself is wrong, and Eq. 11 distrusts it there.
-# The printed median of $\gamma$ says that at most pixels the two agree and the blend changes
-# little. Eq. 11 buys consistency between the mesh and its shading, not accuracy.
+# Read the printed consistencies. The shipped adversarial field's predicted normals are about
+# as consistent with the real maps as the coarse ones: it corrects the coarse shape where it is
+# wrong in the same way for everyone (skirts, shoulders), and draws wrinkles that are not in
+# the real ones' places, which costs as much again. The aggregation does not buy accuracy
+# either: where the prediction strays far from the coarse surface it is sometimes right, just
+# where the coarse shape itself is wrong, and Eq. 11 distrusts it there. The printed median of
+# $\gamma$ says that at most pixels the two agree and the blend changes little. Eq. 11 buys
+# consistency between the mesh and its shading, not accuracy.
 #
 # ## 7. Closing experiment: the ablation of gDNA supp. Fig. 9, in miniature
 #
