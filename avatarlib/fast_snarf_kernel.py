@@ -50,7 +50,32 @@ def _build():
     here = os.path.dirname(sys.executable)
     if here not in os.environ.get("PATH", "").split(os.pathsep):
         os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
+    clear_stale_lock()
     return build(NAME, SOURCES, extra_cflags=cflags(), extra_ldflags=["-fopenmp"], verbose=False)
+
+
+STALE_LOCK_S = 600  # a build takes about a minute; a lock this old was left by a stopped one
+
+
+def clear_stale_lock() -> None:
+    """Remove the build folder's lock file when it is older than :data:`STALE_LOCK_S`, with a
+    warning naming it: a build that was killed leaves it behind, and torch's next build waits
+    for it forever (every later import of the kernel hangs, silently)."""
+    from torch.utils.cpp_extension import _get_build_directory
+
+    lock = os.path.join(_get_build_directory(NAME, False), "lock")
+    try:
+        age = time.time() - os.path.getmtime(lock)
+    except OSError:  # no lock: nothing to clear
+        return
+    if age > STALE_LOCK_S:
+        warnings.warn(
+            f"removing {lock}, left {age / 60:.0f} minutes ago by a build that was stopped "
+            f"(torch would wait for it forever)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        os.remove(lock)
 
 
 def cflags() -> list[str]:

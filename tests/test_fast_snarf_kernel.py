@@ -83,3 +83,26 @@ def test_without_the_kernel_the_compiled_search_runs_after_one_warning(world, mo
     monkeypatch.setattr(fast_snarf, "_compiled", {"failed": True})  # no torch.compile either
     plain = search(xd, T, seeds)
     assert torch.equal(plain.valid, search(xd, T, seeds, compile=False).valid)
+
+
+def test_a_lock_left_by_a_stopped_build_is_removed_with_a_warning(tmp_path, monkeypatch):
+    """torch's build waits forever on the lock a killed build leaves; an old one is removed
+    (and named), a fresh one, a build under way, is kept."""
+    import os
+    import time
+
+    from torch.utils.cpp_extension import _get_build_directory
+
+    from avatarlib import fast_snarf_kernel as kernel
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    lock = os.path.join(_get_build_directory(kernel.NAME, False), "lock")
+    open(lock, "w").close()
+    kernel.clear_stale_lock()
+    assert os.path.exists(lock)  # fresh: a build may hold it
+    old = time.time() - kernel.STALE_LOCK_S - 60
+    os.utime(lock, (old, old))
+    with pytest.warns(RuntimeWarning, match="left 11 minutes ago by a build that was stopped"):
+        kernel.clear_stale_lock()
+    assert not os.path.exists(lock)
+    kernel.clear_stale_lock()  # none: nothing to do
