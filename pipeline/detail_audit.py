@@ -37,9 +37,9 @@ from torch.nn.functional import normalize
 
 from avatarlib import adversarial as gan
 from avatarlib.discriminator import Discriminator
-from avatarlib.gdna_detail import shared_figure
+from avatarlib.gdna_detail import DetailRecipe, DiscriminatorInput, shared_figure
 from avatarlib.normals import BACKGROUND
-from avatarlib.spectrum import gaussian_high_pass, high_pass
+from avatarlib.spectrum import high_pass
 from data_synth import normal_maps
 
 from . import coarse
@@ -499,9 +499,7 @@ def rung_data(name: str, sets: dict, crude: torch.Tensor | None = None) -> dict:
     r, f = shared_figure(real, fake_of) if rung.shared else (real, fake_of)
     corners = patch_corners(r, f) if "patches" in rung.input else None
     if rung.input in ("high_pass", "high_pass_patches"):
-        residual = gaussian_high_pass(r[train_idx], figure_of(r[train_idx]))
-        gain = 1 / float(residual[figure_of(r[train_idx])[:, None].expand_as(residual)].std())
-        r, f = (gain * gaussian_high_pass(m, figure_of(m)) for m in (r, f))
+        r, f = DiscriminatorInput(r[train_idx], DetailRecipe(shared_figure=False))(r, f)
     elif rung.input == "paired":
         on = (figure_of(real) & figure_of(fake_of) & figure_of(coarse_maps))[:, None]
         keep = lambda maps: torch.where(on, maps, BACKGROUND)

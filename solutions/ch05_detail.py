@@ -618,7 +618,7 @@ check("gan_step", detail_gan_step)
 # and the discriminator sees both maps as the library shows them (`DiscriminatorInput`: cut to
 # the pixels both cover, then high-passed, section 4 says why), so `paint_fakes` returns what
 # the discriminator sees and keeps the maps themselves for the cosine loss. The library's
-# recipe lets the discriminator learn alone for its first 300 steps (`DetailRecipe.warmup`);
+# recipe lets the discriminator learn alone for its first steps (`DetailRecipe.warmup`);
 # this short run turns the adversarial loss on from the first step, as your function does.
 
 # %% tags=["experiment"]
@@ -697,17 +697,17 @@ print(f"the two fields' weights after the run differ by at most {max(gaps):.1e}"
 # and a GAN's two players amplify any difference, step after step. A step that disagrees from
 # the start is a bug.
 #
-# **What the discriminator is shown.** The course's first detail runs showed the discriminator
-# the maps themselves, as gDNA does, and its loss never left chance in 2000 steps: on whole
-# maps, pose, view, body shape and the shading of the limbs vary far more from one map to the
-# next than the wrinkles change a map, and a small discriminator on a few thousand maps does
-# not find the faint texture among them. The same maps minus their blur over the figure (a
-# high-pass, `avatarlib.spectrum.gaussian_high_pass`, sigma 2 pixels, times one gain that gives
-# the real residual unit spread) keep the wrinkles and little else. The cell below trains two
+# **What the discriminator is shown.** The course's first detail runs showed the discriminator the
+# maps themselves, as gDNA does, and its loss never left chance in 2000 steps: on whole maps, pose,
+# view, body shape and the shading of the limbs vary far more from one map to the next than the
+# wrinkles change a map, and a small discriminator on a few thousand maps does not find the faint
+# texture among them. The same maps minus their blur over the figure (a high-pass,
+# `avatarlib.spectrum.gaussian_high_pass`, of `DetailRecipe.high_pass` pixels, times one gain that
+# gives the real residual unit spread) keep the wrinkles and little else. The cell below trains two
 # copies of the detail discriminator against fixed fakes, the coarse shape's maps, on this
-# notebook's first people, with your `gan_losses` and `r1_penalty`, and scores each on the
-# last quarter of the people, whom it never saw: one on the maps as they are (both cut to the
-# pixels both cover), one on the same maps high-passed, as `DiscriminatorInput` shows them.
+# notebook's first people, with your `gan_losses` and `r1_penalty`, and scores each on the last
+# quarter of the people, whom it never saw: one on the maps as they are (both cut to the pixels both
+# cover), one on the same maps high-passed, as `DiscriminatorInput` shows them.
 # (`python -m pipeline.detail_audit --part ladder` climbs a longer ladder of such variants on
 # all 64 people, `out/detail_audit.md`.)
 
@@ -755,6 +755,7 @@ for name, curve in curves.items():
     print(f"{name}: held-out accuracy after {curve[-1][0]} steps {curve[-1][1]:.2f}")
 rule = 0.0002 * real_all.shape[-1] ** 2 / stage.RECIPE.batch  # StyleGAN2-ADA's R1 rule of thumb
 print(f"R1: gamma {recipe.gamma} (the rule of thumb 0.0002 x side^2 / batch = {rule:.2f})")
+print(f"the shipped recipe: warm-up {stage.RECIPE.warmup} steps, high-pass {recipe.high_pass} px")
 axes[0].axhline(0.5, color="k", lw=0.5, ls="--")
 axes[0].set(xlabel="discriminator steps", ylabel="held-out accuracy", title="real vs coarse")
 axes[0].legend(fontsize=8)
@@ -772,17 +773,16 @@ for ax, (name, maps) in zip(
 plt.show()
 
 # %% [markdown]
-# Read the printed accuracies against chance, 0.5 (dashed): on the whole maps the
-# discriminator stays near it, on the high-passed maps it tells real from coarse on people it
-# never saw. The two pictures show why: what is left after the high-pass is the texture of the
-# surface, the real clothes' folds against the coarse shape's faint horizontal bands (the
-# feature volume's cells, `python -m pipeline evaluate` measures them as `banding_ratio`). The
-# library's recipe shows its
-# discriminator the high-passed maps, lets it learn for 300 steps before the field feels it
-# (`DetailRecipe.warmup`: the field starts at the coarse maps, the fakes it is to learn from),
-# and uses R1 at StyleGAN2-ADA's rule of thumb for its map size and batch (`DetailRecipe.gamma`,
-# printed above; gDNA's 10 is for 256 x 256 maps and a wider network, and slows learning on
-# these, `out/detail_audit.md`). The shipped runs' curves:
+# Read the printed accuracies against chance, 0.5 (dashed): on the whole maps the discriminator
+# stays near it, on the high-passed maps it tells real from coarse on people it never saw. The two
+# pictures show why: what is left after the high-pass is the texture of the surface, the real
+# clothes' folds against the coarse shape's faint horizontal bands (the feature volume's cells,
+# `python -m pipeline evaluate` measures them as `banding_ratio`). The library's recipe shows its
+# discriminator the high-passed maps, lets it learn alone before the field feels it
+# (`DetailRecipe.warmup`, printed above: the field starts at the coarse maps, the fakes it is to
+# learn from), and uses R1 at StyleGAN2-ADA's rule of thumb for its map size and batch
+# (`DetailRecipe.gamma`, printed above; gDNA's 10 is for 256 x 256 maps and a wider network, and
+# slows learning on these, `out/detail_audit.md`). The shipped runs' curves:
 
 # %% tags=["experiment"]
 shipped = {name: stage.load(path) for name, path in stage.CHECKPOINTS.items()}
@@ -1108,7 +1108,7 @@ plt.show()
 # | discriminator loss | Eq. 7 as printed, $h(D(I)) - h(D(I_{real}))$: a sign lost inside $h$ | the intended $\mathrm{softplus}(D(I)) + \mathrm{softplus}(-D(I_{real}))$, as the official code |
 # | R1 | Eq. 8 at the predicted maps $I$; Eq. 10, $\lambda_{R_1} = 10$ on $\lVert \nabla D \rVert^2$ (the official code: $\gamma = 10$ at the real maps) | at the real maps as the discriminator sees them, $\gamma$ by StyleGAN2-ADA's rule of thumb for 128 x 128 and batch 8, lazy every 16 steps |
 # | what the discriminator sees | the whole map, outline included (the official code) | the pixels both maps cover, high-passed (`DiscriminatorInput`) |
-# | schedule | the adversarial loss from the first step, on a field that starts crude | the discriminator alone for 300 steps on a field that starts at the coarse shape (`DetailRecipe.warmup`) |
+# | schedule | the adversarial loss from the first step, on a field that starts crude | the discriminator alone for its first steps on a field that starts at the coarse shape (`DetailRecipe.warmup`) |
 # | adversarial weight | 1 | `DetailRecipe.adversarial`, below 1: at 1 the field's texture carries more noise (`out/gdna_ablation.md` with `--adversarial`) |
 # | code regulariser | Eq. 9, $10^{-3}$, printed on $z_{shape}$ | $10^{-3}$ on $z_{detail}$, the code this stage trains |
 # | optimiser | Adam, $2 \times 10^{-3}$ (Sec. 1.2); the official code: (0.9, 0.999) for the field, (0, 0.99) for the discriminator | the same |
