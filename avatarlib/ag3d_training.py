@@ -14,6 +14,18 @@ That is AG3D supp. Eq. 1: one loss per discriminator i (image, face, normal, fac
 with its weight lambda_i (1, 1, 0.05, 0.05) and R1 weight 5 (gamma = 10); and in two stages, the
 normal discriminators joining at step ``normal_from`` (heads whose weight is 0 are not run).
 
+AG3D's released code does otherwise (``recipe.summed``): the heads' logits, lambda_i times each,
+are summed into one logit S under one loss, softplus(-S) for G and softplus(S_fake) +
+softplus(-S_real) for D, with one R1 on S, |grad S|^2 = sum_i lambda_i^2 R1_i (the heads see
+disjoint inputs). Under Adam a head with its own loss trains at full strength whatever lambda_i
+multiplies it (Adam divides the scale out), so in Eq. 1's form lambda_i only scales the
+generator's gradient; in the summed form it scales the head's logit, its gradient and its R1
+(by lambda_i^2), and sigma(-S) gates every head's push on G by how real the whole is judged.
+
+Every ``recipe.probe_every`` steps the history records the cosine between the generator's
+gradients through the normal heads and through the image heads (``grad_cosine``; NaN on other
+steps): below 0, the two kinds of discriminator pull the generator apart.
+
 The fakes of the D step are the G step's, detached, which saves a second rendering.
 
 Under torchrun each rank renders its share of every batch (whole minibatch-deviation groups of
@@ -82,9 +94,11 @@ class AG3DRecipe:
     eikonal: float = 0.1  # AG3D's default lambda_eikonal
     ema: float = 0.998  # per step (EG3D's 10 kimg at batch 32, scaled to batch 4)
     every: int = 50  # checkpoint interval
+    summed: bool = False  # AG3D's code: the heads' weighted logits summed, one loss, one R1
+    probe_every: int = 0  # steps between gradient cosines of normal and image heads (0: none)
 
 
-HISTORY = ("loss_g", "loss_d", "eikonal", "r1", "beta", "opacity", "seconds")
+HISTORY = ("loss_g", "loss_d", "eikonal", "r1", "beta", "opacity", "grad_cosine", "seconds")
 
 
 def train_ag3d(
@@ -111,7 +125,7 @@ def train_ag3d(
 
     Returns:
         The EMA model and the history, a dict of lists (per step: loss_g, loss_d, eikonal, r1
-        (0 when not computed), beta, opacity, seconds).
+        (0 when not computed), beta, opacity, grad_cosine (NaN when not probed), seconds).
     """
     N = check_tensor("rgb", data.rgb, ("N", 3, "H", "H")).shape[0]
     if recipe.steps < 0 or recipe.batch < 1:
@@ -139,13 +153,16 @@ def train_ag3d(
         fake = discriminator_inputs(out.rgb, out.raw, out.normals, data.faces[fake_idx], face)
         fake = (fake, data.condition[fake_idx])
         weights = head_weights(disc, recipe, step)
-        loss_g, eik = _generator_step(disc, opt_g, out, fake, weights, recipe.eikonal, ranks)
+        probe = recipe.probe_every > 0 and step % recipe.probe_every == 0
+        loss_g, eik, cosine = _generator_step(
+            model, disc, opt_g, out, fake, weights, recipe, ranks, probe
+        )
         real = (data.inputs(real_idx, face), data.condition[real_idx])
         loss_d, r1 = _discriminator_step(disc, opt_d, real, fake, weights, step, recipe)
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - recipe.ema)
-        values = [loss_g, loss_d, eik, r1, model.density.sharpness, out.opacity.mean()]
+        values = [loss_g, loss_d, eik, r1, model.density.sharpness, out.opacity.mean(), cosine]
         values = ranks.mean([float(v.detach()) for v in values] + [time.perf_counter() - tic])
         for k, v in zip(HISTORY, values):
             run.history[k].append(v)
@@ -179,33 +196,75 @@ def head_weights(disc: AG3DDiscriminator, recipe: AG3DRecipe, step: int) -> dict
     return weights
 
 
-def _generator_step(disc, optimiser, out, fake: tuple, weights: dict, eikonal: float, ranks):
-    """One step of G on sum_i lambda_i softplus(-D_i(fake)) + eikonal x mean (|grad d| - 1)^2;
-    fake: (``out``'s discriminator inputs, (B, c) their condition). Returns (the loss, the
-    eikonal term; on several ``ranks``, this rank's share of them)."""
+def generator_objective(logits: dict, weights: dict, summed: bool) -> tuple:
+    """The generator's adversarial loss on the heads' logits ``{name: (B,)}`` with weights
+    ``{name: lambda_i}``, and its part through each head: ``(loss, {name: part})``, the parts'
+    gradients summing to the loss's.
+
+    Eq. 1's form: loss = sum_i lambda_i softplus(-D_i), part_i its ith term. The summed form:
+    loss = softplus(-S), S = sum_i lambda_i D_i, part_i = -sigma(-S) lambda_i D_i with sigma(-S)
+    held fixed (the chain rule's split of d softplus(-S) = -sigma(-S) dS).
+    """
+    if not summed:
+        parts = {k: w * gan.generator_loss(logits[k]) for k, w in weights.items()}
+        return sum(parts.values()), parts
+    total = sum(w * logits[k] for k, w in weights.items())
+    gate = torch.sigmoid(-total).detach()
+    parts = {k: -(gate * w * logits[k]).mean() for k, w in weights.items()}
+    return gan.generator_loss(total), parts
+
+
+def _generator_step(model, disc, optimiser, out, fake: tuple, weights, recipe, ranks, probe):
+    """One step of G on the adversarial loss (:func:`generator_objective`) + eikonal x mean
+    (|grad d| - 1)^2; fake: (``out``'s discriminator inputs, (B, c) their condition). Returns
+    (the loss, the eikonal term; on several ``ranks``, this rank's share of them; with
+    ``probe``, the cosine of the gradients through the normal and the image heads, else NaN)."""
     eik = eikonal_loss(out.gradients, ranks)
-    logits = disc.logits(*fake, weights)
-    loss = sum(w * gan.generator_loss(logits[k]) for k, w in weights.items()) + eikonal * eik
+    loss, parts = generator_objective(disc.logits(*fake, weights), weights, recipe.summed)
+    cosine = _gradient_cosine(model, parts) if probe else torch.tensor(float("nan"))
+    loss = loss + recipe.eikonal * eik
     descend(optimiser, loss)
-    return loss, eik
+    return loss, eik, cosine
+
+
+def _gradient_cosine(model, parts: dict) -> torch.Tensor:
+    """The cosine between the gradients in ``model``'s weights of the normal heads' parts and of
+    the others' (NaN when one side has no head); the graph is kept for the step."""
+    sides = [[v for k, v in parts.items() if ("normal" in k) == normal] for normal in (True, False)]
+    if not all(sides):
+        return torch.tensor(float("nan"))
+    params = [p for p in model.parameters() if p.requires_grad]
+    flat = []
+    for side in sides:
+        grads = torch.autograd.grad(sum(side), params, retain_graph=True, materialize_grads=True)
+        flat.append(torch.cat([g.flatten() for g in grads]))
+    return torch.nn.functional.cosine_similarity(*flat, dim=0)
 
 
 def _discriminator_step(disc, optimiser, real: tuple, fake: tuple, weights: dict, step, recipe):
-    """One step of D on sum_i lambda_i [softplus(D_i(fake)) + softplus(-D_i(real))] with the
-    lazy R1 of each head on its real input, inside its lambda_i; real, fake: (the inputs, (B, c)
-    their condition), the fakes then detached. Returns (the loss, sum_i lambda_i R1_i: 0 on the
-    steps it is off)."""
+    """One step of D: Eq. 1's sum_i lambda_i [softplus(D_i(fake)) + softplus(-D_i(real))] with
+    the lazy R1 of each head on its real input inside its lambda_i, or (``recipe.summed``)
+    softplus(S(fake)) + softplus(-S(real)) with R1 on S, sum_i lambda_i^2 R1_i; real, fake:
+    (the inputs, (B, c) their condition), the fakes then detached. Returns (the loss, the R1
+    term: 0 on the steps it is off)."""
     (real, c_real), (fake, c_fake) = real, fake
     fake = {k: v.detach() for k, v in fake.items()}
     fake_logits = disc.logits(fake, c_fake, weights)
     real_logits = disc.logits(real, c_real, weights)
-    loss = sum(
-        w * gan.discriminator_loss(real_logits[k], fake_logits[k]) for k, w in weights.items()
-    )
+    if recipe.summed:
+        total = lambda logits: sum(w * logits[k] for k, w in weights.items())
+        loss = gan.discriminator_loss(total(real_logits), total(fake_logits))
+    else:
+        loss = sum(
+            w * gan.discriminator_loss(real_logits[k], fake_logits[k]) for k, w in weights.items()
+        )
     r1 = loss.new_zeros(())
     r1_weight = gan.r1_weight(step, recipe.gamma, recipe.r1_every)
     if r1_weight:
-        r1 = sum(w * gan.r1_penalty(disc.heads[k], real[k], c_real) for k, w in weights.items())
+        power = 2 if recipe.summed else 1  # |grad sum_i lambda_i D_i|^2 over disjoint inputs
+        r1 = sum(
+            w**power * gan.r1_penalty(disc.heads[k], real[k], c_real) for k, w in weights.items()
+        )
         loss = loss + r1_weight * r1
     descend(optimiser, loss)
     return loss, r1

@@ -207,6 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ag3d_measure.add_argument("--out", default="out")
     ag3d_measure.add_argument("--people", type=_positive, default=64, help="held-out people")
+    arms = sub.add_parser(
+        "ag3d-arms",
+        help="the second stage: the normal discriminators join the trained model, four ways "
+        "(resumable; out/ag3d_arms/)",
+    )
+    arms.add_argument("--arm", default=None, help="one arm (default: every missing run)")
+    arms.add_argument("--seed", type=int, default=None, help="with --arm: its seed (default 0)")
     reconstruct = sub.add_parser(
         "ag3d-reconstruct",
         help="fit one training person's pictures directly (no GAN): can the model hold them?",
@@ -391,6 +398,17 @@ def _ag3d_measure(args) -> None:
     print(write_measurements(args.out, args.people))
 
 
+def _ag3d_arms(args) -> None:
+    from . import ag3d_arms
+
+    if args.arm is None and args.seed is not None:
+        raise SystemExit("--seed needs --arm")
+    runs = [(args.arm, args.seed or 0)] if args.arm else ag3d_arms.missing()
+    for arm, seed in runs:
+        ag3d_arms.fine_tune(arm, seed)
+        print(f"wrote {ag3d_arms.path(arm, seed)}")
+
+
 def _ag3d_reconstruct(args) -> None:
     import matplotlib
 
@@ -447,6 +465,7 @@ COMMANDS = {
     "detail": _detail,
     "ag3d": _ag3d,
     "ag3d-measure": _ag3d_measure,
+    "ag3d-arms": _ag3d_arms,
     "ag3d-reconstruct": _ag3d_reconstruct,
     "ablation": _ablation,
     "feature-net": _feature_net,
