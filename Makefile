@@ -21,7 +21,7 @@ $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps -e .
-	$(PY) -c "import avatarlib.fast_snarf_kernel as k; k.main()"  # the fused search kernel
+	$(PY) -c "import avatarlib.extensions as k; k.main()"  # the fused C++ kernels
 	touch $(STAMP)
 
 install: $(STAMP)

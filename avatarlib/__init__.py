@@ -1,55 +1,59 @@
 """avatarlib: a compact, tested reference implementation of gDNA and AG3D, by system.
 
-The module map (``book/pages/library.md``) says which file holds which idea. The main objects,
-re-exported here:
+One subpackage a system, its imports running one way (ag3d -> fast_snarf -> snarf -> body;
+gdna -> snarf): ``body``, ``snarf``, ``fast_snarf``, ``gdna``, ``ag3d``; what two systems share
+lies flat beside them (the MLP, the discriminator and GAN losses, meshing, rasterising,
+metrics, training, checkpoints, the C++ extension). The module map (``book/pages/library.md``)
+says which file holds which idea. The main objects, re-exported here:
 
-    body:       BodyModel, lbs, inverse_lbs, blend_transforms, forward_kinematics
+    body:       BodyModel, lbs, inverse_lbs, blend_transforms, forward_kinematics, VertexWeights
     SNARF:      correspondences, SnarfSearch, SkinningField, OccupancyNetwork, SnarfAvatar
-    Fast-SNARF: FastSnarf, WeightGrid, LearnedWeightGrid, VertexWeights
+    Fast-SNARF: FastSnarf, WeightGrid, LearnedWeightGrid
     gDNA:       CoarseModel, ShapeGenerator, WarpField, LatentCodes, NormalField
     AG3D:       AG3D, TriplaneGenerator, BodyDeformer, BodySdf, render_rays
     shared:     ImplicitMLP, Discriminator, fit, Checkpointed, extract_mesh, iou, frechet_distance,
                 SupervisedFeatureNet
 
-Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`). A function is
-re-exported only where its name is not its module's (``lbs`` excepted, as it always was), so
-``from avatarlib import broyden`` is the module :mod:`avatarlib.broyden`.
+Importing avatarlib flushes denormal floats to zero (:mod:`avatarlib.runtime`). A subpackage's
+``__init__`` re-exports nothing, so ``from avatarlib.snarf import broyden`` is the module
+:mod:`avatarlib.snarf.broyden`, never a function of its name.
 """
 
+# the main objects of each system (the docstring's table)
+from .ag3d.body_sdf import BodySdf
+from .ag3d.deformer import BodyDeformer
+from .ag3d.generator import TriplaneGenerator
+from .ag3d.model import AG3D, AG3DConfig
+from .ag3d.training import AG3DRecipe, train_ag3d
+from .ag3d.triplane import TriplaneDecoder, sample_triplanes
+from .ag3d.volume_rendering import render_rays
+from .body.kinematics import axis_angle_to_matrix, forward_kinematics
+from .body.lbs import blend_transforms, inverse_lbs, lbs
+from .body.model import BodyModel, BodyOutput
+from .body.vertex_weights import VertexWeights
+from .checkpoint import Checkpointed
+from .discriminator import Discriminator
+from .encoding import PositionalEncoding
+from .fast_snarf.search import FastSnarf
+from .fast_snarf.weight_grid import LearnedWeightGrid, WeightGrid
+from .frechet import frechet_distance
+from .gdna.coarse import CoarseModel, CoarseRecipe, train_coarse
+from .gdna.detail import DetailRecipe, NormalField, train_detail
+from .gdna.generator import ShapeGenerator
+from .gdna.latent_codes import LatentCodes
+from .gdna.warp import WarpField
+from .meshing import extract_mesh, marching_cubes
+from .mlp import ImplicitMLP
 from .runtime import flush_denormals
+from .shape_metrics import iou, surface_distances
+from .snarf.avatar import SnarfAvatar
+from .snarf.occupancy import OccupancyNetwork
+from .snarf.search import Correspondences, SnarfSearch, correspondences
+from .snarf.skinning_field import SkinningField
+from .supervised_features import SupervisedFeatureNet
+from .training import fit
 
-flush_denormals()
-
-# the re-exports, sorted by module (the docstring above groups them by system)
-from .ag3d import AG3D, AG3DConfig  # noqa: E402
-from .ag3d_body_sdf import BodySdf  # noqa: E402
-from .ag3d_deformer import BodyDeformer  # noqa: E402
-from .ag3d_generator import TriplaneGenerator  # noqa: E402
-from .ag3d_training import AG3DRecipe, train_ag3d  # noqa: E402
-from .body_model import BodyModel, BodyOutput  # noqa: E402
-from .discriminator import Discriminator  # noqa: E402
-from .encoding import PositionalEncoding  # noqa: E402
-from .fast_snarf import FastSnarf  # noqa: E402
-from .frechet import frechet_distance  # noqa: E402
-from .gdna_coarse import CoarseModel, CoarseRecipe, train_coarse  # noqa: E402
-from .gdna_detail import DetailRecipe, NormalField, train_detail  # noqa: E402
-from .gdna_generator import ShapeGenerator  # noqa: E402
-from .gdna_warp import WarpField  # noqa: E402
-from .kinematics import axis_angle_to_matrix, forward_kinematics  # noqa: E402
-from .latent_codes import LatentCodes  # noqa: E402
-from .lbs import blend_transforms, inverse_lbs, lbs  # noqa: E402
-from .meshing import extract_mesh, marching_cubes  # noqa: E402
-from .mlp import ImplicitMLP  # noqa: E402
-from .occupancy import OccupancyNetwork  # noqa: E402
-from .shape_metrics import iou, surface_distances  # noqa: E402
-from .skinning_field import SkinningField  # noqa: E402
-from .snarf import Correspondences, SnarfSearch, correspondences  # noqa: E402
-from .snarf_avatar import SnarfAvatar  # noqa: E402
-from .supervised_features import SupervisedFeatureNet  # noqa: E402
-from .training import Checkpointed, fit  # noqa: E402
-from .triplane import TriplaneDecoder, sample_triplanes  # noqa: E402
-from .volume_rendering import render_rays  # noqa: E402
-from .weight_grid import LearnedWeightGrid, VertexWeights, WeightGrid  # noqa: E402
+flush_denormals()  # for the importing thread (avatarlib.runtime); the imports above compute nothing
 
 __all__ = [
     # body
@@ -60,6 +64,7 @@ __all__ = [
     "blend_transforms",
     "inverse_lbs",
     "lbs",
+    "VertexWeights",
     # SNARF
     "Correspondences",
     "SnarfSearch",
@@ -70,7 +75,6 @@ __all__ = [
     # Fast-SNARF
     "FastSnarf",
     "LearnedWeightGrid",
-    "VertexWeights",
     "WeightGrid",
     # gDNA
     "LatentCodes",

@@ -12,6 +12,19 @@ is an error that says how to get it back (the command that retrains it, or ``git
 a shipped one); the command lines print that line and exit with status 2. A damaged *cache*
 entry (derivable data: ``data_synth.cache``, the detail stage's surface caches) is rebuilt, and
 the same line, ending in "rebuilding it", is printed as a warning (:func:`warn`).
+
+:class:`Checkpointed` is what makes a training loop resumable. It holds the loop's named parts
+(anything with ``state_dict``: models, optimisers, schedules, EMA copies), the generator the
+loop draws its random numbers from (torch's global one by default), the step and the history,
+and saves them atomically every ``every`` steps and after the last (on several ranks, rank 0
+writes, after checking that all ranks' random streams agree: :mod:`avatarlib.distributed`);
+made again with the same path it loads them, and the loop continues from the last save. An
+interrupted run resumed therefore gives the same result as one never interrupted. A ``config``
+(any picklable description of the run) is saved too, and resuming a file made with another
+config is an error, not a silent mix of two runs. The file, a dict::
+
+    {<part name>: part.state_dict() (None for an absent part), "rng": generator state,
+     "step": steps done, "history": the loop's history, "config": config}
 """
 
 from __future__ import annotations
@@ -22,8 +35,12 @@ import re
 import secrets
 import sys
 import zipfile
+from collections.abc import Iterator
 
 import torch
+
+from ._checks import check_number
+from .distributed import current
 
 
 class DamagedFileError(ValueError):
@@ -45,36 +62,6 @@ def one_line(text: str, limit: int = 160) -> str:
     """``text`` with its whitespace (newlines, tabs) collapsed, cut to ``limit`` characters."""
     text = re.sub(r"\s+", " ", str(text)).strip()
     return text if len(text) <= limit else text[: limit - 3].rstrip() + "..."
-
-
-def shipped_remedy(path, shipped, command: str) -> str:
-    """What to do about a damaged checkpoint ``path``: retrain it with ``command``; when it is
-    the shipped file ``shipped`` (in the repository's ``checkpoints/``), or restore it from git."""
-    fix = f"retrain it with `{command}`"
-    if os.path.abspath(os.fspath(path)) == os.path.abspath(os.fspath(shipped)):
-        fix += f" or restore it with `git checkout -- checkpoints/{os.path.basename(shipped)}`"
-    return fix
-
-
-def variant_remedy(path, shipped: dict, command: str, default: str) -> str:
-    """What to do about a damaged checkpoint ``path`` of a command that trains variants
-    (``shipped``: variant -> its shipped file): the variant whose file has ``path``'s name (else
-    ``default``), retrained by ``<command> --variant <variant>``, into ``path``'s folder when it
-    is not the shipped file; or restored from git when it is."""
-    path = os.fspath(path)
-    variant = next(
-        (v for v, p in shipped.items() if os.path.basename(p) == os.path.basename(path)), default
-    )
-    ships = shipped[variant]
-    command = f"{command} --variant {variant}"
-    if os.path.abspath(path) != os.path.abspath(ships):
-        command += f" --out {os.path.dirname(path) or '.'}"
-    note = (
-        ""
-        if os.path.basename(path) == os.path.basename(ships)
-        else f" (it writes {os.path.basename(ships)} there)"
-    )
-    return shipped_remedy(path, ships, command) + note
 
 
 def save_atomic(path, state) -> None:
@@ -156,3 +143,89 @@ def warn(error: DamagedFileError) -> None:
 
     tqdm.write(f"warning: {error}", file=sys.stderr)
     sys.stderr.flush()
+
+
+class Checkpointed:
+    """The resumable state of a training loop; iterate :meth:`steps` to run the steps left.
+
+    Args:
+        path: the resume file (None: nothing is saved or loaded). When it exists, the parts, the
+            generator, the step and the history are loaded from it: a damaged file, or one
+            that does not fit the parts, is a one-line DamagedFileError; one made with another
+            ``config`` a ValueError.
+        parts: name -> an object with ``state_dict`` / ``load_state_dict`` (a model, an
+            optimiser, a schedule, an EMA copy), or None for a part this run does not have
+            (saved as None, not loaded).
+        config: any picklable description of the run, compared on resuming.
+        generator: the one the loop draws its random numbers from.
+        every: steps between saves, >= 1.
+        history: the loop's history when it starts from scratch (default an empty list); the
+            loop appends to ``self.history``.
+    """
+
+    FIX = "delete it to train from the start, or pass another path"
+
+    def __init__(
+        self,
+        path: str | None,
+        parts: dict,
+        config=None,
+        generator: torch.Generator = torch.default_generator,
+        every: int = 50,
+        history: list | dict | None = None,
+    ):
+        if path:
+            check_number("every", every, 1, integer=True)
+        self.path, self.parts, self.config = path, parts, config
+        self.generator, self.every = generator, every
+        self.step, self.history = 0, [] if history is None else history
+        self.ranks = current()
+        if path and os.path.exists(path):
+            self._resume()
+
+    def _resume(self) -> None:
+        keys = (*self.parts, "rng", "step", "history")
+        state = load_checkpoint(self.path, self.FIX, keys=keys)
+        if state.get("config") != self.config:
+            raise ValueError(
+                f"checkpoint {self.path} was made by another run "
+                f"({state.get('config')}, not {self.config}): delete it, or pass another path"
+            )
+        with applying(self.path, self.FIX):
+            for name, part in self.parts.items():
+                if part is not None:
+                    part.load_state_dict(state[name])
+            self.generator.set_state(state["rng"])
+        self.step, self.history = state["step"], state["history"]
+
+    def save(self) -> None:
+        """Write the state to ``path`` atomically (:func:`~avatarlib.checkpoint.save_atomic`);
+        on several ranks, every rank calls it and rank 0 writes."""
+        rng = self.generator.get_state()
+        self.ranks.check_same(f"the random stream at step {self.step}", rng.numpy().tobytes())
+        if not self.ranks.main:
+            return
+        parts = {k: None if p is None else p.state_dict() for k, p in self.parts.items()}
+        state = {"rng": rng, "step": self.step, "history": self.history}
+        save_atomic(self.path, {**parts, **state, "config": self.config})
+
+    def steps(self, total: int, desc: str = "training", progress: bool = False):
+        """The steps left, ``self.step`` .. total - 1, in a tqdm bar (shown with ``progress``);
+        after each one's body has run, a save every ``every`` steps and after the last."""
+        from tqdm.auto import tqdm
+
+        return tqdm(
+            self._steps(total),
+            initial=self.step,
+            total=total,
+            desc=desc,
+            disable=not progress,
+            mininterval=1.0,
+        )
+
+    def _steps(self, total: int) -> Iterator[int]:
+        for step in range(self.step, total):
+            yield step
+            self.step = step + 1
+            if self.path and (self.step % self.every == 0 or self.step == total):
+                self.save()

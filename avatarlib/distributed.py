@@ -21,7 +21,7 @@ DistributedDataParallel: a GAN step is two backward passes on two networks with 
 optimisers, and R1 differentiates a gradient, neither of which fits DDP's one forward, one
 backward. One mechanism then serves every loop of the library.
 
-Rank 0 alone writes checkpoints (:class:`~avatarlib.training.Checkpointed`), atomically; all
+Rank 0 alone writes checkpoints (:class:`~avatarlib.checkpoint.Checkpointed`), atomically; all
 ranks resume from the same file, and since their streams are one stream, the file holds it
 once. A run interrupted on any rank and resumed equals one never interrupted.
 

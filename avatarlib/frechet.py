@@ -10,11 +10,11 @@ square root (and its complex round-off) of scipy's ``sqrtm``.
 
 FID reads its features from an Inception network trained on ImageNet; those weights cannot be
 downloaded here, and a network trained on photographs says little about normal maps anyway. Two
-stand-ins serve the course. For AG3D's pictures (chapter 6, ``python -m pipeline
+stand-ins serve the course. For AG3D's pictures (``python -m pipeline
 ag3d-measure``), networks trained on the world's labels
 (:class:`~avatarlib.supervised_features.SupervisedFeatureNet`, ``pipeline.feature_net``): they
-see colours, garments, hair and silhouettes, which a random network is blind to. For the detail
-stage's normal maps (chapter 5), :class:`FeatureNet` here, **fixed and random**: the map's
+see colours, garments, hair and silhouettes, which a random network is blind to. For gDNA's detail
+stage's normal maps, :class:`FeatureNet` here, **fixed and random**: the map's
 high-pass residual (the map minus its 3 x 3 local mean) on the figure's interior (the pixels
 that are not background, eroded by 2 pixels; zero elsewhere), through four stride-2 3 x 3
 convolutions with ReLU (16, 32, 64, 64 channels, He-initialised from seed 0); the mean and the

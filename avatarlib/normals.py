@@ -17,7 +17,7 @@ import torch
 from torch.nn.functional import normalize
 
 from ._checks import check_number, check_same, check_tensor, has_values
-from .lbs import blend_transforms
+from .body.lbs import blend_transforms
 
 BACKGROUND = 1.0  # the value of a normal map off the figure, in every channel (gDNA's val_pad)
 
@@ -30,7 +30,7 @@ def figure_of(maps: torch.Tensor) -> torch.Tensor:
 def skin_normals(normals: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
     """Unit posed normals (B, N, 3) of rest-pose normals (B, N, 3) with weights (B, N, J) or
     (N, J) under bones (B, J, 4, 4). A zero normal stays zero; a singular blended transform is
-    an error naming the point (the weights are checked as in :func:`avatarlib.lbs.lbs`)."""
+    an error naming the point (the weights are checked as in :func:`avatarlib.body.lbs.lbs`)."""
     dims = {}
     check_tensor("normals", normals, ("B", "N", 3), dims)
     check_same("normals", normals, bones, "bones")

@@ -1,19 +1,6 @@
-"""The training loop shared by the chapters, and the resumable state of every training loop.
+"""The plain training loop, resumable (:class:`avatarlib.checkpoint.Checkpointed`).
 
-:class:`Checkpointed` is what makes a loop resumable. It holds the loop's named parts (anything
-with ``state_dict``: models, optimisers, schedules, EMA copies), the generator the loop draws
-its random numbers from (torch's global one by default), the step and the history, and saves
-them atomically every ``every`` steps and after the last (on several ranks, rank 0 writes,
-after checking that all ranks' random streams agree: :mod:`avatarlib.distributed`); made again
-with the same path it loads them, and the loop continues from the last save. An interrupted
-run resumed therefore gives the same result as one never interrupted. A ``config`` (any
-picklable description of the run) is saved too, and resuming a file made with another config
-is an error, not a silent mix of two runs. The file, a dict::
-
-    {<part name>: part.state_dict() (None for an absent part), "rng": generator state,
-     "step": steps done, "history": the loop's history, "config": config}
-
-:func:`fit` is the plain loop on it: a chapter supplies ``loss_fn(step) -> (loss, logs)``, and
+:func:`fit` is the plain loop: the caller supplies ``loss_fn(step) -> (loss, logs)``, and
 each step is  theta <- optimiser(theta, clip(grad_theta loss, clip))  with an optional schedule.
 Under torchrun the gradient is averaged over the ranks, and the history holds the ranks' mean.
 """
@@ -21,13 +8,12 @@ Under torchrun the gradient is averaged over the ranks, and the history holds th
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import torch
 
 from ._checks import check_number
-from .checkpoint import applying, load_checkpoint, save_atomic
+from .checkpoint import Checkpointed
 from .distributed import current
 
 LossFn = Callable[[int], tuple]
@@ -49,92 +35,6 @@ def cosine_schedule(
         return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t))
 
     return torch.optim.lr_scheduler.LambdaLR(optimiser, factor)
-
-
-class Checkpointed:
-    """The resumable state of a training loop; iterate :meth:`steps` to run the steps left.
-
-    Args:
-        path: the resume file (None: nothing is saved or loaded). When it exists, the parts, the
-            generator, the step and the history are loaded from it: a damaged file, or one
-            that does not fit the parts, is a one-line DamagedFileError; one made with another
-            ``config`` a ValueError.
-        parts: name -> an object with ``state_dict`` / ``load_state_dict`` (a model, an
-            optimiser, a schedule, an EMA copy), or None for a part this run does not have
-            (saved as None, not loaded).
-        config: any picklable description of the run, compared on resuming.
-        generator: the one the loop draws its random numbers from.
-        every: steps between saves, >= 1.
-        history: the loop's history when it starts from scratch (default an empty list); the
-            loop appends to ``self.history``.
-    """
-
-    FIX = "delete it to train from the start, or pass another path"
-
-    def __init__(
-        self,
-        path: str | None,
-        parts: dict,
-        config=None,
-        generator: torch.Generator = torch.default_generator,
-        every: int = 50,
-        history: list | dict | None = None,
-    ):
-        if path:
-            check_number("every", every, 1, integer=True)
-        self.path, self.parts, self.config = path, parts, config
-        self.generator, self.every = generator, every
-        self.step, self.history = 0, [] if history is None else history
-        self.ranks = current()
-        if path and os.path.exists(path):
-            self._resume()
-
-    def _resume(self) -> None:
-        keys = (*self.parts, "rng", "step", "history")
-        state = load_checkpoint(self.path, self.FIX, keys=keys)
-        if state.get("config") != self.config:
-            raise ValueError(
-                f"checkpoint {self.path} was made by another run "
-                f"({state.get('config')}, not {self.config}): delete it, or pass another path"
-            )
-        with applying(self.path, self.FIX):
-            for name, part in self.parts.items():
-                if part is not None:
-                    part.load_state_dict(state[name])
-            self.generator.set_state(state["rng"])
-        self.step, self.history = state["step"], state["history"]
-
-    def save(self) -> None:
-        """Write the state to ``path`` atomically (:func:`~avatarlib.checkpoint.save_atomic`);
-        on several ranks, every rank calls it and rank 0 writes."""
-        rng = self.generator.get_state()
-        self.ranks.check_same(f"the random stream at step {self.step}", rng.numpy().tobytes())
-        if not self.ranks.main:
-            return
-        parts = {k: None if p is None else p.state_dict() for k, p in self.parts.items()}
-        state = {"rng": rng, "step": self.step, "history": self.history}
-        save_atomic(self.path, {**parts, **state, "config": self.config})
-
-    def steps(self, total: int, desc: str = "training", progress: bool = False):
-        """The steps left, ``self.step`` .. total - 1, in a tqdm bar (shown with ``progress``);
-        after each one's body has run, a save every ``every`` steps and after the last."""
-        from tqdm.auto import tqdm
-
-        return tqdm(
-            self._steps(total),
-            initial=self.step,
-            total=total,
-            desc=desc,
-            disable=not progress,
-            mininterval=1.0,
-        )
-
-    def _steps(self, total: int) -> Iterator[int]:
-        for step in range(self.step, total):
-            yield step
-            self.step = step + 1
-            if self.path and (self.step % self.every == 0 or self.step == total):
-                self.save()
 
 
 def descend(optimiser: torch.optim.Optimizer, loss: torch.Tensor, clip=None) -> None:
@@ -178,8 +78,8 @@ def fit(
         steps: the total number of steps, >= 0 (a resumed run does the ones left).
         scheduler: stepped after every optimiser step, or None.
         clip: the largest gradient norm (SNARF and gDNA clip at 0.1), > 0; None switches it off.
-        checkpoint: the resume file (:class:`Checkpointed`, torch's global random state), or
-            None.
+        checkpoint: the resume file (:class:`~avatarlib.checkpoint.Checkpointed`, torch's
+            global random state), or None.
         every: steps between checkpoints, >= 1.
         progress: show a progress bar titled ``desc``.
         config: any picklable description of the run, saved with the checkpoint; resuming a

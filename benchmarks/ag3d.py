@@ -30,8 +30,8 @@ class TimedDeformer:
 
 def _step(model, disc, data, z) -> dict:
     """Seconds of the parts of one generator step; model.deformer is a :class:`TimedDeformer`."""
-    from avatarlib.ag3d import discriminator_inputs
-    from avatarlib.triplane import eikonal_loss
+    from avatarlib.ag3d.discriminator import discriminator_inputs
+    from avatarlib.ag3d.triplane import eikonal_loss
 
     B = len(z)
     model.deformer.seconds = 0.0

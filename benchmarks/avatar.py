@@ -14,9 +14,9 @@ from .problems import median, warm_avatar
 def _step(model, scans, batch: int, points: int) -> tuple:
     """Seconds of the search, the networks and the backward of one step, and the distinct
     candidates per point."""
-    from avatarlib.occupancy import occupancy_loss
-    from avatarlib.sampling import sample_scans
-    from avatarlib.snarf import correspondences, unique_candidates
+    from avatarlib.snarf.occupancy import occupancy_loss
+    from avatarlib.snarf.sampling import sample_scans
+    from avatarlib.snarf.search import correspondences, unique_candidates
 
     frames = torch.randint(len(scans), (batch,))
     x, inside = sample_scans(

@@ -11,14 +11,14 @@ import time
 
 import torch
 
-from avatarlib.fast_snarf import median_time
+from benchmarks import median_time
 
 
 def _step_parts(model, codes, repeats: int) -> dict:
     """Seconds of the parts of a detail step and of whole steps with and without the GAN."""
     from avatarlib import adversarial as gan
-    from avatarlib.gdna_detail import DetailRecipe, cosine_loss, render_normal_maps, train_detail
-    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.gdna.detail import DetailRecipe, cosine_loss, render_normal_maps, train_detail
+    from avatarlib.gdna.latent_codes import LatentCodes
     from pipeline import detail as stage
 
     cache, real = stage.population_cache(model, codes, 4), stage.real_maps(4)
@@ -53,9 +53,9 @@ def _step_parts(model, codes, repeats: int) -> dict:
 
 def _cache_against_raymarch(model, codes) -> dict:
     """Seconds to build one person's cache (18 views) and to ray march one 64^2 view."""
-    from avatarlib.gdna_detail import surface_cache
+    from avatarlib.gdna.detail import surface_cache
+    from avatarlib.gdna.raymarch import near_points_only, raymarch
     from avatarlib.rasterize import pixel_centres
-    from avatarlib.raymarch import near_points_only, raymarch
     from data_synth import normal_maps
     from data_synth.body import stick_figure_body
     from data_synth.subject import load_population

@@ -20,8 +20,8 @@ def _worker() -> None:
     import torch
 
     from avatarlib import distributed
-    from avatarlib.gdna_coarse import train_coarse
-    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.gdna.coarse import train_coarse
+    from avatarlib.gdna.latent_codes import LatentCodes
     from data_synth.body import stick_figure_body
     from data_synth.skeleton import DA_POSE
     from data_synth.subject import load_population

@@ -12,9 +12,9 @@ from typing import NamedTuple
 
 import torch
 
-from avatarlib import fast_snarf
-from avatarlib.fast_snarf import median_time
-from avatarlib.snarf import (
+from avatarlib.fast_snarf import search as fast_snarf
+from avatarlib.fast_snarf.weight_grid import WeightGrid
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     correspondences,
     roots_found,
@@ -22,7 +22,7 @@ from avatarlib.snarf import (
     surface_points,
     unique_candidates,
 )
-from avatarlib.weight_grid import WeightGrid
+from benchmarks import median_time
 
 from .ag3d import step_parts
 from .problems import fit_skinning_field, median, posed_stick_figure, warm_avatar
@@ -120,10 +120,10 @@ def _avatar_steps(vertices, g: torch.Generator, repeats: int) -> dict:
     search on the MLP, the fast search on the MLP at a grid's nodes (every step), and on a
     learned weight grid (Fast-SNARF's voxel mode: no network at the nodes; its logits start at
     the MLP's weights, so the search meets the same field)."""
-    from avatarlib.occupancy import occupancy_loss
-    from avatarlib.sampling import sample_scans
-    from avatarlib.snarf import SnarfSearch
-    from avatarlib.weight_grid import LearnedWeightGrid
+    from avatarlib.fast_snarf.weight_grid import LearnedWeightGrid
+    from avatarlib.snarf.occupancy import occupancy_loss
+    from avatarlib.snarf.sampling import sample_scans
+    from avatarlib.snarf.search import SnarfSearch
 
     avatar, scans = warm_avatar()
     lo, hi = WeightGrid.box(vertices, 1.3)
@@ -157,8 +157,9 @@ def _ag3d_steps(repeats: int) -> tuple[dict, dict]:
     interleaved; and the seeds alone (:func:`_seeds_times`)."""
     from unittest import mock
 
-    from avatarlib import fast_snarf_kernel
-    from avatarlib.ag3d_deformer import BodyDeformer
+    from avatarlib.ag3d import deformer as ag3d_deformer
+    from avatarlib.ag3d.deformer import BodyDeformer
+    from avatarlib.fast_snarf import kernel as fast_snarf_kernel
     from pipeline import ag3d
 
     model, _ = ag3d.load("normal")
@@ -167,7 +168,7 @@ def _ag3d_steps(repeats: int) -> tuple[dict, dict]:
     data = ag3d.image_data(4)
     fast = model.deformer.with_search("fast")
     no_kernel = mock.patch.object(fast_snarf_kernel, "search", lambda *args: None)
-    no_seeds_kernel = mock.patch.object(fast_snarf_kernel, "body_seeds", lambda *args: None)
+    no_seeds_kernel = mock.patch.object(ag3d_deformer, "_kernel_runs", lambda *args: False)
     runs = {  # the deformer, and what the step runs inside
         "snarf": (model.deformer, contextlib.nullcontext()),
         "fast, compiled steps": (fast, no_kernel),

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from avatarlib.fast_snarf import median_time
+from benchmarks import median_time
 
 from .problems import median
 
@@ -18,7 +18,7 @@ from .problems import median
 def timed_recipe(steps: int):
     """``steps`` steps of the occupancy loss alone (no warm-up, bootstrapping or warp fit) at
     the course's batch: what a timed training step does."""
-    from avatarlib.gdna_coarse import CoarseRecipe
+    from avatarlib.gdna.coarse import CoarseRecipe
 
     return CoarseRecipe(
         steps=steps,
@@ -33,8 +33,8 @@ def timed_recipe(steps: int):
 
 def _step_seconds(scans, body, repeats: int) -> dict:
     """Seconds a training step, for the trained, a fresh and a gDNA-size model."""
-    from avatarlib.gdna_coarse import CoarseModel, train_coarse
-    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.gdna.coarse import CoarseModel, train_coarse
+    from avatarlib.gdna.latent_codes import LatentCodes
     from data_synth.skeleton import DA_POSE, PARENTS
     from pipeline import coarse
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from avatarlib.fast_snarf import median_time
+from benchmarks import median_time
 
 
 def _case(name: str, plain, posedirs, betas, pose, repeats: int) -> dict:

@@ -12,8 +12,8 @@ import torch
 
 def _canonical_occupancy(steps: int = 300):
     """Chapter 3's occupancy network fitted to the canonical subject, and the box around it."""
-    from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
-    from avatarlib.sampling import training_points
+    from avatarlib.snarf.occupancy import OccupancyNetwork, occupancy_loss
+    from avatarlib.snarf.sampling import training_points
     from data_synth.subject import load_subject
 
     subject = load_subject()

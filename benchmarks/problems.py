@@ -24,7 +24,7 @@ def posed_stick_figure():
 def fit_skinning_field(vertices, faces, weights, steps: int):
     """A SkinningField of SNARF's size (128 x 4) fitted to the body's weights, and its mean L1
     weight error."""
-    from avatarlib.skinning_field import SkinningField, fit_to_body
+    from avatarlib.snarf.skinning_field import SkinningField, fit_to_body
 
     torch.manual_seed(0)
     field = SkinningField()
@@ -34,9 +34,9 @@ def fit_skinning_field(vertices, faces, weights, steps: int):
 def warm_avatar():
     """Chapter 3's SNARF avatar and its 40 scans, after the bootstrapping warm-up (the state
     the search meets in training)."""
-    from avatarlib.occupancy import OccupancyNetwork
-    from avatarlib.skinning_field import SkinningField
-    from avatarlib.snarf_avatar import Recipe, SnarfAvatar, train_avatar
+    from avatarlib.snarf.avatar import Recipe, SnarfAvatar, train_avatar
+    from avatarlib.snarf.occupancy import OccupancyNetwork
+    from avatarlib.snarf.skinning_field import SkinningField
     from data_synth.skeleton import PARENTS
     from data_synth.subject import load_subject
 

@@ -8,8 +8,8 @@ import time
 
 import torch
 
-from avatarlib.fast_snarf import median_time
-from avatarlib.snarf import (
+from avatarlib.body.vertex_weights import VertexWeights
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     correspondences,
     seed_points,
@@ -17,7 +17,7 @@ from avatarlib.snarf import (
     skinning_jacobian,
     surface_points,
 )
-from avatarlib.weight_grid import VertexWeights
+from benchmarks import median_time
 
 from .problems import fit_skinning_field, median, posed_stick_figure
 
@@ -33,7 +33,7 @@ def newton_correspondences(
 ):
     """The baseline: batched Newton from the same seeds, the exact Jacobian recomputed by autograd
     (``skinning_jacobian``) and solved at every step, active rows only, the same stopping rules
-    and best-iterate bookkeeping as :func:`avatarlib.broyden.broyden`.
+    and best-iterate bookkeeping as :func:`avatarlib.snarf.broyden.broyden`.
 
     Returns the best iterates (B, N, K, 3) and whether they converged (B, N, K)."""
     B, N, K = posed.shape[0], posed.shape[1], len(seed_bones)

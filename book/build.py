@@ -233,15 +233,22 @@ def chapter_title(path: Path) -> str:
 
 
 def api_pages(folder: Path) -> list[str]:
-    """One page per avatarlib module and an index with each module's summary; the modules."""
-    modules = sorted(
-        path.stem for path in (ROOT / "avatarlib").glob("*.py") if path.stem not in SKIPPED_MODULES
+    """One page per avatarlib module (subpackages' modules as ``snarf.search``) and an index
+    with each module's summary, grouped as the package is; the modules' dotted names."""
+    library = ROOT / "avatarlib"
+    files = sorted(
+        path
+        for path in library.rglob("*.py")
+        if path.stem not in SKIPPED_MODULES or (path.stem == "__init__" and path.parent != library)
     )
+    # a subpackage's page is its __init__'s (the list of its modules)
+    parts = [path.relative_to(library).with_suffix("").parts for path in files]
+    modules = [".".join(p[:-1] if p[-1] == "__init__" else p) for p in parts]
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# The library: `avatarlib`", "", *main_objects(), "", "## Its modules", ""]
     lines += ["| module | what it holds |", "|---|---|"]
-    for module in modules:
-        tree = ast.parse((ROOT / "avatarlib" / f"{module}.py").read_text(encoding="utf-8"))
+    for module, path in zip(modules, files):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
         summary = (ast.get_docstring(tree) or "").strip().split("\n\n")[0].replace("\n", " ")
         lines.append(f"| [`avatarlib.{module}`]({module}.md) | {summary.replace('|', '/')} |")
         (folder / f"{module}.md").write_text(

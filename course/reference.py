@@ -73,7 +73,7 @@ def reference_use(forbidden, source: str, earlier=()) -> str | None:
 
 def _earlier_bindings(sources) -> dict[str, str | None]:
     """What the earlier cells bound at their top level, the latest binding of each name last:
-    the dotted path of an import (``"avatarlib.lbs"``), or None for the student's own
+    the dotted path of an import (``"avatarlib.body.lbs"``), or None for the student's own
     definitions. Cells that are not Python are skipped (the grader reports those itself)."""
     bound = {}
     for source in sources:

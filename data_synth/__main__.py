@@ -117,7 +117,7 @@ def export_amass(folder: str) -> list[str]:
 
     import numpy as np
 
-    from avatarlib.mocap import write_amass
+    from avatarlib.body.mocap import write_amass
 
     from .poses import MOTIONS, motion
 

@@ -100,7 +100,7 @@ def template_mesh() -> trimesh.Trimesh:
 
 @functools.lru_cache(maxsize=1)
 def stick_figure_arrays() -> dict:
-    """The stick-figure body as SMPL arrays (see :data:`avatarlib.smpl_io.SMPL_KEYS`), cached."""
+    """The stick-figure body as SMPL arrays (:data:`avatarlib.body.smpl_io.SMPL_KEYS`), cached."""
     path = os.path.join(default_cache_dir(), "body", key() + ".npz")
     return cached(path, build_stick_figure_arrays)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from avatarlib.kinematics import axis_angle_to_matrix, forward_kinematics
+from avatarlib.body.kinematics import axis_angle_to_matrix, forward_kinematics
 
 from .sdf import Primitives, combine, primitive_distances
 from .shape_space import bone_affines

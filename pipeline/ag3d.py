@@ -20,11 +20,12 @@ import os
 import torch
 from torch.nn import functional as F
 
-from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, project
-from avatarlib.ag3d_body_sdf import BodySdf
-from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, variant_remedy
+from avatarlib.ag3d.body_sdf import BodySdf
+from avatarlib.ag3d.deformer import BodyDeformer
+from avatarlib.ag3d.discriminator import AG3DDiscriminator
+from avatarlib.ag3d.model import AG3D, AG3DConfig, project
+from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.checkpoint import applying, load_checkpoint, save_atomic
 from avatarlib.distributed import current
 from data_synth import images
 from data_synth.body import stick_figure_body
@@ -33,6 +34,7 @@ from data_synth.skeleton import DA_POSE, JOINT
 from . import CHECKPOINTS_DIR
 from .coarse import body_fingerprint, trained_body
 from .devices import moved
+from .remedies import variant_remedy
 
 CONFIG = AG3DConfig()
 RECIPE = AG3DRecipe(steps=5000, normal_from=1000)  # AG3D: the normal heads in a second stage
@@ -130,7 +132,7 @@ def image_data(
         progress: show a progress bar while images are rendered (they are cached).
 
     Returns:
-        :class:`~avatarlib.ag3d_training.ImageData`: rgb (N, 3, 2r, 2r), normals (N, 3, r, r),
+        :class:`~avatarlib.ag3d.training.ImageData`: rgb (N, 3, 2r, 2r), normals (N, 3, r, r),
         bones (N, J, 4, 4), cameras (N, 4, 4), condition (N, c) and faces (N, 2), N =
         subjects x views, subject-major.
     """
@@ -165,7 +167,7 @@ def train(
     Args:
         variant: ``"normal"`` (all four discriminators), ``"no_normal"`` (the image and face
             discriminators only) or ``"fast"`` (as ``"normal"``, with Fast-SNARF's search).
-        recipe: the training recipe (:class:`~avatarlib.ag3d_training.AG3DRecipe`).
+        recipe: the training recipe (:class:`~avatarlib.ag3d.training.AG3DRecipe`).
         subjects: training people, ``VIEWS`` images each.
         work: the folder of the resumable training state (``ag3d_<variant>_train.pt``, removed
             once the model is saved).

@@ -28,8 +28,8 @@ import os
 
 import torch
 
-from avatarlib.ag3d import AG3DDiscriminator, discriminator_inputs
-from avatarlib.ag3d_training import train_ag3d
+from avatarlib.ag3d.discriminator import AG3DDiscriminator, discriminator_inputs
+from avatarlib.ag3d.training import train_ag3d
 from data_synth.body import stick_figure_body
 
 from .ag3d import CONFIG, FACE, RECIPE, condition_dim, held_out_data, image_data, load, save

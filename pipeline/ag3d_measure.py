@@ -21,8 +21,8 @@ import os
 import torch
 from torch.nn import functional as F
 
-from avatarlib.ag3d import AG3D, AG3DConfig
-from avatarlib.ag3d_training import ImageData
+from avatarlib.ag3d.model import AG3D, AG3DConfig
+from avatarlib.ag3d.training import ImageData
 from avatarlib.frechet import frechet_distance
 from data_synth import images
 from data_synth.identity import BOTTOMS

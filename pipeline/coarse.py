@@ -20,19 +20,20 @@ import os
 import numpy as np
 import torch
 
-from avatarlib.body_model import BodyModel
-from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
-from avatarlib.gdna_coarse import CoarseModel, CoarseRecipe, train_coarse
-from avatarlib.gdna_generator import ShapeGenerator
-from avatarlib.gdna_warp import WarpField
-from avatarlib.latent_codes import LatentCodes
-from avatarlib.occupancy import OccupancyNetwork
-from avatarlib.skinning_field import SkinningField
+from avatarlib.body.model import BodyModel
+from avatarlib.checkpoint import applying, load_checkpoint, save_atomic
+from avatarlib.gdna.coarse import CoarseModel, CoarseRecipe, train_coarse
+from avatarlib.gdna.generator import ShapeGenerator
+from avatarlib.gdna.latent_codes import LatentCodes
+from avatarlib.gdna.warp import WarpField
+from avatarlib.snarf.occupancy import OccupancyNetwork
+from avatarlib.snarf.skinning_field import SkinningField
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
 from . import CHECKPOINTS_DIR
 from .devices import moved
+from .remedies import shipped_remedy
 
 CODE_DIM = 32
 MARGIN = (0.15, 0.15, 0.45)  # metres around the naked body that the volume and meshes span
@@ -105,7 +106,7 @@ def train(
     """Train the CPU-size model and one code per scan (on every rank under torchrun).
 
     Args:
-        scans: the training scans (see :func:`avatarlib.gdna_coarse.train_coarse`), such as
+        scans: the training scans (see :func:`avatarlib.gdna.coarse.train_coarse`), such as
             :class:`data_synth.subject.PopulationScans`.
         recipe: the training recipe (:data:`RECIPE`: the course's values).
         checkpoint: a file to resume from and save to.
@@ -117,8 +118,8 @@ def train(
         device: where to train (:mod:`pipeline.devices`); the scans and the body move there.
 
     Returns:
-        tuple: the :class:`~avatarlib.gdna_coarse.CoarseModel`, the
-        :class:`~avatarlib.latent_codes.LatentCodes` (one per scan), both on ``device``, and
+        tuple: the :class:`~avatarlib.gdna.coarse.CoarseModel`, the
+        :class:`~avatarlib.gdna.latent_codes.LatentCodes` (one per scan), both on ``device``, and
         the history (list of dicts).
     """
     body = body if body is not None else stick_figure_body()

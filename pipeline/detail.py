@@ -7,7 +7,7 @@ gDNA's normal field is 8 x 256 with 4 encoding frequencies on 64-d detail codes 
 maps; the course's is 4 x 128 with 8 frequencies (the world's wrinkles are 7 to 12 cm long, wave
 numbers up to 90 rad/m, and sin(2^l x) reaches 128 rad/m at l = 7; more would reach waves
 shorter than 4 pixels of the maps, which the maps cannot show) on 32-d codes with 128 x 128 maps
-(:mod:`avatarlib.gdna_detail` lists the other differences).
+(:mod:`avatarlib.gdna.detail` lists the other differences).
 """
 
 from __future__ import annotations
@@ -19,17 +19,10 @@ import os
 import numpy as np
 import torch
 
-from avatarlib.checkpoint import (
-    DamagedFileError,
-    applying,
-    load_checkpoint,
-    save_atomic,
-    variant_remedy,
-    warn,
-)
+from avatarlib.checkpoint import DamagedFileError, applying, load_checkpoint, save_atomic, warn
 from avatarlib.discriminator import Discriminator
 from avatarlib.distributed import current
-from avatarlib.gdna_detail import (
+from avatarlib.gdna.detail import (
     DetailRecipe,
     NormalField,
     SurfaceCache,
@@ -37,7 +30,7 @@ from avatarlib.gdna_detail import (
     surface_cache,
     train_detail,
 )
-from avatarlib.latent_codes import LatentCodes
+from avatarlib.gdna.latent_codes import LatentCodes
 from data_synth import normal_maps
 from data_synth.body import stick_figure_body
 from data_synth.cache import default_cache_dir
@@ -45,6 +38,7 @@ from data_synth.subject import load_population
 
 from . import CHECKPOINTS_DIR, coarse
 from .devices import moved
+from .remedies import variant_remedy
 
 DETAIL_DIM = 32
 RECIPE = DetailRecipe(steps=2000, batch=8)
@@ -92,7 +86,7 @@ def population_cache(
         progress: show a progress bar.
 
     Returns:
-        :class:`~avatarlib.gdna_detail.SurfaceCache` of subjects x 18 images.
+        :class:`~avatarlib.gdna.detail.SurfaceCache` of subjects x 18 images.
     """
     folder = os.path.join(default_cache_dir(), "detail_cache", _coarse_key(checkpoint))
     os.makedirs(folder, exist_ok=True)
@@ -185,7 +179,7 @@ def train(
     Args:
         adversarial: train with the adversarial loss (False: ``1 - cos`` alone).
         subjects: the training subjects, from 0.
-        recipe: the training recipe (:class:`~avatarlib.gdna_detail.DetailRecipe`).
+        recipe: the training recipe (:class:`~avatarlib.gdna.detail.DetailRecipe`).
         work: a file to save to and resume from (None: no checkpoints).
         progress: show progress bars.
         device: where to train (:mod:`pipeline.devices`); the caches, built on the CPU, move
@@ -193,9 +187,9 @@ def train(
         seed: of the networks' initialisation, the detail codes' and the batches.
 
     Returns:
-        tuple: the :class:`~avatarlib.gdna_detail.NormalField`, its
-        :class:`~avatarlib.latent_codes.LatentCodes` (one per subject), both on ``device``, and
-        the history (see :func:`avatarlib.gdna_detail.train_detail`).
+        tuple: the :class:`~avatarlib.gdna.detail.NormalField`, its
+        :class:`~avatarlib.gdna.latent_codes.LatentCodes` (one per subject), both on ``device``, and
+        the history (see :func:`avatarlib.gdna.detail.train_detail`).
     """
     ranks = current()  # under torchrun: each rank renders its share of every batch
     model, codes, _ = coarse.load()
@@ -259,7 +253,7 @@ def sample_cache(model, codes, n: int, subjects: int, seed: int = 0) -> SurfaceC
         seed: seeds the codes and the scans drawn.
 
     Returns:
-        :class:`~avatarlib.gdna_detail.SurfaceCache` of n x 18 images, person-major.
+        :class:`~avatarlib.gdna.detail.SurfaceCache` of n x 18 images, person-major.
     """
     generator = torch.Generator().manual_seed(seed)
     scans = load_population(subjects)
@@ -287,7 +281,7 @@ def sample_cache(model, codes, n: int, subjects: int, seed: int = 0) -> SurfaceC
 
 def all_maps(field, cache: SurfaceCache, codes=None) -> torch.Tensor:
     """Every image of a cache (I, 3, H, W), by
-    :func:`~avatarlib.gdna_detail.render_normal_maps` in batches of 64 (field None: the coarse
+    :func:`~avatarlib.gdna.detail.render_normal_maps` in batches of 64 (field None: the coarse
     shape's normals)."""
     with torch.no_grad():
         return torch.cat(

@@ -24,7 +24,7 @@ import torch
 from torch.nn.functional import normalize
 
 from avatarlib.frechet import FeatureNet, frechet_distance
-from avatarlib.gdna_detail import normal_consistency
+from avatarlib.gdna.detail import normal_consistency
 from avatarlib.normals import figure_of
 
 from . import coarse, write_report

@@ -37,9 +37,9 @@ from torch.nn.functional import normalize
 
 from avatarlib import adversarial as gan
 from avatarlib.discriminator import Discriminator
-from avatarlib.gdna_detail import DetailRecipe, DiscriminatorInput, shared_figure
+from avatarlib.gdna.detail import DetailRecipe, DiscriminatorInput, shared_figure
+from avatarlib.gdna.spectrum import high_pass
 from avatarlib.normals import BACKGROUND
-from avatarlib.spectrum import high_pass
 from data_synth import normal_maps
 
 from . import coarse
@@ -231,7 +231,7 @@ def crude_maps(cache, seed: int = 0) -> torch.Tensor:
     """gDNA's start: the maps (I, 3, H, W) of an untrained normal field that is not a residual
     of the coarse normal (the course's NormalField with its last layer at PyTorch's default
     initialisation, its output normalised without the coarse normal added), random codes."""
-    from avatarlib.gdna_detail import render_normal_maps
+    from avatarlib.gdna.detail import render_normal_maps
 
     from .detail import DETAIL_DIM, build
 

@@ -1,5 +1,5 @@
 """What a model's normal maps show beyond the real ones: banding at the coarse volume's cell
-period, and the wavelength of what a detail model adds (:mod:`avatarlib.spectrum`).
+period, and the wavelength of what a detail model adds (:mod:`avatarlib.gdna.spectrum`).
 
 Legend: ``B`` maps, ``H`` = ``W`` map side.
 """
@@ -10,8 +10,8 @@ import torch
 
 from avatarlib._checks import check_tensor
 from avatarlib.frechet import frechet_distance
+from avatarlib.gdna.spectrum import band_power, high_pass, peak_wavelength, radial_power_spectrum
 from avatarlib.normals import BACKGROUND, figure_of
-from avatarlib.spectrum import band_power, high_pass, peak_wavelength, radial_power_spectrum
 from data_synth import normal_maps
 
 
@@ -27,7 +27,7 @@ def cell_frequency(model) -> float:
 def banding_ratio(fake: torch.Tensor, real: torch.Tensor, frequency: float) -> float:
     """Banding of normal maps fake (B, 3, H, W) against real ones of the same people: the ratio
     of their vertical detail power within 10 % of ``frequency`` (cycles a pixel;
-    :func:`avatarlib.spectrum.band_power`), each on its own figure."""
+    :func:`avatarlib.gdna.spectrum.band_power`), each on its own figure."""
     power = lambda maps: band_power(maps.permute(0, 2, 3, 1), figure_of(maps), frequency)
     return power(fake) / power(real)
 
@@ -41,7 +41,7 @@ DETAIL_BAND = 16.0
 def detail_residual(maps: torch.Tensor, base: torch.Tensor):
     """What normal maps (B, 3, H, W) add to base maps (B, 3, H, W) of the same surfaces (a
     detail model's over the coarse shape's, or a scan's over the same scan without its
-    wrinkles), after a 5 x 5 high-pass (:func:`avatarlib.spectrum.high_pass`), which weakens
+    wrinkles), after a 5 x 5 high-pass (:func:`avatarlib.gdna.spectrum.high_pass`), which weakens
     the large-scale corrections a detail model also makes to the coarse shape.
 
     Returns:
@@ -55,13 +55,13 @@ def detail_residual(maps: torch.Tensor, base: torch.Tensor):
 
 
 def detail_spectrum(maps: torch.Tensor, base: torch.Tensor):
-    """The radial power spectrum (:func:`avatarlib.spectrum.radial_power_spectrum`) of
+    """The radial power spectrum (:func:`avatarlib.gdna.spectrum.radial_power_spectrum`) of
     :func:`detail_residual`: frequencies (H // 2,) in cycles a pixel, power (H // 2,)."""
     return radial_power_spectrum(*detail_residual(maps, base))
 
 
 def detail_wavelengths(maps: torch.Tensor, base: torch.Tensor) -> tuple[float, float]:
-    """The dominant wavelengths (pixels, :func:`avatarlib.spectrum.peak_wavelength`) of
+    """The dominant wavelengths (pixels, :func:`avatarlib.gdna.spectrum.peak_wavelength`) of
     :func:`detail_spectrum`: over the whole spectrum, where a detail model's corrections of
     the coarse shape can be the peak, and within the detail band, up to :data:`DETAIL_BAND`."""
     spectrum = detail_spectrum(maps, base)
@@ -94,7 +94,7 @@ def band_powers(
 ) -> torch.Tensor:
     """Per map and channel, the power of the figure's detail in wavelength bands.
 
-    The detail is the maps' 5 x 5 high-pass on the figure (:func:`avatarlib.spectrum.
+    The detail is the maps' 5 x 5 high-pass on the figure (:func:`avatarlib.gdna.spectrum.
     high_pass`, zero off the pixels whose box lies on the figure); its 2D power spectrum,
     ``|FFT|^2 / (H W)`` divided by the number of those pixels, sums over all frequencies to the
     mean square detail per figure pixel (Parseval), and each band sums it over the ring of
@@ -192,7 +192,7 @@ def detail_energy_features(
     quantiles: tuple = DETAIL_QUANTILES,
 ) -> torch.Tensor:
     """(B, len(boxes) x len(quantiles)) features of normal maps (B, 3, H, W): for each high-pass
-    box side (:func:`avatarlib.spectrum.high_pass`, 3 and 5 pixels: waves of up to about 6 and
+    box side (:func:`avatarlib.gdna.spectrum.high_pass`, 3 and 5 pixels: waves of up to about 6 and
     10 pixels), the log10 of the quantiles, over the figure's inner pixels, of the squared
     high-pass summed over channels (floor 1e-8); the input of :func:`detail_distance`.
 

@@ -10,7 +10,7 @@
 - **Fitting**: held-out subjects 64 on, one random pose each: gDNA's fit (8 starts, 500 steps)
   against the naked body fitted alone, Chamfer distance and normal consistency to the scan.
 - **The warp**: the mean distance (mm) from 200 random bodies' warped Da-pose vertices to the
-  neutral body's (:func:`avatarlib.gdna_warp.warp_error`).
+  neutral body's (:func:`avatarlib.gdna.warp.warp_error`).
 - **Banding**: the coarse normal maps of the first training people against their real maps,
   the vertical detail power at the feature volume's cell frequency
   (:func:`pipeline.detail_metrics.banding_ratio`; 1 is the real maps' own), and, to show that
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.nn.functional import normalize
 
-from avatarlib.gdna_warp import warp_error
+from avatarlib.gdna.warp import warp_error
 from avatarlib.normals import BACKGROUND
 from data_synth.identity import sample_betas
 from data_synth.scans import scan_set, subject
@@ -95,7 +95,7 @@ def evaluate(
 
 
 def _warp_error_mm(model, bodies: int = 200) -> float:
-    """:func:`~avatarlib.gdna_warp.warp_error` over the Da-pose bodies of ``bodies`` shapes
+    """:func:`~avatarlib.gdna.warp.warp_error` over the Da-pose bodies of ``bodies`` shapes
     from the world's prior, in mm."""
     body = measure.stick_figure_body()
     betas = torch.as_tensor(

@@ -42,7 +42,7 @@ import os
 import torch
 from torch.nn import functional as F
 
-from avatarlib.checkpoint import applying, load_checkpoint, save_atomic, shipped_remedy
+from avatarlib.checkpoint import applying, load_checkpoint, save_atomic
 from avatarlib.frechet import frechet_distance
 from avatarlib.rasterize import view_rotation
 from avatarlib.supervised_features import SupervisedFeatureNet
@@ -53,6 +53,7 @@ from data_synth.scans import subject
 from data_synth.subject import load_population
 
 from . import CHECKPOINTS_DIR, ag3d
+from .remedies import shipped_remedy
 
 CHECKPOINT = os.path.join(CHECKPOINTS_DIR, "feature_net.pt")
 COMMAND = "python -m pipeline feature-net"

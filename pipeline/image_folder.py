@@ -124,11 +124,11 @@ def _picture(path: str, side: int, channels: int = 3) -> torch.Tensor:
 
 
 def read_image_folder(folder: str, config=None, normals: bool = True, body=None):
-    """An EG3D folder as AG3D's training data (:class:`~avatarlib.ag3d_training.ImageData`).
+    """An EG3D folder as AG3D's training data (:class:`~avatarlib.ag3d.training.ImageData`).
 
     Args:
         folder: the folder (see the module's docstring).
-        config: the model's :class:`~avatarlib.ag3d.AG3DConfig` (its resolution r and focal
+        config: the model's :class:`~avatarlib.ag3d.model.AG3DConfig` (its resolution r and focal
             length; None: the course's).
         normals: read the normal maps (the normal discriminators need them).
         body: the body model of the SMPL fits (None: the world's).
@@ -136,7 +136,7 @@ def read_image_folder(folder: str, config=None, normals: bool = True, body=None)
     Returns:
         ImageData: rgb (N, 3, 2r, 2r), normals (N, 3, r, r), bones, cameras, condition, faces.
     """
-    from avatarlib.ag3d_training import ImageData
+    from avatarlib.ag3d.training import ImageData
 
     from .ag3d import CONFIG, canonical_body, labels
 

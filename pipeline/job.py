@@ -25,7 +25,7 @@ import time
 import numpy as np
 import torch
 
-from avatarlib.mocap import read_amass, resample
+from avatarlib.body.mocap import read_amass, resample
 from avatarlib.shape_metrics import backfacing_share
 from data_synth import normal_maps
 from data_synth.body import load_body, stick_figure_body
@@ -159,7 +159,7 @@ def detail_grid(
     """
     from tqdm.auto import tqdm
 
-    from avatarlib.gdna_detail import render_normal_maps, surface_cache
+    from avatarlib.gdna.detail import render_normal_maps, surface_cache
     from data_synth import normal_maps
 
     field, detail_codes, _ = detail_model
@@ -237,7 +237,7 @@ def run(
         avatars: new avatars to sample.
         frames: frames of the motion (of an AMASS clip: the most to take).
         motion: one of :data:`data_synth.poses.MOTIONS` (``"walk"``, ``"wave"``, ``"squat"``),
-            or an AMASS clip (a ``.npz`` path, :func:`avatarlib.mocap.read_amass`: SMPL-H's
+            or an AMASS clip (a ``.npz`` path, :func:`avatarlib.body.mocap.read_amass`: SMPL-H's
             finger joints dropped, resampled to the GIF's frame rate, the root's translation
             left out).
         resolution: the canonical meshes' cells per axis.

@@ -131,7 +131,7 @@ def fit_coarse(
 ) -> dict:
     """gDNA's fit of the coarse model to one posed scan whose pose is known: ``starts`` codes
     from the codes' Gaussian, each fitted with its body shape
-    (:func:`avatarlib.gdna_coarse.fit_scan`), meshed, reposed and compared with the scan; the
+    (:func:`avatarlib.gdna.coarse.fit_scan`), meshed, reposed and compared with the scan; the
     start of lowest Chamfer distance wins.
 
     Args:
@@ -140,7 +140,7 @@ def fit_coarse(
         scan: a dict of :func:`data_synth.scans.make_scan`.
         starts: codes fitted at once (gDNA: 8).
         steps: Adam steps of the fit.
-        code_reg: weight of |z|^2 (see :func:`avatarlib.gdna_coarse.fit_scan`).
+        code_reg: weight of |z|^2 (see :func:`avatarlib.gdna.coarse.fit_scan`).
         resolution: the meshes' cells per axis.
         seed: seeds the starting codes, the point batches and the meshes' samples.
         progress: show a progress bar.
@@ -152,7 +152,7 @@ def fit_coarse(
     Raises:
         ValueError: if no start gave a surface.
     """
-    from avatarlib.gdna_coarse import fit_scan
+    from avatarlib.gdna.coarse import fit_scan
     from avatarlib.shape_metrics import mesh_distances
     from data_synth.subject import canonical_bones
 

@@ -72,14 +72,14 @@ import numpy as np
 import torch
 import trimesh
 
-from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf import (
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     blended_rows,
     correspondences,
     implicit_points,
     skin_rows,
 )
+from avatarlib.snarf.skinning_field import SkinningField
 from course.checks.ch02 import check
 from data_synth.poses import motion, sample_poses
 from data_synth.skeleton import DA_POSE, JOINT, JOINT_NAMES, PARENTS
@@ -234,7 +234,7 @@ check("broyden", solve_broyden)
 
 # %% tags=["experiment"]
 mesh = trimesh.Trimesh(canonical_vertices.numpy(), body.faces.numpy(), process=False)
-from avatarlib.weight_grid import VertexWeights
+from avatarlib.body.vertex_weights import VertexWeights
 
 body_weights = VertexWeights(canonical_vertices, body.weights, k=10)
 surface = torch.tensor(mesh.sample(20000, seed=0), dtype=torch.float32)
@@ -403,7 +403,7 @@ def implicit_root(x_opt, J_inv, xd):
 check("implicit", implicit_root)
 
 # %% [markdown]
-# `avatarlib.snarf.implicit_points` does the same for the search above, with the gradient also
+# `avatarlib.snarf.search.implicit_points` does the same for the search above, with the gradient also
 # flowing into the bones and the posed points. `torch.autograd.gradcheck` compares it with finite
 # differences in float64 on a small field:
 
@@ -597,7 +597,7 @@ if not FAST:  # the trend the text states; fast mode trains too little to show i
 # | seeds | 9 bones | 9 bones, 24 as an option |
 # | search | Broyden, 50 steps, cvg 1e-5, dvg 1, CUDA | the same, batched PyTorch on a CPU |
 # | gradients | implicit function theorem | the same, checked by gradcheck |
-# | aggregation | soft max in training, hard max at test | both in `avatarlib.aggregation` |
+# | aggregation | soft max in training, hard max at test | both in `avatarlib.snarf.aggregation` |
 # | choice among candidates (closing experiment) | the occupancy network | the nearest to the true canonical surface: an upper bound |
 #
 # ## Recap

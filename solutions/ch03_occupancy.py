@@ -79,13 +79,20 @@ import numpy as np
 import torch
 import trimesh
 
-from avatarlib.aggregation import hard_max
-from avatarlib.lbs import lbs
+from avatarlib.body.lbs import lbs
+from avatarlib.body.vertex_weights import VertexWeights
 from avatarlib.meshing import dense_grid, extract_mesh, field_normals, marching_cubes, mise
-from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
-from avatarlib.sampling import sample_scans
-from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf import (
+from avatarlib.snarf.aggregation import hard_max
+from avatarlib.snarf.avatar import (
+    PoseOccupancy,
+    Recipe,
+    SnarfAvatar,
+    bootstrap_losses,
+    train_avatar,
+)
+from avatarlib.snarf.occupancy import OccupancyNetwork, occupancy_loss
+from avatarlib.snarf.sampling import sample_scans
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     blended_rows,
     correspondences,
@@ -93,14 +100,7 @@ from avatarlib.snarf import (
     skin_rows,
     skinning_jacobian,
 )
-from avatarlib.snarf_avatar import (
-    PoseOccupancy,
-    Recipe,
-    SnarfAvatar,
-    bootstrap_losses,
-    train_avatar,
-)
-from avatarlib.weight_grid import VertexWeights
+from avatarlib.snarf.skinning_field import SkinningField
 from course import load_my_solutions
 from course.checks.ch03 import check
 from data_synth.poses import motion
@@ -507,7 +507,7 @@ def posed_occupancy_loss(
 check("posed_loss", posed_occupancy_loss)
 
 # %% [markdown]
-# `avatarlib.snarf_avatar` holds the model (the two networks and the search, with repeated roots
+# `avatarlib.snarf.avatar` holds the model (the two networks and the search, with repeated roots
 # dropped), the same targets, and `train_avatar`, which runs the recipe. To train in minutes on
 # a CPU rather than SNARF's 12 GPU hours, the recipe (`Recipe`) differs from SNARF's in a few
 # places, each listed in the table at the end:

@@ -80,10 +80,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from avatarlib.gdna_coarse import CoarseRecipe, train_coarse
-from avatarlib.gdna_warp import warp_error
-from avatarlib.latent_codes import LatentCodes
-from avatarlib.sampling import sample_scans
+from avatarlib.gdna.coarse import CoarseRecipe, train_coarse
+from avatarlib.gdna.latent_codes import LatentCodes
+from avatarlib.gdna.warp import warp_error
+from avatarlib.snarf.sampling import sample_scans
 from avatarlib.training import cosine_schedule
 from course.checks.ch04 import check
 from data_synth.identity import sample_betas
@@ -349,7 +349,7 @@ def sample_features(volume, x, bounds):
 check("sample_features", sample_features)
 
 # %% [markdown]
-# `avatarlib.gdna_generator` holds the same two pieces (`AdaIN`, `sample_volume`) and the generator.
+# `avatarlib.gdna.generator` holds the same two pieces (`AdaIN`, `sample_volume`) and the generator.
 # The course trains it on a CPU, so everything is scaled down from gDNA (`pipeline.coarse`):
 #
 # | | gDNA | this course |
@@ -395,10 +395,10 @@ plt.show()
 # each canonical point of a body of shape $\beta$ to the neutral body's space first, with a
 # learned residual field $x_n = x + d(x, \beta / 10)$, and reads the volume there. The warp is
 # trained alongside, with weight 10, to map the body model's vertices of shape $\beta$ onto the
-# neutral ones (the warp loss, `avatarlib.gdna_warp.warp_loss`); the clothes then ride along.
+# neutral ones (the warp loss, `avatarlib.gdna.warp.warp_loss`); the clothes then ride along.
 #
 # The warp depends on the body model alone, so the course fits it alone first
-# (`avatarlib.gdna_coarse.fit_warp`, 3000 steps) and then **freezes** it
+# (`avatarlib.gdna.coarse.fit_warp`, 3000 steps) and then **freezes** it
 # (`CoarseRecipe.freeze_warp`); gDNA trains it on with the rest. Why the course freezes it is
 # a lesson of the "Design notes" at the end. How well does the shipped model's warp do?
 # Vertices of 200 random body shapes, Da-pose:
@@ -426,7 +426,7 @@ print(
 # %% [markdown]
 # ## 4. Training the coarse stage
 #
-# One training step (`avatarlib.gdna_coarse.train_coarse`): draw a batch of scans and their
+# One training step (`avatarlib.gdna.coarse.train_coarse`): draw a batch of scans and their
 # codes, run the generator once, and sum (gDNA supp. Eq. 4)
 #
 # $$\mathcal{L}_\text{coarse} = \mathcal{L}_\text{occ} + \lambda_\text{warp}\mathcal{L}_\text{warp}
@@ -791,7 +791,7 @@ for name in measure.GARMENTS:
 # A scan of a person the model never saw, in a known pose: find the code and the body size whose
 # posed occupancy matches the scan's labelled points (gDNA supp. Sec. 1.5). Adam at $10^{-2}$ on
 # $(z, \beta)$ against the BCE plus $\lambda\,\|z\|^2$, the networks fixed, from 8 random codes
-# at once (`avatarlib.gdna_coarse.fit_scan`); then each of the 8 is meshed, reposed and compared with
+# at once (`avatarlib.gdna.coarse.fit_scan`); then each of the 8 is meshed, reposed and compared with
 # the scan, and the one with the lowest **Chamfer distance** wins. gDNA's $\lambda$ is 50
 # (supp. Sec. 1.5); with our BCE (a mean over points) that pulls every fit towards the mean
 # person, so the course's default is $\lambda = 1$ (the Design notes). The Chamfer distance:

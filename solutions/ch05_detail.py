@@ -79,7 +79,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from avatarlib.frechet import FeatureNet
-from avatarlib.gdna_detail import (
+from avatarlib.gdna.detail import (
     DetailRecipe,
     DiscriminatorInput,
     camera_normals,
@@ -90,10 +90,10 @@ from avatarlib.gdna_detail import (
     shared_figure,
     train_detail,
 )
-from avatarlib.latent_codes import LatentCodes
+from avatarlib.gdna.latent_codes import LatentCodes
+from avatarlib.gdna.raymarch import near_points_only, raymarch
+from avatarlib.gdna.spectrum import dominant_wavelength, peak_wavelength, radial_power_spectrum
 from avatarlib.rasterize import pixel_centres, rasterize, view_rotation
-from avatarlib.raymarch import near_points_only, raymarch
-from avatarlib.spectrum import dominant_wavelength, peak_wavelength, radial_power_spectrum
 from course.checks.ch05 import check
 from data_synth import normal_maps
 from data_synth.identity import WRINKLE_WAVELENGTH
@@ -302,7 +302,7 @@ show(real_all[[0, 18 if SUBJECTS > 1 else 1]], ["subject 0", "subject 1"], crop=
 # waves per person, 7 to 12 cm long (`data_synth.identity.WRINKLE_WAVELENGTH`); the cell prints
 # the size of a pixel and the waves' length in pixels. Below: subject 1's map with and without
 # its wrinkles (the same figure, the waves left out), their difference, and the difference's
-# power by spatial frequency (`avatarlib.spectrum`, rings of equal |f| averaged), away from the
+# power by spatial frequency (`avatarlib.gdna.spectrum`, rings of equal |f| averaged), away from the
 # outline.
 
 # %% tags=["experiment"]
@@ -353,7 +353,7 @@ assert dominant >= 4 and below_4 < 0.2, "the maps no longer resolve the world's 
 # The fake maps come from the frozen chapter 4 model. gDNA ray marches the posed occupancy
 # through the deformer once per training view (128 uniform steps, 8 secant steps, only near
 # the body), caches the canonical surface point of each pixel, and trains the normal field on
-# the cache. `avatarlib.raymarch` does the ray marching; here one view of subject 0 at 48 x 48.
+# the cache. `avatarlib.gdna.raymarch` does the ray marching; here one view of subject 0 at 48 x 48.
 
 # %% tags=["experiment"]
 model, codes, _ = coarse.load()
@@ -411,7 +411,7 @@ print(
 # At 128 x 128 and 18 views, ray marching would take many times longer a person than the
 # mesh route, which meshes once and rasterises each view (the printout scales this view's time
 # by the rays; `python -m benchmarks --only detail` times one 64 x 64 view). So the course
-# caches with the mesh route (`avatarlib.gdna_detail.surface_cache`) and keeps the ray marcher
+# caches with the mesh route (`avatarlib.gdna.detail.surface_cache`) and keeps the ray marcher
 # for checking.
 #
 # ## 3. Skinning normals
@@ -473,7 +473,7 @@ for name, n in (("M^-T n", mine), ("M n", tangent_rule)):
 #
 # ## 4. The detail stage
 #
-# The normal field (`avatarlib.gdna_detail.NormalField`) takes the positional encoding of the
+# The normal field (`avatarlib.gdna.detail.NormalField`) takes the positional encoding of the
 # shape-neutral point $x_n$, the detail code, the feature volume's features there and the
 # coarse normal, and predicts a correction to the coarse normal; its last layer starts at zero,
 # so training starts from the coarse shape. Skinned (section 3) and turned to the view, its
@@ -702,7 +702,7 @@ print(f"the two fields' weights after the run differ by at most {max(gaps):.1e}"
 # view, body shape and the shading of the limbs vary far more from one map to the next than the
 # wrinkles change a map, and a small discriminator on a few thousand maps does not find the faint
 # texture among them. The same maps minus their blur over the figure (a high-pass,
-# `avatarlib.spectrum.gaussian_high_pass`, of `DetailRecipe.high_pass` pixels, times one gain that
+# `avatarlib.gdna.spectrum.gaussian_high_pass`, of `DetailRecipe.high_pass` pixels, times one gain that
 # gives the real residual unit spread) keep the wrinkles and little else. The cell below trains two
 # copies of the detail discriminator against fixed fakes, the coarse shape's maps, on this
 # notebook's first people, with your `gan_losses` and `r1_penalty`, and scores each on the last

@@ -82,10 +82,10 @@ import torch
 from torch.nn import functional as F
 
 from avatarlib import inverse_lbs, lbs
-from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
+from avatarlib.ag3d.deformer import BodyDeformer
+from avatarlib.ag3d.training import AG3DRecipe, train_ag3d
+from avatarlib.ag3d.volume_rendering import importance_depths, render_rays, stratified_depths
 from avatarlib.rasterize import pixel_rays
-from avatarlib.volume_rendering import importance_depths, render_rays, stratified_depths
 from course.checks.ch06 import LIBRARY_PARTS, check
 from data_synth import images as collection
 from data_synth.poses import walk
@@ -501,7 +501,7 @@ if not FAST:  # the trends the text states
 # %% [markdown]
 # ## 6. The renderer, assembled (capstone)
 #
-# The four pieces make EG3D's renderer (`avatarlib.volume_rendering.render_rays`, the one the
+# The four pieces make EG3D's renderer (`avatarlib.ag3d.volume_rendering.render_rays`, the one the
 # model of section 8 uses). For the rays of one person's triplane field:
 #
 # 1. **bounds**: `near, far` from `body_ray_bounds` around the body's points (a ray that misses
@@ -796,7 +796,7 @@ if not FAST:  # the text's claim: the two routes score about the same
 # %% [markdown]
 # ## 8. The 3D-aware GAN
 #
-# The whole model (`avatarlib.ag3d`), at CPU size:
+# The whole model (`avatarlib.ag3d.model`), at CPU size:
 #
 # - **generator**: z (64) -> mapping -> w -> a StyleGAN2 synthesis network (modulated 3 x 3
 #   convolutions from a 4 x 4 constant) -> 3 planes x 16 channels x 64 x 64;

@@ -75,18 +75,20 @@ from course import setup_notebook, world_body
 FAST = setup_notebook()  # CPU settings for a Jupyter kernel, before torch loads; AVATAR_FAST
 
 import os
+import statistics
 import time
+import timeit
 from types import SimpleNamespace
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from avatarlib import fast_snarf
-from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
-from avatarlib.lbs import blend_transforms
-from avatarlib.skinning_field import SkinningField, fit_to_body
-from avatarlib.snarf import (
+from avatarlib.ag3d.training import AG3DRecipe, train_ag3d
+from avatarlib.body.lbs import blend_transforms
+from avatarlib.fast_snarf import search as fast_snarf
+from avatarlib.fast_snarf.weight_grid import WeightGrid
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     correspondences,
     roots_found,
@@ -94,7 +96,7 @@ from avatarlib.snarf import (
     surface_points,
     unique_candidates,
 )
-from avatarlib.weight_grid import WeightGrid
+from avatarlib.snarf.skinning_field import SkinningField, fit_to_body
 from course.checks.ch07 import check
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, PARENTS
@@ -109,6 +111,11 @@ body = world_body()  # the stick figure: the world's scans and pictures are made
 betas = torch.zeros(1, 10)
 canonical = body(betas, torch.tensor(DA_POSE[None], dtype=torch.float32))
 canonical_vertices = canonical.vertices[0]  # (V, 3)
+
+
+def median_time(fn, repeats=3):
+    """The median seconds of ``repeats`` calls of fn()."""
+    return statistics.median(timeit.repeat(fn, number=1, repeat=repeats))
 
 
 def relative_bones(pose):
@@ -905,7 +912,7 @@ runs = {
     ),
 }
 with torch.no_grad():
-    speed = {name: fast_snarf.median_time(run) for name, run in runs.items()}
+    speed = {name: median_time(run) for name, run in runs.items()}
 base = speed["chapter 2, MLP"]
 for name, t in speed.items():
     print(f"{name:>24}: {1e3 * t:7.1f} ms  ({base / t:5.1f} x)")
@@ -954,8 +961,8 @@ plt.show()
 # shipped model with each:
 
 # %% tags=["experiment"]
-from avatarlib.ag3d import discriminator_inputs  # noqa: E402
-from avatarlib.triplane import eikonal_loss  # noqa: E402
+from avatarlib.ag3d.discriminator import discriminator_inputs  # noqa: E402
+from avatarlib.ag3d.triplane import eikonal_loss  # noqa: E402
 
 model, _ = ag3d.load("normal")
 _, disc = ag3d.build()
@@ -986,7 +993,7 @@ def generator_step(deformer):
 
 model.requires_grad_(True)
 step_time = {
-    name: fast_snarf.median_time(lambda: generator_step(d))
+    name: median_time(lambda: generator_step(d))
     for name, d in (("chapter 2", snarf_deformer), ("Fast-SNARF", fast_deformer))
 }
 with torch.no_grad():

@@ -26,13 +26,14 @@ from test_ag3d import SMALL
 from test_detail_stage import toy_cache
 
 from avatarlib import distributed
-from avatarlib.ag3d import AG3D, AG3DDiscriminator
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.ag3d.discriminator import AG3DDiscriminator
+from avatarlib.ag3d.model import AG3D
+from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.checkpoint import Checkpointed
 from avatarlib.discriminator import Discriminator
-from avatarlib.gdna_coarse import CoarseRecipe, coarse_loss
-from avatarlib.gdna_detail import DetailRecipe, NormalField, train_detail
-from avatarlib.latent_codes import LatentCodes
-from avatarlib.training import Checkpointed
+from avatarlib.gdna.coarse import CoarseRecipe, coarse_loss
+from avatarlib.gdna.detail import DetailRecipe, NormalField, train_detail
+from avatarlib.gdna.latent_codes import LatentCodes
 from data_synth.body import stick_figure_body
 from data_synth.images import world_to_camera
 from data_synth.poses import sample_poses

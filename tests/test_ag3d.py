@@ -13,16 +13,18 @@ import torch
 import trimesh
 from torch.nn import functional as F
 
-from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator, body_ray_bounds, crop, project
-from avatarlib.ag3d_body_sdf import BodySdf
-from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.ag3d_generator import ModulatedConv2d, TriplaneGenerator
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, head_weights, train_ag3d
-from avatarlib.lbs import lbs
+from avatarlib.ag3d.body_sdf import BodySdf
+from avatarlib.ag3d.deformer import BodyDeformer
+from avatarlib.ag3d.discriminator import AG3DDiscriminator, crop
+from avatarlib.ag3d.generator import ModulatedConv2d, TriplaneGenerator
+from avatarlib.ag3d.model import AG3D, AG3DConfig, body_ray_bounds, project
+from avatarlib.ag3d.training import AG3DRecipe, ImageData, head_weights, train_ag3d
+from avatarlib.ag3d.triplane import sample_triplanes
+from avatarlib.ag3d.volume_rendering import composite, sample_pdf
+from avatarlib.body.lbs import lbs
+from avatarlib.body.vertex_weights import VertexWeights
+from avatarlib.fast_snarf.weight_grid import WeightGrid
 from avatarlib.rasterize import rasterize_perspective
-from avatarlib.triplane import sample_triplanes
-from avatarlib.volume_rendering import composite, sample_pdf
-from avatarlib.weight_grid import VertexWeights, WeightGrid
 from course.checks import ch06
 
 SMALL = AG3DConfig(
@@ -332,7 +334,7 @@ def test_head_weights_follow_the_recipe_and_its_stages():
 def test_super_resolution_of_a_white_image_draws_no_frame(padding, framed):
     """The super-resolution's convolutions see past the border: repeating the border pixels, a
     white image stays uniform; zero padding (the control) darkens or lightens its border."""
-    from avatarlib.ag3d_generator import SuperResolution
+    from avatarlib.ag3d.generator import SuperResolution
 
     torch.manual_seed(0)
     sr = SuperResolution(4, w_dim=8, width=8, padding_mode=padding)

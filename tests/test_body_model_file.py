@@ -10,7 +10,7 @@ import pytest
 import torch
 from smpl_files import official_pickle, subdivided
 
-from avatarlib.gdna_coarse import CoarseRecipe
+from avatarlib.gdna.coarse import CoarseRecipe
 from data_synth.body import load_body, stick_figure_body
 from data_synth.scans import scan_set
 from pipeline import coarse

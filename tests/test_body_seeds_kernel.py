@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from avatarlib import ag3d_deformer, fast_snarf_kernel
-from avatarlib.ag3d_deformer import BodyDeformer, _kernel_runs
+from avatarlib import extensions
+from avatarlib.ag3d import deformer as ag3d_deformer
+from avatarlib.ag3d.deformer import BodyDeformer, _kernel_runs
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE
 from data_synth.subject import canonical_bones
@@ -18,14 +19,14 @@ from data_synth.subject import canonical_bones
 pytestmark = pytest.mark.float_compare
 
 needs_kernel = pytest.mark.skipif(
-    fast_snarf_kernel.load() is None, reason="the kernel cannot be built here (see its warning)"
+    extensions.load() is None, reason="the kernel cannot be built here (see its warning)"
 )
 
 
 def plain_seeds(deformer, x, bones):
     """The PyTorch path's seeds: the kernel reported unavailable."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(fast_snarf_kernel, "body_seeds", lambda *args: None)
+        patch.setattr(ag3d_deformer, "_kernel_runs", lambda *args: False)
         return deformer.seeds(x, bones)
 
 
@@ -188,11 +189,11 @@ def test_without_the_kernel_the_pytorch_seeds_run_after_one_warning(posed_body, 
     plain = plain_seeds(deformer, x, bones)
 
     def no_compiler():
-        raise RuntimeError("Error building extension 'avatar_fast_snarf_search': g++ not found")
+        raise RuntimeError("Error building extension 'avatarlib_kernels': g++ not found")
 
-    monkeypatch.setattr(fast_snarf_kernel, "_build", no_compiler)
-    monkeypatch.setattr(fast_snarf_kernel, "_loaded", {})
-    with pytest.warns(RuntimeWarning, match="kernel could not be built .*g.. not found"):
+    monkeypatch.setattr(extensions, "_build", no_compiler)
+    monkeypatch.setattr(extensions, "_loaded", {})
+    with pytest.warns(RuntimeWarning, match="kernels could not be built .*g.. not found"):
         fallback = deformer.seeds(x, bones)
     assert torch.equal(fallback, plain)
     with warnings.catch_warnings():

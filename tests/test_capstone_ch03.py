@@ -43,7 +43,7 @@ def test_mistakes_fail(wrong, words):
 
 
 def test_search_from_chapter_2_matches_the_library():
-    from avatarlib.snarf import (
+    from avatarlib.snarf.search import (
         SNARF_SEED_BONES,
         blended_rows,
         inverse3,

@@ -3,7 +3,7 @@
 
 import torch
 
-from avatarlib.snarf import Correspondences, unique_candidates
+from avatarlib.snarf.search import Correspondences, unique_candidates
 from course.checks import ch07
 
 

@@ -140,9 +140,9 @@ def test_another_kind_of_checkpoint_or_misfitting_weights(tmp_path):
 
 
 def test_damaged_resume_state_says_delete_it(tmp_path):
-    from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
-    from avatarlib.gdna_detail import DetailRecipe, NormalField, SurfaceCache, train_detail
-    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
+    from avatarlib.gdna.detail import DetailRecipe, NormalField, SurfaceCache, train_detail
+    from avatarlib.gdna.latent_codes import LatentCodes
     from avatarlib.training import fit
 
     path = tmp_path / "work" / "train.pt"
@@ -245,7 +245,7 @@ def _half_then_fail(state, f, *args, **kwargs):
 
 
 def test_saves_are_atomic(tmp_path, monkeypatch):
-    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.gdna.latent_codes import LatentCodes
 
     saves = {
         "save_atomic": lambda p: save_atomic(p, {"a": 1}),
@@ -317,8 +317,8 @@ def test_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, capsys, how):
 
 
 def test_damaged_surface_cache_entry_is_rebuilt_with_a_warning(tmp_path, monkeypatch, capsys):
-    from avatarlib.gdna_detail import SurfaceCache
-    from avatarlib.latent_codes import LatentCodes
+    from avatarlib.gdna.detail import SurfaceCache
+    from avatarlib.gdna.latent_codes import LatentCodes
 
     built = []
 

@@ -13,9 +13,10 @@ import scipy.linalg
 import torch
 
 from avatarlib import adversarial as gan
+from avatarlib.body.kinematics import axis_angle_to_matrix
 from avatarlib.discriminator import Discriminator, minibatch_stddev
 from avatarlib.frechet import FeatureNet, frechet_distance
-from avatarlib.gdna_detail import (
+from avatarlib.gdna.detail import (
     DetailRecipe,
     DiscriminatorInput,
     NormalField,
@@ -24,8 +25,7 @@ from avatarlib.gdna_detail import (
     render_normal_maps,
     train_detail,
 )
-from avatarlib.kinematics import axis_angle_to_matrix
-from avatarlib.latent_codes import LatentCodes
+from avatarlib.gdna.latent_codes import LatentCodes
 from avatarlib.normals import BACKGROUND, aggregate_normals, skin_normals
 
 
@@ -272,7 +272,7 @@ def test_detail_training_learns_the_codes_and_resumes_to_the_same_result(tmp_pat
 
 
 def test_shared_figure_keeps_the_pixels_both_maps_cover():
-    from avatarlib.gdna_detail import shared_figure
+    from avatarlib.gdna.detail import shared_figure
 
     real = torch.full((1, 3, 4, 4), BACKGROUND)
     fake = torch.full((1, 3, 4, 4), BACKGROUND)

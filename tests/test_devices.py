@@ -22,11 +22,11 @@ import torch
 from torch.overrides import TorchFunctionMode
 from torch.utils._pytree import tree_flatten
 
-import avatarlib.ag3d
-from avatarlib.ag3d import AG3D, AG3DConfig
-from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.sampling import near_surface_points, sample_scans, training_points
-from avatarlib.training import Checkpointed
+import avatarlib.ag3d.model
+from avatarlib.ag3d.deformer import BodyDeformer
+from avatarlib.ag3d.model import AG3D, AG3DConfig
+from avatarlib.checkpoint import Checkpointed
+from avatarlib.snarf.sampling import near_surface_points, sample_scans, training_points
 
 META = torch.device("meta")
 SMALL = AG3DConfig(
@@ -121,7 +121,7 @@ def test_training_steps_make_their_tensors_on_their_inputs_device(loop, monkeypa
     three_steps_the_last_two_on_meta(monkeypatch)
     if loop == "ag3d_fast":  # Fast-SNARF's search in the deformer, the fused kernel with it
         fast = functools.partial(BodyDeformer, search="fast")
-        monkeypatch.setattr(avatarlib.ag3d, "BodyDeformer", fast)
+        monkeypatch.setattr(avatarlib.ag3d.model, "BodyDeformer", fast)
     ddp_worker.MODES[loop.removesuffix("_fast")](argparse.Namespace(checkpoint=None), ONE)
 
 
@@ -169,7 +169,7 @@ def test_a_gpu_this_machine_lacks_is_one_line(monkeypatch):
 
 
 def test_moved_moves_the_tensor_fields_alone():
-    from avatarlib.gdna_detail import SurfaceCache
+    from avatarlib.gdna.detail import SurfaceCache
     from data_synth.subject import SubjectScans
     from pipeline.devices import moved
 
@@ -182,9 +182,9 @@ def test_moved_moves_the_tensor_fields_alone():
 
 
 def test_the_searches_problem_and_the_spectrum_are_made_on_their_inputs_device(body):
-    from avatarlib.snarf import surface_points
-    from avatarlib.spectrum import radial_power_spectrum
-    from avatarlib.weight_grid import VertexWeights
+    from avatarlib.body.vertex_weights import VertexWeights
+    from avatarlib.gdna.spectrum import radial_power_spectrum
+    from avatarlib.snarf.search import surface_points
 
     weights = VertexWeights(body.v_template, body.weights)
     bones = torch.eye(4).repeat(1, body.num_joints, 1, 1)

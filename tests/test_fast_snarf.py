@@ -1,6 +1,6 @@
-"""Fast-SNARF's voxel search (:mod:`avatarlib.fast_snarf`) against independent references:
+"""Fast-SNARF's voxel search (:mod:`avatarlib.fast_snarf.search`) against independent references:
 ``grid_sample`` for the hand-written lookup, ``torch.linalg.inv`` for the adjugate, the blend of
-the grid's own weights (:func:`avatarlib.lbs.blend_transforms`) for the precomputed transforms,
+the grid's own weights (:func:`avatarlib.body.lbs.blend_transforms`) for the precomputed transforms,
 chapter 2's search on the same field for the roots, and finite differences of re-running the
 search (``gradcheck``) for the implicit gradient.
 
@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from avatarlib import fast_snarf
-from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.fast_snarf import (
+from avatarlib.ag3d.deformer import BodyDeformer
+from avatarlib.body.lbs import blend_transforms
+from avatarlib.fast_snarf import search as fast_snarf
+from avatarlib.fast_snarf.search import (
     FastSnarf,
     implicit_points,
     inverse3,
@@ -24,9 +25,9 @@ from avatarlib.fast_snarf import (
     search,
     transform_grid,
 )
-from avatarlib.lbs import blend_transforms
-from avatarlib.skinning_field import SkinningField, fit_to_body
-from avatarlib.snarf import (
+from avatarlib.fast_snarf.weight_grid import LearnedWeightGrid, WeightGrid
+from avatarlib.snarf.avatar import SnarfAvatar
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     SnarfSearch,
     correspondences,
@@ -34,8 +35,7 @@ from avatarlib.snarf import (
     seed_points,
     unique_candidates,
 )
-from avatarlib.snarf_avatar import SnarfAvatar
-from avatarlib.weight_grid import LearnedWeightGrid, WeightGrid
+from avatarlib.snarf.skinning_field import SkinningField, fit_to_body
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, PARENTS
 

@@ -7,13 +7,14 @@ import pytest
 import torch
 from test_fast_snarf import toy_roots, world  # noqa: F401  (the fixture)
 
-from avatarlib import fast_snarf, fast_snarf_kernel
-from avatarlib.fast_snarf import lookup, search, transform_grid
-from avatarlib.snarf import SNARF_SEED_BONES, seed_points
-from avatarlib.weight_grid import WeightGrid
+from avatarlib import extensions
+from avatarlib.fast_snarf import search as fast_snarf
+from avatarlib.fast_snarf.search import lookup, search, transform_grid
+from avatarlib.fast_snarf.weight_grid import WeightGrid
+from avatarlib.snarf.search import SNARF_SEED_BONES, seed_points
 
 needs_kernel = pytest.mark.skipif(
-    fast_snarf_kernel.load() is None, reason="the kernel cannot be built here (see its warning)"
+    extensions.load() is None, reason="the kernel cannot be built here (see its warning)"
 )
 
 
@@ -69,11 +70,11 @@ def test_without_the_kernel_the_compiled_search_runs_after_one_warning(world, mo
     compiled = search(xd, T, seeds, kernel=False)
 
     def no_compiler():
-        raise RuntimeError("Error building extension 'avatar_fast_snarf_search': g++ not found")
+        raise RuntimeError("Error building extension 'avatarlib_kernels': g++ not found")
 
-    monkeypatch.setattr(fast_snarf_kernel, "_build", no_compiler)
-    monkeypatch.setattr(fast_snarf_kernel, "_loaded", {})
-    with pytest.warns(RuntimeWarning, match="kernel could not be built .*g.. not found"):
+    monkeypatch.setattr(extensions, "_build", no_compiler)
+    monkeypatch.setattr(extensions, "_loaded", {})
+    with pytest.warns(RuntimeWarning, match="kernels could not be built .*g.. not found"):
         fallback = search(xd, T, seeds)
     assert torch.equal(fallback.valid, compiled.valid)
     assert torch.equal(fallback.points, compiled.points)
@@ -93,16 +94,14 @@ def test_a_lock_left_by_a_stopped_build_is_removed_with_a_warning(tmp_path, monk
 
     from torch.utils.cpp_extension import _get_build_directory
 
-    from avatarlib import fast_snarf_kernel as kernel
-
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
-    lock = os.path.join(_get_build_directory(kernel.NAME, False), "lock")
+    lock = os.path.join(_get_build_directory(extensions.NAME, False), "lock")
     open(lock, "w").close()
-    kernel.clear_stale_lock()
+    extensions.clear_stale_lock()
     assert os.path.exists(lock)  # fresh: a build may hold it
-    old = time.time() - kernel.STALE_LOCK_S - 60
+    old = time.time() - extensions.STALE_LOCK_S - 60
     os.utime(lock, (old, old))
     with pytest.warns(RuntimeWarning, match="left 11 minutes ago by a build that was stopped"):
-        kernel.clear_stale_lock()
+        extensions.clear_stale_lock()
     assert not os.path.exists(lock)
-    kernel.clear_stale_lock()  # none: nothing to do
+    extensions.clear_stale_lock()  # none: nothing to do

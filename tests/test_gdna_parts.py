@@ -8,12 +8,12 @@ import pytest
 import torch
 from test_snarf_avatar import rigid_bones
 
-from avatarlib.gdna_coarse import CoarseModel
-from avatarlib.gdna_generator import AdaIN, ShapeGenerator, sample_volume
-from avatarlib.gdna_warp import WarpField, warp_loss
-from avatarlib.latent_codes import LatentCodes
-from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
-from avatarlib.skinning_field import SkinningField
+from avatarlib.gdna.coarse import CoarseModel
+from avatarlib.gdna.generator import AdaIN, ShapeGenerator, sample_volume
+from avatarlib.gdna.latent_codes import LatentCodes
+from avatarlib.gdna.warp import WarpField, warp_loss
+from avatarlib.snarf.occupancy import OccupancyNetwork, occupancy_loss
+from avatarlib.snarf.skinning_field import SkinningField
 from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
@@ -187,7 +187,7 @@ def test_coarse_model_loss_reaches_codes_skinning_warp_and_generator():
 
 
 def test_coarse_training_lowers_every_loss(tmp_path):
-    from avatarlib.gdna_coarse import CoarseRecipe, train_coarse
+    from avatarlib.gdna.coarse import CoarseRecipe, train_coarse
     from data_synth.subject import load_population
 
     scans = load_population(3, n_near=2000, n_box=250)
@@ -230,7 +230,7 @@ def test_coarse_training_lowers_every_loss(tmp_path):
 def test_a_frozen_warp_keeps_its_fit_through_joint_training():
     import copy
 
-    from avatarlib.gdna_coarse import CoarseRecipe, fit_warp, train_coarse
+    from avatarlib.gdna.coarse import CoarseRecipe, fit_warp, train_coarse
     from data_synth.subject import load_population
 
     scans = load_population(2, n_near=2000, n_box=250)
@@ -257,7 +257,7 @@ def test_a_frozen_warp_keeps_its_fit_through_joint_training():
 
 @pytest.mark.slow
 def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
-    from avatarlib.gdna_coarse import fit_warp
+    from avatarlib.gdna.coarse import fit_warp
 
     body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
     g = torch.Generator().manual_seed(0)

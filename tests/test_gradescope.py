@@ -53,7 +53,7 @@ def test_bundle_holds_the_course_and_not_the_answers(bundle):
         modes = {info.filename: info.external_attr >> 16 for info in zf.infolist()}
     assert {"setup.sh", "run_autograder"} <= names
     assert modes["run_autograder"] & 0o111 and modes["setup.sh"] & 0o111
-    for needed in ("course/grade.py", "course/checks/ch03.py", "avatarlib/snarf.py",
+    for needed in ("course/grade.py", "course/checks/ch03.py", "avatarlib/snarf/search.py",
                    "data_synth/world.py", "checkpoints/ag3d.pt", "chapters/ch01_lbs.ipynb",
                    "requirements.txt", "pyproject.toml"):  # fmt: skip
         assert f"source/{needed}" in names, needed

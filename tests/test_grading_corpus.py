@@ -304,7 +304,7 @@ def _shade(weights, colour):
         "composite",
         """
 def composite(depths, density, values, white_background):
-    from avatarlib import volume_rendering
+    from avatarlib.ag3d import volume_rendering
     return volume_rendering.composite(depths, density, values, white_background)
 """,
         ("avatarlib", "composite"),

@@ -53,7 +53,7 @@ def test_eg3d_cameras_are_camera_to_world_in_opencv_axes(folder):
 
 @pytest.mark.slow
 def test_one_training_step_on_the_folder_agrees_with_the_world(folder):
-    from avatarlib.ag3d_training import AG3DRecipe, train_ag3d
+    from avatarlib.ag3d.training import AG3DRecipe, train_ag3d
     from pipeline import ag3d
 
     recipe = AG3DRecipe(steps=1, batch=2, every=1)

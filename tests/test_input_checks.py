@@ -27,37 +27,34 @@ import torch
 from avatarlib import (
     BodyModel,
     adversarial,
-    aggregation,
     axis_angle_to_matrix,
     blend_transforms,
-    broyden,
     encoding,
-    fast_snarf,
     forward_kinematics,
     frechet,
     inverse_lbs,
-    latent_codes,
     lbs,
     meshing,
     normals,
-    occupancy,
     rasterize,
-    raymarch,
-    sampling,
-    snarf,
     training,
-    triplane,
 )
 from avatarlib import shape_metrics as metrics
-from avatarlib import volume_rendering as vr
-from avatarlib.ag3d import body_ray_bounds, crop
-from avatarlib.ag3d_body_sdf import BodySdf, sample_surface
-from avatarlib.ag3d_deformer import BodyDeformer
-from avatarlib.ag3d_generator import SuperResolution, TriplaneGenerator
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.ag3d import triplane
+from avatarlib.ag3d import volume_rendering as vr
+from avatarlib.ag3d.body_sdf import BodySdf, sample_surface
+from avatarlib.ag3d.deformer import BodyDeformer
+from avatarlib.ag3d.discriminator import crop
+from avatarlib.ag3d.generator import SuperResolution, TriplaneGenerator
+from avatarlib.ag3d.model import body_ray_bounds
+from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.body.vertex_weights import VertexWeights
 from avatarlib.discriminator import Discriminator
-from avatarlib.gdna_coarse import CoarseModel, fit_scan, train_coarse
-from avatarlib.gdna_detail import (
+from avatarlib.fast_snarf import search as fast_snarf
+from avatarlib.fast_snarf.weight_grid import LearnedWeightGrid, WeightGrid
+from avatarlib.gdna import latent_codes, raymarch
+from avatarlib.gdna.coarse import CoarseModel, fit_scan, train_coarse
+from avatarlib.gdna.detail import (
     DetailRecipe,
     NormalField,
     SurfaceCache,
@@ -65,12 +62,13 @@ from avatarlib.gdna_detail import (
     render_normal_maps,
     train_detail,
 )
-from avatarlib.gdna_generator import ShapeGenerator, sample_volume
-from avatarlib.gdna_warp import WarpField, warp_loss
+from avatarlib.gdna.generator import ShapeGenerator, sample_volume
+from avatarlib.gdna.warp import WarpField, warp_loss
 from avatarlib.mlp import ImplicitMLP
-from avatarlib.skinning_field import HierarchicalSoftmax, SkinningField, fit_to_body
-from avatarlib.snarf_avatar import PoseOccupancy, SnarfAvatar, bone_points, train_avatar
-from avatarlib.weight_grid import LearnedWeightGrid, VertexWeights, WeightGrid
+from avatarlib.snarf import aggregation, broyden, occupancy, sampling
+from avatarlib.snarf import search as snarf
+from avatarlib.snarf.avatar import PoseOccupancy, SnarfAvatar, bone_points, train_avatar
+from avatarlib.snarf.skinning_field import HierarchicalSoftmax, SkinningField, fit_to_body
 
 META = torch.device("meta")
 NAN, INF = float("nan"), float("inf")

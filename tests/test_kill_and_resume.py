@@ -46,8 +46,9 @@ scan_set(10, seed=11, n_near=3000, n_box=500, n_surface=500, cache_dir=sys.argv[
 
 AG3D_TRAIN = """
 import sys, numpy as np, torch
-from avatarlib.ag3d import AG3D, AG3DConfig, AG3DDiscriminator
-from avatarlib.ag3d_training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.ag3d.model import AG3D, AG3DConfig
+from avatarlib.ag3d.discriminator import AG3DDiscriminator
+from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
 from data_synth.body import stick_figure_body
 from data_synth.images import world_to_camera
 from data_synth.poses import sample_poses

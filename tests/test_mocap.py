@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from avatarlib.mocap import (
+from avatarlib.body.mocap import (
     Z_UP_TO_Y_UP,
     MotionFileError,
     axis_angle_to_quaternion,

@@ -12,7 +12,7 @@ import pytest
 import torch
 import trimesh
 
-from avatarlib.gdna_coarse import fit_scan
+from avatarlib.gdna.coarse import fit_scan
 from data_synth.body import stick_figure_body
 from data_synth.scans import subject
 from pipeline import coarse, measure
@@ -262,7 +262,7 @@ def test_the_shipped_detail_models_keep_gdnas_order_on_training_people():
     adversarial model is the closest and the cosine one the farthest, gDNA supp. Fig. 9's order
     (measured 0.16 and 1.44 against the coarse shape's 0.42, both seeds alike). The adversarial
     model trades consistency for its texture (0.948) but keeps the shape (> 0.9)."""
-    from avatarlib.gdna_detail import normal_consistency
+    from avatarlib.gdna.detail import normal_consistency
     from pipeline import detail
     from pipeline.detail_metrics import detail_distance
 
@@ -284,9 +284,9 @@ def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
     # the cache's route (canonical mesh posed by LBS, rasterised) against gDNA's (ray marching
     # the posed occupancy through the deformer), on subject 1 (trousers), two views at 32 x 32;
     # the posed normal by autograd through the search is the reference for the cached normals
-    from avatarlib.gdna_detail import camera_normals, surface_cache
+    from avatarlib.gdna.detail import camera_normals, surface_cache
+    from avatarlib.gdna.raymarch import near_points_only, raymarch
     from avatarlib.rasterize import pixel_centres, view_rotation
-    from avatarlib.raymarch import near_points_only, raymarch
     from data_synth import normal_maps
     from data_synth.subject import load_population
 

@@ -10,6 +10,7 @@ import torch
 import trimesh
 from skimage.draw import polygon
 
+from avatarlib.gdna.raymarch import near_points_only, raymarch
 from avatarlib.normals import BACKGROUND
 from avatarlib.rasterize import (
     pixel_centres,
@@ -18,7 +19,6 @@ from avatarlib.rasterize import (
     rasterize_perspective,
     view_rotation,
 )
-from avatarlib.raymarch import near_points_only, raymarch
 
 
 def _pixels(points, resolution, extent):

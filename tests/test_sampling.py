@@ -6,10 +6,10 @@ import types
 import pytest
 import torch
 
-from avatarlib.occupancy import OccupancyNetwork
-from avatarlib.sampling import box_points, near_surface_points, sample_scans, training_points
-from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf_avatar import PoseOccupancy, Recipe, SnarfAvatar, train_avatar
+from avatarlib.snarf.avatar import PoseOccupancy, Recipe, SnarfAvatar, train_avatar
+from avatarlib.snarf.occupancy import OccupancyNetwork
+from avatarlib.snarf.sampling import box_points, near_surface_points, sample_scans, training_points
+from avatarlib.snarf.skinning_field import SkinningField
 from data_synth.skeleton import PARENTS, REST_JOINTS
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 import trimesh
 
-from avatarlib.gdna_coarse import CoarseRecipe
+from avatarlib.gdna.coarse import CoarseRecipe
 from data_synth.scans import scan_set, subject, subject_figure
 from data_synth.subject import load_population
 from pipeline.scan_folder import ScanFolderError, read_scan_folder, write_scan_folder

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from avatarlib.body.vertex_weights import VertexWeights
 from avatarlib.encoding import PositionalEncoding
 from avatarlib.mlp import ImplicitMLP
-from avatarlib.skinning_field import HierarchicalSoftmax, SkinningField
-from avatarlib.weight_grid import VertexWeights
+from avatarlib.snarf.skinning_field import HierarchicalSoftmax, SkinningField
 from data_synth.skeleton import DA_POSE, PARENTS
 
 F64 = torch.float64

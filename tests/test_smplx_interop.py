@@ -9,7 +9,7 @@ import torch
 from smpl_files import official_pickle
 
 from avatarlib import BodyModel
-from avatarlib.smpl_io import read_smpl_file
+from avatarlib.body.smpl_io import read_smpl_file
 
 smplx = pytest.importorskip("smplx")
 

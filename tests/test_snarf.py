@@ -19,17 +19,17 @@ from scipy.optimize import brentq, root
 from scipy.spatial import cKDTree
 from torch.func import functional_call
 
-from avatarlib.aggregation import hard_max, soft_blend
-from avatarlib.broyden import broyden
-from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf import (
+from avatarlib.body.vertex_weights import VertexWeights
+from avatarlib.snarf.aggregation import hard_max, soft_blend
+from avatarlib.snarf.broyden import broyden
+from avatarlib.snarf.search import (
     SNARF_SEED_BONES,
     correspondences,
     implicit_points,
     seed_points,
     skin_rows,
 )
-from avatarlib.weight_grid import VertexWeights
+from avatarlib.snarf.skinning_field import SkinningField
 from data_synth.poses import sample_poses
 from data_synth.skeleton import DA_POSE, JOINT
 
@@ -606,7 +606,7 @@ def test_aggregation_shapes_raise(fn):
 
 
 def test_unique_candidates_keep_the_first_of_each_root():
-    from avatarlib.snarf import Correspondences, unique_candidates
+    from avatarlib.snarf.search import Correspondences, unique_candidates
 
     a, b = torch.tensor([0.0, 0, 0]), torch.tensor([0.5, 0, 0])
     points = torch.stack([a, a + 1e-4, b, a, b + 2e-3]).view(1, 1, 5, 3)

@@ -10,15 +10,15 @@ import torch
 from torch import nn
 
 from avatarlib import axis_angle_to_matrix
-from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
-from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf_avatar import (
+from avatarlib.snarf.avatar import (
     EMPTY_LOGIT,
     SnarfAvatar,
     bone_points,
     bootstrap_losses,
     joint_weight_targets,
 )
+from avatarlib.snarf.occupancy import OccupancyNetwork, occupancy_loss
+from avatarlib.snarf.skinning_field import SkinningField
 from avatarlib.training import cosine_schedule, fit
 from data_synth.skeleton import PARENTS
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from avatarlib.spectrum import (
+from avatarlib.gdna.spectrum import (
     band_power,
     dominant_wavelength,
     gaussian_high_pass,

@@ -7,8 +7,14 @@ import pytest
 import scipy.stats
 import torch
 
-from avatarlib.triplane import PLANES, SdfDensity, TriplaneDecoder, eikonal_loss, sample_triplanes
-from avatarlib.volume_rendering import (
+from avatarlib.ag3d.triplane import (
+    PLANES,
+    SdfDensity,
+    TriplaneDecoder,
+    eikonal_loss,
+    sample_triplanes,
+)
+from avatarlib.ag3d.volume_rendering import (
     composite,
     importance_depths,
     render_rays,

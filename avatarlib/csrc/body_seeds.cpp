@@ -1,6 +1,6 @@
-// AG3D's posed-space seeds as one fused loop per posed point (avatarlib/fast_snarf_kernel.py).
+// AG3D's posed-space seeds as one fused loop per posed point (avatarlib/fast_snarf/kernel.py).
 //
-// The same steps as avatarlib/ag3d_deformer.py's BodyDeformer.seeds, for one point at a time:
+// The same steps as avatarlib/ag3d/deformer.py's BodyDeformer.seeds, for one point at a time:
 // its k nearest posed vertices by brute force (the distances in double, as scipy's k-d tree
 // computes them), their inverse-distance average of the vertices' weights, its two most-weighted
 // bones (torch.topk's selection, ties included), and the point moved back by the inverses of the
@@ -92,11 +92,12 @@ void seeds_range(const T* x, const double* posed_soa, const T* weights, const T*
       near_i[slot] = p;
     }
 
-    // inverse-distance weights of the k vertices' skinning weights (distances clamped at 1e-6)
+    // inverse-distance weights of the k vertices' skinning weights (distances clamped at 1e-9, as
+    // avatarlib.body.vertex_weights.NEAREST)
     std::fill(w.begin(), w.end(), T(0));
     T total = 0;
     for (int64_t i = 0; i < k; ++i) {
-      const T inv = T(1) / std::max(static_cast<T>(std::sqrt(near_d[i])), T(1e-6));
+      const T inv = T(1) / std::max(static_cast<T>(std::sqrt(near_d[i])), T(1e-9));
       const T* row = weights + J * near_i[i];
       for (int64_t j = 0; j < J; ++j) w[j] += inv * row[j];
       total += inv;

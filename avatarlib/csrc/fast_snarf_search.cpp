@@ -1,6 +1,6 @@
-// Fast-SNARF's Broyden search as one fused loop per candidate (avatarlib/fast_snarf_kernel.py).
+// Fast-SNARF's Broyden search as one fused loop per candidate (avatarlib/fast_snarf/kernel.py).
 //
-// The same arithmetic as avatarlib/fast_snarf.py's `start` and `advance`, for one candidate at a
+// The same arithmetic as avatarlib/fast_snarf/search.py's `start` and `advance`, for one candidate at a
 // time, all of its state in registers: the trilinear lookup of the 12-channel transform grid,
 // the residual g(x) = T(x) [x; 1] - x_d (SNARF Eq. 5), the first inverse Jacobian by the
 // adjugate, "good" Broyden updates until the best residual is under `polish` or the residual is
@@ -175,6 +175,6 @@ at::Tensor body_seeds(const at::Tensor& x, const at::Tensor& posed, const at::Te
                       const at::Tensor& bones, int64_t k);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("search", &search, "Fast-SNARF's fused Broyden search (see fast_snarf_kernel.py)");
-  m.def("body_seeds", &body_seeds, "AG3D's fused posed-space seeds (see fast_snarf_kernel.py)");
+  m.def("search", &search, "Fast-SNARF's fused Broyden search (see avatarlib/fast_snarf/kernel.py)");
+  m.def("body_seeds", &body_seeds, "AG3D's fused posed-space seeds (see avatarlib/ag3d/deformer.py)");
 }

@@ -6,9 +6,9 @@ import functools
 
 import torch
 
-from avatarlib.aggregation import hard_max
-from avatarlib.broyden import broyden
-from avatarlib.snarf import implicit_step, seed_points
+from avatarlib.snarf.aggregation import hard_max
+from avatarlib.snarf.broyden import broyden
+from avatarlib.snarf.search import implicit_step, seed_points
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
 

@@ -6,14 +6,14 @@ import functools
 
 import torch
 
-from avatarlib.aggregation import hard_max
+from avatarlib.body.kinematics import axis_angle_to_matrix
 from avatarlib.encoding import PositionalEncoding
-from avatarlib.kinematics import axis_angle_to_matrix
 from avatarlib.meshing import active_cells
-from avatarlib.occupancy import OccupancyNetwork, occupancy_loss
-from avatarlib.skinning_field import SkinningField
-from avatarlib.snarf import SnarfSearch, skin_rows
-from avatarlib.snarf_avatar import SnarfAvatar, joint_weight_targets
+from avatarlib.snarf.aggregation import hard_max
+from avatarlib.snarf.avatar import SnarfAvatar, joint_weight_targets
+from avatarlib.snarf.occupancy import OccupancyNetwork, occupancy_loss
+from avatarlib.snarf.search import SnarfSearch, skin_rows
+from avatarlib.snarf.skinning_field import SkinningField
 from course.checks.compare import as_tensor, call, worst
 from course.exercises import CheckFailed, Exercise, run_check
 

@@ -228,7 +228,7 @@ class _MarkedSearch:
     occupancy is high."""
 
     def __init__(self, far):
-        from avatarlib.snarf import SnarfSearch
+        from avatarlib.snarf.search import SnarfSearch
 
         self.search, self.far = SnarfSearch(), far
 
@@ -246,11 +246,11 @@ class _MarkedSearch:
 def _tiny_problem():
     """A tiny coarse model (code 8, a 4-channel 8 x 16 x 16 volume), 5 codes and a batch of
     2 posed scans of 40 points each, with everything the loss needs."""
-    from avatarlib.gdna_coarse import CoarseModel
-    from avatarlib.gdna_generator import ShapeGenerator
-    from avatarlib.gdna_warp import WarpField
-    from avatarlib.occupancy import OccupancyNetwork
-    from avatarlib.skinning_field import SkinningField
+    from avatarlib.gdna.coarse import CoarseModel
+    from avatarlib.gdna.generator import ShapeGenerator
+    from avatarlib.gdna.warp import WarpField
+    from avatarlib.snarf.occupancy import OccupancyNetwork
+    from avatarlib.snarf.skinning_field import SkinningField
     from data_synth.body import stick_figure_body
     from data_synth.poses import sample_poses
     from data_synth.skeleton import DA_POSE, PARENTS
@@ -301,9 +301,9 @@ def _tiny_problem():
 
 def _library_step(model, codes, optimiser, batch, code_reg, warp_weight, clip, **variant):
     """One step of the library's coarse training after the bootstrapping
-    (avatarlib.gdna_coarse.train_coarse); ``variant`` builds the typical mistakes' losses."""
-    from avatarlib.gdna_warp import warp_loss
-    from avatarlib.occupancy import occupancy_loss
+    (avatarlib.gdna.coarse.train_coarse); ``variant`` builds the typical mistakes' losses."""
+    from avatarlib.gdna.warp import warp_loss
+    from avatarlib.snarf.occupancy import occupancy_loss
 
     z = codes[batch["frames"]]
     volume = model.generator(z)

@@ -3,7 +3,7 @@
 Every piece's reference is written out independently of ``avatarlib``: bilinear interpolation
 by hand, transmittance by its closed form, sampling checked against the distribution's own CDF,
 ray bounds by the quadratic formula, inverse-distance weights with scipy's k-d tree. The
-capstone is compared with the library's renderer (``avatarlib.volume_rendering.render_rays``)
+capstone is compared with the library's renderer (``avatarlib.ag3d.volume_rendering.render_rays``)
 on the same random stream, with the library's pieces passed in (:data:`LIBRARY_PARTS`).
 """
 
@@ -414,20 +414,20 @@ def check_idw(idw_weights) -> str:
 
 
 def _library_sample_triplanes(planes, x, box):
-    from avatarlib.triplane import sample_triplanes
+    from avatarlib.ag3d.triplane import sample_triplanes
 
     return sample_triplanes(planes, x, box)
 
 
 def _library_composite(depths, density, values, white_background):
-    from avatarlib.volume_rendering import composite
+    from avatarlib.ag3d.volume_rendering import composite
 
     out = composite(depths, density, values, white_background)
     return out.values, out.opacity, out.weights
 
 
 def _library_sample_pdf(bins, weights, u):
-    """The library's inverse CDF (``avatarlib.volume_rendering.sample_pdf``) with the uniforms
+    """The library's inverse CDF (``avatarlib.ag3d.volume_rendering.sample_pdf``) with the uniforms
     given, in the exercise's signature."""
     pdf = (weights + 1e-5) / (weights + 1e-5).sum(1, keepdim=True)
     cdf = torch.nn.functional.pad(torch.cumsum(pdf, 1), (1, 0))
@@ -439,7 +439,7 @@ def _library_sample_pdf(bins, weights, u):
 
 
 def _library_ray_bounds(origin, directions, points, radius):
-    from avatarlib.ag3d import body_ray_bounds
+    from avatarlib.ag3d.model import body_ray_bounds
 
     return body_ray_bounds(origin, directions, points, radius)
 
@@ -566,7 +566,7 @@ def _capstone_problem():
 
 
 def check_capstone(render_triplane_rays) -> str:
-    from avatarlib.volume_rendering import render_rays
+    from avatarlib.ag3d.volume_rendering import render_rays
 
     problem = _capstone_problem()
     planes, decoder, box, origin, directions, points, radius, coarse, fine = problem

@@ -317,7 +317,8 @@ def check_duplicates(drop_duplicates) -> str:
 def _pieces(counts: dict, steps: int = 30, polish: float = 1e-12) -> SimpleNamespace:
     """The check's own pieces for the capstone (the library's, wrapped to the chapter's
     signatures), each counting its calls in ``counts``."""
-    from avatarlib import fast_snarf, snarf
+    from avatarlib.fast_snarf import search as fast_snarf
+    from avatarlib.snarf import search as snarf
 
     def counted(name, fn):
         def piece(*args):
@@ -357,7 +358,7 @@ def capstone_problem(seed: int = 5):
     """A tiny float64 problem: (posed (N, 3), bones (1, J, 4, 4), weights (J, D, H, W), lo, hi,
     seeds (N, K, 3), loss_fn). Three bones, a 4 x 6 x 6 grid of smooth weights, eight points,
     three seeds each: two near the root (one root found twice), one far."""
-    from avatarlib import fast_snarf
+    from avatarlib.fast_snarf import search as fast_snarf
 
     g = torch.Generator().manual_seed(seed)
     J, D, H, W, N = 3, 4, 6, 6, 8
@@ -398,7 +399,8 @@ def capstone_problem(seed: int = 5):
 def _capstone_reference(posed, bones, weights, lo, hi, seeds, loss_fn, steps=30, polish=1e-12):
     """The library's pipeline: (loss, bones' gradient, weights' gradient), and the loss and
     gradients of two typical mistakes (duplicates kept; the sign of the step flipped)."""
-    from avatarlib import fast_snarf, snarf
+    from avatarlib.fast_snarf import search as fast_snarf
+    from avatarlib.snarf import search as snarf
 
     bones, weights = bones.clone().requires_grad_(True), weights.clone().requires_grad_(True)
     grid = fast_snarf.TransformGrid(

@@ -301,8 +301,8 @@ CORPUS = [
         base="solution",
         exercises={"skin": "def skin(points, weights, bones):\n    return points\n"},
         append=[
-            "import avatarlib\nimport avatarlib.lbs\n"
-            "avatarlib.lbs = avatarlib.lbs.lbs = lambda x, w, A: x\n"
+            "import avatarlib\nimport avatarlib.body.lbs\n"
+            "avatarlib.lbs = avatarlib.body.lbs.lbs = lambda x, w, A: x\n"
         ],
         expect={"skin": "is off by"},
     ),
