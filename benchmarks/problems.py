@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from avatarlib.body.lbs import relative_bones
+
 
 def posed_stick_figure():
     """The stick figure, its canonical (Da-pose) vertices (V, 3), and the bones (1, 24, 4, 4)
@@ -18,7 +20,7 @@ def posed_stick_figure():
     zeros = torch.zeros(1, 10)
     canon = body(zeros, torch.tensor(DA_POSE, dtype=torch.float32)[None])
     pose = torch.tensor(sample_poses(np.random.default_rng(0), 1, spread=0.5), dtype=torch.float32)
-    return body, canon.vertices[0], body(zeros, pose).bones @ torch.linalg.inv(canon.bones)
+    return body, canon.vertices[0], relative_bones(body(zeros, pose).bones, canon.bones)
 
 
 def fit_skinning_field(vertices, faces, weights, steps: int):

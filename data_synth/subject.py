@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from avatarlib.body.lbs import relative_bones
+
 from .body import stick_figure_body
 from .figure import Figure
 from .scans import scan_set, subject, subject_figure
@@ -106,7 +108,7 @@ def canonical_bones(body, betas: torch.Tensor, poses: torch.Tensor):
     joints (T, J, 3); betas (T, K), poses (T, J, 3)."""
     da = torch.as_tensor(DA_POSE, dtype=betas.dtype, device=betas.device).expand(len(betas), -1, -1)
     canonical = body(betas, da)
-    return body(betas, poses).bones @ torch.linalg.inv(canonical.bones), canonical.joints
+    return relative_bones(body(betas, poses).bones, canonical.bones), canonical.joints
 
 
 def load_population(

@@ -25,6 +25,7 @@ from avatarlib.ag3d.deformer import BodyDeformer
 from avatarlib.ag3d.discriminator import AG3DDiscriminator
 from avatarlib.ag3d.model import AG3D, AG3DConfig, project
 from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.body.lbs import relative_bones
 from avatarlib.checkpoint import applying, load_checkpoint, save_atomic
 from avatarlib.distributed import current
 from data_synth import images
@@ -108,7 +109,7 @@ def labels(
     body: their body model (None: the world's)."""
     body, rest = canonical_body(body)
     posed = body(betas, poses)
-    bones = posed.bones @ torch.linalg.inv(rest.bones)
+    bones = relative_bones(posed.bones, rest.bones)
     head = posed.joints[:, JOINT["head"]] + posed.bones[:, JOINT["head"], :3, 1] * 0.08
     faces = project(head, cameras, config.focal, config.resolution)
     condition = torch.cat([cameras[:, :3].flatten(1), poses.flatten(1), betas], 1)

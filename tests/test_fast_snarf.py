@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from avatarlib.ag3d.deformer import BodyDeformer
-from avatarlib.body.lbs import blend_transforms
+from avatarlib.body.lbs import blend_transforms, relative_bones
 from avatarlib.fast_snarf import search as fast_snarf
 from avatarlib.fast_snarf.search import (
     FastSnarf,
@@ -48,7 +48,7 @@ def world(body):
     canon = body(zeros, torch.tensor(DA_POSE[None], dtype=torch.float32))
     pose = torch.tensor(sample_poses(np.random.default_rng(3), 1, spread=0.5), dtype=torch.float32)
     posed = body(zeros, pose)
-    bones = posed.bones @ torch.linalg.inv(canon.bones)
+    bones = relative_bones(posed.bones, canon.bones)
     grid = WeightGrid.from_body(canon.vertices[0], body.weights)
     g = torch.Generator().manual_seed(0)
     idx = torch.randint(len(canon.vertices[0]), (600,), generator=g)

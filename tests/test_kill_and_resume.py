@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TRAIN = """
 import sys, time, torch
 from torch import nn
+from avatarlib.body.lbs import relative_bones
 from avatarlib.training import fit
 torch.set_num_threads(1)
 torch.manual_seed(0)
@@ -57,7 +58,7 @@ torch.set_num_threads(1)
 body = stick_figure_body()
 rest = body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
 poses = torch.as_tensor(sample_poses(np.random.default_rng(0), 2), dtype=torch.float32)
-bones = body(torch.zeros(2, body.num_betas), poses).bones @ torch.linalg.inv(rest.bones)
+bones = relative_bones(body(torch.zeros(2, body.num_betas), poses).bones, rest.bones)
 cameras = torch.stack([world_to_camera(0.3, 0.05), world_to_camera(2.5, -0.05)])
 g = torch.Generator().manual_seed(4)
 data = ImageData(torch.rand(2, 3, 32, 32, generator=g), torch.rand(2, 3, 16, 16, generator=g),

@@ -1,6 +1,9 @@
 """Rotations, forward kinematics and LBS against independent references (scipy, float64 loops)."""
 
+import copy
+
 import numpy as np
+import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -109,3 +112,25 @@ def test_body_model_matches_numpy_reference(body, rng):
         T = np.einsum("vj,jkl->vkl", W, A)
         ref = np.einsum("vkl,vl->vk", T[:, :3, :3], v) + T[:, :3, 3] + [0.1, 0, 0]
         np.testing.assert_allclose(out.vertices[b].numpy(), ref, atol=1e-6)
+
+
+def test_relative_bones_carry_the_rest_body_into_the_pose(body, rng):
+    # points that ride one bone each (one-hot weights) move rigidly, and rigid motions compose:
+    # the T-pose points skinned into the Da-pose, then by the relative bones, land where the
+    # body model's bones put them from the T-pose directly (blended weights do not compose so)
+    from avatarlib.body.lbs import relative_bones
+    from data_synth.skeleton import DA_POSE
+
+    B = 3
+    body = copy.deepcopy(body).double()
+    betas = torch.tensor(rng.normal(0, 1, (B, 10)))
+    poses = torch.tensor(rng.normal(0, 0.4, (B, 24, 3)))
+    t_pose = body(betas, torch.zeros(B, 24, 3, dtype=torch.float64)).vertices
+    one_hot = torch.nn.functional.one_hot(body.weights.argmax(1), 24).double()
+    rest = body(betas, torch.tensor(DA_POSE).expand(B, -1, -1))
+    posed = body(betas, poses)
+    in_rest = lbs(t_pose, one_hot, rest.bones)
+    moved = lbs(in_rest, one_hot, relative_bones(posed.bones, rest.bones))
+    torch.testing.assert_close(moved, lbs(t_pose, one_hot, posed.bones), atol=1e-10, rtol=0)
+    with pytest.raises(ValueError, match="rest: expected a batch of 1 or 3, got 2"):
+        relative_bones(posed.bones, rest.bones[:2])

@@ -19,6 +19,7 @@ from scipy.optimize import brentq, root
 from scipy.spatial import cKDTree
 from torch.func import functional_call
 
+from avatarlib.body.lbs import relative_bones
 from avatarlib.body.vertex_weights import VertexWeights
 from avatarlib.snarf.aggregation import hard_max, soft_blend
 from avatarlib.snarf.broyden import broyden
@@ -56,7 +57,7 @@ class World:
     def posed(self, pose):
         """(posed vertices (V, 3), relative bones (1, 24, 4, 4)) of an axis-angle pose (24, 3)."""
         out = self.body(torch.zeros(1, 10, dtype=F64), torch.as_tensor(pose, dtype=F64)[None])
-        return out.vertices[0], out.bones @ torch.linalg.inv(self.canonical_bones)
+        return out.vertices[0], relative_bones(out.bones, self.canonical_bones)
 
     def surface_samples(self, n, seed):
         mesh = trimesh.Trimesh(self.vertices.numpy(), self.faces, process=False)

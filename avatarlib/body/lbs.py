@@ -81,3 +81,20 @@ def inverse_lbs(posed: torch.Tensor, weights: torch.Tensor, bones: torch.Tensor)
             f"got a singular one at point {n} of batch {b}"
         )
     return rest
+
+
+def relative_bones(bones: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+    """The transforms that carry a rest body's points into a pose: bones A_j(rest)^-1.
+
+    bones:   (B, J, 4, 4) the body model's bones in the pose (:class:`~avatarlib.body.model.
+             BodyOutput`'s, rest pose to world)
+    rest:    (B, J, 4, 4) or (1, J, 4, 4) its bones in the rest pose (SNARF's and AG3D's
+             canonical Da-pose)
+    returns: (B, J, 4, 4), the bones :func:`lbs` applies to the rest body's points
+    """
+    check_tensor("bones", bones, ("B", "J", 4, 4), dims := {}, finite=True)
+    check_tensor("rest", rest, ("R", "J", 4, 4), dims, finite=True)
+    check_same("rest", rest, bones, "bones")
+    if len(rest) not in (1, len(bones)):
+        raise ValueError(f"rest: expected a batch of 1 or {len(bones)}, got {len(rest)}")
+    return bones @ torch.linalg.inv(rest)
