@@ -214,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     arms.add_argument("--arm", default=None, help="one arm (default: every missing run)")
     arms.add_argument("--seed", type=int, default=None, help="with --arm: its seed (default 0)")
+    arms.add_argument(
+        "--measure", action="store_true", help="measure the trained arms (out/ag3d_arms.md)"
+    )
     reconstruct = sub.add_parser(
         "ag3d-reconstruct",
         help="fit one training person's pictures directly (no GAN): can the model hold them?",
@@ -403,6 +406,9 @@ def _ag3d_arms(args) -> None:
 
     if args.arm is None and args.seed is not None:
         raise SystemExit("--seed needs --arm")
+    if args.measure:
+        print(ag3d_arms.write())
+        return
     runs = [(args.arm, args.seed or 0)] if args.arm else ag3d_arms.missing()
     for arm, seed in runs:
         ag3d_arms.fine_tune(arm, seed)

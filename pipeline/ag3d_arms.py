@@ -2,6 +2,7 @@
 
     python -m pipeline ag3d-arms --arm summed --seed 0   # one fine-tune (resumable)
     python -m pipeline ag3d-arms                         # every arm and seed still missing
+    python -m pipeline ag3d-arms --measure               # their table: out/ag3d_arms.md
 
 AG3D trains its image and face discriminators first and adds the normal ones in a second run
 that resumes the trained generator (its ``train.py``: ``--resume`` with ``--normal_gan``; from
@@ -112,3 +113,176 @@ def missing(work: str = WORK) -> list:
     """The (arm, seed) runs not trained yet, seed-major (every arm's first seed first)."""
     runs = [(arm, seed) for seed in SEEDS for arm in ARMS]
     return [(a, s) for a, s in runs if not os.path.exists(path(a, s, work))]
+
+
+SAMPLING_SEEDS = (0, 1, 2)
+MEASURE_VIEWS = 8  # pictures of each held-out person a sampling seed renders (64 x 8 = 512)
+CACHED_VIEWS = 16  # the held-out pictures ag3d-measure renders (and caches): the first 8 each
+
+
+def first_views(data, views: int, of: int):
+    """The first ``views`` of each person's ``of`` pictures in ``data`` (subject-major)."""
+    people = len(data.bones) // of
+    index = (torch.arange(people)[:, None] * of + torch.arange(views)).flatten()
+    return type(data)(*(t[index] for t in data))
+
+
+def measure(work: str = WORK, views: int = MEASURE_VIEWS, people: int = 64) -> dict:
+    """The arms on the world's feature network: the Frechet distance (FD) of their images and
+    normal maps (new people with the labels of ``people`` held-out people, ``views`` each) to
+    the training people's pictures, for every trained (arm, seed) and sampling seed.
+
+    Returns:
+        dict: ``"fd"`` ``{kind: {arm: {"mean", "spread", "values"}}}`` (spread: max - min over
+        training and sampling seeds), ``"paired"`` ``{kind: {arm: {"mean", "spread",
+        "values"}}}`` the arm's FD minus the control's on the same training seed, sampling
+        seed, latents and labels; ``"real"`` ``{kind: FD}`` the held-out people's own pictures
+        (the floor); ``"alignment"`` ``{arm: ...}`` (:func:`alignment`); ``"probes"`` ``{arm:
+        ...}`` the runs' held-out AUROCs and gradient cosines; ``"runs"`` the (arm, seed)
+        measured.
+    """
+    from . import feature_net as fn
+    from .ag3d import generate
+
+    held = first_views(held_out_data(people, CACHED_VIEWS), views, CACHED_VIEWS)
+    reference = image_data()
+    feats = {k: fn.features(k, getattr(reference, "rgb" if k == "images" else k)) for k in KINDS}
+    real = {"images": held.rgb, "normals": held.normals}
+    out = {"fd": {k: {} for k in KINDS}, "paired": {k: {} for k in KINDS}, "alignment": {}}
+    out["real"] = {k: frechet(fn.features(k, real[k]), feats[k]) for k in KINDS}
+    out["probes"], out["runs"], values = {}, [], {}
+    for arm in ARMS:
+        seeds = [s for s in SEEDS if os.path.exists(path(arm, s, work))]
+        for seed in seeds:
+            model, history = load("normal", path(arm, seed, work))
+            out["runs"].append((arm, seed))
+            out["probes"].setdefault(arm, []).append(probes(history))
+            for sampling in SAMPLING_SEEDS:
+                rgb, normals = generate(model, held, seed=sampling)
+                pictures = {"images": rgb, "normals": normals}
+                for k in KINDS:
+                    fd = frechet(fn.features(k, pictures[k]), feats[k])
+                    values.setdefault((k, arm), {})[(seed, sampling)] = fd
+                if sampling == 0:
+                    out["alignment"].setdefault(arm, []).append(alignment(normals, held.normals))
+    for (k, arm), by_run in values.items():
+        out["fd"][k][arm] = _summary(list(by_run.values()))
+        control = values.get((k, "control"), {})
+        pairs = [v - control[key] for key, v in by_run.items() if key in control]
+        if arm != "control" and pairs:
+            out["paired"][k][arm] = _summary(pairs)
+    return out
+
+
+KINDS = ("images", "normals")
+
+
+def frechet(a: torch.Tensor, b: torch.Tensor) -> float:
+    from avatarlib.frechet import frechet_distance
+
+    return frechet_distance(a, b)
+
+
+def _summary(values: list) -> dict:
+    return {
+        "mean": sum(values) / len(values),
+        "spread": max(values) - min(values),
+        "values": values,
+    }
+
+
+def probes(history: dict) -> dict:
+    """A run's probes over its second half: the mean held-out AUROC of its image and normal
+    heads, and the mean gradient cosine of normal against image heads (None where absent)."""
+    import math
+
+    half = len(history["loss_d"]) // 2
+    steps = history.get("probe_step", [])
+    late = [i for i, s in enumerate(steps) if s >= half]
+    mean = lambda xs: sum(xs) / len(xs) if xs else None
+    cosines = [c for c in history["grad_cosine"][half:] if not math.isnan(c)]
+    out = {
+        f"auroc_{k}": mean([history[f"auroc_{k}"][i] for i in late])
+        for k in ("image", "normal")
+        if f"auroc_{k}" in history
+    }
+    out["grad_cosine"] = mean(cosines)
+    out["loss_d"] = mean(history["loss_d"][half:])
+    return out
+
+
+def alignment(fake: torch.Tensor, real: torch.Tensor) -> dict:
+    """Whether generated and real normal maps (N, 3, r, r) frame the figure alike: the IoU of
+    their mean masks (a pixel is the figure's where a channel is over 0.25 from the
+    background: the renderer's background is composited, never exact; the mean mask
+    thresholded at a half), and the difference of the figure's centroid (x, y) and height, in
+    pixels, fake minus real."""
+    from avatarlib.normals import BACKGROUND
+
+    stats = {}
+    for name, maps in (("fake", fake), ("real", real)):
+        mask = ((maps - BACKGROUND).abs().amax(1) > 0.25).float()  # (N, r, r)
+        mean = mask.mean(0)
+        ys, xs = torch.meshgrid(
+            *(torch.arange(s, dtype=torch.float32) for s in mean.shape), indexing="ij"
+        )
+        total = mask.sum((1, 2)).clamp_min(1)
+        rows = mask.amax(2)  # (N, r): rows the figure covers
+        height = rows.sum(1)
+        stats[name] = {
+            "mean": mean > 0.5,
+            "centroid": torch.stack(
+                [(mask * xs).sum((1, 2)) / total, (mask * ys).sum((1, 2)) / total], 1
+            ).mean(0),
+            "height": height.float().mean(),
+        }
+    f, r = stats["fake"], stats["real"]
+    iou = (f["mean"] & r["mean"]).sum() / (f["mean"] | r["mean"]).sum().clamp_min(1)
+    return {
+        "mean_mask_iou": float(iou),
+        "centroid_px": [float(v) for v in f["centroid"] - r["centroid"]],
+        "height_px": float(f["height"] - r["height"]),
+    }
+
+
+def write(out: str = "out", work: str = WORK) -> str:
+    """:func:`measure` the trained arms and write ``ag3d_arms.{json,md}`` in ``out``; returns
+    the markdown."""
+    from . import write_report
+
+    report = measure(work)
+    fmt = lambda s: f"{s['mean']:.1f} ± {s['spread']:.1f}" if s else ""
+    lines = [
+        f"AG3D's second stage, {STEPS} fine-tuning steps from `ag3d_no_normal.pt` (arms: "
+        "`pipeline.ag3d_arms`). Frechet distance (the world's feature network) to the training "
+        f"people's pictures, 64 held-out people's labels x {MEASURE_VIEWS} views, mean ± spread "
+        f"(max - min) over training seeds and sampling seeds {SAMPLING_SEEDS}; paired: the arm "
+        "minus the control on the same training seed, sampling seed, latents and labels. "
+        f"Real held-out pictures (the floor): images {report['real']['images']:.1f}, normal "
+        f"maps {report['real']['normals']:.1f}.",
+        "",
+        "| arm | runs | images | normal maps | images - control | normals - control "
+        "| D(image) AUROC | D(normal) AUROC | cos(grad normal, grad image) | mean mask IoU "
+        "| height (px) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for arm in ARMS:
+        if arm not in report["fd"]["images"]:
+            continue
+        probe = report["probes"][arm]
+        avg = lambda key: [p[key] for p in probe if p.get(key) is not None]
+        cell = lambda xs: f"{sum(xs) / len(xs):.2f}" if xs else "-"
+        align = report["alignment"][arm]
+        lines.append(
+            f"| {arm} | {len(probe)} | {fmt(report['fd']['images'][arm])} "
+            f"| {fmt(report['fd']['normals'][arm])} "
+            f"| {fmt(report['paired']['images'].get(arm))} "
+            f"| {fmt(report['paired']['normals'].get(arm))} "
+            f"| {cell(avg('auroc_image'))} | {cell(avg('auroc_normal'))} "
+            f"| {cell(avg('grad_cosine'))} "
+            f"| {cell([a['mean_mask_iou'] for a in align])} "
+            f"| {cell([a['height_px'] for a in align])} |"
+        )
+    text = "\n".join(lines) + "\n"
+    write_report(out, "ag3d_arms", report, text)
+    return text

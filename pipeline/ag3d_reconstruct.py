@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch.nn import functional as F
 
+from avatarlib.training import descend
 from data_synth.identity import BOTTOMS
 
 from .ag3d import SUBJECTS, VIEWS, build, image_data
@@ -54,9 +55,7 @@ def reconstruct(person: int, steps: int = 400, seed: int = 0, log=print) -> dict
     for step in range(steps):
         out = render()
         loss = (out.raw - F.avg_pool2d(real, 2)).abs().mean() + (out.rgb - real).abs().mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+        descend(optimiser, loss)
         losses.append(loss.item())
         if log is not None and (step % 50 == 0 or step == steps - 1):
             log(f"step {step}: L1 {losses[-1]:.4f}")

@@ -20,6 +20,7 @@ import functools
 import numpy as np
 import torch
 
+from avatarlib.training import descend
 from data_synth.anatomy import body_primitives
 from data_synth.body import shaped_joints, stick_figure_body
 from data_synth.figure import Figure
@@ -235,9 +236,7 @@ def fit_naked_body(
             (vertices - surface[to_scan]).norm(dim=-1).mean()
             + (surface - vertices[to_body]).norm(dim=-1).mean()
         )
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+        descend(optimiser, loss)
     with torch.no_grad():
         vertices = body(betas, pose).vertices[0]
     return {

@@ -20,6 +20,18 @@ def body():
     return stick_figure_body()
 
 
+@pytest.fixture(scope="session")
+def rest(body):
+    """The world's body at its mean shape in the canonical Da-pose (SNARF's and AG3D's rest
+    pose): a BodyOutput of batch 1. Its bones carry the T-pose into the Da-pose;
+    :func:`avatarlib.body.lbs.relative_bones` carries the Da-pose on into another pose."""
+    import torch
+
+    from data_synth.skeleton import DA_POSE
+
+    return body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -33,13 +33,6 @@ SMALL = AG3DConfig(
 
 
 @pytest.fixture(scope="module")
-def rest(body):
-    from data_synth.skeleton import DA_POSE
-
-    return body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
-
-
-@pytest.fixture(scope="module")
 def model(body, rest):
     torch.manual_seed(0)
     return AG3D(rest.vertices[0], body.faces, body.weights, SMALL)
@@ -312,6 +305,59 @@ def test_the_normal_discriminators_join_in_the_second_stage(body, rest, labels):
 
     assert trained(2) == {"image": True, "face": True, "normal": False, "face_normal": False}
     assert all(trained(3).values())
+
+
+def _heads_and_inputs(B: int = 3):
+    """A small discriminator of four heads, random inputs for each, their condition."""
+    torch.manual_seed(0)
+    disc = AG3DDiscriminator(16, 5, 16, channels=(8, 8, 8))
+    g = torch.Generator().manual_seed(1)
+    sizes = {"image": (6, 32), "normal": (3, 16), "face": (3, 16), "face_normal": (3, 8)}
+    inputs = {k: torch.randn(B, c, r, r, generator=g) for k, (c, r) in sizes.items()}
+    return disc, inputs, torch.randn(B, 5, generator=g)
+
+
+def test_the_summed_generator_loss_splits_into_parts_whose_gradients_add_up():
+    """generator_objective's parts: their gradients through each head sum to the loss's
+    (autograd of softplus(-sum_i lambda_i D_i)); Eq. 1's form is the sum of the parts itself."""
+    from avatarlib.ag3d.training import generator_objective
+
+    disc, inputs, c = _heads_and_inputs()
+    weights = {"image": 1.0, "face": 1.0, "normal": 0.05, "face_normal": 0.05}
+    for summed in (True, False):
+        x = {k: v.clone().requires_grad_(True) for k, v in inputs.items()}
+        loss, parts = generator_objective(disc.logits(x, c, weights), weights, summed)
+        whole = torch.autograd.grad(loss, list(x.values()), retain_graph=True)
+        split = torch.autograd.grad(sum(parts.values()), list(x.values()))
+        for a, b in zip(whole, split):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    total = sum(w * disc.heads[k](inputs[k], c) for k, w in weights.items())
+    loss, _ = generator_objective(disc.logits(inputs, c, weights), weights, True)
+    torch.testing.assert_close(loss, F.softplus(-total).mean())
+
+
+def test_the_summed_r1_is_the_squared_gradient_of_the_summed_logit():
+    """One R1 on S = sum_i lambda_i D_i over all of a picture's inputs: its squared gradient,
+    by autograd on S itself, equals what the D step adds, sum_i lambda_i^2 R1_i."""
+    from avatarlib import adversarial as gan
+
+    disc, inputs, c = _heads_and_inputs()
+    weights = {"image": 1.0, "face": 1.0, "normal": 0.05, "face_normal": 0.05}
+    x = {k: v.clone().requires_grad_(True) for k, v in inputs.items()}
+    total = sum(w * disc.heads[k](x[k], c) for k, w in weights.items())
+    grads = torch.autograd.grad(total.sum(), list(x.values()))
+    want = sum(g.square().flatten(1).sum(1) for g in grads).mean()
+    got = sum(w**2 * gan.r1_penalty(disc.heads[k], inputs[k], c) for k, w in weights.items())
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=0)
+
+
+@pytest.mark.slow
+def test_the_summed_form_trains_and_probes_the_gradient_cosine(body, rest, labels):
+    _, history = _train_tiny(body, rest, labels, None, steps=2, summed=True, probe_every=1)
+    cosines = history["grad_cosine"]
+    assert len(cosines) == 2 and all(-1 <= c <= 1 for c in cosines), cosines
+    _, history = _train_tiny(body, rest, labels, None, steps=1, summed=True)
+    assert math.isnan(history["grad_cosine"][0])  # not probed
 
 
 def test_head_weights_follow_the_recipe_and_its_stages():

@@ -12,7 +12,6 @@ from avatarlib import extensions
 from avatarlib.ag3d import deformer as ag3d_deformer
 from avatarlib.ag3d.deformer import BodyDeformer, _kernel_runs
 from data_synth.poses import sample_poses
-from data_synth.skeleton import DA_POSE
 from data_synth.subject import canonical_bones
 
 # the C++ kernel against PyTorch's ops: their AVX2 and scalar paths alike
@@ -40,12 +39,11 @@ def rigid_bones(J: int, g: torch.Generator, dtype=torch.float32) -> torch.Tensor
 
 
 @pytest.fixture(scope="module")
-def posed_body(body):
+def posed_body(body, rest):
     """The chapter-6 deformer (the Da-pose stick figure), two poses, and posed points as AG3D's
     renderer makes them: runs of 16 samples along lines through the posed body (ray samples near
     its surface), then scattered points, some of them far."""
     zeros = torch.zeros(1, body.num_betas)
-    rest = body(zeros, torch.as_tensor(DA_POSE[None], dtype=torch.float32))
     deformer = BodyDeformer(rest.vertices[0], body.weights)
     poses = torch.as_tensor(sample_poses(np.random.default_rng(4), 2), dtype=torch.float32)
     bones, _ = canonical_bones(body, zeros.expand(2, -1), poses)

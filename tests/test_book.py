@@ -41,7 +41,7 @@ def test_the_book_has_the_chapter_its_figures_the_api_and_the_people(book):
     api = (out / "api" / "index.html").read_text(encoding="utf-8")
     for name in ("SnarfSearch", "FastSnarf", "CoarseModel", "AG3D"):
         assert name in api, name
-    assert "py class" in (out / "api" / "snarf.html").read_text(encoding="utf-8")
+    assert "py class" in (out / "api" / "snarf.search.html").read_text(encoding="utf-8")
     people = (out / "people.html").read_text(encoding="utf-8")
     assert (
         people.count("<model-viewer") >= 2 and (out / "_static/people/avatar_0_walk.glb").exists()

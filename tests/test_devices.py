@@ -51,13 +51,11 @@ def test_random_points_are_drawn_for_the_points_device(seeded):
 
 
 @pytest.mark.slow
-def test_ag3d_renders_in_its_models_dtype(body):
+def test_ag3d_renders_in_its_models_dtype(body, rest):
     from data_synth.images import world_to_camera
     from data_synth.poses import sample_poses
-    from data_synth.skeleton import DA_POSE
     from data_synth.subject import canonical_bones
 
-    rest = body(torch.zeros(1, body.num_betas), torch.as_tensor(DA_POSE[None], dtype=torch.float32))
     torch.manual_seed(0)
     model = AG3D(rest.vertices[0], body.faces, body.weights, SMALL).double()
     poses = torch.as_tensor(sample_poses(np.random.default_rng(0), 1), dtype=torch.float32)

@@ -37,23 +37,22 @@ from avatarlib.snarf.search import (
 )
 from avatarlib.snarf.skinning_field import SkinningField, fit_to_body
 from data_synth.poses import sample_poses
-from data_synth.skeleton import DA_POSE, PARENTS
+from data_synth.skeleton import PARENTS
 
 F64 = torch.float64
 
 
 @pytest.fixture(scope="module")
-def world(body):
+def world(body, rest):
     zeros = torch.zeros(1, 10)
-    canon = body(zeros, torch.tensor(DA_POSE[None], dtype=torch.float32))
     pose = torch.tensor(sample_poses(np.random.default_rng(3), 1, spread=0.5), dtype=torch.float32)
     posed = body(zeros, pose)
-    bones = relative_bones(posed.bones, canon.bones)
-    grid = WeightGrid.from_body(canon.vertices[0], body.weights)
+    bones = relative_bones(posed.bones, rest.bones)
+    grid = WeightGrid.from_body(rest.vertices[0], body.weights)
     g = torch.Generator().manual_seed(0)
-    idx = torch.randint(len(canon.vertices[0]), (600,), generator=g)
+    idx = torch.randint(len(rest.vertices[0]), (600,), generator=g)
     xd = posed.vertices[:, idx] + 0.03 * torch.randn(1, 600, 3, generator=g)
-    return {"vertices": canon.vertices[0], "bones": bones, "grid": grid, "xd": xd}
+    return {"vertices": rest.vertices[0], "bones": bones, "grid": grid, "xd": xd}
 
 
 def toy(dtype=F64):

@@ -14,7 +14,6 @@ from avatarlib.gdna.latent_codes import LatentCodes
 from avatarlib.gdna.warp import WarpField, warp_loss
 from avatarlib.snarf.occupancy import OccupancyNetwork, occupancy_loss
 from avatarlib.snarf.skinning_field import SkinningField
-from data_synth.body import stick_figure_body
 from data_synth.skeleton import DA_POSE, PARENTS
 
 
@@ -102,8 +101,7 @@ def test_volume_lookup_reproduces_a_linear_field():
     np.testing.assert_allclose(grad[0], np.tile([1.0, 2.0, 3.0], (50, 1)), atol=1e-6)
 
 
-def test_warp_starts_as_identity_and_learns_the_body_models_size():
-    body = stick_figure_body()
+def test_warp_starts_as_identity_and_learns_the_body_models_size(body):
     pose = torch.as_tensor(DA_POSE[None], dtype=torch.float32)
     g = torch.Generator().manual_seed(0)
     betas = torch.randn(8, 10, generator=g)
@@ -186,13 +184,13 @@ def test_coarse_model_loss_reaches_codes_skinning_warp_and_generator():
         model(posed, rigid_bones(1, 2), torch.zeros(1, 5), torch.zeros(1, 10))
 
 
-def test_coarse_training_lowers_every_loss(tmp_path):
+def test_coarse_training_lowers_every_loss(tmp_path, body):
     from avatarlib.gdna.coarse import CoarseRecipe, train_coarse
     from data_synth.subject import load_population
 
     scans = load_population(3, n_near=2000, n_box=250)
     assert scans.bones.shape == (3, 24, 4, 4) and scans.joints.shape == (3, 24, 3)
-    body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
+    da = torch.tensor(DA_POSE, dtype=torch.float32)
     vertices = body(scans.betas, da.expand(3, -1, -1)).vertices[:, ::10]
     neutral = body(torch.zeros(1, 10), da[None]).vertices[0, ::10]
     model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=32, cond_features=4))
@@ -227,14 +225,14 @@ def test_coarse_training_lowers_every_loss(tmp_path):
         train_coarse(model, LatentCodes(2, 4), scans, body, da)
 
 
-def test_a_frozen_warp_keeps_its_fit_through_joint_training():
+def test_a_frozen_warp_keeps_its_fit_through_joint_training(body):
     import copy
 
     from avatarlib.gdna.coarse import CoarseRecipe, fit_warp, train_coarse
     from data_synth.subject import load_population
 
     scans = load_population(2, n_near=2000, n_box=250)
-    body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
+    da = torch.tensor(DA_POSE, dtype=torch.float32)
     model = _small_coarse(SkinningField(parents=PARENTS.tolist(), width=32, cond_features=4))
     recipe = CoarseRecipe(steps=6, warmup=2, bootstrap_steps=2, batch=2, points=50, warp_steps=20)
     # the same random stream: train_coarse fits the warp first, as fit_warp does here
@@ -256,10 +254,10 @@ def test_a_frozen_warp_keeps_its_fit_through_joint_training():
 
 
 @pytest.mark.slow
-def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one():
+def test_warp_fitted_alone_maps_unseen_bodies_onto_the_neutral_one(body):
     from avatarlib.gdna.coarse import fit_warp
 
-    body, da = stick_figure_body(), torch.tensor(DA_POSE, dtype=torch.float32)
+    da = torch.tensor(DA_POSE, dtype=torch.float32)
     g = torch.Generator().manual_seed(0)
     pool, unseen = torch.randn(64, 10, generator=g), torch.randn(16, 10, generator=g)
     with torch.no_grad():

@@ -23,7 +23,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TRAIN = """
 import sys, time, torch
 from torch import nn
-from avatarlib.body.lbs import relative_bones
 from avatarlib.training import fit
 torch.set_num_threads(1)
 torch.manual_seed(0)
@@ -50,6 +49,7 @@ import sys, numpy as np, torch
 from avatarlib.ag3d.model import AG3D, AG3DConfig
 from avatarlib.ag3d.discriminator import AG3DDiscriminator
 from avatarlib.ag3d.training import AG3DRecipe, ImageData, train_ag3d
+from avatarlib.body.lbs import relative_bones
 from data_synth.body import stick_figure_body
 from data_synth.images import world_to_camera
 from data_synth.poses import sample_poses

@@ -13,7 +13,6 @@ import torch
 import trimesh
 
 from avatarlib.gdna.coarse import fit_scan
-from data_synth.body import stick_figure_body
 from data_synth.scans import subject
 from pipeline import coarse, measure
 from pipeline.job import run
@@ -119,13 +118,12 @@ def test_fit_scan_moves_only_the_code_and_shape_and_lowers_the_loss():
 
 
 @pytest.mark.slow
-def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan():
+def test_naked_body_fit_brings_a_naked_body_close_to_a_naked_scan(body):
     # nearest-point matching lets height trade against leg and torso length, so the shape is
     # not recovered exactly; the surface nearly is (measured: 20 mm from the mean body, 4.6 mm
     # after the fit)
     from avatarlib.shape_metrics import mesh_distances
 
-    body = stick_figure_body()
     true = torch.zeros(1, 10)
     true[0, :3] = torch.tensor([1.5, -1.0, 0.8])
     pose = torch.zeros(1, 24, 3)
@@ -280,7 +278,7 @@ def test_the_shipped_detail_models_keep_gdnas_order_on_training_people():
 
 
 @pytest.mark.slow
-def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
+def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees(body):
     # the cache's route (canonical mesh posed by LBS, rasterised) against gDNA's (ray marching
     # the posed occupancy through the deformer), on subject 1 (trousers), two views at 32 x 32;
     # the posed normal by autograd through the search is the reference for the cached normals
@@ -291,7 +289,7 @@ def test_the_surface_cache_sees_what_ray_marching_through_the_deformer_sees():
     from data_synth.subject import load_population
 
     model, codes, _ = coarse.load()
-    scans, body = load_population(2), stick_figure_body()
+    scans = load_population(2)
     z, betas, bones = codes.codes[1:2].detach(), scans.betas[1:2], scans.bones[1:2]
     views, res = torch.tensor([0.0, 2.0]), 32
     cache = surface_cache(

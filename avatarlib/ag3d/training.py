@@ -223,7 +223,7 @@ def _generator_step(model, disc, optimiser, out, fake: tuple, weights, recipe, r
     ``probe``, the cosine of the gradients through the normal and the image heads, else NaN)."""
     eik = eikonal_loss(out.gradients, ranks)
     loss, parts = generator_objective(disc.logits(*fake, weights), weights, recipe.summed)
-    cosine = _gradient_cosine(model, parts) if probe else torch.tensor(float("nan"))
+    cosine = _gradient_cosine(model, parts) if probe else eik.new_full((), float("nan"))
     loss = loss + recipe.eikonal * eik
     descend(optimiser, loss)
     return loss, eik, cosine
@@ -234,7 +234,7 @@ def _gradient_cosine(model, parts: dict) -> torch.Tensor:
     the others' (NaN when one side has no head); the graph is kept for the step."""
     sides = [[v for k, v in parts.items() if ("normal" in k) == normal] for normal in (True, False)]
     if not all(sides):
-        return torch.tensor(float("nan"))
+        return next(iter(parts.values())).new_full((), float("nan"))
     params = [p for p in model.parameters() if p.requires_grad]
     flat = []
     for side in sides:

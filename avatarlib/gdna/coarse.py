@@ -42,7 +42,7 @@ from ..snarf.occupancy import OccupancyNetwork, occupancy_loss
 from ..snarf.sampling import sample_scans
 from ..snarf.search import SNARF_SEED_BONES, SnarfSearch
 from ..snarf.skinning_field import SkinningField
-from ..training import cosine_schedule, fit_recipe
+from ..training import cosine_schedule, descend, fit_recipe
 from .generator import ShapeGenerator, sample_volume
 from .latent_codes import LatentCodes
 from .warp import WarpField, warp_loss
@@ -258,9 +258,7 @@ def fit_warp(
     for _ in range(steps):
         b = mean + std * torch.randn(batch, len(mean), dtype=betas.dtype, device=betas.device)
         loss = warp_loss(warp, body(b, pose.expand(batch, -1, -1)).vertices[:, ::every], neutral, b)
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
+        descend(optimiser, loss)
         schedule.step()
     return loss.item()
 
@@ -504,9 +502,7 @@ def fit_scan(
                 logits, labels, reduction="none"
             ).mean(1)  # (I,)
             loss = (bce + code_reg * z.square().sum(1)).sum()  # the starts are independent
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
+            descend(optimiser, loss)
     finally:
         for p in model.parameters():
             p.requires_grad_(True)

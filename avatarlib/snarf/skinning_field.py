@@ -17,6 +17,7 @@ from torch import nn
 from .._checks import check_index, check_number, check_tensor, check_weights
 from ..encoding import PositionalEncoding, encode_with_condition
 from ..mlp import ImplicitMLP
+from ..training import descend
 
 
 class HierarchicalSoftmax(nn.Module):
@@ -158,9 +159,7 @@ def fit_to_body(
     for _ in range(steps):
         i = torch.randint(len(x), (1024,), generator=g).to(x.device)
         loss = -(target[i] * torch.log(field(x[i]).clamp_min(1e-8))).sum(-1).mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+        descend(optimiser, loss)
     field.requires_grad_(False)
     with torch.no_grad():
         return (field(x) - target).abs().sum(-1).mean().item()
