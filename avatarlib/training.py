@@ -1,6 +1,7 @@
-"""The plain training loop, resumable (:class:`avatarlib.checkpoint.Checkpointed`).
+"""The plain training loop (:func:`fit`, resumable by :class:`avatarlib.checkpoint.Checkpointed`)
+and the one optimiser step every loop of the library takes (:func:`descend`).
 
-:func:`fit` is the plain loop: the caller supplies ``loss_fn(step) -> (loss, logs)``, and
+In :func:`fit` the caller supplies ``loss_fn(step) -> (loss, logs)``, and
 each step is  theta <- optimiser(theta, clip(grad_theta loss, clip))  with an optional schedule.
 Under torchrun the gradient is averaged over the ranks, and the history holds the ranks' mean.
 """

@@ -405,7 +405,7 @@ def _ag3d_arms(args) -> None:
     from . import ag3d_arms
 
     if args.arm is None and args.seed is not None:
-        raise SystemExit("--seed needs --arm")
+        raise ValueError("--seed needs --arm (without it every missing arm and seed is trained)")
     if args.measure:
         print(ag3d_arms.write())
         return

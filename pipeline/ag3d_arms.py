@@ -31,14 +31,19 @@ import torch
 
 from avatarlib.ag3d.discriminator import AG3DDiscriminator, discriminator_inputs
 from avatarlib.ag3d.training import train_ag3d
+from avatarlib.frechet import frechet_distance
 from data_synth.body import stick_figure_body
 
 from .ag3d import CONFIG, FACE, RECIPE, condition_dim, held_out_data, image_data, load, save
 from .detail_metrics import auroc
 
 STEPS = 500
-SEEDS = (0, 1)
+SEEDS = (0, 1)  # training seeds
 PROBE_EVERY = 50
+SAMPLING_SEEDS = (0, 1, 2)
+KINDS = ("images", "normals")
+MEASURE_VIEWS = 8  # pictures of each held-out person a sampling seed renders (64 x 8 = 512)
+CACHED_VIEWS = 16  # the held-out pictures ag3d-measure renders (and caches): the first 8 each
 WORK = os.path.join("out", "ag3d_arms")
 _NO_NORMAL = {"image": 1.0, "face": 1.0, "normal": 0.0, "face_normal": 0.0}
 _STAGE = dict(steps=STEPS, normal_from=0, probe_every=PROBE_EVERY)
@@ -115,11 +120,6 @@ def missing(work: str = WORK) -> list:
     return [(a, s) for a, s in runs if not os.path.exists(path(a, s, work))]
 
 
-SAMPLING_SEEDS = (0, 1, 2)
-MEASURE_VIEWS = 8  # pictures of each held-out person a sampling seed renders (64 x 8 = 512)
-CACHED_VIEWS = 16  # the held-out pictures ag3d-measure renders (and caches): the first 8 each
-
-
 def first_views(data, views: int, of: int):
     """The first ``views`` of each person's ``of`` pictures in ``data`` (subject-major)."""
     people = len(data.bones) // of
@@ -149,7 +149,7 @@ def measure(work: str = WORK, views: int = MEASURE_VIEWS, people: int = 64) -> d
     feats = {k: fn.features(k, getattr(reference, "rgb" if k == "images" else k)) for k in KINDS}
     real = {"images": held.rgb, "normals": held.normals}
     out = {"fd": {k: {} for k in KINDS}, "paired": {k: {} for k in KINDS}, "alignment": {}}
-    out["real"] = {k: frechet(fn.features(k, real[k]), feats[k]) for k in KINDS}
+    out["real"] = {k: frechet_distance(fn.features(k, real[k]), feats[k]) for k in KINDS}
     out["probes"], out["runs"], values = {}, [], {}
     for arm in ARMS:
         seeds = [s for s in SEEDS if os.path.exists(path(arm, s, work))]
@@ -161,7 +161,7 @@ def measure(work: str = WORK, views: int = MEASURE_VIEWS, people: int = 64) -> d
                 rgb, normals = generate(model, held, seed=sampling)
                 pictures = {"images": rgb, "normals": normals}
                 for k in KINDS:
-                    fd = frechet(fn.features(k, pictures[k]), feats[k])
+                    fd = frechet_distance(fn.features(k, pictures[k]), feats[k])
                     values.setdefault((k, arm), {})[(seed, sampling)] = fd
                 if sampling == 0:
                     out["alignment"].setdefault(arm, []).append(alignment(normals, held.normals))
@@ -172,15 +172,6 @@ def measure(work: str = WORK, views: int = MEASURE_VIEWS, people: int = 64) -> d
         if arm != "control" and pairs:
             out["paired"][k][arm] = _summary(pairs)
     return out
-
-
-KINDS = ("images", "normals")
-
-
-def frechet(a: torch.Tensor, b: torch.Tensor) -> float:
-    from avatarlib.frechet import frechet_distance
-
-    return frechet_distance(a, b)
 
 
 def _summary(values: list) -> dict:

@@ -87,3 +87,25 @@ def test_reconstruct_fits_one_person_and_reads_the_fit():
     assert len(fit["bottom"]["fit"]) == len(fit["bottom"]["real"]) == VIEWS
     with pytest.raises(ValueError, match="training person"):
         reconstruct(SUBJECTS, steps=1)
+
+
+def test_alignment_reads_a_one_pixel_shift_and_nothing_on_the_same_maps():
+    from avatarlib.normals import BACKGROUND
+    from pipeline.ag3d_arms import alignment
+
+    maps = torch.full((4, 3, 16, 16), BACKGROUND)
+    maps[:, :, 3:13, 6:10] = 0.0  # a figure 10 px tall, 4 px wide
+    same = alignment(maps, maps)
+    assert same == {"mean_mask_iou": 1.0, "centroid_px": [0.0, 0.0], "height_px": 0.0}
+    shifted = alignment(torch.roll(maps, 1, -1), maps)  # one pixel to the right
+    assert shifted["centroid_px"] == [1.0, 0.0] and shifted["height_px"] == 0.0
+    assert shifted["mean_mask_iou"] == pytest.approx(3 / 5)  # 30 of 50 pixels shared
+
+
+def test_first_views_keeps_each_persons_first_pictures():
+    from avatarlib.ag3d.training import ImageData
+    from pipeline.ag3d_arms import first_views
+
+    n = torch.arange(6.0)  # 2 people x 3 views, subject-major
+    data = ImageData(*(n.clone() for _ in ImageData._fields))
+    assert first_views(data, 2, 3).rgb.tolist() == [0.0, 1.0, 3.0, 4.0]

@@ -68,3 +68,14 @@ def test_images_command(tmp_path):
     sheet = imageio.imread(tmp_path / "out" / "images.png")
     assert sheet.shape == (2 * 2 * 128, 128, 3)  # 2 views x (RGB over normals)
     assert len(list((tmp_path / "images").iterdir())) == 1
+
+
+def test_ag3d_arms_refuses_a_seed_without_an_arm_and_an_unknown_arm(capsys):
+    from pipeline.__main__ import main
+
+    assert main(["ag3d-arms", "--seed", "1"]) == 2
+    assert "--seed needs --arm" in capsys.readouterr().err
+    assert main(["ag3d-arms", "--arm", "both"]) == 2
+    assert "arm: expected one of ['control', 'separate', 'summed', 'summed_r1']" in (
+        capsys.readouterr().err
+    )

@@ -1,4 +1,4 @@
-"""AG3D's discriminators: the image, the normal map and the face crops of both (supp. Sec. 1.3).
+"""AG3D's discriminators: the image, the normal map and the face crops of both.
 
 Each head is a conditioned StyleGAN2-style discriminator (:class:`avatarlib.discriminator.
 Discriminator`) on the camera and pose: the image head sees the super-resolved image beside the

@@ -5,8 +5,8 @@ body model's signed distance plus a bounded learned residual (positive inside), 
 features; posed points are sent to canonical space by :class:`~avatarlib.ag3d.deformer.
 BodyDeformer`; the volume renderer (:mod:`avatarlib.ag3d.volume_rendering`) composites colour
 features and normals along camera rays; super-resolution doubles the raw image; four
-discriminators judge the image, the normal map and their face crops, all conditioned on camera
-and pose.
+discriminators (:mod:`avatarlib.ag3d.discriminator`) judge the image, the normal map and their
+face crops, all conditioned on camera and pose.
 
     planes, w = G(z)                                    (B, 3, C, R, R)
     d(x_c) = d_body(x_c) + b tanh(f(x_c) / b)           f: triplane decoder; b: 15 cm if f > 0
